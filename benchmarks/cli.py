@@ -1,0 +1,71 @@
+"""``formation-bench``: the project's benchmarks.
+
+Sub-commands: ``throughput`` (environment speed). With no sub-command it runs ``throughput``
+with its defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from formation_env._io import atomic_write_json
+
+__all__ = ["main"]
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of integers, got {text!r}") from None
+    if not values or any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="formation-bench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command")
+    tp = sub.add_parser("throughput", help="env steps/s with random actions at several team sizes")
+    tp.add_argument("--robots", type=_int_list, default=(3, 100, 1000), help="team sizes (default 3,100,1000)")
+    tp.add_argument("--plant", choices=("dynamic", "kinematic"), default="dynamic")
+    tp.add_argument("--seconds", type=float, default=2.0, help="timed seconds per size (default 2)")
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
+    tp.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def _throughput(args: argparse.Namespace) -> int:
+    from .throughput import ThroughputConfig, measure_throughput
+
+    cfg = ThroughputConfig(robots=args.robots, plant=args.plant, min_seconds=args.seconds, seed=args.seed)
+    results = measure_throughput(cfg, progress=not args.quiet)
+    print(f"{'robots':>8} {'plant':>10} {'env steps/s':>14} {'robot-steps/s':>15}")
+    for r in results:
+        print(f"{r['robots']:>8} {r['plant']:>10} {r['steps_per_s']:>14,.0f} {r['robot_steps_per_s']:>15,.0f}")
+    path = atomic_write_json(args.out / "throughput.json", results)
+    print(f"wrote {path}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``formation-bench``; returns the exit status."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv:
+        argv = ["throughput"]
+    args = _parser().parse_args(argv)
+    try:
+        return _throughput(args)
+    except (ValueError, OSError) as exc:
+        print(f"formation-bench: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

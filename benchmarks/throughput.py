@@ -1,0 +1,74 @@
+"""Environment throughput: env steps per second with random actions, at several team sizes."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from formation_env.env import FormationEnv
+from formation_env.generator import generate_scenario
+
+__all__ = ["ThroughputConfig", "measure_throughput"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ThroughputConfig:
+    """Settings of the throughput benchmark.
+
+    Attributes
+    ----------
+    robots : team sizes to measure
+    plant : ``"dynamic"`` or ``"kinematic"``
+    min_seconds : time spent in ``env.step`` per team size (at least ``min_steps`` steps)
+    min_steps : minimum number of timed steps per team size
+    seed : seed of the scenario generator, the env and the random actions
+    """
+
+    robots: tuple[int, ...] = (3, 100, 1000)
+    plant: str = "dynamic"
+    min_seconds: float = 2.0
+    min_steps: int = 50
+    seed: int = 0
+
+
+def _one_size(n: int, cfg: ThroughputConfig) -> dict:
+    scenario = generate_scenario(n, shape="grid", graph="ring", obstacles=2, seed=cfg.seed, plant=cfg.plant,
+                                 duration=1000.0)
+    env = FormationEnv(scenario, plant=cfg.plant)
+    env.reset(seed=cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    high = env.action_space(env.possible_agents[0]).high
+    batch = 64
+    timed, steps = 0.0, 0
+    while timed < cfg.min_seconds or steps < cfg.min_steps:
+        actions = (rng.uniform(-1.0, 1.0, (batch, n, 2)) * high).astype(np.float32)
+        dicts = [dict(zip(env.possible_agents, a)) for a in actions]
+        for act in dicts:
+            if not env.agents:
+                env.reset()
+            t0 = time.perf_counter()
+            env.step(act)
+            timed += time.perf_counter() - t0
+            steps += 1
+    env.close()
+    rate = steps / timed
+    return {"robots": n, "plant": cfg.plant, "steps_per_s": rate, "robot_steps_per_s": rate * n}
+
+
+def measure_throughput(cfg: ThroughputConfig, progress: bool = True) -> list[dict]:
+    """Measure env steps/s (time inside ``env.step`` only) for each team size of ``cfg``.
+
+    Returns one record per size: ``{"robots", "plant", "steps_per_s", "robot_steps_per_s"}``.
+    """
+    from tqdm.auto import tqdm
+
+    results = []
+    for n in tqdm(cfg.robots, desc="throughput", unit="size", disable=not progress):
+        results.append(_one_size(int(n), cfg))
+        logger.info("n=%d: %.0f steps/s", n, results[-1]["steps_per_s"])
+    return results

@@ -1,0 +1,37 @@
+"""Formation control of nonholonomic wheeled mobile robots: a PettingZoo environment.
+
+Quick use::
+
+    import formation_env
+    env = formation_env.parallel_env(scenario="case3")
+    obs, infos = env.reset(seed=0)
+    obs, rewards, terminations, truncations, infos = env.step(
+        {a: env.action_space(a).sample() for a in env.agents})
+"""
+
+from .dynamics import PLANTS, BatchIntegrator, continuous_dynamics, discrete_step
+from .env import EnvConfig, FormationEnv, env, parallel_env, raw_env
+from .leader import LeaderProfile
+from .params import RobotParams
+from .registry import make_scenario, resolve_scenario, scenario_names
+from .scenario import Bounds, Obstacle, Scenario
+
+__all__ = [
+    "PLANTS",
+    "BatchIntegrator",
+    "Bounds",
+    "EnvConfig",
+    "FormationEnv",
+    "LeaderProfile",
+    "Obstacle",
+    "RobotParams",
+    "Scenario",
+    "continuous_dynamics",
+    "discrete_step",
+    "env",
+    "make_scenario",
+    "parallel_env",
+    "raw_env",
+    "resolve_scenario",
+    "scenario_names",
+]

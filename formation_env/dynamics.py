@@ -1,0 +1,320 @@
+"""Continuous and discrete dynamics of the robots and the virtual leader — defined once.
+
+The rates below are plain arithmetic on their arguments, so the *same* Python functions are
+evaluated symbolically (CasADi SX, for the model-based controllers) and numerically (numpy arrays,
+batched over robots). The simulator integrates the CasADi expression of these rates, compiled once.
+
+Plants
+------
+``dynamic``
+    Lagrangian torque-level model of Eq. 36: state ``[x_c, y_c, θ, φ̇_r, φ̇_l]`` (point C in m, heading
+    in rad, wheel speeds in rad/s), input wheel torques ``[τ_r, τ_l]`` in N·m.
+    ``q̇ = S(q)Φ`` (Eq. 31) and ``M̄Φ̇ + C̄Φ = N_g τ`` (Eq. 35) with ``C̄Φ = c̄ ω [φ̇_l, −φ̇_r]``.
+``kinematic``
+    Offset-point unicycle of Eq. 28 (point C is ``offset`` metres ahead of the axle): state
+    ``[x_c, y_c, θ]``, input ``[v, ω]`` (m/s, rad/s).
+
+Integration (zero-order hold)
+-----------------------------
+Fixed-step RK4 over each step with the input held. To keep the integrator free of trigonometric
+calls the state is lifted with ``(cos θ, sin θ)`` — whose rates follow from the same θ̇ — and the
+sub-step is at most :data:`MAX_SUBSTEP` seconds, which keeps the one-step error below 1e-8 against
+a tight reference for |v| ≤ 1 m/s, |ω| ≤ 2 rad/s and admissible torques (see the tests).
+The simulator evaluates CasADi's generated C code of that step, compiled once with the system C
+compiler and cached; without a compiler it falls back to CasADi's virtual machine (same numbers,
+slower).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .params import RobotParams
+
+__all__ = [
+    "PLANTS",
+    "MAX_SUBSTEP",
+    "state_dim",
+    "substeps_for",
+    "dynamic_rates",
+    "kinematic_rates",
+    "continuous_dynamics",
+    "discrete_step",
+    "BatchIntegrator",
+    "body_velocity",
+    "point_velocity",
+]
+
+logger = logging.getLogger(__name__)
+
+PLANTS: tuple[str, ...] = ("dynamic", "kinematic")
+MAX_SUBSTEP: float = 0.004
+"""Longest RK4 sub-step [s]; ``substeps_for(dt) = ceil(dt / MAX_SUBSTEP)``."""
+
+_STATE_DIM = {"dynamic": 5, "kinematic": 3}
+
+
+def state_dim(plant: str) -> int:
+    """Dimension of the plant state (5 for ``dynamic``, 3 for ``kinematic``)."""
+    check_plant(plant)
+    return _STATE_DIM[plant]
+
+
+def check_plant(plant: str) -> str:
+    """Return ``plant`` if it names a known plant, else raise ``ValueError``."""
+    if plant not in _STATE_DIM:
+        raise ValueError(f"plant must be one of {PLANTS}, got {plant!r}")
+    return plant
+
+
+def substeps_for(dt: float) -> int:
+    """Number of RK4 sub-steps used for a step of ``dt`` seconds."""
+    return max(1, math.ceil(dt / MAX_SUBSTEP - 1e-9))
+
+
+# --------------------------------------------------------------------------------------------------
+# The rates: the single definition of the dynamics. ``c``, ``s`` are cos θ and sin θ.
+# --------------------------------------------------------------------------------------------------
+def dynamic_rates(c: Any, s: Any, phi_r: Any, phi_l: Any, tau_r: Any, tau_l: Any,
+                  p: RobotParams) -> tuple[Any, Any, Any, Any, Any]:
+    """Rates ``(ẋ_c, ẏ_c, θ̇, φ̈_r, φ̈_l)`` of the Lagrangian model (Eq. 36).
+
+    Works element-wise on floats, numpy arrays or CasADi expressions.
+    """
+    k = p.r_over_2b
+    v = 0.5 * p.r * (phi_r + phi_l)
+    w = k * (phi_r - phi_l)
+    xd = v * c - p.D * w * s
+    yd = v * s + p.D * w * c
+    # N_g τ − C̄Φ with C̄Φ = c̄ S_wᵀ Φ = c̄ ω [φ_l, −φ_r]
+    g_r = p.N_g * tau_r - p.c_bar * w * phi_l
+    g_l = p.N_g * tau_l + p.c_bar * w * phi_r
+    mi = p.M_bar_inv
+    return xd, yd, w, mi[0, 0] * g_r + mi[0, 1] * g_l, mi[1, 0] * g_r + mi[1, 1] * g_l
+
+
+def kinematic_rates(c: Any, s: Any, v: Any, w: Any, offset: float) -> tuple[Any, Any, Any]:
+    """Rates ``(ẋ_c, ẏ_c, θ̇)`` of the offset-point unicycle (Eq. 28) for point C ``offset`` m ahead."""
+    return v * c - offset * w * s, v * s + offset * w * c, w
+
+
+def body_velocity(phi_r: Any, phi_l: Any, p: RobotParams) -> tuple[Any, Any]:
+    """Linear and angular velocity ``(v, ω)`` from wheel speeds (Eq. 29–30)."""
+    return 0.5 * p.r * (phi_r + phi_l), p.r_over_2b * (phi_r - phi_l)
+
+
+def point_velocity(theta: np.ndarray, v: np.ndarray, w: np.ndarray, offset: float) -> np.ndarray:
+    """World-frame velocity of point C, shape ``theta.shape + (2,)`` [m/s]."""
+    xd, yd, _ = kinematic_rates(np.cos(theta), np.sin(theta), v, w, offset)
+    return np.stack([xd, yd], axis=-1)
+
+
+def _lifted_rates(plant: str, p: RobotParams, offset: float) -> Callable[[Sequence, Sequence], list]:
+    """Rates of the lifted state ``[x, y, θ, c, s, (φ_r, φ_l)]`` for RK4 without trig calls."""
+    if plant == "dynamic":
+        def rates(z: Sequence, u: Sequence) -> list:
+            xd, yd, w, ar, al = dynamic_rates(z[3], z[4], z[5], z[6], u[0], u[1], p)
+            return [xd, yd, w, -z[4] * w, z[3] * w, ar, al]
+    else:
+        def rates(z: Sequence, u: Sequence) -> list:
+            xd, yd, w = kinematic_rates(z[3], z[4], u[0], u[1], offset)
+            return [xd, yd, w, -z[4] * w, z[3] * w]
+    return rates
+
+
+def _rk4(rates: Callable[[Sequence, Sequence], list], z: list, u: Sequence, h: float, n: int) -> list:
+    for _ in range(n):
+        k1 = rates(z, u)
+        k2 = rates([a + 0.5 * h * d for a, d in zip(z, k1)], u)
+        k3 = rates([a + 0.5 * h * d for a, d in zip(z, k2)], u)
+        k4 = rates([a + h * d for a, d in zip(z, k3)], u)
+        z = [a + (h / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4) for a, d1, d2, d3, d4 in zip(z, k1, k2, k3, k4)]
+    return z
+
+
+def _offset_for(plant: str, p: RobotParams, offset: float | None) -> float:
+    return p.D if offset is None else float(offset)
+
+
+def continuous_dynamics(plant: str, params: RobotParams | None = None,
+                        offset: float | None = None) -> ca.Function:
+    """CasADi function ``f(x, u) -> ẋ`` of the continuous dynamics (Eq. 36 or Eq. 28).
+
+    ``offset`` is the look-ahead distance of the kinematic model (default ``params.D``).
+    """
+    check_plant(plant)
+    p = params or RobotParams()
+    nx = _STATE_DIM[plant]
+    x = ca.SX.sym("x", nx)
+    u = ca.SX.sym("u", 2)
+    c, s = ca.cos(x[2]), ca.sin(x[2])
+    if plant == "dynamic":
+        out = dynamic_rates(c, s, x[3], x[4], u[0], u[1], p)
+    else:
+        out = kinematic_rates(c, s, u[0], u[1], _offset_for(plant, p, offset))
+    return ca.Function(f"{plant}_rates", [x, u], [ca.vertcat(*out)], ["x", "u"], ["xdot"])
+
+
+def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: int | None = None,
+                  offset: float | None = None) -> ca.Function:
+    """CasADi function ``F(x, u) -> x⁺``: RK4 over ``dt`` seconds with ``u`` held (uncompiled SX)."""
+    check_plant(plant)
+    p = params or RobotParams()
+    n = substeps or substeps_for(dt)
+    nx = _STATE_DIM[plant]
+    x = ca.SX.sym("x", nx)
+    u = ca.SX.sym("u", 2)
+    z = [x[0], x[1], x[2], ca.cos(x[2]), ca.sin(x[2])] + [x[i] for i in range(3, nx)]
+    z = _rk4(_lifted_rates(plant, p, _offset_for(plant, p, offset)), z, [u[0], u[1]], dt / n, n)
+    out = ca.vertcat(z[0], z[1], z[2], *z[5:])
+    return ca.Function(f"{plant}_step", [x, u], [out], ["x", "u"], ["x_next"])
+
+
+_BATCH_WRAPPER = """
+int formation_env_batch(long long int n, const double* x, const double* u, double* out) {{
+  const double* arg[{n_arg}]; double* res[{n_res}]; long long int iw[{n_iw}]; double w[{n_w}];
+  for (long long int i = 0; i < n; ++i) {{
+    arg[0] = x + i * {nx}; arg[1] = u + i * 2; res[0] = out + i * {nx};
+    if ({name}(arg, res, iw, w, 0)) return 1;
+  }}
+  return 0;
+}}
+"""
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(root) / "wmr-formation"
+
+
+class _NativeStep:
+    """A step function compiled to a shared library from CasADi's generated C, called through ctypes.
+
+    The library is cached on disk under ``$XDG_CACHE_HOME/wmr-formation`` keyed by the hash of its
+    source, so each distinct model is compiled once per machine (≈1 s).
+    """
+
+    def __init__(self, f: ca.Function) -> None:
+        gen = ca.CodeGenerator("formation_env_step.c", {"with_header": False, "casadi_real": "double",
+                                                        "casadi_int": "long long int"})
+        gen.add(f)
+        source = gen.dump() + _BATCH_WRAPPER.format(
+            n_arg=max(f.sz_arg(), 2), n_res=max(f.sz_res(), 1), n_iw=max(f.sz_iw(), 1),
+            n_w=max(f.sz_w(), 1), nx=f.size1_in(0), name=f.name())
+        digest = hashlib.sha256(source.encode()).hexdigest()[:24]
+        lib_path = self._compiled(source, digest)
+        self._lib = ctypes.CDLL(str(lib_path))
+        fn = self._lib.formation_env_batch
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        self._fn = fn
+
+    @staticmethod
+    def _compiled(source: str, digest: str) -> Path:
+        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+        if not compiler:
+            raise RuntimeError("no C compiler found (set CC)")
+        for directory in (_cache_dir(), Path(tempfile.gettempdir()) / "wmr-formation"):
+            lib = directory / f"step_{digest}.so"
+            if lib.exists():
+                return lib
+            try:
+                directory.mkdir(parents=True, exist_ok=True)
+                with tempfile.TemporaryDirectory(dir=directory) as work:
+                    c_file = Path(work) / "step.c"
+                    c_file.write_text(source)
+                    out = Path(work) / "step.so"
+                    subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(out), str(c_file)],
+                                   check=True, capture_output=True, text=True)
+                    os.replace(out, lib)
+                return lib
+            except OSError:
+                continue
+        raise RuntimeError("no writable directory to build the native step function")
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        out = np.empty_like(x)
+        if self._fn(x.shape[0], x.ctypes.data, u.ctypes.data, out.ctypes.data):
+            raise FloatingPointError("native step function reported an error")
+        return out
+
+
+@functools.lru_cache(maxsize=64)
+def _step_backend(plant: str, params: RobotParams, dt: float, substeps: int, offset: float,
+                  native: bool) -> Callable[[np.ndarray, np.ndarray], np.ndarray] | ca.Function:
+    """Memoised step function for the given model: native code if possible, else the CasADi VM."""
+    f = discrete_step(plant, params, dt, substeps, offset)
+    if native:
+        try:
+            return _NativeStep(f)
+        except (RuntimeError, OSError, subprocess.CalledProcessError) as exc:
+            detail = getattr(exc, "stderr", "") or exc
+            logger.warning("could not compile the %s step to native code (%s); using the CasADi VM",
+                           plant, detail)
+    return f
+
+
+class BatchIntegrator:
+    """Integrates a team of robots of one plant over one step of ``dt`` seconds (ZOH), in one call.
+
+    Parameters
+    ----------
+    plant : ``"dynamic"`` or ``"kinematic"``
+    params : robot parameters
+    dt : step length [s]
+    offset : look-ahead of the kinematic model [m] (default ``params.D``)
+    native : run CasADi's generated C code, compiled once (falls back to the CasADi VM on failure)
+    """
+
+    def __init__(self, plant: str, params: RobotParams, dt: float,
+                 offset: float | None = None, native: bool = True) -> None:
+        check_plant(plant)
+        self.plant, self.params, self.dt = plant, params, float(dt)
+        self.offset = _offset_for(plant, params, offset)
+        self.native = bool(native)
+        self.substeps = substeps_for(self.dt)
+        self.nx = _STATE_DIM[plant]
+        self._build()
+
+    def _build(self) -> None:
+        self._f = _step_backend(self.plant, self.params, self.dt, self.substeps, self.offset, self.native)
+
+    @property
+    def is_native(self) -> bool:
+        """Whether the compiled native backend is in use."""
+        return isinstance(self._f, _NativeStep)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Next states ``(n, nx)`` from states ``x`` ``(n, nx)`` and held inputs ``u`` ``(n, 2)`` (float64)."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.nx or u.shape != (x.shape[0], 2):
+            raise ValueError(f"expected x of shape (n, {self.nx}) and u of shape (n, 2), got {x.shape} and {u.shape}")
+        if isinstance(self._f, _NativeStep):
+            return self._f(x, u)
+        n = x.shape[0]
+        out = self._f.map(n)(ca.DM(x.T), ca.DM(u.T)) if n > 1 else self._f(ca.DM(x.T), ca.DM(u.T))
+        return np.asarray(out.full()).reshape(self.nx, n).T.copy()
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_f"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._build()

@@ -1,0 +1,559 @@
+"""# Formation environment (`formation_v0`)
+
+A PettingZoo `ParallelEnv` of `n` differential-drive robots that must hold a formation around a
+virtual leader while avoiding circular obstacles. All robots act at once, every `dt` seconds; the
+input is held over the step (ZOH) and the plant is integrated with RK4 (see
+`formation_env.dynamics`). Agents are `robot_0 … robot_{n−1}`; all of them finish together.
+
+## Actions (float32 Box (2,), symmetric bounds from the scenario's `bounds`)
+
+| plant | action | bounds |
+|---|---|---|
+| `dynamic` | wheel torques `[τ_r, τ_l]` [N·m] | `±bounds.torque` (0.25) |
+| `kinematic` | `[v, ω]` of point C [m/s, rad/s] | `±bounds.speed`, `±bounds.yaw_rate` |
+
+Out-of-range actions are clipped and flagged (`infos[a]["saturated"]`); NaN/inf, a wrong shape, a
+missing or unknown agent raise `ValueError` naming the agent.
+
+## Observation of robot i (float32 Box, world frame, only what robot i can know)
+
+| slice | content |
+|---|---|
+| 0:2 | own position `p_i` of point C [m] |
+| 2:4 | `cos θ_i`, `sin θ_i` |
+| 4:6 | own body velocity `v_i` [m/s], `ω_i` [rad/s] |
+| 6:8 | own formation offset `Δ_i(t)` [m] |
+| 8:10 | consensus error `e_i` of Eq. 38 [m] (computable from the rest) |
+| 10:19 | leader block: `mask, b_i, p_L − p_i (2), cos θ_L, sin θ_L, broadcast velocity [ẋ_L, ẏ_L, θ̇_L]`; all zero when `b_i = 0` |
+| 19:19+8K | K neighbour slots: `mask, a_ij, p_j − p_i (2), ṗ_j − ṗ_i (2), Δ_j − Δ_i (2)`; in-neighbours in index order, zero-padded |
+| …+4M | M obstacle slots, nearest first by clearance: `mask, c_k − p_i (2), d_safe,k` |
+
+`K` = `max_neighbours` (default: the largest in-degree of the scenario's graph) and `M` =
+`obstacle_slots` (default 2). `state()` returns the global state: every robot's plant state, the
+leader pose and broadcast velocity, and the time.
+
+## Reward of robot i
+
+`r_i = −(‖e_i‖² + control_weight · ‖u_i / u_max‖²) − collision_penalty · collided_i`, with `e_i` the
+consensus error of Eq. 38 after the step. A collision is a robot's point C inside an obstacle's safe
+radius (`radius + robot_radius`) or two robots within `2 · robot_radius`. With
+`terminate_on_collision=True` a collision ends the episode for every robot. Episodes are truncated
+at `max_cycles` steps (default: the scenario's `duration / dt`).
+
+## Infos of robot i
+
+`formation_error` (the tables' metric `[|e_x|, |e_y|]`, body frame, leader term omitted),
+`consensus_error` (`e_i` of Eq. 38, world frame), `obstacle_clearance` (smallest distance to an
+obstacle centre minus its safe radius; inf without obstacles), `collision`, `saturated`.
+No wall-clock values.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from .dynamics import BatchIntegrator, body_velocity, check_plant, state_dim
+from .leader import broadcast_velocity, leader_trajectory
+from .metrics import consensus_error, robot_contacts, table_error
+from .registry import resolve_scenario
+from .scenario import Scenario
+
+__all__ = ["EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
+           "OBS_NEIGHBOUR", "OBS_OBSTACLE"]
+
+logger = logging.getLogger(__name__)
+
+OBS_OWN = 10
+"""Width of the own block of an observation."""
+OBS_LEADER = 9
+"""Width of the leader block."""
+OBS_NEIGHBOUR = 8
+"""Width of one neighbour slot."""
+OBS_OBSTACLE = 4
+"""Width of one obstacle slot."""
+
+_START_ATTEMPTS = 100
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Options of the environment beyond the scenario (all keyword arguments of the constructor).
+
+    Attributes
+    ----------
+    control_weight : weight ``w_u`` of the normalised input in the reward
+    collision_penalty : reward penalty per step for a robot in collision
+    terminate_on_collision : end the episode for all robots at the first collision
+    max_neighbours : neighbour slots K in the observation (None: the largest in-degree)
+    obstacle_slots : obstacle slots M in the observation
+    start_noise : half-width [m] of uniform noise added to the start positions at each reset
+    heading_noise : half-width [rad] of uniform noise added to the start headings at each reset
+    trail_length : number of past positions drawn by the renderer
+    render_width, render_height : size of rendered frames [px]
+    native : run the dynamics as compiled native code (falls back to the CasADi VM without a C compiler)
+    """
+
+    control_weight: float = 0.01
+    collision_penalty: float = 10.0
+    terminate_on_collision: bool = False
+    max_neighbours: int | None = None
+    obstacle_slots: int = 2
+    start_noise: float = 0.0
+    heading_noise: float = 0.0
+    trail_length: int = 200
+    render_width: int = 640
+    render_height: int = 640
+    native: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("control_weight", "collision_penalty", "start_noise", "heading_noise"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or value < 0:
+                raise ValueError(f"{name} must be a finite non-negative number, got {value!r}")
+        for name in ("obstacle_slots", "trail_length", "render_width", "render_height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        if self.max_neighbours is not None and (not isinstance(self.max_neighbours, int)
+                                                or self.max_neighbours < 0):
+            raise ValueError(f"max_neighbours must be None or a non-negative integer, got {self.max_neighbours!r}")
+
+
+class FormationEnv(ParallelEnv):
+    """Parallel PettingZoo environment of a robot team in formation (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : a registered name (``"case3"``, ``"case1.2"``, …), a TOML path or a :class:`Scenario`
+    plant : ``"dynamic"`` or ``"kinematic"``; None uses the scenario's default
+    max_cycles : episode length in steps; None uses ``scenario.steps``
+    render_mode : None, ``"human"`` or ``"rgb_array"``
+    **options : fields of :class:`EnvConfig`; an unknown name raises ``TypeError``
+    """
+
+    metadata = {
+        "render_modes": ["human", "rgb_array"],
+        "name": "formation_v0",
+        "is_parallelizable": True,
+        "render_fps": 10,
+    }
+
+    def __init__(self, scenario: str | Path | Scenario = "case3", plant: str | None = None,
+                 max_cycles: int | None = None, render_mode: str | None = None, **options: Any) -> None:
+        known = {f.name for f in fields(EnvConfig)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known)}")
+        self.config = EnvConfig(**options)
+        self.scenario = resolve_scenario(scenario)
+        self.plant = check_plant(plant if plant is not None else self.scenario.plant)
+        if max_cycles is None:
+            max_cycles = self.scenario.steps
+        if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)) or max_cycles < 1:
+            raise ValueError(f"max_cycles must be a positive integer, got {max_cycles!r}")
+        self.max_cycles = int(max_cycles)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
+        self.render_mode = render_mode
+
+        sc = self.scenario
+        self.n = sc.n
+        self.possible_agents = sc.agents
+        self.agents: list[str] = []
+        self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._nbr_index, self._nbr_weight = sc.neighbours(self.config.max_neighbours)
+        self._nbr_mask = (self._nbr_weight > 0).astype(float)
+        self._metric_index, self._metric_weight = sc.neighbours(metric=True)
+        self._b = sc.b
+        self._pinned = (self._b > 0).astype(float)
+        self._leader_static = np.column_stack([self._pinned, self._b])
+        self._rows = np.arange(self.n)[:, None]
+        self._nbr_static = np.stack([self._nbr_mask, self._nbr_weight], axis=2)
+        self._obstacles = sc.obstacle_array
+        self._safe = sc.safe_radii
+        self._offsets0 = sc.offsets_array
+        self._u_high = sc.bounds.action_high(self.plant)
+        self._integrator = BatchIntegrator(self.plant, sc.robot, sc.dt, native=self.config.native)
+        self._nx = state_dim(self.plant)
+        self._leader_poses = np.empty((0, 3))
+        self._leader_vel = np.empty((0, 3))
+        self._extend_leader(min(self.max_cycles, 4096))
+
+        k, m = self._nbr_index.shape[1], self.config.obstacle_slots
+        self.obs_dim = OBS_OWN + OBS_LEADER + OBS_NEIGHBOUR * k + OBS_OBSTACLE * m
+        low, high = self._observation_bounds(k, m)
+        obs_space = spaces.Box(low, high, dtype=np.float32)
+        act_space = spaces.Box(-self._u_high.astype(np.float32), self._u_high.astype(np.float32), dtype=np.float32)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: act_space for a in self.possible_agents}
+        state_len = self.n * self._nx + 7
+        self.state_space = spaces.Box(-np.inf, np.inf, shape=(state_len,), dtype=np.float32)
+
+        self.np_random, self._np_random_seed = seeding.np_random(None)
+        self._renderer = None
+        self._trail: deque = deque(maxlen=max(1, self.config.trail_length))
+        self._x = np.zeros((self.n, self._nx))
+        self._x[:, :3] = sc.poses0
+        self._u = np.zeros((self.n, 2))
+        self._k = 0
+        self._cache: dict[str, np.ndarray] = {}
+
+    # ------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> spaces.Box:
+        """The (cached) observation space of ``agent``."""
+        self._index_of(agent)
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        """The (cached) action space of ``agent``."""
+        self._index_of(agent)
+        return self.action_spaces[agent]
+
+    def _index_of(self, agent: str) -> int:
+        try:
+            return self._agent_index[agent]
+        except (KeyError, TypeError):
+            raise ValueError(f"unknown agent {agent!r}; agents are robot_0 … robot_{self.n - 1}") from None
+
+    @staticmethod
+    def _observation_bounds(k: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+        inf = np.inf
+        own = [(-inf, inf)] * 2 + [(-1, 1)] * 2 + [(-inf, inf)] * 6
+        leader = [(0, 1), (0, inf), (-inf, inf), (-inf, inf), (-1, 1), (-1, 1)] + [(-inf, inf)] * 3
+        nbr = [(0, 1), (0, inf)] + [(-inf, inf)] * 6
+        obs = [(0, 1), (-inf, inf), (-inf, inf), (0, inf)]
+        rows = own + leader + nbr * k + obs * m
+        low, high = np.array(rows, dtype=np.float64).T
+        return low.astype(np.float32), high.astype(np.float32)
+
+    # ------------------------------------------------------------------ leader
+    def _extend_leader(self, steps: int) -> None:
+        """Make the leader's trajectory available for sample indices 0 … steps."""
+        if steps < len(self._leader_poses):
+            return
+        steps = max(steps, 2 * len(self._leader_poses))
+        sc = self.scenario
+        poses, commands = leader_trajectory(sc.leader, sc.dt, steps, native=self.config.native)
+        self._leader_poses = poses
+        self._leader_vel = broadcast_velocity(poses, commands, sc.leader)
+
+    @property
+    def leader_pose(self) -> np.ndarray:
+        """The leader's current pose ``[x, y, θ]`` (3,)."""
+        self._extend_leader(self._k)
+        return self._leader_poses[self._k].copy()
+
+    @property
+    def leader_velocity(self) -> np.ndarray:
+        """The leader's current broadcast velocity ``[ẋ, ẏ, θ̇]`` (3,) (recipe §2)."""
+        self._extend_leader(self._k)
+        return self._leader_vel[self._k].copy()
+
+    # ------------------------------------------------------------------ public state
+    @property
+    def time(self) -> float:
+        """Simulated time since the reset [s]."""
+        return self._k * self.scenario.dt
+
+    @property
+    def step_count(self) -> int:
+        """Steps taken since the reset."""
+        return self._k
+
+    @property
+    def plant_state(self) -> np.ndarray:
+        """Copy of every robot's plant state, (n, 5) dynamic or (n, 3) kinematic."""
+        return self._x.copy()
+
+    @property
+    def poses(self) -> np.ndarray:
+        """Copy of every robot's pose ``[x_c, y_c, θ]``, (n, 3)."""
+        return self._x[:, :3].copy()
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """Body velocities ``[v, ω]`` of every robot, (n, 2)."""
+        if self.plant == "dynamic":
+            out = np.empty((self.n, 2))
+            out[:, 0], out[:, 1] = body_velocity(self._x[:, 3], self._x[:, 4], self.scenario.robot)
+            return out
+        return self._u.copy()
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """Current formation offsets Δ_i(t), (n, 2) (rotated with the leader if ``offsets_frame='leader'``)."""
+        return self._offsets_at(self._k)
+
+    @property
+    def desired_positions(self) -> np.ndarray:
+        """Formation slots ``p_L + Δ_i(t)``, (n, 2)."""
+        return self.leader_pose[:2] + self.offsets
+
+    def _offsets_at(self, k: int) -> np.ndarray:
+        if self.scenario.offsets_frame == "world":
+            return self._offsets0
+        self._extend_leader(k)
+        th = self._leader_poses[k, 2]
+        c, s = math.cos(th), math.sin(th)
+        return self._offsets0 @ np.array([[c, s], [-s, c]])
+
+    def state(self) -> np.ndarray:
+        """Global state (float32): plant states (n·nx), leader pose (3), leader broadcast velocity (3), time."""
+        self._extend_leader(self._k)
+        return np.concatenate([self._x.ravel(), self._leader_poses[self._k], self._leader_vel[self._k],
+                               [self.time]]).astype(np.float32)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Start an episode; ``seed`` re-seeds the env's own RNG (None continues it).
+
+        ``options`` may hold ``"initial_poses"``: (n, 3) start poses ``[x_c, y_c, θ]`` that replace the
+        scenario's (and its start noise) for this episode. Other keys are reported with a warning.
+        """
+        if seed is not None:
+            self.np_random, self._np_random_seed = seeding.np_random(seed)
+        options = dict(options or {})
+        poses = options.pop("initial_poses", None)
+        if options:
+            logger.warning("reset(): ignoring unknown option(s) %s; known: ['initial_poses']", sorted(options))
+        if poses is not None:
+            poses = np.array(poses, dtype=float)
+            if poses.shape != (self.n, 3) or not np.isfinite(poses).all():
+                raise ValueError(f"options['initial_poses'] must be a finite ({self.n}, 3) array, "
+                                 f"got shape {poses.shape}")
+            self.scenario.check_clear_of_obstacles(poses[:, :2])
+        self.agents = list(self.possible_agents)
+        self._k = 0
+        self._x = np.zeros((self.n, self._nx))
+        self._x[:, :3] = self._start_poses() if poses is None else poses
+        self._u = np.zeros((self.n, 2))
+        self._trail.clear()
+        self._compute()
+        self._record_trail()
+        return self._observations(), self._infos(np.zeros(self.n, dtype=bool))
+
+    def _start_poses(self) -> np.ndarray:
+        sc, cfg = self.scenario, self.config
+        poses = sc.poses0
+        if cfg.start_noise == 0 and cfg.heading_noise == 0:
+            return poses
+        for _ in range(_START_ATTEMPTS):
+            noisy = poses.copy()
+            noisy[:, :2] += self.np_random.uniform(-cfg.start_noise, cfg.start_noise, (self.n, 2))
+            noisy[:, 2] += self.np_random.uniform(-cfg.heading_noise, cfg.heading_noise, self.n)
+            try:
+                sc.check_clear_of_obstacles(noisy[:, :2])
+            except ValueError:
+                continue
+            return noisy
+        raise ValueError(f"could not draw start poses clear of the obstacles in {_START_ATTEMPTS} attempts; "
+                         f"reduce start_noise={cfg.start_noise}")
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """Apply every robot's action for one step of ``dt``; returns the five PettingZoo dicts."""
+        if not self.agents:
+            raise RuntimeError("the episode is over (or reset() was never called); call reset()")
+        u = self._parse_actions(actions)
+        clipped = np.clip(u, -self._u_high, self._u_high)
+        saturated = np.any(clipped != u, axis=1)
+        self._x = self._integrator.step(self._x, clipped)
+        self._u = clipped
+        self._k += 1
+        self._compute()
+        self._record_trail()
+
+        c = self._cache
+        collided = c["collided"]
+        e = c["consensus"]
+        effort = np.square(clipped / self._u_high).sum(axis=1)
+        reward = -(np.square(e).sum(axis=1) + self.config.control_weight * effort) \
+            - self.config.collision_penalty * collided
+        terminate = bool(self.config.terminate_on_collision and collided.any())
+        truncate = self._k >= self.max_cycles
+        agents = self.agents
+        observations = self._observations()
+        infos = self._infos(saturated)
+        rewards = dict(zip(agents, reward.tolist()))
+        terminations = dict.fromkeys(agents, terminate)
+        truncations = dict.fromkeys(agents, truncate and not terminate)
+        if terminate or truncate:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
+
+    def _parse_actions(self, actions: dict[str, Any]) -> np.ndarray:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict keyed by agent, got {type(actions).__name__}")
+        agents = self.agents
+        if list(actions) != agents:
+            unknown = [a for a in actions if a not in self._agent_index or a not in agents]
+            if unknown:
+                raise ValueError(f"actions for unknown agent(s) {unknown[:5]}; live agents are "
+                                 f"robot_0 … robot_{self.n - 1}")
+            missing = [a for a in agents if a not in actions]
+            if missing:
+                raise ValueError(f"missing action(s) for {missing[:5]}")
+            actions = {a: actions[a] for a in agents}
+        try:
+            u = np.array(list(actions.values()), dtype=np.float64)
+        except (TypeError, ValueError):
+            u = None
+        if u is None or u.shape != (len(agents), 2):
+            for a, value in actions.items():
+                try:
+                    arr = np.asarray(value, dtype=np.float64)
+                except (TypeError, ValueError):
+                    raise ValueError(f"action of {a} must be numeric with shape (2,), got {value!r}") from None
+                if arr.shape != (2,):
+                    raise ValueError(f"action of {a} must have shape (2,), got shape {arr.shape}")
+            raise ValueError("actions must each have shape (2,)")
+        if not np.isfinite(u).all():
+            bad = agents[int(np.flatnonzero(~np.isfinite(u).all(axis=1))[0])]
+            raise ValueError(f"action of {bad} contains NaN or inf: {actions[bad]!r}")
+        return u
+
+    # ------------------------------------------------------------------ observation
+    def _compute(self) -> None:
+        """Quantities shared by observations, rewards and infos at the current state."""
+        k = self._k
+        self._extend_leader(k)
+        x = self._x
+        pos = x[:, :2]
+        th = x[:, 2]
+        cos, sin = np.cos(th), np.sin(th)
+        vel = self.velocities
+        offsets = self._offsets_at(k)
+        lead_pose = self._leader_poses[k]
+        consensus = consensus_error(pos, offsets, lead_pose[:2], self._nbr_index, self._nbr_weight, self._b)
+        table = table_error(pos, th, offsets, self._metric_index, self._metric_weight)
+        collided = robot_contacts(pos, self.scenario.robot_radius)
+        if len(self._obstacles):
+            delta = self._obstacles[None, :, :2] - pos[:, None, :]
+            clearance_all = np.sqrt(np.square(delta).sum(axis=-1)) - self._safe
+            clearance = clearance_all.min(axis=1)
+            collided |= clearance < 0
+        else:
+            delta = clearance_all = np.zeros((self.n, 0))
+            clearance = np.full(self.n, np.inf)
+        self._cache = dict(pos=pos, cos=cos, sin=sin, vel=vel, offsets=offsets, lead_pose=lead_pose,
+                           consensus=consensus, table=table, collided=collided, clearance=clearance,
+                           clearance_all=clearance_all, obstacle_delta=delta)
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        c = self._cache
+        pos, cos, sin, vel, offsets = c["pos"], c["cos"], c["sin"], c["vel"], c["offsets"]
+        n = self.n
+        lp = c["lead_pose"]
+        pin = self._pinned[:, None]
+        lead_shared = np.concatenate([[math.cos(lp[2]), math.sin(lp[2])], self._leader_vel[self._k]])
+        parts = [pos, cos[:, None], sin[:, None], vel, offsets, c["consensus"],
+                 self._leader_static, pin * (lp[:2] - pos), pin * lead_shared]
+        if self._nbr_index.shape[1]:
+            d = self.scenario.robot.D
+            pdot_x = vel[:, 0] * cos - d * vel[:, 1] * sin
+            pdot_y = vel[:, 0] * sin + d * vel[:, 1] * cos
+            own = np.empty((n, 6))
+            own[:, :2], own[:, 2], own[:, 3], own[:, 4:] = pos, pdot_x, pdot_y, offsets
+            rel = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask[:, :, None]
+            parts.append(np.concatenate([self._nbr_static, rel], axis=2).reshape(n, -1))
+        m = self.config.obstacle_slots
+        if m:
+            block = np.zeros((n, m, OBS_OBSTACLE))
+            if len(self._obstacles):
+                clear = c["clearance_all"]
+                nearest = np.argsort(clear, axis=1)[:, :m] if clear.shape[1] > 1 else np.zeros((n, 1), np.intp)
+                used = nearest.shape[1]
+                block[:, :used, 0] = 1.0
+                block[:, :used, 1:3] = c["obstacle_delta"][self._rows, nearest]
+                block[:, :used, 3] = self._safe[nearest]
+            parts.append(block.reshape(n, -1))
+        obs = np.concatenate(parts, axis=1, dtype=np.float32)
+        return dict(zip(self.agents, obs))
+
+    def _infos(self, saturated: np.ndarray) -> dict[str, dict]:
+        c = self._cache
+        table = c["table"].tolist()
+        cons = c["consensus"].tolist()
+        clear = c["clearance"].tolist()
+        coll = c["collided"].tolist()
+        sat = saturated.tolist()
+        return {a: {"formation_error": table[i], "consensus_error": cons[i], "obstacle_clearance": clear[i],
+                    "collision": coll[i], "saturated": sat[i]}
+                for i, a in enumerate(self.possible_agents)}
+
+    # ------------------------------------------------------------------ rendering
+    def _record_trail(self) -> None:
+        if self.render_mode is not None:
+            self._trail.append((self._x[:, :2].copy(), self._leader_poses[self._k, :2].copy()))
+
+    def render_frame(self):
+        """The current scene as a :class:`formation_env.render.RenderFrame`."""
+        from .render import RenderFrame
+
+        trail = list(self._trail)
+        return RenderFrame(
+            time=self.time,
+            positions=self._x[:, :2].copy(),
+            headings=self._x[:, 2].copy(),
+            leader_pose=self.leader_pose,
+            slots=self.desired_positions,
+            trails=np.array([t[0] for t in trail]) if trail else None,
+            leader_trail=np.array([t[1] for t in trail]) if trail else None,
+            collided=self._cache.get("collided", np.zeros(self.n, dtype=bool)).copy(),
+        )
+
+    def render(self) -> np.ndarray | None:
+        """``rgb_array``: uint8 (H, W, 3) frame; ``human``: draw in a window (nothing when headless)."""
+        if self.render_mode is None:
+            logger.warning("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._renderer is None:
+            from .render import Renderer
+
+            self._renderer = Renderer(self.scenario, width=self.config.render_width,
+                                      height=self.config.render_height)
+        frame = self.render_frame()
+        if self.render_mode == "rgb_array":
+            return self._renderer.rgb_array(frame)
+        self._renderer.show(frame)
+        return None
+
+    def close(self) -> None:
+        """Release the renderer."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+
+
+raw_env = FormationEnv
+
+
+def parallel_env(**kwargs: Any) -> FormationEnv:
+    """The parallel environment; keyword arguments as :class:`FormationEnv`."""
+    return FormationEnv(**kwargs)
+
+
+def env(**kwargs: Any):
+    """The AEC form of the environment (``parallel_to_aec`` with the order-enforcing wrapper)."""
+    return parallel_to_aec(FormationEnv(**kwargs))

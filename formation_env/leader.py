@@ -1,0 +1,91 @@
+"""Virtual leader: an offset-point unicycle driven by a fixed velocity profile (recipe §2)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import BatchIntegrator, kinematic_rates
+from .params import RobotParams
+
+__all__ = ["LeaderProfile", "leader_trajectory", "broadcast_velocity"]
+
+
+@dataclass(frozen=True)
+class LeaderProfile:
+    """The leader's start and velocity profile.
+
+    The commanded yaw rate is ``ω(t) = omega + amplitude · sin(frequency · t)``, sampled at the start
+    of each step and held over it (a constant ω when ``amplitude`` is 0).
+
+    Attributes
+    ----------
+    start : initial ``(x, y, θ)`` of the leader's point [m, m, rad]
+    speed : constant linear speed v [m/s]
+    omega : constant part of the yaw rate [rad/s]
+    amplitude : amplitude ``a`` of the sinusoidal yaw rate [rad/s]
+    frequency : angular frequency ``f`` of the sinusoidal yaw rate [rad/s]
+    offset : distance of the leader's point ahead of its axle [m]
+    """
+
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    speed: float = 0.25
+    omega: float = 0.0
+    amplitude: float = 0.0
+    frequency: float = 0.0
+    offset: float = 0.11
+
+    def __post_init__(self) -> None:
+        start = tuple(float(v) for v in np.asarray(self.start, dtype=float).ravel())
+        if len(start) != 3:
+            raise ValueError(f"leader.start must be (x, y, theta), got {self.start!r}")
+        object.__setattr__(self, "start", start)
+        for name in ("speed", "omega", "amplitude", "frequency", "offset"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"leader.{name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if not all(math.isfinite(v) for v in start):
+            raise ValueError(f"leader.start contains NaN or inf: {start}")
+        if self.offset < 0:
+            raise ValueError(f"leader.offset must be non-negative, got {self.offset}")
+
+    @property
+    def curved(self) -> bool:
+        """Whether the leader turns at all."""
+        return self.omega != 0.0 or (self.amplitude != 0.0 and self.frequency != 0.0)
+
+    def command(self, t: np.ndarray | float) -> np.ndarray:
+        """Commanded ``(v, ω)`` at time(s) ``t``, shape ``t.shape + (2,)``."""
+        t = np.asarray(t, dtype=float)
+        w = self.omega + self.amplitude * np.sin(self.frequency * t)
+        return np.stack([np.full_like(t, self.speed), w], axis=-1)
+
+
+def leader_trajectory(profile: LeaderProfile, dt: float, steps: int,
+                      native: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Leader poses and commands over ``steps`` steps of ``dt`` seconds.
+
+    Returns ``(poses, commands)``: poses ``(steps + 1, 3)`` at t = 0, dt, …, commands ``(steps, 2)``
+    held over each step. Integrated with the kinematic model of :mod:`formation_env.dynamics`.
+    """
+    integ = BatchIntegrator("kinematic", RobotParams(), dt, offset=profile.offset, native=native)
+    commands = profile.command(np.arange(steps) * dt)
+    poses = np.empty((steps + 1, 3))
+    poses[0] = profile.start
+    for k in range(steps):
+        poses[k + 1] = integ.step(poses[k : k + 1], commands[k : k + 1])[0]
+    return poses, commands
+
+
+def broadcast_velocity(poses: np.ndarray, commands: np.ndarray, profile: LeaderProfile) -> np.ndarray:
+    """The leader's broadcast velocity ``R(q_L(l)) · v(l−1)`` at each sample l, shape ``(len(poses), 3)``.
+
+    ``[ẋ, ẏ, θ̇]`` of the leader's point; at l = 0 the previous command is taken as ``(speed, 0)``.
+    """
+    prev = np.vstack([[profile.speed, 0.0], commands])[: len(poses)]
+    th = poses[:, 2]
+    rates = kinematic_rates(np.cos(th), np.sin(th), prev[:, 0], prev[:, 1], profile.offset)
+    return np.stack(rates, axis=-1)

@@ -1,0 +1,300 @@
+"""Scenario: everything that defines one formation-control task, validated on construction.
+
+A :class:`Scenario` is immutable. Array-like fields are stored as tuples (so a scenario is hashable,
+comparable and safe to share) and exposed as numpy arrays through properties; derived values
+(robot count, number of steps, safe radii, Laplacian) are computed, never stored.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from .dynamics import PLANTS, check_plant
+import scipy.sparse as sp
+
+from .graph import as_csr, laplacian, neighbour_table, pinned_laplacian, validate_graph
+from .leader import LeaderProfile
+from .params import RobotParams
+
+__all__ = ["Obstacle", "Bounds", "Scenario", "Edges", "OFFSET_FRAMES"]
+
+OFFSET_FRAMES: tuple[str, ...] = ("world", "leader")
+
+
+def _finite_number(owner: str, name: str, value: Any, *, positive: bool = False,
+                   non_negative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{owner}.{name} must be finite, got {value}")
+    if positive and value <= 0:
+        raise ValueError(f"{owner}.{name} must be positive, got {value}")
+    if non_negative and value < 0:
+        raise ValueError(f"{owner}.{name} must be non-negative, got {value}")
+    return value
+
+
+def _table(name: str, value: Any, shape: tuple[int | None, ...]) -> tuple:
+    """Validate an array-like of the given shape (None = any length) and return nested tuples."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"Scenario.{name} must be numeric, got {value!r}") from exc
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "×".join("n" if s is None else str(s) for s in shape)
+        raise ValueError(f"Scenario.{name} must have shape {want}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"Scenario.{name} contains NaN or inf")
+    return tuple(map(tuple, arr.tolist())) if arr.ndim == 2 else tuple(arr.tolist())
+
+
+class Edges(tuple):
+    """Canonical, immutable adjacency: the sorted tuple of non-zero ``(i, j, a_ij)`` triples."""
+
+    __slots__ = ()
+
+
+def _edges(name: str, value: Any, n: int) -> Edges:
+    if isinstance(value, Edges):
+        value = _edges_to_csr(value, n)
+    coo = as_csr(value, n, field=f"Scenario.{name}").tocoo()
+    return Edges(zip(coo.row.tolist(), coo.col.tolist(), coo.data.tolist()))
+
+
+def _edges_to_csr(edges: tuple[tuple[int, int, float], ...], n: int) -> sp.csr_matrix:
+    if not edges:
+        return sp.csr_matrix((n, n))
+    i, j, w = (np.asarray(c) for c in zip(*edges))
+    return sp.csr_matrix((w.astype(float), (i.astype(int), j.astype(int))), shape=(n, n))
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A circular obstacle: centre ``(x, y)`` [m] and ``radius`` [m]."""
+
+    x: float
+    y: float
+    radius: float
+
+    def __post_init__(self) -> None:
+        for name in ("x", "y"):
+            object.__setattr__(self, name, _finite_number("obstacle", name, getattr(self, name)))
+        object.__setattr__(self, "radius", _finite_number("obstacle", "radius", self.radius, non_negative=True))
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Input bounds, symmetric: ``|τ| ≤ torque`` [N·m] (dynamic), ``|v| ≤ speed`` [m/s] and
+    ``|ω| ≤ yaw_rate`` [rad/s] (kinematic)."""
+
+    torque: float = 0.25
+    speed: float = 2.0
+    yaw_rate: float = 2.0 * math.pi
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            object.__setattr__(self, f.name, _finite_number("bounds", f.name, getattr(self, f.name), positive=True))
+
+    def action_high(self, plant: str) -> np.ndarray:
+        """Upper action bound (2,) for the plant; the lower bound is its negative."""
+        check_plant(plant)
+        if plant == "dynamic":
+            return np.array([self.torque, self.torque])
+        return np.array([self.speed, self.yaw_rate])
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A formation-control task.
+
+    Attributes
+    ----------
+    name : identifier
+    initial_poses : (n, 3) start poses ``[x_c, y_c, θ]`` of point C [m, m, rad]; wheels at rest
+    offsets : (n, 2) desired displacement Δ_i of each robot from the leader [m]
+    adjacency : (n, n) communication weights, dense array-like or scipy sparse; ``a_ij > 0``: robot i
+        receives robot j. Stored as the sorted tuple of non-zero ``(i, j, a_ij)`` triples; use
+        :attr:`A` (dense) or :attr:`A_sparse` for matrices
+    leader_gains : (n,) pinning gains; ``b_i > 0``: robot i receives the leader
+    leader : the virtual leader's start and velocity profile
+    obstacles : circular obstacles
+    robot_radius : radius of a robot's bounding circle around C [m]; safe radius of an obstacle is
+        ``obstacle.radius + robot_radius``
+    dt : control / simulation step [s]
+    duration : episode length [s]; ``steps = round(duration / dt)``
+    plant : default plant, ``"dynamic"`` or ``"kinematic"``
+    offsets_frame : ``"world"`` (Δ fixed in the world frame, as in the dissertation's code) or
+        ``"leader"`` (Δ rotates with the leader's heading)
+    bounds : input bounds
+    robot : physical parameters of every robot
+    initial_broadcast_velocities : (n, 2) velocities the robots broadcast before the first step
+        (used by the consensus controllers); zeros when not given
+    metric_adjacency : (n, n) adjacency of the tables' formation metric (recipe §5); defaults to
+        ``adjacency`` (the no-consensus cases keep the consensus graph here)
+    """
+
+    name: str
+    initial_poses: Any
+    offsets: Any
+    adjacency: Any
+    leader_gains: Any
+    leader: LeaderProfile = field(default_factory=LeaderProfile)
+    obstacles: tuple[Obstacle, ...] = ()
+    robot_radius: float = 0.05
+    dt: float = 0.1
+    duration: float = 40.0
+    plant: str = "dynamic"
+    offsets_frame: str = "world"
+    bounds: Bounds = field(default_factory=Bounds)
+    robot: RobotParams = field(default_factory=RobotParams)
+    initial_broadcast_velocities: Any = None
+    metric_adjacency: Any = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"Scenario.name must be a non-empty string, got {self.name!r}")
+        poses = _table("initial_poses", self.initial_poses, (None, 3))
+        n = len(poses)
+        if n == 0:
+            raise ValueError("Scenario.initial_poses must list at least one robot")
+        set_ = object.__setattr__
+        set_(self, "initial_poses", poses)
+        set_(self, "offsets", _table("offsets", self.offsets, (n, 2)))
+        set_(self, "adjacency", _edges("adjacency", self.adjacency, n))
+        set_(self, "leader_gains", _table("leader_gains", self.leader_gains, (n,)))
+        validate_graph(self.A_sparse, self.leader_gains, n)
+        ibv = np.zeros((n, 2)) if self.initial_broadcast_velocities is None else self.initial_broadcast_velocities
+        set_(self, "initial_broadcast_velocities", _table("initial_broadcast_velocities", ibv, (n, 2)))
+        if self.metric_adjacency is None:
+            set_(self, "metric_adjacency", self.adjacency)
+        else:
+            set_(self, "metric_adjacency", _edges("metric_adjacency", self.metric_adjacency, n))
+        for i, j, w in self.metric_adjacency:
+            if w < 0 or i == j:
+                raise ValueError(f"Scenario.metric_adjacency must be non-negative with a zero diagonal, "
+                                 f"got a[{i}][{j}] = {w}")
+        if not isinstance(self.leader, LeaderProfile):
+            raise ValueError(f"Scenario.leader must be a LeaderProfile, got {type(self.leader).__name__}")
+        if not isinstance(self.bounds, Bounds):
+            raise ValueError(f"Scenario.bounds must be a Bounds, got {type(self.bounds).__name__}")
+        if not isinstance(self.robot, RobotParams):
+            raise ValueError(f"Scenario.robot must be a RobotParams, got {type(self.robot).__name__}")
+        obstacles = tuple(self.obstacles)
+        for k, obs in enumerate(obstacles):
+            if not isinstance(obs, Obstacle):
+                raise ValueError(f"Scenario.obstacles[{k}] must be an Obstacle, got {obs!r}")
+        set_(self, "obstacles", obstacles)
+        set_(self, "robot_radius", _finite_number("Scenario", "robot_radius", self.robot_radius, non_negative=True))
+        set_(self, "dt", _finite_number("Scenario", "dt", self.dt, positive=True))
+        set_(self, "duration", _finite_number("Scenario", "duration", self.duration, positive=True))
+        if self.duration < self.dt:
+            raise ValueError(f"Scenario.duration ({self.duration}) must be at least one step dt ({self.dt})")
+        if self.plant not in PLANTS:
+            raise ValueError(f"Scenario.plant must be one of {PLANTS}, got {self.plant!r}")
+        if self.offsets_frame not in OFFSET_FRAMES:
+            raise ValueError(f"Scenario.offsets_frame must be one of {OFFSET_FRAMES}, got {self.offsets_frame!r}")
+        self.check_clear_of_obstacles(self.positions0)
+
+    # ---------------------------------------------------------------- derived values
+    @property
+    def n(self) -> int:
+        """Number of robots."""
+        return len(self.initial_poses)
+
+    @property
+    def agents(self) -> list[str]:
+        """Agent names ``robot_0 … robot_{n−1}``."""
+        return [f"robot_{i}" for i in range(self.n)]
+
+    @property
+    def steps(self) -> int:
+        """Number of control steps of one episode, ``round(duration / dt)``."""
+        return max(1, round(self.duration / self.dt))
+
+    @property
+    def poses0(self) -> np.ndarray:
+        """Initial poses, shape (n, 3)."""
+        return np.array(self.initial_poses, dtype=float)
+
+    @property
+    def positions0(self) -> np.ndarray:
+        """Initial positions of point C, shape (n, 2)."""
+        return self.poses0[:, :2]
+
+    @property
+    def offsets_array(self) -> np.ndarray:
+        """Formation offsets Δ, shape (n, 2)."""
+        return np.array(self.offsets, dtype=float)
+
+    @property
+    def A_sparse(self) -> sp.csr_matrix:
+        """Adjacency matrix, sparse CSR, shape (n, n)."""
+        return _edges_to_csr(self.adjacency, self.n)
+
+    @property
+    def A(self) -> np.ndarray:
+        """Adjacency matrix, dense, shape (n, n)."""
+        return self.A_sparse.toarray()
+
+    @property
+    def metric_A_sparse(self) -> sp.csr_matrix:
+        """Adjacency of the tables' metric, sparse CSR, shape (n, n)."""
+        return _edges_to_csr(self.metric_adjacency, self.n)
+
+    def neighbours(self, max_neighbours: int | None = None,
+                   metric: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Padded in-neighbour ``(index, weight)`` tables (n, K) of the control (or metric) graph."""
+        return neighbour_table(self.metric_A_sparse if metric else self.A_sparse, max_neighbours)
+
+    @property
+    def b(self) -> np.ndarray:
+        """Leader gains, shape (n,)."""
+        return np.array(self.leader_gains, dtype=float)
+
+    @property
+    def laplacian(self) -> np.ndarray:
+        """Graph Laplacian L, shape (n, n)."""
+        return laplacian(self.A_sparse)
+
+    @property
+    def gamma(self) -> np.ndarray:
+        """Γ = L + diag(b), shape (n, n)."""
+        return pinned_laplacian(self.A_sparse, self.b)
+
+    @property
+    def obstacle_array(self) -> np.ndarray:
+        """Obstacles as rows ``[x, y, radius]``, shape (m, 3)."""
+        return np.array([[o.x, o.y, o.radius] for o in self.obstacles], dtype=float).reshape(-1, 3)
+
+    @property
+    def safe_radii(self) -> np.ndarray:
+        """Safe distance ``d_safe = obstacle radius + robot_radius`` per obstacle, shape (m,)."""
+        return self.obstacle_array[:, 2] + self.robot_radius
+
+    # ---------------------------------------------------------------- helpers
+    def check_clear_of_obstacles(self, positions: np.ndarray) -> None:
+        """Raise ``ValueError`` if any position (n, 2) lies inside an obstacle's safe radius."""
+        if not self.obstacles:
+            return
+        obs = self.obstacle_array
+        d = np.linalg.norm(positions[:, None, :] - obs[None, :, :2], axis=-1)
+        inside = d < self.safe_radii[None, :]
+        if inside.any():
+            i, k = np.argwhere(inside)[0]
+            raise ValueError(
+                f"robot_{i} starts at ({positions[i, 0]:.4g}, {positions[i, 1]:.4g}), inside the safe radius "
+                f"{self.safe_radii[k]:.4g} m of obstacle {k} at ({obs[k, 0]:.4g}, {obs[k, 1]:.4g})"
+            )
+
+    def with_(self, **changes: Any) -> "Scenario":
+        """A copy with some fields replaced (validated again); unknown field names raise."""
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise TypeError(f"Scenario has no field(s) {unknown}; known fields: {sorted(known)}")
+        return replace(self, **changes)

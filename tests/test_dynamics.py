@@ -1,0 +1,192 @@
+"""The robot model: parameters, the single definition of the dynamics, and the integrator."""
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from formation_env.dynamics import (
+    BatchIntegrator,
+    continuous_dynamics,
+    discrete_step,
+    dynamic_rates,
+    kinematic_rates,
+    substeps_for,
+)
+from formation_env.leader import LeaderProfile, broadcast_velocity, leader_trajectory
+from formation_env.params import RobotParams
+
+P = RobotParams()
+
+
+def test_table1_derived_quantities():
+    assert P.m == pytest.approx(4.5)
+    assert P.J == pytest.approx(0.0571884, abs=1e-7)
+    assert P.r_over_2b == pytest.approx(0.2)
+    assert P.c_bar == pytest.approx(0.00495)
+    np.testing.assert_allclose(P.M_bar, [[0.0072780, -0.0016530], [-0.0016530, 0.0072780]], atol=5e-8)
+
+
+def test_params_reject_bad_values():
+    with pytest.raises(ValueError, match="RobotParams.b"):
+        RobotParams(b=-1.0)
+    with pytest.raises(ValueError, match="RobotParams.D"):
+        RobotParams(D=float("nan"))
+
+
+def _textbook_rhs(x, u, p=P):
+    """Eq. 31 and Eq. 35 written with explicit matrices (an independent transcription)."""
+    _, _, th, wr, wl = x
+    k = p.r_over_2b
+    S = k * np.array([[p.b * math.cos(th) - p.D * math.sin(th), p.b * math.cos(th) + p.D * math.sin(th)],
+                      [p.b * math.sin(th) + p.D * math.cos(th), p.b * math.sin(th) - p.D * math.cos(th)],
+                      [1.0, -1.0]])
+    phi = np.array([wr, wl])
+    omega = k * (wr - wl)
+    S_w = omega * np.array([[0.0, -1.0], [1.0, 0.0]])
+    C_phi = 2 * p.m * p.b * p.D * k**2 * S_w.T @ phi
+    phidot = np.linalg.solve(p.M_bar, np.asarray(u) - C_phi)
+    return np.concatenate([S @ phi, phidot])
+
+
+def _random_states(rng, count, v_max=1.0, w_max=2.0):
+    for _ in range(count):
+        v, w = rng.uniform(-v_max, v_max), rng.uniform(-w_max, w_max)
+        wr, wl = (v + P.b * w) / P.r, (v - P.b * w) / P.r
+        x = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-math.pi, math.pi), wr, wl])
+        yield x, rng.uniform(-0.25, 0.25, 2)
+
+
+def test_symbolic_and_numeric_dynamics_agree_with_textbook_form():
+    f = continuous_dynamics("dynamic", P)
+    rng = np.random.default_rng(1)
+    for x, u in _random_states(rng, 50):
+        sym = np.asarray(f(x, u)).ravel()
+        num = np.array(dynamic_rates(math.cos(x[2]), math.sin(x[2]), x[3], x[4], u[0], u[1], P))
+        ref = _textbook_rhs(x, u)
+        np.testing.assert_allclose(sym, ref, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(num, ref, rtol=0, atol=1e-10)
+
+
+def test_kinematic_symbolic_matches_eq28():
+    f = continuous_dynamics("kinematic", P)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        x = rng.uniform(-3, 3, 3)
+        u = rng.uniform(-2, 2, 2)
+        R = np.array([[math.cos(x[2]), -P.D * math.sin(x[2])], [math.sin(x[2]), P.D * math.cos(x[2])], [0, 1]])
+        np.testing.assert_allclose(np.asarray(f(x, u)).ravel(), R @ u, atol=1e-12)
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.05])
+def test_dynamic_one_step_error_below_1e8(dt):
+    f = continuous_dynamics("dynamic", P)
+    integ = BatchIntegrator("dynamic", P, dt)
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for x, u in _random_states(rng, 40):
+        ref = solve_ivp(lambda t, z: np.asarray(f(z, u)).ravel(), (0, dt), x, method="DOP853",
+                        rtol=1e-12, atol=1e-12).y[:, -1]
+        worst = max(worst, np.abs(integ.step(x[None], u[None])[0] - ref).max())
+    assert worst < 1e-8
+
+
+def test_kinematic_step_matches_closed_form():
+    """Constant (v, ω): the axle point moves on a circle; point C is D ahead of it."""
+    dt = 0.1
+    integ = BatchIntegrator("kinematic", P, dt)
+    rng = np.random.default_rng(4)
+    for _ in range(30):
+        x = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-3, 3)])
+        v, w = rng.uniform(-2, 2), rng.uniform(-2 * math.pi, 2 * math.pi)
+        th1 = x[2] + w * dt
+        ax, ay = x[0] - P.D * math.cos(x[2]), x[1] - P.D * math.sin(x[2])
+        ax += v / w * (math.sin(th1) - math.sin(x[2]))
+        ay -= v / w * (math.cos(th1) - math.cos(x[2]))
+        exact = np.array([ax + P.D * math.cos(th1), ay + P.D * math.sin(th1), th1])
+        np.testing.assert_allclose(integ.step(x[None], np.array([[v, w]]))[0], exact, atol=1e-9)
+
+
+def test_native_and_casadi_vm_agree():
+    rng = np.random.default_rng(5)
+    x = np.array([s for s, _ in _random_states(rng, 7)])
+    u = rng.uniform(-0.25, 0.25, (7, 2))
+    native = BatchIntegrator("dynamic", P, 0.1, native=True)
+    vm = BatchIntegrator("dynamic", P, 0.1, native=False)
+    assert native.is_native and not vm.is_native
+    np.testing.assert_allclose(native.step(x, u), vm.step(x, u), rtol=0, atol=1e-12)
+    F = discrete_step("dynamic", P, 0.1)
+    np.testing.assert_allclose(native.step(x, u)[3], np.asarray(F(x[3], u[3])).ravel(), atol=1e-12)
+
+
+def test_nonholonomic_constraint_along_trajectory():
+    integ = BatchIntegrator("dynamic", P, 0.1)
+    f = continuous_dynamics("dynamic", P)
+    rng = np.random.default_rng(6)
+    x = np.array([[0.0, 0.0, 0.3, 0.0, 0.0]])
+    worst = 0.0
+    for _ in range(300):
+        u = rng.uniform(-0.25, 0.25, (1, 2)) * (1.0 - np.abs(x[:, 3:]).max() / 40.0)
+        x = integ.step(x, u)
+        xd = np.asarray(f(x[0], u[0])).ravel()
+        th = x[0, 2]
+        worst = max(worst, abs(xd[0] * math.sin(th) - xd[1] * math.cos(th) + P.D * xd[2]))
+    assert worst < 1e-9
+    assert np.abs(x[0, 3:]).max() > 1.0  # the robot really moved
+
+
+def test_zero_torque_from_rest_stays_at_rest():
+    integ = BatchIntegrator("dynamic", P, 0.1)
+    x0 = np.array([[1.0, -2.0, 0.7, 0.0, 0.0], [0.0, 0.0, -3.0, 0.0, 0.0]])
+    x = x0
+    for _ in range(100):
+        x = integ.step(x, np.zeros((2, 2)))
+    np.testing.assert_array_equal(x, x0)
+
+
+def test_free_motion_conserves_kinetic_energy():
+    """C̄ is skew-symmetric (gyroscopic): with zero torque ½ΦᵀM̄Φ is constant."""
+    integ = BatchIntegrator("dynamic", P, 0.1)
+    x = np.array([[0.0, 0.0, 0.0, 12.0, 4.0]])
+    energy = lambda z: 0.5 * z[0, 3:] @ P.M_bar @ z[0, 3:]  # noqa: E731
+    e0 = energy(x)
+    for _ in range(200):
+        x = integ.step(x, np.zeros((1, 2)))
+    assert energy(x) == pytest.approx(e0, rel=1e-9)
+    assert not np.allclose(x[0, 3:], [12.0, 4.0])  # the wheel speeds did exchange energy
+
+
+def test_substeps_rule():
+    assert substeps_for(0.1) == 25
+    assert substeps_for(0.05) == 13
+    assert substeps_for(1e-4) == 1
+
+
+def test_batch_integrator_validates_shapes():
+    integ = BatchIntegrator("kinematic", P, 0.05)
+    with pytest.raises(ValueError, match="expected x of shape"):
+        integ.step(np.zeros((2, 5)), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="plant must be one of"):
+        BatchIntegrator("hover", P, 0.1)
+
+
+def test_curved_leader_matches_recipe_checkpoints():
+    prof = LeaderProfile(start=(1.5, 1.2, 0.0), speed=0.25, amplitude=0.1, frequency=0.05)
+    poses, commands = leader_trajectory(prof, 0.1, 399)
+    np.testing.assert_allclose(poses[99], [3.95787, 1.42180, 0.2377], atol=6e-5)
+    np.testing.assert_allclose(poses[399], [4.6816, 6.7796, 2.8186], atol=6e-5)
+    vel = broadcast_velocity(poses, commands, prof)
+    np.testing.assert_allclose(vel[0], [0.25, 0.0, 0.0])
+    th, w = poses[5, 2], commands[4, 1]
+    np.testing.assert_allclose(vel[5], [0.25 * math.cos(th) - 0.11 * w * math.sin(th),
+                                        0.25 * math.sin(th) + 0.11 * w * math.cos(th), w])
+
+
+def test_rates_are_symbolic_and_numeric():
+    c, s = ca.SX.sym("c"), ca.SX.sym("s")
+    out = kinematic_rates(c, s, 1.0, 0.5, 0.11)
+    assert all(isinstance(o, ca.SX) for o in out[:2])
+    arr = kinematic_rates(np.ones(4), np.zeros(4), np.ones(4), np.zeros(4), 0.11)
+    assert arr[0].shape == (4,)
