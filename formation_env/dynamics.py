@@ -185,15 +185,30 @@ def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: i
 
 
 _BATCH_WRAPPER = """
-int formation_env_batch(long long int n, const double* x, const double* u, double* out) {{
-  const double* arg[{n_arg}]; double* res[{n_res}]; long long int iw[{n_iw}]; double w[{n_w}];
+int formation_env_batch(long long int n, const double* x, const double* u, double* out, int threads) {{
+  int err = 0;
+  #pragma omp parallel for num_threads(threads) if(threads > 1) reduction(|:err)
   for (long long int i = 0; i < n; ++i) {{
+    const double* arg[{n_arg}]; double* res[{n_res}]; long long int iw[{n_iw}]; double w[{n_w}];
     arg[0] = x + i * {nx}; arg[1] = u + i * 2; res[0] = out + i * {nx};
-    if ({name}(arg, res, iw, w, 0)) return 1;
+    err |= {name}(arg, res, iw, w, 0);
   }}
-  return 0;
+  return err;
 }}
 """
+_COMPILE_FLAGS = (("-O2", "-fopenmp"), ("-O2", "-Wno-unknown-pragmas"))
+"""Tried in order: with OpenMP (multi-threaded batches), then without."""
+
+
+PARALLEL_MIN_BATCH = 256
+"""Smallest batch that is split over several threads by default."""
+
+
+def _available_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def _cache_dir() -> Path:
@@ -205,7 +220,8 @@ class _NativeStep:
     """A step function compiled to a shared library from CasADi's generated C, called through ctypes.
 
     The library is cached on disk under ``$XDG_CACHE_HOME/wmr-formation`` keyed by the hash of its
-    source, so each distinct model is compiled once per machine (≈1 s).
+    source, so each distinct model is compiled once per machine (≈1 s). Large batches may be split
+    over several threads (OpenMP); the results do not depend on the thread count.
     """
 
     def __init__(self, f: ca.Function) -> None:
@@ -215,40 +231,44 @@ class _NativeStep:
         source = gen.dump() + _BATCH_WRAPPER.format(
             n_arg=max(f.sz_arg(), 2), n_res=max(f.sz_res(), 1), n_iw=max(f.sz_iw(), 1),
             n_w=max(f.sz_w(), 1), nx=f.size1_in(0), name=f.name())
-        digest = hashlib.sha256(source.encode()).hexdigest()[:24]
-        lib_path = self._compiled(source, digest)
-        self._lib = ctypes.CDLL(str(lib_path))
+        self._lib = ctypes.CDLL(str(self._compiled(source)))
         fn = self._lib.formation_env_batch
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
         self._fn = fn
 
     @staticmethod
-    def _compiled(source: str, digest: str) -> Path:
+    def _compiled(source: str) -> Path:
         compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
         if not compiler:
             raise RuntimeError("no C compiler found (set CC)")
-        for directory in (_cache_dir(), Path(tempfile.gettempdir()) / "wmr-formation"):
-            lib = directory / f"step_{digest}.so"
-            if lib.exists():
-                return lib
-            try:
-                directory.mkdir(parents=True, exist_ok=True)
-                with tempfile.TemporaryDirectory(dir=directory) as work:
-                    c_file = Path(work) / "step.c"
-                    c_file.write_text(source)
-                    out = Path(work) / "step.so"
-                    subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(out), str(c_file)],
-                                   check=True, capture_output=True, text=True)
-                    os.replace(out, lib)
-                return lib
-            except OSError:
-                continue
-        raise RuntimeError("no writable directory to build the native step function")
+        errors = []
+        for flags in _COMPILE_FLAGS:
+            digest = hashlib.sha256(("\0".join(flags) + source).encode()).hexdigest()[:24]
+            for directory in (_cache_dir(), Path(tempfile.gettempdir()) / "wmr-formation"):
+                lib = directory / f"step_{digest}.so"
+                if lib.exists():
+                    return lib
+                try:
+                    directory.mkdir(parents=True, exist_ok=True)
+                    with tempfile.TemporaryDirectory(dir=directory) as work:
+                        c_file = Path(work) / "step.c"
+                        c_file.write_text(source)
+                        out = Path(work) / "step.so"
+                        subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", str(out), str(c_file)],
+                                       check=True, capture_output=True, text=True)
+                        os.replace(out, lib)
+                    return lib
+                except OSError:
+                    continue  # directory not writable: try the next one
+                except subprocess.CalledProcessError as exc:
+                    errors.append(exc.stderr.strip().splitlines()[-1] if exc.stderr.strip() else str(exc))
+                    break  # these flags do not work with this compiler: try the next set
+        raise RuntimeError(f"could not build the native step function: {'; '.join(errors) or 'no writable directory'}")
 
-    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def __call__(self, x: np.ndarray, u: np.ndarray, threads: int = 1) -> np.ndarray:
         out = np.empty_like(x)
-        if self._fn(x.shape[0], x.ctypes.data, u.ctypes.data, out.ctypes.data):
+        if self._fn(x.shape[0], x.ctypes.data, u.ctypes.data, out.ctypes.data, threads):
             raise FloatingPointError("native step function reported an error")
         return out
 
@@ -278,14 +298,19 @@ class BatchIntegrator:
     dt : step length [s]
     offset : look-ahead of the kinematic model [m] (default ``params.D``)
     native : run CasADi's generated C code, compiled once (falls back to the CasADi VM on failure)
+    threads : threads for large batches (native backend only); None = all available cores for
+        batches of at least :data:`PARALLEL_MIN_BATCH` robots, 1 below that
     """
 
     def __init__(self, plant: str, params: RobotParams, dt: float,
-                 offset: float | None = None, native: bool = True) -> None:
+                 offset: float | None = None, native: bool = True, threads: int | None = None) -> None:
         check_plant(plant)
+        if threads is not None and (not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be None or a positive integer, got {threads!r}")
         self.plant, self.params, self.dt = plant, params, float(dt)
         self.offset = _offset_for(plant, params, offset)
         self.native = bool(native)
+        self.threads = threads
         self.substeps = substeps_for(self.dt)
         self.nx = _STATE_DIM[plant]
         self._build()
@@ -305,7 +330,8 @@ class BatchIntegrator:
         if x.ndim != 2 or x.shape[1] != self.nx or u.shape != (x.shape[0], 2):
             raise ValueError(f"expected x of shape (n, {self.nx}) and u of shape (n, 2), got {x.shape} and {u.shape}")
         if isinstance(self._f, _NativeStep):
-            return self._f(x, u)
+            threads = self.threads or (_available_cores() if x.shape[0] >= PARALLEL_MIN_BATCH else 1)
+            return self._f(x, u, threads)
         n = x.shape[0]
         out = self._f.map(n)(ca.DM(x.T), ca.DM(u.T)) if n > 1 else self._f(ca.DM(x.T), ca.DM(u.T))
         return np.asarray(out.full()).reshape(self.nx, n).T.copy()

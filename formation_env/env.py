@@ -43,9 +43,9 @@ at `max_cycles` steps (default: the scenario's `duration / dt`).
 ## Infos of robot i
 
 `formation_error` (the tables' metric `[|e_x|, |e_y|]`, body frame, leader term omitted),
-`consensus_error` (`e_i` of Eq. 38, world frame), `obstacle_clearance` (smallest distance to an
-obstacle centre minus its safe radius; inf without obstacles), `collision`, `saturated`.
-No wall-clock values.
+`obstacle_clearance` (smallest distance to an obstacle centre minus its safe radius; inf without
+obstacles), `collision`, `saturated`. The consensus error `e_i` of Eq. 38 is in the observation
+(slice 8:10). No wall-clock values.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from .dynamics import BatchIntegrator, body_velocity, check_plant, state_dim
 from .leader import broadcast_velocity, leader_trajectory
-from .metrics import consensus_error, robot_contacts, table_error
+from .metrics import body_frame_abs, disagreement, robot_contacts
 from .registry import resolve_scenario
 from .scenario import Scenario
 
@@ -102,6 +102,8 @@ class EnvConfig:
     trail_length : number of past positions drawn by the renderer
     render_width, render_height : size of rendered frames [px]
     native : run the dynamics as compiled native code (falls back to the CasADi VM without a C compiler)
+    threads : threads of the native dynamics; None = all cores for teams of 256 robots or more, else 1
+        (set 1 when running many environments in parallel processes)
     """
 
     control_weight: float = 0.01
@@ -115,6 +117,7 @@ class EnvConfig:
     render_width: int = 640
     render_height: int = 640
     native: bool = True
+    threads: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("control_weight", "collision_penalty", "start_noise", "heading_noise"):
@@ -126,6 +129,9 @@ class EnvConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
+                                         or self.threads < 1):
+            raise ValueError(f"threads must be None or a positive integer, got {self.threads!r}")
         if self.max_neighbours is not None and (not isinstance(self.max_neighbours, int)
                                                 or self.max_neighbours < 0):
             raise ValueError(f"max_neighbours must be None or a non-negative integer, got {self.max_neighbours!r}")
@@ -174,21 +180,42 @@ class FormationEnv(ParallelEnv):
         self.possible_agents = sc.agents
         self.agents: list[str] = []
         self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
+        # Precomputed, read-only helpers of the per-step computation.
         self._nbr_index, self._nbr_weight = sc.neighbours(self.config.max_neighbours)
-        self._nbr_mask = (self._nbr_weight > 0).astype(float)
-        self._metric_index, self._metric_weight = sc.neighbours(metric=True)
+        self._n_slots = self._nbr_index.shape[1]
+        nbr_mask = (self._nbr_weight > 0).astype(float)
+        self._nbr_mask3 = nbr_mask[:, :, None]
+        self._nbr_static = np.stack([nbr_mask, self._nbr_weight], axis=2)
+        self._lap = sc.graph_operator()
+        self._metric_is_control = sc.metric_adjacency == sc.adjacency
+        self._metric_lap = self._lap if self._metric_is_control else sc.graph_operator(metric=True)
         self._b = sc.b
-        self._pinned = (self._b > 0).astype(float)
-        self._leader_static = np.column_stack([self._pinned, self._b])
+        self._b_col = self._b[:, None]
+        self._pinned_col = (self._b > 0).astype(float)[:, None]
+        self._leader_static = np.column_stack([self._pinned_col[:, 0], self._b])
         self._rows = np.arange(self.n)[:, None]
-        self._nbr_static = np.stack([self._nbr_mask, self._nbr_weight], axis=2)
+        self._perp_sign = np.array([-1.0, 1.0])
+        self._d = sc.robot.D
+        # [v, ω] = [φ̇_r, φ̇_l] @ W, rows taken from the model's own map (Eq. 29–30)
+        self._wheel_to_body = np.array([body_velocity(1.0, 0.0, sc.robot), body_velocity(0.0, 1.0, sc.robot)])
         self._obstacles = sc.obstacle_array
+        self._obstacle_xy = self._obstacles[None, :, :2]
         self._safe = sc.safe_radii
+        self._no_clearance = np.full(self.n, np.inf)
+        m_slots = self.config.obstacle_slots
+        self._obstacle_slots_used = min(m_slots, len(self._obstacles))
+        self._obstacle_mask = np.ones((self.n, self._obstacle_slots_used, 1))
+        unused = m_slots - self._obstacle_slots_used
+        self._obstacle_padding = np.zeros((self.n, OBS_OBSTACLE * unused)) if unused else None
+        self._single_obstacle = np.zeros((self.n, 1), dtype=np.intp)
         self._offsets0 = sc.offsets_array
         self._u_high = sc.bounds.action_high(self.plant)
-        self._integrator = BatchIntegrator(self.plant, sc.robot, sc.dt, native=self.config.native)
+        self._effort_weight = self.config.control_weight / np.square(self._u_high)
+        self._integrator = BatchIntegrator(self.plant, sc.robot, sc.dt, native=self.config.native,
+                                           threads=self.config.threads)
         self._nx = state_dim(self.plant)
         self._leader_poses = np.empty((0, 3))
+        self._leader_commands = np.empty((0, 2))
         self._leader_vel = np.empty((0, 3))
         self._extend_leader(min(self.max_cycles, 4096))
 
@@ -242,12 +269,20 @@ class FormationEnv(ParallelEnv):
     # ------------------------------------------------------------------ leader
     def _extend_leader(self, steps: int) -> None:
         """Make the leader's trajectory available for sample indices 0 … steps."""
-        if steps < len(self._leader_poses):
+        have = len(self._leader_poses)
+        if steps < have:
             return
-        steps = max(steps, 2 * len(self._leader_poses))
         sc = self.scenario
-        poses, commands = leader_trajectory(sc.leader, sc.dt, steps, native=self.config.native)
+        if have == 0:
+            poses, commands = leader_trajectory(sc.leader, sc.dt, steps, native=self.config.native)
+        else:  # continue from the last known pose, doubling the horizon
+            more = max(steps + 1 - have, have)
+            tail, new_cmds = leader_trajectory(sc.leader, sc.dt, more, native=self.config.native,
+                                               first_step=have - 1, start=self._leader_poses[-1])
+            poses = np.vstack([self._leader_poses, tail[1:]])
+            commands = np.vstack([self._leader_commands, new_cmds])
         self._leader_poses = poses
+        self._leader_commands = commands
         self._leader_vel = broadcast_velocity(poses, commands, sc.leader)
 
     @property
@@ -284,12 +319,15 @@ class FormationEnv(ParallelEnv):
         return self._x[:, :3].copy()
 
     @property
+    def last_action(self) -> np.ndarray:
+        """The (clipped) actions applied in the last step, (n, 2); zeros after a reset."""
+        return self._u.copy()
+
+    @property
     def velocities(self) -> np.ndarray:
         """Body velocities ``[v, ω]`` of every robot, (n, 2)."""
         if self.plant == "dynamic":
-            out = np.empty((self.n, 2))
-            out[:, 0], out[:, 1] = body_velocity(self._x[:, 3], self._x[:, 4], self.scenario.robot)
-            return out
+            return self._x[:, 3:] @ self._wheel_to_body
         return self._u.copy()
 
     @property
@@ -367,8 +405,8 @@ class FormationEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("the episode is over (or reset() was never called); call reset()")
         u = self._parse_actions(actions)
-        clipped = np.clip(u, -self._u_high, self._u_high)
-        saturated = np.any(clipped != u, axis=1)
+        clipped = np.minimum(np.maximum(u, -self._u_high), self._u_high)
+        saturated = (clipped != u).any(axis=1)
         self._x = self._integrator.step(self._x, clipped)
         self._u = clipped
         self._k += 1
@@ -378,8 +416,8 @@ class FormationEnv(ParallelEnv):
         c = self._cache
         collided = c["collided"]
         e = c["consensus"]
-        effort = np.square(clipped / self._u_high).sum(axis=1)
-        reward = -(np.square(e).sum(axis=1) + self.config.control_weight * effort) \
+        # −(‖e‖² + w_u ‖u/u_max‖²) − penalty · collided
+        reward = -(np.square(e).sum(axis=1) + np.square(clipped) @ self._effort_weight) \
             - self.config.collision_penalty * collided
         terminate = bool(self.config.terminate_on_collision and collided.any())
         truncate = self._k >= self.max_cycles
@@ -431,67 +469,59 @@ class FormationEnv(ParallelEnv):
         self._extend_leader(k)
         x = self._x
         pos = x[:, :2]
-        th = x[:, 2]
-        cos, sin = np.cos(th), np.sin(th)
-        vel = self.velocities
+        cs = np.empty((self.n, 2))  # [cos θ, sin θ]
+        np.cos(x[:, 2], out=cs[:, 0])
+        np.sin(x[:, 2], out=cs[:, 1])
+        vel = x[:, 3:] @ self._wheel_to_body if self.plant == "dynamic" else self._u
         offsets = self._offsets_at(k)
         lead_pose = self._leader_poses[k]
-        consensus = consensus_error(pos, offsets, lead_pose[:2], self._nbr_index, self._nbr_weight, self._b)
-        table = table_error(pos, th, offsets, self._metric_index, self._metric_weight)
+        xi = pos - offsets
+        dis = disagreement(xi, self._lap)
+        consensus = dis + self._b_col * (xi - lead_pose[:2])
+        table = body_frame_abs(dis if self._metric_is_control else disagreement(xi, self._metric_lap),
+                               cs[:, 0], cs[:, 1])
         collided = robot_contacts(pos, self.scenario.robot_radius)
-        if len(self._obstacles):
-            delta = self._obstacles[None, :, :2] - pos[:, None, :]
-            clearance_all = np.sqrt(np.square(delta).sum(axis=-1)) - self._safe
+        if self._obstacles.size:
+            delta = self._obstacle_xy - pos[:, None, :]
+            clearance_all = np.sqrt(np.square(delta).sum(axis=2)) - self._safe
             clearance = clearance_all.min(axis=1)
             collided |= clearance < 0
         else:
-            delta = clearance_all = np.zeros((self.n, 0))
-            clearance = np.full(self.n, np.inf)
-        self._cache = dict(pos=pos, cos=cos, sin=sin, vel=vel, offsets=offsets, lead_pose=lead_pose,
+            delta = clearance_all = None
+            clearance = self._no_clearance
+        self._cache = dict(pos=pos, cs=cs, vel=vel, offsets=offsets, lead_pose=lead_pose,
                            consensus=consensus, table=table, collided=collided, clearance=clearance,
                            clearance_all=clearance_all, obstacle_delta=delta)
 
     def _observations(self) -> dict[str, np.ndarray]:
         c = self._cache
-        pos, cos, sin, vel, offsets = c["pos"], c["cos"], c["sin"], c["vel"], c["offsets"]
-        n = self.n
+        pos, cs, vel, offsets = c["pos"], c["cs"], c["vel"], c["offsets"]
         lp = c["lead_pose"]
-        pin = self._pinned[:, None]
-        lead_shared = np.concatenate([[math.cos(lp[2]), math.sin(lp[2])], self._leader_vel[self._k]])
-        parts = [pos, cos[:, None], sin[:, None], vel, offsets, c["consensus"],
-                 self._leader_static, pin * (lp[:2] - pos), pin * lead_shared]
-        if self._nbr_index.shape[1]:
-            d = self.scenario.robot.D
-            pdot_x = vel[:, 0] * cos - d * vel[:, 1] * sin
-            pdot_y = vel[:, 0] * sin + d * vel[:, 1] * cos
-            own = np.empty((n, 6))
-            own[:, :2], own[:, 2], own[:, 3], own[:, 4:] = pos, pdot_x, pdot_y, offsets
-            rel = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask[:, :, None]
-            parts.append(np.concatenate([self._nbr_static, rel], axis=2).reshape(n, -1))
-        m = self.config.obstacle_slots
-        if m:
-            block = np.zeros((n, m, OBS_OBSTACLE))
-            if len(self._obstacles):
-                clear = c["clearance_all"]
-                nearest = np.argsort(clear, axis=1)[:, :m] if clear.shape[1] > 1 else np.zeros((n, 1), np.intp)
-                used = nearest.shape[1]
-                block[:, :used, 0] = 1.0
-                block[:, :used, 1:3] = c["obstacle_delta"][self._rows, nearest]
-                block[:, :used, 3] = self._safe[nearest]
-            parts.append(block.reshape(n, -1))
+        lead_shared = np.array([math.cos(lp[2]), math.sin(lp[2]), *self._leader_vel[self._k]])
+        parts = [pos, cs, vel, offsets, c["consensus"], self._leader_static,
+                 self._pinned_col * (lp[:2] - pos), self._pinned_col * lead_shared]
+        if self._n_slots:
+            # velocity of point C: v·[c, s] + D·ω·[−s, c]
+            pdot = vel[:, :1] * cs + (self._d * vel[:, 1:2]) * (cs[:, ::-1] * self._perp_sign)
+            own = np.concatenate([pos, pdot, offsets], axis=1)
+            rel = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
+            parts.append(np.concatenate([self._nbr_static, rel], axis=2).reshape(self.n, -1))
+        if self._obstacle_slots_used:
+            near = self._single_obstacle if self._obstacles.shape[0] == 1 else \
+                np.argsort(c["clearance_all"], axis=1)[:, :self._obstacle_slots_used]
+            block = np.concatenate([self._obstacle_mask, c["obstacle_delta"][self._rows, near],
+                                    self._safe[near][:, :, None]], axis=2)
+            parts.append(block.reshape(self.n, -1))
+        if self._obstacle_padding is not None:
+            parts.append(self._obstacle_padding)
         obs = np.concatenate(parts, axis=1, dtype=np.float32)
         return dict(zip(self.agents, obs))
 
     def _infos(self, saturated: np.ndarray) -> dict[str, dict]:
         c = self._cache
-        table = c["table"].tolist()
-        cons = c["consensus"].tolist()
-        clear = c["clearance"].tolist()
-        coll = c["collided"].tolist()
-        sat = saturated.tolist()
-        return {a: {"formation_error": table[i], "consensus_error": cons[i], "obstacle_clearance": clear[i],
-                    "collision": coll[i], "saturated": sat[i]}
-                for i, a in enumerate(self.possible_agents)}
+        return {a: {"formation_error": f, "obstacle_clearance": cl, "collision": co, "saturated": sa}
+                for a, f, cl, co, sa in zip(self.possible_agents, c["table"].tolist(), c["clearance"].tolist(),
+                                            c["collided"].tolist(), saturated.tolist())}
 
     # ------------------------------------------------------------------ rendering
     def _record_trail(self) -> None:

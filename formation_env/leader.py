@@ -64,17 +64,18 @@ class LeaderProfile:
         return np.stack([np.full_like(t, self.speed), w], axis=-1)
 
 
-def leader_trajectory(profile: LeaderProfile, dt: float, steps: int,
-                      native: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def leader_trajectory(profile: LeaderProfile, dt: float, steps: int, native: bool = True,
+                      first_step: int = 0, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Leader poses and commands over ``steps`` steps of ``dt`` seconds.
 
     Returns ``(poses, commands)``: poses ``(steps + 1, 3)`` at t = 0, dt, …, commands ``(steps, 2)``
     held over each step. Integrated with the kinematic model of :mod:`formation_env.dynamics`.
+    To continue a trajectory, pass the step index ``first_step`` and the pose ``start`` reached there.
     """
     integ = BatchIntegrator("kinematic", RobotParams(), dt, offset=profile.offset, native=native)
-    commands = profile.command(np.arange(steps) * dt)
+    commands = profile.command((first_step + np.arange(steps)) * dt)
     poses = np.empty((steps + 1, 3))
-    poses[0] = profile.start
+    poses[0] = profile.start if start is None else start
     for k in range(steps):
         poses[k + 1] = integ.step(poses[k : k + 1], commands[k : k + 1])[0]
     return poses, commands

@@ -1,18 +1,25 @@
 """Formation metrics, vectorised over robots and over any leading (time) axes.
 
 Shapes: positions ``(..., n, 2)``, headings ``(..., n)``, offsets ``(..., n, 2)`` or ``(n, 2)``,
-leader positions ``(..., 2)``; neighbour tables ``index``/``weight`` of shape ``(n, K)`` from
-:meth:`Scenario.neighbours`.
+leader positions ``(..., 2)``. Graph sums are products with the Laplacian from
+:func:`graph_operator` (dense or sparse), so one code path serves 3 and 10,000 robots.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from .graph import as_csr
+
 __all__ = [
-    "neighbour_sum",
+    "graph_operator",
+    "disagreement",
     "consensus_error",
+    "body_frame_abs",
     "table_error",
     "iae",
     "obstacle_distances",
@@ -20,41 +27,54 @@ __all__ = [
     "robot_contacts",
 ]
 
-
-def neighbour_sum(values: np.ndarray, index: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """``Σ_j a_ij · values_j`` for every robot i: ``(..., n, d)`` → ``(..., n, d)``."""
-    return np.einsum("nk,...nkd->...nd", weight, values[..., index, :])
+DENSE_LIMIT = 256
+"""Teams up to this size use dense graph operators (faster for small n); larger ones use CSR."""
 
 
-def _disagreement(xi: np.ndarray, index: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """``Σ_j a_ij (ξ_i − ξ_j)`` for ξ = p − Δ."""
-    return weight.sum(axis=1)[:, None] * xi - neighbour_sum(xi, index, weight)
+def graph_operator(adjacency: Any) -> np.ndarray | sp.csr_matrix:
+    """The Laplacian ``L = diag(A·1) − A`` as the fastest operator: dense for small teams, CSR otherwise."""
+    a = as_csr(adjacency)
+    lap = sp.diags(np.asarray(a.sum(axis=1)).ravel()) - a
+    return lap.toarray() if a.shape[0] <= DENSE_LIMIT else sp.csr_matrix(lap)
+
+
+def disagreement(xi: np.ndarray, laplacian: np.ndarray | sp.spmatrix) -> np.ndarray:
+    """``Σ_j a_ij (ξ_i − ξ_j) = (L ξ)_i`` for ξ of shape ``(..., n, d)``; returns the same shape."""
+    if xi.ndim == 2:
+        return laplacian @ xi
+    moved = np.moveaxis(xi, -2, 0)
+    flat = moved.reshape(moved.shape[0], -1)
+    return np.moveaxis((laplacian @ flat).reshape(moved.shape), 0, -2)
 
 
 def consensus_error(positions: np.ndarray, offsets: np.ndarray, leader_position: np.ndarray,
-                    index: np.ndarray, weight: np.ndarray, leader_gains: np.ndarray) -> np.ndarray:
+                    laplacian: np.ndarray | sp.spmatrix, leader_gains: np.ndarray) -> np.ndarray:
     """Distributed formation error of Eq. 38 (world frame, leader term included), ``(..., n, 2)`` [m].
 
-    ``e_i = Σ_j a_ij((p_i − p_j) − (Δ_i − Δ_j)) + b_i((p_i − p_L) − Δ_i)``.
+    ``e_i = Σ_j a_ij((p_i − p_j) − (Δ_i − Δ_j)) + b_i((p_i − p_L) − Δ_i)``; ``laplacian`` from
+    :func:`graph_operator` of the control graph.
     """
     xi = positions - offsets
-    lead = leader_gains[:, None] * (xi - np.asarray(leader_position)[..., None, :])
-    return _disagreement(xi, index, weight) + lead
+    return disagreement(xi, laplacian) + leader_gains[:, None] * (xi - np.asarray(leader_position)[..., None, :])
+
+
+def body_frame_abs(d: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+    """``|R(θ)ᵀ d|`` per component for world vectors d ``(..., n, 2)`` and headings given by cos, sin ``(..., n)``."""
+    out = np.empty_like(d)
+    out[..., 0] = cos * d[..., 0] + sin * d[..., 1]
+    out[..., 1] = cos * d[..., 1] - sin * d[..., 0]
+    return np.abs(out, out=out)
 
 
 def table_error(positions: np.ndarray, headings: np.ndarray, offsets: np.ndarray,
-                index: np.ndarray, weight: np.ndarray) -> np.ndarray:
+                laplacian: np.ndarray | sp.spmatrix) -> np.ndarray:
     """The dissertation tables' metric (recipe §5): ``|R(θ_i)ᵀ Σ_j a_ij((p_i − p_j) − (Δ_i − Δ_j))|``.
 
     Per component in robot i's body frame (x longitudinal, y lateral), leader term omitted;
-    pass the *metric* neighbour tables. Returns ``(..., n, 2)`` [m].
+    ``laplacian`` of the *metric* graph. Returns ``(..., n, 2)`` [m].
     """
-    d = _disagreement(positions - offsets, index, weight)
-    c, s = np.cos(headings), np.sin(headings)
-    out = np.empty_like(d)
-    out[..., 0] = c * d[..., 0] + s * d[..., 1]
-    out[..., 1] = c * d[..., 1] - s * d[..., 0]
-    return np.abs(out, out=out)
+    d = disagreement(positions - offsets, laplacian)
+    return body_frame_abs(d, np.cos(headings), np.sin(headings))
 
 
 def iae(errors: np.ndarray, dt: float) -> np.ndarray:
@@ -91,9 +111,9 @@ def robot_contacts(positions: np.ndarray, radius: float) -> np.ndarray:
     if radius <= 0 or n < 2:
         return hit
     if n <= 32:
-        d2 = np.square(positions[:, None, :] - positions[None, :, :]).sum(axis=-1)
-        np.fill_diagonal(d2, np.inf)
-        return (d2 <= (2.0 * radius) ** 2).any(axis=1)
+        diff = positions[:, None, :] - positions[None, :, :]
+        close = np.square(diff).sum(axis=2) <= (2.0 * radius) ** 2
+        return close.sum(axis=1) > 1  # every robot is within range of itself
     pairs = cKDTree(positions).query_pairs(2.0 * radius, output_type="ndarray")
     hit[pairs.ravel()] = True
     return hit

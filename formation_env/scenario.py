@@ -246,6 +246,12 @@ class Scenario:
         """Adjacency of the tables' metric, sparse CSR, shape (n, n)."""
         return _edges_to_csr(self.metric_adjacency, self.n)
 
+    def graph_operator(self, metric: bool = False) -> np.ndarray | sp.csr_matrix:
+        """Laplacian of the control (or metric) graph as used by :mod:`formation_env.metrics`."""
+        from .metrics import graph_operator
+
+        return graph_operator(self.metric_A_sparse if metric else self.A_sparse)
+
     def neighbours(self, max_neighbours: int | None = None,
                    metric: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Padded in-neighbour ``(index, weight)`` tables (n, K) of the control (or metric) graph."""

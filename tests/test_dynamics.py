@@ -190,3 +190,16 @@ def test_rates_are_symbolic_and_numeric():
     assert all(isinstance(o, ca.SX) for o in out[:2])
     arr = kinematic_rates(np.ones(4), np.zeros(4), np.ones(4), np.zeros(4), 0.11)
     assert arr[0].shape == (4,)
+
+
+def test_threaded_batches_match_single_thread():
+    rng = np.random.default_rng(8)
+    x = np.array([s for s, _ in _random_states(rng, 600)])
+    u = rng.uniform(-0.25, 0.25, (600, 2))
+    one = BatchIntegrator("dynamic", P, 0.1, threads=1).step(x, u)
+    two = BatchIntegrator("dynamic", P, 0.1, threads=2).step(x, u)
+    auto = BatchIntegrator("dynamic", P, 0.1).step(x, u)
+    np.testing.assert_array_equal(one, two)
+    np.testing.assert_array_equal(one, auto)
+    with pytest.raises(ValueError, match="threads"):
+        BatchIntegrator("dynamic", P, 0.1, threads=0)

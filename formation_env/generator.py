@@ -1,0 +1,256 @@
+"""Random scenario generator: formations of any size, graph and obstacle count, reproducible by seed.
+
+:func:`generate_scenario` builds a :class:`~formation_env.scenario.Scenario` from a handful of knobs.
+All randomness comes from one ``np.random.default_rng(seed)``, drawn in a fixed order (start
+noise, then graph, then obstacles), so a seed always gives the same scenario and the start poses do
+not depend on the graph or obstacle choice. The adjacency is built sparse, so a 10,000-robot ring is
+cheap; ``graph="complete"`` is dense by nature (n² edges) and only sensible for small teams.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from .dynamics import PLANTS
+from .leader import LeaderProfile, leader_trajectory
+from .scenario import Obstacle, Scenario
+
+__all__ = ["SHAPES", "GRAPHS", "LEADERS", "generate_scenario", "formation_offsets", "communication_graph"]
+
+logger = logging.getLogger(__name__)
+
+SHAPES: tuple[str, ...] = ("line", "wedge", "circle", "grid")
+GRAPHS: tuple[str, ...] = ("ring", "complete", "random")
+LEADERS: tuple[str, ...] = ("straight", "curved")
+
+_HEADING_NOISE = 0.1
+"""Half-width of the uniform start-heading noise [rad] (applied when ``start_noise > 0``)."""
+_START_CLEARANCE = 0.5
+"""Extra distance [m] beyond an obstacle's safe radius that every robot start keeps."""
+_PATH_WINDOW = (0.2, 0.9)
+"""Fraction of the episode within which obstacles are dropped on the leader's path."""
+_ATTEMPTS_PER_OBSTACLE = 200
+
+
+def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}; got {value!r}")
+    return value
+
+
+def _count(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _real(name: str, value: Any, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if value < 0 or (positive and value == 0):
+        raise ValueError(f"{name} must be {'positive' if positive else 'non-negative'}, got {value!r}")
+    return float(value)
+
+
+def formation_offsets(n: int, shape: str = "wedge", spacing: float = 1.0) -> np.ndarray:
+    """Formation offsets Δ (n, 2) [m] relative to the leader, for a leader heading along +x.
+
+    Shapes: ``"line"`` — side by side, one ``spacing`` behind the leader; ``"wedge"`` — a V with the
+    leader at its apex, arms at ±45° behind it, robots alternating left / right; ``"circle"`` — evenly
+    on a ring around the leader's point (robot_0 directly behind), radius at least ``spacing``;
+    ``"grid"`` — rows of ``ceil(sqrt(n))`` columns behind the leader. No two slots, and no slot and
+    the leader's point, are closer than ``spacing``.
+    """
+    n = _count("n", n, 1)
+    _choice("shape", shape, SHAPES)
+    s = _real("spacing", spacing, positive=True)
+    i = np.arange(n)
+    if shape == "line":
+        return np.stack([np.full(n, -s), (i - (n - 1) / 2) * s], axis=1)
+    if shape == "wedge":
+        rank = i // 2 + 1
+        side = np.where(i % 2 == 0, 1.0, -1.0)
+        arm = rank * s * math.sqrt(0.5)
+        return np.stack([-arm, side * arm], axis=1)
+    if shape == "circle":
+        # Chord between neighbours is 2R sin(π/n) >= s; the factor guards against rounding below s.
+        radius = s if n < 3 else max(s, s / (2.0 * math.sin(math.pi / n))) * (1.0 + 1e-12)
+        phi = math.pi + 2.0 * math.pi * i / n
+        return radius * np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    cols = math.isqrt(n - 1) + 1  # ceil(sqrt(n)) for n >= 1
+    row, col = np.divmod(i, cols)
+    return np.stack([-(row + 1.0) * s, (col - (cols - 1) / 2) * s], axis=1)
+
+
+def communication_graph(n: int, graph: str = "ring",
+                        rng: np.random.Generator | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Symmetric unit-weight adjacency (sparse, n×n) and leader gains (n,) with robot_0 pinned.
+
+    ``"ring"``: ``a_{i,i±1} = 1`` (indices mod n) for n ≥ 3, both ways for n = 2, no edge for n = 1;
+    ``"complete"``: every pair; ``"random"``: a random spanning tree plus about n/2 random extra
+    edges (needs ``rng``). Every graph is connected, so the leader reaches every robot.
+    """
+    n = _count("n", n, 1)
+    _choice("graph", graph, GRAPHS)
+    idx = np.arange(n)
+    if graph == "ring":
+        if n == 1:
+            rows = cols = np.empty(0, dtype=np.intp)
+        elif n == 2:
+            rows, cols = np.array([0, 1]), np.array([1, 0])
+        else:
+            rows = np.concatenate([idx, idx])
+            cols = np.concatenate([(idx - 1) % n, (idx + 1) % n])
+    elif graph == "complete":
+        rows, cols = np.nonzero(~np.eye(n, dtype=bool))
+    else:
+        if rng is None:
+            raise ValueError("graph='random' needs a numpy Generator rng")
+        order = rng.permutation(n)
+        # Attach the k-th node of a random order to a uniformly chosen earlier one: a random tree.
+        parent = order[(rng.random(n - 1) * np.arange(1, n)).astype(np.intp)]
+        extra = rng.integers(0, n, size=(2, n // 2)) if n >= 3 else np.empty((2, 0), dtype=np.intp)
+        u = np.concatenate([order[1:], extra[0]])
+        v = np.concatenate([parent, extra[1]])
+        keep = u != v
+        u, v = u[keep], v[keep]
+        rows, cols = np.concatenate([u, v]), np.concatenate([v, u])
+    adjacency = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+    adjacency.data[:] = 1.0  # duplicate random edges were summed
+    gains = np.zeros(n)
+    gains[0] = 1.0
+    return adjacency, gains
+
+
+def _place_obstacles(k: int, path: np.ndarray, starts: np.ndarray, radius: float, safe: float,
+                     rng: np.random.Generator) -> list[Obstacle]:
+    steps = len(path) - 1
+    lo = math.ceil(_PATH_WINDOW[0] * steps)
+    hi = max(lo, math.floor(_PATH_WINDOW[1] * steps))
+    centres: list[np.ndarray] = []
+    budget = _ATTEMPTS_PER_OBSTACLE * k
+    attempts = 0
+    while len(centres) < k:
+        if attempts >= budget:
+            raise ValueError(
+                f"obstacles={k}: placed only {len(centres)} obstacle(s) on the leader's path clear of the "
+                f"robot starts and of each other after {budget} attempts; use fewer obstacles, a longer "
+                "duration, a faster leader or a smaller obstacle_radius"
+            )
+        attempts += 1
+        x, y, theta = path[rng.integers(lo, hi + 1)]
+        lateral = rng.uniform(-0.5, 0.5) * radius
+        c = np.array([x - lateral * math.sin(theta), y + lateral * math.cos(theta)])
+        if np.min(np.hypot(*(starts - c).T)) <= safe + _START_CLEARANCE:
+            continue
+        if any(math.hypot(*(c - other)) <= 2.0 * safe for other in centres):
+            continue
+        centres.append(c)
+    return [Obstacle(float(c[0]), float(c[1]), radius) for c in centres]
+
+
+def generate_scenario(
+    n: int,
+    *,
+    shape: str = "wedge",
+    graph: str = "ring",
+    obstacles: int = 0,
+    leader: str = "straight",
+    seed: int = 0,
+    plant: str = "dynamic",
+    dt: float = 0.1,
+    duration: float = 20.0,
+    spacing: float = 1.0,
+    speed: float = 0.25,
+    robot_radius: float = 0.05,
+    obstacle_radius: float = 0.25,
+    start_noise: float = 0.1,
+    name: str | None = None,
+) -> Scenario:
+    """A random formation scenario, deterministic for a given ``seed``.
+
+    Parameters
+    ----------
+    n : number of robots, ≥ 1
+    shape : formation, one of :data:`SHAPES` (see :func:`formation_offsets`)
+    graph : communication graph, one of :data:`GRAPHS` (see :func:`communication_graph`); robot_0 is
+        pinned to the leader
+    obstacles : number k ≥ 0 of circular obstacles dropped on the leader's path at random times in
+        20–90 % of the episode, shifted sideways by less than half their radius; their safe discs
+        (radius + ``robot_radius``) do not overlap and every robot starts more than 0.5 m outside them
+    leader : ``"straight"`` (constant heading) or ``"curved"`` (yaw rate 0.1 sin(0.05 t) rad/s); the
+        leader starts at (0, 0, 0)
+    seed : seed of ``np.random.default_rng``
+    plant : ``"dynamic"`` or ``"kinematic"``
+    dt, duration : step and episode length [s]
+    spacing : minimum distance between formation slots [m]
+    speed : leader speed [m/s], ≥ 0
+    robot_radius, obstacle_radius : [m]
+    start_noise : half-width of the uniform noise on each start coordinate [m]; when positive the
+        start headings also get uniform noise of ±0.1 rad
+    name : scenario name (default: built from the arguments)
+
+    Returns
+    -------
+    Scenario
+        Offsets in the world frame; robot i starts at its slot Δ_i plus noise.
+
+    Raises
+    ------
+    ValueError
+        An invalid argument (the message names it and the allowed values), a ``start_noise`` so large
+        that robots could start overlapping, or obstacles that cannot be placed.
+    """
+    n = _count("n", n, 1)
+    k = _count("obstacles", obstacles, 0)
+    _choice("shape", shape, SHAPES)
+    _choice("graph", graph, GRAPHS)
+    _choice("leader", leader, LEADERS)
+    _choice("plant", plant, PLANTS)
+    dt = _real("dt", dt, positive=True)
+    duration = _real("duration", duration, positive=True)
+    if duration < dt:
+        raise ValueError(f"duration ({duration}) must be at least one step dt ({dt})")
+    spacing = _real("spacing", spacing, positive=True)
+    speed = _real("speed", speed)
+    robot_radius = _real("robot_radius", robot_radius)
+    obstacle_radius = _real("obstacle_radius", obstacle_radius, positive=True)
+    start_noise = _real("start_noise", start_noise)
+    # Two starts move by at most 2·√2·start_noise towards each other; keep their discs apart.
+    limit = (spacing - 2.0 * robot_radius) / (2.0 * math.sqrt(2.0))
+    if n > 1 and start_noise >= limit:
+        raise ValueError(f"start_noise must be below (spacing - 2*robot_radius) / (2*sqrt(2)) = {limit:.4g} m "
+                         f"so that robots cannot start overlapping, got {start_noise}")
+    if name is None:
+        name = f"gen-{shape}-{graph}-{leader}-n{n}-k{k}-seed{seed}"
+
+    rng = np.random.default_rng(seed)
+    offsets = formation_offsets(n, shape, spacing)
+    poses = np.zeros((n, 3))
+    poses[:, :2] = offsets + rng.uniform(-start_noise, start_noise, size=(n, 2))
+    heading_noise = _HEADING_NOISE if start_noise > 0 else 0.0
+    poses[:, 2] = rng.uniform(-heading_noise, heading_noise, size=n)
+    adjacency, gains = communication_graph(n, graph, rng)
+
+    profile = LeaderProfile(start=(0.0, 0.0, 0.0), speed=speed,
+                            amplitude=0.1 if leader == "curved" else 0.0,
+                            frequency=0.05 if leader == "curved" else 0.0)
+    placed: list[Obstacle] = []
+    if k:
+        steps = max(1, round(duration / dt))
+        path, _ = leader_trajectory(profile, dt, steps)
+        placed = _place_obstacles(k, path, poses[:, :2], obstacle_radius, obstacle_radius + robot_radius, rng)
+
+    scenario = Scenario(
+        name=name, initial_poses=poses, offsets=offsets, adjacency=adjacency, leader_gains=gains,
+        leader=profile, obstacles=tuple(placed), robot_radius=robot_radius, dt=dt, duration=duration,
+        plant=plant,
+    )
+    logger.debug("generated scenario %r: %d robots, %d obstacles", name, n, k)
+    return scenario

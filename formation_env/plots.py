@@ -1,0 +1,352 @@
+"""Publication-style figures of formation runs: trajectories, tracking errors, comparisons, GIFs.
+
+Every function builds its own :class:`matplotlib.figure.Figure` on an explicit Agg canvas (no pyplot,
+no global state), returns it and, when ``path`` is given, writes a PNG atomically.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
+
+from ._io import atomic_path
+from .render import Renderer, RenderFrame, robot_colors
+from .scenario import Scenario
+
+__all__ = ["plot_trajectories", "plot_errors", "plot_comparison", "plot_error_comparison", "write_animation"]
+
+logger = logging.getLogger(__name__)
+
+PathLike = str | os.PathLike
+_ROBOT_STYLES = ("-", "--", ":", "-.")
+_CONTROLLER_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2",
+                      "#17becf", "#bcbd22", "#7f7f7f")
+#: Above this many robots the per-robot legend entries and the formation polygon are left out.
+_MAX_LEGEND_ROBOTS = 10
+
+
+def _new_figure(width: float, height: float, dpi: int = 120) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: PathLike | None) -> None:
+    if path is None:
+        return
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    logger.debug("wrote %s", path)
+
+
+def _positions(name: str, value: np.ndarray, n: int | None = None) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim != 3 or arr.shape[2] != 2 or (n is not None and arr.shape[1] != n):
+        want = "(T, n, 2)" if n is None else f"(T, {n}, 2)"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+    if arr.shape[0] == 0:
+        raise ValueError(f"{name} is empty")
+    return arr
+
+
+def _leader(value: np.ndarray) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] not in (2, 3):
+        raise ValueError(f"leader_positions must have shape (T, 2), got {arr.shape}")
+    return arr[:, :2]
+
+
+def _robot_labels(labels: Sequence[str] | None, n: int) -> list[str]:
+    if labels is None:
+        return [f"robot {i}" for i in range(n)]
+    labels = list(labels)
+    if len(labels) != n:
+        raise ValueError(f"labels must name all {n} robots, got {len(labels)}")
+    return labels
+
+
+def _draw_obstacles(ax: Axes, scenario: Scenario, *, label: bool = True) -> None:
+    for k, ((x, y, r), safe) in enumerate(zip(scenario.obstacle_array, scenario.safe_radii)):
+        ax.add_patch(Circle((x, y), r, facecolor="0.6", edgecolor="0.3", linewidth=0.8, zorder=1,
+                            label="obstacle" if label and k == 0 else None))
+        ax.add_patch(Circle((x, y), safe, facecolor="none", edgecolor="0.3", linestyle="--",
+                            linewidth=0.8, zorder=1, label="safe radius" if label and k == 0 else None))
+
+
+def _draw_leader(ax: Axes, leader: np.ndarray) -> None:
+    ax.plot(leader[:, 0], leader[:, 1], color="black", linestyle="--", linewidth=1.2, zorder=3, label="leader")
+    ax.plot(leader[0, 0], leader[0, 1], marker="o", color="black", markersize=5, linestyle="none", zorder=4)
+    ax.plot(leader[-1, 0], leader[-1, 1], marker="*", color="black", markersize=10, linestyle="none", zorder=4)
+
+
+def _xy_figure(arrays: Sequence[np.ndarray], scenario: Scenario) -> Figure:
+    """A figure for one equal-aspect x–y axes, its height fitted to the data's aspect ratio, with
+    room on the right for the legend."""
+    pts = [a.reshape(-1, 2) for a in arrays]
+    obs = scenario.obstacle_array
+    if len(obs):
+        r = scenario.safe_radii[:, None]
+        pts += [obs[:, :2] - r, obs[:, :2] + r]
+    pts = np.concatenate(pts)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    dx, dy = (np.ptp(pts, axis=0) if len(pts) else np.ones(2)) + 1e-9
+    axes_w = 6.0
+    height = float(np.clip(axes_w * dy / dx * 1.1 + 1.0, 3.8, 8.0))
+    return _new_figure(axes_w + 2.2, height)
+
+
+def _legend_outside(ax: Axes, handles: list, texts: list[str]) -> None:
+    ax.legend(handles, texts, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
+              fontsize="small", framealpha=0.9)
+
+
+def _finish_xy(ax: Axes, title: str | None) -> None:
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, color="0.9", linewidth=0.6)
+    ax.set_axisbelow(True)
+    ax.margins(0.05)
+    if title:
+        ax.set_title(title)
+
+
+def plot_trajectories(positions: np.ndarray, leader_positions: np.ndarray, scenario: Scenario, *,
+                      labels: Sequence[str] | None = None, title: str | None = None,
+                      path: PathLike | None = None) -> Figure:
+    """Robot and leader paths in the plane, with obstacles and the final formation.
+
+    Parameters
+    ----------
+    positions : (T, n, 2) robot positions (point C) [m]
+    leader_positions : (T, 2) leader positions [m] ((T, 3) poses are accepted)
+    scenario : supplies the obstacles and their safe radii
+    labels : n legend names; ``robot 0 … robot n−1`` by default
+    title : axes title
+    path : if given, the figure is saved there as PNG (atomically)
+
+    Returns
+    -------
+    The figure: paths (solid, one colour per robot), starts (○), ends (■), leader (dashed black,
+    start ●, end ★), obstacles with dashed safe circles, the formation at the last time (thin polygon).
+    """
+    pos = _positions("positions", positions)
+    leader = _leader(leader_positions)
+    n = pos.shape[1]
+    names = _robot_labels(labels, n)
+    colors = robot_colors(n)
+    few = n <= _MAX_LEGEND_ROBOTS
+
+    fig = _xy_figure([pos, leader], scenario)
+    ax = fig.add_subplot()
+    _draw_obstacles(ax, scenario)
+    for i in range(n):
+        ax.plot(pos[:, i, 0], pos[:, i, 1], color=colors[i], linewidth=1.4, zorder=2,
+                label=names[i] if few else ("robots" if i == 0 else None))
+    ax.scatter(pos[0, :, 0], pos[0, :, 1], s=36, facecolors="white", edgecolors=colors, linewidths=1.4,
+               zorder=5)
+    ax.scatter(pos[-1, :, 0], pos[-1, :, 1], s=36, marker="s", color=colors, edgecolors="black",
+               linewidths=0.6, zorder=5)
+    if 2 <= n <= 20:
+        ring = np.vstack([pos[-1], pos[-1, :1]]) if n >= 3 else pos[-1]
+        ax.plot(ring[:, 0], ring[:, 1], color="0.35", linewidth=0.7, zorder=2.5, label="final formation")
+    _draw_leader(ax, leader)
+    # Proxy entries for the start / end markers.
+    handles, texts = ax.get_legend_handles_labels()
+    handles += [Line2D([], [], marker="o", color="0.3", markerfacecolor="white", linestyle="none"),
+                Line2D([], [], marker="s", color="0.3", markeredgecolor="black", linestyle="none")]
+    texts += ["start", "end"]
+    _finish_xy(ax, title)
+    _legend_outside(ax, handles, texts)
+    fig.tight_layout()
+    _save(fig, path)
+    return fig
+
+
+def plot_errors(times: np.ndarray, errors: np.ndarray, *, labels: Sequence[str] | None = None,
+                title: str | None = None, path: PathLike | None = None) -> Figure:
+    """Absolute formation-tracking errors against time.
+
+    Parameters
+    ----------
+    times : (T,) times [s]
+    errors : (T, n, 2) errors ``(e_x, e_y)`` of each robot [m]
+    labels : n legend names; ``robot 0 … robot n−1`` by default
+    title : figure title
+    path : if given, the figure is saved there as PNG (atomically)
+
+    Returns
+    -------
+    The figure: two stacked axes, ``|e_x|`` above ``|e_y|``, one line per robot.
+    """
+    t = np.asarray(times, dtype=float).reshape(-1)
+    err = _positions("errors", errors)
+    if err.shape[0] != t.shape[0]:
+        raise ValueError(f"times has {t.shape[0]} samples, errors has {err.shape[0]}")
+    n = err.shape[1]
+    names = _robot_labels(labels, n)
+    colors = robot_colors(n)
+    fig = _new_figure(7.0, 5.0)
+    axes = fig.subplots(2, 1, sharex=True)
+    for k, (ax, comp) in enumerate(zip(axes, ("x", "y"))):
+        for i in range(n):
+            ax.plot(t, np.abs(err[:, i, k]), color=colors[i], linewidth=1.2,
+                    label=names[i] if n <= _MAX_LEGEND_ROBOTS else None)
+        ax.set_ylabel(f"$|e_{comp}|$ [m]")
+        ax.grid(True, color="0.9", linewidth=0.6)
+        ax.set_ylim(bottom=0.0)
+    axes[-1].set_xlabel("time [s]")
+    axes[-1].set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
+    if n <= _MAX_LEGEND_ROBOTS:
+        axes[0].legend(loc="upper right", fontsize="small", framealpha=0.85)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
+    return fig
+
+
+def plot_comparison(runs: Mapping[str, np.ndarray], leader_positions: np.ndarray, scenario: Scenario, *,
+                    title: str | None = None, path: PathLike | None = None) -> Figure:
+    """Trajectories of several controllers on one axes.
+
+    Parameters
+    ----------
+    runs : controller name → (T, n, 2) robot positions [m]; T may differ between runs
+    leader_positions : (T, 2) leader positions [m]
+    scenario : supplies the obstacles and their safe radii
+    title : axes title
+    path : if given, the figure is saved there as PNG (atomically)
+
+    Returns
+    -------
+    The figure: one colour per controller, one line style per robot, the leader dashed black.
+    """
+    if not runs:
+        raise ValueError("runs is empty")
+    arrays = {name: _positions(f"runs[{name!r}]", p) for name, p in runs.items()}
+    n = next(iter(arrays.values())).shape[1]
+    for name, p in arrays.items():
+        if p.shape[1] != n:
+            raise ValueError(f"runs[{name!r}] has {p.shape[1]} robots, expected {n}")
+    leader = _leader(leader_positions)
+
+    fig = _xy_figure([*arrays.values(), leader], scenario)
+    ax = fig.add_subplot()
+    _draw_obstacles(ax, scenario)
+    handles: list = []
+    texts: list[str] = []
+    for c, (name, p) in enumerate(arrays.items()):
+        color = _CONTROLLER_COLORS[c % len(_CONTROLLER_COLORS)]
+        for i in range(n):
+            ax.plot(p[:, i, 0], p[:, i, 1], color=color, linestyle=_ROBOT_STYLES[i % len(_ROBOT_STYLES)],
+                    linewidth=1.3, alpha=0.9, zorder=2)
+        ax.scatter(p[-1, :, 0], p[-1, :, 1], s=22, marker="s", color=color, edgecolors="black",
+                   linewidths=0.5, zorder=5)
+        handles.append(Line2D([], [], color=color, linewidth=2.0))
+        texts.append(name)
+    first = next(iter(arrays.values()))
+    ax.scatter(first[0, :, 0], first[0, :, 1], s=30, facecolors="white", edgecolors="black", linewidths=1.0,
+               zorder=5)
+    _draw_leader(ax, leader)
+    if n <= _MAX_LEGEND_ROBOTS:
+        for i in range(n):
+            handles.append(Line2D([], [], color="0.4", linestyle=_ROBOT_STYLES[i % len(_ROBOT_STYLES)]))
+            texts.append(f"robot {i}")
+    h, t = ax.get_legend_handles_labels()
+    _finish_xy(ax, title)
+    _legend_outside(ax, handles + h, texts + t)
+    fig.tight_layout()
+    _save(fig, path)
+    return fig
+
+
+def plot_error_comparison(times: np.ndarray | Mapping[str, np.ndarray], runs: Mapping[str, np.ndarray], *,
+                          path: PathLike | None = None) -> Figure:
+    """Tracking errors of several controllers side by side.
+
+    Parameters
+    ----------
+    times : (T,) times [s] shared by all runs, or controller name → (T,) times
+    runs : controller name → (T, n, 2) errors ``(e_x, e_y)`` [m]
+    path : if given, the figure is saved there as PNG (atomically)
+
+    Returns
+    -------
+    The figure: a 2 × k grid, rows ``|e_x|`` and ``|e_y|``, one column per controller; the y axis
+    is shared along each row (so controllers compare directly), the time axis along each column.
+    """
+    if not runs:
+        raise ValueError("runs is empty")
+    k = len(runs)
+    fig = _new_figure(max(4.0, 3.2 * k), 5.0)
+    axes = np.asarray(fig.subplots(2, k, sharex="col", sharey="row", squeeze=False))
+    for c, (name, e) in enumerate(runs.items()):
+        err = _positions(f"runs[{name!r}]", e)
+        t = np.asarray(times[name] if isinstance(times, Mapping) else times, dtype=float).reshape(-1)
+        if t.shape[0] != err.shape[0]:
+            raise ValueError(f"runs[{name!r}] has {err.shape[0]} samples, times has {t.shape[0]}")
+        n = err.shape[1]
+        colors = robot_colors(n)
+        for r, comp in enumerate(("x", "y")):
+            ax = axes[r, c]
+            for i in range(n):
+                ax.plot(t, np.abs(err[:, i, r]), color=colors[i], linewidth=1.1,
+                        label=f"robot {i}" if n <= _MAX_LEGEND_ROBOTS else None)
+            ax.grid(True, color="0.9", linewidth=0.6)
+            ax.set_ylim(bottom=0.0)
+            if c == 0:
+                ax.set_ylabel(f"$|e_{comp}|$ [m]")
+        axes[0, c].set_title(name)
+        axes[1, c].set_xlabel("time [s]")
+    if axes[0, 0].get_legend_handles_labels()[0]:
+        axes[0, -1].legend(loc="upper right", fontsize="small", framealpha=0.85)
+    fig.tight_layout()
+    _save(fig, path)
+    return fig
+
+
+def write_animation(frames: Sequence[RenderFrame], scenario: Scenario, path: PathLike, *, fps: float = 10,
+                    width: int = 480, height: int = 480) -> Path:
+    """Render ``frames`` with :class:`Renderer` and write an animated, looping GIF atomically.
+
+    Parameters
+    ----------
+    frames : the frames, in order (at least one)
+    scenario : the scenario the frames belong to
+    path : output file (GIF whatever its suffix)
+    fps : frames per second (GIF delays are whole milliseconds)
+    width, height : frame size [px]
+
+    Returns
+    -------
+    ``Path(path)``. Note that GIF writers merge identical consecutive frames.
+    """
+    from PIL import Image
+
+    frames = list(frames)
+    if not frames:
+        raise ValueError("write_animation needs at least one frame")
+    if fps <= 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    renderer = Renderer(scenario, width=width, height=height)
+    try:
+        images = [Image.fromarray(renderer.rgb_array(f)).convert("P", palette=Image.Palette.ADAPTIVE, colors=256)
+                  for f in frames]
+    finally:
+        renderer.close()
+    target = Path(path)
+    with atomic_path(target, suffix=".gif") as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                       duration=max(1, round(1000.0 / fps)), loop=0)
+    logger.debug("wrote %d frames to %s", len(images), target)
+    return target

@@ -1,0 +1,143 @@
+"""Closed-loop episodes and their summary metrics.
+
+:func:`run_episode` steps an environment with any policy (a callable or an object with
+``act(observations) -> actions``) and records an :class:`EpisodeLog`; :func:`episode_metrics`
+turns a log into the figures reported by the benchmarks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from .env import FormationEnv
+from .metrics import consensus_error, iae, min_inter_robot_distance, obstacle_distances, table_error
+from .scenario import Scenario
+
+__all__ = ["Policy", "EpisodeLog", "run_episode", "episode_metrics"]
+
+
+class Policy(Protocol):
+    """Anything with ``act(observations) -> actions`` (dicts keyed by agent)."""
+
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
+
+
+@dataclass(frozen=True)
+class EpisodeLog:
+    """One recorded episode of T steps.
+
+    Attributes
+    ----------
+    scenario : the scenario that was run
+    plant : the plant that was simulated
+    times : (T + 1,) sample times [s]
+    poses : (T + 1, n, 3) robot poses ``[x_c, y_c, θ]`` at each sample
+    leader : (T + 1, 3) leader poses
+    offsets : (T + 1, n, 2) formation offsets Δ_i(t)
+    actions : (T, n, 2) applied (clipped) actions
+    rewards : (T, n) rewards
+    collided : (T, n) collision flags after each step
+    saturated : (T, n) clipping flags of each step
+    """
+
+    scenario: Scenario
+    plant: str
+    times: np.ndarray
+    poses: np.ndarray
+    leader: np.ndarray
+    offsets: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    collided: np.ndarray
+    saturated: np.ndarray
+
+    @property
+    def steps(self) -> int:
+        """Number of steps T."""
+        return len(self.actions)
+
+
+def _as_callable(policy: Policy | Callable) -> Callable[[dict], dict]:
+    act = getattr(policy, "act", None)
+    if callable(act):
+        return act
+    if callable(policy):
+        return policy
+    raise TypeError(f"policy must be callable or have an act() method, got {type(policy).__name__}")
+
+
+def run_episode(env: FormationEnv, policy: Policy | Callable[[dict], dict], seed: int | None = None,
+                options: dict | None = None, progress: bool = False) -> EpisodeLog:
+    """Run one episode of ``env`` under ``policy`` and record it (a progress bar if ``progress``)."""
+    from tqdm.auto import tqdm
+
+    act = _as_callable(policy)
+    obs, _ = env.reset(seed=seed, options=options)
+    agents = list(env.possible_agents)
+    poses, leader, offsets = [env.poses], [env.leader_pose], [env.offsets]
+    actions, rewards, collided, saturated = [], [], [], []
+    with tqdm(total=env.max_cycles, desc=env.scenario.name, unit="step", disable=not progress) as bar:
+        while env.agents:
+            obs, rew, _, _, infos = env.step(act(obs))
+            poses.append(env.poses)
+            leader.append(env.leader_pose)
+            offsets.append(env.offsets)
+            actions.append(env.last_action)
+            rewards.append([rew[a] for a in agents])
+            collided.append([infos[a]["collision"] for a in agents])
+            saturated.append([infos[a]["saturated"] for a in agents])
+            bar.update()
+    t = np.arange(len(poses)) * env.scenario.dt
+    return EpisodeLog(env.scenario, env.plant, t, np.array(poses), np.array(leader), np.array(offsets),
+                      np.array(actions).reshape(-1, env.n, 2), np.array(rewards).reshape(-1, env.n),
+                      np.array(collided, dtype=bool).reshape(-1, env.n),
+                      np.array(saturated, dtype=bool).reshape(-1, env.n))
+
+
+def table_errors(log: EpisodeLog) -> np.ndarray:
+    """The tables' metric at the start of each step (t = 0 … T − 1), (T, n, 2) [m] (recipe §5)."""
+    p = log.poses[:-1]
+    return table_error(p[..., :2], p[..., 2], log.offsets[:-1], log.scenario.graph_operator(metric=True))
+
+
+def consensus_errors(log: EpisodeLog) -> np.ndarray:
+    """Eq. 38 errors (leader term included) at the start of each step, (T, n, 2) [m]."""
+    p = log.poses[:-1]
+    return consensus_error(p[..., :2], log.offsets[:-1], log.leader[:-1, :2], log.scenario.graph_operator(),
+                           log.scenario.b)
+
+
+def episode_metrics(log: EpisodeLog) -> dict[str, Any]:
+    """Summary figures of an episode.
+
+    Returns a dict with ``iae`` (per robot ``{"x", "y"}``, the tables' metric: body frame, metric
+    graph, leader term omitted, sampled at t = 0 … T − 1), ``mean_consensus_error`` (mean of ‖e_i‖
+    of Eq. 38 over robots and samples, leader term included) [m], ``min_obstacle_distance``
+    (closest approach of a point C to an obstacle centre) [m], ``d_safe`` (safe radius of that
+    obstacle) [m], ``min_obstacle_clearance`` (smallest distance minus safe radius) [m],
+    ``min_inter_robot_distance`` [m], ``collisions`` (number of collision onsets over all robots),
+    ``saturated_steps`` (robot-steps with a clipped action) and ``steps``.
+    """
+    sc = log.scenario
+    errors = iae(table_errors(log), sc.dt)
+    out: dict[str, Any] = {
+        "iae": {a: {"x": float(errors[i, 0]), "y": float(errors[i, 1])} for i, a in enumerate(sc.agents)},
+        "mean_consensus_error": float(np.linalg.norm(consensus_errors(log), axis=-1).mean()),
+    }
+    pos = log.poses[..., :2]
+    if sc.obstacles:
+        dist = obstacle_distances(pos, sc.obstacle_array)  # (T+1, n, m)
+        clearance = dist - sc.safe_radii
+        k = int(np.unravel_index(np.argmin(dist), dist.shape)[-1])
+        out.update(min_obstacle_distance=float(dist.min()), d_safe=float(sc.safe_radii[k]),
+                   min_obstacle_clearance=float(clearance.min()))
+    else:
+        out.update(min_obstacle_distance=float("inf"), d_safe=None, min_obstacle_clearance=float("inf"))
+    onsets = log.collided & ~np.vstack([np.zeros((1, sc.n), dtype=bool), log.collided[:-1]])
+    out.update(min_inter_robot_distance=min_inter_robot_distance(pos), collisions=int(onsets.sum()),
+               saturated_steps=int(log.saturated.sum()), steps=log.steps)
+    return out

@@ -1,0 +1,359 @@
+"""Scenario files: read and write a :class:`~formation_env.scenario.Scenario` as TOML.
+
+## Scenario file format
+
+A scenario file is [TOML](https://toml.io). Units are SI (m, s, rad, N·m). Only `name`, the
+`[[robots]]` tables and `graph.adjacency` / `graph.leader_gains` are required; every other key may
+be left out and then takes the default given in its comment. **Unknown keys are an error at every
+level**, so a typo such as `spead` is reported instead of silently ignored.
+
+```toml
+name = "my-scenario"          # required, non-empty string
+dt = 0.1                      # control / simulation step [s]; default 0.1
+duration = 40.0               # episode length [s], default 40; steps = round(duration / dt)
+plant = "dynamic"             # "dynamic" (torque inputs, default) | "kinematic" (v, omega)
+robot_radius = 0.05           # robot's bounding circle around point C [m]; default 0.05
+offsets_frame = "world"       # "world" (default): offsets fixed in the world | "leader": rotating
+
+[leader]                      # the virtual leader; optional table
+start = [1.5, 1.2, 0.0]       # initial x [m], y [m], theta [rad]; default [0, 0, 0]
+speed = 0.25                  # constant speed v [m/s]; default 0.25
+omega = 0.0                   # constant part of the yaw rate [rad/s]; default 0
+amplitude = 0.1               # yaw rate = omega + amplitude * sin(frequency * t) [rad/s]; default 0
+frequency = 0.05              # [rad/s]; default 0
+offset = 0.11                 # leader's point ahead of its axle [m]; default 0.11
+
+[graph]                       # required
+adjacency = [[0, 1, 1], [1, 0, 1], [1, 1, 0]]  # n x n; a_ij > 0: robot i receives robot j
+leader_gains = [1, 0, 0]      # n; b_i > 0: robot i receives the leader
+# metric_adjacency = [...]    # optional n x n graph of the formation metric; default: adjacency
+
+[bounds]                      # optional input bounds, symmetric; defaults shown
+torque = 0.25                 # |tau| <= torque [N·m] (dynamic plant)
+speed = 2.0                   # |v| <= speed [m/s] (kinematic plant)
+yaw_rate = 6.283185307179586  # |omega| <= yaw_rate [rad/s] (kinematic plant)
+
+[robot]                       # optional physical parameters of every robot; defaults shown
+m_p = 4.385                   # platform mass [kg]
+m_w = 0.0575                  # mass of one wheel with its actuator [kg]
+J_zp = 0.05                   # platform moment of inertia [kg·m²]
+J_zw = 0.002                  # wheel moment of inertia [kg·m²]
+b = 0.125                     # half the axle length [m]
+D = 0.11                      # axle midpoint to point C [m]
+r = 0.05                      # wheel radius [m]
+N_g = 1.0                     # gear ratio [-]
+
+[[robots]]                    # one table per robot, in order robot_0, robot_1, ...
+start = [0.0, 0.7, 0.0]       # initial x, y [m], theta [rad] of point C
+offset = [-1.5, 0.0]          # formation offset Delta_i from the leader [m]
+broadcast_velocity = [0.0, 0.0]  # optional velocity broadcast before the first step [m/s]
+
+[[robots]]                    # robot_1
+start = [-2.5, 2.0, 0.0]
+offset = [-3.0, 1.5]
+
+[[robots]]                    # robot_2
+start = [-1.8, -1.2, 0.0]
+offset = [-3.0, -1.5]
+
+[[obstacles]]                 # zero or more circular obstacles (default none)
+center = [3.975, 1.1]         # [m]
+radius = 0.25                 # [m]; a robot keeps radius + robot_radius from the centre
+```
+
+Numbers may be written as integers or floats. Errors (malformed TOML, unknown or missing keys,
+wrong types, and anything the `Scenario` constructor rejects, such as a robot starting inside an
+obstacle) raise `ValueError` with the file name in the message.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from ._io import atomic_write_text
+from .leader import LeaderProfile
+from .params import RobotParams
+from .scenario import Bounds, Obstacle, Scenario
+
+__all__ = ["load_scenario", "scenario_from_toml", "scenario_to_toml", "save_scenario"]
+
+logger = logging.getLogger(__name__)
+
+_TOP_KEYS = ("name", "dt", "duration", "plant", "robot_radius", "offsets_frame",
+             "leader", "graph", "bounds", "robot", "robots", "obstacles")
+_TOP_NUMBERS = ("dt", "duration", "robot_radius")
+_TOP_STRINGS = ("name", "plant", "offsets_frame")
+_LEADER_KEYS = tuple(f.name for f in fields(LeaderProfile))
+_GRAPH_KEYS = ("adjacency", "leader_gains", "metric_adjacency")
+_BOUNDS_KEYS = tuple(f.name for f in fields(Bounds))
+_ROBOT_PARAM_KEYS = tuple(f.name for f in fields(RobotParams))
+_ROBOTS_KEYS = ("start", "offset", "broadcast_velocity")
+_OBSTACLE_KEYS = ("center", "radius")
+
+
+# ---------------------------------------------------------------------------------------- reading
+def _check_keys(src: str, table: Mapping[str, Any], known: Sequence[str], where: str) -> None:
+    unknown = [k for k in table if k not in known]
+    if unknown:
+        names = ", ".join(repr(k) for k in unknown)
+        noun = "key" if len(unknown) == 1 else "keys"
+        raise ValueError(f"{src}: unknown {noun} {names} in {where}; known: {', '.join(known)}")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _number(src: str, value: Any, field: str) -> float:
+    if not _is_number(value):
+        raise ValueError(f"{src}: {field} must be a number, got {value!r}")
+    return float(value)
+
+
+def _string(src: str, value: Any, field: str) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{src}: {field} must be a string, got {value!r}")
+    return value
+
+
+def _table(src: str, value: Any, field: str) -> Mapping[str, Any]:
+    if not isinstance(value, dict):
+        raise ValueError(f"{src}: {field} must be a table ([{field}]), got {value!r}")
+    return value
+
+
+def _vector(src: str, value: Any, field: str, length: int | None = None) -> list[float]:
+    want = "a list of numbers" if length is None else f"a list of {length} numbers"
+    if not isinstance(value, list) or (length is not None and len(value) != length):
+        raise ValueError(f"{src}: {field} must be {want}, got {value!r}")
+    for k, v in enumerate(value):
+        if not _is_number(v):
+            raise ValueError(f"{src}: {field}[{k}] must be a number, got {v!r}")
+    return [float(v) for v in value]
+
+
+def _matrix(src: str, value: Any, field: str) -> list[list[float]]:
+    if not isinstance(value, list):
+        raise ValueError(f"{src}: {field} must be a list of rows (lists of numbers), got {value!r}")
+    return [_vector(src, row, f"{field}[{k}]") for k, row in enumerate(value)]
+
+
+def _array_of_tables(src: str, value: Any, field: str) -> list[Mapping[str, Any]]:
+    if not isinstance(value, list) or not all(isinstance(t, dict) for t in value):
+        raise ValueError(f"{src}: {field} must be an array of tables ([[{field}]]), got {value!r}")
+    return value
+
+
+def _build(cls: type, src: str, kwargs: dict[str, Any]) -> Any:
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        raise ValueError(f"{src}: {exc}") from exc
+
+
+def _missing(src: str, names: list[str]) -> None:
+    if names:
+        noun = "key" if len(names) == 1 else "keys"
+        raise ValueError(f"{src}: missing required {noun}: {', '.join(names)}")
+
+
+def _scenario_from_dict(data: Mapping[str, Any], src: str) -> Scenario:
+    _check_keys(src, data, _TOP_KEYS, "the top level")
+    missing = [k for k in ("name", "robots") if k not in data]
+    graph = data.get("graph")
+    if graph is None:
+        missing += ["graph.adjacency", "graph.leader_gains"]
+    else:
+        graph = _table(src, graph, "graph")
+        missing += [f"graph.{k}" for k in ("adjacency", "leader_gains") if k not in graph]
+    _missing(src, missing)
+    _check_keys(src, graph, _GRAPH_KEYS, "[graph]")
+
+    kwargs: dict[str, Any] = {}
+    for key in _TOP_STRINGS:
+        if key in data:
+            kwargs[key] = _string(src, data[key], key)
+    for key in _TOP_NUMBERS:
+        if key in data:
+            kwargs[key] = _number(src, data[key], key)
+
+    kwargs["adjacency"] = _matrix(src, graph["adjacency"], "graph.adjacency")
+    kwargs["leader_gains"] = _vector(src, graph["leader_gains"], "graph.leader_gains")
+    if "metric_adjacency" in graph:
+        kwargs["metric_adjacency"] = _matrix(src, graph["metric_adjacency"], "graph.metric_adjacency")
+
+    if "leader" in data:
+        table = _table(src, data["leader"], "leader")
+        _check_keys(src, table, _LEADER_KEYS, "[leader]")
+        lk: dict[str, Any] = {}
+        for key, value in table.items():
+            if key == "start":
+                lk[key] = tuple(_vector(src, value, "leader.start", 3))
+            else:
+                lk[key] = _number(src, value, f"leader.{key}")
+        kwargs["leader"] = _build(LeaderProfile, src, lk)
+
+    for key, cls, known in (("bounds", Bounds, _BOUNDS_KEYS), ("robot", RobotParams, _ROBOT_PARAM_KEYS)):
+        if key in data:
+            table = _table(src, data[key], key)
+            _check_keys(src, table, known, f"[{key}]")
+            kwargs[key] = _build(cls, src, {k: _number(src, v, f"{key}.{k}") for k, v in table.items()})
+
+    robots = _array_of_tables(src, data["robots"], "robots")
+    if not robots:
+        raise ValueError(f"{src}: robots must list at least one robot ([[robots]] table)")
+    poses, offsets, velocities = [], [], []
+    any_velocity = False
+    for i, table in enumerate(robots):
+        where = f"[[robots]] entry {i} (robot_{i})"
+        _check_keys(src, table, _ROBOTS_KEYS, where)
+        _missing(src, [f"robots[{i}].{k}" for k in ("start", "offset") if k not in table])
+        poses.append(_vector(src, table["start"], f"robots[{i}].start", 3))
+        offsets.append(_vector(src, table["offset"], f"robots[{i}].offset", 2))
+        if "broadcast_velocity" in table:
+            any_velocity = True
+            velocities.append(_vector(src, table["broadcast_velocity"], f"robots[{i}].broadcast_velocity", 2))
+        else:
+            velocities.append([0.0, 0.0])
+    kwargs["initial_poses"] = poses
+    kwargs["offsets"] = offsets
+    if any_velocity:
+        kwargs["initial_broadcast_velocities"] = velocities
+
+    obstacles = []
+    for k, table in enumerate(_array_of_tables(src, data.get("obstacles", []), "obstacles")):
+        _check_keys(src, table, _OBSTACLE_KEYS, f"[[obstacles]] entry {k}")
+        _missing(src, [f"obstacles[{k}].{key}" for key in _OBSTACLE_KEYS if key not in table])
+        x, y = _vector(src, table["center"], f"obstacles[{k}].center", 2)
+        radius = _number(src, table["radius"], f"obstacles[{k}].radius")
+        obstacles.append(_build(Obstacle, src, dict(x=x, y=y, radius=radius)))
+    kwargs["obstacles"] = tuple(obstacles)
+
+    return _build(Scenario, src, kwargs)
+
+
+def scenario_from_toml(text: str, source: str = "<string>") -> Scenario:
+    """Parse a scenario from TOML text (format: see the module docstring).
+
+    Parameters
+    ----------
+    text : the TOML document
+    source : name used in error messages (a file name)
+
+    Raises
+    ------
+    ValueError
+        Malformed TOML, unknown / missing keys, wrong types, or an invalid scenario.
+    """
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{source}: malformed TOML: {exc}") from exc
+    return _scenario_from_dict(data, source)
+
+
+def load_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """Read a scenario from a TOML file (format: see the module docstring).
+
+    Raises
+    ------
+    ValueError
+        Malformed TOML or invalid UTF-8, unknown / missing keys, wrong types, or an invalid
+        scenario; the message starts with the file name.
+    OSError
+        The file cannot be read.
+    """
+    src = os.fspath(path)
+    raw = Path(src).read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{src}: not valid UTF-8: {exc}") from exc
+    scenario = scenario_from_toml(text, src)
+    logger.debug("loaded scenario %r (%d robots) from %s", scenario.name, scenario.n, src)
+    return scenario
+
+
+# ---------------------------------------------------------------------------------------- writing
+def _fmt_float(value: float) -> str:
+    value = float(value)
+    if math.isnan(value):
+        return "nan"
+    if math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    return repr(value)  # shortest repr that round-trips; always has '.', 'e' or both
+
+
+def _fmt_string(value: str) -> str:
+    escapes = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+    out = []
+    for ch in value:
+        if ch in escapes:
+            out.append(escapes[ch])
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04X}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _fmt_vector(values: Sequence[float]) -> str:
+    return "[" + ", ".join(_fmt_float(v) for v in values) + "]"
+
+
+def _fmt_matrix(rows: Sequence[Sequence[float]]) -> str:
+    return "[\n" + "".join(f"    {_fmt_vector(row)},\n" for row in rows) + "]"
+
+
+def scenario_to_toml(scenario: Scenario) -> str:
+    """Serialise a scenario as a TOML document that :func:`scenario_from_toml` reads back equal.
+
+    Every leader, bounds and robot parameter is written explicitly (so the file does not depend on
+    the code's defaults); ``metric_adjacency`` and the robots' ``broadcast_velocity`` are written only
+    where they differ from their defaults. Floats are written with ``repr`` and round-trip exactly.
+    """
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario_to_toml expects a Scenario, got {type(scenario).__name__}")
+    s = scenario
+    out = [
+        f"# Formation scenario: {s.n} robot{'s' * (s.n != 1)}, {len(s.obstacles)} "
+        f"obstacle{'s' * (len(s.obstacles) != 1)} (written by formation_env.scenario_io)",
+        f"name = {_fmt_string(s.name)}",
+        f"dt = {_fmt_float(s.dt)}",
+        f"duration = {_fmt_float(s.duration)}",
+        f"plant = {_fmt_string(s.plant)}",
+        f"robot_radius = {_fmt_float(s.robot_radius)}",
+        f"offsets_frame = {_fmt_string(s.offsets_frame)}",
+        "",
+        "[leader]",
+    ]
+    for name in _LEADER_KEYS:
+        value = getattr(s.leader, name)
+        out.append(f"{name} = {_fmt_vector(value) if name == 'start' else _fmt_float(value)}")
+    out += ["", "[graph]", f"adjacency = {_fmt_matrix(s.A.tolist())}",
+            f"leader_gains = {_fmt_vector(s.leader_gains)}"]
+    if s.metric_adjacency != s.adjacency:
+        out.append(f"metric_adjacency = {_fmt_matrix(s.metric_A_sparse.toarray().tolist())}")
+    for table, obj, keys in (("bounds", s.bounds, _BOUNDS_KEYS), ("robot", s.robot, _ROBOT_PARAM_KEYS)):
+        out += ["", f"[{table}]"] + [f"{k} = {_fmt_float(getattr(obj, k))}" for k in keys]
+    for i, (pose, offset, velocity) in enumerate(zip(s.initial_poses, s.offsets, s.initial_broadcast_velocities)):
+        out += ["", f"[[robots]]  # robot_{i}", f"start = {_fmt_vector(pose)}", f"offset = {_fmt_vector(offset)}"]
+        if any(v != 0.0 for v in velocity):
+            out.append(f"broadcast_velocity = {_fmt_vector(velocity)}")
+    for obs in s.obstacles:
+        out += ["", "[[obstacles]]", f"center = {_fmt_vector((obs.x, obs.y))}",
+                f"radius = {_fmt_float(obs.radius)}"]
+    return "\n".join(out) + "\n"
+
+
+def save_scenario(scenario: Scenario, path: str | os.PathLike[str]) -> None:
+    """Write a scenario to a TOML file atomically (see :func:`formation_env._io.atomic_path`)."""
+    atomic_write_text(path, scenario_to_toml(scenario))
+    logger.debug("saved scenario %r to %s", scenario.name, path)
