@@ -407,7 +407,13 @@ class FormationEnv(ParallelEnv):
         u = self._parse_actions(actions)
         clipped = np.minimum(np.maximum(u, -self._u_high), self._u_high)
         saturated = (clipped != u).any(axis=1)
-        self._x = self._integrator.step(self._x, clipped)
+        x_next = self._integrator.step(self._x, clipped)
+        if not np.isfinite(x_next).all():
+            bad = np.flatnonzero(~np.isfinite(x_next).all(axis=1))
+            names = ", ".join(self.agents[i] for i in bad[:5])
+            raise FloatingPointError(f"the simulation diverged for {names} (state before the step: "
+                                     f"{self._x[bad[0]].tolist()}); the wheel speeds left the model's range")
+        self._x = x_next
         self._u = clipped
         self._k += 1
         self._compute()

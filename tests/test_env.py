@@ -296,3 +296,18 @@ def test_reset_options_initial_poses():
         env.reset(options={"initial_poses": [[0.0, 0.0, 0.0]]})
     with pytest.raises(ValueError, match="robot_0 starts at"):
         env.reset(options={"initial_poses": [[3.0, 1.0, 0.0], [0.0, 0.0, 0.0]]})
+
+
+@pytest.mark.parametrize("name, plant", [("case1.2", "dynamic"), ("case2.1", "kinematic"), ("case3", "kinematic")])
+def test_observations_stay_in_space_under_extreme_actions(name, plant):
+    env = formation_env.parallel_env(scenario=name, plant=plant, max_cycles=300, start_noise=0.2)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    space = env.observation_space("robot_0")
+    while env.agents:
+        acts = {a: rng.uniform(-50, 50, 2) * env.action_space(a).high for a in env.agents}
+        obs, *_ = env.step(acts)
+        for a, o in obs.items():
+            assert o.dtype == np.float32 and o.shape == space.shape
+            assert space.contains(o), (a, o)
+    assert env.state_space.contains(env.state())
