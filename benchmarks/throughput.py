@@ -37,8 +37,10 @@ class ThroughputConfig:
 
 
 def _one_size(n: int, cfg: ThroughputConfig) -> dict:
+    # 20 s episodes (200 steps): random torques random-walk the speeds, so longer episodes would
+    # measure robots far outside any realistic speed range (which the integrator sub-steps finely).
     scenario = generate_scenario(n, shape="grid", graph="ring", obstacles=2, seed=cfg.seed, plant=cfg.plant,
-                                 duration=1000.0)
+                                 duration=20.0)
     env = FormationEnv(scenario, plant=cfg.plant)
     env.reset(seed=cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -50,7 +52,7 @@ def _one_size(n: int, cfg: ThroughputConfig) -> dict:
         dicts = [dict(zip(env.possible_agents, a)) for a in actions]
         for act in dicts:
             if not env.agents:
-                env.reset()
+                env.reset()  # not timed
             t0 = time.perf_counter()
             env.step(act)
             timed += time.perf_counter() - t0

@@ -17,9 +17,11 @@ Plants
 Integration (zero-order hold)
 -----------------------------
 Fixed-step RK4 over each step with the input held. To keep the integrator free of trigonometric
-calls the state is lifted with ``(cos θ, sin θ)`` — whose rates follow from the same θ̇ — and the
-sub-step is at most :data:`MAX_SUBSTEP` seconds, which keeps the one-step error below 1e-8 against
-a tight reference for |v| ≤ 1 m/s, |ω| ≤ 2 rad/s and admissible torques (see the tests).
+calls the state is lifted with ``(cos θ, sin θ)`` — whose rates follow from the same θ̇. The
+sub-step is at most :data:`MAX_SUBSTEP` seconds (one-step error below 1e-8 against a tight
+reference for |v| ≤ 1 m/s, |ω| ≤ 2 rad/s and admissible torques) and shorter for robots that move
+faster (:func:`substeps_for_state`; tested to |v| ≤ 10 m/s, |ω| ≤ 20 rad/s). A robot that would
+need more than :data:`MAX_SUBSTEPS` sub-steps in one step has left the model's range.
 The simulator evaluates CasADi's generated C code of that step, compiled once with the system C
 compiler and cached; without a compiler it falls back to CasADi's virtual machine (same numbers,
 slower).
@@ -64,6 +66,13 @@ logger = logging.getLogger(__name__)
 PLANTS: tuple[str, ...] = ("dynamic", "kinematic")
 MAX_SUBSTEP: float = 0.004
 """Longest RK4 sub-step [s]; ``substeps_for(dt) = ceil(dt / MAX_SUBSTEP)``."""
+REFERENCE_RATE: float = 6.5
+"""Fastest rate [1/s] of the envelope validated at MAX_SUBSTEP (|v| ≤ 1 m/s, |ω| ≤ 2 rad/s); faster
+robots get proportionally shorter sub-steps (see :func:`substeps_for_state`)."""
+SUBSTEP_EXPONENT: float = 1.75
+"""Growth of the sub-step count with the rate beyond the envelope."""
+MAX_SUBSTEPS: int = 20000
+"""A robot that would need more sub-steps in one step has left the model's range (error)."""
 
 _STATE_DIM = {"dynamic": 5, "kinematic": 3}
 
@@ -150,6 +159,32 @@ def _offset_for(plant: str, p: RobotParams, offset: float | None) -> float:
     return p.D if offset is None else float(offset)
 
 
+def _abs(z: Any) -> Any:
+    return (z * z) ** 0.5  # |z| for floats, numpy arrays and CasADi expressions alike
+
+
+def stiffness(plant: str, x: Sequence, u: Sequence, p: RobotParams) -> Any:
+    """Fastest rate of the local dynamics [1/s], which sets the RK4 sub-step.
+
+    Dynamic plant: ``|ω| + m D |v| / (J + m D²)`` (yaw rate plus the gyroscopic coupling of the
+    wheel speeds); kinematic plant: ``|ω|`` of the input. Element-wise on numpy or CasADi values.
+    """
+    if plant == "dynamic":
+        v, w = body_velocity(x[3], x[4], p)
+        return _abs(w) + (p.m * p.D / (p.J + p.m * p.D**2)) * _abs(v)
+    return _abs(u[1])
+
+
+def substeps_for_state(plant: str, x: np.ndarray, u: np.ndarray, p: RobotParams, dt: float) -> np.ndarray:
+    """Sub-steps per robot (n,) for states ``x`` (n, nx) and inputs ``u`` (n, 2): the base count of
+    :func:`substeps_for`, multiplied by ``(λ / REFERENCE_RATE)^SUBSTEP_EXPONENT`` once the rate λ
+    exceeds the validated envelope (RK4's error over a step grows like h⁴λ⁶ when the speeds, and so
+    the distances covered, grow with λ; the exponent 1.75 keeps a margin)."""
+    lam = np.asarray(stiffness(plant, x.T, u.T, p), dtype=float)
+    scale = np.maximum(1.0, lam / REFERENCE_RATE) ** SUBSTEP_EXPONENT
+    return np.maximum(substeps_for(dt), np.ceil(dt / MAX_SUBSTEP * scale - 1e-9)).astype(np.int64)
+
+
 def continuous_dynamics(plant: str, params: RobotParams | None = None,
                         offset: float | None = None) -> ca.Function:
     """CasADi function ``f(x, u) -> ẋ`` of the continuous dynamics (Eq. 36 or Eq. 28).
@@ -184,14 +219,52 @@ def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: i
     return ca.Function(f"{plant}_step", [x, u], [out], ["x", "u"], ["x_next"])
 
 
+def _native_parts(plant: str, p: RobotParams, offset: float) -> list[ca.Function]:
+    """CasADi functions compiled into the simulator: lift, one RK4 sub-step, unlift, stiffness."""
+    nx = _STATE_DIM[plant]
+    x = ca.SX.sym("x", nx)
+    u = ca.SX.sym("u", 2)
+    nz = nx + 2
+    z = ca.SX.sym("z", nz)
+    h = ca.SX.sym("h")
+    lifted = [x[0], x[1], x[2], ca.cos(x[2]), ca.sin(x[2])] + [x[i] for i in range(3, nx)]
+    one = _rk4(_lifted_rates(plant, p, offset), [z[i] for i in range(nz)], [u[0], u[1]], h, 1)
+    return [
+        ca.Function("fe_lift", [x], [ca.vertcat(*lifted)]),
+        ca.Function("fe_substep", [z, u, h], [ca.vertcat(*one)]),
+        ca.Function("fe_unlift", [z], [ca.vertcat(z[0], z[1], z[2], *[z[i] for i in range(5, nz)])]),
+        ca.Function("fe_stiffness", [x, u], [stiffness(plant, [x[i] for i in range(nx)], [u[0], u[1]], p)]),
+    ]
+
+
 _BATCH_WRAPPER = """
-int formation_env_batch(long long int n, const double* x, const double* u, double* out, int threads) {{
+/* One step of dt for each of n robots: lift, ns_i RK4 sub-steps, unlift. Returns 0, or 2 when a
+   robot needs more than {max_sub} sub-steps (it has left the model's range). */
+int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
+                        int threads) {{
   int err = 0;
+  const double base = ceil(dt / {max_h} - 1e-9);
   #pragma omp parallel for num_threads(threads) if(threads > 1) reduction(|:err)
   for (long long int i = 0; i < n; ++i) {{
-    const double* arg[{n_arg}]; double* res[{n_res}]; long long int iw[{n_iw}]; double w[{n_w}];
-    arg[0] = x + i * {nx}; arg[1] = u + i * 2; res[0] = out + i * {nx};
-    err |= {name}(arg, res, iw, w, 0);
+    const double* arg[4]; double* res[2]; long long int iw[{n_iw}]; double w[{n_w}];
+    double z[{nz}], z2[{nz}], lam, scale, count, h;
+    const double* xi = x + i * {nx}; const double* ui = u + i * 2;
+    arg[0] = xi; arg[1] = ui; res[0] = &lam;
+    fe_stiffness(arg, res, iw, w, 0);
+    scale = lam > {ref} ? pow(lam / {ref}, {expo}) : 1.0;
+    count = ceil(dt / {max_h} * scale - 1e-9);
+    if (count < base) count = base;
+    if (!(count <= {max_sub})) {{ err |= 2; continue; }}
+    h = dt / count;
+    arg[0] = xi; res[0] = z;
+    fe_lift(arg, res, iw, w, 0);
+    for (long long int k = 0; k < (long long int)count; ++k) {{
+      arg[0] = z; arg[1] = ui; arg[2] = &h; res[0] = z2;
+      fe_substep(arg, res, iw, w, 0);
+      for (int j = 0; j < {nz}; ++j) z[j] = z2[j];
+    }}
+    arg[0] = z; res[0] = out + i * {nx};
+    fe_unlift(arg, res, iw, w, 0);
   }}
   return err;
 }}
@@ -216,6 +289,17 @@ def _cache_dir() -> Path:
     return Path(root) / "wmr-formation"
 
 
+def _private_temp_dir() -> Path:
+    """A per-user build directory in the temp folder, refused unless owned by us with mode 0700."""
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    path = Path(tempfile.gettempdir()) / f"wmr-formation-{uid}"
+    path.mkdir(mode=0o700, exist_ok=True)
+    info = path.lstat()
+    if hasattr(os, "getuid") and (info.st_uid != uid or info.st_mode & 0o077 or path.is_symlink()):
+        raise OSError(f"{path} is not a private directory of this user")
+    return path
+
+
 class _NativeStep:
     """A step function compiled to a shared library from CasADi's generated C, called through ctypes.
 
@@ -224,17 +308,20 @@ class _NativeStep:
     over several threads (OpenMP); the results do not depend on the thread count.
     """
 
-    def __init__(self, f: ca.Function) -> None:
+    def __init__(self, parts: list[ca.Function], nx: int) -> None:
         gen = ca.CodeGenerator("formation_env_step.c", {"with_header": False, "casadi_real": "double",
                                                         "casadi_int": "long long int"})
-        gen.add(f)
+        for f in parts:
+            gen.add(f)
         source = gen.dump() + _BATCH_WRAPPER.format(
-            n_arg=max(f.sz_arg(), 2), n_res=max(f.sz_res(), 1), n_iw=max(f.sz_iw(), 1),
-            n_w=max(f.sz_w(), 1), nx=f.size1_in(0), name=f.name())
+            n_iw=max(1, *(f.sz_iw() for f in parts)), n_w=max(1, *(f.sz_w() for f in parts)), nx=nx,
+            nz=nx + 2, max_h=repr(MAX_SUBSTEP), ref=repr(REFERENCE_RATE), expo=repr(SUBSTEP_EXPONENT),
+            max_sub=MAX_SUBSTEPS)
         self._lib = ctypes.CDLL(str(self._compiled(source)))
         fn = self._lib.formation_env_batch
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+        fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
+                       ctypes.c_int]
         self._fn = fn
 
     @staticmethod
@@ -245,11 +332,12 @@ class _NativeStep:
         errors = []
         for flags in _COMPILE_FLAGS:
             digest = hashlib.sha256(("\0".join(flags) + source).encode()).hexdigest()[:24]
-            for directory in (_cache_dir(), Path(tempfile.gettempdir()) / "wmr-formation"):
-                lib = directory / f"step_{digest}.so"
-                if lib.exists():
-                    return lib
+            for make_dir in (_cache_dir, _private_temp_dir):
                 try:
+                    directory = make_dir()
+                    lib = directory / f"step_{digest}.so"
+                    if lib.exists():
+                        return lib
                     directory.mkdir(parents=True, exist_ok=True)
                     with tempfile.TemporaryDirectory(dir=directory) as work:
                         c_file = Path(work) / "step.c"
@@ -266,26 +354,29 @@ class _NativeStep:
                     break  # these flags do not work with this compiler: try the next set
         raise RuntimeError(f"could not build the native step function: {'; '.join(errors) or 'no writable directory'}")
 
-    def __call__(self, x: np.ndarray, u: np.ndarray, threads: int = 1) -> np.ndarray:
+    def __call__(self, x: np.ndarray, u: np.ndarray, dt: float, threads: int = 1) -> np.ndarray:
         out = np.empty_like(x)
-        if self._fn(x.shape[0], x.ctypes.data, u.ctypes.data, out.ctypes.data, threads):
-            raise FloatingPointError("native step function reported an error")
+        if self._fn(x.shape[0], x.ctypes.data, u.ctypes.data, out.ctypes.data, dt, threads):
+            raise FloatingPointError(f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: "
+                                     "its speed has left the model's range")
         return out
 
 
 @functools.lru_cache(maxsize=64)
-def _step_backend(plant: str, params: RobotParams, dt: float, substeps: int, offset: float,
-                  native: bool) -> Callable[[np.ndarray, np.ndarray], np.ndarray] | ca.Function:
-    """Memoised step function for the given model: native code if possible, else the CasADi VM."""
+def _native_backend(plant: str, params: RobotParams, offset: float) -> _NativeStep | None:
+    """Memoised compiled simulator for the model, or None (with a warning) if it cannot be built."""
+    try:
+        return _NativeStep(_native_parts(plant, params, offset), _STATE_DIM[plant])
+    except (RuntimeError, OSError) as exc:
+        logger.warning("could not compile the %s dynamics to native code (%s); using the CasADi VM", plant, exc)
+        return None
+
+
+@functools.lru_cache(maxsize=256)
+def _vm_step(plant: str, params: RobotParams, dt: float, substeps: int, offset: float, n: int) -> ca.Function:
+    """Memoised CasADi-VM step for ``n`` robots with a fixed sub-step count."""
     f = discrete_step(plant, params, dt, substeps, offset)
-    if native:
-        try:
-            return _NativeStep(f)
-        except (RuntimeError, OSError, subprocess.CalledProcessError) as exc:
-            detail = getattr(exc, "stderr", "") or exc
-            logger.warning("could not compile the %s step to native code (%s); using the CasADi VM",
-                           plant, detail)
-    return f
+    return f.map(n) if n > 1 else f
 
 
 class BatchIntegrator:
@@ -297,7 +388,8 @@ class BatchIntegrator:
     params : robot parameters
     dt : step length [s]
     offset : look-ahead of the kinematic model [m] (default ``params.D``)
-    native : run CasADi's generated C code, compiled once (falls back to the CasADi VM on failure)
+    native : run CasADi's generated C code, compiled once (falls back to the CasADi VM on failure);
+        both backends take ``substeps_for_state`` sub-steps per robot and agree to round-off
     threads : threads for large batches (native backend only); None = all available cores for
         batches of at least :data:`PARALLEL_MIN_BATCH` robots, 1 below that
     """
@@ -316,12 +408,12 @@ class BatchIntegrator:
         self._build()
 
     def _build(self) -> None:
-        self._f = _step_backend(self.plant, self.params, self.dt, self.substeps, self.offset, self.native)
+        self._f = _native_backend(self.plant, self.params, self.offset) if self.native else None
 
     @property
     def is_native(self) -> bool:
         """Whether the compiled native backend is in use."""
-        return isinstance(self._f, _NativeStep)
+        return self._f is not None
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Next states ``(n, nx)`` from states ``x`` ``(n, nx)`` and held inputs ``u`` ``(n, 2)`` (float64)."""
@@ -329,12 +421,20 @@ class BatchIntegrator:
         u = np.ascontiguousarray(u, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.nx or u.shape != (x.shape[0], 2):
             raise ValueError(f"expected x of shape (n, {self.nx}) and u of shape (n, 2), got {x.shape} and {u.shape}")
-        if isinstance(self._f, _NativeStep):
+        if self._f is not None:
             threads = self.threads or (_available_cores() if x.shape[0] >= PARALLEL_MIN_BATCH else 1)
-            return self._f(x, u, threads)
-        n = x.shape[0]
-        out = self._f.map(n)(ca.DM(x.T), ca.DM(u.T)) if n > 1 else self._f(ca.DM(x.T), ca.DM(u.T))
-        return np.asarray(out.full()).reshape(self.nx, n).T.copy()
+            return self._f(x, u, self.dt, threads)
+        counts = substeps_for_state(self.plant, x, u, self.params, self.dt)
+        if counts.max(initial=0) > MAX_SUBSTEPS:
+            raise FloatingPointError(f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: "
+                                     "its speed has left the model's range")
+        out = np.empty_like(x)
+        for count in np.unique(counts):
+            rows = np.flatnonzero(counts == count)
+            f = _vm_step(self.plant, self.params, self.dt, int(count), self.offset, rows.size)
+            res = f(ca.DM(x[rows].T), ca.DM(u[rows].T)).full()
+            out[rows] = np.asarray(res).reshape(self.nx, rows.size).T
+        return out
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()

@@ -10,7 +10,7 @@ input is held over the step (ZOH) and the plant is integrated with RK4 (see
 | plant | action | bounds |
 |---|---|---|
 | `dynamic` | wheel torques `[τ_r, τ_l]` [N·m] | `±bounds.torque` (0.25) |
-| `kinematic` | `[v, ω]` of point C [m/s, rad/s] | `±bounds.speed`, `±bounds.yaw_rate` |
+| `kinematic` | forward speed `v` [m/s] and yaw rate `ω` [rad/s] of Eq. 28 | `±bounds.speed`, `±bounds.yaw_rate` |
 
 Out-of-range actions are clipped and flagged (`infos[a]["saturated"]`); NaN/inf, a wrong shape, a
 missing or unknown agent raise `ValueError` naming the agent.
@@ -44,7 +44,8 @@ at `max_cycles` steps (default: the scenario's `duration / dt`).
 
 `formation_error` (the tables' metric `[|e_x|, |e_y|]`, body frame, leader term omitted),
 `obstacle_clearance` (smallest distance to an obstacle centre minus its safe radius; inf without
-obstacles), `collision`, `saturated`. The consensus error `e_i` of Eq. 38 is in the observation
+obstacles), `collision`, `saturated`; `out_of_range` (True) on the step where a robot left the
+model's range (speeds far beyond any real robot's), which terminates the episode. The consensus error `e_i` of Eq. 38 is in the observation
 (slice 8:10). No wall-clock values.
 """
 
@@ -55,19 +56,22 @@ import math
 from collections import deque
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from .dynamics import BatchIntegrator, body_velocity, check_plant, state_dim
+from .dynamics import BatchIntegrator, body_velocity, check_plant, kinematic_rates, state_dim
 from .leader import broadcast_velocity, leader_trajectory
-from .metrics import body_frame_abs, disagreement, robot_contacts
+from .metrics import add_leader_term, body_frame_abs, disagreement, obstacle_offsets, robot_contacts
 from .registry import resolve_scenario
 from .scenario import Scenario
+
+if TYPE_CHECKING:
+    from .render import RenderFrame
 
 __all__ = ["EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
            "OBS_NEIGHBOUR", "OBS_OBSTACLE"]
@@ -132,7 +136,11 @@ class EnvConfig:
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
                                          or self.threads < 1):
             raise ValueError(f"threads must be None or a positive integer, got {self.threads!r}")
-        if self.max_neighbours is not None and (not isinstance(self.max_neighbours, int)
+        if self.render_width < 16 or self.render_height < 16:
+            raise ValueError(f"render_width and render_height must be at least 16 px, got "
+                             f"{self.render_width}×{self.render_height}")
+        if self.max_neighbours is not None and (isinstance(self.max_neighbours, bool)
+                                                or not isinstance(self.max_neighbours, int)
                                                 or self.max_neighbours < 0):
             raise ValueError(f"max_neighbours must be None or a non-negative integer, got {self.max_neighbours!r}")
 
@@ -174,6 +182,7 @@ class FormationEnv(ParallelEnv):
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                              f"got {render_mode!r}")
         self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / self.scenario.dt))}
 
         sc = self.scenario
         self.n = sc.n
@@ -190,16 +199,13 @@ class FormationEnv(ParallelEnv):
         self._metric_is_control = sc.metric_adjacency == sc.adjacency
         self._metric_lap = self._lap if self._metric_is_control else sc.graph_operator(metric=True)
         self._b = sc.b
-        self._b_col = self._b[:, None]
         self._pinned_col = (self._b > 0).astype(float)[:, None]
         self._leader_static = np.column_stack([self._pinned_col[:, 0], self._b])
         self._rows = np.arange(self.n)[:, None]
-        self._perp_sign = np.array([-1.0, 1.0])
         self._d = sc.robot.D
         # [v, ω] = [φ̇_r, φ̇_l] @ W, rows taken from the model's own map (Eq. 29–30)
         self._wheel_to_body = np.array([body_velocity(1.0, 0.0, sc.robot), body_velocity(0.0, 1.0, sc.robot)])
         self._obstacles = sc.obstacle_array
-        self._obstacle_xy = self._obstacles[None, :, :2]
         self._safe = sc.safe_radii
         self._no_clearance = np.full(self.n, np.inf)
         m_slots = self.config.obstacle_slots
@@ -209,8 +215,7 @@ class FormationEnv(ParallelEnv):
         self._obstacle_padding = np.zeros((self.n, OBS_OBSTACLE * unused)) if unused else None
         self._single_obstacle = np.zeros((self.n, 1), dtype=np.intp)
         self._offsets0 = sc.offsets_array
-        self._u_high = sc.bounds.action_high(self.plant)
-        self._effort_weight = self.config.control_weight / np.square(self._u_high)
+        u_high = sc.bounds.action_high(self.plant)
         self._integrator = BatchIntegrator(self.plant, sc.robot, sc.dt, native=self.config.native,
                                            threads=self.config.threads)
         self._nx = state_dim(self.plant)
@@ -223,7 +228,10 @@ class FormationEnv(ParallelEnv):
         self.obs_dim = OBS_OWN + OBS_LEADER + OBS_NEIGHBOUR * k + OBS_OBSTACLE * m
         low, high = self._observation_bounds(k, m)
         obs_space = spaces.Box(low, high, dtype=np.float32)
-        act_space = spaces.Box(-self._u_high.astype(np.float32), self._u_high.astype(np.float32), dtype=np.float32)
+        act_space = spaces.Box(-u_high.astype(np.float32), u_high.astype(np.float32), dtype=np.float32)
+        # clip to the float32 bounds of the space, so an action exactly at the bound is not "saturated"
+        self._u_high = act_space.high.astype(np.float64)
+        self._effort_weight = self.config.control_weight / np.square(self._u_high)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: act_space for a in self.possible_agents}
         state_len = self.n * self._nx + 7
@@ -344,9 +352,7 @@ class FormationEnv(ParallelEnv):
         if self.scenario.offsets_frame == "world":
             return self._offsets0
         self._extend_leader(k)
-        th = self._leader_poses[k, 2]
-        c, s = math.cos(th), math.sin(th)
-        return self._offsets0 @ np.array([[c, s], [-s, c]])
+        return self.scenario.offsets_at(self._leader_poses[k, 2])
 
     def state(self) -> np.ndarray:
         """Global state (float32): plant states (n·nx), leader pose (3), leader broadcast velocity (3), time."""
@@ -363,6 +369,10 @@ class FormationEnv(ParallelEnv):
         """
         if seed is not None:
             self.np_random, self._np_random_seed = seeding.np_random(seed)
+            for i, space in enumerate({id(s): s for s in self.action_spaces.values()}.values()):
+                space.seed(seed + i)  # so that action_space(a).sample() repeats after reset(seed)
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"reset() options must be a dict, got {type(options).__name__}")
         options = dict(options or {})
         poses = options.pop("initial_poses", None)
         if options:
@@ -407,12 +417,15 @@ class FormationEnv(ParallelEnv):
         u = self._parse_actions(actions)
         clipped = np.minimum(np.maximum(u, -self._u_high), self._u_high)
         saturated = (clipped != u).any(axis=1)
-        x_next = self._integrator.step(self._x, clipped)
-        if not np.isfinite(x_next).all():
-            bad = np.flatnonzero(~np.isfinite(x_next).all(axis=1))
-            names = ", ".join(self.agents[i] for i in bad[:5])
-            raise FloatingPointError(f"the simulation diverged for {names} (state before the step: "
-                                     f"{self._x[bad[0]].tolist()}); the wheel speeds left the model's range")
+        try:
+            x_next = self._integrator.step(self._x, clipped)
+            diverged = not np.isfinite(x_next).all()
+        except FloatingPointError:
+            diverged = True
+        if diverged:  # a robot left the model's range (e.g. unbounded wheel speeds): end the episode
+            logger.warning("step %d: the simulation left the model's range (fastest wheel speed %.3g rad/s); "
+                           "ending the episode", self._k, float(np.abs(self._x[:, 3:]).max(initial=0.0)))
+            x_next = self._x
         self._x = x_next
         self._u = clipped
         self._k += 1
@@ -425,11 +438,14 @@ class FormationEnv(ParallelEnv):
         # −(‖e‖² + w_u ‖u/u_max‖²) − penalty · collided
         reward = -(np.square(e).sum(axis=1) + np.square(clipped) @ self._effort_weight) \
             - self.config.collision_penalty * collided
-        terminate = bool(self.config.terminate_on_collision and collided.any())
+        terminate = diverged or bool(self.config.terminate_on_collision and collided.any())
         truncate = self._k >= self.max_cycles
         agents = self.agents
         observations = self._observations()
         infos = self._infos(saturated)
+        if diverged:
+            for info in infos.values():
+                info["out_of_range"] = True
         rewards = dict(zip(agents, reward.tolist()))
         terminations = dict.fromkeys(agents, terminate)
         truncations = dict.fromkeys(agents, truncate and not terminate)
@@ -483,12 +499,12 @@ class FormationEnv(ParallelEnv):
         lead_pose = self._leader_poses[k]
         xi = pos - offsets
         dis = disagreement(xi, self._lap)
-        consensus = dis + self._b_col * (xi - lead_pose[:2])
+        consensus = add_leader_term(dis, xi, lead_pose[:2], self._b)
         table = body_frame_abs(dis if self._metric_is_control else disagreement(xi, self._metric_lap),
                                cs[:, 0], cs[:, 1])
         collided = robot_contacts(pos, self.scenario.robot_radius)
         if self._obstacles.size:
-            delta = self._obstacle_xy - pos[:, None, :]
+            delta = obstacle_offsets(pos, self._obstacles)
             clearance_all = np.sqrt(np.square(delta).sum(axis=2)) - self._safe
             clearance = clearance_all.min(axis=1)
             collided |= clearance < 0
@@ -507,9 +523,8 @@ class FormationEnv(ParallelEnv):
         parts = [pos, cs, vel, offsets, c["consensus"], self._leader_static,
                  self._pinned_col * (lp[:2] - pos), self._pinned_col * lead_shared]
         if self._n_slots:
-            # velocity of point C: v·[c, s] + D·ω·[−s, c]
-            pdot = vel[:, :1] * cs + (self._d * vel[:, 1:2]) * (cs[:, ::-1] * self._perp_sign)
-            own = np.concatenate([pos, pdot, offsets], axis=1)
+            xd, yd, _ = kinematic_rates(cs[:, 0], cs[:, 1], vel[:, 0], vel[:, 1], self._d)  # velocity of C
+            own = np.column_stack([pos, xd, yd, offsets])
             rel = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
             parts.append(np.concatenate([self._nbr_static, rel], axis=2).reshape(self.n, -1))
         if self._obstacle_slots_used:
@@ -534,7 +549,7 @@ class FormationEnv(ParallelEnv):
         if self.render_mode is not None:
             self._trail.append((self._x[:, :2].copy(), self._leader_poses[self._k, :2].copy()))
 
-    def render_frame(self):
+    def render_frame(self) -> "RenderFrame":
         """The current scene as a :class:`formation_env.render.RenderFrame`."""
         from .render import RenderFrame
 
@@ -583,6 +598,7 @@ class FormationEnv(ParallelEnv):
 
 
 raw_env = FormationEnv
+"""The environment class itself (parallel-first: ``env()`` is its AEC conversion)."""
 
 
 def parallel_env(**kwargs: Any) -> FormationEnv:
@@ -590,6 +606,6 @@ def parallel_env(**kwargs: Any) -> FormationEnv:
     return FormationEnv(**kwargs)
 
 
-def env(**kwargs: Any):
+def env(**kwargs: Any) -> AECEnv:
     """The AEC form of the environment (``parallel_to_aec`` with the order-enforcing wrapper)."""
     return parallel_to_aec(FormationEnv(**kwargs))

@@ -245,7 +245,9 @@ def generate_scenario(
     if k:
         steps = max(1, round(duration / dt))
         path, _ = leader_trajectory(profile, dt, steps)
-        placed = _place_obstacles(k, path, poses[:, :2], obstacle_radius, obstacle_radius + robot_radius, rng)
+        # keep clear of the robots' starts and of the leader's start
+        starts = np.vstack([poses[:, :2], path[:1, :2]])
+        placed = _place_obstacles(k, path, starts, obstacle_radius, obstacle_radius + robot_radius, rng)
 
     scenario = Scenario(
         name=name, initial_poses=poses, offsets=offsets, adjacency=adjacency, leader_gains=gains,

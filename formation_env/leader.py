@@ -44,7 +44,8 @@ class LeaderProfile:
         object.__setattr__(self, "start", start)
         for name in ("speed", "omega", "amplitude", "frequency", "offset"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(value):
                 raise ValueError(f"leader.{name} must be a finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
         if not all(math.isfinite(v) for v in start):

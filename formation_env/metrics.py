@@ -19,6 +19,8 @@ __all__ = [
     "graph_operator",
     "disagreement",
     "consensus_error",
+    "add_leader_term",
+    "obstacle_offsets",
     "body_frame_abs",
     "table_error",
     "iae",
@@ -55,7 +57,13 @@ def consensus_error(positions: np.ndarray, offsets: np.ndarray, leader_position:
     :func:`graph_operator` of the control graph.
     """
     xi = positions - offsets
-    return disagreement(xi, laplacian) + leader_gains[:, None] * (xi - np.asarray(leader_position)[..., None, :])
+    return add_leader_term(disagreement(xi, laplacian), xi, leader_position, leader_gains)
+
+
+def add_leader_term(dis: np.ndarray, xi: np.ndarray, leader_position: np.ndarray,
+                    leader_gains: np.ndarray) -> np.ndarray:
+    """``dis_i + b_i (ξ_i − p_L)``: the leader term of Eq. 38 added to a disagreement ``(..., n, 2)``."""
+    return dis + leader_gains[:, None] * (xi - np.asarray(leader_position)[..., None, :])
 
 
 def body_frame_abs(d: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
@@ -82,12 +90,17 @@ def iae(errors: np.ndarray, dt: float) -> np.ndarray:
     return dt * np.abs(errors).sum(axis=0)
 
 
-def obstacle_distances(positions: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
-    """Distances from each robot's point C to each obstacle centre, ``(..., n, m)`` [m].
+def obstacle_offsets(positions: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+    """Vectors from each robot's point C to each obstacle centre, ``(..., n, m, 2)`` [m].
 
     ``obstacles`` has rows ``[x, y, radius]`` (m, 3).
     """
-    return np.linalg.norm(positions[..., :, None, :] - obstacles[:, :2], axis=-1)
+    return obstacles[:, :2] - positions[..., :, None, :]
+
+
+def obstacle_distances(positions: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+    """Distances from each robot's point C to each obstacle centre, ``(..., n, m)`` [m]."""
+    return np.linalg.norm(obstacle_offsets(positions, obstacles), axis=-1)
 
 
 def min_inter_robot_distance(positions: np.ndarray) -> float:

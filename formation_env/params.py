@@ -43,8 +43,10 @@ class RobotParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"RobotParams.{f.name} must be a finite positive number, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
 
     @property
     def m(self) -> float:

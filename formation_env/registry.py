@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from types import MappingProxyType
 
 from .leader import LeaderProfile, leader_trajectory
 from .scenario import Bounds, Obstacle, Scenario
@@ -55,14 +56,14 @@ def _case3() -> Scenario:
     )
 
 
-SCENARIOS: dict[str, Callable[[], Scenario]] = {
+SCENARIOS: Mapping[str, Callable[[], Scenario]] = MappingProxyType({
     "case1.1": lambda: _case12("case1.1", curved=False, consensus=False),
     "case1.2": lambda: _case12("case1.2", curved=False, consensus=True),
     "case2.1": lambda: _case12("case2.1", curved=True, consensus=False),
     "case2.2": lambda: _case12("case2.2", curved=True, consensus=True),
     "case3": _case3,
-}
-"""Registered scenario factories by name (read-only by convention; scenarios are built on demand)."""
+})
+"""Registered scenario factories by name (read-only; scenarios are built on demand)."""
 
 
 def scenario_names() -> list[str]:

@@ -60,11 +60,7 @@ def formation_slots(scenario: Scenario, leader_pose: np.ndarray) -> np.ndarray:
     The offsets are rotated by the leader's heading when ``scenario.offsets_frame == "leader"``.
     """
     pose = np.asarray(leader_pose, dtype=float).reshape(3)
-    offsets = scenario.offsets_array
-    if scenario.offsets_frame == "leader":
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        offsets = offsets @ np.array([[c, s], [-s, c]])
-    return pose[:2] + offsets
+    return pose[:2] + scenario.offsets_at(float(pose[2]))
 
 
 def _as_array(name: str, value: Any, shape: tuple[int | None, ...], dtype: type = float) -> np.ndarray:

@@ -194,6 +194,9 @@ class Scenario:
         set_(self, "duration", _finite_number("Scenario", "duration", self.duration, positive=True))
         if self.duration < self.dt:
             raise ValueError(f"Scenario.duration ({self.duration}) must be at least one step dt ({self.dt})")
+        ratio = self.duration / self.dt
+        if abs(ratio - round(ratio)) > 1e-6 * ratio:
+            raise ValueError(f"Scenario.duration ({self.duration}) must be a whole number of steps dt ({self.dt})")
         if self.plant not in PLANTS:
             raise ValueError(f"Scenario.plant must be one of {PLANTS}, got {self.plant!r}")
         if self.offsets_frame not in OFFSET_FRAMES:
@@ -230,6 +233,14 @@ class Scenario:
     def offsets_array(self) -> np.ndarray:
         """Formation offsets Δ, shape (n, 2)."""
         return np.array(self.offsets, dtype=float)
+
+    def offsets_at(self, leader_heading: float) -> np.ndarray:
+        """Formation offsets Δ_i(t), (n, 2) [m], for the leader's heading θ_L [rad]: as given in the
+        ``"world"`` frame, rotated by θ_L in the ``"leader"`` frame."""
+        if self.offsets_frame == "world":
+            return self.offsets_array
+        c, s = math.cos(leader_heading), math.sin(leader_heading)
+        return self.offsets_array @ np.array([[c, s], [-s, c]])
 
     @property
     def A_sparse(self) -> sp.csr_matrix:

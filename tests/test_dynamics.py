@@ -8,12 +8,14 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from formation_env.dynamics import (
+    MAX_SUBSTEPS,
     BatchIntegrator,
     continuous_dynamics,
     discrete_step,
     dynamic_rates,
     kinematic_rates,
     substeps_for,
+    substeps_for_state,
 )
 from formation_env.leader import LeaderProfile, broadcast_velocity, leader_trajectory
 from formation_env.params import RobotParams
@@ -80,13 +82,14 @@ def test_kinematic_symbolic_matches_eq28():
         np.testing.assert_allclose(np.asarray(f(x, u)).ravel(), R @ u, atol=1e-12)
 
 
-@pytest.mark.parametrize("dt", [0.1, 0.05])
-def test_dynamic_one_step_error_below_1e8(dt):
+@pytest.mark.parametrize("dt, v_max, w_max, count", [(0.1, 1, 2, 40), (0.05, 1, 2, 40), (0.1, 5, 10, 12),
+                                                      (0.1, 10, 20, 8), (0.05, 10, 20, 8)])
+def test_dynamic_one_step_error_below_1e8(dt, v_max, w_max, count):
     f = continuous_dynamics("dynamic", P)
     integ = BatchIntegrator("dynamic", P, dt)
     rng = np.random.default_rng(3)
     worst = 0.0
-    for x, u in _random_states(rng, 40):
+    for x, u in _random_states(rng, count, v_max, w_max):
         ref = solve_ivp(lambda t, z: np.asarray(f(z, u)).ravel(), (0, dt), x, method="DOP853",
                         rtol=1e-12, atol=1e-12).y[:, -1]
         worst = max(worst, np.abs(integ.step(x[None], u[None])[0] - ref).max())
@@ -111,30 +114,51 @@ def test_kinematic_step_matches_closed_form():
 
 def test_native_and_casadi_vm_agree():
     rng = np.random.default_rng(5)
-    x = np.array([s for s, _ in _random_states(rng, 7)])
-    u = rng.uniform(-0.25, 0.25, (7, 2))
+    x = np.array([s for s, _ in _random_states(rng, 7)] + [s for s, _ in _random_states(rng, 3, 6.0, 12.0)])
+    u = rng.uniform(-0.25, 0.25, (10, 2))
+    counts = substeps_for_state("dynamic", x, u, P, 0.1)
+    assert counts[:7].max() == 25 and counts[7:].min() > 25  # both the base and the adaptive regime
     native = BatchIntegrator("dynamic", P, 0.1, native=True)
     vm = BatchIntegrator("dynamic", P, 0.1, native=False)
     assert native.is_native and not vm.is_native
     np.testing.assert_allclose(native.step(x, u), vm.step(x, u), rtol=0, atol=1e-12)
     F = discrete_step("dynamic", P, 0.1)
     np.testing.assert_allclose(native.step(x, u)[3], np.asarray(F(x[3], u[3])).ravel(), atol=1e-12)
+    F9 = discrete_step("dynamic", P, 0.1, int(counts[9]))
+    np.testing.assert_allclose(native.step(x, u)[9], np.asarray(F9(x[9], u[9])).ravel(), atol=1e-11)
 
 
 def test_nonholonomic_constraint_along_trajectory():
+    """The simulated trajectory matches one integrated in axle-point coordinates, where Eq. 24 holds by
+    construction (ẋ_A sinθ − ẏ_A cosθ = 0), and the model's velocities satisfy Eq. 24 along it."""
+    k, p = P.r_over_2b, P
+    lam_v = 1.0 / (p.r * p.m)  # v̇ = (τ_r + τ_l)/(r m) + D ω²  (Eq. 35 in (v, ω) coordinates)
+    inertia = p.J + p.m * p.D**2  # ω̇ = ((τ_r − τ_l) b/r − m D v ω)/(J + m D²)
+
+    def axle_rhs(_t, z, tau):
+        xa, ya, th, v, w = z
+        return [v * math.cos(th), v * math.sin(th), w, lam_v * (tau[0] + tau[1]) + p.D * w * w,
+                ((tau[0] - tau[1]) * p.b / p.r - p.m * p.D * v * w) / inertia]
+
     integ = BatchIntegrator("dynamic", P, 0.1)
     f = continuous_dynamics("dynamic", P)
     rng = np.random.default_rng(6)
     x = np.array([[0.0, 0.0, 0.3, 0.0, 0.0]])
-    worst = 0.0
-    for _ in range(300):
-        u = rng.uniform(-0.25, 0.25, (1, 2)) * (1.0 - np.abs(x[:, 3:]).max() / 40.0)
-        x = integ.step(x, u)
-        xd = np.asarray(f(x[0], u[0])).ravel()
+    za = np.array([-p.D * math.cos(0.3), -p.D * math.sin(0.3), 0.3, 0.0, 0.0])
+    worst_track, worst_eq24 = 0.0, 0.0
+    for _ in range(100):
+        u = rng.uniform(-0.25, 0.25, 2)
+        x = integ.step(x, u[None])
+        za = solve_ivp(axle_rhs, (0, 0.1), za, args=(u,), method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
+        c_point = za[:2] + p.D * np.array([math.cos(za[2]), math.sin(za[2])])
+        wheels = [(za[3] + p.b * za[4]) / p.r, (za[3] - p.b * za[4]) / p.r]
+        worst_track = max(worst_track, np.abs(x[0] - [*c_point, za[2], *wheels]).max())
+        xd = np.asarray(f(x[0], u)).ravel()
         th = x[0, 2]
-        worst = max(worst, abs(xd[0] * math.sin(th) - xd[1] * math.cos(th) + P.D * xd[2]))
-    assert worst < 1e-9
-    assert np.abs(x[0, 3:]).max() > 1.0  # the robot really moved
+        worst_eq24 = max(worst_eq24, abs(xd[0] * math.sin(th) - xd[1] * math.cos(th) + P.D * xd[2]))
+    assert worst_track < 1e-7  # 100 steps: one-step errors < 1e-9 accumulate
+    assert worst_eq24 < 1e-9
+    assert np.abs(x[0, 3:]).max() > 1.0 and k > 0  # the robot really moved
 
 
 def test_zero_torque_from_rest_stays_at_rest():
@@ -203,3 +227,13 @@ def test_threaded_batches_match_single_thread():
     np.testing.assert_array_equal(one, auto)
     with pytest.raises(ValueError, match="threads"):
         BatchIntegrator("dynamic", P, 0.1, threads=0)
+
+
+def test_out_of_range_speeds_raise_clearly():
+    integ = BatchIntegrator("dynamic", P, 0.1)
+    x = np.array([[0.0, 0.0, 0.0, 5e4, -5e4]])
+    assert substeps_for_state("dynamic", x, np.zeros((1, 2)), P, 0.1)[0] > MAX_SUBSTEPS
+    with pytest.raises(FloatingPointError, match="left the model's range"):
+        integ.step(x, np.zeros((1, 2)))
+    with pytest.raises(FloatingPointError, match="left the model's range"):
+        BatchIntegrator("dynamic", P, 0.1, native=False).step(x, np.zeros((1, 2)))

@@ -311,3 +311,36 @@ def test_observations_stay_in_space_under_extreme_actions(name, plant):
             assert o.dtype == np.float32 and o.shape == space.shape
             assert space.contains(o), (a, o)
     assert env.state_space.contains(env.state())
+
+
+def test_unbounded_acceleration_ends_the_episode_cleanly():
+    """No friction in the model: a constant uneven torque spins the robot up until it leaves the
+    model's range; the episode then terminates with a flag instead of raising."""
+    env = formation_env.parallel_env(scenario="case1.2", max_cycles=2000)
+    env.reset(seed=0)
+    for k in range(2000):
+        _, _, term, trunc, infos = env.step({a: np.array([0.25, 0.2]) for a in env.agents})
+        if not env.agents:
+            break
+    assert all(term.values()) and not any(trunc.values()) and k < 1999
+    assert all(info.get("out_of_range") for info in infos.values())
+    assert np.isfinite(env.plant_state).all()
+
+
+@pytest.mark.parametrize("plant", ["dynamic", "kinematic"])
+def test_actions_at_the_bound_are_not_saturated(plant):
+    env = formation_env.parallel_env(scenario="case1.2", plant=plant)
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: env.action_space(a).high for a in env.agents})
+    assert not any(info["saturated"] for info in infos.values())
+    _, _, _, _, infos = env.step({a: env.action_space(a).low * 1.01 for a in env.agents})
+    assert all(info["saturated"] for info in infos.values())
+
+
+def test_reset_seed_also_seeds_action_sampling():
+    env = formation_env.parallel_env(scenario="case3")
+    env.reset(seed=5)
+    a = [env.action_space(x).sample() for x in env.agents]
+    env.reset(seed=5)
+    b = [env.action_space(x).sample() for x in env.agents]
+    np.testing.assert_array_equal(a, b)

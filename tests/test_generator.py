@@ -251,3 +251,12 @@ def test_ten_thousand_robot_ring_is_fast() -> None:
     elapsed = time.perf_counter() - t0
     assert s.n == 10_000 and s.A_sparse.nnz == 20_000
     assert elapsed < 1.0, f"generating 10,000 robots took {elapsed:.2f} s"
+
+
+def test_obstacles_keep_clear_of_the_leader_start() -> None:
+    with pytest.raises(ValueError, match="obstacles=1"):
+        generate_scenario(3, speed=0.0, obstacles=1)
+    sc = generate_scenario(3, obstacles=2, seed=4, duration=30.0)
+    start = np.array(sc.leader.start[:2])
+    for obs in sc.obstacles:
+        assert np.hypot(obs.x - start[0], obs.y - start[1]) > obs.radius + sc.robot_radius

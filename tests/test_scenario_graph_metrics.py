@@ -168,3 +168,19 @@ def test_episode_metrics_of_a_straight_drive():
     m = episode_metrics(log)
     assert m["iae"]["robot_0"]["x"] == pytest.approx(0.0, abs=1e-12)
     assert m["mean_consensus_error"] > 1.0
+
+
+def test_more_validation_edges():
+    with pytest.raises(ValueError, match="whole number of steps"):
+        _base(dt=0.3, duration=1.0)
+    assert LeaderProfile(speed=np.float32(0.5)).speed == 0.5
+    with pytest.raises(ValueError, match="leader.speed"):
+        LeaderProfile(speed=True)
+    with pytest.raises(ValueError, match="RobotParams.r"):
+        formation_env.RobotParams(r=True)
+    with pytest.raises(ValueError, match="max_neighbours"):
+        formation_env.parallel_env(scenario="case3", max_neighbours=True)
+    with pytest.raises(ValueError, match="render_width"):
+        formation_env.parallel_env(scenario="case3", render_width=0)
+    with pytest.raises(ValueError, match="options must be a dict"):
+        formation_env.parallel_env(scenario="case3").reset(options="fast")

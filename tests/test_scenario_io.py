@@ -84,6 +84,7 @@ def test_round_trip_awkward_floats_and_name() -> None:
         initial_poses=poses,
         leader=LeaderProfile(start=(1.5, 1.2, 1 / 3), speed=2.0 / 7.0, amplitude=0.1, frequency=0.05),
         robot_radius=1.0 / 30.0,
+        dt=1.0 / 30.0,
         duration=1e3 / 3,
     )
     loaded = scenario_from_toml(scenario_to_toml(weird))
