@@ -1,26 +1,105 @@
-"""``formation-train``: training of the learned controllers (DLPC, PPO).
+"""``formation-train``: training of the learned controllers.
 
-No trainer is available yet in this release; the command explains that and exits with status 2.
+Sub-commands: ``ppo`` (a PPO policy shared by every robot, through SuperSuit and stable-baselines3).
+``dlpc`` is planned and exits with status 2 and a message. Bad input (an unknown scenario, a malformed
+scenario file, a non-positive budget, …) ends with one ``formation-train: error: …`` line and status 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 __all__ = ["main"]
+
+PROG = "formation-train"
+
+
+def _ppo_defaults() -> dict:
+    from .ppo import PPOConfig
+
+    return {f.name: f.default for f in dataclasses.fields(PPOConfig) if f.init}
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="trainer", metavar="{ppo,dlpc}")
+    d = _ppo_defaults()
+    ppo = sub.add_parser("ppo", help="PPO with one policy shared by every robot (stable-baselines3)",
+                         description="Train PPO with parameter sharing; writes best_model.zip, last_model.zip, "
+                                     "evaluations.json and learning_curve.png under --out.")
+    ppo.add_argument("--scenario", required=True, metavar="NAME|FILE",
+                     help="registered scenario name (case1.1 … case3) or TOML scenario file")
+    ppo.add_argument("--timesteps", type=int, metavar="T",
+                     help=f"training budget in robot transitions (default {d['timesteps']:,})")
+    ppo.add_argument("--seed", type=int, metavar="S", help=f"training seed (default {d['seed']})")
+    ppo.add_argument("--envs", type=int, metavar="K", dest="n_envs",
+                     help=f"concatenated env copies (default {d['n_envs']})")
+    ppo.add_argument("--out", type=Path, metavar="PATH", help=f"output directory (default {d['out']})")
+    ppo.add_argument("--eval-every", type=int, metavar="N", dest="eval_every",
+                     help=f"timesteps between evaluations (default {d['eval_every']:,})")
+    ppo.add_argument("--eval-episodes", type=int, metavar="E", dest="eval_episodes",
+                     help=f"episodes per evaluation, seeds {d['eval_seed']}… (default {d['eval_episodes']})")
+    ppo.add_argument("--quiet", action="store_true", help="no progress bar")
+    sub.add_parser("dlpc", help="DLPC trainer (not available yet)", add_help=False)
+    return parser
+
+
+def _fmt_iae(summary: dict) -> str:
+    return ", ".join(f"{a} x {v['x']:.3f} y {v['y']:.3f}" for a, v in summary["iae"].items())
+
+
+def _ppo(args: argparse.Namespace) -> int:
+    from .ppo import PPOConfig, train
+
+    options = {k: getattr(args, k) for k in ("timesteps", "seed", "n_envs", "out", "eval_every", "eval_episodes")
+               if getattr(args, k) is not None}
+    cfg = PPOConfig(scenario=args.scenario, **options)
+    result = train(cfg, progress=not args.quiet)
+    best, zero, last = result.best, result.zero_action, result.last
+    zero_error = zero["mean_consensus_error"]
+    ratio = best["mean_consensus_error"] / zero_error if zero_error else float("nan")
+    seeds = cfg.eval_seeds
+    print(f"PPO on {cfg.scenario_name}: {result.timesteps:,} timesteps in {result.wall_time_s:.0f} s; "
+          f"evaluation on {len(seeds)} episodes (seeds {seeds[0]}–{seeds[-1]})")
+    print(f"  {'policy':<24} {'mean consensus error':>21} {'IAE total':>10} {'collisions':>11} {'return':>10}")
+    rows = [("zero action", zero), (f"best (t={best['timesteps']:,})", best), (f"last (t={last['timesteps']:,})", last)]
+    for name, r in rows:
+        print(f"  {name:<24} {r['mean_consensus_error']:>19.4f} m {r['iae_total']:>10.3f} "
+              f"{r['collisions']:>11d} {r['return']:>10.2f}")
+    print(f"  best / zero action: {ratio:.3f}; best IAE per robot: {_fmt_iae(best)}")
+    for path in (result.best_model, result.last_model, result.log, result.learning_curve):
+        print(f"wrote {path}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``formation-train``; returns the exit status."""
-    parser = argparse.ArgumentParser(prog="formation-train", description=__doc__.splitlines()[0])
-    parser.add_argument("trainer", nargs="?", help="trainer to run (none available yet)")
-    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    name = f" {args.trainer!r}" if args.trainer else ""
-    print(f"formation-train: error: trainer{name} is not available yet (DLPC and PPO trainers are "
-          "planned)", file=sys.stderr)
-    return 2
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    parser = _parser()
+    args, extra = parser.parse_known_args(list(sys.argv[1:] if argv is None else argv))
+    if args.trainer is None:
+        print(f"{PROG}: error: choose a trainer: ppo (dlpc is not available yet); see {PROG} --help",
+              file=sys.stderr)
+        return 2
+    if args.trainer == "dlpc":
+        print(f"{PROG}: error: trainer 'dlpc' is not available yet (planned); use 'ppo'", file=sys.stderr)
+        return 2
+    if extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    try:
+        return _ppo(args)
+    except (ValueError, OSError) as exc:
+        message = " ".join(str(exc).split())  # one line, whatever the exception text holds
+        print(f"{PROG}: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; the files written so far are kept", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,510 @@
+"""PPO with one policy shared by every robot, through SuperSuit and stable-baselines3.
+
+The file reads top to bottom: the configuration, the environments, the policy wrapper used at
+evaluation and benchmark time, evaluation, the training callback (progress bar, periodic evaluation,
+best-model checkpoint), the learning-curve figure, and :func:`train`.
+
+Parameter sharing: SuperSuit's ``pettingzoo_env_to_vec_env_v1`` turns each robot of the parallel env
+into one sub-environment, and ``concat_vec_envs_v1`` stacks ``n_envs`` copies of that, so one PPO
+policy acts for every robot of every copy. stable-baselines3 counts one *timestep* per robot
+transition (``n_envs · n_robots`` per env step).
+
+Seeding (see ``shared/docs/ecosystem-notes.md``): ``set_random_seed(seed)`` seeds Python, numpy and
+torch before the policy is built, and ``vec.venv.reset(seed=seed)`` seeds the copies (copy i gets
+``seed + i``); ``PPO(seed=...)`` is never used (it fails on the concatenated env). Evaluation runs in
+its own env on a fixed seed set with the deterministic policy, so it draws from no training RNG: two
+runs with the same configuration give the same numbers.
+
+Outputs (under ``out``): ``best_model.zip`` (lowest evaluation mean consensus error among
+collision-free evaluations; while none is collision-free, the lowest overall), ``last_model.zip``,
+``evaluations.json`` (configuration, zero-action reference, every evaluation, the best one) and
+``learning_curve.png``. Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formation_env._io import atomic_path, atomic_write_json
+from formation_env.env import FormationEnv
+from formation_env.registry import resolve_scenario
+from formation_env.rollout import EpisodeLog, episode_metrics, run_episode
+
+__all__ = ["PPOConfig", "PPOPolicy", "TrainResult", "evaluate", "make_env", "make_vec_env",
+           "plot_learning_curve", "train", "zero_action_policy"]
+
+logger = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class PPOConfig:
+    """Everything that defines a PPO training run; the defaults are the shipped recipe.
+
+    Attributes
+    ----------
+    scenario : registered scenario name (``"case3"``, …) or path of a TOML scenario file
+    timesteps : training budget in robot transitions (stable-baselines3 timesteps); the run stops at
+        the first rollout boundary at or past it
+    seed : seed of the policy initialisation, of PPO's sampling and of the training episodes
+    n_envs : concatenated copies of the environment (each contributes one sub-env per robot)
+    out : output directory (created, parents included)
+    eval_every : timesteps between evaluations (taken at the next rollout boundary)
+    eval_episodes : episodes per evaluation, on the fixed seeds ``eval_seed … eval_seed + E − 1``
+    eval_seed : first seed of the evaluation set (independent of ``seed``, so runs with different
+        training seeds are compared on the same episodes)
+    start_noise : half-width [m] of the uniform noise on the start positions of every episode,
+        training and evaluation alike (the env option of the same name)
+    heading_noise : half-width [rad] of the uniform noise on the start headings
+    learning_rate, n_steps, n_epochs, gamma, gae_lambda, clip_range, ent_coef, vf_coef, max_grad_norm :
+        PPO's hyperparameters (``n_steps`` per sub-env and rollout)
+    n_minibatches : minibatches per epoch; the minibatch size is derived
+    net_arch : hidden layer sizes of the policy and of the value network (separate networks)
+    torch_threads : torch CPU threads during training (restored afterwards)
+
+    Derived (computed, not arguments)
+    ---------------------------------
+    scenario_name : the scenario's own name
+    n_robots : robots in the scenario (sub-envs per copy)
+    n_sub_envs : ``n_envs · n_robots``, the width of the vectorised env
+    rollout_size : ``n_steps · n_sub_envs`` transitions per policy update
+    minibatch_size : ``rollout_size // n_minibatches``
+    eval_seeds : the fixed evaluation seeds
+    """
+
+    scenario: str = "case3"
+    timesteps: int = 1_500_000
+    seed: int = 0
+    n_envs: int = 8
+    out: Path = Path("out/ppo")
+    eval_every: int = 50_000
+    eval_episodes: int = 10
+    eval_seed: int = 1000
+    start_noise: float = 0.25
+    heading_noise: float = 0.5
+    learning_rate: float = 3e-4
+    n_steps: int = 256
+    n_minibatches: int = 8
+    n_epochs: int = 10
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+    torch_threads: int = 1
+
+    scenario_name: str = field(init=False)
+    n_robots: int = field(init=False)
+    n_sub_envs: int = field(init=False)
+    rollout_size: int = field(init=False)
+    minibatch_size: int = field(init=False)
+    eval_seeds: tuple[int, ...] = field(init=False)
+
+    def __post_init__(self) -> None:
+        for name in ("timesteps", "n_envs", "eval_every", "eval_episodes", "n_steps", "n_minibatches",
+                     "n_epochs", "torch_threads"):
+            _check_int(name, getattr(self, name), minimum=1)
+        for name in ("seed", "eval_seed"):
+            _check_int(name, getattr(self, name), minimum=0)
+        for name in ("start_noise", "heading_noise", "ent_coef", "vf_coef"):
+            _check_float(name, getattr(self, name), lower=0.0)
+        for name in ("learning_rate", "clip_range", "max_grad_norm"):
+            _check_float(name, getattr(self, name), lower=0.0, strict=True)
+        for name in ("gamma", "gae_lambda"):
+            _check_float(name, getattr(self, name), lower=0.0, upper=1.0)
+        arch = tuple(self.net_arch)
+        if not arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in arch):
+            raise ValueError(f"net_arch must be a non-empty sequence of positive integers, got {self.net_arch!r}")
+        if not isinstance(self.scenario, (str, Path)) or not str(self.scenario):
+            raise ValueError(f"scenario must be a scenario name or a TOML path, got {self.scenario!r}")
+        scenario = resolve_scenario(self.scenario)  # ValueError / OSError on a bad name or file
+        set_ = object.__setattr__
+        set_(self, "scenario", str(self.scenario))
+        set_(self, "out", Path(self.out))
+        set_(self, "net_arch", arch)
+        set_(self, "scenario_name", scenario.name)
+        set_(self, "n_robots", scenario.n)
+        set_(self, "n_sub_envs", self.n_envs * scenario.n)
+        set_(self, "rollout_size", self.n_steps * self.n_sub_envs)
+        set_(self, "minibatch_size", self.rollout_size // self.n_minibatches)
+        set_(self, "eval_seeds", tuple(range(self.eval_seed, self.eval_seed + self.eval_episodes)))
+        if self.minibatch_size < 2:
+            raise ValueError(f"minibatch size n_steps·n_envs·robots // n_minibatches = {self.minibatch_size} "
+                             "is below 2; raise n_steps or n_envs")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The configuration, derived values included, as JSON-ready values."""
+        out = dataclasses.asdict(self)
+        out["out"] = str(self.out)
+        out["net_arch"] = list(self.net_arch)
+        out["eval_seeds"] = list(self.eval_seeds)
+        return out
+
+
+def _check_int(name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        word = "positive" if minimum == 1 else "non-negative"
+        raise ValueError(f"{name} must be a {word} integer, got {value!r}")
+
+
+def _check_float(name: str, value: Any, lower: float, upper: float = math.inf, strict: bool = False) -> None:
+    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) \
+        and (value > lower if strict else value >= lower) and value <= upper
+    if not ok:
+        bound = f"> {lower}" if strict else f">= {lower}"
+        if upper < math.inf:
+            bound += f" and <= {upper}"
+        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+
+
+# ------------------------------------------------------------------------------------ environments
+def make_env(cfg: PPOConfig) -> FormationEnv:
+    """One parallel env of the configured scenario with randomised start poses."""
+    return FormationEnv(cfg.scenario, start_noise=cfg.start_noise, heading_noise=cfg.heading_noise, threads=1)
+
+
+def make_vec_env(cfg: PPOConfig):
+    """The seeded, vectorised training env: every robot of ``n_envs`` copies is one sub-env."""
+    import supersuit as ss
+
+    vec = ss.pettingzoo_env_to_vec_env_v1(make_env(cfg))
+    vec = ss.concat_vec_envs_v1(vec, cfg.n_envs, num_cpus=0, base_class="stable_baselines3")
+    vec.venv.reset(seed=cfg.seed)  # copy i gets seed + i; later resets continue each copy's RNG
+    return vec
+
+
+# ---------------------------------------------------------------------------------- policy wrapper
+class PPOPolicy:
+    """A trained PPO model acting on the env's observation dict (all robots in one batched call).
+
+    Parameters
+    ----------
+    model : a stable-baselines3 ``PPO`` model (see :meth:`load` to read one from a file)
+    deterministic : act with the mean of the Gaussian policy (default) instead of sampling
+    """
+
+    def __init__(self, model: Any, deterministic: bool = True) -> None:
+        space = model.observation_space
+        if getattr(space, "shape", None) is None or len(space.shape) != 1:
+            raise ValueError(f"the PPO model's observation space must be a flat Box, got {space}")
+        self.model = model
+        self.deterministic = bool(deterministic)
+        self.obs_dim = int(space.shape[0])
+        self.action_space = model.action_space
+
+    @classmethod
+    def load(cls, path: str | Path, env: FormationEnv | None = None, deterministic: bool = True) -> PPOPolicy:
+        """Load a model saved by :func:`train` (or any SB3 ``PPO.save``).
+
+        Raises ``FileNotFoundError`` for a missing file, ``ValueError`` for a file that is not a
+        readable PPO model and, when ``env`` is given, for observation or action spaces that do not
+        match the env's.
+        """
+        from stable_baselines3 import PPO
+
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"PPO model file not found: {path}")
+        if not path.is_file():
+            raise ValueError(f"{path}: not a readable stable-baselines3 PPO model (not a file)")
+        try:
+            model = PPO.load(path, device="cpu")
+        except Exception as exc:  # SB3 raises zip, pickle, torch and key errors alike for a bad file
+            raise ValueError(f"{path}: not a readable stable-baselines3 PPO model "
+                             f"({type(exc).__name__}: {exc})") from exc
+        policy = cls(model, deterministic=deterministic)
+        if env is not None:
+            policy.check_env(env)
+        logger.debug("loaded PPO model %s (observation size %d)", path, policy.obs_dim)
+        return policy
+
+    def check_env(self, env: FormationEnv) -> None:
+        """Raise ``ValueError`` if ``env``'s observation size or action bounds differ from the model's."""
+        agent = env.possible_agents[0]
+        self._check_obs_dim(int(env.observation_space(agent).shape[0]), "the environment")
+        ours, theirs = self.action_space, env.action_space(agent)
+        same = ours.shape == theirs.shape and np.allclose(ours.low, theirs.low) \
+            and np.allclose(ours.high, theirs.high)
+        if not same:
+            raise ValueError(f"action space mismatch: the PPO model acts in [{ours.low.tolist()}, "
+                             f"{ours.high.tolist()}], the environment in [{theirs.low.tolist()}, "
+                             f"{theirs.high.tolist()}] (trained on another plant or bounds?)")
+
+    def _check_obs_dim(self, size: int, source: str) -> None:
+        if size != self.obs_dim:
+            raise ValueError(f"observation size mismatch: the PPO model expects {self.obs_dim} values per "
+                             f"robot, {source} gives {size} (trained on a scenario with other "
+                             "neighbour/obstacle slots?)")
+
+    def reset(self) -> None:
+        """Start of an episode: nothing to clear (the MLP policy has no memory)."""
+
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Actions for every robot in ``observations`` (float32, shape (2,), inside the action space)."""
+        agents = list(observations)
+        if not agents:
+            return {}
+        rows = [np.asarray(observations[a], dtype=np.float32).reshape(-1) for a in agents]
+        for agent, row in zip(agents, rows):
+            self._check_obs_dim(row.size, f"the observation of {agent}")
+        batch = np.stack(rows)
+        actions, _ = self.model.predict(batch, deterministic=self.deterministic)
+        actions = np.asarray(actions, dtype=np.float32)
+        return {a: actions[i] for i, a in enumerate(agents)}
+
+    __call__ = act
+
+
+def zero_action_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The reference policy of the acceptance test: every robot stands still (zero action)."""
+    return {a: np.zeros(2, dtype=np.float32) for a in observations}
+
+
+# -------------------------------------------------------------------------------------- evaluation
+def _episode_return(log: EpisodeLog) -> float:
+    """Undiscounted return of one robot, averaged over the robots."""
+    return float(log.rewards.sum(axis=0).mean())
+
+
+def evaluate(policy: Any, env: FormationEnv, seeds: tuple[int, ...]) -> dict[str, Any]:
+    """Run one episode per seed with ``run_episode`` and summarise ``episode_metrics``.
+
+    Returns ``mean_consensus_error`` (Eq. 38, leader term included; mean over episodes) [m],
+    ``iae`` (the tables' metric per robot and axis, mean over episodes), ``iae_total`` (its sum over
+    robots and axes), ``collisions`` (onsets, summed over episodes), ``return`` (per-robot return,
+    mean over episodes), ``min_obstacle_clearance`` (over all episodes) [m] and ``episodes`` (seed,
+    mean consensus error, collisions and return of each episode).
+    """
+    episodes, metrics = [], []
+    for seed in seeds:
+        log = run_episode(env, policy, seed=int(seed))
+        m = episode_metrics(log)
+        metrics.append(m)
+        episodes.append({"seed": int(seed), "mean_consensus_error": m["mean_consensus_error"],
+                         "collisions": m["collisions"], "return": _episode_return(log)})
+    agents = list(metrics[0]["iae"])
+    iae = {a: {ax: float(np.mean([m["iae"][a][ax] for m in metrics])) for ax in ("x", "y")} for a in agents}
+    return {
+        "mean_consensus_error": float(np.mean([e["mean_consensus_error"] for e in episodes])),
+        "iae": iae,
+        "iae_total": float(sum(v["x"] + v["y"] for v in iae.values())),
+        "collisions": int(sum(e["collisions"] for e in episodes)),
+        "return": float(np.mean([e["return"] for e in episodes])),
+        "min_obstacle_clearance": float(min(m["min_obstacle_clearance"] for m in metrics)),
+        "episodes": episodes,
+    }
+
+
+def _is_better(candidate: dict, best: dict | None) -> bool:
+    """Collision-free beats colliding; then the lower mean consensus error wins."""
+    if best is None:
+        return True
+    return _rank(candidate) < _rank(best)
+
+
+def _rank(result: dict) -> tuple[bool, float]:
+    return result["collisions"] > 0, result["mean_consensus_error"]
+
+
+# ----------------------------------------------------------------------------------------- training
+def _save_model(model: Any, path: Path) -> None:
+    with atomic_path(path, suffix=".zip") as tmp:
+        model.save(tmp)
+
+
+def _make_callback(cfg: PPOConfig, eval_env: FormationEnv, record: dict, progress: bool, t0: float):
+    """The SB3 callback of a run: progress bar, evaluation at rollout boundaries, best checkpoint."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    class EvalCallback(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=cfg.timesteps, desc=f"PPO {cfg.scenario_name}", unit="step",
+                            disable=not progress, dynamic_ncols=True, mininterval=1.0)
+            self.next_eval = 0
+
+        def _on_rollout_start(self) -> None:
+            if self.model.num_timesteps >= self.next_eval:
+                self.run_evaluation()
+
+        def _on_step(self) -> bool:
+            self.bar.update(min(self.training_env.num_envs, max(0, cfg.timesteps - self.bar.n)))
+            return True
+
+        def _on_training_end(self) -> None:
+            evaluations = record["evaluations"]
+            if not evaluations or evaluations[-1]["timesteps"] != self.model.num_timesteps:
+                self.run_evaluation()
+            self.bar.close()
+
+        def run_evaluation(self) -> None:
+            t = int(self.model.num_timesteps)
+            result = {"timesteps": t, **evaluate(PPOPolicy(self.model), eval_env, cfg.eval_seeds)}
+            record["evaluations"].append(result)
+            improved = _is_better(result, record["best"])
+            if improved:
+                record["best"] = {k: v for k, v in result.items() if k != "episodes"}
+                _save_model(self.model, cfg.out / "best_model.zip")
+            record["wall_time_s"] = time.perf_counter() - t0
+            _write_record(cfg, record)
+            best = record["best"]
+            self.next_eval = t + cfg.eval_every
+            self.bar.set_postfix_str(f"eval error {result['mean_consensus_error']:.3f} m, "
+                                     f"collisions {result['collisions']}, "
+                                     f"best {best['mean_consensus_error']:.3f} m @ {best['timesteps']:,}")
+            logger.info("t=%d: eval mean consensus error %.4f m, IAE %.3f, collisions %d, return %.2f%s", t,
+                        result["mean_consensus_error"], result["iae_total"], result["collisions"],
+                        result["return"], " (best)" if improved else "")
+
+    return EvalCallback()
+
+
+def _write_record(cfg: PPOConfig, record: dict) -> None:
+    atomic_write_json(cfg.out / "evaluations.json", record)
+    plot_learning_curve(record, cfg.out / "learning_curve.png")
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` produced.
+
+    Attributes
+    ----------
+    config : the run's configuration
+    best_model, last_model, log, learning_curve : paths of the written files
+    best : the best evaluation (timesteps and summary figures, no per-episode list)
+    last : the final evaluation
+    zero_action : the zero-action policy on the same evaluation seeds
+    timesteps : timesteps actually trained (a whole number of rollouts)
+    wall_time_s : wall-clock duration of the run [s]
+    """
+
+    config: PPOConfig
+    best_model: Path
+    last_model: Path
+    log: Path
+    learning_curve: Path
+    best: dict
+    last: dict
+    zero_action: dict
+    timesteps: int
+    wall_time_s: float
+
+
+def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
+    """Train a shared PPO policy as configured by ``cfg`` and write the outputs under ``cfg.out``."""
+    import stable_baselines3
+    import supersuit
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import set_random_seed
+
+    t0 = time.perf_counter()
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    eval_env = make_env(cfg)
+    record: dict[str, Any] = {
+        "config": cfg.to_dict(),
+        "versions": {"stable_baselines3": stable_baselines3.__version__, "supersuit": supersuit.__version__,
+                     "torch": torch.__version__},
+        "zero_action": evaluate(zero_action_policy, eval_env, cfg.eval_seeds),
+        "evaluations": [],
+        "best": None,
+        "finished": False,
+        "wall_time_s": 0.0,
+    }
+    logger.info("zero-action policy: mean consensus error %.4f m on seeds %s",
+                record["zero_action"]["mean_consensus_error"], list(cfg.eval_seeds))
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.torch_threads)
+    try:
+        set_random_seed(cfg.seed)  # Python, numpy and torch; never PPO(seed=...) on this env
+        vec = make_vec_env(cfg)
+        model = PPO("MlpPolicy", vec, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
+                    batch_size=cfg.minibatch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
+                    gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
+                    vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm,
+                    policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu", verbose=0)
+        model.learn(total_timesteps=cfg.timesteps, callback=_make_callback(cfg, eval_env, record, progress, t0))
+        _save_model(model, cfg.out / "last_model.zip")
+        vec.close()
+    finally:
+        torch.set_num_threads(threads)
+    eval_env.close()
+
+    record["wall_time_s"] = time.perf_counter() - t0
+    record["finished"] = True
+    _write_record(cfg, record)
+    last = {k: v for k, v in record["evaluations"][-1].items() if k != "episodes"}
+    zero = {k: v for k, v in record["zero_action"].items() if k != "episodes"}
+    return TrainResult(config=cfg, best_model=cfg.out / "best_model.zip", last_model=cfg.out / "last_model.zip",
+                       log=cfg.out / "evaluations.json", learning_curve=cfg.out / "learning_curve.png",
+                       best=record["best"], last=last, zero_action=zero, timesteps=int(model.num_timesteps),
+                       wall_time_s=record["wall_time_s"])
+
+
+# ---------------------------------------------------------------------------------- learning curve
+def plot_learning_curve(record: dict, path: str | Path | None = None):
+    """Two panels against timesteps: evaluation mean consensus error and evaluation return.
+
+    ``record`` is the content of ``evaluations.json``; the zero-action reference is drawn dashed and
+    the best evaluation marked. Returns the Figure and writes a PNG atomically when ``path`` is given.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import EngFormatter
+
+    evals = record["evaluations"]
+    t = np.array([e["timesteps"] for e in evals], dtype=float)
+    err = np.array([e["mean_consensus_error"] for e in evals])
+    ret = np.array([e["return"] for e in evals])
+    hit = np.array([e["collisions"] > 0 for e in evals], dtype=bool)
+    zero = record.get("zero_action")
+    best = record.get("best")
+    cfg = record.get("config", {})
+
+    fig = Figure(figsize=(7.0, 5.0), dpi=100)
+    FigureCanvasAgg(fig)
+    ax_err, ax_ret = fig.subplots(2, 1, sharex=True)
+    ax_err.plot(t, err, color="#1f77b4", marker="o", markersize=3, linewidth=1.2, label="PPO (deterministic)")
+    if hit.any():
+        ax_err.plot(t[hit], err[hit], linestyle="none", marker="x", color="#d62728", markersize=6,
+                    label="evaluation with a collision")
+    if zero is not None:
+        ax_err.axhline(zero["mean_consensus_error"], color="0.4", linestyle="--", linewidth=1.0, label="zero action")
+        ax_ret.axhline(zero["return"], color="0.4", linestyle="--", linewidth=1.0, label="zero action")
+    if best is not None:
+        ax_err.plot([best["timesteps"]], [best["mean_consensus_error"]], marker="*", color="#ff7f0e",
+                    markersize=11, linestyle="none", label=f"best: {best['mean_consensus_error']:.3f} m")
+    if len(err) and np.all(err > 0):
+        ax_err.set_yscale("log")
+    ax_err.set_ylabel("mean consensus error [m]\n(Eq. 38, leader term)")
+    ax_err.legend(fontsize="small", loc="upper right")
+    ax_ret.plot(t, ret, color="#2ca02c", marker="o", markersize=3, linewidth=1.2, label="PPO (deterministic)")
+    ax_ret.set_yscale("symlog", linthresh=1.0)
+    ax_ret.set_ylabel("return per robot")
+    ax_ret.set_xlabel("timesteps (robot transitions)")
+    ax_ret.xaxis.set_major_formatter(EngFormatter(sep=""))
+    ax_ret.legend(fontsize="small", loc="lower right")
+    for ax in (ax_err, ax_ret):
+        ax.grid(True, color="0.9", linewidth=0.6)
+        ax.set_axisbelow(True)
+    seeds = cfg.get("eval_seeds", [])
+    seed_text = f"seeds {seeds[0]}–{seeds[-1]}" if seeds else ""
+    fig.suptitle(f"PPO on {cfg.get('scenario_name', '?')}: evaluation on {len(seeds)} episodes ({seed_text})",
+                 fontsize="medium")
+    fig.tight_layout()
+    if path is not None:
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, format="png")
+    return fig
