@@ -72,10 +72,16 @@ def _as_callable(policy: Policy | Callable) -> Callable[[dict], dict]:
 
 def run_episode(env: FormationEnv, policy: Policy | Callable[[dict], dict], seed: int | None = None,
                 options: dict | None = None, progress: bool = False) -> EpisodeLog:
-    """Run one episode of ``env`` under ``policy`` and record it (a progress bar if ``progress``)."""
+    """Run one episode of ``env`` under ``policy`` and record it (a progress bar if ``progress``).
+
+    ``policy.reset()`` is called first when the policy has one.
+    """
     from tqdm.auto import tqdm
 
     act = _as_callable(policy)
+    reset = getattr(policy, "reset", None)
+    if callable(reset):
+        reset()  # a stateful policy (warm starts, messages, virtual followers) starts afresh
     obs, _ = env.reset(seed=seed, options=options)
     agents = list(env.possible_agents)
     poses, leader, offsets = [env.poses], [env.leader_pose], [env.offsets]

@@ -1,0 +1,96 @@
+"""The communication channel between robot controllers: the only way robot data crosses robots.
+
+Each control step is synchronous (recipe §4 step 1, a Jacobi update): every robot posts one
+:class:`Message` (its current position and offset, and the virtual velocity it computed at the
+previous step), then :meth:`MessageChannel.exchange` freezes the posted messages into one snapshot,
+and each robot reads from it only the messages of its in-neighbours in A (``a_ij > 0``: i receives j).
+Delays, packet loss or noise can later be added in :meth:`MessageChannel.exchange` alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Mapping
+
+import numpy as np
+
+from formation_env.graph import as_csr
+
+__all__ = ["Message", "MessageChannel"]
+
+
+@dataclass(frozen=True)
+class Message:
+    """What robot ``sender`` tells its out-neighbours at control step ``step``.
+
+    Attributes
+    ----------
+    sender : index of the sending robot
+    step : control step at which it was posted
+    position : (2,) position of the sender's point C at this step [m]
+    offset : (2,) the sender's formation offset Δ_j [m]
+    velocity : (2,) the sender's broadcast (virtual) velocity Ṗ̃_j from the previous step [m/s]
+    """
+
+    sender: int
+    step: int
+    position: tuple[float, float]
+    offset: tuple[float, float]
+    velocity: tuple[float, float]
+
+    @classmethod
+    def make(cls, sender: int, step: int, position: Any, offset: Any, velocity: Any) -> "Message":
+        """A message from array-likes (converted to float tuples)."""
+        def pair(v: Any) -> tuple[float, float]:
+            a = np.asarray(v, dtype=float).reshape(2)
+            return float(a[0]), float(a[1])
+        return cls(int(sender), int(step), pair(position), pair(offset), pair(velocity))
+
+
+class MessageChannel:
+    """Synchronous message exchange following the communication graph.
+
+    Parameters
+    ----------
+    adjacency : (n, n) weights, dense or scipy sparse; ``a_ij > 0``: robot i receives robot j
+    """
+
+    def __init__(self, adjacency: Any) -> None:
+        a = as_csr(adjacency)
+        self.n = a.shape[0]
+        self._in = tuple(tuple(int(j) for j in a.indices[a.indptr[i]:a.indptr[i + 1]]) for i in range(self.n))
+        self._outbox: dict[int, Message] = {}
+        self._snapshot: Mapping[int, Message] = MappingProxyType({})
+        self.step = 0
+
+    def in_neighbours(self, receiver: int) -> tuple[int, ...]:
+        """Indices j with ``a_ij > 0`` (robots whose messages ``receiver`` gets), ascending."""
+        return self._in[receiver]
+
+    def reset(self) -> None:
+        """Forget all messages (start of an episode)."""
+        self._outbox = {}
+        self._snapshot = MappingProxyType({})
+        self.step = 0
+
+    def post(self, message: Message) -> None:
+        """Queue ``message`` for the next :meth:`exchange` (one message per sender and step)."""
+        if not 0 <= message.sender < self.n:
+            raise ValueError(f"sender {message.sender} is not a robot of this channel (n = {self.n})")
+        if message.sender in self._outbox:
+            raise ValueError(f"robot_{message.sender} already posted a message for step {self.step}")
+        self._outbox[message.sender] = message
+
+    def exchange(self) -> None:
+        """Deliver every posted message at once (the synchronous snapshot) and advance the step.
+
+        The single place where delays, loss or corruption of messages would be modelled.
+        """
+        self._snapshot = MappingProxyType(dict(self._outbox))
+        self._outbox = {}
+        self.step += 1
+
+    def inbox(self, receiver: int) -> dict[int, Message]:
+        """The last snapshot's messages from ``receiver``'s in-neighbours, keyed by sender."""
+        return {j: self._snapshot[j] for j in self._in[receiver] if j in self._snapshot}

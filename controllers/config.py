@@ -1,0 +1,320 @@
+"""Configuration of the consensus NMPC: profiles, solver back-ends, weights (frozen dataclasses).
+
+Derived matrices (the CLF terminal weights ``P_e`` and ``P_c`` from the CARE) are computed on
+access, never stored. Defaults are the recipe's (``shared/docs/seed-recipe.md`` §2–4):
+:meth:`FormationWeights.for_scenario` picks the case-1/2 weights on the ``dynamic`` plant and the
+case-3 weights on the ``kinematic`` plant.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+__all__ = [
+    "PROFILES",
+    "SOLVERS",
+    "CBF_MODES",
+    "SPEED_BOX",
+    "FormationWeights",
+    "TrackingWeights",
+    "SolverConfig",
+    "NMPCConfig",
+    "care_terminal_weight",
+]
+
+PROFILES: tuple[str, ...] = ("seed", "corrected")
+SOLVERS: tuple[str, ...] = ("ipopt", "fast")
+CBF_MODES: tuple[str, ...] = ("first", "horizon")
+HESSIANS: tuple[str, ...] = ("gauss-newton", "exact-regularised", "exact")
+SPEED_BOX: float = 88.69
+"""Bound [m/s] on each Cartesian component of the formation layer's velocity reference (recipe §1)."""
+
+SEED_IPOPT_OPTIONS: Mapping[str, Any] = MappingProxyType({
+    "tol": 1e-8,
+    "constr_viol_tol": 1e-8,
+    "acceptable_tol": 1e-6,
+    "acceptable_constr_viol_tol": 1e-6,
+    "max_iter": 120,
+    "hessian_approximation": "exact",
+})
+"""IPOPT options of recipe §4 step 7 (printing is silenced separately)."""
+
+
+def _matrix(name: str, value: Any, size: int) -> tuple[tuple[float, ...], ...]:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = float(arr) * np.eye(size)
+    elif arr.ndim == 1:
+        arr = np.diag(arr)
+    if arr.shape != (size, size) or not np.isfinite(arr).all():
+        raise ValueError(f"{name} must be a finite scalar, length-{size} diagonal or {size}×{size} matrix, "
+                         f"got shape {arr.shape}")
+    if not np.allclose(arr, arr.T) or np.linalg.eigvalsh(0.5 * (arr + arr.T)).min() < 0:
+        raise ValueError(f"{name} must be symmetric positive semi-definite")
+    return tuple(map(tuple, arr.tolist()))
+
+
+def _positive(owner: str, name: str, value: Any, *, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise ValueError(f"{owner}.{name} must be a finite {'non-negative' if allow_zero else 'positive'} "
+                         f"number, got {value}")
+    return value
+
+
+def care_terminal_weight(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Solution P of the CARE ``AᵀP + PA − PBR⁻¹BᵀP + Q = 0`` (scipy), symmetrised."""
+    p = scipy.linalg.solve_continuous_are(np.asarray(a, float), np.asarray(b, float),
+                                          np.asarray(q, float), np.asarray(r, float))
+    return 0.5 * (p + p.T)
+
+
+@dataclass(frozen=True)
+class FormationWeights:
+    """Weights of the formation layer (Eq. 42–49).
+
+    Attributes
+    ----------
+    Q_e : stage weight on the consensus error (2×2; scalar or diagonal accepted)
+    R_e : input weight of the CARE (2×2), used only to compute ``P_e``
+    S_e : weight on the input rate Δz (2×2)
+    beta : terminal-cost scale β
+    rho : velocity-consensus weight ρ
+    gamma_hat : DTCBF decay γ̂ ∈ [0, 1)
+    horizon : prediction horizon M (nodes z⁰ … z^{M−1})
+    """
+
+    Q_e: Any = 5.0
+    R_e: Any = 10.0
+    S_e: Any = 50.0
+    beta: float = 10.0
+    rho: float = 50.0
+    gamma_hat: float = 0.2
+    horizon: int = 10
+
+    def __post_init__(self) -> None:
+        for name in ("Q_e", "R_e", "S_e"):
+            object.__setattr__(self, name, _matrix(f"FormationWeights.{name}", getattr(self, name), 2))
+        object.__setattr__(self, "beta", _positive("FormationWeights", "beta", self.beta, allow_zero=True))
+        object.__setattr__(self, "rho", _positive("FormationWeights", "rho", self.rho, allow_zero=True))
+        g = self.gamma_hat
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0.0 <= float(g) < 1.0:
+            raise ValueError(f"FormationWeights.gamma_hat must lie in [0, 1), got {g!r}")
+        object.__setattr__(self, "gamma_hat", float(g))
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 2:
+            raise ValueError(f"FormationWeights.horizon must be an integer ≥ 2, got {self.horizon!r}")
+        if np.linalg.eigvalsh(np.array(self.R_e)).min() <= 0:
+            raise ValueError("FormationWeights.R_e must be positive definite")
+
+    @property
+    def P_e(self) -> np.ndarray:
+        """CLF terminal weight (2, 2): CARE of the auxiliary system ė = z (A = 0, B = I), = √(Q_e R_e)."""
+        return care_terminal_weight(np.zeros((2, 2)), np.eye(2), np.array(self.Q_e), np.array(self.R_e))
+
+    @classmethod
+    def case12(cls) -> "FormationWeights":
+        """Recipe §2 (cases 1 and 2): Q_e = 5I, R_e = 10I, S_e = 50I, β = 10, ρ = 50, γ̂ = 0.2, M = 10."""
+        return cls()
+
+    @classmethod
+    def case3(cls) -> "FormationWeights":
+        """Recipe §3: Q_e = diag(100, 20), R_e = I, S_e = 50I, β = 80, ρ = 50, γ̂ = 0.2, M = 10."""
+        return cls(Q_e=(100.0, 20.0), R_e=1.0, S_e=50.0, beta=80.0, rho=50.0, gamma_hat=0.2, horizon=10)
+
+    @classmethod
+    def for_scenario(cls, plant: str) -> "FormationWeights":
+        """The recipe's weights for a plant: case 3 on ``kinematic``, cases 1/2 on ``dynamic``."""
+        return cls.case3() if plant == "kinematic" else cls.case12()
+
+
+@dataclass(frozen=True)
+class TrackingWeights:
+    """Weights of the tracking NMPC-β (Eq. 50–64; recipe §2).
+
+    Attributes
+    ----------
+    Q_c : stage weight on η = [e; ė] (4×4)
+    R_c : input weight on ξ (2×2)
+    beta : terminal-cost scale β
+    zeta : weight ζ of the relaxed CBF decay γ
+    gamma_bar : nominal CBF decay γ̄
+    horizon : prediction horizon N
+    """
+
+    Q_c: Any = 5.0
+    R_c: Any = 2.5
+    beta: float = 10.0
+    zeta: float = 100.0
+    gamma_bar: float = 0.5
+    horizon: int = 10
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "Q_c", _matrix("TrackingWeights.Q_c", self.Q_c, 4))
+        object.__setattr__(self, "R_c", _matrix("TrackingWeights.R_c", self.R_c, 2))
+        for name in ("beta", "zeta"):
+            object.__setattr__(self, name, _positive("TrackingWeights", name, getattr(self, name), allow_zero=True))
+        if not 0.0 < float(self.gamma_bar) < 1.0:
+            raise ValueError(f"TrackingWeights.gamma_bar must lie in (0, 1), got {self.gamma_bar!r}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 2:
+            raise ValueError(f"TrackingWeights.horizon must be an integer ≥ 2, got {self.horizon!r}")
+
+    @property
+    def P_c(self) -> np.ndarray:
+        """CLF terminal weight (4, 4): CARE of the double integrator η̇ = [[0, I], [0, 0]]η + [0; I]ξ."""
+        a = np.block([[np.zeros((2, 2)), np.eye(2)], [np.zeros((2, 2)), np.zeros((2, 2))]])
+        b = np.vstack([np.zeros((2, 2)), np.eye(2)])
+        return care_terminal_weight(a, b, np.array(self.Q_c), np.array(self.R_c))
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Numerical back-end of every per-robot NLP.
+
+    Attributes
+    ----------
+    backend : ``"ipopt"`` (interior point, the faithful choice) or ``"fast"`` (CasADi ``sqpmethod``
+        with the ``qrqp`` QP solver, warm-started with primal and dual values)
+    hessian : Hessian of the ``fast`` back-end's QPs: ``"gauss-newton"`` (default; 2JᵀJ of the cost
+        written as a sum of squares, constraint curvature left out: every QP is convex),
+        ``"exact-regularised"`` (exact Hessian of the Lagrangian + 1e-8·I, no convexification), or
+        ``"exact"`` (CasADi's own, combine with ``convexify_strategy`` in ``options``)
+    rescue : ``fast`` only: when an SQP solve fails, solve the same NLP again with IPOPT (built once,
+        recipe options) before falling back; cold starts and sharp turns are where SQP fails
+    options : extra CasADi ``nlpsol`` options merged over the defaults (plugin options nested as
+        CasADi expects, e.g. ``{"ipopt.max_iter": 0}`` or ``{"max_iter": 0}`` for ``sqpmethod``);
+        meant for experiments and tests (e.g. forcing failures)
+    """
+
+    backend: str = "fast"
+    hessian: str = "gauss-newton"
+    options: Any = None
+    rescue: bool = True
+
+    def __post_init__(self) -> None:
+        if self.backend not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.backend!r}")
+        if self.hessian not in HESSIANS:
+            raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
+        opts = dict(self.options or {})
+        object.__setattr__(self, "options", tuple(sorted(opts.items())))
+        if not isinstance(self.rescue, bool):
+            raise ValueError(f"rescue must be a bool, got {self.rescue!r}")
+
+    def nlpsol_options(self, profile: str, backend: str | None = None) -> tuple[str, dict[str, Any]]:
+        """``(plugin, options)`` for ``casadi.nlpsol``: silent, never raising on a failed solve.
+
+        ``backend`` overrides :attr:`backend` (the rescue solver is IPOPT without the extra options).
+        """
+        rescue = backend is not None and backend != self.backend
+        if (backend or self.backend) == "ipopt":
+            opts: dict[str, Any] = {f"ipopt.{k}": v for k, v in SEED_IPOPT_OPTIONS.items()}
+            opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+                         "error_on_fail": False, "calc_lam_p": False})
+            if profile == "corrected":
+                opts["ipopt.warm_start_init_point"] = "yes"
+            plugin = "ipopt"
+        else:
+            opts = {
+                "qpsol": "qrqp",
+                "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "max_iter": 100,
+                                  "error_on_fail": False},
+                "print_header": False, "print_iteration": False, "print_status": False, "print_time": False,
+                "hessian_approximation": "exact",
+                "convexify_strategy": "none",
+                "convexify_margin": 1e-7,
+                "second_order_corrections": True,
+                "max_iter": 50,
+                "tol_pr": 1e-8,
+                "tol_du": 1e-8,
+                "error_on_fail": False,
+                "calc_lam_p": False,
+            }
+            plugin = "sqpmethod"
+        if not rescue:
+            opts.update(dict(self.options))
+        return plugin, opts
+
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """Everything that configures a :class:`controllers.nmpc.ConsensusNMPC`.
+
+    Attributes
+    ----------
+    profile : ``"seed"`` (bug-compatible with the published code, recipe §4) or ``"corrected"``
+    solver : the numerical back-end
+    formation : formation-layer weights
+    tracking : tracking-layer weights (``dynamic`` plant)
+    cbf : ``"first"`` (DTCBF at k = 0 only, in ``cbf_substeps`` sub-steps) or ``"horizon"`` (every k;
+        ``corrected`` only — ``seed`` always uses ``"first"``)
+    cbf_substeps : sub-steps of the DTCBF over one step (recipe: 5)
+    speed_box : bound [m/s] on each component of the velocity reference (seed: k = 0 only)
+    stale_speed_term : use v⁰ in every speed term of the horizon (the case-3 bug of the published
+        code); None: on for ``seed`` on the ``kinematic`` plant, off otherwise. Always off for ``corrected``
+    norm_epsilon : smoothing ε [m/s] of the speed norm ``√(‖x‖² + ε²)`` in ``corrected``
+    seed_guess : tiny non-zero start of the ``seed`` solves whose speed norm is 0/0 at the guess
+        (the first-step trap of recipe §4)
+    """
+
+    profile: str = "corrected"
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    formation: FormationWeights = field(default_factory=FormationWeights)
+    tracking: TrackingWeights = field(default_factory=TrackingWeights)
+    cbf: str = "first"
+    cbf_substeps: int = 5
+    speed_box: float = SPEED_BOX
+    stale_speed_term: bool | None = None
+    norm_epsilon: float = 1e-4
+    seed_guess: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {PROFILES}, got {self.profile!r}")
+        if not isinstance(self.solver, SolverConfig):
+            raise ValueError(f"solver must be a SolverConfig, got {type(self.solver).__name__}")
+        if not isinstance(self.formation, FormationWeights):
+            raise ValueError(f"formation must be a FormationWeights, got {type(self.formation).__name__}")
+        if not isinstance(self.tracking, TrackingWeights):
+            raise ValueError(f"tracking must be a TrackingWeights, got {type(self.tracking).__name__}")
+        if self.cbf not in CBF_MODES:
+            raise ValueError(f"cbf must be one of {CBF_MODES}, got {self.cbf!r}")
+        if self.profile == "seed" and self.cbf != "first":
+            raise ValueError("the seed profile enforces the DTCBF at k = 0 only (cbf='first')")
+        if isinstance(self.cbf_substeps, bool) or not isinstance(self.cbf_substeps, int) or self.cbf_substeps < 1:
+            raise ValueError(f"cbf_substeps must be a positive integer, got {self.cbf_substeps!r}")
+        object.__setattr__(self, "speed_box", _positive("NMPCConfig", "speed_box", self.speed_box))
+        object.__setattr__(self, "norm_epsilon", _positive("NMPCConfig", "norm_epsilon", self.norm_epsilon))
+        object.__setattr__(self, "seed_guess", _positive("NMPCConfig", "seed_guess", self.seed_guess))
+        if self.stale_speed_term is not None and not isinstance(self.stale_speed_term, bool):
+            raise ValueError(f"stale_speed_term must be None or a bool, got {self.stale_speed_term!r}")
+
+    def uses_stale_speed_term(self, plant: str) -> bool:
+        """Whether the speed term of every node uses v⁰ (seed case-3 bug)."""
+        if self.profile != "seed":
+            return False
+        return plant == "kinematic" if self.stale_speed_term is None else self.stale_speed_term
+
+    @classmethod
+    def build(cls, plant: str, profile: str = "corrected", solver: str = "fast",
+              **overrides: Any) -> "NMPCConfig":
+        """Config with the recipe's weights for ``plant``; ``overrides`` are fields of this class
+        (``hessian``, ``rescue`` and ``solver_options`` set those of :class:`SolverConfig`). Unknown names raise ``TypeError``."""
+        known = {f.name for f in fields(cls)} - {"profile", "solver"}
+        solver_options = overrides.pop("solver_options", None)
+        hessian = overrides.pop("hessian", "gauss-newton")
+        rescue = overrides.pop("rescue", True)
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known | {'solver_options', 'hessian', 'rescue'})}")
+        base = cls(profile=profile, solver=SolverConfig(solver, hessian, solver_options, rescue),
+                   formation=FormationWeights.for_scenario(plant))
+        return replace(base, **overrides)

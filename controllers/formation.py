@@ -1,0 +1,321 @@
+"""Formation layer (Eq. 38–49): per robot, the consensus error and the formation NLP with the
+velocity-consensus term, the CLF terminal cost and the DTCBF obstacle constraint.
+
+One :class:`FormationProblem` per robot builds its CasADi solver once (``nlpsol`` with parameters)
+and solves it every step from that robot's local data (:class:`LocalData`). The two profiles:
+
+``seed`` (recipe §4 step 3, bug-compatible)
+    e^{k+1} = e^k + dt·z⁰ (the first block at every k); cost
+    Σ_{k<M} e^kᵀQ_e e^k + β e^MᵀP_e e^M + Σ_{k≤M−2}[0.5 Δz^kᵀS_e Δz^k + ρ(v^k − v̄)²] with Euclidean
+    norms (v⁰ in every speed term on the kinematic plant: the case-3 bug); DTCBF in sub-steps at k = 0
+    only; component box on Ṗ̃⁰ only; warm start = previous solution, unshifted; first guess 0 (a
+    tiny non-zero guess where the norm would be 0/0).
+``corrected``
+    e^{k+1} = e^k + dt·z^k; cost Σ_{k<M}[e^kᵀQ_e e^k + Δz^kᵀS_e Δz^k + ρ(v^k − v̄)²] + β e^MᵀP_e e^M
+    with the smooth norm √(‖·‖² + ε²); box on every Ṗ̃^k; DTCBF at k = 0 or at every k (sub-steps on
+    the straight predicted path P^{k+1} = P^k + dt·Ṗ̃^k); warm start shifted by one node.
+
+Velocity reference: Ṗ̃^k = (−h + z^k)/g (Eq. 41), with h, g of recipe §4 step 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .config import NMPCConfig
+from .solve import CheckedSolves
+
+__all__ = ["LocalData", "FormationSolution", "FormationProblem", "consensus_terms", "cbf_residuals"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LocalData:
+    """What robot i knows at one step (world frame).
+
+    Attributes
+    ----------
+    e : (2,) consensus error of Eq. 38 (leader term included) [m]
+    h : (2,) drift ``−(Σ_j a_ij ṗ_j + b_i ṗ_L)`` [m/s]
+    g : scalar gain ``Σ_j a_ij + b_i`` (> 0)
+    position : (2,) own position p_i of point C [m]
+    """
+
+    e: np.ndarray
+    h: np.ndarray
+    g: float
+    position: np.ndarray
+
+
+def consensus_terms(position: np.ndarray, offset: np.ndarray, neighbours: list[tuple[float, np.ndarray, np.ndarray,
+                    np.ndarray]], leader_gain: float, leader_position: np.ndarray | None,
+                    leader_velocity: np.ndarray | None) -> LocalData:
+    """Recipe §4 step 2 for one robot.
+
+    ``neighbours``: ``(a_ij, p_j, Δ_j, ṗ_j)`` per received in-neighbour; the leader's position and
+    velocity are used only when ``leader_gain > 0``. Returns e, h, g with the robot's own position.
+    """
+    p = np.asarray(position, dtype=float)
+    d = np.asarray(offset, dtype=float)
+    e = np.zeros(2)
+    h = np.zeros(2)
+    g = 0.0
+    for a, pj, dj, vj in neighbours:
+        e += a * ((p - pj) - (d - dj))
+        h -= a * np.asarray(vj, dtype=float)
+        g += a
+    if leader_gain > 0:
+        e += leader_gain * ((p - np.asarray(leader_position, dtype=float)) - d)
+        h -= leader_gain * np.asarray(leader_velocity, dtype=float)
+        g += leader_gain
+    return LocalData(e=e, h=h, g=float(g), position=p)
+
+
+def cbf_residuals(position: np.ndarray, velocity: np.ndarray, obstacles: np.ndarray, dt: float, gamma_hat: float,
+                  substeps: int) -> np.ndarray:
+    """Sub-step DTCBF residuals ``h(P_s) − (1 − γ̂) h(P_{s−1})`` (substeps, m) along
+    ``P_s = p + (s/substeps)·dt·velocity``; ``h(p) = ‖p − c‖ − d_safe``; obstacles rows ``[x, y, d_safe]``."""
+    s = np.arange(substeps + 1)[:, None] / substeps
+    path = np.asarray(position, float)[None, :] + s * dt * np.asarray(velocity, float)[None, :]
+    hval = np.linalg.norm(path[:, None, :] - obstacles[None, :, :2], axis=-1) - obstacles[None, :, 2]
+    return hval[1:] - (1.0 - gamma_hat) * hval[:-1]
+
+
+@dataclass(frozen=True)
+class FormationSolution:
+    """Result of one formation solve.
+
+    Attributes
+    ----------
+    z : (M, 2) the plan z⁰ … z^{M−1} used (solved, or the fallback's)
+    velocity : (2,) the velocity reference Ṗ̃⁰ = (−h + z⁰)/g applied [m/s]
+    success : whether the solver reported success (False: a fallback was used)
+    status : the solver's return status (or the exception's text)
+    fallback : ``None``, ``"shifted"`` (previous plan shifted) or ``"brake"`` (Ṗ̃⁰ = 0)
+    rescued : the fast solver failed and the IPOPT rescue solve succeeded
+    """
+
+    z: np.ndarray
+    velocity: np.ndarray
+    success: bool
+    status: str
+    fallback: str | None
+    rescued: bool = False
+
+
+_GN_REGULARISATION = 1e-8
+"""Multiple of the identity added to the Gauss–Newton Hessian (z^{M−1} is free in ``seed``)."""
+
+
+def _sqrt_psd(m: np.ndarray) -> np.ndarray:
+    """Symmetric square root of a PSD matrix, so that xᵀMx = ‖√M x‖²."""
+    w, v = np.linalg.eigh(0.5 * (m + m.T))
+    return (v * np.sqrt(np.maximum(w, 0.0))) @ v.T
+
+
+class FormationProblem(CheckedSolves):
+    """The formation NLP of one robot, built once, solved every step.
+
+    Parameters
+    ----------
+    config : the controller configuration (profile, solver, weights)
+    obstacles : (m, 3) rows ``[x, y, d_safe]`` of the known obstacles [m]
+    dt : control step [s]
+    stale_speed_term : v⁰ in every speed term (seed case-3 bug)
+    name : solver name (for logs)
+    """
+
+    def __init__(self, config: NMPCConfig, obstacles: np.ndarray, dt: float, stale_speed_term: bool,
+                 name: str = "formation") -> None:
+        self.config = config
+        self.dt = float(dt)
+        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        self.stale = bool(stale_speed_term) and config.profile == "seed"
+        self.M = config.formation.horizon
+        self.seed = config.profile == "seed"
+        self._build(name)
+        self.reset()
+
+    # ------------------------------------------------------------------ construction
+    def _build(self, name: str) -> None:
+        cfg, w = self.config, self.config.formation
+        M, dt, m_obs = self.M, self.dt, self.obstacles.shape[0]
+        z = ca.SX.sym("z", 2, M)
+        e0, hv, pos, zprev = (ca.SX.sym(n, 2) for n in ("e0", "h", "p", "zprev"))
+        g = ca.SX.sym("g")
+        obs = ca.SX.sym("obs", 3, m_obs)
+        params = ca.vertcat(e0, hv, g, pos, zprev, ca.vec(obs))
+        eps2 = cfg.norm_epsilon ** 2
+
+        def norm(v: ca.SX) -> ca.SX:
+            return ca.norm_2(v) if self.seed else ca.sqrt(ca.sumsqr(v) + eps2)
+
+        vel = [(-hv + z[:, k]) / g for k in range(M)]
+        vbar = norm(-hv / g)
+        # error prediction
+        e = [e0]
+        for k in range(M):
+            e.append(e[-1] + dt * (z[:, 0] if self.seed else z[:, k]))
+        # the cost as a sum of squares Σ r² (exact), which also gives the Gauss–Newton Hessian 2JᵀJ
+        rQ, rP, rS = (ca.DM(_sqrt_psd(m)) for m in (np.array(w.Q_e), w.beta * w.P_e, np.array(w.S_e)))
+        res = [rQ @ e[k] for k in range(M)] + [rP @ e[M]]
+        speed_gaps = []  # (v^k − v̄) of each speed term, for the convex part of its curvature
+        n_rate = M - 1 if self.seed else M
+        rate_w = math.sqrt(0.5) if self.seed else 1.0
+        for k in range(n_rate):
+            dz = z[:, k] - (zprev if k == 0 else z[:, k - 1])
+            v_k = norm(vel[0] if self.stale else vel[k])
+            res += [rate_w * (rS @ dz), math.sqrt(w.rho) * (v_k - vbar)]
+            speed_gaps.append((v_k, v_k - vbar))
+        residual = ca.vertcat(*res)
+        cost = ca.sumsqr(residual)
+        # constraints, node-major blocks: [DTCBF sub-steps × obstacles, box (2)] for each constrained node
+        n_cbf_nodes = M if (not self.seed and cfg.cbf == "horizon") else 1
+        n_box_nodes = 1 if self.seed else M
+        ns = cfg.cbf_substeps
+        gam = w.gamma_hat
+        blocks, lbg, ubg = [], [], []
+        start = pos
+        for k in range(max(n_cbf_nodes, n_box_nodes)):
+            if k < n_cbf_nodes:
+                prev_h = [ca.norm_2(start - obs[:2, j]) - obs[2, j] for j in range(m_obs)]
+                for s in range(1, ns + 1):
+                    p_s = start + (s / ns) * dt * vel[k]
+                    for j in range(m_obs):
+                        h_s = ca.norm_2(p_s - obs[:2, j]) - obs[2, j]
+                        blocks.append(h_s - (1.0 - gam) * prev_h[j])
+                        prev_h[j] = h_s
+                        lbg.append(0.0)
+                        ubg.append(ca.inf)
+                start = start + dt * vel[k]
+            if k < n_box_nodes:
+                blocks.append(vel[k])
+                lbg += [-cfg.speed_box] * 2
+                ubg += [cfg.speed_box] * 2
+        gexpr = ca.vertcat(*blocks)
+        self._block = ns * m_obs + 2 if n_cbf_nodes > 1 else None  # shiftable block size (horizon CBF)
+        self.n_g = int(gexpr.numel())
+        self._lbg = np.array(lbg)
+        self._ubg = np.array(ubg)
+        nlp = {"x": ca.vec(z), "p": params, "f": cost, "g": gexpr}
+        plugin, opts = cfg.solver.nlpsol_options(cfg.profile)
+        hess_mode = cfg.solver.hessian if plugin == "sqpmethod" else None
+        if hess_mode == "exact-regularised":
+            # exact Hessian of the Lagrangian plus a tiny multiple of I (z^{M−1} is free in seed)
+            x = ca.vec(z)
+            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", int(gexpr.numel()))
+            lag = lam_f * cost + ca.dot(lam_g, gexpr)
+            hess = ca.hessian(lag, x)[0] + _GN_REGULARISATION * ca.SX.eye(2 * M)
+            opts["hess_lag"] = ca.Function(f"{name}_hess", [x, params, lam_f, lam_g], [ca.densify(hess)],
+                                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        elif hess_mode == "gauss-newton":
+            # Gauss–Newton Hessian 2JᵀJ of the cost plus the convex part of the speed terms' own
+            # curvature, 2ρ·max(v^k − v̄, 0)·∇²v^k (∇²v^k is PSD: the norm is convex); the constraints'
+            # curvature is left out. PSD, so every QP is convex.
+            x = ca.vec(z)
+            jac = ca.jacobian(residual, x)
+            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", int(gexpr.numel()))
+            hess = 2.0 * ca.mtimes(jac.T, jac) + _GN_REGULARISATION * ca.SX.eye(2 * M)
+            for v_k, gap in speed_gaps:
+                hess += 2.0 * w.rho * ca.fmax(gap, 0.0) * ca.hessian(v_k, x)[0]
+            hess = lam_f * hess
+            opts["hess_lag"] = ca.Function(f"{name}_hess_gn", [x, params, lam_f, lam_g], [ca.densify(hess)],
+                                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        self.backend = cfg.solver.backend
+        self.solver = ca.nlpsol(name, plugin, nlp, opts)
+        self.rescue_solver = None
+        if self.backend == "fast" and cfg.solver.rescue:
+            rescue_plugin, rescue_opts = cfg.solver.nlpsol_options(cfg.profile, "ipopt")
+            self.rescue_solver = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
+        self._g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
+        self._norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
+        self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (3, m) column-major = rows of (m, 3)
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget warm starts and the previous plan (start of an episode)."""
+        self._z_guess = np.zeros((self.M, 2))
+        self._lam_g = np.zeros(self.n_g)
+        self._lam_x = np.zeros(2 * self.M)
+        self._z_prev0 = np.zeros(2)
+        self._last_plan: np.ndarray | None = None
+        self._plan_age = 0
+
+    def parameters(self, data: LocalData) -> np.ndarray:
+        """The NLP parameter vector for ``data``."""
+        return np.concatenate([data.e, data.h, [data.g], data.position, self._z_prev0, self._obs_vec])
+
+    def velocity_of(self, data: LocalData, z0: np.ndarray) -> np.ndarray:
+        """Ṗ̃ = (−h + z)/g [m/s] for a node value ``z0`` (2,)."""
+        return (-data.h + np.asarray(z0, dtype=float)) / data.g
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, data: LocalData) -> FormationSolution:
+        """Solve the formation NLP for this step; never raises (failures fall back, see the class doc)."""
+        p = self.parameters(data)
+        guess = self._z_guess.copy()
+        if self.seed:
+            # first-step trap (recipe §4): a zero norm argument at the guess makes IPOPT's first
+            # derivative 0/0; start those nodes from a tiny non-zero guess instead.
+            args = np.asarray(self._norm_args(guess.ravel(), p)).T  # (M, 2)
+            zero = np.linalg.norm(args, axis=1) < 1e-12
+            guess[zero] += self.config.seed_guess
+        kwargs: dict[str, Any] = dict(x0=guess.ravel(), p=p, lbg=self._lbg, ubg=self._ubg)
+        if self.backend == "fast" or not self.seed:
+            kwargs.update(lam_g0=self._lam_g, lam_x0=self._lam_x)
+        ok, status, z, res, rescued = self._solve_checked(kwargs, p)
+        if ok:
+            z = z.reshape(self.M, 2)
+            self._accept(z, res)
+            return FormationSolution(z, self.velocity_of(data, z[0]), True, status, None, rescued)
+        return self._fallback(data, p, status)
+
+    def _accept(self, z: np.ndarray, res: Any) -> None:
+        lam_g = np.asarray(res["lam_g"], dtype=float).ravel()
+        lam_x = np.asarray(res["lam_x"], dtype=float).ravel()
+        self._z_prev0 = z[0].copy()
+        self._last_plan = z.copy()
+        self._plan_age = 0
+        if self.seed:  # unshifted warm start (recipe §4 step 3)
+            self._z_guess, self._lam_g, self._lam_x = z.copy(), lam_g, lam_x
+        else:
+            self._z_guess = np.vstack([z[1:], z[-1:]])
+            self._lam_x = np.concatenate([lam_x[2:], lam_x[-2:]])
+            if self._block is not None:
+                blocks = lam_g.reshape(self.M, self._block)
+                self._lam_g = np.vstack([blocks[1:], blocks[-1:]]).ravel()
+            else:
+                self._lam_g = lam_g
+
+    def _fallback(self, data: LocalData, p: np.ndarray, status: str) -> FormationSolution:
+        """Previous plan shifted if it still satisfies the constraints now, else brake (Ṗ̃⁰ = 0)."""
+        kind = "brake"
+        z = None
+        if self._last_plan is not None and self._plan_age + 1 < self.M:
+            age = self._plan_age + 1
+            cand = np.vstack([self._last_plan[age:], np.repeat(self._last_plan[-1:], age, axis=0)])
+            try:
+                if np.isfinite(cand).all() and self._feasible(cand, p):
+                    z, kind = cand, "shifted"
+            except Exception:  # noqa: BLE001
+                z = None
+        if z is None:
+            z = np.repeat(np.asarray(data.h, dtype=float)[None, :], self.M, axis=0)  # Ṗ̃ = 0 at every node
+        else:
+            self._plan_age += 1
+        if kind == "brake":
+            self._last_plan = None
+            self._plan_age = 0
+        self._z_prev0 = z[0].copy()
+        self._z_guess = z.copy()
+        self._lam_g = np.zeros(self.n_g)
+        self._lam_x = np.zeros(2 * self.M)
+        logger.debug("formation solve failed (%s); fallback: %s", status, kind)
+        return FormationSolution(z, self.velocity_of(data, z[0]), False, status, kind)

@@ -1,0 +1,294 @@
+"""Consensus NMPC with IO linearisation and DTCBFs (dissertation §4.2–4.4, Algorithm 1) as a policy.
+
+``ConsensusNMPC(scenario, profile="corrected", solver="fast")`` holds one controller per robot.
+Each step (recipe §4): every robot posts its position, offset and previous virtual velocity on the
+:class:`~controllers.channel.MessageChannel`; the channel delivers one synchronous snapshot; each
+robot then computes its consensus error from its own observation, its in-neighbours' messages and
+(when ``b_i > 0``) the leader block of its observation, solves its formation NLP, drives its virtual
+unicycle and returns the action. Nothing else crosses robots.
+
+Plants: on ``kinematic`` (case 3) the formation and virtual layers run and the action is the virtual
+unicycle's (v, ω); on ``dynamic`` (cases 1–2) the tracking NMPC-β (:mod:`controllers.tracking`) turns
+the virtual follower's position, velocity and filtered acceleration into wheel torques.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formation_env.dynamics import body_velocity
+from formation_env.registry import resolve_scenario
+from formation_env.scenario import Scenario
+
+from .channel import Message, MessageChannel
+from .config import NMPCConfig
+from .formation import FormationProblem, FormationSolution, consensus_terms
+from .tracking import TrackingProblem
+from .virtual import VIRTUAL_OFFSET, VirtualUnicycle
+
+__all__ = ["ConsensusNMPC", "RobotController", "StepRecord"]
+
+logger = logging.getLogger(__name__)
+
+# observation layout (formation_env.env): own block and leader block
+_POS, _CS, _OFFSET = slice(0, 2), slice(2, 4), slice(6, 8)
+_LEADER_MASK, _LEADER_REL, _LEADER_VEL = 10, slice(12, 14), slice(16, 18)
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """Diagnostics of one robot's control step (kept only with ``record=True``).
+
+    Attributes
+    ----------
+    step : control step index
+    position : (2,) own position used [m]
+    velocity : (2,) velocity reference Ṗ̃⁰ applied [m/s]
+    action : (2,) action returned
+    success : solver success
+    fallback : ``None``, ``"shifted"`` or ``"brake"``
+    solve_s : wall time of this robot's control step [s]
+    """
+
+    step: int
+    position: np.ndarray
+    velocity: np.ndarray
+    action: np.ndarray
+    success: bool
+    fallback: str | None
+    solve_s: float
+
+
+@dataclass
+class _Stats:
+    times: list[float] = field(default_factory=list)
+    failures: int = 0
+    rescues: int = 0
+    layer_failures: dict[str, int] = field(default_factory=lambda: {"formation": 0, "tracking": 0})
+    fallbacks: dict[str, int] = field(default_factory=lambda: {"shifted": 0, "brake": 0})
+    statuses: dict[str, int] = field(default_factory=dict)
+
+
+class RobotController:
+    """The controller of robot i: formation problem, virtual unicycle, tracking problem (dynamic plant),
+    broadcast velocity, statistics.
+
+    Parameters
+    ----------
+    index : robot index i
+    scenario : the task (its row i of A, b_i, the obstacle map, dt)
+    config : controller configuration
+    plant : the plant being controlled
+    native : compiled virtual-layer integration
+    record : keep a :class:`StepRecord` per step
+    """
+
+    def __init__(self, index: int, scenario: Scenario, config: NMPCConfig, plant: str, native: bool = True,
+                 record: bool = False) -> None:
+        self.index = index
+        self.config = config
+        self.dt = scenario.dt
+        a = scenario.A_sparse
+        row = slice(a.indptr[index], a.indptr[index + 1])
+        self.weights = dict(zip(a.indices[row].tolist(), a.data[row].tolist()))
+        self.leader_gain = float(scenario.b[index])
+        obstacles = np.column_stack([scenario.obstacle_array[:, :2], scenario.safe_radii]) \
+            if scenario.obstacles else np.zeros((0, 3))
+        self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
+                                          name=f"formation_{index}")
+        self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_OFFSET, native=native)
+        self.plant = plant
+        self.params = scenario.robot
+        self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
+                                        name=f"tracking_{index}") if plant == "dynamic" else None
+        # [v, ω] = Φ @ W (the model's own wheel-to-body map): wheel speeds from the observed (v, ω)
+        w = np.array([body_velocity(1.0, 0.0, scenario.robot), body_velocity(0.0, 1.0, scenario.robot)])
+        self._body_to_wheel = np.linalg.inv(w)
+        self._initial_broadcast = np.array(scenario.initial_broadcast_velocities[index], dtype=float)
+        self.record = record
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything of the last episode (statistics included)."""
+        self.formation.reset()
+        if self.tracking is not None:
+            self.tracking.reset()
+        self.broadcast = self._initial_broadcast.copy()
+        self._acceleration = np.zeros(2)  # filtered ÿ_d; ẏ_d before step 0 = the initial broadcast velocity
+        self._started = False
+        self.stats = _Stats()
+        self.history: list[StepRecord] = []
+
+    def message(self, obs: np.ndarray, step: int) -> Message:
+        """This step's message: own position and offset (from the observation), previous broadcast."""
+        if not self._started:  # the virtual follower starts at the robot's pose (recipe §2)
+            c, s = float(obs[2]), float(obs[3])
+            self.virtual.reset(np.array([obs[0], obs[1], math.atan2(s, c)], dtype=float))
+            self._started = True
+        return Message.make(self.index, step, obs[_POS], obs[_OFFSET], self.broadcast)
+
+    def act(self, obs: np.ndarray, inbox: dict[int, Message], step: int) -> np.ndarray:
+        """One control step from the own observation and the in-neighbours' messages; returns (v, ω)."""
+        t0 = time.perf_counter()
+        position = np.asarray(obs[_POS], dtype=float)
+        neighbours = [(self.weights[j], np.array(m.position), np.array(m.offset), np.array(m.velocity))
+                      for j, m in inbox.items() if j in self.weights]
+        leader_pos = leader_vel = None
+        if self.leader_gain > 0 and obs[_LEADER_MASK] > 0:
+            leader_pos = position + np.asarray(obs[_LEADER_REL], dtype=float)
+            leader_vel = np.asarray(obs[_LEADER_VEL], dtype=float)
+        gain = self.leader_gain if leader_pos is not None else 0.0
+        data = consensus_terms(position, np.asarray(obs[_OFFSET], dtype=float), neighbours, gain, leader_pos,
+                               leader_vel)
+        if data.g <= 0:  # nothing received: hold still
+            sol = FormationSolution(np.zeros((self.formation.M, 2)), np.zeros(2), False, "no information", "brake")
+        else:
+            sol = self.formation.solve(data)
+        velocity = sol.velocity
+        u = self.virtual.step(velocity)
+        results = [("formation", sol)]
+        if self.tracking is not None:
+            # reference acceleration: a_k = 0.8·(ẏ_d,k − ẏ_d,k−1)/dt + 0.2·a_{k−1} (recipe §2)
+            self._acceleration = 0.8 * (velocity - self.broadcast) / self.dt + 0.2 * self._acceleration
+            phi = np.asarray(obs[4:6], dtype=float) @ self._body_to_wheel
+            x = np.array([position[0], position[1], math.atan2(float(obs[3]), float(obs[2])), phi[0], phi[1]])
+            tsol = self.tracking.solve(x, self.virtual.state[:2].copy(), velocity, self._acceleration)
+            u = tsol.torque
+            results.append(("tracking", tsol))
+        self.broadcast = velocity.copy()
+        elapsed = time.perf_counter() - t0
+        st = self.stats
+        st.times.append(elapsed)
+        for layer, res in results:
+            key = res.status if layer == "formation" else f"tracking: {res.status}"
+            st.statuses[key] = st.statuses.get(key, 0) + 1
+            st.rescues += int(res.rescued)
+            if not res.success:
+                if st.failures == 0:
+                    logger.warning("robot_%d, step %d: %s solve failed (%s); fallback %s (further failures "
+                                   "of this robot are counted in statistics())", self.index, step, layer,
+                                   res.status, res.fallback)
+                st.failures += 1
+                st.layer_failures[layer] += 1
+                if res.fallback:
+                    st.fallbacks[res.fallback] = st.fallbacks.get(res.fallback, 0) + 1
+        if self.record:
+            self.history.append(StepRecord(step, position, velocity, u, sol.success, sol.fallback, elapsed))
+        return u
+
+
+class ConsensusNMPC:
+    """Distributed consensus NMPC for a robot team, usable in any loop around ``env.step``.
+
+    Parameters
+    ----------
+    scenario : a :class:`~formation_env.scenario.Scenario`, a registered name or a TOML path
+    profile : ``"corrected"`` (default) or ``"seed"`` (bug-compatible with the published code)
+    solver : ``"fast"`` (sqpmethod + qrqp, warm-started) or ``"ipopt"``
+    plant : the env's plant (``"kinematic"``: actions (v, ω); ``"dynamic"``: wheel torques); None: the
+        scenario's default
+    native : compiled integration of the virtual unicycles
+    record : keep per-step diagnostics in ``controllers[i].history``
+    **options : fields of :class:`~controllers.config.NMPCConfig` (``formation``, ``cbf``,
+        ``cbf_substeps``, ``speed_box``, ``stale_speed_term``, ``norm_epsilon``, ``seed_guess``,
+        ``tracking``) and ``solver_options`` (extra ``nlpsol`` options); unknown names raise ``TypeError``
+
+    Observations must use the layout of :mod:`formation_env.env`; actions are returned as float64
+    ``(2,)`` arrays keyed by agent.
+    """
+
+    def __init__(self, scenario: str | Path | Scenario, profile: str = "corrected", solver: str = "fast",
+                 plant: str | None = None, native: bool = True, record: bool = False, **options: Any) -> None:
+        self.scenario = resolve_scenario(scenario)
+        self.plant = plant if plant is not None else self.scenario.plant
+        if self.plant not in ("dynamic", "kinematic"):
+            raise ValueError(f"plant must be 'dynamic' or 'kinematic', got {self.plant!r}")
+        self.config = NMPCConfig.build(self.plant, profile=profile, solver=solver, **options)
+        if self.config.profile == "seed" and self.config.solver.backend == "fast":
+            logger.warning("profile 'seed' with the 'fast' solver is not faithful to the published code (its "
+                           "non-smooth norm and free last node defeat SQP; in case 3 robot_0 deadlocks at the "
+                           "obstacle); use solver='ipopt' to reproduce the tables")
+        if self.plant == "kinematic" and abs(self.scenario.robot.D - VIRTUAL_OFFSET) > 1e-12:
+            logger.warning("the robots' offset D = %g differs from the virtual unicycle's %g: on the kinematic "
+                           "plant the robots will not follow their virtual unicycles exactly",
+                           self.scenario.robot.D, VIRTUAL_OFFSET)
+        self.agents = self.scenario.agents
+        self.channel = MessageChannel(self.scenario.A_sparse)
+        self.controllers = [RobotController(i, self.scenario, self.config, self.plant, native=native, record=record)
+                            for i in range(self.scenario.n)]
+        self._action_high = self.scenario.bounds.action_high(self.plant)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new episode (warm starts, virtual followers, channel and statistics are cleared)."""
+        self.channel.reset()
+        for c in self.controllers:
+            c.reset()
+        self._step = 0
+
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Actions ``{agent: (v, ω)}`` for one step from the observations ``{agent: obs}``.
+
+        The first call after :meth:`reset` starts the virtual followers at the observed poses.
+        """
+        missing = [a for a in self.agents if a not in observations]
+        if missing:
+            raise ValueError(f"missing observation(s) for {missing[:5]}")
+        obs = [np.asarray(observations[a]) for a in self.agents]
+        step = self._step
+        for c, o in zip(self.controllers, obs):
+            self.channel.post(c.message(o, step))
+        self.channel.exchange()
+        # the solvers meet the input bounds to their constraint tolerance (~1e-8): clip that round-off
+        high = self._action_high
+        actions = {a: np.clip(c.act(o, self.channel.inbox(c.index), step), -high, high)
+                   for a, c, o in zip(self.agents, self.controllers, obs)}
+        self._step += 1
+        return actions
+
+    __call__ = act
+
+    # ------------------------------------------------------------------ statistics
+    @property
+    def failures(self) -> int:
+        """Failed solves (fallbacks used) since the last reset, all robots."""
+        return sum(c.stats.failures for c in self.controllers)
+
+    def solve_times(self) -> np.ndarray:
+        """Wall time of every robot's control step since the reset, (steps, n) [s]."""
+        lists = [c.stats.times for c in self.controllers]
+        k = min((len(t) for t in lists), default=0)
+        return np.array([t[:k] for t in lists]).T.reshape(k, len(lists))
+
+    def statistics(self) -> dict[str, Any]:
+        """Per-robot control-time statistics (ms) and failure counts since the last reset.
+
+        Returns ``{"solve_ms": {"median", "p95", "max"}, "failures", "rescues", "fallbacks",
+        "robots": {agent: {...}}}`` (``rescues``: fast solves that failed and IPOPT then solved);
+        the time is one robot's whole control step (formation solve and virtual layer).
+        """
+        def summary(t: np.ndarray) -> dict[str, float]:
+            if t.size == 0:
+                return {"median": float("nan"), "p95": float("nan"), "max": float("nan")}
+            ms = 1e3 * t
+            return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
+
+        robots = {}
+        for a, c in zip(self.agents, self.controllers):
+            robots[a] = {"solve_ms": summary(np.array(c.stats.times)), "failures": c.stats.failures,
+                         "layer_failures": dict(c.stats.layer_failures), "rescues": c.stats.rescues,
+                         "fallbacks": dict(c.stats.fallbacks), "statuses": dict(c.stats.statuses)}
+        all_t = np.concatenate([np.array(c.stats.times) for c in self.controllers]) if self.controllers else np.zeros(0)
+        fallbacks: dict[str, int] = {}
+        for c in self.controllers:
+            for k, v in c.stats.fallbacks.items():
+                fallbacks[k] = fallbacks.get(k, 0) + v
+        return {"solve_ms": summary(all_t), "failures": self.failures,
+                "rescues": sum(c.stats.rescues for c in self.controllers), "fallbacks": fallbacks, "robots": robots}

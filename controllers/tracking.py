@@ -1,0 +1,299 @@
+"""Tracking layer (Eq. 50–64, recipe §4 step 5): input-output linearisation of the Lagrangian robot
+to the double-integrator auxiliary system, and the tracking NMPC-β (:class:`TrackingProblem`).
+
+Building blocks: the output Jacobian ``S_y``, the tracking state ``η = [e; ė]`` with
+``e = R(θ)ᵀ(y_d − y)``, and the map ξ → ν → τ that makes ``ë = ξ`` exactly on the real model
+(:func:`io_linearising_torque`, and :func:`io_torque_expr` for CasADi expressions).
+
+Derivation (recipe §4 step 5): with S_w = ω J₂, J₂ = [[0, −1], [1, 0]] and ``ẏ = S_y Φ``,
+``ë = ω²e − 2S_w ė − R(θ)ᵀ(S_w S_y Φ − ÿ_d) + T ν`` with ``T = −(R(θ)ᵀS_y + (r/2b) J₂ e [1, −1])``,
+so ``ν = T⁻¹(−ω²e + 2S_w ė − R(θ)ᵀ(ÿ_d − S_w S_y Φ) + ξ)`` — the code's sign (Eq. 55 prints −Ĩ, a
+slip) — and ``τ = (M̄ν + C̄Φ)/N_g`` with ``C̄Φ = c̄ ω [φ̇_l, −φ̇_r]`` (Eq. 35, 64). The numpy functions take the
+model from :mod:`formation_env.dynamics` (not re-derived); :func:`io_torque_expr` is the same map in
+plain scalar arithmetic (using R(θ)ᵀS_y = [[r/2, r/2], [D·r/2b, −D·r/2b]]), so it also builds CasADi
+expressions for the tracking NLP; the tests check both against each other and against the model.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from formation_env.dynamics import body_velocity, discrete_step, kinematic_rates
+from formation_env.params import RobotParams
+
+from .config import NMPCConfig
+from .solve import CheckedSolves
+
+__all__ = ["output_jacobian", "tracking_state", "io_linearising_torque", "io_torque_expr", "braking_torque",
+           "TrackingProblem", "TrackingSolution"]
+
+logger = logging.getLogger(__name__)
+
+_J2 = np.array([[0.0, -1.0], [1.0, 0.0]])
+_J2.setflags(write=False)  # a constant: the rotation by +90°
+
+
+def _rotation(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def output_jacobian(theta: float, p: RobotParams) -> np.ndarray:
+    """``S_y(θ)`` (2, 2): velocity of point C [m/s] per wheel speed [rad/s], columns (φ̇_r, φ̇_l)."""
+    c, s = math.cos(theta), math.sin(theta)
+    cols = []
+    for wheel in ((1.0, 0.0), (0.0, 1.0)):
+        v, w = body_velocity(*wheel, p)
+        xd, yd, _ = kinematic_rates(c, s, v, w, p.D)
+        cols.append((xd, yd))
+    return np.array(cols).T
+
+
+def tracking_state(x: np.ndarray, y_d: np.ndarray, yd_dot: np.ndarray, p: RobotParams) -> np.ndarray:
+    """``η = [e; ė]`` (4,) for the dynamic-plant state ``x = [x_c, y_c, θ, φ̇_r, φ̇_l]`` and the desired
+    output ``y_d`` [m] with velocity ``ẏ_d`` [m/s]; e = R(θ)ᵀ(y_d − y) in the body frame."""
+    x = np.asarray(x, dtype=float)
+    rt = _rotation(x[2]).T
+    phi = x[3:5]
+    _, w = body_velocity(phi[0], phi[1], p)
+    e = rt @ (np.asarray(y_d, float) - x[:2])
+    e_dot = -w * (_J2 @ e) + rt @ (np.asarray(yd_dot, float) - output_jacobian(x[2], p) @ phi)
+    return np.concatenate([e, e_dot])
+
+
+def io_linearising_torque(x: np.ndarray, eta: np.ndarray, yd_ddot: np.ndarray, xi: np.ndarray,
+                          p: RobotParams) -> np.ndarray:
+    """Wheel torques τ (2,) [N·m] that give ``ë = ξ`` (2,) [m/s²] at state ``x`` (5,), tracking state
+    ``η`` (4,) from :func:`tracking_state` and reference acceleration ``ÿ_d`` (2,) [m/s²].
+
+    Raises ``np.linalg.LinAlgError`` where T is singular (e on the line where the map degenerates).
+    """
+    x = np.asarray(x, dtype=float)
+    e, e_dot = np.asarray(eta[:2], float), np.asarray(eta[2:4], float)
+    rt = _rotation(x[2]).T
+    phi = x[3:5]
+    _, w = body_velocity(phi[0], phi[1], p)
+    s_w = w * _J2
+    s_y = output_jacobian(x[2], p)
+    t = -(rt @ s_y + p.r_over_2b * np.outer(_J2 @ e, [1.0, -1.0]))
+    rhs = -w * w * e + 2.0 * s_w @ e_dot - rt @ (np.asarray(yd_ddot, float) - s_w @ s_y @ phi) + np.asarray(xi, float)
+    nu = np.linalg.solve(t, rhs)
+    c_phi = p.c_bar * w * np.array([phi[1], -phi[0]])
+    return (p.M_bar @ nu + c_phi) / p.N_g
+
+
+def io_torque_expr(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], yd_ddot: Sequence[Any],
+                   xi: Sequence[Any], p: RobotParams) -> tuple[Any, Any]:
+    """τ = (τ_r, τ_l) that gives ``ë = ξ``, from the state x (5 entries), the reference y_d, ẏ_d, ÿ_d and ξ
+    (2 entries each) — floats or CasADi SX/MX scalars alike (the 2×2 solve is written out)."""
+    symbolic = any(isinstance(v, (ca.SX, ca.MX)) for v in (*x, *xi, *y_d))
+    cos, sin = (ca.cos, ca.sin) if symbolic else (math.cos, math.sin)
+    k, half_r, D = p.r_over_2b, 0.5 * p.r, p.D
+    c, s = cos(x[2]), sin(x[2])
+    phr, phl = x[3], x[4]
+    v, w = half_r * (phr + phl), k * (phr - phl)
+    dx, dy = y_d[0] - x[0], y_d[1] - x[1]
+    e0, e1 = c * dx + s * dy, -s * dx + c * dy
+    ed0 = w * e1 + (c * yd_dot[0] + s * yd_dot[1]) - v  # ė = −ωJ₂e + Rᵀẏ_d − RᵀS_yΦ
+    ed1 = -w * e0 + (-s * yd_dot[0] + c * yd_dot[1]) - D * w
+    a0, a1 = c * yd_ddot[0] + s * yd_ddot[1], -s * yd_ddot[0] + c * yd_ddot[1]
+    r0 = -w * w * e0 - 2.0 * w * ed1 - a0 - w * D * w + xi[0]
+    r1 = -w * w * e1 + 2.0 * w * ed0 - a1 + w * v + xi[1]
+    t00, t01 = -(half_r - k * e1), -(half_r + k * e1)
+    t10, t11 = -(D * k + k * e0), (D * k + k * e0)
+    det = t00 * t11 - t01 * t10
+    n0, n1 = (t11 * r0 - t01 * r1) / det, (-t10 * r0 + t00 * r1) / det
+    mb = p.M_bar
+    tau_r = (mb[0, 0] * n0 + mb[0, 1] * n1 + p.c_bar * w * phl) / p.N_g
+    tau_l = (mb[1, 0] * n0 + mb[1, 1] * n1 - p.c_bar * w * phr) / p.N_g
+    return tau_r, tau_l
+
+
+@dataclass(frozen=True)
+class TrackingSolution:
+    """Result of one tracking solve.
+
+    Attributes
+    ----------
+    torque : (2,) wheel torques τ applied [N·m]
+    xi : (N, 2) the plan ξ⁰ … ξ^{N−1} [m/s²] (solved, or the fallback's)
+    gamma : the relaxed CBF decay γ
+    success : whether the solve succeeded (False: a fallback was used)
+    status : the solver's return status
+    fallback : ``None``, ``"shifted"`` or ``"brake"``
+    rescued : the fast solver failed and the IPOPT rescue solve succeeded
+    """
+
+    torque: np.ndarray
+    xi: np.ndarray
+    gamma: float
+    success: bool
+    status: str
+    fallback: str | None
+    rescued: bool = False
+
+
+class TrackingProblem(CheckedSolves):
+    """Tracking NMPC-β of one robot (recipe §4 step 5), built once, solved every step.
+
+    Variables ξ⁰ … ξ^{N−1} ∈ ℝ² and γ ∈ [1e-9, 1 − 1e-9]; cost Σ_{k<N} η^kᵀQ_cη^k + β η^NᵀP_cη^N
+    + 0.5·ΞᵀR_cΞ + 0.5·ζ(γ − γ̄)² on the double-integrator prediction η^{k+1} = A_dη^k + B_dξ^k;
+    constraints at k = 0: torque bounds on τ(ξ⁰) (:func:`io_torque_expr`) and the DTCBF with the
+    decision variable γ at 5 sub-step positions interpolated between p and the exact one-step
+    prediction p⁺ of the Lagrangian model under τ(ξ⁰) (``formation_env.dynamics.discrete_step`` inside
+    the NLP): P_s = p + (s/5)(p⁺ − p). Warm start: the previous solution, unshifted (``seed``) or
+    shifted by one node (``corrected``); first guess Ξ = 0, γ = 0.5.
+
+    Parameters
+    ----------
+    config : controller configuration (profile, solver, ``tracking`` weights, ``cbf_substeps``)
+    params : robot parameters
+    obstacles : (m, 3) rows ``[x, y, d_safe]`` [m]
+    dt : control step [s]
+    torque_bound : |τ| bound [N·m]
+    name : solver name
+    """
+
+    def __init__(self, config: NMPCConfig, params: RobotParams, obstacles: np.ndarray, dt: float, torque_bound: float,
+                 name: str = "tracking") -> None:
+        self.config, self.p, self.dt = config, params, float(dt)
+        self.torque_bound = float(torque_bound)
+        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        self.seed = config.profile == "seed"
+        w = config.tracking
+        self.N = N = w.horizon
+        m_obs = self.obstacles.shape[0]
+        xi = ca.SX.sym("xi", 2, N)
+        gam = ca.SX.sym("gamma")
+        x, y_d, v_d, a_d = ca.SX.sym("x", 5), ca.SX.sym("y_d", 2), ca.SX.sym("v_d", 2), ca.SX.sym("a_d", 2)
+        obs = ca.SX.sym("obs", 3, m_obs)
+        par = ca.vertcat(x, y_d, v_d, a_d, ca.vec(obs))
+        xs = [x[i] for i in range(5)]
+        eta = ca.vertcat(*_tracking_state_terms(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], params, ca.cos, ca.sin))
+        ad = np.block([[np.eye(2), dt * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+        bd = np.vstack([0.5 * dt * dt * np.eye(2), dt * np.eye(2)])
+        q, r, pc = ca.DM(np.array(w.Q_c)), ca.DM(np.array(w.R_c)), ca.DM(w.P_c)
+        cost = 0
+        e_k = eta
+        for k in range(N):
+            cost += ca.bilin(q, e_k, e_k)
+            e_k = ca.mtimes(ca.DM(ad), e_k) + ca.mtimes(ca.DM(bd), xi[:, k])
+            cost += 0.5 * ca.bilin(r, xi[:, k], xi[:, k])
+        cost += w.beta * ca.bilin(pc, e_k, e_k) + 0.5 * w.zeta * (gam - w.gamma_bar) ** 2
+        tau = ca.vertcat(*io_torque_expr(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], [a_d[0], a_d[1]],
+                                         [xi[0, 0], xi[1, 0]], params))
+        x_next = discrete_step("dynamic", params, dt)(x, tau)
+        g, lbg, ubg = [tau], [-self.torque_bound] * 2, [self.torque_bound] * 2
+        ns = config.cbf_substeps
+        h_prev = [ca.norm_2(x[:2] - obs[:2, j]) - obs[2, j] for j in range(m_obs)]
+        for s in range(1, ns + 1):
+            p_s = x[:2] + (s / ns) * (x_next[:2] - x[:2])
+            for j in range(m_obs):
+                h_s = ca.norm_2(p_s - obs[:2, j]) - obs[2, j]
+                g.append(h_s - (1.0 - gam) * h_prev[j])
+                h_prev[j] = h_s
+                lbg.append(0.0)
+                ubg.append(ca.inf)
+        z = ca.vertcat(ca.vec(xi), gam)
+        gexpr = ca.vertcat(*g)
+        nlp = {"x": z, "p": par, "f": cost, "g": gexpr}
+        plugin, opts = config.solver.nlpsol_options(config.profile)
+        self.backend = config.solver.backend
+        if plugin == "sqpmethod":
+            # the cost is quadratic in (Ξ, γ): its exact Hessian (constant, PSD) without the constraints'
+            # curvature keeps every QP convex
+            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", int(gexpr.numel()))
+            hess = lam_f * (ca.hessian(cost, z)[0] + 1e-8 * ca.SX.eye(2 * N + 1))
+            opts["hess_lag"] = ca.Function(f"{name}_hess", [z, par, lam_f, lam_g], [ca.densify(hess)],
+                                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        self.solver = ca.nlpsol(name, plugin, nlp, opts)
+        self.rescue_solver = None
+        if self.backend == "fast" and config.solver.rescue:
+            rp, ro = config.solver.nlpsol_options(config.profile, "ipopt")
+            self.rescue_solver = ca.nlpsol(f"{name}_rescue", rp, nlp, ro)
+        self._g_fun = ca.Function(f"{name}_g", [z, par], [gexpr])
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._lbx = np.r_[np.full(2 * N, -np.inf), 1e-9]
+        self._ubx = np.r_[np.full(2 * N, np.inf), 1.0 - 1e-9]
+        self.n_g = int(gexpr.numel())
+        self._obs_vec = self.obstacles.reshape(-1)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget warm starts (start of an episode): first guess Ξ = 0, γ = 0.5."""
+        self._guess = np.r_[np.zeros(2 * self.N), 0.5]
+        self._lam_g = np.zeros(self.n_g)
+        self._lam_x = np.zeros(2 * self.N + 1)
+        self._last: np.ndarray | None = None
+        self._age = 0
+
+    def solve(self, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray, a_d: np.ndarray) -> TrackingSolution:
+        """Torques for the state ``x`` (5,) and the reference y_d, ẏ_d, ÿ_d (2,) each; never raises."""
+        par = np.concatenate([np.asarray(x, float), y_d, v_d, a_d, self._obs_vec])
+        kwargs: dict[str, Any] = dict(x0=self._guess, p=par, lbg=self._lbg, ubg=self._ubg, lbx=self._lbx,
+                                      ubx=self._ubx)
+        if self.backend == "fast" or not self.seed:
+            kwargs.update(lam_g0=self._lam_g, lam_x0=self._lam_x)
+        ok, status, sol, res, rescued = self._solve_checked(kwargs, par)
+        if ok:
+            self._last, self._age = sol.copy(), 0
+            lam_g = np.asarray(res["lam_g"], float).ravel()
+            lam_x = np.asarray(res["lam_x"], float).ravel()
+            if self.seed:
+                self._guess, self._lam_g, self._lam_x = sol.copy(), lam_g, lam_x
+            else:
+                self._guess = np.r_[sol[2:2 * self.N], sol[2 * self.N - 2:2 * self.N], sol[-1]]
+                self._lam_g, self._lam_x = lam_g, np.r_[lam_x[2:2 * self.N], lam_x[2 * self.N - 2:]]
+            return TrackingSolution(self._torque(sol, par), sol[:-1].reshape(self.N, 2), float(sol[-1]), True,
+                                    status, None, rescued)
+        return self._fallback(x, par, status)
+
+    def _torque(self, sol: np.ndarray, par: np.ndarray) -> np.ndarray:
+        return np.asarray(self._g_fun(sol, par), dtype=float).ravel()[:2]
+
+    def _fallback(self, x: np.ndarray, par: np.ndarray, status: str) -> TrackingSolution:
+        """Previous plan shifted if its first torque and CBF still hold now, else brake the wheels."""
+        if self._last is not None and self._age + 1 < self.N:
+            age = self._age + 1
+            xi = self._last[:-1].reshape(self.N, 2)
+            cand = np.r_[np.vstack([xi[age:], np.repeat(xi[-1:], age, axis=0)]).ravel(), self._last[-1]]
+            try:
+                if self._feasible(cand, par):
+                    self._age = age
+                    self._guess = cand.copy()
+                    return TrackingSolution(self._torque(cand, par), cand[:-1].reshape(self.N, 2), float(cand[-1]),
+                                            False, status, "shifted")
+            except Exception:  # noqa: BLE001
+                pass
+        self._last, self._age = None, 0
+        self._guess = np.r_[np.zeros(2 * self.N), 0.5]
+        self._lam_g, self._lam_x = np.zeros(self.n_g), np.zeros(2 * self.N + 1)
+        return TrackingSolution(braking_torque(x, self.p, self.dt, self.torque_bound), np.zeros((self.N, 2)), 0.5,
+                                False, status, "brake")
+
+
+def braking_torque(x: np.ndarray, p: RobotParams, dt: float, bound: float) -> np.ndarray:
+    """Torques (2,) [N·m] that bring the wheels toward rest within one step, τ = M̄(−Φ/dt) + C̄Φ, clipped
+    to ±``bound``."""
+    phi = np.asarray(x, float)[3:5]
+    _, w = body_velocity(phi[0], phi[1], p)
+    tau = (p.M_bar @ (-phi / dt) + p.c_bar * w * np.array([phi[1], -phi[0]])) / p.N_g
+    return np.clip(tau, -bound, bound)
+
+
+def _tracking_state_terms(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], p: RobotParams,
+                          cos: Any, sin: Any) -> tuple[Any, Any, Any, Any]:
+    """(e_x, e_y, ė_x, ė_y) in plain scalar arithmetic (floats or CasADi)."""
+    k, half_r, D = p.r_over_2b, 0.5 * p.r, p.D
+    c, s = cos(x[2]), sin(x[2])
+    v, w = half_r * (x[3] + x[4]), k * (x[3] - x[4])
+    dx, dy = y_d[0] - x[0], y_d[1] - x[1]
+    e0, e1 = c * dx + s * dy, -s * dx + c * dy
+    return e0, e1, w * e1 + (c * yd_dot[0] + s * yd_dot[1]) - v, -w * e0 + (-s * yd_dot[0] + c * yd_dot[1]) - D * w

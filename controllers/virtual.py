@@ -1,0 +1,64 @@
+"""Virtual layer (§4.4.1, recipe §4 step 4): one virtual offset-point unicycle per robot, driven
+by the formation layer's velocity reference.
+
+The reference Ṗ̃ (world frame, m/s) is turned into unicycle commands with the *virtual* heading θ_v,
+``v = cos θ_v ẋ + sin θ_v ẏ``, ``ω = (−sin θ_v ẋ + cos θ_v ẏ)/D`` (the inverse of Eq. 28 at the look-ahead
+point), and the virtual unicycle is integrated over dt with the simulator's own kinematic step
+(:class:`formation_env.dynamics.BatchIntegrator`). On the ``kinematic`` plant the robot is driven
+with these (v, ω) and so follows the virtual unicycle exactly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from formation_env.dynamics import BatchIntegrator, kinematic_rates
+from formation_env.params import RobotParams
+
+__all__ = ["VIRTUAL_OFFSET", "VirtualUnicycle"]
+
+VIRTUAL_OFFSET: float = 0.11
+"""Look-ahead offset D of the virtual unicycle [m] (recipe §4 step 4)."""
+
+
+class VirtualUnicycle:
+    """The virtual follower of one robot.
+
+    Parameters
+    ----------
+    dt : step [s]
+    offset : look-ahead distance D [m]
+    native : use the compiled simulator step (falls back to the CasADi VM)
+    """
+
+    def __init__(self, dt: float, offset: float = VIRTUAL_OFFSET, native: bool = True) -> None:
+        if not offset > 0:
+            raise ValueError(f"the virtual unicycle's offset must be positive, got {offset!r}")
+        self.dt = float(dt)
+        self.offset = float(offset)
+        self._integrator = BatchIntegrator("kinematic", RobotParams(), self.dt, offset=self.offset,
+                                           native=native, threads=1)
+        self.state = np.zeros(3)
+
+    def reset(self, pose: np.ndarray) -> None:
+        """Start at ``pose`` ``[x, y, θ]`` (point C) [m, m, rad]."""
+        self.state = np.asarray(pose, dtype=float).reshape(3).copy()
+
+    def commands(self, velocity: np.ndarray) -> np.ndarray:
+        """Unicycle commands ``[v, ω]`` [m/s, rad/s] that give point C the world velocity ``velocity`` (2,)."""
+        c, s = math.cos(self.state[2]), math.sin(self.state[2])
+        xd, yd = float(velocity[0]), float(velocity[1])
+        return np.array([c * xd + s * yd, (-s * xd + c * yd) / self.offset])
+
+    def step(self, velocity: np.ndarray) -> np.ndarray:
+        """Drive the virtual unicycle with reference ``velocity`` (2,) for dt; returns the ``[v, ω]`` used."""
+        u = self.commands(velocity)
+        self.state = self._integrator.step(self.state[None, :], u[None, :])[0]
+        return u
+
+    def point_velocity(self, u: np.ndarray) -> np.ndarray:
+        """World velocity (2,) of point C under commands ``u`` at the current heading [m/s]."""
+        xd, yd, _ = kinematic_rates(math.cos(self.state[2]), math.sin(self.state[2]), u[0], u[1], self.offset)
+        return np.array([xd, yd])

@@ -1,0 +1,62 @@
+"""Tracking-layer building blocks: the IO-linearising map makes the auxiliary system a double integrator."""
+
+import numpy as np
+import pytest
+
+from controllers.tracking import io_linearising_torque, output_jacobian, tracking_state
+from formation_env.dynamics import continuous_dynamics, discrete_step
+from formation_env.params import RobotParams
+
+
+def test_output_jacobian_matches_the_model():
+    p = RobotParams()
+    f = continuous_dynamics("dynamic", p)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        x = np.concatenate([rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi, 1), rng.uniform(-10, 10, 2)])
+        xdot = np.asarray(f(x, [0.0, 0.0])).ravel()
+        np.testing.assert_allclose(output_jacobian(x[2], p) @ x[3:5], xdot[:2], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_io_linearisation_gives_a_double_integrator(seed):
+    """ë of e(t) = R(θ(t))ᵀ(y_d(t) − y(t)) on the real (Lagrangian) model equals ξ, by central differences."""
+    p = RobotParams()
+    rng = np.random.default_rng(seed)
+    x0 = np.concatenate([rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi, 1), rng.uniform(-8, 8, 2)])
+    y0, yd0, ydd = rng.uniform(-1, 1, 2) + x0[:2], rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.3, 0.3, 2)
+    xi = rng.uniform(-1, 1, 2)
+    eta = tracking_state(x0, y0, yd0, p)
+    tau = io_linearising_torque(x0, eta, ydd, xi, p)
+    h = 1e-4
+    fwd, bwd = discrete_step("dynamic", p, h, substeps=1), discrete_step("dynamic", p, -h, substeps=1)
+
+    def e_at(x, t):
+        c, s = np.cos(x[2]), np.sin(x[2])
+        d = y0 + yd0 * t + 0.5 * ydd * t * t - x[:2]
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+
+    xp = np.asarray(fwd(x0, tau)).ravel()
+    xm = np.asarray(bwd(x0, tau)).ravel()
+    e0, ep, em = e_at(x0, 0.0), e_at(xp, h), e_at(xm, -h)
+    np.testing.assert_allclose(e0, eta[:2], atol=1e-12)
+    np.testing.assert_allclose((ep - em) / (2 * h), eta[2:], atol=1e-6)
+    np.testing.assert_allclose((ep - 2 * e0 + em) / h**2, xi, atol=1e-6)
+
+
+def test_scalar_expression_matches_numpy_and_casadi():
+    import casadi as ca
+
+    from controllers.tracking import io_torque_expr
+
+    p = RobotParams()
+    rng = np.random.default_rng(7)
+    xs, yd, ydd_, ydd2, xis = ca.SX.sym("x", 5), ca.SX.sym("yd", 2), ca.SX.sym("v", 2), ca.SX.sym("a", 2), ca.SX.sym("xi", 2)
+    sym = ca.Function("tau", [xs, yd, ydd_, ydd2, xis], [ca.vertcat(*io_torque_expr(
+        [xs[i] for i in range(5)], [yd[0], yd[1]], [ydd_[0], ydd_[1]], [ydd2[0], ydd2[1]], [xis[0], xis[1]], p))])
+    for _ in range(5):
+        x = np.concatenate([rng.uniform(-1, 1, 2), rng.uniform(-np.pi, np.pi, 1), rng.uniform(-8, 8, 2)])
+        y_d, v_d, a_d, xi = (rng.uniform(-1, 1, 2) for _ in range(4))
+        ref = io_linearising_torque(x, tracking_state(x, y_d, v_d, p), a_d, xi, p)
+        np.testing.assert_allclose(io_torque_expr(x, y_d, v_d, a_d, xi, p), ref, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(sym(x, y_d, v_d, a_d, xi)).ravel(), ref, rtol=1e-10, atol=1e-12)
