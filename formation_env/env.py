@@ -524,7 +524,8 @@ class FormationEnv(ParallelEnv):
                  self._pinned_col * (lp[:2] - pos), self._pinned_col * lead_shared]
         if self._n_slots:
             xd, yd, _ = kinematic_rates(cs[:, 0], cs[:, 1], vel[:, 0], vel[:, 1], self._d)  # velocity of C
-            own = np.column_stack([pos, xd, yd, offsets])
+            own = np.empty((self.n, 6))
+            own[:, :2], own[:, 2], own[:, 3], own[:, 4:] = pos, xd, yd, offsets
             rel = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
             parts.append(np.concatenate([self._nbr_static, rel], axis=2).reshape(self.n, -1))
         if self._obstacle_slots_used:

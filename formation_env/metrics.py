@@ -127,6 +127,30 @@ def robot_contacts(positions: np.ndarray, radius: float) -> np.ndarray:
         diff = positions[:, None, :] - positions[None, :, :]
         close = np.square(diff).sum(axis=2) <= (2.0 * radius) ** 2
         return close.sum(axis=1) > 1  # every robot is within range of itself
-    pairs = cKDTree(positions).query_pairs(2.0 * radius, output_type="ndarray")
-    hit[pairs.ravel()] = True
+    # Uniform grid of cells of side 2·radius: close pairs lie in the same or adjacent cells. Scan
+    # each cell against itself and four neighbours (half the neighbourhood), all robots at once.
+    reach = 2.0 * radius
+    cell = np.floor(positions / reach).astype(np.int64)
+    cell -= cell.min(axis=0)
+    width = int(cell[:, 1].max()) + 3
+    key = (cell[:, 0] + 1) * width + (cell[:, 1] + 1)
+    order = np.argsort(key, kind="stable")
+    skey, spos = key[order], positions[order]
+    found = np.zeros(n, dtype=bool)
+    index = np.arange(n)
+    for shift in (0, width - 1, width, width + 1, 1):
+        lo = np.searchsorted(skey, skey + shift, "left")
+        hi = np.searchsorted(skey, skey + shift, "right")
+        if shift == 0:
+            lo = index + 1  # pairs (i, j > i) inside a cell
+        counts = np.maximum(hi - lo, 0)
+        total = int(counts.sum())
+        if not total:
+            continue
+        first = np.repeat(index, counts)
+        second = np.repeat(lo, counts) + (np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts))
+        close = np.square(spos[first] - spos[second]).sum(axis=1) <= reach**2
+        found[first[close]] = True
+        found[second[close]] = True
+    hit[order] = found
     return hit

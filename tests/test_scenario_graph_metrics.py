@@ -184,3 +184,12 @@ def test_more_validation_edges():
         formation_env.parallel_env(scenario="case3", render_width=0)
     with pytest.raises(ValueError, match="options must be a dict"):
         formation_env.parallel_env(scenario="case3").reset(options="fast")
+
+
+@pytest.mark.parametrize("radius", [0.01, 0.05, 0.3, 2.0])
+def test_robot_contacts_grid_matches_brute_force(radius):
+    rng = np.random.default_rng(int(radius * 100))
+    pts = np.vstack([rng.uniform(-5, 5, (150, 2)), rng.normal(0.0, 0.05, (30, 2)),
+                     np.stack(np.meshgrid(np.arange(6) * 2 * radius, [0.0]), -1).reshape(-1, 2)])
+    dense = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(len(pts)) * 1e9
+    np.testing.assert_array_equal(robot_contacts(pts, radius), (dense <= 2 * radius).any(axis=1))
