@@ -1,7 +1,7 @@
 """``formation-bench``: the project's benchmarks.
 
-Sub-commands: ``throughput`` (environment speed). With no sub-command it runs ``throughput``
-with its defaults.
+Sub-commands: ``throughput`` (environment speed) and ``reproduce`` (the dissertation's tables with
+the consensus NMPC). With no sub-command it runs ``throughput`` with its defaults.
 """
 
 from __future__ import annotations
@@ -37,7 +37,28 @@ def _parser() -> argparse.ArgumentParser:
     tp.add_argument("--seed", type=int, default=0)
     tp.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    rp = sub.add_parser("reproduce", help="Tables 4, 6 and 8 with the consensus NMPC")
+    rp.add_argument("--profile", choices=("seed", "corrected"), default="seed")
+    rp.add_argument("--solver", choices=("ipopt", "fast"), default=None,
+                    help="default: ipopt for seed, fast for corrected")
+    rp.add_argument("--cases", default="1.1,1.2,2.1,2.2,3", help="comma-separated (default: all five)")
+    rp.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output directory")
+    rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    rp.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from .reproduce import ReproduceConfig, format_report, parse_cases, reproduce
+
+    cfg = ReproduceConfig(profile=args.profile, solver=args.solver, cases=tuple(parse_cases(args.cases)),
+                          figures=not args.no_figures)
+    doc = reproduce(cfg, args.out, progress=not args.quiet)
+    print("\n".join(format_report(doc)))
+    path = atomic_write_json(args.out / "reproduce.json", doc)
+    print(f"wrote {path}" + (" and the figures" if cfg.figures else ""))
+    return 0
 
 
 def _throughput(args: argparse.Namespace) -> int:
@@ -61,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv = ["throughput"]
     args = _parser().parse_args(argv)
     try:
-        return _throughput(args)
+        return _reproduce(args) if args.command == "reproduce" else _throughput(args)
     except (ValueError, OSError) as exc:
         print(f"formation-bench: error: {exc}", file=sys.stderr)
         return 2

@@ -29,3 +29,25 @@ def test_bad_arguments_exit_nonzero_without_traceback():
 def test_train_has_no_trainer_yet(capsys):
     assert train_main(["dlpc"]) == 2
     assert "not available yet" in capsys.readouterr().err
+
+
+def test_reproduce_case3_writes_json_and_figures(tmp_path, capsys):
+    assert bench_main(["reproduce", "--cases", "3", "--quiet", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "reproduce.json").read_text())
+    assert doc["profile"] == "seed" and doc["solver"] == "ipopt" and list(doc["cases"]) == ["3"]
+    rec = doc["cases"]["3"]
+    for key in ("iae", "published", "min_obstacle_distance", "d_safe", "solver_failures", "solve_ms", "wall_s"):
+        assert key in rec
+    for robot in ("robot_0", "robot_1"):
+        for axis in ("x", "y"):
+            assert abs(rec["iae"][robot][axis] - rec["published"][robot][axis]) <= 0.002
+    assert rec["min_obstacle_distance"] >= rec["d_safe"] - 1e-3 and rec["solver_failures"] == 0
+    assert rec["solve_ms"]["p95"] >= rec["solve_ms"]["median"] > 0
+    for name in ("case3_trajectories.png", "case3_errors.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+    assert "within ±0.002" in capsys.readouterr().out
+
+
+def test_reproduce_rejects_unknown_cases(capsys):
+    assert bench_main(["reproduce", "--cases", "4", "--out", "/tmp/unused"]) == 2
+    assert "unknown case" in capsys.readouterr().err

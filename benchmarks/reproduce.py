@@ -1,0 +1,134 @@
+"""Reproduction of the dissertation's Tables 4, 6 and 8 with the consensus NMPC.
+
+Each case study runs closed loop in the environment with :class:`controllers.ConsensusNMPC`; the
+tables' IAE (recipe §5) is printed beside the published values, with the closest obstacle
+approach, solver failures and the control time per robot per step.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from formation_env import make_scenario, parallel_env
+from formation_env.plots import plot_errors, plot_trajectories
+from formation_env.rollout import episode_metrics, run_episode, table_errors
+
+__all__ = ["PUBLISHED", "CASES", "ReproduceConfig", "reproduce"]
+
+logger = logging.getLogger(__name__)
+
+CASES: tuple[str, ...] = ("1.1", "1.2", "2.1", "2.2", "3")
+"""Case studies, by the dissertation's numbering (scenario ``case<number>``)."""
+
+PUBLISHED: dict[str, dict[str, tuple[float, float]]] = {
+    "1.1": {"robot_0": (2.98, 1.34), "robot_1": (2.94, 0.92), "robot_2": (0.91, 1.40)},
+    "1.2": {"robot_0": (1.92, 0.67), "robot_1": (1.97, 0.48), "robot_2": (0.49, 0.76)},
+    "2.1": {"robot_0": (2.55, 0.81), "robot_1": (2.65, 0.68), "robot_2": (0.62, 1.16)},
+    "2.2": {"robot_0": (1.81, 0.81), "robot_1": (1.92, 0.56), "robot_2": (0.44, 0.83)},
+    "3": {"robot_0": (0.024, 0.032), "robot_1": (0.026, 0.032)},
+}
+"""Published IAE (x, y) per robot: Tables 4 (cases 1.x), 6 (2.x) and 8 (case 3, NMPC)."""
+
+TOLERANCE: dict[str, float] = {"1.1": 0.02, "1.2": 0.02, "2.1": 0.02, "2.2": 0.02, "3": 0.002}
+"""Acceptance tolerance of the `seed` profile per cell (issue: ±0.02 for Tables 4/6, ±0.002 for 8)."""
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """Settings of a reproduction run.
+
+    Attributes
+    ----------
+    profile : ``"seed"`` (bug-compatible with the published code) or ``"corrected"``
+    solver : ``"ipopt"`` or ``"fast"``; None: IPOPT for ``seed``, the fast SQP for ``corrected``
+    cases : case numbers to run (subset of :data:`CASES`)
+    figures : write the PNG figures per case
+    """
+
+    profile: str = "seed"
+    solver: str | None = None
+    cases: tuple[str, ...] = CASES
+    figures: bool = True
+    solver_resolved: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        if self.profile not in ("seed", "corrected"):
+            raise ValueError(f"profile must be 'seed' or 'corrected', got {self.profile!r}")
+        if self.solver not in (None, "ipopt", "fast"):
+            raise ValueError(f"solver must be 'ipopt' or 'fast', got {self.solver!r}")
+        unknown = [c for c in self.cases if c not in CASES]
+        if unknown or not self.cases:
+            raise ValueError(f"unknown case(s) {unknown or list(self.cases)}; choose from {', '.join(CASES)}")
+        default = "ipopt" if self.profile == "seed" else "fast"
+        object.__setattr__(self, "solver_resolved", self.solver or default)
+
+
+def _run_case(case: str, cfg: ReproduceConfig, out: Path, progress: bool) -> dict[str, Any]:
+    from controllers import ConsensusNMPC
+
+    scenario = make_scenario(f"case{case}")
+    env = parallel_env(scenario=scenario)
+    policy = ConsensusNMPC(scenario, profile=cfg.profile, solver=cfg.solver_resolved)
+    t0 = time.perf_counter()
+    log = run_episode(env, policy, seed=0, progress=progress)
+    wall = time.perf_counter() - t0
+    metrics = episode_metrics(log)
+    stats = policy.statistics()
+    record = {
+        "iae": metrics["iae"],
+        "published": {a: {"x": x, "y": y} for a, (x, y) in PUBLISHED[case].items()},
+        "min_obstacle_distance": metrics["min_obstacle_distance"],
+        "d_safe": metrics["d_safe"],
+        "solver_failures": stats["failures"],
+        "rescues": stats["rescues"],
+        "solve_ms": {"median": stats["solve_ms"]["median"], "p95": stats["solve_ms"]["p95"]},
+        "wall_s": wall,
+        "collisions": metrics["collisions"],
+        "mean_consensus_error": metrics["mean_consensus_error"],
+    }
+    if cfg.figures:
+        title = f"case {case} ({cfg.profile}, {cfg.solver_resolved})"
+        plot_trajectories(log.poses[..., :2], log.leader[:, :2], scenario, title=title,
+                          path=out / f"case{case}_trajectories.png")
+        plot_errors(log.times[:-1], table_errors(log), title=title, path=out / f"case{case}_errors.png")
+    return record
+
+
+def reproduce(cfg: ReproduceConfig, out: Path, progress: bool = True) -> dict[str, Any]:
+    """Run the selected case studies; returns the ``reproduce.json`` document (see the README)."""
+    cases = {}
+    for case in cfg.cases:
+        cases[case] = _run_case(case, cfg, out, progress)
+        logger.info("case %s done in %.1f s", case, cases[case]["wall_s"])
+    return {"profile": cfg.profile, "solver": cfg.solver_resolved, "cases": cases}
+
+
+def format_report(doc: dict[str, Any]) -> list[str]:
+    """Human-readable lines: per case, IAE beside the published values and the run's figures."""
+    lines = [f"profile {doc['profile']}, solver {doc['solver']}"]
+    for case, rec in doc["cases"].items():
+        tol = TOLERANCE[case] if doc["profile"] == "seed" else None
+        lines.append("")
+        lines.append(f"case {case}: closest obstacle approach {rec['min_obstacle_distance']:.4f} m "
+                     f"(d_safe {rec['d_safe']:.2f}), solver failures {rec['solver_failures']}, "
+                     f"control {rec['solve_ms']['median']:.2f} / {rec['solve_ms']['p95']:.2f} ms per robot-step "
+                     f"(median / p95), {rec['wall_s']:.1f} s")
+        lines.append(f"  {'robot':<8} {'IAE x':>8} {'pub.':>6} {'IAE y':>8} {'pub.':>6}" + ("   within ±" + str(tol)
+                                                                                         if tol else ""))
+        for agent, iae in rec["iae"].items():
+            px, py = rec["published"][agent]["x"], rec["published"][agent]["y"]
+            ok = ""
+            if tol is not None:
+                ok = "   yes" if abs(iae["x"] - px) <= tol and abs(iae["y"] - py) <= tol else "   NO"
+            lines.append(f"  {agent:<8} {iae['x']:>8.4f} {px:>6.3f} {iae['y']:>8.4f} {py:>6.3f}{ok}")
+    return lines
+
+
+def parse_cases(text: str) -> Sequence[str]:
+    """``"1.1,3"`` → ``("1.1", "3")``."""
+    return tuple(c.strip() for c in text.split(",") if c.strip())
