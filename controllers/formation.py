@@ -28,6 +28,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .cbf import dtcbf_chain
 from .config import NMPCConfig
 from .solve import CheckedSolves
 
@@ -185,15 +186,10 @@ class FormationProblem(CheckedSolves):
         start = pos
         for k in range(max(n_cbf_nodes, n_box_nodes)):
             if k < n_cbf_nodes:
-                prev_h = [ca.norm_2(start - obs[:2, j]) - obs[2, j] for j in range(m_obs)]
-                for s in range(1, ns + 1):
-                    p_s = start + (s / ns) * dt * vel[k]
-                    for j in range(m_obs):
-                        h_s = ca.norm_2(p_s - obs[:2, j]) - obs[2, j]
-                        blocks.append(h_s - (1.0 - gam) * prev_h[j])
-                        prev_h[j] = h_s
-                        lbg.append(0.0)
-                        ubg.append(ca.inf)
+                conds = dtcbf_chain(start, start + dt * vel[k], obs, m_obs, ns, gam)
+                blocks += conds
+                lbg += [0.0] * len(conds)
+                ubg += [ca.inf] * len(conds)
                 start = start + dt * vel[k]
             if k < n_box_nodes:
                 blocks.append(vel[k])

@@ -28,6 +28,7 @@ import numpy as np
 from formation_env.dynamics import body_velocity, discrete_step, kinematic_rates
 from formation_env.params import RobotParams
 
+from .cbf import dtcbf_chain
 from .config import NMPCConfig
 from .solve import CheckedSolves
 
@@ -192,15 +193,10 @@ class TrackingProblem(CheckedSolves):
         x_next = discrete_step("dynamic", params, dt)(x, tau)
         g, lbg, ubg = [tau], [-self.torque_bound] * 2, [self.torque_bound] * 2
         ns = config.cbf_substeps
-        h_prev = [ca.norm_2(x[:2] - obs[:2, j]) - obs[2, j] for j in range(m_obs)]
-        for s in range(1, ns + 1):
-            p_s = x[:2] + (s / ns) * (x_next[:2] - x[:2])
-            for j in range(m_obs):
-                h_s = ca.norm_2(p_s - obs[:2, j]) - obs[2, j]
-                g.append(h_s - (1.0 - gam) * h_prev[j])
-                h_prev[j] = h_s
-                lbg.append(0.0)
-                ubg.append(ca.inf)
+        conds = dtcbf_chain(x[:2], x_next[:2], obs, m_obs, ns, gam)
+        g += conds
+        lbg += [0.0] * len(conds)
+        ubg += [ca.inf] * len(conds)
         z = ca.vertcat(ca.vec(xi), gam)
         gexpr = ca.vertcat(*g)
         nlp = {"x": z, "p": par, "f": cost, "g": gexpr}
