@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--cases", default="1.1,1.2,2.1,2.2,3", help="comma-separated (default: all five)")
     rp.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output directory")
     rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    rp.add_argument("--timing", action="store_true",
+                    help="also time every profile × solver on the same cases and write timing.json")
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
 
@@ -58,6 +60,12 @@ def _reproduce(args: argparse.Namespace) -> int:
     print("\n".join(format_report(doc)))
     path = atomic_write_json(args.out / "reproduce.json", doc)
     print(f"wrote {path}" + (" and the figures" if cfg.figures else ""))
+    if args.timing:
+        from .reproduce import format_timing, timing_comparison
+
+        timing = timing_comparison(cfg.cases, args.out, progress=not args.quiet)
+        print("\n".join(format_timing(timing)))
+        print(f"wrote {atomic_write_json(args.out / 'timing.json', timing)}")
     return 0
 
 

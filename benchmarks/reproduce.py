@@ -108,6 +108,35 @@ def reproduce(cfg: ReproduceConfig, out: Path, progress: bool = True) -> dict[st
     return {"profile": cfg.profile, "solver": cfg.solver_resolved, "cases": cases}
 
 
+def timing_comparison(cases: Sequence[str], out: Path, progress: bool = True) -> dict[str, Any]:
+    """Control time per robot per step of every profile × solver on the same cases, in one run.
+
+    Returns ``{"configs": [{"profile", "solver", "cases": {case: {"median", "p95"}}}, ...],
+    "speedup": {case: median(seed+ipopt) / median(corrected+fast)}}`` (times in ms).
+    """
+    configs = []
+    for profile, solver in (("seed", "ipopt"), ("seed", "fast"), ("corrected", "ipopt"), ("corrected", "fast")):
+        cfg = ReproduceConfig(profile=profile, solver=solver, cases=tuple(cases), figures=False)
+        doc = reproduce(cfg, out, progress)
+        configs.append({"profile": profile, "solver": solver,
+                        "cases": {c: rec["solve_ms"] for c, rec in doc["cases"].items()}})
+    base, fast = configs[0]["cases"], configs[3]["cases"]
+    return {"configs": configs, "speedup": {c: base[c]["median"] / fast[c]["median"] for c in cases}}
+
+
+def format_timing(doc: dict[str, Any]) -> list[str]:
+    """Lines of the timing table (median / p95 ms per robot per step) and the speed-up."""
+    cases = list(doc["speedup"])
+    lines = ["control time per robot per step, ms (median / p95)",
+             f"  {'profile':<10} {'solver':<6} " + " ".join(f"{'case ' + c:>15}" for c in cases)]
+    for cfg in doc["configs"]:
+        cells = " ".join(f"{cfg['cases'][c]['median']:>7.2f} / {cfg['cases'][c]['p95']:<5.2f}" for c in cases)
+        lines.append(f"  {cfg['profile']:<10} {cfg['solver']:<6} {cells}")
+    lines.append("  speed-up corrected+fast vs seed+ipopt: " +
+                 ", ".join(f"case {c} {r:.1f}×" for c, r in doc["speedup"].items()))
+    return lines
+
+
 def format_report(doc: dict[str, Any]) -> list[str]:
     """Human-readable lines: per case, IAE beside the published values and the run's figures."""
     lines = [f"profile {doc['profile']}, solver {doc['solver']}"]

@@ -51,3 +51,14 @@ def test_reproduce_case3_writes_json_and_figures(tmp_path, capsys):
 def test_reproduce_rejects_unknown_cases(capsys):
     assert bench_main(["reproduce", "--cases", "4", "--out", "/tmp/unused"]) == 2
     assert "unknown case" in capsys.readouterr().err
+
+
+def test_reproduce_timing_compares_all_configurations(tmp_path, capsys):
+    assert bench_main(["reproduce", "--cases", "3", "--quiet", "--no-figures", "--timing", "--out", str(tmp_path)]) == 0
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    assert [(c["profile"], c["solver"]) for c in timing["configs"]] == [
+        ("seed", "ipopt"), ("seed", "fast"), ("corrected", "ipopt"), ("corrected", "fast")]
+    ratio = timing["configs"][0]["cases"]["3"]["median"] / timing["configs"][3]["cases"]["3"]["median"]
+    assert timing["speedup"]["3"] == ratio and ratio > 0
+    assert not list(tmp_path.glob("*.png"))
+    assert "speed-up corrected+fast vs seed+ipopt" in capsys.readouterr().out
