@@ -29,7 +29,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,6 +37,10 @@ from formation_env._io import atomic_path, atomic_write_json
 from formation_env.env import FormationEnv
 from formation_env.registry import resolve_scenario
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from stable_baselines3.common.vec_env import VecEnv
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainResult", "evaluate", "make_env", "make_vec_env",
            "plot_learning_curve", "train", "zero_action_policy"]
@@ -173,7 +177,7 @@ def make_env(cfg: PPOConfig) -> FormationEnv:
     return FormationEnv(cfg.scenario, start_noise=cfg.start_noise, heading_noise=cfg.heading_noise, threads=1)
 
 
-def make_vec_env(cfg: PPOConfig):
+def make_vec_env(cfg: PPOConfig) -> VecEnv:
     """The seeded, vectorised training env: every robot of ``n_envs`` copies is one sub-env."""
     import supersuit as ss
 
@@ -213,6 +217,8 @@ class PPOPolicy:
         from stable_baselines3 import PPO
 
         path = Path(path)
+        if not path.exists() and path.with_suffix(".zip").is_file():
+            path = path.with_suffix(".zip")  # SB3 saves "name" as "name.zip"
         if not path.exists():
             raise FileNotFoundError(f"PPO model file not found: {path}")
         if not path.is_file():
@@ -427,6 +433,7 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
 
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.torch_threads)
+    vec = None
     try:
         set_random_seed(cfg.seed)  # Python, numpy and torch; never PPO(seed=...) on this env
         vec = make_vec_env(cfg)
@@ -437,10 +444,11 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
                     policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu", verbose=0)
         model.learn(total_timesteps=cfg.timesteps, callback=_make_callback(cfg, eval_env, record, progress, t0))
         _save_model(model, cfg.out / "last_model.zip")
-        vec.close()
     finally:
         torch.set_num_threads(threads)
-    eval_env.close()
+        if vec is not None:
+            vec.close()
+        eval_env.close()
 
     record["wall_time_s"] = time.perf_counter() - t0
     record["finished"] = True
@@ -454,7 +462,7 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
 
 
 # ---------------------------------------------------------------------------------- learning curve
-def plot_learning_curve(record: dict, path: str | Path | None = None):
+def plot_learning_curve(record: dict, path: str | Path | None = None) -> Figure:
     """Two panels against timesteps: evaluation mean consensus error and evaluation return.
 
     ``record`` is the content of ``evaluations.json``; the zero-action reference is drawn dashed and

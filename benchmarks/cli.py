@@ -63,7 +63,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     if args.timing:
         from .reproduce import format_timing, timing_comparison
 
-        timing = timing_comparison(cfg.cases, args.out, progress=not args.quiet)
+        timing = timing_comparison(cfg.cases, args.out, progress=not args.quiet, done=doc)
         print("\n".join(format_timing(timing)))
         print(f"wrote {atomic_write_json(args.out / 'timing.json', timing)}")
     return 0

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 from formation_env import make_scenario, parallel_env
@@ -25,16 +26,16 @@ logger = logging.getLogger(__name__)
 CASES: tuple[str, ...] = ("1.1", "1.2", "2.1", "2.2", "3")
 """Case studies, by the dissertation's numbering (scenario ``case<number>``)."""
 
-PUBLISHED: dict[str, dict[str, tuple[float, float]]] = {
+PUBLISHED: Mapping[str, Mapping[str, tuple[float, float]]] = MappingProxyType({
     "1.1": {"robot_0": (2.98, 1.34), "robot_1": (2.94, 0.92), "robot_2": (0.91, 1.40)},
     "1.2": {"robot_0": (1.92, 0.67), "robot_1": (1.97, 0.48), "robot_2": (0.49, 0.76)},
     "2.1": {"robot_0": (2.55, 0.81), "robot_1": (2.65, 0.68), "robot_2": (0.62, 1.16)},
     "2.2": {"robot_0": (1.81, 0.81), "robot_1": (1.92, 0.56), "robot_2": (0.44, 0.83)},
     "3": {"robot_0": (0.024, 0.032), "robot_1": (0.026, 0.032)},
-}
+})
 """Published IAE (x, y) per robot: Tables 4 (cases 1.x), 6 (2.x) and 8 (case 3, NMPC)."""
 
-TOLERANCE: dict[str, float] = {"1.1": 0.02, "1.2": 0.02, "2.1": 0.02, "2.2": 0.02, "3": 0.002}
+TOLERANCE: Mapping[str, float] = MappingProxyType({"1.1": 0.02, "1.2": 0.02, "2.1": 0.02, "2.2": 0.02, "3": 0.002})
 """Acceptance tolerance of the `seed` profile per cell (issue: ±0.02 for Tables 4/6, ±0.002 for 8)."""
 
 
@@ -108,16 +109,22 @@ def reproduce(cfg: ReproduceConfig, out: Path, progress: bool = True) -> dict[st
     return {"profile": cfg.profile, "solver": cfg.solver_resolved, "cases": cases}
 
 
-def timing_comparison(cases: Sequence[str], out: Path, progress: bool = True) -> dict[str, Any]:
+def timing_comparison(cases: Sequence[str], out: Path, progress: bool = True,
+                      done: dict[str, Any] | None = None) -> dict[str, Any]:
     """Control time per robot per step of every profile × solver on the same cases, in one run.
+
+    ``done``: a :func:`reproduce` document of this run whose profile and solver need not run again.
 
     Returns ``{"configs": [{"profile", "solver", "cases": {case: {"median", "p95"}}}, ...],
     "speedup": {case: median(seed+ipopt) / median(corrected+fast)}}`` (times in ms).
     """
     configs = []
     for profile, solver in (("seed", "ipopt"), ("seed", "fast"), ("corrected", "ipopt"), ("corrected", "fast")):
-        cfg = ReproduceConfig(profile=profile, solver=solver, cases=tuple(cases), figures=False)
-        doc = reproduce(cfg, out, progress)
+        if done is not None and (done["profile"], done["solver"]) == (profile, solver):
+            doc = done
+        else:
+            doc = reproduce(ReproduceConfig(profile=profile, solver=solver, cases=tuple(cases), figures=False),
+                            out, progress)
         configs.append({"profile": profile, "solver": solver,
                         "cases": {c: rec["solve_ms"] for c, rec in doc["cases"].items()}})
     base, fast = configs[0]["cases"], configs[3]["cases"]

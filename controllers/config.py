@@ -218,7 +218,7 @@ class SolverConfig:
         if (backend or self.backend) == "ipopt":
             opts: dict[str, Any] = {f"ipopt.{k}": v for k, v in SEED_IPOPT_OPTIONS.items()}
             opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
-                         "error_on_fail": False, "calc_lam_p": False})
+                         "error_on_fail": False, "calc_lam_p": False, "show_eval_warnings": False})
             if profile == "corrected":
                 opts["ipopt.warm_start_init_point"] = "yes"
             plugin = "ipopt"
@@ -237,6 +237,7 @@ class SolverConfig:
                 "tol_du": 1e-8,
                 "error_on_fail": False,
                 "calc_lam_p": False,
+                "show_eval_warnings": False,
             }
             plugin = "sqpmethod"
         if not rescue:
@@ -315,6 +316,10 @@ class NMPCConfig:
         unknown = sorted(set(overrides) - known)
         if unknown:
             raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known | {'solver_options', 'hessian', 'rescue'})}")
+        if profile != "seed" and overrides.get("stale_speed_term"):
+            raise ValueError("stale_speed_term=True applies to the 'seed' profile only")
+        if solver == "ipopt" and hessian != "gauss-newton":
+            raise ValueError(f"hessian={hessian!r} applies to the 'fast' solver only (IPOPT uses the exact Hessian)")
         base = cls(profile=profile, solver=SolverConfig(solver, hessian, solver_options, rescue),
                    formation=FormationWeights.for_scenario(plant))
         return replace(base, **overrides)

@@ -27,6 +27,8 @@ from formation_env.dynamics import body_velocity
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
+from formation_env.env import OBS_LEADER, OBS_OWN
+
 from .channel import Message, MessageChannel
 from .config import NMPCConfig
 from .formation import FormationProblem, FormationSolution, consensus_terms
@@ -39,7 +41,8 @@ logger = logging.getLogger(__name__)
 
 # observation layout (formation_env.env): own block and leader block
 _POS, _CS, _OFFSET = slice(0, 2), slice(2, 4), slice(6, 8)
-_LEADER_MASK, _LEADER_REL, _LEADER_VEL = 10, slice(12, 14), slice(16, 18)
+_LEADER_MASK, _LEADER_REL, _LEADER_VEL = OBS_OWN, slice(OBS_OWN + 2, OBS_OWN + 4), slice(OBS_OWN + 6, OBS_OWN + 8)
+_MIN_OBS = OBS_OWN + OBS_LEADER
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,8 @@ class RobotController:
                                           name=f"formation_{index}")
         self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_OFFSET, native=native)
         self.plant = plant
+        # kinematic plant: the robot *is* its virtual unicycle, so the latter obeys the action bounds too
+        self._virtual_bound = scenario.bounds.action_high("kinematic") if plant == "kinematic" else None
         self.params = scenario.robot
         self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
                                         name=f"tracking_{index}") if plant == "dynamic" else None
@@ -152,7 +157,7 @@ class RobotController:
         else:
             sol = self.formation.solve(data)
         velocity = sol.velocity
-        u = self.virtual.step(velocity)
+        u = self.virtual.step(velocity, self._virtual_bound)
         results = [("formation", sol)]
         if self.tracking is not None:
             # reference acceleration: a_k = 0.8·(ẏ_d,k − ẏ_d,k−1)/dt + 0.2·a_{k−1} (recipe §2)
@@ -241,12 +246,18 @@ class ConsensusNMPC:
         missing = [a for a in self.agents if a not in observations]
         if missing:
             raise ValueError(f"missing observation(s) for {missing[:5]}")
-        obs = [np.asarray(observations[a]) for a in self.agents]
+        obs = [np.asarray(observations[a], dtype=float) for a in self.agents]
+        for a, o in zip(self.agents, obs):  # validate everything before any message is posted
+            if o.ndim != 1 or o.size < _MIN_OBS:
+                raise ValueError(f"observation of {a} must be a vector of at least {_MIN_OBS} values "
+                                 f"(the env's layout), got shape {o.shape}")
+            if not np.isfinite(o).all():
+                raise ValueError(f"observation of {a} contains NaN or inf")
         step = self._step
         for c, o in zip(self.controllers, obs):
             self.channel.post(c.message(o, step))
         self.channel.exchange()
-        # the solvers meet the input bounds to their constraint tolerance (~1e-8): clip that round-off
+        # the tracking solver meets the torque bounds to its constraint tolerance (~1e-8): clip that round-off
         high = self._action_high
         actions = {a: np.clip(c.act(o, self.channel.inbox(c.index), step), -high, high)
                    for a, c, o in zip(self.agents, self.controllers, obs)}
@@ -272,7 +283,8 @@ class ConsensusNMPC:
 
         Returns ``{"solve_ms": {"median", "p95", "max"}, "failures", "rescues", "fallbacks",
         "robots": {agent: {...}}}`` (``rescues``: fast solves that failed and IPOPT then solved);
-        the time is one robot's whole control step (formation solve and virtual layer).
+        the time is one robot's whole control step (formation solve, virtual layer and, on the
+        dynamic plant, the tracking solve).
         """
         def summary(t: np.ndarray) -> dict[str, float]:
             if t.size == 0:

@@ -52,9 +52,15 @@ class VirtualUnicycle:
         xd, yd = float(velocity[0]), float(velocity[1])
         return np.array([c * xd + s * yd, (-s * xd + c * yd) / self.offset])
 
-    def step(self, velocity: np.ndarray) -> np.ndarray:
-        """Drive the virtual unicycle with reference ``velocity`` (2,) for dt; returns the ``[v, ω]`` used."""
+    def step(self, velocity: np.ndarray, bound: np.ndarray | None = None) -> np.ndarray:
+        """Drive the virtual unicycle with reference ``velocity`` (2,) for dt; returns the ``[v, ω]`` used.
+
+        ``bound`` (2,): symmetric limits of (v, ω) — on the kinematic plant the robot's action bounds,
+        so that the virtual unicycle and the robot it commands stay identical.
+        """
         u = self.commands(velocity)
+        if bound is not None:
+            u = np.clip(u, -bound, bound)
         self.state = self._integrator.step(self.state[None, :], u[None, :])[0]
         return u
 

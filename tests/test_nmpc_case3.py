@@ -105,3 +105,34 @@ def test_seed_without_the_case3_bug_matches_the_recipe():
     got = [m["iae"][a][axis] for a in ("robot_0", "robot_1") for axis in ("x", "y")]
     np.testing.assert_allclose(got, [0.0272, 0.0322, 0.0298, 0.0312], atol=1e-4)
     assert ctl.failures == 0 and m["min_obstacle_distance"] >= m["d_safe"] - 1e-3
+
+
+def test_kinematic_commands_respect_the_bounds_and_the_robot_follows_its_virtual_unicycle():
+    """A start far off the formation asks for more than ±10 rad/s: the virtual unicycle is bounded
+    like the robot, so both stay identical (no silent clipping by the env)."""
+    from controllers import ConsensusNMPC
+    from formation_env import FormationEnv
+    from formation_env.rollout import run_episode
+
+    env = FormationEnv("case3", start_noise=1.0, heading_noise=1.5, max_cycles=60)
+    policy = ConsensusNMPC("case3", profile="corrected", solver="fast", record=True)
+    log = run_episode(env, policy, seed=0)
+    assert not log.saturated.any()
+    gap = np.abs(log.poses[-1, :, :2] - np.array([c.virtual.state[:2] for c in policy.controllers])).max()
+    assert gap < 1e-6  # the virtual unicycle starts at the float32 observation of the pose
+
+
+def test_bad_observation_raises_cleanly_and_the_policy_keeps_working():
+    from controllers import ConsensusNMPC
+    from formation_env import FormationEnv
+
+    env = FormationEnv("case3")
+    obs, _ = env.reset(seed=0)
+    policy = ConsensusNMPC("case3", profile="corrected", solver="fast")
+    bad = dict(obs, robot_1=obs["robot_1"][:1])
+    with pytest.raises(ValueError, match="robot_1"):
+        policy.act(bad)
+    with pytest.raises(ValueError, match="NaN"):
+        policy.act(dict(obs, robot_0=np.full_like(obs["robot_0"], np.nan)))
+    actions = policy.act(obs)
+    assert set(actions) == {"robot_0", "robot_1"}
