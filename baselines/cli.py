@@ -1,7 +1,7 @@
 """``formation-train``: training of the learned controllers.
 
-Sub-commands: ``ppo`` (a PPO policy shared by every robot, through SuperSuit and stable-baselines3).
-``dlpc`` is planned and exits with status 2 and a message. Bad input (an unknown scenario, a malformed
+Sub-commands: ``ppo`` (a PPO policy shared by every robot, through SuperSuit and stable-baselines3)
+and ``dlpc`` (the DLPC online learner run over randomised episodes with shared weights). Bad input (an unknown scenario, a malformed
 scenario file, a non-positive budget, …) ends with one ``formation-train: error: …`` line and status 2.
 """
 
@@ -45,7 +45,16 @@ def _parser() -> argparse.ArgumentParser:
     ppo.add_argument("--eval-episodes", type=int, metavar="E", dest="eval_episodes",
                      help=f"episodes per evaluation, seeds {d['eval_seed']}… (default {d['eval_episodes']})")
     ppo.add_argument("--quiet", action="store_true", help="no progress bar")
-    sub.add_parser("dlpc", help="DLPC trainer (not available yet)", add_help=False)
+    dl = sub.add_parser("dlpc", help="DLPC: online actor-critic over randomised episodes, shared weights",
+                        description="Train shared DLPC weights; writes one checkpoint (atomically, after "
+                                    "every episode) to --out.")
+    dl.add_argument("--scenario", required=True, metavar="NAME|FILE",
+                    help="registered scenario name (case1.1 … case3) or TOML scenario file")
+    dl.add_argument("--episodes", type=int, default=20, metavar="E", help="training episodes (default 20)")
+    dl.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the weights and episodes (default 0)")
+    dl.add_argument("--out", type=Path, metavar="PATH", help="checkpoint path (default out/dlpc/<scenario>.dlpc)")
+    dl.add_argument("--resume", type=Path, metavar="PATH", help="continue from this checkpoint")
+    dl.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -77,22 +86,40 @@ def _ppo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dlpc(args: argparse.Namespace) -> int:
+    import torch
+
+    from .dlpc.train import train
+
+    torch.set_num_threads(1)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be positive, got {args.episodes}")
+    result = train(args.scenario, episodes=args.episodes, seed=args.seed, out=args.out, resume=args.resume,
+                   progress=not args.quiet)
+    print(f"DLPC: {result.episodes} episodes, {result.training_steps:,} control steps; last episode: mean "
+          f"consensus error {result.last_mean_consensus_error:.4f} m; Γ_a max {result.gamma_a_max:.3g}, "
+          f"Γ_c max {result.gamma_c_max:.3g}; retries {result.retries}, re-initialisations {result.reinitialisations}")
+    if result.last_iae:
+        print(f"  last IAE per robot: {_fmt_iae({'iae': result.last_iae})}")
+    print(f"wrote {result.checkpoint}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``formation-train``; returns the exit status."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     parser = _parser()
-    args, extra = parser.parse_known_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        args, extra = parser.parse_known_args(list(sys.argv[1:] if argv is None else argv))
+    except SystemExit as exc:  # argparse already printed its one-line usage error (or --help)
+        return exc.code if isinstance(exc.code, int) else 2
     if args.trainer is None:
-        print(f"{PROG}: error: choose a trainer: ppo (dlpc is not available yet); see {PROG} --help",
-              file=sys.stderr)
-        return 2
-    if args.trainer == "dlpc":
-        print(f"{PROG}: error: trainer 'dlpc' is not available yet (planned); use 'ppo'", file=sys.stderr)
+        print(f"{PROG}: error: choose a trainer: ppo or dlpc; see {PROG} --help", file=sys.stderr)
         return 2
     if extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
-        return _ppo(args)
+        return _dlpc(args) if args.trainer == "dlpc" else _ppo(args)
     except (ValueError, OSError) as exc:
         message = " ".join(str(exc).split())  # one line, whatever the exception text holds
         print(f"{PROG}: error: {message}", file=sys.stderr)

@@ -1,7 +1,7 @@
 """``formation-bench``: the project's benchmarks.
 
-Sub-commands: ``throughput`` (environment speed) and ``reproduce`` (the dissertation's tables with
-the consensus NMPC). With no sub-command it runs ``throughput`` with its defaults.
+Sub-commands: ``throughput`` (environment speed), ``reproduce`` (the dissertation's tables with
+the consensus NMPC) and ``scale`` (a controller's time per robot and memory at large team sizes). With no sub-command it runs ``throughput`` with its defaults.
 """
 
 from __future__ import annotations
@@ -48,7 +48,36 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--timing", action="store_true",
                     help="also time every profile × solver on the same cases and write timing.json")
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    sc = sub.add_parser("scale", help="µs per robot per control step and peak RSS of a controller")
+    sc.add_argument("--controller", choices=("dlpc",), default="dlpc")
+    sc.add_argument("--robots", type=_int_list, default=(100, 1000, 10000),
+                    help="team sizes (default 100,1000,10000)")
+    sc.add_argument("--graph", choices=("ring", "random"), default="ring")
+    sc.add_argument("--steps", type=int, default=20, help="timed control steps per size (default 20)")
+    sc.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    sc.add_argument("--seed", type=int, default=0)
+    sc.add_argument("--closed-form", action="store_true",
+                    help="closed-form Jacobians instead of torch.func (same values, faster)")
+    sc.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
+    sc.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
+
+
+def _scale(args: argparse.Namespace) -> int:
+    from .scale import ScaleConfig, measure_scale
+
+    cfg = ScaleConfig(controller=args.controller, robots=args.robots, graph=args.graph, steps=args.steps,
+                      threads=args.threads, seed=args.seed, autodiff=not args.closed_form)
+    doc = measure_scale(cfg, progress=not args.quiet)
+    print(f"{'robots':>8} {'µs/robot/step median':>21} {'p95':>9} {'s/step':>8} {'peak RSS MB':>12}")
+    for r in doc["results"]:
+        u = r["us_per_robot_step"]
+        print(f"{r['robots']:>8} {u['median']:>21.2f} {u['p95']:>9.2f} {r['s_per_step_median']:>8.3f} "
+              f"{r['peak_rss_mb']:>12.0f}")
+    path = atomic_write_json(args.out / "scale.json", doc)
+    print(f"wrote {path}")
+    return 0
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -90,8 +119,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv = ["throughput"]
     args = _parser().parse_args(argv)
     try:
+        if args.command == "scale":
+            return _scale(args)
         return _reproduce(args) if args.command == "reproduce" else _throughput(args)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:
         print(f"formation-bench: error: {exc}", file=sys.stderr)
         return 2
 

@@ -26,9 +26,9 @@ def test_bad_arguments_exit_nonzero_without_traceback():
     assert "Traceback" not in proc.stderr and "--robots" in proc.stderr
 
 
-def test_train_has_no_trainer_yet(capsys):
+def test_train_dlpc_requires_a_scenario(capsys):
     assert train_main(["dlpc"]) == 2
-    assert "not available yet" in capsys.readouterr().err
+    assert "--scenario" in capsys.readouterr().err
 
 
 def test_reproduce_case3_writes_json_and_figures(tmp_path, capsys):

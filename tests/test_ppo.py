@@ -249,4 +249,4 @@ def test_trainer_choice(capsys):
     assert train_main([]) == 2
     assert "choose a trainer" in capsys.readouterr().err
     assert train_main(["dlpc", "--anything"]) == 2
-    assert "not available yet" in capsys.readouterr().err
+    assert "--scenario" in capsys.readouterr().err

@@ -1,0 +1,23 @@
+"""DLPC: distributed learning-based predictive control (Zhang et al., T-RO 2025), batched in PyTorch.
+
+See ``docs/dlpc.md``. Public API: :class:`DLPCController`, :class:`DLPCConfig`,
+:func:`save_checkpoint`, :func:`load_checkpoint`, :func:`train`, :data:`PRETRAINED_CASE3`.
+"""
+
+from pathlib import Path
+
+from .checkpoint import FORMAT_VERSION, load_checkpoint, save_checkpoint
+from .config import DLPCConfig
+from .controller import DLPCController
+
+PRETRAINED_CASE3 = Path(__file__).with_name("pretrained") / "case3.dlpc"
+"""Checkpoint trained on case3 with ``formation-train dlpc --scenario case3`` (see docs/dlpc.md)."""
+
+__all__ = ["DLPCController", "DLPCConfig", "save_checkpoint", "load_checkpoint", "FORMAT_VERSION",
+           "PRETRAINED_CASE3", "train"]
+
+
+def train(*args, **kwargs):
+    from .train import train as _train
+
+    return _train(*args, **kwargs)

@@ -1,0 +1,131 @@
+"""Hyperparameters of DLPC: one frozen dataclass, the paper's defaults, derived values computed."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["DLPCConfig"]
+
+JACOBIANS = ("exact", "approx")
+
+
+@dataclass(frozen=True)
+class DLPCConfig:
+    """Everything that defines the DLPC learner (defaults: the paper's multi-robot example).
+
+    Attributes
+    ----------
+    horizon : prediction horizon N (predicted steps per control step)
+    gamma : discount γ
+    q, r : stage weights Q = q·I (on z_i), R = r·I₂ (on u_i = (a, ω))
+    alpha_a, alpha_c : actor and critic learning rates
+    init_scale : initial weights are U(−init_scale, init_scale), one draw shared by every robot
+    error_bound : a predicted error with a component beyond ±error_bound fails the sweep
+    max_failures : failures after which a robot's weights are re-initialised
+    jacobians : ``"exact"`` (torch.func at the predicted point) or ``"approx"`` (the linearisation
+        at the formation equilibrium, computed once per reset: our stand-in for the paper's
+        hand-derived approximations, which the description does not spell out)
+    autodiff : True: the exact Jacobians by torch.func (``jacrev`` under ``vmap``); False: the same
+        exact Jacobians in closed form (tested equal to torch.func), about 3× faster
+    safe : force-field and barrier terms on/off
+    force_radius : r_s of the force field [m]; ``force_margin``: linear extension inside r_s + margin
+    force_init : initial W_x (2×2, row-major) of the actor's force-field term
+    alpha_x, alpha_cx : learning rates of the actor's and the critic's force-field terms
+    barrier_mu, barrier_offset, barrier_range, barrier_quad : stage barrier
+        μ(−log(d − offset) + log range) for d < range (0 beyond), quadratic below ``barrier_quad``
+    input_mu : weight of the recentred input log barrier; ``input_relax``: fraction of the bound
+        beyond which it is extended quadratically
+    accel_max : bound on the acceleration input a [m/s²] (the yaw-rate bound is the scenario's)
+    enforce_monitors : shrink an update's learning rate, per robot, so that Γ_a, Γ_c ≤ monitor_cap
+        (not in the description: without it the one-sample critic diverges on case3 whenever the
+        bootstrapped target's gain γ‖F‖ exceeds 1); False: the plain rates, monitors only observed
+    monitor_cap : the bound used by ``enforce_monitors``
+    seed : seed of the weight initialisation
+
+    Derived: ``features`` is not known here (it depends on the neighbour slots K:
+    ``4 (K + 1)``); see :meth:`feature_size`.
+    """
+
+    horizon: int = 10
+    gamma: float = 0.95
+    q: float = 0.01
+    r: float = 0.005
+    alpha_a: float = 0.2
+    alpha_c: float = 0.4
+    init_scale: float = 0.5
+    error_bound: float = 5.0
+    max_failures: int = 30
+    jacobians: str = "exact"
+    autodiff: bool = True
+    safe: bool = True
+    force_radius: float = 1.0
+    force_margin: float = 0.1
+    force_init: tuple[float, float, float, float] = (0.0, 0.0, 0.1, 0.1)
+    alpha_x: float = 2e-6
+    alpha_cx: float = 1e-5
+    barrier_mu: float = 0.02
+    barrier_offset: float = 0.5
+    barrier_range: float = 10.0
+    barrier_quad: float = 0.55
+    input_mu: float = 1e-3
+    input_relax: float = 0.9
+    accel_max: float = 10.0
+    enforce_monitors: bool = True
+    monitor_cap: float = 0.99
+    seed: int = 0
+    discounts: tuple[float, ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "max_failures", "seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "seed" else 1):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name in ("gamma", "q", "r", "alpha_a", "alpha_c", "init_scale", "error_bound", "force_radius",
+                     "force_margin", "alpha_x", "alpha_cx", "barrier_mu", "barrier_offset", "barrier_range",
+                     "barrier_quad", "input_mu", "input_relax", "accel_max"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite non-negative number, got {v!r}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
+        if self.r <= 0:
+            raise ValueError(f"r must be positive, got {self.r!r}")
+        if not 0 < self.monitor_cap < 1:
+            raise ValueError(f"monitor_cap must be in (0, 1), got {self.monitor_cap!r}")
+        if not 0 < self.input_relax < 1:
+            raise ValueError(f"input_relax must be in (0, 1), got {self.input_relax!r}")
+        if self.barrier_quad <= self.barrier_offset:
+            raise ValueError("barrier_quad must exceed barrier_offset")
+        if self.jacobians not in JACOBIANS:
+            raise ValueError(f"jacobians must be one of {JACOBIANS}, got {self.jacobians!r}")
+        if len(self.force_init) != 4:
+            raise ValueError("force_init must hold 4 numbers (W_x row-major)")
+        object.__setattr__(self, "force_init", tuple(float(v) for v in self.force_init))
+        object.__setattr__(self, "discounts", tuple(self.gamma ** t for t in range(self.horizon + 1)))
+
+    @staticmethod
+    def feature_size(max_neighbours: int) -> int:
+        """Size of z_i (and of the features σ(z_i)) with K padded neighbour slots."""
+        return 4 * (max_neighbours + 1)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The init fields as plain values (JSON-able)."""
+        return {f.name: (list(getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
+                         else getattr(self, f.name)) for f in dataclasses.fields(self) if f.init}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "DLPCConfig":
+        names = {f.name for f in dataclasses.fields(cls) if f.init}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown DLPC hyperparameters: {sorted(unknown)}")
+        values = dict(data)
+        if "force_init" in values:
+            values["force_init"] = tuple(values["force_init"])
+        return cls(**values)
+
+    def with_(self, **changes: Any) -> "DLPCConfig":
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,242 @@
+"""``DLPCController``: the DLPC team as a policy of the formation env (``act(observations) -> actions``).
+
+What each robot uses: its own observation (position, heading, own (v, ω), offset Δ_i, the leader
+block when b_i > 0, the obstacle slots), its row of A and b_i, and what its in-neighbours broadcast:
+their measured and predicted states and errors and, back from its out-neighbours, the costates of
+its error (all inside :class:`~baselines.dlpc.learner.TeamLearner`, by index gathers / scatters
+along A). Robots with b_i = 0 learn the leader's heading, speed and yaw rate by a one-hop relay:
+every control step each takes the mean of its in-neighbours' previous estimates (circular mean for
+the heading); pinned robots read theirs from the leader block.
+
+Neighbour slots are put in a canonical order, by the angle (then length) of the desired offset
+Δ_j − Δ_i, so the features do not depend on how the robots are numbered.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from formation_env.registry import resolve_scenario
+from formation_env.scenario import Scenario
+
+from .checkpoint import load_checkpoint
+from .config import DLPCConfig
+from .learner import DTYPE, StepMonitor, TeamLearner, riccati_terminal_weight
+
+__all__ = ["DLPCController"]
+
+OWN, LEADER, SLOT, OBST = 10, 9, 8, 4
+
+
+class DLPCController:
+    """Distributed learning-based predictive control of a team (every robot at once, batched).
+
+    Parameters
+    ----------
+    scenario : a ``Scenario``, a registered name or a TOML path (the one the env runs)
+    weights : None (random initial weights, seeded by ``config.seed``), a checkpoint path, or a dict
+        of shared weights; loaded weights are copied to every robot (weights sharing)
+    online : learn online (the sweep at every control step); False: the actor only, frozen
+    plant : the env's plant; None: the scenario's
+    config : a ``DLPCConfig``; default: the checkpoint's, else the paper's defaults
+    max_neighbours : neighbour slots K of the env's observation (None: the largest in-degree)
+    obstacle_slots : obstacle slots M of the env's observation (the env's default 2)
+    max_restarts : sweep restarts per control step after a failure (the failure rule)
+    """
+
+    def __init__(self, scenario: Scenario | str | Path, weights: None | str | Path | dict = None,
+                 online: bool = True, plant: str | None = None, config: DLPCConfig | None = None,
+                 max_neighbours: int | None = None, obstacle_slots: int = 2, max_restarts: int = 3) -> None:
+        self.scenario = sc = resolve_scenario(scenario)
+        self.plant = plant or sc.plant
+        if self.plant not in ("kinematic", "dynamic"):
+            raise ValueError(f"plant must be 'kinematic' or 'dynamic', got {self.plant!r}")
+        self.online = bool(online)
+        self.max_restarts = int(max_restarts)
+        nbr_obs, a_obs = sc.neighbours(max_neighbours)
+        self.k_obs = nbr_obs.shape[1]
+        self.m_obs = int(obstacle_slots)
+        self.checkpoint: dict[str, Any] | None = None
+        init = None
+        k_model = max(self.k_obs, 0)
+        if isinstance(weights, (str, Path)):
+            self.checkpoint = load_checkpoint(weights, max_neighbours=self.k_obs)
+            k_model = self.checkpoint["max_neighbours"]
+            init = dict(self.checkpoint["weights"])
+            if config is None:
+                config = DLPCConfig.from_dict(self.checkpoint["config"])
+        elif isinstance(weights, dict):
+            init = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in weights.items()}
+            k_model = (init["Wa"].shape[1] // 4) - 1
+            if k_model < self.k_obs:
+                raise ValueError(f"weights have {k_model} neighbour slots, the scenario needs {self.k_obs}")
+        elif weights is not None:
+            raise TypeError(f"weights must be None, a path or a dict, got {type(weights).__name__}")
+        self.config = cfg = config or DLPCConfig()
+        self.k_model = k_model
+        n = sc.n
+        # canonical slot order (by desired offset angle), padded to k_model; padded slots point to self
+        offs = sc.offsets_array
+        valid = a_obs > 0
+        rel = offs[nbr_obs] - offs[:, None, :]                       # Δ_j − Δ_i
+        ang = np.where(valid, np.arctan2(rel[..., 1], rel[..., 0]), np.inf)
+        length = np.where(valid, np.linalg.norm(rel, axis=-1), np.inf)
+        order = np.lexsort((length, ang), axis=-1) if self.k_obs else np.zeros((n, 0), dtype=int)
+        self._slot_order = order                                     # obs slot feeding model slot s
+        nbr = np.tile(np.arange(n)[:, None], (1, k_model))
+        mask = np.zeros((n, k_model))
+        aw = np.zeros((n, k_model))
+        rows = np.arange(n)[:, None]
+        nbr[:, :self.k_obs] = np.where(valid[rows, order], nbr_obs[rows, order], np.arange(n)[:, None])
+        mask[:, :self.k_obs] = valid[rows, order]
+        aw[:, :self.k_obs] = a_obs[rows, order]
+        self._valid_obs = valid
+        self.b = sc.b
+        tau = sc.dt
+        p = sc.robot
+        self._bounds = sc.bounds
+        yaw = sc.bounds.yaw_rate
+        umax = np.array([cfg.accel_max, yaw])
+        degree = aw.sum(1) + self.b
+        w = np.where(self.b > 0, self.b, 1.0)
+        cache: dict[tuple, np.ndarray] = {}
+        P = np.empty((n, 4, 4))
+        for i, key in enumerate(zip(np.round(degree, 12), np.round(w, 12))):
+            if key not in cache:
+                cache[key] = riccati_terminal_weight(cfg, tau, p.D, key[0], key[1], sc.leader.speed)
+            P[i] = cache[key]
+        self.terminal_weights = P
+        self.team = TeamLearner(cfg, nbr, mask, aw, self.b, tau, p.D, sc.leader.offset, umax, P, init)
+        self._init = {k: v.clone() for k, v in self.team.initial.items()}
+        self.reset()
+
+    # ------------------------------------------------------------------ episode state
+    def reset(self, keep_weights: bool = False) -> None:
+        """Start a new episode: speed states, leader estimates and monitors; the weights go back to
+        the initial (shared) ones unless ``keep_weights``."""
+        if not keep_weights:
+            self.team.load_shared(self._init)
+            self.team.failures.zero_()
+        self._speed: np.ndarray | None = None
+        self._leader_est: np.ndarray | None = None
+        self.monitors: list[StepMonitor] = []
+
+    def set_initial_weights(self, weights: dict[str, torch.Tensor]) -> None:
+        """Use ``weights`` (shared) as the initial weights of every later episode."""
+        self._init = {k: v.detach().to(DTYPE).clone() for k, v in weights.items()}
+        self.team.initial = {k: v.clone() for k, v in self._init.items()}
+
+    # ------------------------------------------------------------------ observations
+    def _parse(self, observations: dict[str, np.ndarray]):
+        agents = self.scenario.agents
+        try:
+            obs = np.stack([np.asarray(observations[a], dtype=np.float64) for a in agents])
+        except KeyError as exc:
+            raise ValueError(f"missing observation of {exc.args[0]}") from None
+        need = OWN + LEADER + SLOT * self.k_obs
+        m = (obs.shape[1] - need) // OBST
+        if obs.shape[1] < need or (obs.shape[1] - need) % OBST:
+            raise ValueError(f"observations of length {obs.shape[1]} do not match {self.k_obs} neighbour slots")
+        n = obs.shape[0]
+        pos = obs[:, 0:2]
+        th = np.arctan2(obs[:, 3], obs[:, 2])
+        v, om = obs[:, 4], obs[:, 5]
+        delta = obs[:, 6:8]
+        lb = obs[:, OWN:OWN + LEADER]
+        pinned = lb[:, 0] > 0.5
+        rows = np.arange(n)[:, None]
+        slots = obs[:, OWN + LEADER:need].reshape(n, self.k_obs, SLOT)
+        d = np.zeros((n, self.k_model, 2))
+        if self.k_obs:
+            d[:, :self.k_obs] = -slots[rows, self._slot_order, 6:8] * self._valid_obs[rows, self._slot_order][..., None]
+        ob = obs[:, need:].reshape(n, m, OBST)
+        centres = pos[:, None, :] + ob[..., 1:3]
+        omask = ob[..., 0]
+        # leader: pinned robots measure it, the others relay their in-neighbours' estimates
+        th_l = np.arctan2(lb[:, 5], lb[:, 4])
+        v_l = lb[:, 6] * np.cos(th_l) + lb[:, 7] * np.sin(th_l)
+        est_meas = np.stack([th_l, v_l, lb[:, 8]], 1)
+        if self._leader_est is None:
+            est = np.stack([th, v, np.zeros(n)], 1)
+        else:
+            prev = self._leader_est
+            nbr = self.team.nbr.numpy()
+            mk = self.team.mask.numpy()
+            cnt = np.maximum(mk.sum(1), 1)
+            est = np.stack([np.arctan2((np.sin(prev[nbr, 0]) * mk).sum(1), (np.cos(prev[nbr, 0]) * mk).sum(1)),
+                            (prev[nbr, 1] * mk).sum(1) / cnt, (prev[nbr, 2] * mk).sum(1) / cnt], 1)
+            lonely = mk.sum(1) == 0
+            est[lonely] = prev[lonely]
+        est[pinned] = est_meas[pinned]
+        self._leader_est = est
+        L = np.zeros((n, 4))
+        L[:, :2] = np.where(pinned[:, None], pos + lb[:, 2:4], pos)
+        L[:, 2], L[:, 3] = est[:, 0], est[:, 1]
+        UL = np.stack([np.zeros(n), est[:, 2]], 1)
+        if self.plant == "kinematic":
+            if self._speed is None:
+                self._speed = v.copy()
+            speed = self._speed
+        else:
+            speed = v
+        X = np.stack([pos[:, 0], pos[:, 1], th, speed], 1)
+        t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=DTYPE)
+        return obs, t(X), t(L), t(UL), t(d), t(delta), t(centres), t(omask), v, om
+
+    # ------------------------------------------------------------------ acting
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Actions of every robot (float64 (2,) each): (v, ω) on ``kinematic``, (τ_r, τ_l) on ``dynamic``."""
+        _, X, L, UL, d, delta, centres, omask, v, om = self._parse(observations)
+        u, mon = self.team.control_step(X, L, UL, d, delta, centres, omask, learn=self.online,
+                                        max_restarts=self.max_restarts)
+        if mon is not None:
+            self.monitors.append(mon)
+        u = u.numpy()
+        acc = np.clip(u[:, 0], -self.config.accel_max, self.config.accel_max)
+        bd = self._bounds
+        tau = self.scenario.dt
+        if self.plant == "kinematic":
+            w_cmd = np.clip(u[:, 1], -bd.yaw_rate, bd.yaw_rate)
+            self._speed = np.clip(self._speed + tau * acc, -bd.speed, bd.speed)
+            out = np.stack([self._speed, w_cmd], 1)
+        else:
+            w_cmd = np.clip(u[:, 1], -bd.yaw_rate, bd.yaw_rate)
+            out = self.wheel_torques(v, om, v + tau * acc, w_cmd)
+        return {a: out[i].copy() for i, a in enumerate(self.scenario.agents)}
+
+    def wheel_torques(self, v: np.ndarray, om: np.ndarray, v_d: np.ndarray, om_d: np.ndarray) -> np.ndarray:
+        """τ = (M̄Φ̇_d + C̄Φ)/N_g for the wheel speeds reaching (v_d, ω_d) in one step, clipped [n,2]."""
+        p = self.scenario.robot
+        k = p.r_over_2b
+        wheels = lambda vv, ww: np.stack([(2 * vv / p.r + ww / k) / 2, (2 * vv / p.r - ww / k) / 2], 1)
+        phi = wheels(v, om)
+        phi_d = wheels(v_d, om_d)
+        acc = (phi_d - phi) / self.scenario.dt
+        cphi = p.c_bar * om[:, None] * np.stack([phi[:, 1], -phi[:, 0]], 1)
+        tau = (acc @ np.asarray(p.M_bar).T + cphi) / p.N_g
+        return np.clip(tau, -self._bounds.torque, self._bounds.torque)
+
+    __call__ = act
+
+    # ------------------------------------------------------------------ monitors
+    def statistics(self) -> dict[str, Any]:
+        """Monitors of the episode so far: Γ_a, Γ_c maxima, closed-loop cost (first, last), retries, re-inits."""
+        m = self.monitors
+        if not m:
+            return {"steps": 0, "gamma_a_max": 0.0, "gamma_c_max": 0.0, "cost_first": math.nan,
+                    "cost_last": math.nan, "raw_gamma_a_max": 0.0, "raw_gamma_c_max": 0.0, "clamped_updates": 0,
+                    "retries": 0, "reinitialisations": 0}
+        return {"steps": len(m), "gamma_a_max": max(x.gamma_a for x in m), "gamma_c_max": max(x.gamma_c for x in m),
+                "cost_first": m[0].cost, "cost_last": m[-1].cost, "costs": [x.cost for x in m],
+                "raw_gamma_a_max": max(x.raw_gamma_a for x in m), "raw_gamma_c_max": max(x.raw_gamma_c for x in m),
+                "clamped_updates": sum(x.clamped for x in m),
+                "retries": sum(x.retries for x in m), "reinitialisations": sum(x.reinitialisations for x in m)}
+
+    def shared_weights(self) -> dict[str, torch.Tensor]:
+        """The team's mean weights now."""
+        return self.team.shared()

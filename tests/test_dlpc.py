@@ -1,0 +1,191 @@
+"""DLPC comparator: Jacobians, convergence, safety, permutation invariance, determinism, checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import formation_env as fe
+from baselines.dlpc import DLPCConfig, DLPCController, load_checkpoint, save_checkpoint
+from baselines.dlpc.checkpoint import MAGIC
+from baselines.dlpc.learner import error_jacobians, local_error, model_jacobians, model_step
+from formation_env import make_scenario
+from formation_env.generator import generate_scenario
+from formation_env.rollout import episode_metrics, run_episode, table_errors
+
+torch.set_num_threads(1)
+
+
+def _fd(f, x, eps=1e-6):
+    cols = []
+    for k in range(x.numel()):
+        dx = torch.zeros_like(x).reshape(-1)
+        dx[k] = eps
+        dx = dx.reshape(x.shape)
+        cols.append((f(x + dx) - f(x - dx)) / (2 * eps))
+    return torch.stack(cols, -1).reshape(*cols[0].shape, *x.shape)
+
+
+def test_autograd_jacobians_match_finite_differences():
+    g = torch.Generator().manual_seed(3)
+    n, K = 5, 3
+    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)
+    x, u = r(n, 4), r(n, 2)
+    xn, jx, ju = model_jacobians(x, u, 0.05, 0.11)
+    for i in range(n):
+        assert torch.allclose(xn[i], model_step(x[i], u[i], 0.05, 0.11))
+        assert torch.allclose(jx[i], _fd(lambda xx: model_step(xx, u[i], 0.05, 0.11), x[i]), atol=1e-8)
+        assert torch.allclose(ju[i], _fd(lambda uu: model_step(x[i], uu, 0.05, 0.11), u[i]), atol=1e-8)
+    xs, xnb, xl = r(n, 4), r(n, K, 4), r(n, 4)
+    a, b, w = r(n, K).abs(), r(n).abs(), r(n).abs() + 0.5
+    d, delta = r(n, K, 2), r(n, 2)
+    e, js, jn = error_jacobians(xs, xnb, xl, a, b, w, d, delta)
+    assert js.shape == (n, 4, 4) and jn.shape == (n, K, 4, 4)
+    for i in range(n):
+        f_self = lambda xx: local_error(xx, xnb[i], xl[i], a[i], b[i], w[i], d[i], delta[i])
+        f_nbr = lambda xx: local_error(xs[i], xx, xl[i], a[i], b[i], w[i], d[i], delta[i])
+        assert torch.allclose(e[i], f_self(xs[i]))
+        assert torch.allclose(js[i], _fd(f_self, xs[i]), atol=1e-7)
+        assert torch.allclose(jn[i], _fd(f_nbr, xnb[i]).permute(1, 0, 2), atol=1e-7)
+
+
+def _two_robot():
+    return make_scenario("case3").with_(obstacles=(), initial_poses=((0.0, 1.0, 0.0), (-0.4, -0.3, 0.2)),
+                                        duration=4.0)
+
+
+@pytest.mark.parametrize("jacobians", ["exact", "approx"])
+def test_two_robots_converge_with_monitors_below_one(jacobians):
+    sc = _two_robot()
+    policy = DLPCController(sc, config=DLPCConfig(jacobians=jacobians))
+    log = run_episode(fe.parallel_env(scenario=sc), policy, seed=0)
+    err = np.linalg.norm(table_errors(log), axis=-1).mean(1)
+    assert err[-10:].mean() < 0.3 * err[0]
+    stats = policy.statistics()
+    assert stats["steps"] == sc.steps
+    assert 0 < stats["gamma_a_max"] < 1 and 0 < stats["gamma_c_max"] < 1
+    assert stats["reinitialisations"] == 0
+
+
+def test_case3_keeps_clear_of_the_obstacle():
+    sc = make_scenario("case3")
+    log = run_episode(fe.parallel_env(scenario=sc), DLPCController(sc), seed=0)
+    m = episode_metrics(log)
+    assert m["min_obstacle_distance"] > m["d_safe"] and m["collisions"] == 0
+
+
+def _permuted(sc, perm):
+    inv = np.argsort(perm)
+    A = sc.A[np.ix_(perm, perm)]
+    return sc.with_(initial_poses=np.asarray(sc.initial_poses)[perm], offsets=sc.offsets_array[perm],
+                    adjacency=A, leader_gains=sc.b[perm], metric_adjacency=A,
+                    initial_broadcast_velocities=None if sc.initial_broadcast_velocities is None
+                    else np.asarray(sc.initial_broadcast_velocities)[perm]), inv
+
+
+def _actions(sc, steps):
+    env = fe.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    pol = DLPCController(sc)
+    out = []
+    for _ in range(steps):
+        act = pol.act(obs)
+        out.append(np.stack([act[a] for a in sc.agents]))
+        obs, *_ = env.step(act)
+    return np.array(out)
+
+
+def test_results_do_not_depend_on_robot_order():
+    sc = generate_scenario(6, graph="ring", plant="kinematic", shape="circle", seed=2, duration=1.0)
+    perm = np.array([3, 0, 5, 1, 4, 2])
+    scp, _ = _permuted(sc, perm)
+    a = _actions(sc, 6)
+    b = _actions(scp, 6)
+    np.testing.assert_allclose(b, a[:, perm], rtol=1e-9, atol=1e-9)
+
+
+def test_deterministic_for_a_seed_and_seed_matters():
+    sc = generate_scenario(4, graph="ring", plant="dynamic", seed=1, duration=1.0)
+    a1, a2 = _actions(sc, 5), _actions(sc, 5)
+    assert np.array_equal(a1, a2)
+    assert np.all(np.abs(a1) <= sc.bounds.torque + 1e-12)
+    w0 = DLPCController(sc, config=DLPCConfig(seed=0)).team.initial["Wa"]
+    w1 = DLPCController(sc, config=DLPCConfig(seed=1)).team.initial["Wa"]
+    assert not torch.equal(w0, w1)
+
+
+def test_frozen_policy_acts_without_learning():
+    sc = make_scenario("case3")
+    pol = DLPCController(sc, online=False)
+    env = fe.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    w = pol.team.W["Wa"].clone()
+    pol.act(obs)
+    assert torch.equal(w, pol.team.W["Wa"]) and pol.statistics()["steps"] == 0
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path):
+    sc = make_scenario("case3")
+    pol = DLPCController(sc, config=DLPCConfig(seed=5))
+    path = save_checkpoint(tmp_path / "c.dlpc", pol.shared_weights(), config=pol.config, max_neighbours=pol.k_model,
+                           scenario_family="case3", training_steps=7)
+    doc = load_checkpoint(path)
+    assert doc["training_steps"] == 7 and doc["scenario_family"] == "case3" and doc["feature_size"] == 8
+    again = DLPCController(sc, weights=path)
+    assert again.config == pol.config
+    for k, v in pol.shared_weights().items():
+        assert torch.equal(again.team.initial[k], v)
+    env = fe.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    a1, a2 = pol.act(obs), again.act(obs)
+    for agent in sc.agents:
+        np.testing.assert_array_equal(a1[agent], a2[agent])
+    raw = path.read_bytes()
+    (tmp_path / "t.dlpc").write_bytes(raw[:len(raw) // 2])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        load_checkpoint(tmp_path / "t.dlpc")
+    bad = bytearray(raw)
+    bad[-20] ^= 0xFF
+    (tmp_path / "x.dlpc").write_bytes(bytes(bad))
+    with pytest.raises(ValueError, match="corrupt"):
+        DLPCController(sc, weights=tmp_path / "x.dlpc")
+    (tmp_path / "h.dlpc").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="not a DLPC checkpoint"):
+        load_checkpoint(tmp_path / "h.dlpc")
+    (tmp_path / "e.dlpc").write_bytes(MAGIC)
+    with pytest.raises(ValueError, match="truncated"):
+        load_checkpoint(tmp_path / "e.dlpc")
+    with pytest.raises(ValueError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.dlpc")
+    # mismatched: a ring of 5 needs 2 neighbour slots, the case3 checkpoint has 1
+    ring = generate_scenario(5, graph="ring", plant="kinematic", seed=0)
+    with pytest.raises(ValueError, match="neighbour slots"):
+        DLPCController(ring, weights=path)
+    w = pol.shared_weights()
+    w["Wc"] = torch.zeros(3, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="Wc"):
+        save_checkpoint(tmp_path / "w.dlpc", w, config=pol.config, max_neighbours=1, scenario_family="case3",
+                        training_steps=0)
+    assert not (tmp_path / "w.dlpc").exists()
+
+
+def test_padded_checkpoint_serves_smaller_neighbourhoods(tmp_path):
+    ring = generate_scenario(5, graph="ring", plant="kinematic", seed=0)
+    big = DLPCController(ring)
+    path = save_checkpoint(tmp_path / "r.dlpc", big.shared_weights(), config=big.config, max_neighbours=2,
+                           scenario_family=ring.name, training_steps=0)
+    small = DLPCController(make_scenario("case3"), weights=path)
+    assert small.k_obs == 1 and small.k_model == 2
+    env = fe.parallel_env(scenario="case3")
+    obs, _ = env.reset(seed=0)
+    assert all(np.all(np.isfinite(v)) for v in small.act(obs).values())
+
+
+def test_bad_config_values():
+    with pytest.raises(ValueError, match="jacobians"):
+        DLPCConfig(jacobians="hand")
+    with pytest.raises(ValueError, match="horizon"):
+        DLPCConfig(horizon=0)
+    with pytest.raises(ValueError, match="unknown"):
+        DLPCConfig.from_dict({"horizon": 3, "nope": 1})
