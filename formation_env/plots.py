@@ -331,7 +331,7 @@ def write_animation(frames: Sequence[RenderFrame], scenario: Scenario, path: Pat
     -------
     ``Path(path)``. Note that GIF writers merge identical consecutive frames.
     """
-    from PIL import Image
+    from matplotlib.animation import PillowWriter
 
     frames = list(frames)
     if not frames:
@@ -339,14 +339,22 @@ def write_animation(frames: Sequence[RenderFrame], scenario: Scenario, path: Pat
     if fps <= 0:
         raise ValueError(f"fps must be positive, got {fps}")
     renderer = Renderer(scenario, width=width, height=height)
+    dpi = 100
+    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
+    ax.set_axis_off()
+    target = Path(path)
     try:
-        images = [Image.fromarray(renderer.rgb_array(f)).convert("P", palette=Image.Palette.ADAPTIVE, colors=256)
-                  for f in frames]
+        image = ax.imshow(renderer.rgb_array(frames[0]), interpolation="none", aspect="auto")
+        writer = PillowWriter(fps=fps)
+        with atomic_path(target, suffix=".gif") as tmp:
+            with writer.saving(fig, str(tmp), dpi):
+                for k, frame in enumerate(frames):
+                    if k:
+                        image.set_data(renderer.rgb_array(frame))
+                    writer.grab_frame()
     finally:
         renderer.close()
-    target = Path(path)
-    with atomic_path(target, suffix=".gif") as tmp:
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                       duration=max(1, round(1000.0 / fps)), loop=0)
-    logger.debug("wrote %d frames to %s", len(images), target)
+    logger.debug("wrote %d frames to %s", len(frames), target)
     return target
