@@ -38,6 +38,26 @@ def _parser() -> argparse.ArgumentParser:
     tp.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    cp = sub.add_parser("compare", help="several controllers on one scenario: accuracy, safety, compute")
+    cp.add_argument("--scenario", default="case3", help="registered name or TOML file (default case3)")
+    cp.add_argument("--plant", choices=("dynamic", "kinematic"), default=None)
+    cp.add_argument("--controllers", default="nmpc,nmpc-seed,dlpc",
+                    help="comma-separated: nmpc, nmpc-seed, nmpc-noconsensus, dlpc, dlpc-frozen, ppo:PATH")
+    cp.add_argument("--seed", type=int, default=0)
+    cp.add_argument("--max-cycles", type=int, default=None, help="shorten the episode (steps)")
+    cp.add_argument("--out", type=Path, default=Path("out/compare"))
+    cp.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    rn = sub.add_parser("run", help="one closed-loop run: run.json, figures, optional GIF")
+    rn.add_argument("--scenario", default="case3")
+    rn.add_argument("--plant", choices=("dynamic", "kinematic"), default=None)
+    rn.add_argument("--controller", default="nmpc")
+    rn.add_argument("--seed", type=int, default=0)
+    rn.add_argument("--max-cycles", type=int, default=None)
+    rn.add_argument("--gif", action="store_true", help="also write run.gif")
+    rn.add_argument("--out", type=Path, default=Path("out/run"))
+    rn.add_argument("--quiet", action="store_true")
+
     rp = sub.add_parser("reproduce", help="Tables 4, 6 and 8 with the consensus NMPC")
     rp.add_argument("--profile", choices=("seed", "corrected"), default="seed")
     rp.add_argument("--solver", choices=("ipopt", "fast"), default=None,
@@ -77,6 +97,32 @@ def _scale(args: argparse.Namespace) -> int:
               f"{r['peak_rss_mb']:>12.0f}")
     path = atomic_write_json(args.out / "scale.json", doc)
     print(f"wrote {path}")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from .compare import compare, parse_controllers, table_lines, verdict_lines, write_outputs
+
+    doc, logs = compare(args.scenario, parse_controllers(args.controllers), plant=args.plant, seed=args.seed,
+                        max_cycles=args.max_cycles, progress=not args.quiet)
+    print("\n".join(table_lines(doc) + [""] + verdict_lines(doc)))
+    for path in write_outputs(doc, logs, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from formation_env import resolve_scenario
+
+    from .compare import parse_controllers, run_controller, write_run
+
+    (name,) = parse_controllers(args.controller)
+    sc = resolve_scenario(args.scenario)
+    gif = args.out / "run.gif" if args.gif else None
+    record, log = run_controller(name, sc, args.plant or sc.plant, args.seed, args.max_cycles,
+                                 progress=not args.quiet, gif=gif)
+    for path in write_run(record, log, args.out, name) + ([gif] if gif else []):
+        print(f"wrote {path}")
     return 0
 
 
@@ -121,7 +167,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "scale":
             return _scale(args)
-        return _reproduce(args) if args.command == "reproduce" else _throughput(args)
+        handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run}
+        return handlers.get(args.command, _throughput)(args)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"formation-bench: error: {exc}", file=sys.stderr)
         return 2
