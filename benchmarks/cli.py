@@ -70,7 +70,8 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--quiet", action="store_true", help="no progress bars")
 
     sc = sub.add_parser("scale", help="µs per robot per control step and peak RSS of a controller")
-    sc.add_argument("--controller", choices=("dlpc",), default="dlpc")
+    sc.add_argument("--controller", default="dlpc",
+                    help="dlpc, nmpc, or both as nmpc,dlpc (default dlpc)")
     sc.add_argument("--robots", type=_int_list, default=(100, 1000, 10000),
                     help="team sizes (default 100,1000,10000)")
     sc.add_argument("--graph", choices=("ring", "random"), default="ring")
@@ -85,18 +86,26 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _scale(args: argparse.Namespace) -> int:
-    from .scale import ScaleConfig, measure_scale
+    from .scale import ScaleConfig, measure_scale, plot_scale
 
-    cfg = ScaleConfig(controller=args.controller, robots=args.robots, graph=args.graph, steps=args.steps,
-                      threads=args.threads, seed=args.seed, autodiff=not args.closed_form)
-    doc = measure_scale(cfg, progress=not args.quiet)
-    print(f"{'robots':>8} {'µs/robot/step median':>21} {'p95':>9} {'s/step':>8} {'peak RSS MB':>12}")
-    for r in doc["results"]:
-        u = r["us_per_robot_step"]
-        print(f"{r['robots']:>8} {u['median']:>21.2f} {u['p95']:>9.2f} {r['s_per_step_median']:>8.3f} "
-              f"{r['peak_rss_mb']:>12.0f}")
-    path = atomic_write_json(args.out / "scale.json", doc)
-    print(f"wrote {path}")
+    names = [c.strip() for c in args.controller.split(",") if c.strip()]
+    cfgs = [ScaleConfig(controller=c, robots=args.robots, graph=args.graph, steps=args.steps,
+                        threads=args.threads, seed=args.seed, autodiff=not args.closed_form) for c in names]
+    docs = []
+    for cfg in cfgs:
+        doc = measure_scale(cfg, progress=not args.quiet)
+        docs.append(doc)
+        print(f"{cfg.controller}:")
+        print(f"{'robots':>8} {'µs/robot/step median':>21} {'p95':>9} {'s/step':>8} {'peak RSS MB':>12} "
+              f"{'mean e [m]':>11}")
+        for r in doc["results"]:
+            u = r["us_per_robot_step"]
+            print(f"{r['robots']:>8} {u['median']:>21.2f} {u['p95']:>9.2f} {r['s_per_step_median']:>8.3f} "
+                  f"{r['peak_rss_mb']:>12.0f} {r['mean_consensus_error']:>11.4f}")
+        name = "scale.json" if len(cfgs) == 1 else f"scale_{cfg.controller}.json"
+        print(f"wrote {atomic_write_json(args.out / name, doc)}")
+    plot_scale(docs, args.out / "scale.png")
+    print(f"wrote {args.out / 'scale.png'}")
     return 0
 
 

@@ -17,9 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ScaleConfig", "measure_scale", "CONTROLLERS"]
+__all__ = ["ScaleConfig", "measure_scale", "plot_scale", "CONTROLLERS"]
 
-CONTROLLERS = ("dlpc",)
+CONTROLLERS = ("dlpc", "nmpc")
+"""``dlpc``: DLPC learning online from random weights; ``nmpc``: consensus NMPC, corrected profile,
+fast solver (every robot builds its solvers once, before the timed steps)."""
 
 
 @dataclass(frozen=True)
@@ -54,30 +56,41 @@ def _one_size(n: int, cfg: ScaleConfig) -> dict:
     import torch
 
     import formation_env
-    from baselines.dlpc import DLPCConfig, DLPCController
     from formation_env.generator import generate_scenario
 
     torch.set_num_threads(cfg.threads)
     sc = generate_scenario(n, graph=cfg.graph, plant="kinematic", seed=cfg.seed,
                            duration=(cfg.steps + cfg.warmup + 1) * 0.1)
     env = formation_env.parallel_env(scenario=sc, threads=1)
-    policy = DLPCController(sc, config=DLPCConfig(autodiff=cfg.autodiff))
+    if cfg.controller == "dlpc":
+        from baselines.dlpc import DLPCConfig, DLPCController
+
+        policy = DLPCController(sc, config=DLPCConfig(autodiff=cfg.autodiff))
+    else:
+        from controllers import ConsensusNMPC
+
+        policy = ConsensusNMPC(sc, profile="corrected", solver="fast")
     obs, _ = env.reset(seed=cfg.seed)
-    times = []
+    times, errors = [], []
     for k in range(cfg.warmup + cfg.steps):
         t0 = time.perf_counter()
         actions = policy.act(obs)
         dt = time.perf_counter() - t0
         if k >= cfg.warmup:
             times.append(dt)
+            errors.append(float(np.mean(np.linalg.norm(np.stack(list(obs.values()))[:, 8:10], axis=1))))
         obs, *_ = env.step(actions)
     env.close()
     per = np.array(times) / n * 1e6
     stats = policy.statistics()
-    return {"robots": n, "us_per_robot_step": {"median": float(np.median(per)), "p95": float(np.percentile(per, 95))},
-            "peak_rss_mb": _peak_rss_mb(), "s_per_step_median": float(np.median(times)),
-            "gamma_a_max": stats["gamma_a_max"], "gamma_c_max": stats["gamma_c_max"], "retries": stats["retries"],
-            "reinitialisations": stats["reinitialisations"]}
+    record = {"robots": n, "us_per_robot_step": {"median": float(np.median(per)), "p95": float(np.percentile(per, 95))},
+              "peak_rss_mb": _peak_rss_mb(), "s_per_step_median": float(np.median(times)),
+              "mean_consensus_error": float(np.mean(errors))}
+    if cfg.controller == "dlpc":
+        record.update({k: stats[k] for k in ("gamma_a_max", "gamma_c_max", "retries", "reinitialisations")})
+    else:
+        record.update(failures=stats["failures"], rescues=stats["rescues"])
+    return record
 
 
 def _worker(n: int, cfg: ScaleConfig, queue) -> None:
@@ -102,6 +115,34 @@ def measure_scale(cfg: ScaleConfig, progress: bool = True) -> dict:
         if status != "ok":
             raise RuntimeError(f"{n} robots: {value}")
         results.append(value)
-    return {"controller": cfg.controller, "graph": cfg.graph, "horizon": 10, "threads": cfg.threads,
-            "jacobians": "torch.func" if cfg.autodiff else "closed-form",
-            "timed_steps": cfg.steps, "results": results}
+    doc = {"controller": cfg.controller, "graph": cfg.graph, "horizon": 10, "threads": cfg.threads,
+           "timed_steps": cfg.steps, "results": results}
+    if cfg.controller == "dlpc":
+        doc["jacobians"] = "torch.func" if cfg.autodiff else "closed-form"
+    return doc
+
+
+def plot_scale(docs: list[dict], path) -> None:
+    """Log-log plot of µs per robot per step (median, p95 as error bar) against team size, per controller."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from formation_env._io import atomic_path
+
+    fig = Figure(figsize=(6.0, 4.0), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for doc in docs:
+        n = [r["robots"] for r in doc["results"]]
+        med = np.array([r["us_per_robot_step"]["median"] for r in doc["results"]])
+        p95 = np.array([r["us_per_robot_step"]["p95"] for r in doc["results"]])
+        ax.errorbar(n, med, yerr=[np.zeros_like(med), p95 - med], marker="o", capsize=3, label=doc["controller"])
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("robots")
+    ax.set_ylabel("µs per robot per control step")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)

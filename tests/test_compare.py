@@ -61,3 +61,16 @@ def test_bad_arguments_end_with_one_line(tmp_path):
         assert proc.returncode == 2, (args, proc.stderr)
         assert "Traceback" not in proc.stderr and message in proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_scale_with_both_controllers_writes_each_json_and_the_plot(tmp_path):
+    args = ["scale", "--controller", "nmpc,dlpc", "--robots", "3,6", "--steps", "2", "--quiet", "--out", str(tmp_path)]
+    assert bench_main(args) == 0
+    for name in ("nmpc", "dlpc"):
+        doc = json.loads((tmp_path / f"scale_{name}.json").read_text())
+        assert doc["controller"] == name and [r["robots"] for r in doc["results"]] == [3, 6]
+        for r in doc["results"]:
+            assert r["us_per_robot_step"]["p95"] >= r["us_per_robot_step"]["median"] > 0
+            assert r["peak_rss_mb"] > 0 and r["mean_consensus_error"] >= 0
+    assert (tmp_path / "scale.png").stat().st_size > 1000
+    assert bench_main(["scale", "--controller", "mpc", "--robots", "3", "--out", str(tmp_path)]) == 2
