@@ -81,12 +81,12 @@ def consensus_terms(position: np.ndarray, offset: np.ndarray, neighbours: list[t
 
 def cbf_residuals(position: np.ndarray, velocity: np.ndarray, obstacles: np.ndarray, dt: float, gamma_hat: float,
                   substeps: int) -> np.ndarray:
-    """Sub-step DTCBF residuals ``h(P_s) − (1 − γ̂) h(P_{s−1})`` (substeps, m) along
+    """Sub-step DTCBF residuals (the constraints of :func:`controllers.cbf.dtcbf_chain`, evaluated) ``h(P_s) − (1 − γ̂) h(P_{s−1})`` (substeps, m) along
     ``P_s = p + (s/substeps)·dt·velocity``; ``h(p) = ‖p − c‖ − d_safe``; obstacles rows ``[x, y, d_safe]``."""
-    s = np.arange(substeps + 1)[:, None] / substeps
-    path = np.asarray(position, float)[None, :] + s * dt * np.asarray(velocity, float)[None, :]
-    hval = np.linalg.norm(path[:, None, :] - obstacles[None, :, :2], axis=-1) - obstacles[None, :, 2]
-    return hval[1:] - (1.0 - gamma_hat) * hval[:-1]
+    start = ca.DM(np.asarray(position, float))
+    end = start + dt * ca.DM(np.asarray(velocity, float))
+    conds = dtcbf_chain(start, end, ca.DM(np.asarray(obstacles, float).T), len(obstacles), substeps, gamma_hat)
+    return np.array([float(c) for c in conds]).reshape(substeps, len(obstacles))
 
 
 @dataclass(frozen=True)

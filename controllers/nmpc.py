@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from formation_env.dynamics import body_velocity
+from formation_env.dynamics import wheel_speeds
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
@@ -113,9 +113,6 @@ class RobotController:
         self.params = scenario.robot
         self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
                                         name=f"tracking_{index}") if plant == "dynamic" else None
-        # [v, ω] = Φ @ W (the model's own wheel-to-body map): wheel speeds from the observed (v, ω)
-        w = np.array([body_velocity(1.0, 0.0, scenario.robot), body_velocity(0.0, 1.0, scenario.robot)])
-        self._body_to_wheel = np.linalg.inv(w)
         self._initial_broadcast = np.array(scenario.initial_broadcast_velocities[index], dtype=float)
         self.record = record
         self.reset()
@@ -162,7 +159,7 @@ class RobotController:
         if self.tracking is not None:
             # reference acceleration: a_k = 0.8·(ẏ_d,k − ẏ_d,k−1)/dt + 0.2·a_{k−1} (recipe §2)
             self._acceleration = 0.8 * (velocity - self.broadcast) / self.dt + 0.2 * self._acceleration
-            phi = np.asarray(obs[4:6], dtype=float) @ self._body_to_wheel
+            phi = wheel_speeds(float(obs[4]), float(obs[5]), self.params)  # from the observed (v, ω)
             x = np.array([position[0], position[1], math.atan2(float(obs[3]), float(obs[2])), phi[0], phi[1]])
             tsol = self.tracking.solve(x, self.virtual.state[:2].copy(), velocity, self._acceleration)
             u = tsol.torque

@@ -25,7 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from formation_env.dynamics import body_velocity, discrete_step, kinematic_rates
+from formation_env.dynamics import body_velocity, discrete_step, inverse_dynamics, kinematic_rates
 from formation_env.params import RobotParams
 
 from .cbf import dtcbf_chain
@@ -86,8 +86,7 @@ def io_linearising_torque(x: np.ndarray, eta: np.ndarray, yd_ddot: np.ndarray, x
     t = -(rt @ s_y + p.r_over_2b * np.outer(_J2 @ e, [1.0, -1.0]))
     rhs = -w * w * e + 2.0 * s_w @ e_dot - rt @ (np.asarray(yd_ddot, float) - s_w @ s_y @ phi) + np.asarray(xi, float)
     nu = np.linalg.solve(t, rhs)
-    c_phi = p.c_bar * w * np.array([phi[1], -phi[0]])
-    return (p.M_bar @ nu + c_phi) / p.N_g
+    return np.array(inverse_dynamics(phi[0], phi[1], nu[0], nu[1], p))
 
 
 def io_torque_expr(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], yd_ddot: Sequence[Any],
@@ -111,10 +110,7 @@ def io_torque_expr(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], 
     t10, t11 = -(D * k + k * e0), (D * k + k * e0)
     det = t00 * t11 - t01 * t10
     n0, n1 = (t11 * r0 - t01 * r1) / det, (-t10 * r0 + t00 * r1) / det
-    mb = p.M_bar
-    tau_r = (mb[0, 0] * n0 + mb[0, 1] * n1 + p.c_bar * w * phl) / p.N_g
-    tau_l = (mb[1, 0] * n0 + mb[1, 1] * n1 - p.c_bar * w * phr) / p.N_g
-    return tau_r, tau_l
+    return inverse_dynamics(phr, phl, n0, n1, p)
 
 
 @dataclass(frozen=True)
@@ -279,8 +275,7 @@ def braking_torque(x: np.ndarray, p: RobotParams, dt: float, bound: float) -> np
     """Torques (2,) [N·m] that bring the wheels toward rest within one step, τ = M̄(−Φ/dt) + C̄Φ, clipped
     to ±``bound``."""
     phi = np.asarray(x, float)[3:5]
-    _, w = body_velocity(phi[0], phi[1], p)
-    tau = (p.M_bar @ (-phi / dt) + p.c_bar * w * np.array([phi[1], -phi[0]])) / p.N_g
+    tau = np.array(inverse_dynamics(phi[0], phi[1], -phi[0] / dt, -phi[1] / dt, p))
     return np.clip(tau, -bound, bound)
 
 

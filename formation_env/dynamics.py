@@ -59,6 +59,8 @@ __all__ = [
     "BatchIntegrator",
     "body_velocity",
     "point_velocity",
+    "inverse_dynamics",
+    "wheel_speeds",
 ]
 
 logger = logging.getLogger(__name__)
@@ -104,16 +106,33 @@ def dynamic_rates(c: Any, s: Any, phi_r: Any, phi_l: Any, tau_r: Any, tau_l: Any
 
     Works element-wise on floats, numpy arrays or CasADi expressions.
     """
-    k = p.r_over_2b
-    v = 0.5 * p.r * (phi_r + phi_l)
-    w = k * (phi_r - phi_l)
+    v, w = body_velocity(phi_r, phi_l, p)
     xd = v * c - p.D * w * s
     yd = v * s + p.D * w * c
-    # N_g τ − C̄Φ with C̄Φ = c̄ S_wᵀ Φ = c̄ ω [φ_l, −φ_r]
-    g_r = p.N_g * tau_r - p.c_bar * w * phi_l
-    g_l = p.N_g * tau_l + p.c_bar * w * phi_r
+    c_r, c_l = _coriolis(phi_r, phi_l, p)
+    g_r, g_l = p.N_g * tau_r - c_r, p.N_g * tau_l - c_l  # N_g τ − C̄Φ
     mi = p.M_bar_inv
     return xd, yd, w, mi[0, 0] * g_r + mi[0, 1] * g_l, mi[1, 0] * g_r + mi[1, 1] * g_l
+
+
+def _coriolis(phi_r: Any, phi_l: Any, p: RobotParams) -> tuple[Any, Any]:
+    """C̄Φ = c̄ S_wᵀ Φ = c̄ ω [φ_l, −φ_r] (Eq. 35), element-wise."""
+    w = p.r_over_2b * (phi_r - phi_l)
+    return p.c_bar * w * phi_l, -p.c_bar * w * phi_r
+
+
+def inverse_dynamics(phi_r: Any, phi_l: Any, acc_r: Any, acc_l: Any, p: RobotParams) -> tuple[Any, Any]:
+    """Wheel torques ``(τ_r, τ_l)`` [N·m] that give wheel accelerations ``(φ̈_r, φ̈_l)`` [rad/s²] at wheel
+    speeds ``(φ̇_r, φ̇_l)``: Eq. 35 solved for τ, ``τ = (M̄Φ̈ + C̄Φ) / N_g``. Element-wise on floats,
+    numpy arrays or CasADi expressions."""
+    mb = p.M_bar
+    c_r, c_l = _coriolis(phi_r, phi_l, p)
+    return (mb[0, 0] * acc_r + mb[0, 1] * acc_l + c_r) / p.N_g, (mb[1, 0] * acc_r + mb[1, 1] * acc_l + c_l) / p.N_g
+
+
+def wheel_speeds(v: Any, w: Any, p: RobotParams) -> tuple[Any, Any]:
+    """Wheel speeds ``(φ̇_r, φ̇_l)`` [rad/s] for a linear and angular velocity (the inverse of Eq. 29–30)."""
+    return (v + p.b * w) / p.r, (v - p.b * w) / p.r
 
 
 def kinematic_rates(c: Any, s: Any, v: Any, w: Any, offset: float) -> tuple[Any, Any, Any]:

@@ -237,3 +237,14 @@ def test_out_of_range_speeds_raise_clearly():
         integ.step(x, np.zeros((1, 2)))
     with pytest.raises(FloatingPointError, match="left the model's range"):
         BatchIntegrator("dynamic", P, 0.1, native=False).step(x, np.zeros((1, 2)))
+
+
+def test_inverse_dynamics_inverts_the_model():
+    from formation_env.dynamics import body_velocity, inverse_dynamics, wheel_speeds
+
+    rng = np.random.default_rng(9)
+    for x, u in _random_states(rng, 20, 2.0, 4.0):
+        acc = np.asarray(continuous_dynamics("dynamic", P)(x, u)).ravel()[3:]
+        np.testing.assert_allclose(inverse_dynamics(x[3], x[4], acc[0], acc[1], P), u, atol=1e-12)
+    v, w = 0.7, -1.3
+    np.testing.assert_allclose(body_velocity(*wheel_speeds(v, w, P), P), (v, w), atol=1e-12)

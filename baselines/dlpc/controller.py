@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from formation_env.dynamics import inverse_dynamics, wheel_speeds
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
@@ -211,14 +212,10 @@ class DLPCController:
 
     def wheel_torques(self, v: np.ndarray, om: np.ndarray, v_d: np.ndarray, om_d: np.ndarray) -> np.ndarray:
         """τ = (M̄Φ̇_d + C̄Φ)/N_g for the wheel speeds reaching (v_d, ω_d) in one step, clipped [n,2]."""
-        p = self.scenario.robot
-        k = p.r_over_2b
-        wheels = lambda vv, ww: np.stack([(2 * vv / p.r + ww / k) / 2, (2 * vv / p.r - ww / k) / 2], 1)
-        phi = wheels(v, om)
-        phi_d = wheels(v_d, om_d)
-        acc = (phi_d - phi) / self.scenario.dt
-        cphi = p.c_bar * om[:, None] * np.stack([phi[:, 1], -phi[:, 0]], 1)
-        tau = (acc @ np.asarray(p.M_bar).T + cphi) / p.N_g
+        p, dt = self.scenario.robot, self.scenario.dt
+        phi_r, phi_l = wheel_speeds(v, om, p)
+        phi_dr, phi_dl = wheel_speeds(v_d, om_d, p)
+        tau = np.stack(inverse_dynamics(phi_r, phi_l, (phi_dr - phi_r) / dt, (phi_dl - phi_l) / dt, p), axis=1)
         return np.clip(tau, -self._bounds.torque, self._bounds.torque)
 
     __call__ = act
