@@ -42,7 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     cp.add_argument("--scenario", default="case3", help="registered name or TOML file (default case3)")
     cp.add_argument("--plant", choices=("dynamic", "kinematic"), default=None)
     cp.add_argument("--controllers", default="nmpc,nmpc-seed,dlpc",
-                    help="comma-separated: nmpc, nmpc-seed, nmpc-noconsensus, dlpc, dlpc-frozen, ppo:PATH")
+                    help="comma-separated: nmpc, nmpc-seed, nmpc-noconsensus, dlpc, dlpc-pretrained, dlpc-frozen, ppo:PATH")
     cp.add_argument("--seed", type=int, default=0)
     cp.add_argument("--max-cycles", type=int, default=None, help="shorten the episode (steps)")
     cp.add_argument("--out", type=Path, default=Path("out/compare"))

@@ -28,11 +28,12 @@ __all__ = ["CONTROLLERS", "PUBLISHED_TABLE8", "make_controller", "run_controller
 
 logger = logging.getLogger(__name__)
 
-CONTROLLERS: tuple[str, ...] = ("nmpc", "nmpc-seed", "nmpc-noconsensus", "dlpc", "dlpc-frozen")
+CONTROLLERS: tuple[str, ...] = ("nmpc", "nmpc-seed", "nmpc-noconsensus", "dlpc", "dlpc-pretrained", "dlpc-frozen")
 """Controller names (plus ``ppo:PATH``): ``nmpc`` = corrected profile, fast solver; ``nmpc-seed`` =
 seed profile, IPOPT; ``nmpc-noconsensus`` = ``nmpc`` whose robots track the leader only (A = 0,
-b = 1 for the controller); ``dlpc`` = learning online from the shipped case-3 weights;
-``dlpc-frozen`` = the shipped weights, frozen."""
+b = 1 for the controller); ``dlpc`` = DLPC with its defaults (Riccati initial weights, learning
+online); ``dlpc-pretrained`` = learning online from the shipped case-3 weights; ``dlpc-frozen`` = the
+shipped weights, frozen."""
 
 PUBLISHED_TABLE8: Mapping[str, Mapping[str, Mapping[str, float]]] = MappingProxyType({
     "nmpc": {"robot_0": {"x": 0.024, "y": 0.032}, "robot_1": {"x": 0.026, "y": 0.032}},
@@ -72,10 +73,15 @@ def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv
             sc = scenario.with_(adjacency=np.zeros((scenario.n, scenario.n)), leader_gains=np.ones(scenario.n))
         return ConsensusNMPC(sc, profile=profile, solver=solver, plant=plant), \
             {"profile": profile, "solver": solver, "consensus": name != "nmpc-noconsensus"}
-    if name in ("dlpc", "dlpc-frozen"):
+    if name == "dlpc":
+        from baselines.dlpc import DLPCController
+
+        policy = DLPCController(scenario, plant=plant)
+        return policy, {"weights": f"initial ({policy.config.init})", "online": True}
+    if name in ("dlpc-pretrained", "dlpc-frozen"):
         from baselines.dlpc import PRETRAINED_CASE3, DLPCController
 
-        online = name == "dlpc"
+        online = name == "dlpc-pretrained"
         return DLPCController(scenario, weights=PRETRAINED_CASE3, online=online, plant=plant), \
             {"weights": "pretrained case3", "online": online}
     if name.startswith("ppo:"):

@@ -68,11 +68,84 @@ def test_two_robots_converge_with_monitors_below_one(jacobians):
     assert stats["reinitialisations"] == 0
 
 
-def test_case3_keeps_clear_of_the_obstacle():
+@pytest.mark.parametrize("init", ["riccati", "random"])
+def test_case3_keeps_clear_of_the_obstacle_and_the_formation(init):
     sc = make_scenario("case3")
-    log = run_episode(fe.parallel_env(scenario=sc), DLPCController(sc), seed=0)
+    policy = DLPCController(sc, config=DLPCConfig(init=init))
+    log = run_episode(fe.parallel_env(scenario=sc), policy, seed=0)
     m = episode_metrics(log)
     assert m["min_obstacle_distance"] > m["d_safe"] and m["collisions"] == 0
+    # the formation survives the obstacle: summed table IAE well below the 5–6 of a broken formation
+    total = sum(v["x"] + v["y"] for v in m["iae"].values())
+    assert total < 1.2, m["iae"]
+    assert policy.statistics()["reinitialisations"] == 0
+
+
+def test_linearised_error_model_and_riccati_gain():
+    from baselines.dlpc.learner import linearised_error_model, riccati_solution
+
+    tau, D, g, w, v = 0.05, 0.11, 2.0, 1.0, 1.0
+    A, B = linearised_error_model(tau, D, g, w, v)
+    A_expected = np.eye(4)
+    A_expected[0, 3] = g * tau / w          # a speed error opens a longitudinal gap
+    A_expected[1, 2] = g * tau * v / w      # a heading error opens a lateral gap
+    B_expected = np.array([[-g * tau ** 2, 0.0], [0.0, -g * tau * D], [0.0, -w * tau], [-w * tau, 0.0]])
+    np.testing.assert_allclose(A, A_expected, atol=1e-12)
+    np.testing.assert_allclose(B, B_expected, atol=1e-12)
+    cfg = DLPCConfig()
+    P, K = riccati_solution(cfg, tau, D, g, w, v)
+    assert np.all(np.linalg.eigvalsh(P) > 0)
+    assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1.0   # the LQR gain stabilises every mode
+    # the Riccati initial actor is that gain near e = 0
+    sc = make_scenario("case3")
+    pol = DLPCController(sc)
+    e = torch.tensor([0.01, -0.02, 0.015, 0.01], dtype=torch.float64)
+    z = torch.cat([e, torch.zeros(4, dtype=torch.float64)])
+    u = pol.team.initial["Wa"][0] @ torch.tanh(z / 2)
+    np.testing.assert_allclose(u.numpy(), -pol.riccati_gains[0] @ e.numpy(), rtol=1e-3, atol=1e-6)
+
+
+@pytest.mark.parametrize("jacobians", ["exact", "approx"])
+def test_closed_form_blocks_match_torch_func(jacobians):
+    from baselines.dlpc.learner import error_space_blocks
+
+    # the closed-form error-space blocks against the chain rule through torch.func Jacobians
+    g = torch.Generator().manual_seed(7)
+    n, K = 6, 2
+    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)
+    X, u = r(n, 4), r(n, 2)
+    nbr = torch.tensor([[(i + 1) % n, (i + 2) % n] for i in range(n)])
+    a, b = r(n, K).abs() + 0.1, r(n).abs()
+    w = torch.where(b > 0.5, b, torch.ones_like(b))
+    d, delta, L = r(n, K, 2), r(n, 2), r(n, 4)
+    e, Js, _ = error_jacobians(X, X[nbr], L, a, b, w, d, delta)
+    Xn, jx, ju = model_jacobians(X, u, 0.05, 0.11)
+    en, Jsn, _ = error_jacobians(Xn, Xn[nbr], L, a, b, w, d, delta)
+    JxE = jx @ torch.linalg.inv(Js)
+    A_ref, B_ref = Jsn @ JxE, Jsn @ ju
+    A, B, J = error_space_blocks(X, u, e, en, Xn[:, 2], a.sum(1) + b, w, 0.05, 0.11)
+    assert torch.allclose(A, A_ref[:, :2], atol=1e-10) and torch.allclose(B, B_ref[:, :2], atol=1e-10)
+    assert torch.allclose(J, JxE[:, :2], atol=1e-10)
+    # the heading and speed rows the closed form leaves implicit
+    tail_A = torch.zeros(n, 2, 4, dtype=torch.float64)
+    tail_A[:, 0, 2] = tail_A[:, 1, 3] = 1.0
+    assert torch.allclose(A_ref[:, 2:], tail_A, atol=1e-12)
+    assert torch.allclose(B_ref[:, 2:, :], torch.stack([torch.stack([0 * w, -0.05 * w], 1),
+                                                         torch.stack([-0.05 * w, 0 * w], 1)], 1), atol=1e-12)
+    # whole controllers: the closed form and torch.func give the same actions
+    sc = generate_scenario(8, graph="random", plant="kinematic", seed=1, duration=1.0)
+    runs = []
+    for autodiff in (True, False):
+        env = fe.parallel_env(scenario=sc)
+        pol = DLPCController(sc, config=DLPCConfig(autodiff=autodiff, jacobians=jacobians))
+        obs, _ = env.reset(seed=0)
+        acts = []
+        for _ in range(5):
+            act = pol.act(obs)
+            acts.append(np.stack([act[k] for k in sc.agents]))
+            obs, *_ = env.step(act)
+        runs.append(np.array(acts))
+    np.testing.assert_allclose(runs[0], runs[1], rtol=1e-10, atol=1e-12)
 
 
 def _permuted(sc, perm):
@@ -110,9 +183,13 @@ def test_deterministic_for_a_seed_and_seed_matters():
     a1, a2 = _actions(sc, 5), _actions(sc, 5)
     assert np.array_equal(a1, a2)
     assert np.all(np.abs(a1) <= sc.bounds.torque + 1e-12)
-    w0 = DLPCController(sc, config=DLPCConfig(seed=0)).team.initial["Wa"]
-    w1 = DLPCController(sc, config=DLPCConfig(seed=1)).team.initial["Wa"]
+    w0 = DLPCController(sc, config=DLPCConfig(init="random", seed=0)).team.initial["Wa"]
+    w1 = DLPCController(sc, config=DLPCConfig(init="random", seed=1)).team.initial["Wa"]
     assert not torch.equal(w0, w1)
+    # the Riccati initial weights do not depend on the seed
+    r0 = DLPCController(sc, config=DLPCConfig(seed=0)).team.initial["Wa"]
+    r1 = DLPCController(sc, config=DLPCConfig(seed=1)).team.initial["Wa"]
+    assert torch.equal(r0, r1)
 
 
 def test_frozen_policy_acts_without_learning():

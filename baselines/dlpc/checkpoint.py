@@ -21,7 +21,8 @@ from .config import DLPCConfig
 
 __all__ = ["FORMAT_VERSION", "MAGIC", "save_checkpoint", "load_checkpoint", "WEIGHT_NAMES"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: obstacle barrier relative to each obstacle's safe radius (``barrier_margin``), Riccati initial weights."""
 MAGIC = b"DLPC-CHECKPOINT\n"
 WEIGHT_NAMES = ("Wa", "ba", "Wc", "bc", "Wx", "Wcx")
 

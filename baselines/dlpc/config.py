@@ -10,6 +10,7 @@ from typing import Any
 __all__ = ["DLPCConfig"]
 
 JACOBIANS = ("exact", "approx")
+INITS = ("riccati", "random")
 
 
 @dataclass(frozen=True)
@@ -22,7 +23,14 @@ class DLPCConfig:
     gamma : discount γ
     q, r : stage weights Q = q·I (on z_i), R = r·I₂ (on u_i = (a, ω))
     alpha_a, alpha_c : actor and critic learning rates
-    init_scale : initial weights are U(−init_scale, init_scale), one draw shared by every robot
+    init : initial weights without a checkpoint. ``"riccati"`` (default, a deviation from the
+        paper): the actor's own block is the discounted LQR gain and the critic's own block the
+        costate 2P_i e_i of the DARE that also gives the terminal weight (both through
+        σ(z) ≈ z/2), the critic's neighbour blocks the stage costate 2q e_j, biases 0 — online
+        learning then adapts a stabilising policy. ``"random"``: the paper's U(−init_scale,
+        init_scale), one draw shared by every robot (on case3 it does not learn a stabilising
+        policy within the episode)
+    init_scale : half-width of the ``"random"`` initial weights
     error_bound : a predicted error with a component beyond ±error_bound fails the sweep
     max_failures : failures after which a robot's weights are re-initialised
     jacobians : ``"exact"`` (torch.func at the predicted point) or ``"approx"`` (the linearisation
@@ -32,10 +40,17 @@ class DLPCConfig:
         exact Jacobians in closed form (tested equal to torch.func), about 3× faster
     safe : force-field and barrier terms on/off
     force_radius : r_s of the force field [m]; ``force_margin``: linear extension inside r_s + margin
-    force_init : initial W_x (2×2, row-major) of the actor's force-field term
+    force_init : initial W_x (2×2, row-major, rows (a, ω), columns the body-frame force (ahead,
+        left)) of the actor's force-field term. With signed directions the default
+        [[0, 0], [−0.02, −0.1]] turns right for an obstacle dead ahead and away from one at the side
+        (the published absolute-value field always turned right; the description's example
+        [[0, 0], [0.1, 0.1]] with signed directions steers into an obstacle at the side)
     alpha_x, alpha_cx : learning rates of the actor's and the critic's force-field terms
-    barrier_mu, barrier_offset, barrier_range, barrier_quad : stage barrier
-        μ(−log(d − offset) + log range) for d < range (0 beyond), quadratic below ``barrier_quad``
+    barrier_mu, barrier_margin, barrier_range, barrier_quad_margin : stage barrier
+        μ(−log(d − r_k − margin) + log range) for d < range (0 beyond), quadratic below
+        d = r_k + margin + quad_margin, with r_k the obstacle's safe radius d_safe,k (from the
+        observation; the paper's example used a fixed 0.5 m offset, which on case3 keeps the robots
+        five safe radii away and breaks the formation)
     input_mu : weight of the recentred input log barrier; ``input_relax``: fraction of the bound
         beyond which it is extended quadratically
     accel_max : bound on the acceleration input a [m/s²] (the yaw-rate bound is the scenario's)
@@ -55,6 +70,7 @@ class DLPCConfig:
     r: float = 0.005
     alpha_a: float = 0.2
     alpha_c: float = 0.4
+    init: str = "riccati"
     init_scale: float = 0.5
     error_bound: float = 5.0
     max_failures: int = 30
@@ -63,13 +79,13 @@ class DLPCConfig:
     safe: bool = True
     force_radius: float = 1.0
     force_margin: float = 0.1
-    force_init: tuple[float, float, float, float] = (0.0, 0.0, 0.1, 0.1)
+    force_init: tuple[float, float, float, float] = (0.0, 0.0, -0.02, -0.1)
     alpha_x: float = 2e-6
     alpha_cx: float = 1e-5
     barrier_mu: float = 0.02
-    barrier_offset: float = 0.5
+    barrier_margin: float = 0.0
     barrier_range: float = 10.0
-    barrier_quad: float = 0.55
+    barrier_quad_margin: float = 0.05
     input_mu: float = 1e-3
     input_relax: float = 0.9
     accel_max: float = 10.0
@@ -84,8 +100,8 @@ class DLPCConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "seed" else 1):
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         for name in ("gamma", "q", "r", "alpha_a", "alpha_c", "init_scale", "error_bound", "force_radius",
-                     "force_margin", "alpha_x", "alpha_cx", "barrier_mu", "barrier_offset", "barrier_range",
-                     "barrier_quad", "input_mu", "input_relax", "accel_max"):
+                     "force_margin", "alpha_x", "alpha_cx", "barrier_mu", "barrier_margin", "barrier_range",
+                     "barrier_quad_margin", "input_mu", "input_relax", "accel_max"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite non-negative number, got {v!r}")
@@ -97,8 +113,10 @@ class DLPCConfig:
             raise ValueError(f"monitor_cap must be in (0, 1), got {self.monitor_cap!r}")
         if not 0 < self.input_relax < 1:
             raise ValueError(f"input_relax must be in (0, 1), got {self.input_relax!r}")
-        if self.barrier_quad <= self.barrier_offset:
-            raise ValueError("barrier_quad must exceed barrier_offset")
+        if self.barrier_quad_margin <= 0:
+            raise ValueError(f"barrier_quad_margin must be positive, got {self.barrier_quad_margin!r}")
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         if self.jacobians not in JACOBIANS:
             raise ValueError(f"jacobians must be one of {JACOBIANS}, got {self.jacobians!r}")
         if len(self.force_init) != 4:

@@ -27,7 +27,7 @@ from formation_env.scenario import Scenario
 
 from .checkpoint import load_checkpoint
 from .config import DLPCConfig
-from .learner import DTYPE, StepMonitor, TeamLearner, riccati_terminal_weight
+from .learner import DTYPE, StepMonitor, TeamLearner, riccati_solution, riccati_weights
 
 __all__ = ["DLPCController"]
 
@@ -40,7 +40,8 @@ class DLPCController:
     Parameters
     ----------
     scenario : a ``Scenario``, a registered name or a TOML path (the one the env runs)
-    weights : None (random initial weights, seeded by ``config.seed``), a checkpoint path, or a dict
+    weights : None (``config.init``: the Riccati initial weights of each robot, or random ones seeded
+        by ``config.seed``), a checkpoint path, or a dict
         of shared weights; loaded weights are copied to every robot (weights sharing)
     online : learn online (the sweep at every control step); False: the actor only, frozen
     plant : the env's plant; None: the scenario's
@@ -105,13 +106,16 @@ class DLPCController:
         umax = np.array([cfg.accel_max, yaw])
         degree = aw.sum(1) + self.b
         w = np.where(self.b > 0, self.b, 1.0)
-        cache: dict[tuple, np.ndarray] = {}
-        P = np.empty((n, 4, 4))
+        cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        P, K = np.empty((n, 4, 4)), np.empty((n, 2, 4))
         for i, key in enumerate(zip(np.round(degree, 12), np.round(w, 12))):
             if key not in cache:
-                cache[key] = riccati_terminal_weight(cfg, tau, p.D, key[0], key[1], sc.leader.speed)
-            P[i] = cache[key]
+                cache[key] = riccati_solution(cfg, tau, p.D, key[0], key[1], sc.leader.speed)
+            P[i], K[i] = cache[key]
         self.terminal_weights = P
+        self.riccati_gains = K
+        if init is None and cfg.init == "riccati":
+            init = riccati_weights(cfg, P, K, mask)
         self.team = TeamLearner(cfg, nbr, mask, aw, self.b, tau, p.D, sc.leader.offset, umax, P, init)
         self._init = {k: v.clone() for k, v in self.team.initial.items()}
         self.reset()
@@ -156,7 +160,7 @@ class DLPCController:
         if self.k_obs:
             d[:, :self.k_obs] = -slots[rows, self._slot_order, 6:8] * self._valid_obs[rows, self._slot_order][..., None]
         ob = obs[:, need:].reshape(n, m, OBST)
-        centres = pos[:, None, :] + ob[..., 1:3]
+        obstacles = np.concatenate([pos[:, None, :] + ob[..., 1:3], ob[..., 3:4]], axis=-1)
         omask = ob[..., 0]
         # leader: pinned robots measure it, the others relay their in-neighbours' estimates
         th_l = np.arctan2(lb[:, 5], lb[:, 4])
@@ -187,13 +191,13 @@ class DLPCController:
             speed = v
         X = np.stack([pos[:, 0], pos[:, 1], th, speed], 1)
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=DTYPE)
-        return obs, t(X), t(L), t(UL), t(d), t(delta), t(centres), t(omask), v, om
+        return obs, t(X), t(L), t(UL), t(d), t(delta), t(obstacles), t(omask), v, om
 
     # ------------------------------------------------------------------ acting
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Actions of every robot (float64 (2,) each): (v, ω) on ``kinematic``, (τ_r, τ_l) on ``dynamic``."""
-        _, X, L, UL, d, delta, centres, omask, v, om = self._parse(observations)
-        u, mon = self.team.control_step(X, L, UL, d, delta, centres, omask, learn=self.online,
+        _, X, L, UL, d, delta, obstacles, omask, v, om = self._parse(observations)
+        u, mon = self.team.control_step(X, L, UL, d, delta, obstacles, omask, learn=self.online,
                                         max_restarts=self.max_restarts)
         if mon is not None:
             self.monitors.append(mon)

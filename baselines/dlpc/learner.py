@@ -40,10 +40,12 @@ from torch.func import jacrev, vmap
 from .config import DLPCConfig
 
 __all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "model_jacobians_closed",
-           "error_jacobians_closed", "local_error_batch", "TeamLearner", "StepMonitor",
-           "riccati_terminal_weight"]
+           "error_jacobians_closed", "local_error_batch", "error_space_blocks", "top_tv", "tail_rows_tv",
+           "top_norm_bound", "TeamLearner", "StepMonitor",
+           "riccati_solution", "riccati_weights", "linearised_error_model"]
 
 DTYPE = torch.float64
+_WEIGHT_DIMS = {"Wa": 2, "ba": 1, "Wc": 2, "bc": 1, "Wx": 2, "Wcx": 2}  # dims of one robot's weights
 
 
 # ------------------------------------------------------------------------------- per-robot maths
@@ -122,6 +124,52 @@ def error_jacobians_closed(xi, xn, xl, a, b, w, d, delta):
     return e, js, a[..., None, None] * rot[:, None]
 
 
+def _einv_top(th: torch.Tensor, e: torch.Tensor, g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Rows 0–1 of (∂e_i/∂x_i)⁻¹ [n,2,4] in closed form (the position rows; see :func:`error_space_blocks`)."""
+    c, s = torch.cos(th), torch.sin(th)
+    gw = g * w
+    z = torch.zeros_like(c)
+    return torch.stack([torch.stack([-c / g, s / g, -(c * e[:, 1] + s * e[:, 0]) / gw, z], 1),
+                        torch.stack([-s / g, -c / g, (c * e[:, 0] - s * e[:, 1]) / gw, z], 1)], 1)
+
+
+def error_space_blocks(X: torch.Tensor, u: torch.Tensor, e: torch.Tensor, en: torch.Tensor, thn: torch.Tensor,
+                       g: torch.Tensor, w: torch.Tensor, tau: float, offset: float):
+    """Rows 0–1 of A_i [n,2,4], of B_i [n,2,2] and of ∂x_i⁺/∂x_i·(∂e_i/∂x_i)⁻¹ [n,2,4], in closed form.
+
+    The same values as the chain rule through :func:`model_jacobians` and :func:`error_jacobians`
+    (tested), without a matrix inverse or a product: with ∂e/∂x = [[−gR(θ), h, 0], [0, −w, 0],
+    [0, 0, −w]], h = (e_y, −e_x), its inverse is [[−R(θ)ᵀ/g, −R(θ)ᵀh/(gw), 0], [0, −1/w, 0],
+    [0, 0, −1/w]]; the heading and speed rows of A are always (0, 0, 1, 0), (0, 0, 0, 1), those of
+    B (0, −wτ), (−wτ, 0) (see :func:`tail_rows_tv`), so only the position rows are returned. ``X`` [n,4] and ``e`` [n,4] at the current point, ``en``, ``thn`` (θ⁺) at
+    the next; ``g`` = Σ_j a_ij + b_i, ``w`` the heading/speed weight.
+    """
+    c, s = torch.cos(X[:, 2]), torch.sin(X[:, 2])
+    cn, sn = torch.cos(thn), torch.sin(thn)
+    v1 = X[:, 3] + tau * u[:, 0]
+    om = u[:, 1]
+    E = _einv_top(X[:, 2], e, g, w)
+    # ∂x⁺/∂x = I + terms in the θ and v columns of the position rows
+    a0 = tau * (-v1 * s - offset * om * c)
+    a1 = tau * (v1 * c - offset * om * s)
+    J = E.clone()
+    J[:, 0, 2] -= a0 / w
+    J[:, 1, 2] -= a1 / w
+    J[:, 0, 3] = -tau * c / w
+    J[:, 1, 3] = -tau * s / w
+    # rows 0–1 of ∂e⁺/∂x⁺: −g R(θ⁺) on the position, h⁺ = (e_y⁺, −e_x⁺) on θ
+    p00, p01, p10, p11 = -g * cn, -g * sn, g * sn, -g * cn
+    h0, h1 = en[:, 1], -en[:, 0]
+    A = torch.stack([p00[:, None] * J[:, 0] + p01[:, None] * J[:, 1],
+                     p10[:, None] * J[:, 0] + p11[:, None] * J[:, 1]], 1)
+    A[:, 0, 2] -= h0 / w
+    A[:, 1, 2] -= h1 / w
+    t2 = tau * tau
+    B = torch.stack([torch.stack([t2 * (p00 * c + p01 * s), tau * offset * (-p00 * s + p01 * c) + tau * h0], 1),
+                     torch.stack([t2 * (p10 * c + p11 * s), tau * offset * (-p10 * s + p11 * c) + tau * h1], 1)], 1)
+    return A, B, J
+
+
 def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Batched product of small matrices."""
     return a @ b
@@ -144,43 +192,77 @@ def _model_batch(x: torch.Tensor, u: torch.Tensor, tau: float, offset: float) ->
                         x[:, 2] + tau * u[:, 1], v1], dim=1)
 
 
-def riccati_terminal_weight(cfg: DLPCConfig, tau: float, offset: float, degree: float, w: float,
-                            speed: float) -> np.ndarray:
-    """P_i (4×4) of the terminal cost: discounted DARE of the error dynamics linearised at e = 0.
+def linearised_error_model(tau: float, offset: float, degree: float, w: float,
+                           speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """A (4×4), B (4×2) of robot i's error update e⁺ = Ae + Bu linearised at the formation equilibrium.
 
-    Linearisation of robot i's error update with its neighbours and the leader held on their
-    slots, heading 0 and speed ``speed`` (the leader's), u = 0; Q = q·I₄, R = r·I₂, discount γ
-    through √γ·A, √γ·B. Falls back to the Lyapunov-free choice P = q·I₄/(1 − γ) if the DARE fails.
+    The equilibrium: e = 0, heading 0, speed ``speed`` (the leader's), u = 0, with the neighbours
+    and the leader (folded into one slot of weight ``degree``; ``w`` the heading/speed weight)
+    moving on with the robot at the same speed, so that e⁺ = 0 as well.
+    """
+    x = torch.tensor([[0.0, 0.0, 0.0, speed]], dtype=DTYPE)
+    u = torch.zeros(1, 2, dtype=DTYPE)
+    deg = torch.tensor([[degree]], dtype=DTYPE)
+    ww = torch.tensor([w], dtype=DTYPE)
+    zb, z2, zd = torch.zeros(1, dtype=DTYPE), torch.zeros(1, 1, 2, dtype=DTYPE), torch.zeros(1, 2, dtype=DTYPE)
+    _, js0, _ = error_jacobians(x, x[:, None, :].clone(), x.clone(), deg, zb, ww, z2, zd)
+    x1, jx, ju = model_jacobians(x, u, tau, offset)
+    _, js1, _ = error_jacobians(x1, x1[:, None, :].clone(), x1.clone(), deg, zb, ww, z2, zd)
+    A = (js1 @ jx @ torch.linalg.inv(js0))[0].numpy()
+    B = (js1 @ ju)[0].numpy()
+    return A, B
+
+
+def riccati_solution(cfg: DLPCConfig, tau: float, offset: float, degree: float, w: float,
+                     speed: float) -> tuple[np.ndarray, np.ndarray]:
+    """P_i (4×4) and the gain K_i (2×4, u = −K e) of the discounted LQR of :func:`linearised_error_model`.
+
+    Discounted DARE ``solve_discrete_are(√γA, √γB, qI₄, rI₂)``, K = (R + γBᵀPB)⁻¹γBᵀPA. P is the
+    terminal weight of every robot's local problem, and with K the ``"riccati"`` initial weights.
+    Falls back to P = q·I₄/(1 − γ), K = 0 if the DARE fails.
     """
     from scipy.linalg import solve_discrete_are
 
-    x = torch.tensor([[0.0, 0.0, 0.0, speed]], dtype=DTYPE)
-    u = torch.zeros(1, 2, dtype=DTYPE)
-    deg = torch.tensor([degree], dtype=DTYPE)
-    args = lambda xx: (xx, xx[:, None, :].clone(), xx.clone(), deg[:, None], torch.zeros(1, dtype=DTYPE),
-                       torch.tensor([w], dtype=DTYPE), torch.zeros(1, 1, 2, dtype=DTYPE), torch.zeros(1, 2, dtype=DTYPE))
-    # the leader term is folded into the degree (b = 0, one neighbour of weight g on the slot)
-    _, js0, _ = error_jacobians(*args(x))
-    x1, jx, ju = model_jacobians(x, u, tau, offset)
-    _, js1, _ = error_jacobians(x1, x[:, None, :], x, deg[:, None], torch.zeros(1, dtype=DTYPE),
-                                torch.tensor([w], dtype=DTYPE), torch.zeros(1, 1, 2, dtype=DTYPE),
-                                torch.zeros(1, 2, dtype=DTYPE))
-    A = (js1 @ jx @ torch.linalg.inv(js0))[0].numpy()
-    B = (js1 @ ju)[0].numpy()
+    A, B = linearised_error_model(tau, offset, degree, w, speed)
     g = math.sqrt(cfg.gamma)
+    R = cfg.r * np.eye(2)
     try:
-        P = solve_discrete_are(g * A, g * B, cfg.q * np.eye(4), cfg.r * np.eye(2))
+        P = solve_discrete_are(g * A, g * B, cfg.q * np.eye(4), R)
         if not np.all(np.isfinite(P)):
             raise ValueError("non-finite DARE solution")
-        return 0.5 * (P + P.T)
+        P = 0.5 * (P + P.T)
+        return P, np.linalg.solve(R + cfg.gamma * B.T @ P @ B, cfg.gamma * B.T @ P @ A)
     except (ValueError, np.linalg.LinAlgError):
-        return cfg.q * np.eye(4) / max(1e-6, 1.0 - cfg.gamma)
+        return cfg.q * np.eye(4) / max(1e-6, 1.0 - cfg.gamma), np.zeros((2, 4))
+
+
+def riccati_weights(cfg: DLPCConfig, P: np.ndarray, K: np.ndarray, mask: np.ndarray) -> dict[str, torch.Tensor]:
+    """Per-robot ``"riccati"`` initial weights [n, …] from P [n,4,4], K [n,2,4] and the slot mask [n,K].
+
+    Through σ(z) = tanh(z/2) ≈ z/2: actor own block −2K_i (u ≈ −K_i e_i), critic own block 4P_i
+    (λ ≈ 2P_i e_i), critic neighbour blocks 4q·I on real slots (their stage costate 2q e_j), biases 0.
+    """
+    n, k = mask.shape
+    nz = DLPCConfig.feature_size(k)
+    Wa = torch.zeros(n, 2, nz, dtype=DTYPE)
+    Wc = torch.zeros(n, nz, nz, dtype=DTYPE)
+    Wa[:, :, :4] = torch.as_tensor(-2.0 * K, dtype=DTYPE)
+    Wc[:, :4, :4] = torch.as_tensor(4.0 * P, dtype=DTYPE)
+    eye = 4.0 * cfg.q * torch.eye(4, dtype=DTYPE)
+    for s in range(k):
+        Wc[:, 4 * (s + 1):4 * (s + 2), 4 * (s + 1):4 * (s + 2)] = torch.as_tensor(mask[:, s], dtype=DTYPE)[:, None, None] * eye
+    return {"Wa": Wa, "ba": torch.zeros(n, 2, dtype=DTYPE), "Wc": Wc, "bc": torch.zeros(n, nz, dtype=DTYPE),
+            "Wx": torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2).expand(n, 2, 2).clone(),
+            "Wcx": torch.zeros(n, 2, 2, dtype=DTYPE)}
 
 
 # ------------------------------------------------------------------------------- safe terms
-def _obstacle_terms(cfg: DLPCConfig, x: torch.Tensor, centres: torch.Tensor, omask: torch.Tensor):
-    """Force field in the body frame [n,2], stage barrier value [n] and its position gradient [n,2]."""
-    dc = x[:, None, :2] - centres                     # [n,M,2], pointing away from the obstacle
+def _obstacle_terms(cfg: DLPCConfig, x: torch.Tensor, obstacles: torch.Tensor, omask: torch.Tensor):
+    """Force field in the body frame [n,2], stage barrier value [n] and its position gradient [n,2].
+
+    ``obstacles`` [n,M,3]: centre (x, y) [m] and safe radius d_safe,k [m] of each slot; ``omask`` [n,M].
+    """
+    dc = x[:, None, :2] - obstacles[..., :2]          # [n,M,2], pointing away from the obstacle
     d = torch.linalg.vector_norm(dc, dim=-1).clamp_min(1e-9)
     rs, d0 = cfg.force_radius, cfg.force_radius + cfg.force_margin
     g0 = 1.0 / (d0 * (d0 - rs))
@@ -188,13 +270,15 @@ def _obstacle_terms(cfg: DLPCConfig, x: torch.Tensor, centres: torch.Tensor, oma
     far = d >= d0
     g = torch.where(far, 1.0 / (d * (torch.where(far, d, d0 + 1.0) - rs)), g0 + g0p * (d - d0))
     active = omask * (d < cfg.barrier_range)
-    grad_world = -(dc * (g * active)[..., None]).sum(1)          # ∇B_x, signed directions
+    grad_world = -_slot_sum(dc * (g * active)[..., None])         # ∇B_x, signed directions
     c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
     ff = torch.stack([c * grad_world[:, 0] + s * grad_world[:, 1], -s * grad_world[:, 0] + c * grad_world[:, 1]], 1)
     # stage barrier μ(−log(d − o) + log range), quadratic below barrier_quad, 0 beyond range
-    mu, o, q0, rng = cfg.barrier_mu, cfg.barrier_offset, cfg.barrier_quad, cfg.barrier_range
+    mu, rng = cfg.barrier_mu, cfg.barrier_range
+    o = obstacles[..., 2] + cfg.barrier_margin
+    q0 = o + cfg.barrier_quad_margin
     inner = d < q0
-    dd = torch.where(inner, torch.full_like(d, q0), d)
+    dd = torch.where(inner, q0, d)
     val = mu * (-torch.log((dd - o).clamp_min(1e-12)) + math.log(rng))
     der = -mu / (dd - o)
     der2 = mu / (q0 - o) ** 2
@@ -202,9 +286,19 @@ def _obstacle_terms(cfg: DLPCConfig, x: torch.Tensor, centres: torch.Tensor, oma
     val = torch.where(inner, val + der * h + 0.5 * der2 * h * h, val)
     der = torch.where(inner, der + der2 * h, der)
     on = active
-    value = (val * on).sum(1)
-    grad = ((der * on / d)[..., None] * dc).sum(1)
+    value = _slot_sum(val * on)
+    grad = _slot_sum((der * on / d)[..., None] * dc)
     return ff, value, grad
+
+
+def _slot_sum(x: torch.Tensor) -> torch.Tensor:
+    """Sum over the (few) obstacle slots, dim 1, by slices (a reduction over a short middle dim is slow)."""
+    if x.shape[1] == 0:
+        return x.sum(1)
+    out = x[:, 0].clone()
+    for k in range(1, x.shape[1]):
+        out += x[:, k]
+    return out
 
 
 def _input_barrier(cfg: DLPCConfig, u: torch.Tensor, umax: torch.Tensor):
@@ -222,10 +316,34 @@ def _input_barrier(cfg: DLPCConfig, u: torch.Tensor, umax: torch.Tensor):
     return cfg.input_mu * val.sum(1), cfg.input_mu * der / umax
 
 
-def _inf_one_bound(m: torch.Tensor) -> torch.Tensor:
-    """√(‖M‖₁‖M‖∞) ≥ ‖M‖₂ per batch element (cheap upper bound of the spectral norm)."""
-    a = m.abs()
-    return torch.sqrt(a.sum(-2).amax(-1) * a.sum(-1).amax(-1))
+def top_tv(top: torch.Tensor, lam: torch.Tensor, identity_tail: bool) -> torch.Tensor:
+    """Mᵀλ [..., 4] for M with position rows ``top`` [..., 2, 4] and heading/speed rows (0, 0, 1, 0),
+    (0, 0, 0, 1) (``identity_tail``, the A blocks) or zero (the coupling blocks C); λ [..., 4]."""
+    out = top[..., 0, :] * lam[..., 0, None] + top[..., 1, :] * lam[..., 1, None]
+    if identity_tail:
+        out[..., 2:] += lam[..., 2:]
+    return out
+
+
+def tail_rows_tv(b_top: torch.Tensor, lam: torch.Tensor, w: torch.Tensor, tau: float) -> torch.Tensor:
+    """Bᵀλ [n,2] for B with position rows ``b_top`` [n,2,2] and heading/speed rows (0, −wτ), (−wτ, 0)."""
+    tail = torch.stack([lam[:, 3], lam[:, 2]], 1) * (-tau * w)[:, None]
+    return b_top[:, 0] * lam[:, 0, None] + b_top[:, 1] * lam[:, 1, None] + tail
+
+
+def top_norm_bound(top: torch.Tensor, identity_tail: bool) -> torch.Tensor:
+    """√(‖M‖₁‖M‖∞) ≥ ‖M‖₂ per block (cheap spectral-norm bound) for M as in :func:`top_tv`."""
+    a = top.abs()
+    col = a[..., 0, :] + a[..., 1, :]
+    rows = a[..., 0] + a[..., 1] + a[..., 2] + a[..., 3]
+    row = torch.maximum(rows[..., 0], rows[..., 1])
+    c01 = torch.maximum(col[..., 0], col[..., 1])
+    if identity_tail:
+        c23 = torch.maximum(col[..., 2], col[..., 3]) + 1.0
+        row = row.clamp_min(1.0)
+    else:
+        c23 = torch.maximum(col[..., 2], col[..., 3])
+    return torch.sqrt(torch.maximum(c01, c23) * row)
 
 
 @dataclass
@@ -259,7 +377,8 @@ class TeamLearner:
     tau, offset, leader_offset : model step [s], look-ahead of point C of the robots and of the leader [m]
     umax : [2] input bounds (a_max, ω_max)
     P : [n, 4, 4] terminal weights
-    init : shared initial weights (dict of tensors without the robot axis) or None (random, seeded)
+    init : initial weights: shared (tensors without the robot axis) or per robot ([n, …]); None:
+        :meth:`random_weights` (seeded)
     """
 
     def __init__(self, cfg: DLPCConfig, nbr: np.ndarray, mask: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -273,6 +392,8 @@ class TeamLearner:
         self.a = torch.as_tensor(a, dtype=DTYPE) * self.mask
         self.b = torch.as_tensor(b, dtype=DTYPE)
         self.w = torch.where(self.b > 0, self.b, torch.ones_like(self.b))
+        self.g = self.a.sum(1) + self.b
+        self._all_slots_real = bool(self.mask.all())
         self.tau, self.offset, self.leader_offset = float(tau), float(offset), float(leader_offset)
         self.umax = torch.as_tensor(umax, dtype=DTYPE)
         self.P = torch.as_tensor(P, dtype=DTYPE)
@@ -293,8 +414,14 @@ class TeamLearner:
                 "Wx": torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2), "Wcx": torch.zeros(2, 2, dtype=DTYPE)}
 
     def load_shared(self, weights: dict[str, torch.Tensor]) -> None:
-        """Give every robot a copy of the shared weights."""
-        self.W = {k: v.to(DTYPE).expand(self.n, *v.shape).clone() for k, v in weights.items()}
+        """Give every robot a copy of the shared weights (or its own row of per-robot weights [n, …])."""
+        self.W = {k: self._rows(k, v).clone() for k, v in weights.items()}
+
+    def _rows(self, name: str, v: torch.Tensor) -> torch.Tensor:
+        v = v.to(DTYPE)
+        if v.dim() == _WEIGHT_DIMS[name] + 1:
+            return v
+        return v.expand(self.n, *v.shape)
 
     def shared(self) -> dict[str, torch.Tensor]:
         """The team's mean weights (the shared weights after an episode of online learning)."""
@@ -302,7 +429,7 @@ class TeamLearner:
 
     def _reinit(self, rows: torch.Tensor) -> None:
         for k, v in self.initial.items():
-            self.W[k][rows] = v.to(DTYPE)
+            self.W[k][rows] = self._rows(k, v)[rows]
         self.failures[rows] = 0
 
     # ---- pieces
@@ -322,27 +449,28 @@ class TeamLearner:
         lam = _mv(W["Wc"], sig) + W["bc"]
         return torch.cat([lam[:, :2] + _mv(W["Wcx"], ff), lam[:, 2:]], 1)
 
-    def policy(self, X, L, d, delta, centres, omask) -> torch.Tensor:
+    def policy(self, X, L, d, delta, obstacles, omask) -> torch.Tensor:
         """Actor output at the measured state, no learning."""
         e = local_error_batch(X, X[self.nbr], L, self.a, self.b, self.w, d, delta)
-        ff = _obstacle_terms(self.cfg, X, centres, omask)[0] if self.cfg.safe else torch.zeros(self.n, 2, dtype=DTYPE)
+        ff = _obstacle_terms(self.cfg, X, obstacles, omask)[0] if self.cfg.safe else torch.zeros(self.n, 2, dtype=DTYPE)
         return self._actor(torch.tanh(self._z(e) / 2), ff)
 
     # ---- the sweep
     @torch.no_grad()
-    def control_step(self, X0, L0, UL, d, delta, centres, omask, learn: bool = True, max_restarts: int = 3):
+    def control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn: bool = True, max_restarts: int = 3):
         """One control step: the learning sweep (if ``learn``), then the actor output u_i(0) [n,2]."""
         if not learn:
-            return self.policy(X0, L0, d, delta, centres, omask), None
+            return self.policy(X0, L0, d, delta, obstacles, omask), None
         cfg, n = self.cfg, self.n
         zeros2 = torch.zeros(n, 2, dtype=DTYPE)
         retries = reinits = clamped = 0
         raw_a = raw_c = 0.0
         for attempt in range(max_restarts + 1):
-            gmax_a, gmax_c, cost, failed = self._sweep(X0, L0, UL, d, delta, centres, omask, zeros2)
+            gmax_a, gmax_c, cost, failed = self._sweep(X0, L0, UL, d, delta, obstacles, omask, zeros2)
             raw_a, raw_c = max(raw_a, self._last_raw[0]), max(raw_c, self._last_raw[1])
             clamped += self._last_raw[2]
-            broken = ~torch.stack([torch.isfinite(v).reshape(n, -1).all(1) for v in self.W.values()]).all(0)
+            # a weight row is non-finite iff its sum is (barring a finite overflow, which is broken anyway)
+            broken = ~torch.stack([torch.isfinite(v.reshape(n, -1).sum(1)) for v in self.W.values()]).all(0)
             if bool(broken.any()):  # a diverged learner is re-initialised at once (counted)
                 rows = torch.nonzero(broken).reshape(-1)
                 reinits += int(rows.numel())
@@ -357,18 +485,53 @@ class TeamLearner:
                 reinits += int(over.numel())
                 self._reinit(over)
         self.steps += 1
-        u0 = self.policy(X0, L0, d, delta, centres, omask)
+        u0 = self.policy(X0, L0, d, delta, obstacles, omask)
         u0 = torch.where(torch.isfinite(u0), u0, torch.zeros_like(u0))
         return u0, StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, retries, reinits,
                                raw_a, raw_c, clamped)
 
-    def _sweep(self, X0, L0, UL, d, delta, centres, omask, zeros2):
-        cfg, n, K, tau, W = self.cfg, self.n, self.K, self.tau, self.W
-        mask4 = self.mask[..., None, None]
+    def _blocks(self, X, u, L, UL, e, Js, d, delta, frozen):
+        """One predicted step: x⁺, leader⁺, e⁺, the position rows of A [n,2,4] and B [n,2,2], the
+        products λ ↦ C_ijᵀλ [n,K,4] of the coupling blocks, the norm bound of the position rows J of ∂x⁺/∂x·(∂e/∂x)⁻¹ [n] (C_ij = a_ij R(θ_i⁺)J_j),
+        rows 0–1 of (∂e/∂x)⁻¹ now [n,2,4] and at the next point (a callable), and ∂e⁺/∂x⁺ (torch.func
+        only; None otherwise)."""
+        cfg, tau, D = self.cfg, self.tau, self.offset
+        Ln = _model_batch(L, UL, tau, self.leader_offset)
+        if frozen is not None:  # jacobians="approx": the blocks of the measured state, held
+            Xn = _model_batch(X, u, tau, D)
+            en = local_error_batch(Xn, Xn[self.nbr], Ln, self.a, self.b, self.w, d, delta)
+            return (Xn, Ln, en, *frozen)
+        if cfg.autodiff:
+            Xn, jx, ju = model_jacobians(X, u, tau, D)
+            en, Jsn, Jnn = self._errors(Xn, Ln, d, delta)
+            JxE = _mm(jx, torch.linalg.inv(Js))
+            C = _mm(Jnn, JxE[self.nbr])[:, :, :2]
+            return (Xn, Ln, en, _mm(Jsn, JxE)[:, :2], _mm(Jsn, ju)[:, :2], lambda lam: top_tv(C, lam[:, None, :], False),
+                    top_norm_bound(JxE[:, :2], False), torch.linalg.inv(Js)[:, :2],
+                    lambda: torch.linalg.inv(Jsn)[:, :2, :], Jsn)
+        Xn = _model_batch(X, u, tau, D)
+        en = local_error_batch(Xn, Xn[self.nbr], Ln, self.a, self.b, self.w, d, delta)
+        A, B, J = error_space_blocks(X, u, e, en, Xn[:, 2], self.g, self.w, tau, D)
+        cn, sn = torch.cos(Xn[:, 2]), torch.sin(Xn[:, 2])
+        Jn = J[self.nbr]                                                  # [n,K,2,4]
+
+        def coupling_tv(lam):  # C_ijᵀλ = a_ij J_jᵀ R(θ_i⁺)ᵀλ_pos, never forming C [n,K,4]
+            m0 = self.a * (cn * lam[:, 0] - sn * lam[:, 1])[:, None]
+            m1 = self.a * (sn * lam[:, 0] + cn * lam[:, 1])[:, None]
+            return Jn[:, :, 0] * m0[..., None] + Jn[:, :, 1] * m1[..., None]
+
+        C = coupling_tv
+        Etop = _einv_top(X[:, 2], e, self.g, self.w)
+        return (Xn, Ln, en, A, B, C, top_norm_bound(J, False), Etop,
+                lambda: _einv_top(Xn[:, 2], en, self.g, self.w), None)
+
+    def _sweep(self, X0, L0, UL, d, delta, obstacles, omask, zeros2):
+        cfg, n, K, W, N = self.cfg, self.n, self.K, self.W, self.cfg.horizon
         X, L = X0, L0
-        e, Js, Jn = self._errors(X, L, d, delta)
+        e, Js, _ = self._errors(X, L, d, delta) if cfg.autodiff else (
+            local_error_batch(X, X[self.nbr], L, self.a, self.b, self.w, d, delta), None, None)
         if cfg.safe:
-            ff, bval, bgrad = _obstacle_terms(cfg, X, centres, omask)
+            ff, bval, bgrad = _obstacle_terms(cfg, X, obstacles, omask)
         else:
             ff, bval, bgrad = zeros2, torch.zeros(n, dtype=DTYPE), zeros2
         failed = torch.zeros(n, dtype=torch.bool)
@@ -377,66 +540,61 @@ class TeamLearner:
         cost = torch.zeros(n, dtype=DTYPE)
         approx = cfg.jacobians == "approx"
         frozen = None
-        for t in range(cfg.horizon):
-            z = self._z(e)
-            sig = torch.tanh(z / 2)
+        slot_mask = None if self._all_slots_real else self.mask[..., None, None]
+        # one critic evaluation per predicted step: λ̂ at this point (after the previous update) follows
+        # from the previous step's λ̂ at it (before that update) and the update's rank-one change
+
+        def critic(sigma, force):  # sigma [n,nz], force [n,2] -> λ̂ [n,nz]
+            lam = _mv(W["Wc"], sigma) + W["bc"]
+            return torch.cat([lam[:, :2] + _mv(W["Wcx"], force), lam[:, 2:]], 1)
+
+        z = self._z(e)
+        sig = torch.tanh(z / 2)
+        g = cfg.gamma
+        lam_hat = critic(sig, ff)
+        for t in range(N):
             u = self._actor(sig, ff)
             ub_val, ub_grad = _input_barrier(cfg, u, self.umax)
-            if approx and frozen is not None:
-                Xn = _model_batch(X, u, tau, self.offset)
-                jx, ju = frozen[0], frozen[1]
-            else:
-                Xn, jx, ju = (model_jacobians if cfg.autodiff else model_jacobians_closed)(X, u, tau, self.offset)
-            Ln = _model_batch(L, UL, tau, self.leader_offset)
-            if approx and frozen is not None:
-                en = local_error_batch(Xn, Xn[self.nbr], Ln, self.a, self.b, self.w, d, delta)
-                Jsn, Jnn = frozen[2], frozen[3]
-                Einv = frozen[4]
-            else:
-                en, Jsn, Jnn = self._errors(Xn, Ln, d, delta)
-                Einv = torch.linalg.inv(Js)
-                if approx:
-                    frozen = (jx, ju, Jsn, Jnn, Einv)
+            Xn, Ln, en, A, B, C, normJ, Etop, Etop_next, Jsn = self._blocks(X, u, L, UL, e, Js, d, delta, frozen)
+            if approx and frozen is None:
+                frozen = (A, B, C, normJ, Etop, lambda: Etop, Jsn)
             failed |= (en.abs() > cfg.error_bound).any(1)
-            B = _mm(Jsn, ju)                                  # [n,4,2]
-            JxE = _mm(jx, Einv)                               # [n,4,4]
-            A = _mm(Jsn, JxE)
-            C = _mm(Jnn, JxE[self.nbr]) * mask4               # [n,K,4,4]
-            An = A[self.nbr] * mask4
+            An = A[self.nbr] if slot_mask is None else A[self.nbr] * slot_mask
             if cfg.safe:
-                ffn, bvaln, bgradn = _obstacle_terms(cfg, Xn, centres, omask)
+                ffn, bvaln, bgradn = _obstacle_terms(cfg, Xn, obstacles, omask)
             else:
                 ffn, bvaln, bgradn = zeros2, torch.zeros(n, dtype=DTYPE), zeros2
             zn = self._z(en)
             sign = torch.tanh(zn / 2)
-            if t == cfg.horizon - 1:
+            if t == N - 1:
                 lam = torch.zeros(n, K + 1, 4, dtype=DTYPE)
                 own = 2 * _mv(self.P, en)
                 if cfg.safe:  # the barrier of the terminal state, mapped to e_i(N)
-                    own = own + _tv(torch.linalg.inv(Jsn)[:, :2, :], bgradn)
+                    own = own + _tv(Etop_next(), bgradn)
                 lam[:, 0] = own
-            else:
-                lam = self._critic(sign, ffn).reshape(n, K + 1, 4)
+            else:  # λ̂ at the next point: the costate Λ(t+1)
+                lam_next = critic(sign, ffn)
+                lam = lam_next.reshape(n, K + 1, 4)
             # costates of e_i held by i itself and by every robot that has i in a slot
             lam_e = lam[:, 0].clone()
-            lam_e.index_add_(0, self._scatter_index, (lam[:, 1:] * self.mask[..., None]).reshape(-1, 4))
-            g = cfg.gamma
-            delta_a = 2 * cfg.r * u + ub_grad + g * _tv(B, lam_e)
+            slots = lam[:, 1:] if slot_mask is None else lam[:, 1:] * self.mask[..., None]
+            lam_e.index_add_(0, self._scatter_index, slots.reshape(-1, 4))
+            delta_a = 2 * cfg.r * u + ub_grad + g * tail_rows_tv(B, lam_e, self.w, self.tau)
             # critic target λ^d = 2Qz + γFᵀΛ(t+1) (+ the barrier's gradient on the own block)
-            lam_hat = self._critic(sig, ff)
-            ftl0 = _tv(A, lam[:, 0])
-            ftlk = _tv(C, lam[:, 0, None, :]) + _tv(An, lam[:, 1:])
+            ftl0 = top_tv(A, lam[:, 0], True)
+            ftlk = C(lam[:, 0]) + top_tv(An, lam[:, 1:], True)
             target = 2 * cfg.q * z + g * torch.cat([ftl0, ftlk.reshape(n, -1)], 1)
             if cfg.safe:
-                target[:, :4] += _tv(Einv[:, :2, :], bgrad)
+                target[:, :4] += _tv(Etop, bgrad)
             eps = lam_hat - target
             # monitors (before the updates, with the features they use)
-            s2, sn2 = (sig * sig).sum(1), (sign * sign).sum(1)
-            Fn = torch.maximum(_inf_one_bound(A), torch.zeros(n, dtype=DTYPE))
-            if K:
-                Fn = torch.maximum(Fn, torch.maximum(_inf_one_bound(C).amax(1), _inf_one_bound(An).amax(1)))
+            s2, sn2, cross = (sig * sig).sum(1), (sign * sign).sum(1), (sig * sign).sum(1)
+            Fn = normA = top_norm_bound(A, True)
+            if K:  # ‖C_ij‖ = a_ij‖R(θ_i⁺)J_j‖ ≤ a_ij·bound(J_j); a neighbour's A_j: its own bound, gathered
+                nbr_bound = torch.maximum(self.a * normJ[self.nbr], normA[self.nbr] * self.mask)
+                Fn = torch.maximum(Fn, nbr_bound.amax(1))
             Fn = Fn * math.sqrt(K + 1)  # block bound: ‖F‖₂ ≤ √(K+1)·max block bound per block row/col
-            gamma_c = cfg.alpha_c * (s2 - 2 * (sig * sign).sum(1).abs() * Fn + sn2 + Fn * Fn)
+            gamma_c = cfg.alpha_c * (s2 - 2 * cross.abs() * Fn + sn2 + Fn * Fn)
             gamma_a = cfg.r * cfg.alpha_a * s2
             raw_a = max(raw_a, float(gamma_a.max()))
             raw_c = max(raw_c, float(gamma_c.max()))
@@ -445,22 +603,28 @@ class TeamLearner:
                 sc = torch.clamp(cfg.monitor_cap / gamma_c.clamp_min(1e-300), max=1.0)
                 clamped += int((sa < 1).sum() + (sc < 1).sum())
                 gamma_a, gamma_c = gamma_a * sa, gamma_c * sc
+                la, lc = (cfg.alpha_a * sa)[:, None], (cfg.alpha_c * sc)[:, None]
             else:
-                sa = sc = torch.ones(n, dtype=DTYPE)
+                la, lc = cfg.alpha_a, cfg.alpha_c
             gmax_a = max(gmax_a, float(gamma_a.max()))
             gmax_c = max(gmax_c, float(gamma_c.max()))
             # one actor and one critic update
-            la, lc = (cfg.alpha_a * sa)[:, None], (cfg.alpha_c * sc)[:, None]
-            W["Wa"] -= (la * delta_a)[..., None] * sig[:, None, :]
-            W["ba"] -= la * delta_a
-            W["Wc"] -= (lc * eps)[..., None] * sig[:, None, :]
-            W["bc"] -= lc * eps
+            step_a = la * delta_a
+            W["Wa"] -= step_a[..., None] * sig[:, None, :]
+            W["ba"] -= step_a
+            step_c = lc * eps
+            W["Wc"].addcmul_(step_c[:, :, None], sig[:, None, :], value=-1.0)
+            W["bc"] -= step_c
+            if t < N - 1:  # λ̂ at the next point after this update
+                lam_hat = lam_next - step_c * (1.0 + cross[:, None])
             if cfg.safe:
                 W["Wx"] -= cfg.alpha_x * delta_a[..., None] * ff[:, None, :]
                 W["Wcx"] -= cfg.alpha_cx * eps[:, :2, None] * ff[:, None, :]
+                if t < N - 1:
+                    lam_hat[:, :2] -= cfg.alpha_cx * eps[:, :2] * (ff * ffn).sum(1, keepdim=True)
             cost += cfg.discounts[t] * (cfg.q * (z * z).sum(1) + cfg.r * (u * u).sum(1) + ub_val + bval)
-            X, L, e, Js, ff, bval, bgrad = Xn, Ln, en, Jsn, ffn, bvaln, bgradn
-        cost += cfg.discounts[cfg.horizon] * (e * _mv(self.P, e)).sum(1)
+            X, L, e, Js, ff, bval, bgrad, z, sig = Xn, Ln, en, Jsn, ffn, bvaln, bgradn, zn, sign
+        cost += cfg.discounts[N] * (e * _mv(self.P, e)).sum(1)
         self._last_raw = (raw_a, raw_c, clamped)
         return gmax_a, gmax_c, float(cost.mean()), failed
 
