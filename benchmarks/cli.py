@@ -62,6 +62,8 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--profile", choices=("seed", "corrected"), default="seed")
     rp.add_argument("--solver", choices=("ipopt", "fast"), default=None,
                     help="default: ipopt for seed, fast for corrected")
+    rp.add_argument("--prediction", choices=("rk4", "cvodes"), default=None,
+                    help="tracking NLP's one-step plant prediction (default: cvodes for seed, rk4 for corrected)")
     rp.add_argument("--cases", default="1.1,1.2,2.1,2.2,3", help="comma-separated (default: all five)")
     rp.add_argument("--out", type=Path, default=Path("out/reproduce"), help="output directory")
     rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -139,7 +141,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     from .reproduce import ReproduceConfig, format_report, parse_cases, reproduce
 
     cfg = ReproduceConfig(profile=args.profile, solver=args.solver, cases=tuple(parse_cases(args.cases)),
-                          figures=not args.no_figures)
+                          figures=not args.no_figures, prediction=args.prediction)
     doc = reproduce(cfg, args.out, progress=not args.quiet)
     print("\n".join(format_report(doc)))
     path = atomic_write_json(args.out / "reproduce.json", doc)

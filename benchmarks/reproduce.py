@@ -49,13 +49,18 @@ class ReproduceConfig:
     solver : ``"ipopt"`` or ``"fast"``; None: IPOPT for ``seed``, the fast SQP for ``corrected``
     cases : case numbers to run (subset of :data:`CASES`)
     figures : write the PNG figures per case
+    prediction : the tracking NLP's one-step plant prediction (``"cvodes"`` or ``"rk4"``, see
+        :class:`controllers.NMPCConfig`); None: the profile's default (CVODES for ``seed``, RK4 for
+        ``corrected``). Irrelevant in case 3 (kinematic plant: no tracking layer)
     """
 
     profile: str = "seed"
     solver: str | None = None
     cases: tuple[str, ...] = CASES
     figures: bool = True
+    prediction: str | None = None
     solver_resolved: str = field(init=False)
+    prediction_resolved: str = field(init=False)
 
     def __post_init__(self) -> None:
         if self.profile not in ("seed", "corrected"):
@@ -67,6 +72,10 @@ class ReproduceConfig:
             raise ValueError(f"unknown case(s) {unknown or list(self.cases)}; choose from {', '.join(CASES)}")
         default = "ipopt" if self.profile == "seed" else "fast"
         object.__setattr__(self, "solver_resolved", self.solver or default)
+        if self.prediction not in (None, "rk4", "cvodes"):
+            raise ValueError(f"prediction must be 'rk4' or 'cvodes', got {self.prediction!r}")
+        object.__setattr__(self, "prediction_resolved",
+                           self.prediction or ("cvodes" if self.profile == "seed" else "rk4"))
 
 
 def _run_case(case: str, cfg: ReproduceConfig, out: Path, progress: bool) -> dict[str, Any]:
@@ -74,7 +83,8 @@ def _run_case(case: str, cfg: ReproduceConfig, out: Path, progress: bool) -> dic
 
     scenario = make_scenario(f"case{case}")
     env = parallel_env(scenario=scenario)
-    policy = ConsensusNMPC(scenario, profile=cfg.profile, solver=cfg.solver_resolved)
+    policy = ConsensusNMPC(scenario, profile=cfg.profile, solver=cfg.solver_resolved,
+                           prediction=cfg.prediction_resolved)
     t0 = time.perf_counter()
     log = run_episode(env, policy, seed=0, progress=progress)
     wall = time.perf_counter() - t0
@@ -89,6 +99,7 @@ def _run_case(case: str, cfg: ReproduceConfig, out: Path, progress: bool) -> dic
         "rescues": stats["rescues"],
         "solve_ms": {"median": stats["solve_ms"]["median"], "p95": stats["solve_ms"]["p95"]},
         "wall_s": wall,
+        "tracking_layer": scenario.plant == "dynamic",
         "collisions": metrics["collisions"],
         "mean_consensus_error": metrics["mean_consensus_error"],
     }
@@ -106,47 +117,79 @@ def reproduce(cfg: ReproduceConfig, out: Path, progress: bool = True) -> dict[st
     for case in cfg.cases:
         cases[case] = _run_case(case, cfg, out, progress)
         logger.info("case %s done in %.1f s", case, cases[case]["wall_s"])
-    return {"profile": cfg.profile, "solver": cfg.solver_resolved, "cases": cases}
+    return {"profile": cfg.profile, "solver": cfg.solver_resolved, "prediction": cfg.prediction_resolved,
+            "cases": cases}
 
 
 def timing_comparison(cases: Sequence[str], out: Path, progress: bool = True,
                       done: dict[str, Any] | None = None) -> dict[str, Any]:
     """Control time per robot per step of every profile × solver on the same cases, in one run.
 
-    ``done``: a :func:`reproduce` document of this run whose profile and solver need not run again.
+    ``done``: a :func:`reproduce` document of this run whose configuration need not run again.
+    The four ``configs`` use each profile's default tracking prediction (``seed``: CVODES inside the
+    NLP, as the published code; ``corrected``: RK4). ``seed`` + IPOPT runs a second time with
+    ``prediction="rk4"`` (``seed_ipopt_rk4``), a cheaper but equally accurate baseline; on cases
+    without a tracking layer (case 3, kinematic plant) that is the same configuration, so its first
+    run is reused (listed in ``seed_ipopt_rk4["same_run"]``).
 
-    Returns ``{"configs": [{"profile", "solver", "cases": {case: {"median", "p95"}}}, ...],
-    "speedup": {case: median(seed+ipopt) / median(corrected+fast)}}`` (times in ms).
+    Returns ``{"configs": [{"profile", "solver", "prediction", "cases": {case: {"median", "p95"}}}, ...],
+    "seed_ipopt_rk4": {..., "same_run": [cases]}, "speedup": {case: median(seed+ipopt, CVODES) /
+    median(corrected+fast)}, "speedup_vs_rk4": {case: median(seed+ipopt, RK4) / median(corrected+fast)},
+    "tracking_layer": {case: bool}}`` (times in ms).
     """
-    configs = []
+    def run(profile: str, solver: str, prediction: str | None = None,
+            only: Sequence[str] = tuple(cases)) -> dict[str, Any]:
+        cfg = ReproduceConfig(profile=profile, solver=solver, cases=tuple(only), figures=False, prediction=prediction)
+        if done is not None and (done["profile"], done["solver"], done.get("prediction")) == (
+                profile, solver, cfg.prediction_resolved) and set(only) <= set(done["cases"]):
+            return {c: done["cases"][c] for c in only}
+        return reproduce(cfg, out, progress)["cases"]
+
+    configs, tracking = [], {}
     for profile, solver in (("seed", "ipopt"), ("seed", "fast"), ("corrected", "ipopt"), ("corrected", "fast")):
-        if done is not None and (done["profile"], done["solver"]) == (profile, solver):
-            doc = done
-        else:
-            doc = reproduce(ReproduceConfig(profile=profile, solver=solver, cases=tuple(cases), figures=False),
-                            out, progress)
+        recs = run(profile, solver)
+        tracking.update({c: bool(r.get("tracking_layer", True)) for c, r in recs.items()})
         configs.append({"profile": profile, "solver": solver,
-                        "cases": {c: rec["solve_ms"] for c, rec in doc["cases"].items()}})
+                        "prediction": ReproduceConfig(profile=profile, solver=solver).prediction_resolved,
+                        "cases": {c: rec["solve_ms"] for c, rec in recs.items()}})
+    dynamic = [c for c in cases if tracking[c]]
+    rk4 = run("seed", "ipopt", "rk4", dynamic) if dynamic else {}
+    base_rk4 = {c: (rk4[c]["solve_ms"] if c in rk4 else configs[0]["cases"][c]) for c in cases}
     base, fast = configs[0]["cases"], configs[3]["cases"]
-    return {"configs": configs, "speedup": {c: base[c]["median"] / fast[c]["median"] for c in cases}}
+    return {"configs": configs,
+            "seed_ipopt_rk4": {"profile": "seed", "solver": "ipopt", "prediction": "rk4", "cases": base_rk4,
+                               "same_run": [c for c in cases if not tracking[c]]},
+            "speedup": {c: base[c]["median"] / fast[c]["median"] for c in cases},
+            "speedup_vs_rk4": {c: base_rk4[c]["median"] / fast[c]["median"] for c in cases},
+            "tracking_layer": tracking}
 
 
 def format_timing(doc: dict[str, Any]) -> list[str]:
-    """Lines of the timing table (median / p95 ms per robot per step) and the speed-up."""
+    """Lines of the timing table (median / p95 ms per robot per step) and both speed-ups."""
     cases = list(doc["speedup"])
-    lines = ["control time per robot per step, ms (median / p95)",
-             f"  {'profile':<10} {'solver':<6} " + " ".join(f"{'case ' + c:>15}" for c in cases)]
-    for cfg in doc["configs"]:
+    lines = ["control time per robot per step, ms (median / p95), formation + tracking layers",
+             f"  {'profile':<10} {'solver':<6} {'predict.':<8} " + " ".join(f"{'case ' + c:>15}" for c in cases)]
+    rows = list(doc["configs"])
+    if "seed_ipopt_rk4" in doc:
+        rows.insert(1, doc["seed_ipopt_rk4"])
+    for cfg in rows:
         cells = " ".join(f"{cfg['cases'][c]['median']:>7.2f} / {cfg['cases'][c]['p95']:<5.2f}" for c in cases)
-        lines.append(f"  {cfg['profile']:<10} {cfg['solver']:<6} {cells}")
-    lines.append("  speed-up corrected+fast vs seed+ipopt: " +
+        lines.append(f"  {cfg['profile']:<10} {cfg['solver']:<6} {cfg.get('prediction', ''):<8} {cells}")
+    lines.append("  speed-up corrected+fast vs seed+ipopt (CVODES inside the tracking NLP, as published): " +
                  ", ".join(f"case {c} {r:.1f}×" for c, r in doc["speedup"].items()))
+    if "speedup_vs_rk4" in doc:
+        lines.append("  speed-up corrected+fast vs seed+ipopt with prediction=rk4 (cheaper baseline): " +
+                     ", ".join(f"case {c} {r:.1f}×" for c, r in doc["speedup_vs_rk4"].items()))
+    plain = [c for c, t in doc.get("tracking_layer", {}).items() if not t]
+    if plain:
+        lines.append(f"  case {', '.join(plain)}: kinematic plant, no tracking layer (formation + virtual layer "
+                     "only): both baselines are the same run")
     return lines
 
 
 def format_report(doc: dict[str, Any]) -> list[str]:
     """Human-readable lines: per case, IAE beside the published values and the run's figures."""
-    lines = [f"profile {doc['profile']}, solver {doc['solver']}"]
+    lines = [f"profile {doc['profile']}, solver {doc['solver']}, tracking prediction {doc.get('prediction', '?')}"]
     for case, rec in doc["cases"].items():
         tol = TOLERANCE[case] if doc["profile"] == "seed" else None
         lines.append("")

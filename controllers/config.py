@@ -21,6 +21,8 @@ __all__ = [
     "PROFILES",
     "SOLVERS",
     "CBF_MODES",
+    "PREDICTIONS",
+    "CVODES_OPTIONS",
     "SPEED_BOX",
     "FormationWeights",
     "TrackingWeights",
@@ -32,6 +34,10 @@ __all__ = [
 PROFILES: tuple[str, ...] = ("seed", "corrected")
 SOLVERS: tuple[str, ...] = ("ipopt", "fast")
 CBF_MODES: tuple[str, ...] = ("first", "horizon")
+PREDICTIONS: tuple[str, ...] = ("rk4", "cvodes")
+"""One-step plant predictions of the tracking NLP's DTCBF: fixed-step RK4 or a CVODES ODE solve."""
+CVODES_OPTIONS: Mapping[str, Any] = MappingProxyType({"abstol": 1e-10, "reltol": 1e-8})
+"""Tolerances of the CVODES one-step prediction (``prediction="cvodes"``)."""
 HESSIANS: tuple[str, ...] = ("gauss-newton", "exact-regularised", "exact")
 SPEED_BOX: float = 88.69
 """Bound [m/s] on each Cartesian component of the formation layer's velocity reference (recipe §1)."""
@@ -264,6 +270,13 @@ class NMPCConfig:
     norm_epsilon : smoothing ε [m/s] of the speed norm ``√(‖x‖² + ε²)`` in ``corrected``
     seed_guess : tiny non-zero start of the ``seed`` solves whose speed norm is 0/0 at the guess
         (the first-step trap of recipe §4)
+    prediction : one-step plant prediction p⁺ under τ(ξ⁰) inside the tracking NLP (``dynamic`` plant):
+        ``"cvodes"`` (a CasADi CVODES integrator of ``formation_env.dynamics.continuous_dynamics`` over
+        dt, :data:`CVODES_OPTIONS`, the ODE solve inside the NLP as in the published code; IPOPT then
+        uses its second-order sensitivities and is several times slower), ``"rk4"``
+        (``formation_env.dynamics.discrete_step``, the simulator's RK4 and sub-steps; p⁺ agrees with
+        CVODES's to ≈ 1e-7 m), or None: ``"cvodes"`` for ``seed``, ``"rk4"`` for ``corrected`` (see
+        :attr:`tracking_prediction`)
     """
 
     profile: str = "corrected"
@@ -276,6 +289,7 @@ class NMPCConfig:
     stale_speed_term: bool | None = None
     norm_epsilon: float = 1e-4
     seed_guess: float = 1e-6
+    prediction: str | None = None
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -297,6 +311,16 @@ class NMPCConfig:
         object.__setattr__(self, "seed_guess", _positive("NMPCConfig", "seed_guess", self.seed_guess))
         if self.stale_speed_term is not None and not isinstance(self.stale_speed_term, bool):
             raise ValueError(f"stale_speed_term must be None or a bool, got {self.stale_speed_term!r}")
+        if self.prediction is not None and self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be None or one of {PREDICTIONS}, got {self.prediction!r}")
+
+    @property
+    def tracking_prediction(self) -> str:
+        """The tracking NLP's one-step prediction: :attr:`prediction`, or the profile's default
+        (``"cvodes"`` for ``seed``, ``"rk4"`` for ``corrected``)."""
+        if self.prediction is not None:
+            return self.prediction
+        return "cvodes" if self.profile == "seed" else "rk4"
 
     def uses_stale_speed_term(self, plant: str) -> bool:
         """Whether the speed term of every node uses v⁰ (seed case-3 bug)."""

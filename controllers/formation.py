@@ -23,7 +23,6 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -231,6 +230,7 @@ class FormationProblem(CheckedSolves):
             rescue_plugin, rescue_opts = cfg.solver.nlpsol_options(cfg.profile, "ipopt")
             self.rescue_solver = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
         self._g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
+        self._bind_solvers(lbg=self._lbg, ubg=self._ubg)
         self._norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
         self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (3, m) column-major = rows of (m, 3)
 
@@ -263,19 +263,17 @@ class FormationProblem(CheckedSolves):
             args = np.asarray(self._norm_args(guess.ravel(), p)).T  # (M, 2)
             zero = np.linalg.norm(args, axis=1) < 1e-12
             guess[zero] += self.config.seed_guess
-        kwargs: dict[str, Any] = dict(x0=guess.ravel(), p=p, lbg=self._lbg, ubg=self._ubg)
         if self.backend == "fast" or not self.seed:
-            kwargs.update(lam_g0=self._lam_g, lam_x0=self._lam_x)
-        ok, status, z, res, rescued = self._solve_checked(kwargs, p)
-        if ok:
-            z = z.reshape(self.M, 2)
-            self._accept(z, res)
-            return FormationSolution(z, self.velocity_of(data, z[0]), True, status, None, rescued)
-        return self._fallback(data, p, status)
+            att = self._solve_checked(guess.ravel(), p, self._lam_x, self._lam_g)
+        else:
+            att = self._solve_checked(guess.ravel(), p)
+        if att.ok:
+            z = att.x.reshape(self.M, 2)
+            self._accept(z, att.lam_x, att.lam_g)
+            return FormationSolution(z, self.velocity_of(data, z[0]), True, att.status, None, att.rescued)
+        return self._fallback(data, p, att.status)
 
-    def _accept(self, z: np.ndarray, res: Any) -> None:
-        lam_g = np.asarray(res["lam_g"], dtype=float).ravel()
-        lam_x = np.asarray(res["lam_x"], dtype=float).ravel()
+    def _accept(self, z: np.ndarray, lam_x: np.ndarray, lam_g: np.ndarray) -> None:
         self._z_prev0 = z[0].copy()
         self._last_plan = z.copy()
         self._plan_age = 0

@@ -200,7 +200,9 @@ class ConsensusNMPC:
     record : keep per-step diagnostics in ``controllers[i].history``
     **options : fields of :class:`~controllers.config.NMPCConfig` (``formation``, ``cbf``,
         ``cbf_substeps``, ``speed_box``, ``stale_speed_term``, ``norm_epsilon``, ``seed_guess``,
-        ``tracking``) and ``solver_options`` (extra ``nlpsol`` options); unknown names raise ``TypeError``
+        ``tracking``, ``prediction``: the tracking NLP's one-step plant prediction, ``"cvodes"`` or
+        ``"rk4"``, default CVODES for ``seed``, RK4 for ``corrected``) and ``solver_options`` (extra
+        ``nlpsol`` options); unknown names raise ``TypeError``
 
     Observations must use the layout of :mod:`formation_env.env`; actions are returned as float64
     ``(2,)`` arrays keyed by agent.

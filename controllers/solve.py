@@ -3,24 +3,79 @@
 A layer holds ``solver`` (its nlpsol, built once), an optional ``rescue_solver`` (IPOPT, built
 once, tried when the first fails), the constraint function ``_g_fun(x, p)`` and its bounds
 ``_lbg``/``_ubg``. A solve counts as successful only when the solver reports success, the result is
-finite and the constraints hold at it (tolerance 1e-6).
+finite and the constraints hold at it (tolerance 1e-6), checked on the constraint values the solver
+returns with its solution (the same g(x, p), not evaluated again).
+
+Per-call overhead matters at these sizes (one SQP solve is 40–300 µs): converting numpy arguments
+to CasADi ``DM`` costs ≈ 10–20 µs per argument. Each solver is therefore evaluated through a
+``casadi.FunctionBuffer`` bound once to numpy arrays (:meth:`CheckedSolves._bind_solvers`): the
+constant bounds are written once, a solve copies x0, p and the multipliers into the bound input
+arrays, and the results appear in the bound output arrays, without any conversion. Same numbers as
+a plain call; the solver's statistics come from the buffer's own memory object.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["CheckedSolves"]
+__all__ = ["Attempt", "CheckedSolves", "dm_vector"]
 
 logger = logging.getLogger(__name__)
 
 
+def dm_vector(value: Any) -> np.ndarray:
+    """A CasADi DM (or array-like) as a flat float64 numpy array, column-major."""
+    if isinstance(value, ca.DM):
+        if value.is_dense():
+            return np.array(value.nonzeros(), dtype=float)
+        return np.asarray(value.full(), dtype=float).ravel(order="F")
+    return np.asarray(value, dtype=float).ravel()
+
+
+class Attempt(NamedTuple):
+    """Outcome of a checked solve (arrays are copies, safe to keep).
+
+    Attributes
+    ----------
+    ok : solver success, finite result and constraints within 1e-6 of their bounds
+    status : the solver's return status (with the rescue's, when there was one)
+    x : flat decision vector returned (None when the solver raised)
+    g : constraint values at ``x`` returned by the solver (None when it raised)
+    lam_x, lam_g : multipliers returned (None when it raised)
+    rescued : the first solver failed and the IPOPT rescue succeeded
+    """
+
+    ok: bool
+    status: str
+    x: np.ndarray | None
+    g: np.ndarray | None
+    lam_x: np.ndarray | None
+    lam_g: np.ndarray | None
+    rescued: bool = False
+
+
+class _BoundSolver:
+    """An nlpsol evaluated on caller-owned numpy buffers (``Function.buffer``)."""
+
+    def __init__(self, solver: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> None:
+        self.name = solver.name()
+        self.buffer, self.evaluate = solver.buffer()
+        for i, n in enumerate(solver.name_in()):
+            self.buffer.set_arg(i, memoryview(inputs[n]))
+        for i, n in enumerate(solver.name_out()):
+            self.buffer.set_res(i, memoryview(outputs[n]))
+
+    def stats(self) -> dict[str, Any]:
+        """Statistics of the last evaluation."""
+        return self.buffer.stats()
+
+
 class CheckedSolves:
-    """Mixin: ``_solve_checked(kwargs, p) -> (ok, status, x, result, rescued)`` with a flat ``x``."""
+    """Mixin: :meth:`_solve_checked` runs the solver (then the rescue) and checks the result."""
 
     solver: ca.Function
     rescue_solver: ca.Function | None
@@ -28,32 +83,67 @@ class CheckedSolves:
     _lbg: np.ndarray
     _ubg: np.ndarray
 
+    def _bind_solvers(self, **bounds: np.ndarray) -> None:
+        """Bind ``solver`` (and, at its first use, ``rescue_solver``) to shared numpy buffers; write the
+        constant bounds (``lbg=…``, ``lbx=…``; unset ``lbx``/``ubx`` are ∓inf)."""
+        s = self.solver
+        self._in = {n: np.zeros(s.nnz_in(n)) for n in s.name_in()}
+        self._out = {n: np.zeros(s.nnz_out(n)) for n in s.name_out()}
+        self._in["lbx"][:], self._in["ubx"][:] = -np.inf, np.inf
+        for k, v in bounds.items():
+            self._in[k][:] = np.asarray(v, dtype=float).ravel()
+        self._g_window = (self._lbg - 1e-6, self._ubg + 1e-6)
+        self._bound = _BoundSolver(s, self._in, self._out)
+        self._bound_rescue: _BoundSolver | None = None  # bound on first use (its memory is IPOPT's)
+
+    def _within_bounds(self, gval: np.ndarray, tol: float = 1e-6) -> bool:
+        if tol == 1e-6:  # the usual check, bounds widened once
+            lo, hi = self._g_window
+        else:
+            lo, hi = self._lbg - tol, self._ubg + tol
+        return bool(((gval >= lo) & (gval <= hi)).all())
+
     def _feasible(self, x: np.ndarray, p: np.ndarray, tol: float = 1e-6) -> bool:
         """Whether the constraints hold at the decision vector ``x`` (any shape) for parameters ``p``."""
-        gval = np.asarray(self._g_fun(np.ravel(x), p), dtype=float).ravel()
-        return bool(np.all(gval >= self._lbg - tol) and np.all(gval <= self._ubg + tol))
+        return self._within_bounds(dm_vector(self._g_fun(np.ravel(x), p)), tol)
 
-    def _attempt(self, solver: ca.Function, kwargs: dict[str, Any], p: np.ndarray) -> tuple[bool, str, Any, Any]:
-        """One solve: ``(ok, status, x, result)``."""
+    def _attempt(self, solver: _BoundSolver) -> Attempt:
+        """One solve on the current input buffers."""
         try:
-            res = solver(**kwargs)
+            solver.evaluate()
             stats = solver.stats()
             status = str(stats.get("return_status", "unknown"))
-            x = np.asarray(res["x"], dtype=float).ravel()
-            ok = bool(stats.get("success", False)) and bool(np.isfinite(x).all())
-            if ok and not self._feasible(x, p):
+            out = self._out
+            x, g = out["x"].copy(), out["g"].copy()
+            ok = bool(stats.get("success", False)) and bool(np.isfinite(x).all()) and bool(np.isfinite(g).all())
+            if ok and not self._within_bounds(g):
                 ok, status = False, status + " (constraint violation)"
-            return ok, status, x, res
+            return Attempt(ok, status, x, g, out["lam_x"].copy(), out["lam_g"].copy())
         except Exception as exc:  # noqa: BLE001 - a solver must never end an episode
             logger.debug("%s solve raised: %s", type(self).__name__, exc)
-            return False, f"exception: {exc}", None, None
+            return Attempt(False, f"exception: {exc}", None, None, None, None)
 
-    def _solve_checked(self, kwargs: dict[str, Any], p: np.ndarray) -> tuple[bool, str, Any, Any, bool]:
-        """The solver, then the rescue solver if it failed: ``(ok, status, x, result, rescued)``."""
-        ok, status, x, res = self._attempt(self.solver, kwargs, p)
-        rescued = False
-        if not ok and self.rescue_solver is not None:
-            ok, status2, x, res = self._attempt(self.rescue_solver, kwargs, p)
-            status = f"rescued by ipopt after {status}" if ok else f"{status}; rescue: {status2}"
-            rescued = ok
-        return ok, status, x, res, rescued
+    def _solve_checked(self, x0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None = None,
+                       lam_g0: np.ndarray | None = None) -> Attempt:
+        """The solver from ``x0`` with parameters ``p`` (and the multipliers, zero when None), then the
+        rescue solver from the same point if it failed."""
+        inp = self._in
+        inp["x0"][:] = x0
+        inp["p"][:] = p
+        if lam_x0 is None:
+            inp["lam_x0"].fill(0.0)
+        else:
+            inp["lam_x0"][:] = lam_x0
+        if lam_g0 is None:
+            inp["lam_g0"].fill(0.0)
+        else:
+            inp["lam_g0"][:] = lam_g0
+        first = self._attempt(self._bound)
+        if first.ok or self.rescue_solver is None:
+            return first
+        if self._bound_rescue is None:
+            self._bound_rescue = _BoundSolver(self.rescue_solver, self._in, self._out)
+        second = self._attempt(self._bound_rescue)
+        if second.ok:
+            return second._replace(status=f"rescued by ipopt after {first.status}", rescued=True)
+        return second._replace(status=f"{first.status}; rescue: {second.status}")

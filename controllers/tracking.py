@@ -25,17 +25,29 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from formation_env.dynamics import body_velocity, discrete_step, inverse_dynamics, kinematic_rates
+from formation_env.dynamics import (
+    body_velocity,
+    continuous_dynamics,
+    discrete_step,
+    inverse_dynamics,
+    kinematic_rates,
+)
 from formation_env.params import RobotParams
 
 from .cbf import dtcbf_chain
-from .config import NMPCConfig
-from .solve import CheckedSolves
+from .config import CVODES_OPTIONS, PREDICTIONS, NMPCConfig
+from .solve import CheckedSolves, dm_vector
 
 __all__ = ["output_jacobian", "tracking_state", "io_linearising_torque", "io_torque_expr", "braking_torque",
-           "TrackingProblem", "TrackingSolution"]
+           "one_step_prediction", "TrackingProblem", "TrackingSolution", "TRACKING_SQP_MAX_ITER"]
 
 logger = logging.getLogger(__name__)
+
+TRACKING_SQP_MAX_ITER: int = 10
+"""SQP iteration cap of the ``fast`` tracking solve (formation: 50). 99 % of the tracking solves take one
+iteration; the ones that fail (``Search_Direction_Becomes_Too_Small`` where the CBF and a torque bound
+are active: the QP Hessian leaves out the constraints' curvature) took up to 22 iterations, ≈ 35 ms,
+before the IPOPT rescue. With the cap they reach the rescue after ≤ 10 (same closed loop)."""
 
 _J2 = np.array([[0.0, -1.0], [1.0, 0.0]])
 _J2.setflags(write=False)  # a constant: the rotation by +90°
@@ -113,6 +125,27 @@ def io_torque_expr(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], 
     return inverse_dynamics(phr, phl, n0, n1, p)
 
 
+def one_step_prediction(prediction: str, params: RobotParams, dt: float, name: str = "plant_step") -> ca.Function:
+    """``F(x, u) -> x⁺``: the dynamic plant's state (5,) after ``dt`` [s] with the torques ``u`` (2,) [N·m]
+    held (ZOH).
+
+    ``"rk4"``: :func:`formation_env.dynamics.discrete_step` (SX, the simulator's RK4 and sub-steps);
+    ``"cvodes"``: a CasADi CVODES integrator of :func:`formation_env.dynamics.continuous_dynamics`
+    (tolerances :data:`controllers.config.CVODES_OPTIONS`) wrapped in an MX function, so that an NLP
+    that calls it has the ODE solve inside (CasADi supplies its first- and second-order sensitivities).
+    """
+    if prediction not in PREDICTIONS:
+        raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
+    if prediction == "rk4":
+        return discrete_step("dynamic", params, dt)
+    f = continuous_dynamics("dynamic", params)
+    xs, us = ca.SX.sym("x", 5), ca.SX.sym("u", 2)
+    ode = ca.integrator(f"{name}_cvodes", "cvodes", {"x": xs, "p": us, "ode": f(xs, us)}, 0.0, float(dt),
+                        dict(CVODES_OPTIONS))
+    x, u = ca.MX.sym("x", 5), ca.MX.sym("u", 2)
+    return ca.Function(name, [x, u], [ode(x0=x, p=u)["xf"]], ["x", "u"], ["x_next"])
+
+
 @dataclass(frozen=True)
 class TrackingSolution:
     """Result of one tracking solve.
@@ -144,9 +177,12 @@ class TrackingProblem(CheckedSolves):
     + 0.5·ΞᵀR_cΞ + 0.5·ζ(γ − γ̄)² on the double-integrator prediction η^{k+1} = A_dη^k + B_dξ^k;
     constraints at k = 0: torque bounds on τ(ξ⁰) (:func:`io_torque_expr`) and the DTCBF with the
     decision variable γ at 5 sub-step positions interpolated between p and the exact one-step
-    prediction p⁺ of the Lagrangian model under τ(ξ⁰) (``formation_env.dynamics.discrete_step`` inside
-    the NLP): P_s = p + (s/5)(p⁺ − p). Warm start: the previous solution, unshifted (``seed``) or
-    shifted by one node (``corrected``); first guess Ξ = 0, γ = 0.5.
+    prediction p⁺ of the Lagrangian model under τ(ξ⁰), inside the NLP (:func:`one_step_prediction`:
+    a CVODES ODE solve, the ``seed`` default as in the published code, or the simulator's RK4, the
+    ``corrected`` default; ``NMPCConfig.prediction``): P_s = p + (s/5)(p⁺ − p). Warm start: the
+    previous solution, unshifted (``seed``) or shifted by one node (``corrected``); first guess
+    Ξ = 0, γ = 0.5. The ``fast`` back-end stops SQP after :data:`TRACKING_SQP_MAX_ITER` iterations
+    (then the IPOPT rescue).
 
     Parameters
     ----------
@@ -167,10 +203,13 @@ class TrackingProblem(CheckedSolves):
         w = config.tracking
         self.N = N = w.horizon
         m_obs = self.obstacles.shape[0]
-        xi = ca.SX.sym("xi", 2, N)
-        gam = ca.SX.sym("gamma")
-        x, y_d, v_d, a_d = ca.SX.sym("x", 5), ca.SX.sym("y_d", 2), ca.SX.sym("v_d", 2), ca.SX.sym("a_d", 2)
-        obs = ca.SX.sym("obs", 3, m_obs)
+        self.prediction = config.tracking_prediction
+        # the CVODES integrator can only be called from MX graphs; RK4 keeps the (faster) SX graph
+        sym = ca.MX if self.prediction == "cvodes" else ca.SX
+        xi = sym.sym("xi", 2, N)
+        gam = sym.sym("gamma")
+        x, y_d, v_d, a_d = sym.sym("x", 5), sym.sym("y_d", 2), sym.sym("v_d", 2), sym.sym("a_d", 2)
+        obs = sym.sym("obs", 3, m_obs)
         par = ca.vertcat(x, y_d, v_d, a_d, ca.vec(obs))
         xs = [x[i] for i in range(5)]
         eta = ca.vertcat(*_tracking_state_terms(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], params, ca.cos, ca.sin))
@@ -186,7 +225,7 @@ class TrackingProblem(CheckedSolves):
         cost += w.beta * ca.bilin(pc, e_k, e_k) + 0.5 * w.zeta * (gam - w.gamma_bar) ** 2
         tau = ca.vertcat(*io_torque_expr(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], [a_d[0], a_d[1]],
                                          [xi[0, 0], xi[1, 0]], params))
-        x_next = discrete_step("dynamic", params, dt)(x, tau)
+        x_next = one_step_prediction(self.prediction, params, dt, name=f"{name}_plant")(x, tau)
         g, lbg, ubg = [tau], [-self.torque_bound] * 2, [self.torque_bound] * 2
         ns = config.cbf_substeps
         conds = dtcbf_chain(x[:2], x_next[:2], obs, m_obs, ns, gam)
@@ -198,11 +237,13 @@ class TrackingProblem(CheckedSolves):
         nlp = {"x": z, "p": par, "f": cost, "g": gexpr}
         plugin, opts = config.solver.nlpsol_options(config.profile)
         self.backend = config.solver.backend
+        if plugin == "sqpmethod" and "max_iter" not in dict(config.solver.options):
+            opts["max_iter"] = TRACKING_SQP_MAX_ITER
         if plugin == "sqpmethod":
             # the cost is quadratic in (Ξ, γ): its exact Hessian (constant, PSD) without the constraints'
             # curvature keeps every QP convex
-            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", int(gexpr.numel()))
-            hess = lam_f * (ca.hessian(cost, z)[0] + 1e-8 * ca.SX.eye(2 * N + 1))
+            lam_f, lam_g = sym.sym("lam_f"), sym.sym("lam_g", int(gexpr.numel()))
+            hess = lam_f * (ca.hessian(cost, z)[0] + 1e-8 * sym.eye(2 * N + 1))
             opts["hess_lag"] = ca.Function(f"{name}_hess", [z, par, lam_f, lam_g], [ca.densify(hess)],
                                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         self.solver = ca.nlpsol(name, plugin, nlp, opts)
@@ -214,6 +255,7 @@ class TrackingProblem(CheckedSolves):
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
         self._lbx = np.r_[np.full(2 * N, -np.inf), 1e-9]
         self._ubx = np.r_[np.full(2 * N, np.inf), 1.0 - 1e-9]
+        self._bind_solvers(lbg=self._lbg, ubg=self._ubg, lbx=self._lbx, ubx=self._ubx)
         self.n_g = int(gexpr.numel())
         self._obs_vec = self.obstacles.reshape(-1)
         self.reset()
@@ -229,26 +271,23 @@ class TrackingProblem(CheckedSolves):
     def solve(self, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray, a_d: np.ndarray) -> TrackingSolution:
         """Torques for the state ``x`` (5,) and the reference y_d, ẏ_d, ÿ_d (2,) each; never raises."""
         par = np.concatenate([np.asarray(x, float), y_d, v_d, a_d, self._obs_vec])
-        kwargs: dict[str, Any] = dict(x0=self._guess, p=par, lbg=self._lbg, ubg=self._ubg, lbx=self._lbx,
-                                      ubx=self._ubx)
         if self.backend == "fast" or not self.seed:
-            kwargs.update(lam_g0=self._lam_g, lam_x0=self._lam_x)
-        ok, status, sol, res, rescued = self._solve_checked(kwargs, par)
-        if ok:
+            att = self._solve_checked(self._guess, par, self._lam_x, self._lam_g)
+        else:
+            att = self._solve_checked(self._guess, par)
+        if att.ok:
+            sol, lam_g, lam_x, status = att.x, att.lam_g, att.lam_x, att.status
             self._last, self._age = sol.copy(), 0
-            lam_g = np.asarray(res["lam_g"], float).ravel()
-            lam_x = np.asarray(res["lam_x"], float).ravel()
             if self.seed:
                 self._guess, self._lam_g, self._lam_x = sol.copy(), lam_g, lam_x
             else:
-                self._guess = np.r_[sol[2:2 * self.N], sol[2 * self.N - 2:2 * self.N], sol[-1]]
-                self._lam_g, self._lam_x = lam_g, np.r_[lam_x[2:2 * self.N], lam_x[2 * self.N - 2:]]
-            return TrackingSolution(self._torque(sol, par), sol[:-1].reshape(self.N, 2), float(sol[-1]), True,
-                                    status, None, rescued)
-        return self._fallback(x, par, status)
-
-    def _torque(self, sol: np.ndarray, par: np.ndarray) -> np.ndarray:
-        return np.asarray(self._g_fun(sol, par), dtype=float).ravel()[:2]
+                n2 = 2 * self.N  # shift by one node (np.concatenate: np.r_ costs ≈ 10 µs a call)
+                self._guess = np.concatenate((sol[2:n2], sol[n2 - 2:n2], sol[-1:]))
+                self._lam_g, self._lam_x = lam_g, np.concatenate((lam_x[2:n2], lam_x[n2 - 2:]))
+            # τ(ξ⁰) is the first block of g, which the solver returns at its solution
+            return TrackingSolution(att.g[:2].copy(), sol[:-1].reshape(self.N, 2), float(sol[-1]), True,
+                                    status, None, att.rescued)
+        return self._fallback(x, par, att.status)
 
     def _fallback(self, x: np.ndarray, par: np.ndarray, status: str) -> TrackingSolution:
         """Previous plan shifted if its first torque and CBF still hold now, else brake the wheels."""
@@ -257,10 +296,11 @@ class TrackingProblem(CheckedSolves):
             xi = self._last[:-1].reshape(self.N, 2)
             cand = np.r_[np.vstack([xi[age:], np.repeat(xi[-1:], age, axis=0)]).ravel(), self._last[-1]]
             try:
-                if self._feasible(cand, par):
+                gval = dm_vector(self._g_fun(cand, par))  # τ(ξ⁰) first, then the CBF conditions
+                if self._within_bounds(gval):
                     self._age = age
                     self._guess = cand.copy()
-                    return TrackingSolution(self._torque(cand, par), cand[:-1].reshape(self.N, 2), float(cand[-1]),
+                    return TrackingSolution(gval[:2], cand[:-1].reshape(self.N, 2), float(cand[-1]),
                                             False, status, "shifted")
             except Exception:  # noqa: BLE001
                 pass

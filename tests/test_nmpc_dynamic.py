@@ -29,8 +29,11 @@ def _cells(m):
 
 
 def test_seed_case12_shortened_closed_loop():
-    """Consensus case with the first-step 0/0 trap (robots 2, 3 start with b = 0 and zero velocities)."""
-    sc, ctl, log, m = _run("case1.2", "seed", "ipopt", max_cycles=180)
+    """Consensus case with the first-step 0/0 trap (robots 2, 3 start with b = 0 and zero velocities).
+
+    RK4 one-step prediction for speed (≈ 3 s instead of ≈ 10 s); the seed default, CVODES, gives the same
+    cells (checked when it was introduced; the benchmark runs it in full)."""
+    sc, ctl, log, m = _run("case1.2", "seed", "ipopt", max_cycles=180, prediction="rk4")
     np.testing.assert_allclose(_cells(m), SHORT_12, atol=2e-3)
     assert abs(m["min_obstacle_distance"] - 0.3006) < 5e-4 and m["min_obstacle_distance"] >= m["d_safe"] - 1e-3
     assert ctl.failures == 0

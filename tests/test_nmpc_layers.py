@@ -44,6 +44,12 @@ def test_config_validation():
     assert NMPCConfig.build("kinematic", profile="seed").uses_stale_speed_term("kinematic")
     assert not NMPCConfig.build("dynamic", profile="seed").uses_stale_speed_term("dynamic")
     assert not NMPCConfig.build("kinematic").uses_stale_speed_term("kinematic")
+    with pytest.raises(ValueError, match="prediction.*'euler'"):
+        NMPCConfig(prediction="euler")
+    assert NMPCConfig.build("dynamic", profile="seed").tracking_prediction == "cvodes"
+    assert NMPCConfig.build("dynamic").tracking_prediction == "rk4"
+    assert NMPCConfig.build("dynamic", profile="seed", prediction="rk4").tracking_prediction == "rk4"
+    assert NMPCConfig.build("dynamic", prediction="cvodes").tracking_prediction == "cvodes"
 
 
 def test_unknown_plant_is_an_error():
@@ -141,3 +147,37 @@ def test_formation_solution_satisfies_dtcbf(profile, backend, cbf):
     res = cbf_residuals(data.position, sol.velocity, obstacles, 0.05, cfg.formation.gamma_hat, 5)
     assert res.min() >= -1e-6
     assert np.all(np.abs(sol.velocity) <= 88.69 + 1e-9)
+
+
+@pytest.mark.parametrize("backend", ["fast", "ipopt"])
+def test_buffered_solves_match_a_plain_solver_call(backend):
+    """The solvers run through a ``casadi.FunctionBuffer`` bound to numpy arrays (no argument
+    conversion); the result must be that of an ordinary call with the same arguments, twice in a row
+    (warm start) and for both layers."""
+    from controllers.tracking import TrackingProblem
+    from formation_env.params import RobotParams
+
+    obstacles = np.array([[1.0, 0.0, 0.3]])
+    cfg = NMPCConfig.build("dynamic", solver=backend)
+    prob = FormationProblem(cfg, obstacles, 0.1, stale_speed_term=False)
+    for e in ([0.5, -0.2], [0.45, -0.18]):
+        data = LocalData(e=np.array(e), h=np.array([-0.25, 0.0]), g=1.0, position=np.array([0.4, 0.05]))
+        p, x0 = prob.parameters(data), prob._z_guess.ravel().copy()
+        lam_x, lam_g = prob._lam_x.copy(), prob._lam_g.copy()
+        sol = prob.solve(data)
+        ref = prob.solver(x0=x0, p=p, lbg=prob._lbg, ubg=prob._ubg, lam_x0=lam_x, lam_g0=lam_g)
+        assert sol.success
+        np.testing.assert_allclose(sol.z.ravel(), np.asarray(ref["x"]).ravel(), rtol=0, atol=1e-12)
+    tp = TrackingProblem(cfg, RobotParams(), obstacles, 0.1, 0.25)
+    x = np.array([0.665, 0.02, 0.0, 8.0, 8.0])
+    for y_d in ([0.9, 0.02], [0.92, 0.03]):
+        par = np.concatenate([x, y_d, [0.6, 0.0], [0.0, 0.0], obstacles.ravel()])
+        x0, lam_x, lam_g = tp._guess.copy(), tp._lam_x.copy(), tp._lam_g.copy()
+        sol = tp.solve(x, np.array(y_d), np.array([0.6, 0.0]), np.zeros(2))
+        assert sol.success
+        # at this state (CBF and a torque bound active) the fast SQP stops at its cap and IPOPT rescues
+        solver = tp.rescue_solver if sol.rescued else tp.solver
+        ref = solver(x0=x0, p=par, lbg=tp._lbg, ubg=tp._ubg, lbx=tp._lbx, ubx=tp._ubx, lam_x0=lam_x, lam_g0=lam_g)
+        np.testing.assert_allclose(np.r_[sol.xi.ravel(), sol.gamma], np.asarray(ref["x"]).ravel(), rtol=0,
+                                   atol=1e-12)
+        np.testing.assert_allclose(sol.torque, np.asarray(ref["g"]).ravel()[:2], rtol=0, atol=1e-12)

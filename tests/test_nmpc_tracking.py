@@ -60,3 +60,44 @@ def test_scalar_expression_matches_numpy_and_casadi():
         ref = io_linearising_torque(x, tracking_state(x, y_d, v_d, p), a_d, xi, p)
         np.testing.assert_allclose(io_torque_expr(x, y_d, v_d, a_d, xi, p), ref, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(np.asarray(sym(x, y_d, v_d, a_d, xi)).ravel(), ref, rtol=1e-10, atol=1e-12)
+
+
+def test_cvodes_and_rk4_one_step_predictions_agree():
+    """The tracking NLP's one-step plant map: CVODES (recipe §1) against the simulator's RK4."""
+    from controllers.tracking import one_step_prediction
+
+    p = RobotParams()
+    rk4, cvodes = one_step_prediction("rk4", p, 0.1), one_step_prediction("cvodes", p, 0.1)
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        x = np.concatenate([rng.uniform(-2, 2, 2), rng.uniform(-np.pi, np.pi, 1), rng.uniform(-15, 15, 2)])
+        u = rng.uniform(-0.25, 0.25, 2)
+        a, b = np.asarray(rk4(x, u)).ravel(), np.asarray(cvodes(x, u)).ravel()
+        np.testing.assert_allclose(b[:3], a[:3], atol=1e-6)  # pose [m, m, rad]
+        np.testing.assert_allclose(b[3:], a[3:], atol=1e-5)  # wheel speeds [rad/s]
+    with pytest.raises(ValueError, match="prediction"):
+        one_step_prediction("euler", p, 0.1)
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "fast"])
+def test_cvodes_and_rk4_tracking_solves_agree_with_an_active_cbf(solver):
+    """The CVODES ODE solve inside the NLP (IPOPT: exact Hessian with second-order sensitivities; fast:
+    first-order) gives the RK4 NLP's solution where the DTCBF binds."""
+    from controllers.config import NMPCConfig
+    from controllers.tracking import TrackingProblem
+
+    obs = np.array([[1.0, 0.0, 0.3]])
+    x = np.array([0.665, 0.02, 0.0, 8.0, 8.0])  # 0.035 m from the safe set's edge, driving at it at 0.4 m/s
+    sols, lams = {}, {}
+    for pred in ("rk4", "cvodes"):
+        cfg = NMPCConfig.build("dynamic", "seed", solver, prediction=pred)
+        assert cfg.tracking_prediction == pred
+        tp = TrackingProblem(cfg, RobotParams(), obs, 0.1, 0.25)
+        assert tp.prediction == pred
+        sols[pred] = tp.solve(x, np.array([0.9, 0.02]), np.array([0.6, 0.0]), np.zeros(2))
+        lams[pred] = tp._lam_g.copy()
+        assert sols[pred].success, sols[pred].status
+    assert np.abs(lams["rk4"][2:]).max() > 1.0  # a CBF condition is active
+    np.testing.assert_allclose(sols["cvodes"].torque, sols["rk4"].torque, atol=1e-5)
+    np.testing.assert_allclose(sols["cvodes"].xi, sols["rk4"].xi, atol=1e-4)
+    assert abs(sols["cvodes"].gamma - sols["rk4"].gamma) < 1e-5
