@@ -394,6 +394,7 @@ class TeamLearner:
         self.w = torch.where(self.b > 0, self.b, torch.ones_like(self.b))
         self.g = self.a.sum(1) + self.b
         self._all_slots_real = bool(self.mask.all())
+        self._step_compiled = None
         self.tau, self.offset, self.leader_offset = float(tau), float(offset), float(leader_offset)
         self.umax = torch.as_tensor(umax, dtype=DTYPE)
         self.P = torch.as_tensor(P, dtype=DTYPE)
@@ -443,11 +444,6 @@ class TeamLearner:
     def _actor(self, sig, ff):
         W = self.W
         return _mv(W["Wa"], sig) + W["ba"] + _mv(W["Wx"], ff)
-
-    def _critic(self, sig, ff):
-        W = self.W
-        lam = _mv(W["Wc"], sig) + W["bc"]
-        return torch.cat([lam[:, :2] + _mv(W["Wcx"], ff), lam[:, 2:]], 1)
 
     def policy(self, X, L, d, delta, obstacles, omask) -> torch.Tensor:
         """Actor output at the measured state, no learning."""
@@ -525,108 +521,121 @@ class TeamLearner:
         return (Xn, Ln, en, A, B, C, top_norm_bound(J, False), Etop,
                 lambda: _einv_top(Xn[:, 2], en, self.g, self.w), None)
 
+    def _critic(self, sigma: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
+        """λ̂ [n,nz] at features ``sigma`` [n,nz] and body-frame force ``force`` [n,2]."""
+        W = self.W
+        lam = _mv(W["Wc"], sigma) + W["bc"]
+        return torch.cat([lam[:, :2] + _mv(W["Wcx"], force), lam[:, 2:]], 1)
+
+    def _obstacles(self, X, obstacles, omask):
+        if self.cfg.safe:
+            return _obstacle_terms(self.cfg, X, obstacles, omask)
+        z2 = torch.zeros(self.n, 2, dtype=DTYPE)
+        return z2, torch.zeros(self.n, dtype=DTYPE), z2
+
     def _sweep(self, X0, L0, UL, d, delta, obstacles, omask, zeros2):
-        cfg, n, K, W, N = self.cfg, self.n, self.K, self.W, self.cfg.horizon
+        cfg, N = self.cfg, self.cfg.horizon
         X, L = X0, L0
         e, Js, _ = self._errors(X, L, d, delta) if cfg.autodiff else (
             local_error_batch(X, X[self.nbr], L, self.a, self.b, self.w, d, delta), None, None)
-        if cfg.safe:
-            ff, bval, bgrad = _obstacle_terms(cfg, X, obstacles, omask)
-        else:
-            ff, bval, bgrad = zeros2, torch.zeros(n, dtype=DTYPE), zeros2
-        failed = torch.zeros(n, dtype=torch.bool)
-        gmax_a = gmax_c = raw_a = raw_c = 0.0
-        clamped = 0
-        cost = torch.zeros(n, dtype=DTYPE)
-        approx = cfg.jacobians == "approx"
+        ff, bval, bgrad = self._obstacles(X, obstacles, omask)
+        failed = torch.zeros(self.n, dtype=torch.bool)
+        cost = torch.zeros(self.n, dtype=DTYPE)
         frozen = None
-        slot_mask = None if self._all_slots_real else self.mask[..., None, None]
-        # one critic evaluation per predicted step: λ̂ at this point (after the previous update) follows
-        # from the previous step's λ̂ at it (before that update) and the update's rank-one change
-
-        def critic(sigma, force):  # sigma [n,nz], force [n,2] -> λ̂ [n,nz]
-            lam = _mv(W["Wc"], sigma) + W["bc"]
-            return torch.cat([lam[:, :2] + _mv(W["Wcx"], force), lam[:, 2:]], 1)
-
         z = self._z(e)
         sig = torch.tanh(z / 2)
-        g = cfg.gamma
-        lam_hat = critic(sig, ff)
+        lam_hat = self._critic(sig, ff)
+        mon = torch.zeros(5, dtype=DTYPE)  # raw Γ_a, raw Γ_c, Γ_a, Γ_c maxima, clamped updates
+        step = self._step_compiled if self._step_compiled is not None and cfg.jacobians == "exact" \
+            and not cfg.autodiff else self._predict_step
         for t in range(N):
-            u = self._actor(sig, ff)
-            ub_val, ub_grad = _input_barrier(cfg, u, self.umax)
-            Xn, Ln, en, A, B, C, normJ, Etop, Etop_next, Jsn = self._blocks(X, u, L, UL, e, Js, d, delta, frozen)
-            if approx and frozen is None:
-                frozen = (A, B, C, normJ, Etop, lambda: Etop, Jsn)
-            failed |= (en.abs() > cfg.error_bound).any(1)
-            An = A[self.nbr] if slot_mask is None else A[self.nbr] * slot_mask
-            if cfg.safe:
-                ffn, bvaln, bgradn = _obstacle_terms(cfg, Xn, obstacles, omask)
-            else:
-                ffn, bvaln, bgradn = zeros2, torch.zeros(n, dtype=DTYPE), zeros2
-            zn = self._z(en)
-            sign = torch.tanh(zn / 2)
-            if t == N - 1:
-                lam = torch.zeros(n, K + 1, 4, dtype=DTYPE)
-                own = 2 * _mv(self.P, en)
-                if cfg.safe:  # the barrier of the terminal state, mapped to e_i(N)
-                    own = own + _tv(Etop_next(), bgradn)
-                lam[:, 0] = own
-            else:  # λ̂ at the next point: the costate Λ(t+1)
-                lam_next = critic(sign, ffn)
-                lam = lam_next.reshape(n, K + 1, 4)
-            # costates of e_i held by i itself and by every robot that has i in a slot
-            lam_e = lam[:, 0].clone()
-            slots = lam[:, 1:] if slot_mask is None else lam[:, 1:] * self.mask[..., None]
-            lam_e.index_add_(0, self._scatter_index, slots.reshape(-1, 4))
-            delta_a = 2 * cfg.r * u + ub_grad + g * tail_rows_tv(B, lam_e, self.w, self.tau)
-            # critic target λ^d = 2Qz + γFᵀΛ(t+1) (+ the barrier's gradient on the own block)
-            ftl0 = top_tv(A, lam[:, 0], True)
-            ftlk = C(lam[:, 0]) + top_tv(An, lam[:, 1:], True)
-            target = 2 * cfg.q * z + g * torch.cat([ftl0, ftlk.reshape(n, -1)], 1)
-            if cfg.safe:
-                target[:, :4] += _tv(Etop, bgrad)
-            eps = lam_hat - target
-            # monitors (before the updates, with the features they use)
-            s2, sn2, cross = (sig * sig).sum(1), (sign * sign).sum(1), (sig * sign).sum(1)
-            Fn = normA = top_norm_bound(A, True)
-            if K:  # ‖C_ij‖ = a_ij‖R(θ_i⁺)J_j‖ ≤ a_ij·bound(J_j); a neighbour's A_j: its own bound, gathered
-                nbr_bound = torch.maximum(self.a * normJ[self.nbr], normA[self.nbr] * self.mask)
-                Fn = torch.maximum(Fn, nbr_bound.amax(1))
-            Fn = Fn * math.sqrt(K + 1)  # block bound: ‖F‖₂ ≤ √(K+1)·max block bound per block row/col
-            gamma_c = cfg.alpha_c * (s2 - 2 * cross.abs() * Fn + sn2 + Fn * Fn)
-            gamma_a = cfg.r * cfg.alpha_a * s2
-            raw_a = max(raw_a, float(gamma_a.max()))
-            raw_c = max(raw_c, float(gamma_c.max()))
-            if cfg.enforce_monitors:  # shrink this update's rate where Γ would reach 1
-                sa = torch.clamp(cfg.monitor_cap / gamma_a.clamp_min(1e-300), max=1.0)
-                sc = torch.clamp(cfg.monitor_cap / gamma_c.clamp_min(1e-300), max=1.0)
-                clamped += int((sa < 1).sum() + (sc < 1).sum())
-                gamma_a, gamma_c = gamma_a * sa, gamma_c * sc
-                la, lc = (cfg.alpha_a * sa)[:, None], (cfg.alpha_c * sc)[:, None]
-            else:
-                la, lc = cfg.alpha_a, cfg.alpha_c
-            gmax_a = max(gmax_a, float(gamma_a.max()))
-            gmax_c = max(gmax_c, float(gamma_c.max()))
-            # one actor and one critic update
-            step_a = la * delta_a
-            W["Wa"] -= step_a[..., None] * sig[:, None, :]
-            W["ba"] -= step_a
-            step_c = lc * eps
-            W["Wc"].addcmul_(step_c[:, :, None], sig[:, None, :], value=-1.0)
-            W["bc"] -= step_c
-            if t < N - 1:  # λ̂ at the next point after this update
-                lam_hat = lam_next - step_c * (1.0 + cross[:, None])
-            if cfg.safe:
-                W["Wx"] -= cfg.alpha_x * delta_a[..., None] * ff[:, None, :]
-                W["Wcx"] -= cfg.alpha_cx * eps[:, :2, None] * ff[:, None, :]
-                if t < N - 1:
-                    lam_hat[:, :2] -= cfg.alpha_cx * eps[:, :2] * (ff * ffn).sum(1, keepdim=True)
-            cost += cfg.discounts[t] * (cfg.q * (z * z).sum(1) + cfg.r * (u * u).sum(1) + ub_val + bval)
-            X, L, e, Js, ff, bval, bgrad, z, sig = Xn, Ln, en, Jsn, ffn, bvaln, bgradn, zn, sign
+            disc = torch.tensor(cfg.discounts[t], dtype=DTYPE)
+            (X, L, e, Js, z, sig, ff, bval, bgrad, lam_hat, cost, failed, mon_t, blocks) = step(
+                t == N - 1, disc, X, L, UL, e, Js, z, sig, ff, bval, bgrad, lam_hat, cost, failed,
+                d, delta, obstacles, omask, frozen)
+            if cfg.jacobians == "approx" and frozen is None:
+                frozen = blocks
+            mon = torch.cat([torch.maximum(mon[:4], mon_t[:4]), mon[4:] + mon_t[4:]])
         cost += cfg.discounts[N] * (e * _mv(self.P, e)).sum(1)
-        self._last_raw = (raw_a, raw_c, clamped)
-        return gmax_a, gmax_c, float(cost.mean()), failed
+        m = mon.tolist()
+        self._last_raw = (m[0], m[1], int(m[4]))
+        return m[2], m[3], float(cost.mean()), failed
+
+    def _predict_step(self, last, disc, X, L, UL, e, Js, z, sig, ff, bval, bgrad, lam_hat, cost, failed,
+                      d, delta, obstacles, omask, frozen):
+        """One predicted step of the sweep for the whole team: the model step, the exchange, one actor
+        and one critic update per robot (in place on ``self.W``). Tensors only in and out (so that it
+        can be compiled); ``mon`` = [raw Γ_a, raw Γ_c, Γ_a, Γ_c] maxima and the clamped-update count."""
+        cfg, n, K, W = self.cfg, self.n, self.K, self.W
+        slot_mask = None if self._all_slots_real else self.mask[..., None, None]
+        g = cfg.gamma
+        u = self._actor(sig, ff)
+        ub_val, ub_grad = _input_barrier(cfg, u, self.umax)
+        Xn, Ln, en, A, B, C, normJ, Etop, Etop_next, Jsn = self._blocks(X, u, L, UL, e, Js, d, delta, frozen)
+        blocks = (A, B, C, normJ, Etop, lambda: Etop, Jsn)
+        failed = failed | (en.abs() > cfg.error_bound).any(1)
+        An = A[self.nbr] if slot_mask is None else A[self.nbr] * slot_mask
+        ffn, bvaln, bgradn = self._obstacles(Xn, obstacles, omask)
+        zn = self._z(en)
+        sign = torch.tanh(zn / 2)
+        if last:
+            lam = torch.zeros(n, K + 1, 4, dtype=DTYPE)
+            own = 2 * _mv(self.P, en)
+            if cfg.safe:  # the barrier of the terminal state, mapped to e_i(N)
+                own = own + _tv(Etop_next(), bgradn)
+            lam[:, 0] = own
+            lam_next = None
+        else:  # λ̂ at the next point: the costate Λ(t+1)
+            lam_next = self._critic(sign, ffn)
+            lam = lam_next.reshape(n, K + 1, 4)
+        # costates of e_i held by i itself and by every robot that has i in a slot
+        lam_e = lam[:, 0].clone()
+        slots = lam[:, 1:] if slot_mask is None else lam[:, 1:] * self.mask[..., None]
+        lam_e.index_add_(0, self._scatter_index, slots.reshape(-1, 4))
+        delta_a = 2 * cfg.r * u + ub_grad + g * tail_rows_tv(B, lam_e, self.w, self.tau)
+        # critic target λ^d = 2Qz + γFᵀΛ(t+1) (+ the barrier's gradient on the own block)
+        ftl0 = top_tv(A, lam[:, 0], True)
+        ftlk = C(lam[:, 0]) + top_tv(An, lam[:, 1:], True)
+        target = 2 * cfg.q * z + g * torch.cat([ftl0, ftlk.reshape(n, -1)], 1)
+        if cfg.safe:
+            target[:, :4] += _tv(Etop, bgrad)
+        eps = lam_hat - target
+        # monitors (before the updates, with the features they use)
+        s2, sn2, cross = (sig * sig).sum(1), (sign * sign).sum(1), (sig * sign).sum(1)
+        Fn = normA = top_norm_bound(A, True)
+        if K:  # ‖C_ij‖ = a_ij‖R(θ_i⁺)J_j‖ ≤ a_ij·bound(J_j); a neighbour's A_j: its own bound, gathered
+            nbr_bound = torch.maximum(self.a * normJ[self.nbr], normA[self.nbr] * self.mask)
+            Fn = torch.maximum(Fn, nbr_bound.amax(1))
+        Fn = Fn * math.sqrt(K + 1)  # block bound: ‖F‖₂ ≤ √(K+1)·max block bound per block row/col
+        gamma_c = cfg.alpha_c * (s2 - 2 * cross.abs() * Fn + sn2 + Fn * Fn)
+        gamma_a = cfg.r * cfg.alpha_a * s2
+        raw = torch.stack([gamma_a.max(), gamma_c.max()])
+        if cfg.enforce_monitors:  # shrink this update's rate where Γ would reach 1
+            sa = torch.clamp(cfg.monitor_cap / gamma_a.clamp_min(1e-300), max=1.0)
+            sc = torch.clamp(cfg.monitor_cap / gamma_c.clamp_min(1e-300), max=1.0)
+            clamped = ((sa < 1).sum() + (sc < 1).sum()).to(DTYPE)
+            gamma_a, gamma_c = gamma_a * sa, gamma_c * sc
+            la, lc = (cfg.alpha_a * sa)[:, None], (cfg.alpha_c * sc)[:, None]
+        else:
+            clamped = torch.zeros((), dtype=DTYPE)
+            la, lc = cfg.alpha_a, cfg.alpha_c
+        mon = torch.stack([raw[0], raw[1], gamma_a.max(), gamma_c.max(), clamped])
+        # one actor and one critic update
+        step_a = la * delta_a
+        W["Wa"] -= step_a[..., None] * sig[:, None, :]
+        W["ba"] -= step_a
+        step_c = lc * eps
+        W["Wc"].addcmul_(step_c[:, :, None], sig[:, None, :], value=-1.0)
+        W["bc"] -= step_c
+        # λ̂ at the next point after this update: one critic evaluation per predicted step
+        lam_hat_next = None if lam_next is None else lam_next - step_c * (1.0 + cross[:, None])
+        if cfg.safe:
+            W["Wx"] -= cfg.alpha_x * delta_a[..., None] * ff[:, None, :]
+            W["Wcx"] -= cfg.alpha_cx * eps[:, :2, None] * ff[:, None, :]
+            if lam_hat_next is not None:
+                lam_hat_next[:, :2] -= cfg.alpha_cx * eps[:, :2] * (ff * ffn).sum(1, keepdim=True)
+        cost = cost + disc * (cfg.q * (z * z).sum(1) + cfg.r * (u * u).sum(1) + ub_val + bval)
+        return (Xn, Ln, en, Jsn, zn, sign, ffn, bvaln, bgradn, lam_hat_next, cost, failed, mon, blocks)
 
 
 def local_error_batch(X, Xn, L, a, b, w, d, delta):
