@@ -180,6 +180,28 @@ def _mv(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (a @ v[..., None])[..., 0]
 
 
+def _mv2(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Batched a [n, i, 2] · v [n, 2] by components (a batched product of 2-column matrices costs far more)."""
+    return a[..., 0] * v[:, 0, None] + a[..., 1] * v[:, 1, None]
+
+
+def _t2v(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Batched aᵀ·v for a [n, 2, j], v [n, 2] -> [n, j], by components."""
+    return a[:, 0] * v[:, 0, None] + a[:, 1] * v[:, 1, None]
+
+
+def _mv_stacked(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Batched a [n, i, j] · v [n, j] for the critic's [n, nz, nz] weights.
+
+    NumPy's stacked ``matmul`` on the same memory (zero copy, CPU float64 tensors without grad)
+    is ≈ 1.5–3× faster than torch's batched product for many small matrices; other tensors fall
+    back to torch.
+    """
+    if a.device.type == "cpu" and not a.requires_grad and a.is_contiguous() and v.is_contiguous():
+        return torch.from_numpy(np.matmul(a.numpy(), v.numpy()[..., None])[..., 0])
+    return _mv(a, v)
+
+
 def _tv(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Batched aᵀ·v for a [..., i, j], v [..., i] -> [..., j]."""
     return (a.transpose(-1, -2) @ v[..., None])[..., 0]
@@ -443,7 +465,7 @@ class TeamLearner:
 
     def _actor(self, sig, ff):
         W = self.W
-        return _mv(W["Wa"], sig) + W["ba"] + _mv(W["Wx"], ff)
+        return _mv(W["Wa"], sig) + W["ba"] + _mv2(W["Wx"], ff)
 
     def policy(self, X, L, d, delta, obstacles, omask) -> torch.Tensor:
         """Actor output at the measured state, no learning."""
@@ -524,8 +546,9 @@ class TeamLearner:
     def _critic(self, sigma: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
         """λ̂ [n,nz] at features ``sigma`` [n,nz] and body-frame force ``force`` [n,2]."""
         W = self.W
-        lam = _mv(W["Wc"], sigma) + W["bc"]
-        return torch.cat([lam[:, :2] + _mv(W["Wcx"], force), lam[:, 2:]], 1)
+        lam = _mv_stacked(W["Wc"], sigma) + W["bc"]
+        lam[:, :2] += _mv2(W["Wcx"], force)
+        return lam
 
     def _obstacles(self, X, obstacles, omask):
         if self.cfg.safe:
@@ -582,7 +605,7 @@ class TeamLearner:
             lam = torch.zeros(n, K + 1, 4, dtype=DTYPE)
             own = 2 * _mv(self.P, en)
             if cfg.safe:  # the barrier of the terminal state, mapped to e_i(N)
-                own = own + _tv(Etop_next(), bgradn)
+                own = own + _t2v(Etop_next(), bgradn)
             lam[:, 0] = own
             lam_next = None
         else:  # λ̂ at the next point: the costate Λ(t+1)
@@ -598,7 +621,7 @@ class TeamLearner:
         ftlk = C(lam[:, 0]) + top_tv(An, lam[:, 1:], True)
         target = 2 * cfg.q * z + g * torch.cat([ftl0, ftlk.reshape(n, -1)], 1)
         if cfg.safe:
-            target[:, :4] += _tv(Etop, bgrad)
+            target[:, :4] += _t2v(Etop, bgrad)
         eps = lam_hat - target
         # monitors (before the updates, with the features they use)
         s2, sn2, cross = (sig * sig).sum(1), (sign * sign).sum(1), (sig * sign).sum(1)
