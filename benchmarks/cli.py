@@ -1,7 +1,9 @@
 """``formation-bench``: the project's benchmarks.
 
-Sub-commands: ``throughput`` (environment speed), ``reproduce`` (the dissertation's tables with
-the consensus NMPC) and ``scale`` (a controller's time per robot and memory at large team sizes). With no sub-command it runs ``throughput`` with its defaults.
+Sub-commands: ``compare`` (controllers side by side on one scenario), ``run`` (one closed-loop run),
+``reproduce`` (the dissertation's tables with the consensus NMPC), ``scale`` (a controller's time per
+robot and memory at growing team sizes) and ``throughput`` (environment speed). With no sub-command
+it runs ``compare --scenario case3`` (NMPC against DLPC, Table 8 beside ours).
 """
 
 from __future__ import annotations
@@ -80,8 +82,8 @@ def _parser() -> argparse.ArgumentParser:
     sc.add_argument("--steps", type=int, default=20, help="timed control steps per size (default 20)")
     sc.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     sc.add_argument("--seed", type=int, default=0)
-    sc.add_argument("--closed-form", action="store_true",
-                    help="closed-form Jacobians instead of torch.func (same values, faster)")
+    sc.add_argument("--autodiff", action="store_true",
+                    help="DLPC Jacobians by torch.func instead of the closed form (same values, slower)")
     sc.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     sc.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -92,7 +94,7 @@ def _scale(args: argparse.Namespace) -> int:
 
     names = [c.strip() for c in args.controller.split(",") if c.strip()]
     cfgs = [ScaleConfig(controller=c, robots=args.robots, graph=args.graph, steps=args.steps,
-                        threads=args.threads, seed=args.seed, autodiff=not args.closed_form) for c in names]
+                        threads=args.threads, seed=args.seed, autodiff=args.autodiff) for c in names]
     docs = []
     for cfg in cfgs:
         doc = measure_scale(cfg, progress=not args.quiet)
@@ -173,7 +175,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
-        argv = ["throughput"]
+        argv = ["compare", "--scenario", "case3"]
     args = _parser().parse_args(argv)
     try:
         if args.command == "scale":

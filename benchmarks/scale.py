@@ -36,7 +36,7 @@ class ScaleConfig:
     warmup: int = 2
     threads: int = 1
     seed: int = 0
-    autodiff: bool = True
+    autodiff: bool = False
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:

@@ -62,3 +62,18 @@ def test_reproduce_timing_compares_all_configurations(tmp_path, capsys):
     assert timing["speedup"]["3"] == ratio and ratio > 0
     assert not list(tmp_path.glob("*.png"))
     assert "speed-up corrected+fast vs seed+ipopt" in capsys.readouterr().out
+
+
+def test_no_arguments_run_the_case3_comparison(monkeypatch):
+    import benchmarks.cli as cli
+
+    seen = {}
+
+    def fake_compare(args):
+        seen.update(vars(args))
+        return 0
+
+    monkeypatch.setattr(cli, "_compare", fake_compare)
+    assert cli.main([]) == 0
+    assert seen["command"] == "compare" and seen["scenario"] == "case3"
+    assert seen["controllers"] == "nmpc,nmpc-seed,dlpc"

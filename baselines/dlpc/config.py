@@ -33,11 +33,12 @@ class DLPCConfig:
     init_scale : half-width of the ``"random"`` initial weights
     error_bound : a predicted error with a component beyond ±error_bound fails the sweep
     max_failures : failures after which a robot's weights are re-initialised
-    jacobians : ``"exact"`` (torch.func at the predicted point) or ``"approx"`` (the linearisation
-        at the formation equilibrium, computed once per reset: our stand-in for the paper's
-        hand-derived approximations, which the description does not spell out)
-    autodiff : True: the exact Jacobians by torch.func (``jacrev`` under ``vmap``); False: the same
-        exact Jacobians in closed form (tested equal to torch.func), about 3× faster
+    jacobians : ``"exact"`` (at every predicted point) or ``"approx"`` (those of the measured state,
+        held over the horizon: our stand-in for the paper's hand-derived approximations, which the
+        description does not spell out)
+    autodiff : False (default): the exact Jacobians in closed form, tested equal to torch.func,
+        and several times faster (no autograd, no matrix inverse); True: by torch.func (``jacrev``
+        under ``vmap``) and the chain rule
     safe : force-field and barrier terms on/off
     force_radius : r_s of the force field [m]; ``force_margin``: linear extension inside r_s + margin
     force_init : initial W_x (2×2, row-major, rows (a, ω), columns the body-frame force (ahead,
@@ -75,7 +76,7 @@ class DLPCConfig:
     error_bound: float = 5.0
     max_failures: int = 30
     jacobians: str = "exact"
-    autodiff: bool = True
+    autodiff: bool = False
     safe: bool = True
     force_radius: float = 1.0
     force_margin: float = 0.1
