@@ -474,7 +474,7 @@ class TeamLearner:
         return self._actor(torch.tanh(self._z(e) / 2), ff)
 
     # ---- the sweep
-    @torch.no_grad()
+    @torch.inference_mode()
     def control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn: bool = True, max_restarts: int = 3):
         """One control step: the learning sweep (if ``learn``), then the actor output u_i(0) [n,2]."""
         if not learn:
