@@ -78,6 +78,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="dlpc, nmpc, or both as nmpc,dlpc (default dlpc)")
     sc.add_argument("--robots", type=_int_list, default=(100, 1000, 10000),
                     help="team sizes (default 100,1000,10000)")
+    sc.add_argument("--nmpc-robots", type=_int_list, default=None,
+                    help="team sizes for nmpc when both controllers run (default: --robots); NMPC builds "
+                         "solvers per robot, so 10,000 robots take very long")
     sc.add_argument("--graph", choices=("ring", "random"), default="ring")
     sc.add_argument("--steps", type=int, default=20, help="timed control steps per size (default 20)")
     sc.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -93,7 +96,8 @@ def _scale(args: argparse.Namespace) -> int:
     from .scale import ScaleConfig, measure_scale, plot_scale
 
     names = [c.strip() for c in args.controller.split(",") if c.strip()]
-    cfgs = [ScaleConfig(controller=c, robots=args.robots, graph=args.graph, steps=args.steps,
+    sizes = {c: (args.nmpc_robots if c == "nmpc" and args.nmpc_robots else args.robots) for c in names}
+    cfgs = [ScaleConfig(controller=c, robots=sizes[c], graph=args.graph, steps=args.steps,
                         threads=args.threads, seed=args.seed, autodiff=args.autodiff) for c in names]
     docs = []
     for cfg in cfgs:

@@ -64,11 +64,12 @@ def test_bad_arguments_end_with_one_line(tmp_path):
 
 
 def test_scale_with_both_controllers_writes_each_json_and_the_plot(tmp_path):
-    args = ["scale", "--controller", "nmpc,dlpc", "--robots", "3,6", "--steps", "2", "--quiet", "--out", str(tmp_path)]
+    args = ["scale", "--controller", "nmpc,dlpc", "--robots", "3,6", "--nmpc-robots", "3", "--steps", "2", "--quiet",
+            "--out", str(tmp_path)]
     assert bench_main(args) == 0
-    for name in ("nmpc", "dlpc"):
+    for name, sizes in (("nmpc", [3]), ("dlpc", [3, 6])):
         doc = json.loads((tmp_path / f"scale_{name}.json").read_text())
-        assert doc["controller"] == name and [r["robots"] for r in doc["results"]] == [3, 6]
+        assert doc["controller"] == name and [r["robots"] for r in doc["results"]] == sizes
         for r in doc["results"]:
             assert r["us_per_robot_step"]["p95"] >= r["us_per_robot_step"]["median"] > 0
             assert r["peak_rss_mb"] > 0 and r["mean_consensus_error"] >= 0
