@@ -137,9 +137,16 @@ class FormationWeights:
         return cls(Q_e=(100.0, 20.0), R_e=1.0, S_e=50.0, beta=80.0, rho=50.0, gamma_hat=0.2, horizon=10)
 
     @classmethod
-    def for_scenario(cls, plant: str) -> "FormationWeights":
-        """The recipe's weights for a plant: case 3 on ``kinematic``, cases 1/2 on ``dynamic``."""
-        return cls.case3() if plant == "kinematic" else cls.case12()
+    def for_scenario(cls, plant: str, profile: str = "seed") -> "FormationWeights":
+        """The weights for a plant: the recipe's (case 3 on ``kinematic``, cases 1/2 on ``dynamic``)
+        for ``profile="seed"``; for ``"corrected"`` retuned for the correct error prediction:
+        Q_e = 20I instead of 5I on ``dynamic``, S_e = 5I instead of 50I on ``kinematic`` (the recipe's
+        were tuned on the seed's prediction e^{k+1} = e^k + dt·z⁰ and make the corrected formation
+        layer sluggish: 2–3× the seed's IAE)."""
+        if plant == "kinematic":
+            base = cls.case3()
+            return replace(base, S_e=5.0) if profile == "corrected" else base
+        return cls(Q_e=20.0) if profile == "corrected" else cls.case12()
 
 
 @dataclass(frozen=True)
@@ -345,5 +352,5 @@ class NMPCConfig:
         if solver == "ipopt" and hessian != "gauss-newton":
             raise ValueError(f"hessian={hessian!r} applies to the 'fast' solver only (IPOPT uses the exact Hessian)")
         base = cls(profile=profile, solver=SolverConfig(solver, hessian, solver_options, rescue),
-                   formation=FormationWeights.for_scenario(plant))
+                   formation=FormationWeights.for_scenario(plant, profile))
         return replace(base, **overrides)

@@ -49,6 +49,26 @@ def test_corrected_dynamic_short_run_is_safe(solver):
     assert np.isfinite(log.poses).all()
 
 
+def test_corrected_consensus_beats_no_consensus_on_the_straight_path():
+    """Issue acceptance on full runs (≈ 1.5 s each with `fast`): case 1.2 (consensus) has a strictly
+    lower summed IAE than case 1.1 (leader tracking only), both safe, with the retuned weights."""
+    totals = {}
+    for name in ("case1.1", "case1.2"):
+        sc, ctl, log, m = _run(name, "corrected", "fast")
+        assert m["min_obstacle_distance"] >= m["d_safe"] - 1e-3 and ctl.failures == 0
+        totals[name] = sum(_cells(m))
+    assert totals["case1.2"] < totals["case1.1"]
+
+
+def test_corrected_formation_weights_are_retuned():
+    from controllers.config import FormationWeights, NMPCConfig
+
+    assert np.allclose(NMPCConfig.build("dynamic", profile="corrected").formation.Q_e, 20 * np.eye(2))
+    assert np.allclose(NMPCConfig.build("dynamic", profile="seed", solver="ipopt").formation.Q_e, 5 * np.eye(2))
+    assert np.allclose(NMPCConfig.build("kinematic", profile="corrected").formation.S_e, 5 * np.eye(2))
+    assert NMPCConfig.build("kinematic", profile="seed", solver="ipopt").formation == FormationWeights.case3()
+
+
 def test_tracking_failures_fall_back_to_braking():
     sc, ctl, log, m = _run("case1.1", "seed", "ipopt", max_cycles=10, solver_options={"ipopt.max_iter": 0})
     stats = ctl.statistics()
