@@ -266,3 +266,16 @@ def test_bad_config_values():
         DLPCConfig(horizon=0)
     with pytest.raises(ValueError, match="unknown"):
         DLPCConfig.from_dict({"horizon": 3, "nope": 1})
+
+
+def test_without_coupling_blocks_a_complete_graph_with_unpinned_robots_keeps_up():
+    # case 1.2: complete graph, only robot_0 pinned; the coupling-free critic target keeps the team
+    # with the leader (with the coupling blocks the team drives backwards; see DLPCConfig.coupling)
+    sc = make_scenario("case1.2")
+    log = run_episode(fe.parallel_env(scenario=sc, plant="kinematic"),
+                      DLPCController(sc, plant="kinematic", config=DLPCConfig(coupling=False)), seed=0)
+    m = episode_metrics(log)
+    assert m["mean_consensus_error"] < 0.3 and m["collisions"] == 0
+    advance = log.poses[-1, :, 0] - log.poses[0, :, 0]
+    leader_advance = log.leader[-1][0] - log.leader[0][0]
+    assert np.all(advance > 0.8 * leader_advance), (advance, leader_advance)

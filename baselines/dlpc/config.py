@@ -39,6 +39,14 @@ class DLPCConfig:
     autodiff : False (default): the exact Jacobians in closed form, tested equal to torch.func,
         and several times faster (no autograd, no matrix inverse); True: by torch.func (``jacrev``
         under ``vmap``) and the chain rule
+    coupling : include the coupling blocks C_ij (a neighbour's error acting on e_i⁺) in the critic's
+        target, as the description's neighbourhood Jacobian F_i does (default True). With them the
+        slot costates of a neighbour's error turn strongly negative (robot i's error falls when a
+        neighbour lags); on complete graphs with unpinned robots (cases 1.2, 2.2) the actor's summed
+        costate then flips sign and the team drives backwards (mean error ≈ 1.5 m). False (a
+        deviation) lets the neighbour blocks evolve by the neighbour's own A_j only: it keeps those
+        teams together (mean error ≈ 0.15–0.19 m) and tracks the leader better on case 3, but with
+        a larger case-3 formation IAE and, from random initial weights, a collision on case 3
     safe : force-field and barrier terms on/off
     force_radius : r_s of the force field [m]; ``force_margin``: linear extension inside r_s + margin
     force_init : initial W_x (2×2, row-major, rows (a, ω), columns the body-frame force (ahead,
@@ -77,6 +85,7 @@ class DLPCConfig:
     max_failures: int = 30
     jacobians: str = "exact"
     autodiff: bool = False
+    coupling: bool = True
     safe: bool = True
     force_radius: float = 1.0
     force_margin: float = 0.1

@@ -618,7 +618,9 @@ class TeamLearner:
         delta_a = 2 * cfg.r * u + ub_grad + g * tail_rows_tv(B, lam_e, self.w, self.tau)
         # critic target λ^d = 2Qz + γFᵀΛ(t+1) (+ the barrier's gradient on the own block)
         ftl0 = top_tv(A, lam[:, 0], True)
-        ftlk = C(lam[:, 0]) + top_tv(An, lam[:, 1:], True)
+        ftlk = top_tv(An, lam[:, 1:], True)
+        if cfg.coupling:  # the neighbour's error acts on e_i⁺ through C_ij (the description's F_i)
+            ftlk = ftlk + C(lam[:, 0])
         target = 2 * cfg.q * z + g * torch.cat([ftl0, ftlk.reshape(n, -1)], 1)
         if cfg.safe:
             target[:, :4] += _t2v(Etop, bgrad)
