@@ -101,7 +101,12 @@ def _dlpc(args: argparse.Namespace) -> int:
           f"Γ_c max {result.gamma_c_max:.3g}; retries {result.retries}, re-initialisations {result.reinitialisations}")
     if result.last_iae:
         print(f"  last IAE per robot: {_fmt_iae({'iae': result.last_iae})}")
-    print(f"wrote {result.checkpoint}")
+    if result.best_evaluation is not None:
+        b = result.best_evaluation
+        print(f"  best evaluation (scenario's own start, online): after episode {result.best_episode} "
+              f"(0 = the initial weights), mean consensus error {b['mean_consensus_error']:.4f} m, "
+              f"table IAE total {b['iae_total']:.4f}, {'clean' if b['clean'] else 'NOT clean'}")
+    print(f"wrote {result.checkpoint} (the best evaluated weights)")
     return 0
 
 

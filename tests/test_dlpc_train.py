@@ -22,6 +22,13 @@ def test_tiny_training_run_and_resume(tmp_path, capsys):
     doc = load_checkpoint(out)
     assert doc["episodes"] == 2 and doc["training_steps"] == 20 and doc["scenario_family"] == "case3"
     assert doc["config"]["seed"] == 3
+    # the checkpoint holds the best evaluated weights: the initial ones and one per episode
+    evals = doc["extra"]["evaluations"]
+    assert [e["episode"] for e in evals] == [0, 1, 2]
+    clean = [e for e in evals if e["clean"]] or evals
+    best = min(clean, key=lambda e: e["mean_consensus_error"])
+    assert doc["extra"]["best_episode"] == best["episode"]
+    assert "best evaluation" in text
     assert train_main(["dlpc", "--scenario", str(scen), "--episodes", "1", "--resume", str(out), "--out",
                        str(out), "--quiet"]) == 0
     doc2 = load_checkpoint(out)

@@ -3,8 +3,12 @@
 Each episode starts every robot from the current shared weights, runs the online learner on an
 episode of the scenario family (start poses randomised by the env's ``start_noise`` /
 ``heading_noise``, seeded by ``seed + episode``), and then takes the team's mean weights as the new
-shared weights (weights sharing). The checkpoint is written atomically after every episode, so an
-interrupted run can be resumed with ``resume``.
+shared weights (weights sharing). Before the first episode and after every one, the shared weights
+are evaluated: one episode from the scenario's own start, learning online as deployed; the checkpoint
+holds the best evaluated weights (the lowest mean consensus error of Eq. 38 among evaluations without
+a collision or an obstacle-clearance violation; while none is clean, the lowest overall), written
+atomically whenever they improve, with every evaluation in its metadata. ``resume`` continues from a
+checkpoint's (best) weights.
 """
 
 from __future__ import annotations
@@ -24,11 +28,13 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .config import DLPCConfig
 from .controller import DLPCController
 
-__all__ = ["TrainResult", "train"]
+__all__ = ["TrainResult", "train", "evaluate_weights"]
 
 
 @dataclass(frozen=True)
 class TrainResult:
+    """Where the checkpoint went, the last training episode's figures and the best evaluation."""
+
     checkpoint: Path
     episodes: int
     training_steps: int
@@ -38,6 +44,30 @@ class TrainResult:
     gamma_c_max: float
     retries: int
     reinitialisations: int
+    best_episode: int = 0
+    best_evaluation: dict[str, Any] | None = None
+
+
+def evaluate_weights(scenario, weights: dict, config: DLPCConfig, max_neighbours: int | None) -> dict[str, Any]:
+    """One episode from the scenario's own start with ``weights`` (shared), learning online, seed 0:
+    mean consensus error [m], summed table IAE, closest obstacle clearance [m], collisions, and
+    whether it is clean (no collision, clearance ≥ 0)."""
+    env = formation_env.parallel_env(scenario=scenario, max_neighbours=max_neighbours)
+    try:
+        policy = DLPCController(scenario, weights=weights, config=config)
+        m = episode_metrics(run_episode(env, policy, seed=0))
+    finally:
+        env.close()
+    clearance = m["min_obstacle_clearance"]
+    return {"mean_consensus_error": m["mean_consensus_error"],
+            "iae_total": float(sum(v["x"] + v["y"] for v in m["iae"].values())),
+            "min_obstacle_clearance": clearance, "collisions": m["collisions"],
+            "clean": bool(m["collisions"] == 0 and clearance >= 0)}
+
+
+def _rank(ev: dict[str, Any]) -> tuple[bool, float]:
+    e = ev["mean_consensus_error"]
+    return (not ev["clean"], e if math.isfinite(e) else math.inf)
 
 
 def train(scenario: str | Path, *, episodes: int = 20, seed: int = 0, out: str | Path | None = None,
@@ -72,6 +102,18 @@ def train(scenario: str | Path, *, episodes: int = 20, seed: int = 0, out: str |
     metrics: dict[str, Any] = {}
     gamma_a = gamma_c = 0.0
     retries = reinits = 0
+    k_obs = policy.k_obs or None
+
+    def save(weights, evaluations, best_episode, episodes_done):
+        save_checkpoint(out_path, weights, config=cfg, max_neighbours=policy.k_model, scenario_family=family,
+                        training_steps=steps, episodes=episodes_done,
+                        extra={"running_formation_error": running, "seed": seed, "best_episode": best_episode,
+                               "evaluations": evaluations})
+
+    best_weights = policy.shared_weights()
+    evaluations = [dict(evaluate_weights(sc, best_weights, cfg, k_obs), episode=episodes0)]
+    best = evaluations[0]
+    save(best_weights, evaluations, episodes0, episodes0)
     with tqdm(total=episodes, desc=f"dlpc {family}", unit="ep", disable=not progress) as bar:
         for k in range(episodes):
             log = run_episode(env, policy, seed=seed + episodes0 + k)
@@ -83,12 +125,16 @@ def train(scenario: str | Path, *, episodes: int = 20, seed: int = 0, out: str |
             gamma_a, gamma_c = max(gamma_a, stats["gamma_a_max"]), max(gamma_c, stats["gamma_c_max"])
             retries += stats["retries"]
             reinits += stats["reinitialisations"]
-            policy.set_initial_weights(policy.shared_weights())
-            save_checkpoint(out_path, policy.shared_weights(), config=cfg, max_neighbours=policy.k_model,
-                            scenario_family=family, training_steps=steps, episodes=episodes0 + k + 1,
-                            extra={"running_formation_error": running, "seed": seed})
-            bar.set_postfix(err=f"{running:.3f}", Gc=f"{stats['gamma_c_max']:.2f}")
+            shared = policy.shared_weights()
+            policy.set_initial_weights(shared)
+            ev = dict(evaluate_weights(sc, shared, cfg, k_obs), episode=episodes0 + k + 1)
+            evaluations.append(ev)
+            if _rank(ev) < _rank(best):
+                best, best_weights = ev, shared
+            save(best_weights, evaluations, best["episode"], episodes0 + k + 1)
+            bar.set_postfix(err=f"{running:.3f}", eval=f"{ev['mean_consensus_error']:.3f}",
+                            best=f"{best['mean_consensus_error']:.3f}", Gc=f"{stats['gamma_c_max']:.2f}")
             bar.update()
     env.close()
     return TrainResult(out_path, episodes0 + episodes, steps, metrics.get("mean_consensus_error", math.nan),
-                       metrics.get("iae", {}), gamma_a, gamma_c, retries, reinits)
+                       metrics.get("iae", {}), gamma_a, gamma_c, retries, reinits, best["episode"], best)
