@@ -18,13 +18,15 @@ Error of robot i (4-d, body frame), with d_ij = Δ_i − Δ_j, w_i = b_i if b_i 
 
 z_i = [e_i; e_j for each of K padded in-neighbour slots] (zeros in empty slots).
 
-Jacobians (``jacobians="exact"``): torch.func ``jacrev`` of the model (∂x⁺/∂x, ∂x⁺/∂u) and of the
-error (∂e_i/∂x_i, ∂e_i/∂x_j), vmapped over robots, at every predicted point. The error-space
-blocks follow by the chain rule through the invertible ∂e/∂x of each robot:
+Jacobians (``jacobians="exact"``), at every predicted point: by default in closed form
+(:func:`error_space_blocks`); with ``autodiff=True`` by torch.func ``jacrev`` of the model
+(∂x⁺/∂x, ∂x⁺/∂u) and of the error (∂e_i/∂x_i, ∂e_i/∂x_j), vmapped over robots (tested equal). The
+error-space blocks follow by the chain rule through the invertible ∂e/∂x of each robot:
 A_i = ∂e_i⁺/∂x_i⁺ · ∂x_i⁺/∂x_i · (∂e_i/∂x_i)⁻¹, B_i = ∂e_i⁺/∂x_i⁺ · ∂x_i⁺/∂u_i,
 C_ij = ∂e_i⁺/∂x_j⁺ · ∂x_j⁺/∂x_j · (∂e_j/∂x_j)⁻¹. The neighbourhood Jacobian F_i has the block row
 [A_i, C_ij…] for e_i and the neighbours' own A_j on the diagonal of their rows (the coupling of a
-neighbour's error to its own, further neighbours lies outside z_i). ``jacobians="approx"`` evaluates
+neighbour's error to its own, further neighbours lies outside z_i; ``coupling=False`` drops C_ij).
+``jacobians="approx"`` evaluates
 the Jacobians once at the measured state and holds them over the horizon.
 """
 
@@ -39,8 +41,7 @@ from torch.func import jacrev, vmap
 
 from .config import DLPCConfig
 
-__all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "model_jacobians_closed",
-           "error_jacobians_closed", "local_error_batch", "error_space_blocks", "top_tv", "tail_rows_tv",
+__all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "local_error_batch", "error_space_blocks", "top_tv", "tail_rows_tv",
            "top_norm_bound", "TeamLearner", "StepMonitor",
            "riccati_solution", "riccati_weights", "linearised_error_model"]
 
@@ -86,42 +87,6 @@ def error_jacobians(xi, xn, xl, a, b, w, d, delta):
     """Batched e [n,4], ∂e_i/∂x_i [n,4,4], ∂e_i/∂x_j [n,K,4,4] (torch.func)."""
     (js, jn), e = vmap(jacrev(_with_value(local_error), argnums=(0, 1), has_aux=True))(xi, xn, xl, a, b, w, d, delta)
     return e, js, jn.permute(0, 2, 1, 3)
-
-
-def model_jacobians_closed(x: torch.Tensor, u: torch.Tensor, tau: float, offset: float):
-    """Same as :func:`model_jacobians`, in closed form (tested equal to torch.func)."""
-    n = x.shape[0]
-    v1 = x[:, 3] + tau * u[:, 0]
-    c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
-    xn = torch.stack([x[:, 0] + tau * (v1 * c - offset * u[:, 1] * s), x[:, 1] + tau * (v1 * s + offset * u[:, 1] * c),
-                      x[:, 2] + tau * u[:, 1], v1], dim=1)
-    jx = torch.eye(4, dtype=x.dtype).repeat(n, 1, 1)
-    jx[:, 0, 2] = tau * (-v1 * s - offset * u[:, 1] * c)
-    jx[:, 0, 3] = tau * c
-    jx[:, 1, 2] = tau * (v1 * c - offset * u[:, 1] * s)
-    jx[:, 1, 3] = tau * s
-    ju = torch.zeros(n, 4, 2, dtype=x.dtype)
-    ju[:, 0, 0], ju[:, 0, 1] = tau * tau * c, -tau * offset * s
-    ju[:, 1, 0], ju[:, 1, 1] = tau * tau * s, tau * offset * c
-    ju[:, 2, 1] = tau
-    ju[:, 3, 0] = tau
-    return xn, jx, ju
-
-
-def error_jacobians_closed(xi, xn, xl, a, b, w, d, delta):
-    """Same as :func:`error_jacobians`, in closed form (tested equal to torch.func)."""
-    n, K = a.shape
-    e = local_error_batch(xi, xn, xl, a, b, w, d, delta)
-    g = a.sum(1) + b
-    c, s = torch.cos(xi[:, 2]), torch.sin(xi[:, 2])
-    js = torch.zeros(n, 4, 4, dtype=xi.dtype)
-    js[:, 0, 0], js[:, 0, 1], js[:, 0, 2] = -g * c, -g * s, e[:, 1]
-    js[:, 1, 0], js[:, 1, 1], js[:, 1, 2] = g * s, -g * c, -e[:, 0]
-    js[:, 2, 2] = -w
-    js[:, 3, 3] = -w
-    rot = torch.zeros(n, 4, 4, dtype=xi.dtype)
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, s, -s, c
-    return e, js, a[..., None, None] * rot[:, None]
 
 
 def _einv_top(th: torch.Tensor, e: torch.Tensor, g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -457,8 +422,8 @@ class TeamLearner:
 
     # ---- pieces
     def _errors(self, X, L, d, delta):
-        f = error_jacobians if self.cfg.autodiff else error_jacobians_closed
-        return f(X, X[self.nbr], L, self.a, self.b, self.w, d, delta)
+        """e [n,4], ∂e_i/∂x_i and ∂e_i/∂x_j by torch.func (the ``autodiff`` path)."""
+        return error_jacobians(X, X[self.nbr], L, self.a, self.b, self.w, d, delta)
 
     def _z(self, e):
         return torch.cat([e, (e[self.nbr] * self.mask[..., None]).reshape(self.n, -1)], 1)
