@@ -20,7 +20,7 @@ import numpy as np
 __all__ = ["ScaleConfig", "measure_scale", "plot_scale", "CONTROLLERS"]
 
 CONTROLLERS = ("dlpc", "nmpc")
-"""``dlpc``: DLPC learning online from random weights; ``nmpc``: consensus NMPC, corrected profile,
+"""``dlpc``: DLPC with its defaults (Riccati initial weights, learning online); ``nmpc``: consensus NMPC, corrected profile,
 fast solver (every robot builds its solvers once, before the timed steps)."""
 
 

@@ -167,11 +167,6 @@ def _mv_stacked(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return _mv(a, v)
 
 
-def _tv(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Batched aᵀ·v for a [..., i, j], v [..., i] -> [..., j]."""
-    return (a.transpose(-1, -2) @ v[..., None])[..., 0]
-
-
 def _model_batch(x: torch.Tensor, u: torch.Tensor, tau: float, offset: float) -> torch.Tensor:
     v1 = x[:, 3] + tau * u[:, 0]
     c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
@@ -435,7 +430,7 @@ class TeamLearner:
     def policy(self, X, L, d, delta, obstacles, omask) -> torch.Tensor:
         """Actor output at the measured state, no learning."""
         e = local_error_batch(X, X[self.nbr], L, self.a, self.b, self.w, d, delta)
-        ff = _obstacle_terms(self.cfg, X, obstacles, omask)[0] if self.cfg.safe else torch.zeros(self.n, 2, dtype=DTYPE)
+        ff = self._obstacles(X, obstacles, omask)[0]
         return self._actor(torch.tanh(self._z(e) / 2), ff)
 
     # ---- the sweep
@@ -445,11 +440,10 @@ class TeamLearner:
         if not learn:
             return self.policy(X0, L0, d, delta, obstacles, omask), None
         cfg, n = self.cfg, self.n
-        zeros2 = torch.zeros(n, 2, dtype=DTYPE)
         retries = reinits = clamped = 0
         raw_a = raw_c = 0.0
         for attempt in range(max_restarts + 1):
-            gmax_a, gmax_c, cost, failed = self._sweep(X0, L0, UL, d, delta, obstacles, omask, zeros2)
+            gmax_a, gmax_c, cost, failed = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
             raw_a, raw_c = max(raw_a, self._last_raw[0]), max(raw_c, self._last_raw[1])
             clamped += self._last_raw[2]
             # a weight row is non-finite iff its sum is (barring a finite overflow, which is broken anyway)
@@ -487,10 +481,11 @@ class TeamLearner:
         if cfg.autodiff:
             Xn, jx, ju = model_jacobians(X, u, tau, D)
             en, Jsn, Jnn = self._errors(Xn, Ln, d, delta)
-            JxE = _mm(jx, torch.linalg.inv(Js))
+            Einv = torch.linalg.inv(Js)
+            JxE = _mm(jx, Einv)
             C = _mm(Jnn, JxE[self.nbr])[:, :, :2]
             return (Xn, Ln, en, _mm(Jsn, JxE)[:, :2], _mm(Jsn, ju)[:, :2], lambda lam: top_tv(C, lam[:, None, :], False),
-                    top_norm_bound(JxE[:, :2], False), torch.linalg.inv(Js)[:, :2],
+                    top_norm_bound(JxE[:, :2], False), Einv[:, :2],
                     lambda: torch.linalg.inv(Jsn)[:, :2, :], Jsn)
         Xn = _model_batch(X, u, tau, D)
         en = local_error_batch(Xn, Xn[self.nbr], Ln, self.a, self.b, self.w, d, delta)
@@ -521,7 +516,7 @@ class TeamLearner:
         z2 = torch.zeros(self.n, 2, dtype=DTYPE)
         return z2, torch.zeros(self.n, dtype=DTYPE), z2
 
-    def _sweep(self, X0, L0, UL, d, delta, obstacles, omask, zeros2):
+    def _sweep(self, X0, L0, UL, d, delta, obstacles, omask):
         cfg, N = self.cfg, self.cfg.horizon
         X, L = X0, L0
         e, Js, _ = self._errors(X, L, d, delta) if cfg.autodiff else (
