@@ -31,20 +31,15 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
 import logging
 import math
-import os
-import shutil
-import subprocess
-import tempfile
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
+from .native import available_cores, compile_library
 from .params import RobotParams
 
 __all__ = [
@@ -288,35 +283,10 @@ int formation_env_batch(long long int n, const double* x, const double* u, doubl
   return err;
 }}
 """
-_COMPILE_FLAGS = (("-O2", "-fopenmp"), ("-O2", "-Wno-unknown-pragmas"))
-"""Tried in order: with OpenMP (multi-threaded batches), then without."""
 
 
 PARALLEL_MIN_BATCH = 256
 """Smallest batch that is split over several threads by default."""
-
-
-def _available_cores() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(root) / "wmr-formation"
-
-
-def _private_temp_dir() -> Path:
-    """A per-user build directory in the temp folder, refused unless owned by us with mode 0700."""
-    uid = os.getuid() if hasattr(os, "getuid") else 0
-    path = Path(tempfile.gettempdir()) / f"wmr-formation-{uid}"
-    path.mkdir(mode=0o700, exist_ok=True)
-    info = path.lstat()
-    if hasattr(os, "getuid") and (info.st_uid != uid or info.st_mode & 0o077 or path.is_symlink()):
-        raise OSError(f"{path} is not a private directory of this user")
-    return path
 
 
 class _NativeStep:
@@ -336,42 +306,12 @@ class _NativeStep:
             n_iw=max(1, *(f.sz_iw() for f in parts)), n_w=max(1, *(f.sz_w() for f in parts)), nx=nx,
             nz=nx + 2, max_h=repr(MAX_SUBSTEP), ref=repr(REFERENCE_RATE), expo=repr(SUBSTEP_EXPONENT),
             max_sub=MAX_SUBSTEPS)
-        self._lib = ctypes.CDLL(str(self._compiled(source)))
+        self._lib = ctypes.CDLL(str(compile_library(source, "step")))
         fn = self._lib.formation_env_batch
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
                        ctypes.c_int]
         self._fn = fn
-
-    @staticmethod
-    def _compiled(source: str) -> Path:
-        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-        if not compiler:
-            raise RuntimeError("no C compiler found (set CC)")
-        errors = []
-        for flags in _COMPILE_FLAGS:
-            digest = hashlib.sha256(("\0".join(flags) + source).encode()).hexdigest()[:24]
-            for make_dir in (_cache_dir, _private_temp_dir):
-                try:
-                    directory = make_dir()
-                    lib = directory / f"step_{digest}.so"
-                    if lib.exists():
-                        return lib
-                    directory.mkdir(parents=True, exist_ok=True)
-                    with tempfile.TemporaryDirectory(dir=directory) as work:
-                        c_file = Path(work) / "step.c"
-                        c_file.write_text(source)
-                        out = Path(work) / "step.so"
-                        subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", str(out), str(c_file)],
-                                       check=True, capture_output=True, text=True)
-                        os.replace(out, lib)
-                    return lib
-                except OSError:
-                    continue  # directory not writable: try the next one
-                except subprocess.CalledProcessError as exc:
-                    errors.append(exc.stderr.strip().splitlines()[-1] if exc.stderr.strip() else str(exc))
-                    break  # these flags do not work with this compiler: try the next set
-        raise RuntimeError(f"could not build the native step function: {'; '.join(errors) or 'no writable directory'}")
 
     def __call__(self, x: np.ndarray, u: np.ndarray, dt: float, threads: int = 1) -> np.ndarray:
         out = np.empty_like(x)
@@ -441,7 +381,7 @@ class BatchIntegrator:
         if x.ndim != 2 or x.shape[1] != self.nx or u.shape != (x.shape[0], 2):
             raise ValueError(f"expected x of shape (n, {self.nx}) and u of shape (n, 2), got {x.shape} and {u.shape}")
         if self._f is not None:
-            threads = self.threads or (_available_cores() if x.shape[0] >= PARALLEL_MIN_BATCH else 1)
+            threads = self.threads or (available_cores() if x.shape[0] >= PARALLEL_MIN_BATCH else 1)
             return self._f(x, u, self.dt, threads)
         counts = substeps_for_state(self.plant, x, u, self.params, self.dt)
         if counts.max(initial=0) > MAX_SUBSTEPS:

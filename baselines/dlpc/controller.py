@@ -49,11 +49,16 @@ class DLPCController:
     max_neighbours : neighbour slots K of the env's observation (None: the largest in-degree)
     obstacle_slots : obstacle slots M of the env's observation (the env's default 2)
     max_restarts : sweep restarts per control step after a failure (the failure rule)
+    backend : ``"auto"`` (default): the compiled sweep of :mod:`~baselines.dlpc.kernel` (the same
+        maths as the torch code, one native call per control step) where the options allow it
+        (closed-form Jacobians, at most 8 neighbour slots) and a C compiler is found, else the torch
+        learner; ``"torch"``: always the torch learner; ``"compiled"``: the compiled sweep or an error
     """
 
     def __init__(self, scenario: Scenario | str | Path, weights: None | str | Path | dict = None,
                  online: bool = True, plant: str | None = None, config: DLPCConfig | None = None,
-                 max_neighbours: int | None = None, obstacle_slots: int = 2, max_restarts: int = 3) -> None:
+                 max_neighbours: int | None = None, obstacle_slots: int = 2, max_restarts: int = 3,
+                 backend: str = "auto") -> None:
         self.scenario = sc = resolve_scenario(scenario)
         self.plant = plant or sc.plant
         if self.plant not in ("kinematic", "dynamic"):
@@ -97,7 +102,12 @@ class DLPCController:
         nbr[:, :self.k_obs] = np.where(valid[rows, order], nbr_obs[rows, order], np.arange(n)[:, None])
         mask[:, :self.k_obs] = valid[rows, order]
         aw[:, :self.k_obs] = a_obs[rows, order]
-        self._valid_obs = valid
+        # observation columns of Δ_j − Δ_i of each model slot (negated into d = Δ_i − Δ_j; 0 if empty)
+        cols = OWN + LEADER + SLOT * order[..., None] + np.array([6, 7])
+        self._slot_cols = cols.reshape(n, -1)
+        self._slot_sign = -np.repeat(valid[rows, order].astype(float), 2, axis=1)
+        self._pinned = sc.b > 0
+        self._relay_nbr, self._relay_mask = nbr, mask
         self.b = sc.b
         tau = sc.dt
         p = sc.robot
@@ -116,7 +126,7 @@ class DLPCController:
         self.riccati_gains = K
         if init is None and cfg.init == "riccati":
             init = riccati_weights(cfg, P, K, mask)
-        self.team = TeamLearner(cfg, nbr, mask, aw, self.b, tau, p.D, sc.leader.offset, umax, P, init)
+        self.team = TeamLearner(cfg, nbr, mask, aw, self.b, tau, p.D, sc.leader.offset, umax, P, init, backend)
         self._init = {k: v.clone() for k, v in self.team.initial.items()}
         self.reset()
 
@@ -138,60 +148,54 @@ class DLPCController:
 
     # ------------------------------------------------------------------ observations
     def _parse(self, observations: dict[str, np.ndarray]):
-        agents = self.scenario.agents
+        """The learner's inputs from the observations (NumPy, float64): X [n,4], L [n,4], UL [n,2],
+        d [n,K,2], Δ [n,2], obstacles [n,M,3], their mask [n,M], and the measured (v, ω)."""
         try:
-            obs = np.stack([np.asarray(observations[a], dtype=np.float64) for a in agents])
+            obs = np.stack([observations[a] for a in self.scenario.agents]).astype(np.float64, copy=False)
         except KeyError as exc:
             raise ValueError(f"missing observation of {exc.args[0]}") from None
+        except ValueError:
+            raise ValueError("observations must all have the same length") from None
         need = OWN + LEADER + SLOT * self.k_obs
-        m = (obs.shape[1] - need) // OBST
-        if obs.shape[1] < need or (obs.shape[1] - need) % OBST:
-            raise ValueError(f"observations of length {obs.shape[1]} do not match {self.k_obs} neighbour slots")
-        n = obs.shape[0]
+        if obs.ndim != 2 or obs.shape[1] < need or (obs.shape[1] - need) % OBST:
+            raise ValueError(f"observations of shape {obs.shape[1:]} do not match {self.k_obs} neighbour slots")
+        n, m = obs.shape[0], (obs.shape[1] - need) // OBST
         pos = obs[:, 0:2]
         th = np.arctan2(obs[:, 3], obs[:, 2])
         v, om = obs[:, 4], obs[:, 5]
-        delta = obs[:, 6:8]
         lb = obs[:, OWN:OWN + LEADER]
-        pinned = lb[:, 0] > 0.5
-        rows = np.arange(n)[:, None]
-        slots = obs[:, OWN + LEADER:need].reshape(n, self.k_obs, SLOT)
-        d = np.zeros((n, self.k_model, 2))
-        if self.k_obs:
-            d[:, :self.k_obs] = -slots[rows, self._slot_order, 6:8] * self._valid_obs[rows, self._slot_order][..., None]
+        d = np.zeros((n, 2 * self.k_model))
+        if self.k_obs:  # Δ_i − Δ_j of each model slot, read from the neighbour slots
+            d[:, :2 * self.k_obs] = np.take_along_axis(obs, self._slot_cols, 1) * self._slot_sign
         ob = obs[:, need:].reshape(n, m, OBST)
         obstacles = np.concatenate([pos[:, None, :] + ob[..., 1:3], ob[..., 3:4]], axis=-1)
-        omask = ob[..., 0]
         # leader: pinned robots measure it, the others relay their in-neighbours' estimates
         th_l = np.arctan2(lb[:, 5], lb[:, 4])
-        v_l = lb[:, 6] * np.cos(th_l) + lb[:, 7] * np.sin(th_l)
-        est_meas = np.stack([th_l, v_l, lb[:, 8]], 1)
-        if self._leader_est is None:
-            est = np.stack([th, v, np.zeros(n)], 1)
-        else:
-            prev = self._leader_est
-            nbr = self.team.nbr.numpy()
-            mk = self.team.mask.numpy()
-            cnt = np.maximum(mk.sum(1), 1)
-            est = np.stack([np.arctan2((np.sin(prev[nbr, 0]) * mk).sum(1), (np.cos(prev[nbr, 0]) * mk).sum(1)),
-                            (prev[nbr, 1] * mk).sum(1) / cnt, (prev[nbr, 2] * mk).sum(1) / cnt], 1)
-            lonely = mk.sum(1) == 0
-            est[lonely] = prev[lonely]
-        est[pinned] = est_meas[pinned]
+        est = np.column_stack([th_l, lb[:, 6] * np.cos(th_l) + lb[:, 7] * np.sin(th_l), lb[:, 8]])
+        pinned = self._pinned
+        if not pinned.all():
+            if self._leader_est is None:
+                relay = np.column_stack([th, v, np.zeros(n)])
+            else:
+                prev, nbr, mk = self._leader_est, self._relay_nbr, self._relay_mask
+                cnt = np.maximum(mk.sum(1), 1)
+                relay = np.column_stack([
+                    np.arctan2((np.sin(prev[nbr, 0]) * mk).sum(1), (np.cos(prev[nbr, 0]) * mk).sum(1)),
+                    (prev[nbr, 1] * mk).sum(1) / cnt, (prev[nbr, 2] * mk).sum(1) / cnt])
+                lonely = mk.sum(1) == 0
+                relay[lonely] = prev[lonely]
+            est = np.where(pinned[:, None], est, relay)
         self._leader_est = est
-        L = np.zeros((n, 4))
-        L[:, :2] = np.where(pinned[:, None], pos + lb[:, 2:4], pos)
-        L[:, 2], L[:, 3] = est[:, 0], est[:, 1]
-        UL = np.stack([np.zeros(n), est[:, 2]], 1)
+        L = np.column_stack([np.where(pinned[:, None], pos + lb[:, 2:4], pos), est[:, :2]])
+        UL = np.column_stack([np.zeros(n), est[:, 2]])
         if self.plant == "kinematic":
             if self._speed is None:
                 self._speed = v.copy()
             speed = self._speed
         else:
             speed = v
-        X = np.stack([pos[:, 0], pos[:, 1], th, speed], 1)
-        t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=DTYPE)
-        return obs, t(X), t(L), t(UL), t(d), t(delta), t(obstacles), t(omask), v, om
+        X = np.column_stack([pos, th, speed])
+        return obs, X, L, UL, d.reshape(n, self.k_model, 2), obs[:, 6:8], obstacles, ob[..., 0], v, om
 
     # ------------------------------------------------------------------ acting
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -40,12 +40,19 @@ import torch
 from torch.func import jacrev, vmap
 
 from .config import DLPCConfig
+from .kernel import MAX_COMPILED_SLOTS, SweepKernel, sweep_kernel
 
 __all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "local_error_batch", "error_space_blocks", "top_tv", "tail_rows_tv",
            "top_norm_bound", "TeamLearner", "StepMonitor",
            "riccati_solution", "riccati_weights", "linearised_error_model"]
 
 DTYPE = torch.float64
+PARALLEL_MIN_ROBOTS = 256
+"""Smallest team whose compiled sweep runs on torch's intra-op thread count (1 thread below)."""
+BACKENDS = ("auto", "torch", "compiled")
+"""``"auto"``: the compiled sweep (:mod:`~baselines.dlpc.kernel`) where the options allow it and a C
+compiler is found, else torch; ``"torch"``: always the torch code; ``"compiled"``: the compiled sweep
+or an error."""
 _WEIGHT_DIMS = {"Wa": 2, "ba": 1, "Wc": 2, "bc": 1, "Wx": 2, "Wcx": 2}  # dims of one robot's weights
 
 
@@ -361,11 +368,22 @@ class TeamLearner:
     P : [n, 4, 4] terminal weights
     init : initial weights: shared (tensors without the robot axis) or per robot ([n, …]); None:
         :meth:`random_weights` (seeded)
+    backend : see :data:`BACKENDS`; :attr:`backend` says which one runs (``"compiled"`` falls back to
+        ``"torch"`` at the first call if ``"auto"`` and the C code cannot be built)
     """
 
     def __init__(self, cfg: DLPCConfig, nbr: np.ndarray, mask: np.ndarray, a: np.ndarray, b: np.ndarray,
                  tau: float, offset: float, leader_offset: float, umax: np.ndarray, P: np.ndarray,
-                 init: dict[str, torch.Tensor] | None = None) -> None:
+                 init: dict[str, torch.Tensor] | None = None, backend: str = "auto") -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        compilable = not cfg.autodiff and cfg.jacobians == "exact" and nbr.shape[1] <= MAX_COMPILED_SLOTS
+        if backend == "compiled" and not compilable:
+            raise ValueError("backend='compiled' needs autodiff=False, jacobians='exact' and at most "
+                             f"{MAX_COMPILED_SLOTS} neighbour slots (got autodiff={cfg.autodiff}, "
+                             f"jacobians={cfg.jacobians!r}, {nbr.shape[1]} slots)")
+        self.backend = "compiled" if backend != "torch" and compilable else "torch"
+        self._strict = backend == "compiled"
         self.cfg = cfg
         self.n, self.K = nbr.shape
         self.nz = DLPCConfig.feature_size(self.K)
@@ -376,13 +394,20 @@ class TeamLearner:
         self.w = torch.where(self.b > 0, self.b, torch.ones_like(self.b))
         self.g = self.a.sum(1) + self.b
         self._all_slots_real = bool(self.mask.all())
-        self._step_compiled = None
         self.tau, self.offset, self.leader_offset = float(tau), float(offset), float(leader_offset)
         self.umax = torch.as_tensor(umax, dtype=DTYPE)
         self.P = torch.as_tensor(P, dtype=DTYPE)
         self.initial = init if init is not None else self.random_weights(cfg, self.K)
         self.failures = torch.zeros(self.n, dtype=torch.long)
         self.steps = 0
+        self._packed: np.ndarray | None = None  # the compiled backend's weights [n, WN]; self.W views it
+        self._kernel_inputs: dict | None = None
+        if self.backend == "compiled":
+            layout = SweepKernel.weight_layout(self.K)
+            self._packed = np.zeros((self.n, layout.total))
+            flat = torch.from_numpy(self._packed)
+            self.W = {k: flat[:, layout.offset[k]:layout.offset[k] + layout.size[k]].view(self.n, *shape)
+                      for k, shape in self._weight_shapes().items()}
         self.load_shared(self.initial)
         # scatter targets of the costate blocks: slot (k, s) of robot k holds a costate of e_{nbr[k,s]}
         self._scatter_index = self.nbr.reshape(-1)
@@ -396,9 +421,23 @@ class TeamLearner:
         return {"Wa": u(2, nz), "ba": u(2), "Wc": u(nz, nz), "bc": u(nz),
                 "Wx": torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2), "Wcx": torch.zeros(2, 2, dtype=DTYPE)}
 
+    def _weight_shapes(self) -> dict[str, tuple[int, ...]]:
+        nz = self.nz
+        return {"Wa": (2, nz), "ba": (2,), "Wc": (nz, nz), "bc": (nz,), "Wx": (2, 2), "Wcx": (2, 2)}
+
     def load_shared(self, weights: dict[str, torch.Tensor]) -> None:
         """Give every robot a copy of the shared weights (or its own row of per-robot weights [n, …])."""
-        self.W = {k: self._rows(k, v).clone() for k, v in weights.items()}
+        shapes = self._weight_shapes()
+        if set(weights) != set(shapes):
+            raise ValueError(f"weights must hold {sorted(shapes)}, got {sorted(weights)}")
+        for k, v in weights.items():
+            if tuple(v.shape[-len(shapes[k]):]) != shapes[k]:
+                raise ValueError(f"weight {k} has shape {tuple(v.shape)}, expected {shapes[k]} per robot")
+        if self._packed is not None:  # in place: self.W are views of the packed array
+            for k, v in weights.items():
+                self.W[k].copy_(self._rows(k, v))
+        else:
+            self.W = {k: self._rows(k, v).clone() for k, v in weights.items()}
 
     def _rows(self, name: str, v: torch.Tensor) -> torch.Tensor:
         v = v.to(DTYPE)
@@ -429,6 +468,13 @@ class TeamLearner:
 
     def policy(self, X, L, d, delta, obstacles, omask) -> torch.Tensor:
         """Actor output at the measured state, no learning."""
+        kern = self._kernel(obstacles.shape[1])
+        if kern is not None:
+            st, cst = self._kernel_rows(kern, X, L, None, d, delta, obstacles, omask)
+            kern.policy(self.n, st, self._packed, cst, self._kernel_inputs["nbr"], self._kernel_inputs["prm"],
+                        self._threads())
+            return torch.from_numpy(kern.state_fields.view(st, "u0").copy())
+        X, L, d, delta, obstacles, omask = _tensors(X, L, d, delta, obstacles, omask)
         e = local_error_batch(X, X[self.nbr], L, self.a, self.b, self.w, d, delta)
         ff = self._obstacles(X, obstacles, omask)[0]
         return self._actor(torch.tanh(self._z(e) / 2), ff)
@@ -436,36 +482,48 @@ class TeamLearner:
     # ---- the sweep
     @torch.inference_mode()
     def control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn: bool = True, max_restarts: int = 3):
-        """One control step: the learning sweep (if ``learn``), then the actor output u_i(0) [n,2]."""
+        """One control step: the learning sweep (if ``learn``), then the actor output u_i(0) [n,2].
+
+        Inputs (NumPy arrays or tensors, float64): X0 [n,4] the measured states, L0 [n,4] the leader
+        estimates, UL [n,2] the leader's input estimates, d [n,K,2] Δ_i − Δ_j per slot, delta [n,2]
+        Δ_i, obstacles [n,M,3] (centre, safe radius) and their mask omask [n,M]."""
         if not learn:
             return self.policy(X0, L0, d, delta, obstacles, omask), None
-        cfg, n = self.cfg, self.n
+        cfg = self.cfg
         retries = reinits = clamped = 0
         raw_a = raw_c = 0.0
         for attempt in range(max_restarts + 1):
-            gmax_a, gmax_c, cost, failed = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
+            gmax_a, gmax_c, cost, failed, u0 = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
             raw_a, raw_c = max(raw_a, self._last_raw[0]), max(raw_c, self._last_raw[1])
             clamped += self._last_raw[2]
-            # a weight row is non-finite iff its sum is (barring a finite overflow, which is broken anyway)
-            broken = ~torch.stack([torch.isfinite(v.reshape(n, -1).sum(1)) for v in self.W.values()]).all(0)
-            if bool(broken.any()):  # a diverged learner is re-initialised at once (counted)
-                rows = torch.nonzero(broken).reshape(-1)
+            broken = self._broken()
+            if broken.any():  # a diverged learner is re-initialised at once (counted)
+                rows = torch.from_numpy(np.flatnonzero(broken))
                 reinits += int(rows.numel())
                 self._reinit(rows)
                 failed = failed | broken
-            if not bool(failed.any()):
+            if not failed.any():
                 break
+            u0 = None  # the weights may change again: the actor is evaluated after the loop
             retries += 1
-            self.failures += failed.long()
+            self.failures += torch.from_numpy(failed).long()
             over = torch.nonzero(self.failures >= cfg.max_failures).reshape(-1)
             if over.numel():
                 reinits += int(over.numel())
                 self._reinit(over)
         self.steps += 1
-        u0 = self.policy(X0, L0, d, delta, obstacles, omask)
+        if u0 is None:
+            u0 = self.policy(X0, L0, d, delta, obstacles, omask)
         u0 = torch.where(torch.isfinite(u0), u0, torch.zeros_like(u0))
         return u0, StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, retries, reinits,
                                raw_a, raw_c, clamped)
+
+    def _broken(self) -> np.ndarray:
+        """[n] bool: robots with a non-finite weight (a row is non-finite iff its sum is, barring a
+        finite overflow, which is broken anyway)."""
+        if self._packed is not None:
+            return ~np.isfinite(self._packed.sum(1))
+        return ~torch.stack([torch.isfinite(v.reshape(self.n, -1).sum(1)) for v in self.W.values()]).all(0).numpy()
 
     def _blocks(self, X, u, L, UL, e, Js, d, delta, frozen):
         """One predicted step: x⁺, leader⁺, e⁺, the position rows of A [n,2,4] and B [n,2,2], the
@@ -516,7 +574,65 @@ class TeamLearner:
         z2 = torch.zeros(self.n, 2, dtype=DTYPE)
         return z2, torch.zeros(self.n, dtype=DTYPE), z2
 
+    # ---- the compiled backend
+    def _kernel(self, M: int) -> SweepKernel | None:
+        """The compiled sweep for M obstacle slots, or None (torch) if not in use or not buildable."""
+        if self.backend != "compiled":
+            return None
+        cfg = self.cfg
+        kern = sweep_kernel(self.K, int(M), cfg.safe, cfg.coupling, cfg.enforce_monitors)
+        if kern is None:
+            if self._strict:
+                raise RuntimeError("backend='compiled': the DLPC sweep could not be compiled (see the log)")
+            self.backend = "torch"
+            return None
+        if self._kernel_inputs is None:
+            CL = kern.const_fields
+            cst = np.zeros((self.n, CL.total))
+            for name, value in (("a", self.a), ("mask", self.mask), ("b", self.b[:, None]), ("w", self.w[:, None]),
+                                ("g", self.g[:, None]), ("P", self.P.reshape(self.n, 16))):
+                CL.view(cst, name)[:] = value.numpy()
+            self._kernel_inputs = {"cst": cst, "nbr": np.ascontiguousarray(self.nbr.numpy(), dtype=np.int64),
+                                   "prm": SweepKernel.parameters(cfg, self.tau, self.offset, self.leader_offset,
+                                                                 self.umax.numpy()),
+                                   "disc": np.array(cfg.discounts, dtype=np.float64)}
+        return kern
+
+    def _threads(self) -> int:
+        return torch.get_num_threads() if self.n >= PARALLEL_MIN_ROBOTS else 1
+
+    def _kernel_rows(self, kern, X, L, UL, d, delta, obstacles, omask):
+        """State rows [n,S] at the measured state and the constants [n,C] of this control step."""
+        SL, CL = kern.state_fields, kern.const_fields
+        st = np.zeros((self.n, SL.total))
+        SL.view(st, "X")[:] = X
+        SL.view(st, "L")[:] = L
+        cst = self._kernel_inputs["cst"]
+        CL.view(cst, "d")[:] = np.asarray(d).reshape(self.n, -1)
+        CL.view(cst, "delta")[:] = delta
+        if UL is not None:
+            CL.view(cst, "UL")[:] = UL
+        CL.view(cst, "obs")[:] = np.asarray(obstacles).reshape(self.n, -1)
+        CL.view(cst, "omask")[:] = omask
+        return st, cst
+
+    def _compiled_sweep(self, kern, X0, L0, UL, d, delta, obstacles, omask):
+        st, cst = self._kernel_rows(kern, X0, L0, UL, d, delta, obstacles, omask)
+        ki = self._kernel_inputs
+        kern.sweep(self.n, self.cfg.horizon, st, self._packed, cst, ki["nbr"], ki["prm"], ki["disc"], self._threads())
+        SL = kern.state_fields
+        mon = SL.view(st, "mon")
+        mx = mon.max(0)
+        self._last_raw = (float(mx[0]), float(mx[1]), int(round(float(mon[:, 4].sum()))))
+        failed = SL.view(st, "failed")[:, 0] > 0.5
+        return float(mx[2]), float(mx[3]), float(SL.view(st, "cost").mean()), failed, \
+            torch.from_numpy(SL.view(st, "u0").copy())
+
     def _sweep(self, X0, L0, UL, d, delta, obstacles, omask):
+        kern = self._kernel(obstacles.shape[1])
+        if kern is not None:
+            return self._compiled_sweep(kern, X0, L0, UL, d, delta, obstacles, omask)
+        X0, L0, UL, d, delta, obstacles, omask = _tensors(X0, L0, UL, d, delta, obstacles, omask)
         cfg, N = self.cfg, self.cfg.horizon
         X, L = X0, L0
         e, Js, _ = self._errors(X, L, d, delta) if cfg.autodiff else (
@@ -529,8 +645,7 @@ class TeamLearner:
         sig = torch.tanh(z / 2)
         lam_hat = self._critic(sig, ff)
         mon = torch.zeros(5, dtype=DTYPE)  # raw Γ_a, raw Γ_c, Γ_a, Γ_c maxima, clamped updates
-        step = self._step_compiled if self._step_compiled is not None and cfg.jacobians == "exact" \
-            and not cfg.autodiff else self._predict_step
+        step = self._predict_step
         for t in range(N):
             disc = torch.tensor(cfg.discounts[t], dtype=DTYPE)
             (X, L, e, Js, z, sig, ff, bval, bgrad, lam_hat, cost, failed, mon_t, blocks) = step(
@@ -542,7 +657,7 @@ class TeamLearner:
         cost += cfg.discounts[N] * (e * _mv(self.P, e)).sum(1)
         m = mon.tolist()
         self._last_raw = (m[0], m[1], int(m[4]))
-        return m[2], m[3], float(cost.mean()), failed
+        return m[2], m[3], float(cost.mean()), failed.numpy(), None
 
     def _predict_step(self, last, disc, X, L, UL, e, Js, z, sig, ff, bval, bgrad, lam_hat, cost, failed,
                       d, delta, obstacles, omask, frozen):
@@ -621,6 +736,11 @@ class TeamLearner:
                 lam_hat_next[:, :2] -= cfg.alpha_cx * eps[:, :2] * (ff * ffn).sum(1, keepdim=True)
         cost = cost + disc * (cfg.q * (z * z).sum(1) + cfg.r * (u * u).sum(1) + ub_val + bval)
         return (Xn, Ln, en, Jsn, zn, sign, ffn, bvaln, bgradn, lam_hat_next, cost, failed, mon, blocks)
+
+
+def _tensors(*arrays):
+    """float64 tensors of NumPy arrays or tensors (no copy where possible)."""
+    return tuple(torch.as_tensor(a, dtype=DTYPE) for a in arrays)
 
 
 def local_error_batch(X, Xn, L, a, b, w, d, delta):

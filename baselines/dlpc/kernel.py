@@ -1,0 +1,653 @@
+"""The DLPC sweep compiled to native code: the same maths as :class:`~baselines.dlpc.learner.TeamLearner`.
+
+The torch learner spends its time in per-operation overhead (small teams) and in passes over
+memory between its many small batched operations (large teams). Here each robot's share of a
+predicted step is written once as CasADi SX expressions, in phases separated by the neighbour
+exchange, and CasADi's generated C of those phases runs inside a small C driver that loops over
+the robots (OpenMP threads for large teams) and does the gathers and scatters along the graph. One
+control step of the whole team is one native call.
+
+Per predicted step (robot i; the torch code's ``_predict_step``):
+
+- ``A``: actor u_i, input barrier, model step x_i⁺ and the leader estimate's step;
+- gather x_j⁺ of the in-neighbours;
+- ``B1``: e_i⁺, the position rows of A_i, B_i, J_i, their norm bounds, the safe terms at x_i⁺,
+  the failure test;
+- gather (e_j⁺, A_j, J_j, bounds) of the in-neighbours;
+- ``B2``: z_i⁺, σ(z_i⁺), the critic's costate Λ(t+1) (or the terminal costate at t = N − 1);
+- scatter: the costates of e_i held by i's out-neighbours flow back to i;
+- ``C``: the critic target, Γ monitors and rate shrink, one actor and one critic update, cost.
+
+Memory layout: one row per robot of the state (:attr:`SweepKernel.state_fields`), of the packed
+weights (Wa, ba, Wc, bc, Wx, Wcx, row-major) and of the constants; all float64, C order.
+Supported: ``jacobians="exact"`` in closed form (``autodiff=False``), every other option; the
+torch learner is the reference and the tests hold the two equal to round-off.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import logging
+import math
+
+import casadi as ca
+import numpy as np
+
+from formation_env.native import compile_library
+
+from .config import DLPCConfig
+
+__all__ = ["SweepKernel", "sweep_kernel", "MAX_COMPILED_SLOTS", "WEIGHT_ORDER", "PARAM_NAMES"]
+
+logger = logging.getLogger(__name__)
+
+MAX_COMPILED_SLOTS = 8
+"""Largest neighbour-slot count K compiled (the critic's (4K+4)² weights are unrolled; beyond
+this the torch learner runs)."""
+
+WEIGHT_ORDER = ("Wa", "ba", "Wc", "bc", "Wx", "Wcx")
+
+PARAM_NAMES = ("tau", "offset", "leader_offset", "gamma", "q", "r", "alpha_a", "alpha_c", "alpha_x", "alpha_cx",
+               "error_bound", "monitor_cap", "force_radius", "force_margin", "barrier_mu", "barrier_margin",
+               "barrier_range", "barrier_quad_margin", "input_mu", "input_relax", "umax_a", "umax_w")
+
+
+class _Layout:
+    """Named slices of a per-robot row."""
+
+    def __init__(self, fields: list[tuple[str, int]]) -> None:
+        self.offset: dict[str, int] = {}
+        self.size: dict[str, int] = {}
+        pos = 0
+        for name, size in fields:
+            self.offset[name], self.size[name] = pos, size
+            pos += size
+        self.total = max(pos, 1)
+
+    def get(self, row: list, name: str) -> list:
+        o = self.offset[name]
+        return row[o:o + self.size[name]]
+
+    def set(self, row: list, name: str, values: list) -> None:
+        o = self.offset[name]
+        if len(values) != self.size[name]:
+            raise ValueError(f"field {name} has {self.size[name]} entries, got {len(values)}")
+        row[o:o + self.size[name]] = list(values)
+
+    def view(self, array: np.ndarray, name: str) -> np.ndarray:
+        o = self.offset[name]
+        return array[:, o:o + self.size[name]]
+
+
+# ------------------------------------------------------------------------------- per-robot maths (SX)
+def _mat(v: list, rows: int, cols: int) -> list[list]:
+    return [v[r * cols:(r + 1) * cols] for r in range(rows)]
+
+
+def _model(x, u, tau, off):
+    v1 = x[3] + tau * u[0]
+    c, s = ca.cos(x[2]), ca.sin(x[2])
+    return [x[0] + tau * (v1 * c - off * u[1] * s), x[1] + tau * (v1 * s + off * u[1] * c), x[2] + tau * u[1], v1]
+
+
+def _error(xi, xn, li, a, b, w, d, delta):
+    """e_i from the own state, the K neighbour states (lists of 4) and the leader estimate."""
+    pos = []
+    for k in range(2):
+        acc = 0
+        for s in range(len(xn)):
+            acc = acc + a[s] * (xn[s][k] - xi[k] + d[s][k])
+        pos.append(acc + b * (li[k] + delta[k] - xi[k]))
+    c, s = ca.cos(xi[2]), ca.sin(xi[2])
+    dth = li[2] - xi[2]
+    return [c * pos[0] + s * pos[1], -s * pos[0] + c * pos[1], w * ca.atan2(ca.sin(dth), ca.cos(dth)),
+            w * (li[3] - xi[3])]
+
+
+def _einv_top(th, e, g, w):
+    c, s = ca.cos(th), ca.sin(th)
+    gw = g * w
+    return [[-c / g, s / g, -(c * e[1] + s * e[0]) / gw, 0],
+            [-s / g, -c / g, (c * e[0] - s * e[1]) / gw, 0]]
+
+
+def _blocks(x, u, e, en, thn, g, w, tau, off):
+    """Position rows of A [2][4], B [2][2] and J [2][4] (``error_space_blocks``)."""
+    c, s = ca.cos(x[2]), ca.sin(x[2])
+    cn, sn = ca.cos(thn), ca.sin(thn)
+    v1 = x[3] + tau * u[0]
+    om = u[1]
+    J = [list(r) for r in _einv_top(x[2], e, g, w)]
+    a0 = tau * (-v1 * s - off * om * c)
+    a1 = tau * (v1 * c - off * om * s)
+    J[0][2] = J[0][2] - a0 / w
+    J[1][2] = J[1][2] - a1 / w
+    J[0][3] = -tau * c / w
+    J[1][3] = -tau * s / w
+    p00, p01, p10, p11 = -g * cn, -g * sn, g * sn, -g * cn
+    h0, h1 = en[1], -en[0]
+    A = [[p00 * J[0][k] + p01 * J[1][k] for k in range(4)], [p10 * J[0][k] + p11 * J[1][k] for k in range(4)]]
+    A[0][2] = A[0][2] - h0 / w
+    A[1][2] = A[1][2] - h1 / w
+    t2 = tau * tau
+    B = [[t2 * (p00 * c + p01 * s), tau * off * (-p00 * s + p01 * c) + tau * h0],
+         [t2 * (p10 * c + p11 * s), tau * off * (-p10 * s + p11 * c) + tau * h1]]
+    return A, B, J
+
+
+def _norm_bound(top, identity_tail):
+    a = [[ca.fabs(v) for v in r] for r in top]
+    col = [a[0][k] + a[1][k] for k in range(4)]
+    rows = [a[r][0] + a[r][1] + a[r][2] + a[r][3] for r in range(2)]
+    row = ca.fmax(rows[0], rows[1])
+    c01 = ca.fmax(col[0], col[1])
+    c23 = ca.fmax(col[2], col[3])
+    if identity_tail:
+        c23 = c23 + 1.0
+        row = ca.fmax(row, 1.0)
+    return ca.sqrt(ca.fmax(c01, c23) * row)
+
+
+def _top_tv(top, lam, identity_tail):
+    out = [top[0][k] * lam[0] + top[1][k] * lam[1] for k in range(4)]
+    if identity_tail:
+        out[2] = out[2] + lam[2]
+        out[3] = out[3] + lam[3]
+    return out
+
+
+def _t2v(a, v):
+    return [a[0][k] * v[0] + a[1][k] * v[1] for k in range(len(a[0]))]
+
+
+def _matvec(m, v):
+    out = []
+    for r in m:
+        acc = 0
+        for x, y in zip(r, v):
+            acc = acc + x * y
+        out.append(acc)
+    return out
+
+
+def _dot(u, v):
+    acc = 0
+    for x, y in zip(u, v):
+        acc = acc + x * y
+    return acc
+
+
+def _obstacles(p, x, obs, omask, safe):
+    """Force field (body frame) [2], stage barrier value and its position gradient [2]."""
+    if not safe:
+        return [0, 0], 0, [0, 0]
+    rs, d0 = p["force_radius"], p["force_radius"] + p["force_margin"]
+    g0 = 1.0 / (d0 * (d0 - rs))
+    g0p = -(2 * d0 - rs) / (d0 * (d0 - rs)) ** 2
+    mu, rng = p["barrier_mu"], p["barrier_range"]
+    gw = [0, 0]
+    value, grad = 0, [0, 0]
+    for k, (cx, cy, rad) in enumerate(obs):
+        dc = [x[0] - cx, x[1] - cy]
+        d = ca.fmax(ca.sqrt(dc[0] * dc[0] + dc[1] * dc[1]), 1e-9)
+        far = d >= d0
+        g = ca.if_else(far, 1.0 / (d * (ca.if_else(far, d, d0 + 1.0) - rs)), g0 + g0p * (d - d0))
+        active = omask[k] * (d < p["barrier_range"])
+        gw = [gw[0] + dc[0] * (g * active), gw[1] + dc[1] * (g * active)]
+        o = rad + p["barrier_margin"]
+        q0 = o + p["barrier_quad_margin"]
+        inner = d < q0
+        dd = ca.if_else(inner, q0, d)
+        val = mu * (-ca.log(ca.fmax(dd - o, 1e-12)) + ca.log(rng))
+        der = -mu / (dd - o)
+        der2 = mu / (q0 - o) ** 2
+        h = d - q0
+        val = ca.if_else(inner, val + der * h + 0.5 * der2 * h * h, val)
+        der = ca.if_else(inner, der + der2 * h, der)
+        value = value + val * active
+        grad = [grad[0] + (der * active / d) * dc[0], grad[1] + (der * active / d) * dc[1]]
+    gw = [-gw[0], -gw[1]]
+    c, s = ca.cos(x[2]), ca.sin(x[2])
+    return [c * gw[0] + s * gw[1], -s * gw[0] + c * gw[1]], value, grad
+
+
+def _input_barrier(p, u):
+    umax = (p["umax_a"], p["umax_w"])
+    s0 = p["input_relax"]
+    val_sum, grads = 0, []
+    for k in range(2):
+        s = u[k] / umax[k]
+        inside = ca.fabs(s) <= s0
+        sc = ca.if_else(inside, s, ca.sign(s) * s0)
+        val = -ca.log1p(-sc * sc)
+        der = 2 * sc / (1 - sc * sc)
+        der2 = (2 + 2 * s0 * s0) / (1 - s0 * s0) ** 2
+        h = s - sc
+        val = val + der * h + 0.5 * der2 * h * h
+        der = der + der2 * h
+        val_sum = val_sum + val
+        grads.append(p["input_mu"] * der / umax[k])
+    return p["input_mu"] * val_sum, grads
+
+
+# ------------------------------------------------------------------------------- the C driver
+_DRIVER = r"""
+#include <stdlib.h>
+#include <string.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+#define S_ {S}
+#define WN_ {WN}
+#define C_ {C}
+#define G_ {G}
+#define K_ {K}
+#define NIW_ {NIW}
+#define NW_ {NW}
+#define NARG_ {NARG}
+#define NRES_ {NRES}
+typedef int (*phase_t)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+
+typedef void (*put_t)(double*, const double*);
+typedef struct {{ double so[S_]; double wo[WN_]; casadi_int iw[NIW_]; double w[NW_]; }} scratch_t;
+{PUTS}
+static int run_phase(phase_t f, put_t put, long long n, double* st, double* W, const double* cst,
+                     const double* gat, const double* prm, const double* tp, int write_w, scratch_t* scr,
+                     int threads) {{
+  #pragma omp parallel for num_threads(threads) if(threads > 1)
+  for (long long i = 0; i < n; ++i) {{
+    int t = 0;
+#ifdef _OPENMP
+    t = omp_get_thread_num();
+#endif
+    scratch_t* sc = scr + t;
+    const casadi_real* arg[NARG_]; casadi_real* res[NRES_];
+    arg[0] = st + i * S_; arg[1] = W + i * WN_; arg[2] = cst + i * C_; arg[3] = gat + i * G_;
+    arg[4] = prm; arg[5] = tp;
+    res[0] = sc->so; res[1] = write_w ? sc->wo : 0;
+    f(arg, res, sc->iw, sc->w, 0);
+    put(st + i * S_, sc->so);
+    if (write_w) memcpy(W + i * WN_, sc->wo, sizeof(double) * WN_);
+  }}
+  return 0;
+}}
+
+static void gather(long long n, const double* st, double* gat, const long long* nbr, int off, int len,
+                   int threads) {{
+  #pragma omp parallel for num_threads(threads) if(threads > 1)
+  for (long long i = 0; i < n; ++i)
+    for (int s = 0; s < K_; ++s)
+      memcpy(gat + i * G_ + s * len, st + nbr[i * K_ + s] * S_ + off, sizeof(double) * len);
+}}
+
+static void scatter(long long n, double* st, const double* cst, const long long* nbr) {{
+  for (long long i = 0; i < n; ++i)
+    for (int c = 0; c < 4; ++c) st[i * S_ + {LAME} + c] = st[i * S_ + {LAM} + c];
+  for (long long i = 0; i < n; ++i)
+    for (int s = 0; s < K_; ++s) {{
+      const double m = cst[i * C_ + {MASK} + s];
+      double* dst = st + nbr[i * K_ + s] * S_ + {LAME};
+      const double* src = st + i * S_ + {LAM} + 4 * (s + 1);
+      for (int c = 0; c < 4; ++c) dst[c] += m * src[c];
+    }}
+}}
+
+static scratch_t* scratch(int threads) {{ return (scratch_t*)malloc(sizeof(scratch_t) * (threads > 0 ? threads : 1)); }}
+
+/* The init phases at the measured state: e, the safe terms, z, sigma, the critic's costate. */
+static void init_phases(long long n, double* st, double* W, const double* cst, double* gat,
+                        const long long* nbr, const double* prm, const double* tp, scratch_t* scr, int threads) {{
+  gather(n, st, gat, nbr, {OFF_X}, 4, threads);
+  run_phase(dlpc_I1, put_I1, n, st, W, cst, gat, prm, tp, 0, scr, threads);
+  gather(n, st, gat, nbr, {OFF_E}, 8, threads);
+  run_phase(dlpc_I2, put_I2, n, st, W, cst, gat, prm, tp, 0, scr, threads);
+}}
+
+/* One learning sweep of N predicted steps (weights W updated in place), then the actor at the
+   measured state with the updated weights (u0). disc: gamma^t, t = 0..N. */
+int dlpc_sweep(long long n, long long N, double* st, double* W, const double* cst, double* gat,
+               const long long* nbr, const double* prm, const double* disc, int threads) {{
+  scratch_t* scr = scratch(threads);
+  if (!scr) return 1;
+  double tp[3] = {{0.0, 0.0, disc[N]}};
+  init_phases(n, st, W, cst, gat, nbr, prm, tp, scr, threads);
+  for (long long t = 0; t < N; ++t) {{
+    tp[0] = disc[t]; tp[1] = (t == N - 1) ? 1.0 : 0.0;
+    run_phase(dlpc_A, put_A, n, st, W, cst, gat, prm, tp, 0, scr, threads);
+    gather(n, st, gat, nbr, {OFF_XN}, 4, threads);
+    run_phase(dlpc_B1, put_B1, n, st, W, cst, gat, prm, tp, 0, scr, threads);
+    gather(n, st, gat, nbr, {OFF_EXPORT}, {LEN_EXPORT}, threads);
+    run_phase(dlpc_B2, put_B2, n, st, W, cst, gat, prm, tp, 0, scr, threads);
+    scatter(n, st, cst, nbr);
+    run_phase(dlpc_C, put_C, n, st, W, cst, gat, prm, tp, 1, scr, threads);
+  }}
+  run_phase(dlpc_F, put_F, n, st, W, cst, gat, prm, tp, 0, scr, threads);
+  free(scr);
+  return 0;
+}}
+
+/* The actor at the measured state (no learning): u0 in the state row. */
+int dlpc_policy(long long n, double* st, double* W, const double* cst, double* gat, const long long* nbr,
+                const double* prm, int threads) {{
+  scratch_t* scr = scratch(threads);
+  if (!scr) return 1;
+  double tp[3] = {{0.0, 0.0, 0.0}};
+  init_phases(n, st, W, cst, gat, nbr, prm, tp, scr, threads);
+  run_phase(dlpc_F, put_F, n, st, W, cst, gat, prm, tp, 0, scr, threads);
+  free(scr);
+  return 0;
+}}
+"""
+
+
+class SweepKernel:
+    """Compiled DLPC sweep for K neighbour slots, M obstacle slots and the config's switches.
+
+    Build with :func:`sweep_kernel` (memoised). Raises ``RuntimeError`` if the C code cannot be
+    compiled (no compiler).
+    """
+
+    def __init__(self, K: int, M: int, safe: bool, coupling: bool, enforce_monitors: bool) -> None:
+        self.K, self.M = K, M
+        self.safe, self.coupling, self.enforce = safe, coupling, enforce_monitors
+        nz = self.nz = DLPCConfig.feature_size(K)
+        self.state_fields = _Layout([
+            ("X", 4), ("L", 4), ("e", 4), ("se", 4), ("z", nz), ("sig", nz), ("ff", 2), ("bval", 1), ("bgrad", 2),
+            ("lam_hat", nz), ("cost", 1), ("failed", 1), ("mon", 5), ("sig0", nz), ("ff0", 2),
+            ("u", 2), ("ubv", 1), ("ubg", 2), ("Xn", 4), ("Ln", 4),
+            # exported to the neighbours after B1 (contiguous)
+            ("en", 4), ("Atop", 8), ("J", 8), ("normA", 1), ("normJ", 1), ("sen", 4),
+            ("Btop", 4), ("Etop", 8), ("ffn", 2), ("bvaln", 1), ("bgradn", 2),
+            ("zn", nz), ("sign", nz), ("lam", nz), ("lam_e", 4), ("u0", 2)])
+        self.weight_fields = self.weight_layout(K)
+        self.const_fields = _Layout([("a", K), ("mask", K), ("b", 1), ("w", 1), ("g", 1), ("d", 2 * K), ("delta", 2),
+                                     ("UL", 2), ("P", 16), ("obs", 3 * M), ("omask", M)])
+        self.export_len = 26
+        self.gather_len = max(1, K * self.export_len)
+        self._segments: dict[str, list[tuple[int, int, int]]] = {}
+        phases = self._phases()
+        self._build(phases)
+
+    @staticmethod
+    def weight_layout(K: int) -> _Layout:
+        """Packed weights of one robot: Wa [2,nz], ba [2], Wc [nz,nz], bc [nz], Wx [2,2], Wcx [2,2], row-major."""
+        nz = DLPCConfig.feature_size(K)
+        return _Layout([("Wa", 2 * nz), ("ba", 2), ("Wc", nz * nz), ("bc", nz), ("Wx", 4), ("Wcx", 4)])
+
+    # ---- SX phases
+    def _phases(self) -> dict[str, ca.Function]:
+        SL, WL, CL = self.state_fields, self.weight_fields, self.const_fields
+        K, M, nz = self.K, self.M, self.nz
+        st_s, w_s = ca.SX.sym("st", SL.total), ca.SX.sym("W", WL.total)
+        c_s, g_s = ca.SX.sym("cst", CL.total), ca.SX.sym("gat", self.gather_len)
+        p_s, t_s = ca.SX.sym("prm", len(PARAM_NAMES)), ca.SX.sym("tp", 3)
+        st0, w0, cs, gt = ca.vertsplit(st_s), ca.vertsplit(w_s), ca.vertsplit(c_s), ca.vertsplit(g_s)
+        p = dict(zip(PARAM_NAMES, ca.vertsplit(p_s)))
+        tp = ca.vertsplit(t_s)
+        S = lambda row, name: SL.get(row, name)
+        Wf = {name: WL.get(w0, name) for name in WL.offset}
+        cget = lambda name: CL.get(cs, name)
+        a, mask, (b,), (w,), (g,) = cget("a"), cget("mask"), cget("b"), cget("w"), cget("g")
+        d = _mat(cget("d"), K, 2)
+        delta, UL, Pm = cget("delta"), cget("UL"), _mat(cget("P"), 4, 4)
+        obs = _mat(cget("obs"), M, 3)
+        omask = cget("omask")
+        Wa, Wc = _mat(Wf["Wa"], 2, nz), _mat(Wf["Wc"], nz, nz)
+        Wx, Wcx = _mat(Wf["Wx"], 2, 2), _mat(Wf["Wcx"], 2, 2)
+        tau, off = p["tau"], p["offset"]
+
+        def neighbours(length):
+            return [gt[s * length:(s + 1) * length] for s in range(K)]
+
+        def features(e, e_nbr, sig_own, sig_nbr):
+            """z and σ(z) = tanh(z/2) from the own and the neighbours' errors and their σ (each robot
+            takes tanh of its own error once and sends it; tanh(m·x) = m·tanh(x) for a 0/1 mask m)."""
+            z, sig = list(e), list(sig_own)
+            for s in range(K):
+                z += [v * mask[s] for v in e_nbr[s]]
+                sig += [v * mask[s] for v in sig_nbr[s]]
+            return z, sig
+
+        def critic(sig, ff):
+            lam = [x + y for x, y in zip(_matvec(Wc, sig), Wf["bc"])]
+            lam[0] = lam[0] + Wcx[0][0] * ff[0] + Wcx[0][1] * ff[1]
+            lam[1] = lam[1] + Wcx[1][0] * ff[0] + Wcx[1][1] * ff[1]
+            return lam
+
+        def actor(sig, ff):
+            return [_dot(Wa[r], sig) + Wf["ba"][r] + Wx[r][0] * ff[0] + Wx[r][1] * ff[1] for r in range(2)]
+
+        def fn(name, row, weights=None):
+            # only the entries a phase writes are output; the driver puts them back in the row
+            changed = [k for k in range(SL.total) if row[k] is not st0[k]]
+            segments, start = [], None
+            for j, k in enumerate(changed):
+                if start is None:
+                    start = (k, j)
+                if j + 1 == len(changed) or changed[j + 1] != k + 1:
+                    segments.append((start[0], start[1], k + 1 - start[0]))
+                    start = None
+            self._segments[name] = segments
+            outs = [ca.vertcat(*[row[k] for k in changed])]
+            outs.append(ca.vertcat(*weights) if weights is not None else ca.SX(1, 1))
+            outs = [ca.cse(o) for o in outs]
+            return ca.Function(f"dlpc_{name}", [st_s, w_s, c_s, g_s, p_s, t_s], outs)
+
+        out = {}
+        # I1: error and safe terms at the measured state
+        row = list(st0)
+        X, L = S(row, "X"), S(row, "L")
+        xn = neighbours(4)
+        e = _error(X, xn, L, a, b, w, d, delta)
+        SL.set(row, "e", e)
+        SL.set(row, "se", [ca.tanh(v / 2) for v in e])
+        ff, bval, bgrad = _obstacles(p, X, obs, omask, self.safe)
+        SL.set(row, "ff", ff)
+        SL.set(row, "bval", [bval])
+        SL.set(row, "bgrad", bgrad)
+        SL.set(row, "cost", [0])
+        SL.set(row, "failed", [0])
+        SL.set(row, "mon", [0] * 5)
+        out["I1"] = fn("I1", row)
+        # I2: features and the critic at the measured state
+        row = list(st0)
+        exp = neighbours(8)
+        z, sig = features(S(row, "e"), [x[0:4] for x in exp], S(row, "se"), [x[4:8] for x in exp])
+        SL.set(row, "z", z)
+        SL.set(row, "sig", sig)
+        SL.set(row, "sig0", sig)
+        SL.set(row, "ff0", S(row, "ff"))
+        SL.set(row, "lam_hat", critic(sig, S(row, "ff")))
+        out["I2"] = fn("I2", row)
+        # F: the actor at the measured state
+        row = list(st0)
+        SL.set(row, "u0", actor(S(row, "sig0"), S(row, "ff0")))
+        out["F"] = fn("F", row)
+        # A: actor, input barrier, model steps
+        row = list(st0)
+        u = actor(S(row, "sig"), S(row, "ff"))
+        ubv, ubg = _input_barrier(p, u)
+        SL.set(row, "u", u)
+        SL.set(row, "ubv", [ubv])
+        SL.set(row, "ubg", ubg)
+        SL.set(row, "Xn", _model(S(row, "X"), u, tau, off))
+        SL.set(row, "Ln", _model(S(row, "L"), UL, tau, p["leader_offset"]))
+        out["A"] = fn("A", row)
+        # B1: next error, blocks, safe terms at the next point, failure test
+        row = list(st0)
+        X, Xn, e, u = S(row, "X"), S(row, "Xn"), S(row, "e"), S(row, "u")
+        en = _error(Xn, neighbours(4), S(row, "Ln"), a, b, w, d, delta)
+        A, B, J = _blocks(X, u, e, en, Xn[2], g, w, tau, off)
+        SL.set(row, "en", en)
+        SL.set(row, "sen", [ca.tanh(v / 2) for v in en])
+        SL.set(row, "Atop", A[0] + A[1])
+        SL.set(row, "Btop", B[0] + B[1])
+        SL.set(row, "J", J[0] + J[1])
+        SL.set(row, "normA", [_norm_bound(A, True)])
+        SL.set(row, "normJ", [_norm_bound(J, False)])
+        Et = _einv_top(X[2], e, g, w)
+        SL.set(row, "Etop", Et[0] + Et[1])
+        ffn, bvaln, bgradn = _obstacles(p, Xn, obs, omask, self.safe)
+        SL.set(row, "ffn", ffn)
+        SL.set(row, "bvaln", [bvaln])
+        SL.set(row, "bgradn", bgradn)
+        failed = S(row, "failed")[0]
+        for v in en:
+            failed = ca.fmax(failed, ca.fabs(v) > p["error_bound"])
+        SL.set(row, "failed", [failed])
+        out["B1"] = fn("B1", row)
+        # B2: next features, the costate Λ(t+1) (critic) or the terminal costate
+        row = list(st0)
+        exp = neighbours(self.export_len)
+        en, Xn = S(row, "en"), S(row, "Xn")
+        zn, sign = features(en, [x[0:4] for x in exp], S(row, "sen"), [x[22:26] for x in exp])
+        SL.set(row, "zn", zn)
+        SL.set(row, "sign", sign)
+        lam_c = critic(sign, S(row, "ffn"))
+        own = [2 * v for v in _matvec(Pm, en)]
+        if self.safe:
+            own = [x + y for x, y in zip(own, _t2v(_einv_top(Xn[2], en, g, w), S(row, "bgradn")))]
+        last = tp[1]
+        term = own + [0] * (nz - 4)
+        SL.set(row, "lam", [ca.if_else(last, x, y) for x, y in zip(term, lam_c)])
+        out["B2"] = fn("B2", row)
+        # C: target, monitors, updates, cost, shift
+        row = list(st0)
+        gam, q, r = p["gamma"], p["q"], p["r"]
+        u, lam, lam_e = S(row, "u"), S(row, "lam"), S(row, "lam_e")
+        A, Bt = _mat(S(row, "Atop"), 2, 4), _mat(S(row, "Btop"), 2, 2)
+        z, sig, sign, ff, ffn = S(row, "z"), S(row, "sig"), S(row, "sign"), S(row, "ff"), S(row, "ffn")
+        Xn = S(row, "Xn")
+        tail = [-tau * w * lam_e[3], -tau * w * lam_e[2]]
+        btl = [Bt[0][k] * lam_e[0] + Bt[1][k] * lam_e[1] + tail[k] for k in range(2)]
+        ubg = S(row, "ubg")
+        delta_a = [2 * r * u[k] + ubg[k] + gam * btl[k] for k in range(2)]
+        ft = _top_tv(A, lam[0:4], True)
+        cn, sn = ca.cos(Xn[2]), ca.sin(Xn[2])
+        m0c, m1c = cn * lam[0] - sn * lam[1], sn * lam[0] + cn * lam[1]
+        nbound = []
+        for s in range(K):
+            ex = exp[s]
+            An = [[v * mask[s] for v in ex[4:8]], [v * mask[s] for v in ex[8:12]]]
+            fk = _top_tv(An, lam[4 * (s + 1):4 * (s + 2)], True)
+            if self.coupling:
+                Jn = [ex[12:16], ex[16:20]]
+                m0, m1 = a[s] * m0c, a[s] * m1c
+                fk = [fk[k] + Jn[0][k] * m0 + Jn[1][k] * m1 for k in range(4)]
+            ft += fk
+            nbound.append(ca.fmax(a[s] * ex[21], ex[20] * mask[s]))
+        target = [2 * q * zz + gam * f for zz, f in zip(z, ft)]
+        if self.safe:
+            corr = _t2v(_mat(S(row, "Etop"), 2, 4), S(row, "bgrad"))
+            target[:4] = [x + y for x, y in zip(target[:4], corr)]
+        eps = [x - y for x, y in zip(S(row, "lam_hat"), target)]
+        s2, sn2, cross = _dot(sig, sig), _dot(sign, sign), _dot(sig, sign)
+        Fn = S(row, "normA")[0]
+        for v in nbound:
+            Fn = ca.fmax(Fn, v)
+        Fn = Fn * math.sqrt(K + 1)
+        gamma_c = p["alpha_c"] * (s2 - 2 * ca.fabs(cross) * Fn + sn2 + Fn * Fn)
+        gamma_a = r * p["alpha_a"] * s2
+        mon = S(row, "mon")
+        raw_a, raw_c = gamma_a, gamma_c
+        if self.enforce:
+            cap = p["monitor_cap"]
+            sa = ca.fmin(cap / ca.fmax(gamma_a, 1e-300), 1.0)
+            sc = ca.fmin(cap / ca.fmax(gamma_c, 1e-300), 1.0)
+            clamped = (sa < 1) + (sc < 1)
+            gamma_a, gamma_c = gamma_a * sa, gamma_c * sc
+            la, lc = p["alpha_a"] * sa, p["alpha_c"] * sc
+        else:
+            clamped, la, lc = 0, p["alpha_a"], p["alpha_c"]
+        SL.set(row, "mon", [ca.fmax(mon[0], raw_a), ca.fmax(mon[1], raw_c), ca.fmax(mon[2], gamma_a),
+                            ca.fmax(mon[3], gamma_c), mon[4] + clamped])
+        wrow = list(w0)
+        step_a = [la * v for v in delta_a]
+        step_c = [lc * v for v in eps]
+        WL.set(wrow, "Wa", [Wa[rr][cc] - step_a[rr] * sig[cc] for rr in range(2) for cc in range(nz)])
+        WL.set(wrow, "ba", [Wf["ba"][k] - step_a[k] for k in range(2)])
+        WL.set(wrow, "Wc", [Wc[rr][cc] - step_c[rr] * sig[cc] for rr in range(nz) for cc in range(nz)])
+        WL.set(wrow, "bc", [Wf["bc"][k] - step_c[k] for k in range(nz)])
+        lam_next = [lam[k] - step_c[k] * (1.0 + cross) for k in range(nz)]
+        if self.safe:
+            WL.set(wrow, "Wx", [Wx[rr][cc] - p["alpha_x"] * delta_a[rr] * ff[cc] for rr in range(2) for cc in range(2)])
+            WL.set(wrow, "Wcx", [Wcx[rr][cc] - p["alpha_cx"] * eps[rr] * ff[cc] for rr in range(2) for cc in range(2)])
+            fdot = ff[0] * ffn[0] + ff[1] * ffn[1]
+            lam_next[0] = lam_next[0] - p["alpha_cx"] * eps[0] * fdot
+            lam_next[1] = lam_next[1] - p["alpha_cx"] * eps[1] * fdot
+        en = S(row, "en")
+        stage = q * _dot(z, z) + r * _dot(u, u) + S(row, "ubv")[0] + S(row, "bval")[0]
+        cost = S(row, "cost")[0] + tp[0] * stage
+        cost = cost + ca.if_else(tp[1], tp[2] * _dot(en, _matvec(Pm, en)), 0)
+        SL.set(row, "cost", [cost])
+        SL.set(row, "lam_hat", lam_next)
+        for dst, src in (("X", "Xn"), ("L", "Ln"), ("e", "en"), ("se", "sen"), ("z", "zn"), ("sig", "sign"), ("ff", "ffn"),
+                         ("bval", "bvaln"), ("bgrad", "bgradn")):
+            SL.set(row, dst, S(row, src))
+        out["C"] = fn("C", row, wrow)
+        return out
+
+    # ---- code generation
+    def _build(self, phases: dict[str, ca.Function]) -> None:
+        gen = ca.CodeGenerator("dlpc_sweep.c", {"with_header": False, "casadi_real": "double",
+                                                "casadi_int": "long long int"})
+        for f in phases.values():
+            gen.add(f)
+        SL, CL = self.state_fields, self.const_fields
+        fs = list(phases.values())
+        puts = []
+        for name, segs in self._segments.items():
+            body = "".join(f"  memcpy(row + {o}, out + {j}, sizeof(double) * {n});\n" for o, j, n in segs)
+            puts.append(f"static void put_{name}(double* row, const double* out) {{\n{body}}}\n")
+        source = gen.dump() + _DRIVER.format(PUTS="".join(puts),
+            S=SL.total, WN=self.weight_fields.total, C=CL.total, G=self.gather_len, K=max(self.K, 0),
+            NIW=max(1, *(f.sz_iw() for f in fs)), NW=max(1, *(f.sz_w() for f in fs)),
+            NARG=max(6, *(f.sz_arg() for f in fs)), NRES=max(2, *(f.sz_res() for f in fs)),
+            LAME=SL.offset["lam_e"], LAM=SL.offset["lam"], MASK=CL.offset["mask"], OFF_X=SL.offset["X"],
+            OFF_E=SL.offset["e"], OFF_XN=SL.offset["Xn"], OFF_EXPORT=SL.offset["en"], LEN_EXPORT=self.export_len)
+        self._lib = ctypes.CDLL(str(compile_library(source, "dlpc_sweep")))
+        p = ctypes.c_void_p
+        self._sweep = self._lib.dlpc_sweep
+        self._sweep.restype = ctypes.c_int
+        self._sweep.argtypes = [ctypes.c_longlong, ctypes.c_longlong, p, p, p, p, p, p, p, ctypes.c_int]
+        self._policy = self._lib.dlpc_policy
+        self._policy.restype = ctypes.c_int
+        self._policy.argtypes = [ctypes.c_longlong, p, p, p, p, p, p, ctypes.c_int]
+
+    # ---- calls
+    @staticmethod
+    def parameters(cfg: DLPCConfig, tau: float, offset: float, leader_offset: float, umax) -> np.ndarray:
+        """The parameter vector (:data:`PARAM_NAMES`)."""
+        values = {"tau": tau, "offset": offset, "leader_offset": leader_offset, "umax_a": float(umax[0]),
+                  "umax_w": float(umax[1])}
+        return np.array([values[k] if k in values else float(getattr(cfg, k)) for k in PARAM_NAMES])
+
+    def sweep(self, n: int, horizon: int, st: np.ndarray, W: np.ndarray, cst: np.ndarray, nbr: np.ndarray,
+              prm: np.ndarray, discounts: np.ndarray, threads: int) -> None:
+        """One learning sweep in place on ``st`` [n,S] and ``W`` [n,WN] (C-contiguous float64)."""
+        gat = np.empty((n, self.gather_len))
+        if self._sweep(n, horizon, st.ctypes.data, W.ctypes.data, cst.ctypes.data, gat.ctypes.data,
+                       nbr.ctypes.data, prm.ctypes.data, discounts.ctypes.data, threads):
+            raise MemoryError("the compiled DLPC sweep could not allocate its scratch memory")
+
+    def policy(self, n: int, st: np.ndarray, W: np.ndarray, cst: np.ndarray, nbr: np.ndarray, prm: np.ndarray,
+               threads: int) -> None:
+        """The actor at the measured state into the state rows' ``u0``."""
+        gat = np.empty((n, self.gather_len))
+        if self._policy(n, st.ctypes.data, W.ctypes.data, cst.ctypes.data, gat.ctypes.data, nbr.ctypes.data,
+                        prm.ctypes.data, threads):
+            raise MemoryError("the compiled DLPC policy could not allocate its scratch memory")
+
+
+@functools.lru_cache(maxsize=32)
+def sweep_kernel(K: int, M: int, safe: bool, coupling: bool, enforce_monitors: bool) -> SweepKernel | None:
+    """Memoised :class:`SweepKernel`, or None (logged) if it cannot be compiled or K is too large."""
+    if K > MAX_COMPILED_SLOTS:
+        logger.info("DLPC: %d neighbour slots > %d, using the torch learner", K, MAX_COMPILED_SLOTS)
+        return None
+    try:
+        return SweepKernel(K, M, safe, coupling, enforce_monitors)
+    except (RuntimeError, OSError) as exc:
+        logger.warning("could not compile the DLPC sweep (%s); using the torch learner", exc)
+        return None

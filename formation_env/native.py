@@ -1,0 +1,81 @@
+"""Building C source (CasADi's generated code plus a small batch driver) into a cached shared library.
+
+Used by the simulator's native step and by DLPC's compiled sweep. A library is cached on disk under
+``$XDG_CACHE_HOME/wmr-formation`` (else a private per-user temp folder), keyed by the hash of its
+source and flags, so each distinct source is compiled once per machine. The compiler is ``$CC``, else
+``cc``, ``gcc`` or ``clang`` on the path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["COMPILE_FLAGS", "compile_library", "available_cores"]
+
+COMPILE_FLAGS: tuple[tuple[str, ...], ...] = (("-O2", "-fopenmp"), ("-O2", "-Wno-unknown-pragmas"))
+"""Tried in order: with OpenMP (multi-threaded batches), then without."""
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(root) / "wmr-formation"
+
+
+def _private_temp_dir() -> Path:
+    """A per-user build directory in the temp folder, refused unless owned by us with mode 0700."""
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    path = Path(tempfile.gettempdir()) / f"wmr-formation-{uid}"
+    path.mkdir(mode=0o700, exist_ok=True)
+    info = path.lstat()
+    if hasattr(os, "getuid") and (info.st_uid != uid or info.st_mode & 0o077 or path.is_symlink()):
+        raise OSError(f"{path} is not a private directory of this user")
+    return path
+
+
+def compile_library(source: str, prefix: str, flag_sets: Sequence[Sequence[str]] = COMPILE_FLAGS) -> Path:
+    """Path of the shared library built from C ``source`` (cached; named ``{prefix}_{hash}.so``).
+
+    The flag sets are tried in order until one compiles. Raises ``RuntimeError`` when there is no
+    compiler, no set of flags works, or no cache directory is writable.
+    """
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if not compiler:
+        raise RuntimeError("no C compiler found (set CC)")
+    errors = []
+    for flags in flag_sets:
+        digest = hashlib.sha256(("\0".join(flags) + source).encode()).hexdigest()[:24]
+        for make_dir in (_cache_dir, _private_temp_dir):
+            try:
+                directory = make_dir()
+                lib = directory / f"{prefix}_{digest}.so"
+                if lib.exists():
+                    return lib
+                directory.mkdir(parents=True, exist_ok=True)
+                with tempfile.TemporaryDirectory(dir=directory) as work:
+                    c_file = Path(work) / f"{prefix}.c"
+                    c_file.write_text(source)
+                    out = Path(work) / f"{prefix}.so"
+                    subprocess.run([compiler, *flags, "-shared", "-fPIC", "-o", str(out), str(c_file)],
+                                   check=True, capture_output=True, text=True)
+                    os.replace(out, lib)
+                return lib
+            except OSError:
+                continue  # directory not writable: try the next one
+            except subprocess.CalledProcessError as exc:
+                errors.append(exc.stderr.strip().splitlines()[-1] if exc.stderr.strip() else str(exc))
+                break  # these flags do not work with this compiler: try the next set
+    raise RuntimeError(f"could not build {prefix}: {'; '.join(errors) or 'no writable directory'}")
