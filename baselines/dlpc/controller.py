@@ -114,6 +114,7 @@ class DLPCController:
         self._bounds = sc.bounds
         yaw = sc.bounds.yaw_rate
         umax = np.array([cfg.accel_max, yaw])
+        self._u_low, self._u_high = -umax, umax
         degree = aw.sum(1) + self.b
         w = np.where(self.b > 0, self.b, 1.0)
         cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
@@ -205,17 +206,16 @@ class DLPCController:
                                         max_restarts=self.max_restarts)
         if mon is not None:
             self.monitors.append(mon)
-        u = u.numpy()
-        acc = np.clip(u[:, 0], -self.config.accel_max, self.config.accel_max)
+        # (a, ω) clipped to the bounds (ufuncs: np.clip costs more than the rest on small teams)
+        u = np.minimum(np.maximum(u.numpy(), self._u_low), self._u_high)
         bd = self._bounds
         tau = self.scenario.dt
         if self.plant == "kinematic":
-            w_cmd = np.clip(u[:, 1], -bd.yaw_rate, bd.yaw_rate)
-            self._speed = np.clip(self._speed + tau * acc, -bd.speed, bd.speed)
-            out = np.stack([self._speed, w_cmd], 1)
+            self._speed = np.minimum(np.maximum(self._speed + tau * u[:, 0], -bd.speed), bd.speed)
+            u[:, 0] = self._speed
+            out = u
         else:
-            w_cmd = np.clip(u[:, 1], -bd.yaw_rate, bd.yaw_rate)
-            out = self.wheel_torques(v, om, v + tau * acc, w_cmd)
+            out = self.wheel_torques(v, om, v + tau * u[:, 0], u[:, 1])
         return {a: out[i].copy() for i, a in enumerate(self.scenario.agents)}
 
     def wheel_torques(self, v: np.ndarray, om: np.ndarray, v_d: np.ndarray, om_d: np.ndarray) -> np.ndarray:

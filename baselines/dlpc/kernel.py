@@ -38,7 +38,7 @@ from formation_env.native import compile_library
 
 from .config import DLPCConfig
 
-__all__ = ["SweepKernel", "sweep_kernel", "MAX_COMPILED_SLOTS", "WEIGHT_ORDER", "PARAM_NAMES"]
+__all__ = ["SweepKernel", "BoundSweep", "sweep_kernel", "MAX_COMPILED_SLOTS", "WEIGHT_ORDER", "PARAM_NAMES"]
 
 logger = logging.getLogger(__name__)
 
@@ -623,20 +623,64 @@ class SweepKernel:
                   "umax_w": float(umax[1])}
         return np.array([values[k] if k in values else float(getattr(cfg, k)) for k in PARAM_NAMES])
 
-    def sweep(self, n: int, horizon: int, st: np.ndarray, W: np.ndarray, cst: np.ndarray, nbr: np.ndarray,
-              prm: np.ndarray, discounts: np.ndarray, threads: int) -> None:
-        """One learning sweep in place on ``st`` [n,S] and ``W`` [n,WN] (C-contiguous float64)."""
-        gat = np.empty((n, self.gather_len))
-        if self._sweep(n, horizon, st.ctypes.data, W.ctypes.data, cst.ctypes.data, gat.ctypes.data,
-                       nbr.ctypes.data, prm.ctypes.data, discounts.ctypes.data, threads):
+    def bind(self, W: np.ndarray, nbr: np.ndarray, statics: dict[str, np.ndarray], prm: np.ndarray,
+             discounts: np.ndarray) -> "BoundSweep":
+        """This kernel on one team's buffers; see :class:`BoundSweep`."""
+        return BoundSweep(self, W, nbr, statics, prm, discounts)
+
+
+class BoundSweep:
+    """A :class:`SweepKernel` bound to one team: the packed weights ``W`` [n,WN] (updated in place),
+    the neighbour indices [n,K], the static constants (``a``, ``mask``, ``b``, ``w``, ``g``, ``P``),
+    the parameter vector and the discounts γ^t, t = 0..N; state, constant and gather buffers are
+    allocated once and their addresses computed once (small teams are call-overhead bound)."""
+
+    def __init__(self, kernel: SweepKernel, W: np.ndarray, nbr: np.ndarray, statics: dict[str, np.ndarray],
+                 prm: np.ndarray, discounts: np.ndarray) -> None:
+        n = W.shape[0]
+        if W.dtype != np.float64 or not W.flags.c_contiguous or W.shape[1] != kernel.weight_fields.total:
+            raise ValueError(f"W must be C-contiguous float64 [n, {kernel.weight_fields.total}]")
+        self.kernel, self.n, self.horizon = kernel, n, len(discounts) - 1
+        SL, CL = kernel.state_fields, kernel.const_fields
+        self.W = W
+        self.st = np.empty((n, SL.total))  # every field is written by the kernel before it is read
+        self.cst = np.zeros((n, CL.total))
+        for name, value in statics.items():
+            CL.view(self.cst, name)[:] = np.asarray(value, dtype=np.float64).reshape(n, -1)
+        self.gat = np.empty((n, kernel.gather_len))
+        self.nbr = np.ascontiguousarray(nbr, dtype=np.int64)
+        self.prm = np.ascontiguousarray(prm, dtype=np.float64)
+        self.disc = np.ascontiguousarray(discounts, dtype=np.float64)
+        self._ptr = [x.ctypes.data for x in (self.st, self.W, self.cst, self.gat, self.nbr, self.prm, self.disc)]
+        view = lambda layout, arr, name: layout.view(arr, name)
+        self.inputs = {name: view(SL, self.st, name) for name in ("X", "L")}
+        self.inputs.update({name: view(CL, self.cst, name) for name in ("d", "delta", "UL", "obs", "omask")})
+        self.mon, self.failed = view(SL, self.st, "mon"), view(SL, self.st, "failed")[:, 0]
+        self.cost, self.u0 = view(SL, self.st, "cost")[:, 0], view(SL, self.st, "u0")
+
+    def load(self, X, L, UL, d, delta, obstacles, omask) -> None:
+        """The measured state X [n,4], leader estimate L [n,4] and this step's inputs (UL [n,2], or
+        None to keep the last; d [n,K,2]; delta [n,2]; obstacles [n,M,3]; omask [n,M])."""
+        n, inp = self.n, self.inputs
+        inp["X"][:] = X
+        inp["L"][:] = L
+        inp["d"][:] = np.asarray(d).reshape(n, -1)
+        inp["delta"][:] = delta
+        if UL is not None:
+            inp["UL"][:] = UL
+        inp["obs"][:] = np.asarray(obstacles).reshape(n, -1)
+        inp["omask"][:] = omask
+
+    def sweep(self, threads: int = 1) -> None:
+        """One learning sweep from the loaded state: W updated, monitors, cost, failures and u0 set."""
+        st, W, cst, gat, nbr, prm, disc = self._ptr
+        if self.kernel._sweep(self.n, self.horizon, st, W, cst, gat, nbr, prm, disc, threads):
             raise MemoryError("the compiled DLPC sweep could not allocate its scratch memory")
 
-    def policy(self, n: int, st: np.ndarray, W: np.ndarray, cst: np.ndarray, nbr: np.ndarray, prm: np.ndarray,
-               threads: int) -> None:
-        """The actor at the measured state into the state rows' ``u0``."""
-        gat = np.empty((n, self.gather_len))
-        if self._policy(n, st.ctypes.data, W.ctypes.data, cst.ctypes.data, gat.ctypes.data, nbr.ctypes.data,
-                        prm.ctypes.data, threads):
+    def policy(self, threads: int = 1) -> None:
+        """The actor at the loaded state into :attr:`u0` (no learning)."""
+        st, W, cst, gat, nbr, prm, _ = self._ptr
+        if self.kernel._policy(self.n, st, W, cst, gat, nbr, prm, threads):
             raise MemoryError("the compiled DLPC policy could not allocate its scratch memory")
 
 

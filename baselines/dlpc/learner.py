@@ -40,7 +40,7 @@ import torch
 from torch.func import jacrev, vmap
 
 from .config import DLPCConfig
-from .kernel import MAX_COMPILED_SLOTS, SweepKernel, sweep_kernel
+from .kernel import MAX_COMPILED_SLOTS, BoundSweep, SweepKernel, sweep_kernel
 
 __all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "local_error_batch", "error_space_blocks", "top_tv", "tail_rows_tv",
            "top_norm_bound", "TeamLearner", "StepMonitor",
@@ -401,7 +401,7 @@ class TeamLearner:
         self.failures = torch.zeros(self.n, dtype=torch.long)
         self.steps = 0
         self._packed: np.ndarray | None = None  # the compiled backend's weights [n, WN]; self.W views it
-        self._kernel_inputs: dict | None = None
+        self._bound: BoundSweep | None = None
         if self.backend == "compiled":
             layout = SweepKernel.weight_layout(self.K)
             self._packed = np.zeros((self.n, layout.total))
@@ -468,25 +468,29 @@ class TeamLearner:
 
     def policy(self, X, L, d, delta, obstacles, omask) -> torch.Tensor:
         """Actor output at the measured state, no learning."""
-        kern = self._kernel(obstacles.shape[1])
-        if kern is not None:
-            st, cst = self._kernel_rows(kern, X, L, None, d, delta, obstacles, omask)
-            kern.policy(self.n, st, self._packed, cst, self._kernel_inputs["nbr"], self._kernel_inputs["prm"],
-                        self._threads())
-            return torch.from_numpy(kern.state_fields.view(st, "u0").copy())
+        bound = self._kernel(obstacles.shape[1])
+        if bound is not None:
+            bound.load(X, L, None, d, delta, obstacles, omask)
+            bound.policy(self._threads())
+            return torch.from_numpy(bound.u0.copy())
         X, L, d, delta, obstacles, omask = _tensors(X, L, d, delta, obstacles, omask)
         e = local_error_batch(X, X[self.nbr], L, self.a, self.b, self.w, d, delta)
         ff = self._obstacles(X, obstacles, omask)[0]
         return self._actor(torch.tanh(self._z(e) / 2), ff)
 
     # ---- the sweep
-    @torch.inference_mode()
     def control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn: bool = True, max_restarts: int = 3):
         """One control step: the learning sweep (if ``learn``), then the actor output u_i(0) [n,2].
 
         Inputs (NumPy arrays or tensors, float64): X0 [n,4] the measured states, L0 [n,4] the leader
         estimates, UL [n,2] the leader's input estimates, d [n,K,2] Δ_i − Δ_j per slot, delta [n,2]
         Δ_i, obstacles [n,M,3] (centre, safe radius) and their mask omask [n,M]."""
+        if self._kernel(obstacles.shape[1]) is not None:  # no torch operation on this path
+            return self._control_step(X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts)
+        with torch.inference_mode():
+            return self._control_step(X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts)
+
+    def _control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts):
         if not learn:
             return self.policy(X0, L0, d, delta, obstacles, omask), None
         cfg = self.cfg
@@ -514,7 +518,9 @@ class TeamLearner:
         self.steps += 1
         if u0 is None:
             u0 = self.policy(X0, L0, d, delta, obstacles, omask)
-        u0 = torch.where(torch.isfinite(u0), u0, torch.zeros_like(u0))
+        u = u0.numpy()
+        if not np.isfinite(u).all():
+            u0 = torch.from_numpy(np.where(np.isfinite(u), u, 0.0))
         return u0, StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, retries, reinits,
                                raw_a, raw_c, clamped)
 
@@ -575,10 +581,14 @@ class TeamLearner:
         return z2, torch.zeros(self.n, dtype=DTYPE), z2
 
     # ---- the compiled backend
-    def _kernel(self, M: int) -> SweepKernel | None:
-        """The compiled sweep for M obstacle slots, or None (torch) if not in use or not buildable."""
+    def _kernel(self, M: int) -> BoundSweep | None:
+        """The compiled sweep bound to this team for M obstacle slots, or None (torch) if not in use or
+        not buildable."""
         if self.backend != "compiled":
             return None
+        bound = self._bound
+        if bound is not None and bound.kernel.M == M:
+            return bound
         cfg = self.cfg
         kern = sweep_kernel(self.K, int(M), cfg.safe, cfg.coupling, cfg.enforce_monitors)
         if kern is None:
@@ -586,47 +596,22 @@ class TeamLearner:
                 raise RuntimeError("backend='compiled': the DLPC sweep could not be compiled (see the log)")
             self.backend = "torch"
             return None
-        if self._kernel_inputs is None:
-            CL = kern.const_fields
-            cst = np.zeros((self.n, CL.total))
-            for name, value in (("a", self.a), ("mask", self.mask), ("b", self.b[:, None]), ("w", self.w[:, None]),
-                                ("g", self.g[:, None]), ("P", self.P.reshape(self.n, 16))):
-                CL.view(cst, name)[:] = value.numpy()
-            self._kernel_inputs = {"cst": cst, "nbr": np.ascontiguousarray(self.nbr.numpy(), dtype=np.int64),
-                                   "prm": SweepKernel.parameters(cfg, self.tau, self.offset, self.leader_offset,
-                                                                 self.umax.numpy()),
-                                   "disc": np.array(cfg.discounts, dtype=np.float64)}
-        return kern
+        statics = {"a": self.a, "mask": self.mask, "b": self.b, "w": self.w, "g": self.g, "P": self.P}
+        self._bound = kern.bind(self._packed, self.nbr.numpy(), {k: v.numpy() for k, v in statics.items()},
+                                SweepKernel.parameters(cfg, self.tau, self.offset, self.leader_offset,
+                                                       self.umax.numpy()), np.array(cfg.discounts))
+        return self._bound
 
     def _threads(self) -> int:
         return torch.get_num_threads() if self.n >= PARALLEL_MIN_ROBOTS else 1
 
-    def _kernel_rows(self, kern, X, L, UL, d, delta, obstacles, omask):
-        """State rows [n,S] at the measured state and the constants [n,C] of this control step."""
-        SL, CL = kern.state_fields, kern.const_fields
-        st = np.zeros((self.n, SL.total))
-        SL.view(st, "X")[:] = X
-        SL.view(st, "L")[:] = L
-        cst = self._kernel_inputs["cst"]
-        CL.view(cst, "d")[:] = np.asarray(d).reshape(self.n, -1)
-        CL.view(cst, "delta")[:] = delta
-        if UL is not None:
-            CL.view(cst, "UL")[:] = UL
-        CL.view(cst, "obs")[:] = np.asarray(obstacles).reshape(self.n, -1)
-        CL.view(cst, "omask")[:] = omask
-        return st, cst
-
-    def _compiled_sweep(self, kern, X0, L0, UL, d, delta, obstacles, omask):
-        st, cst = self._kernel_rows(kern, X0, L0, UL, d, delta, obstacles, omask)
-        ki = self._kernel_inputs
-        kern.sweep(self.n, self.cfg.horizon, st, self._packed, cst, ki["nbr"], ki["prm"], ki["disc"], self._threads())
-        SL = kern.state_fields
-        mon = SL.view(st, "mon")
+    def _compiled_sweep(self, bound: BoundSweep, X0, L0, UL, d, delta, obstacles, omask):
+        bound.load(X0, L0, UL, d, delta, obstacles, omask)
+        bound.sweep(self._threads())
+        mon = bound.mon
         mx = mon.max(0)
         self._last_raw = (float(mx[0]), float(mx[1]), int(round(float(mon[:, 4].sum()))))
-        failed = SL.view(st, "failed")[:, 0] > 0.5
-        return float(mx[2]), float(mx[3]), float(SL.view(st, "cost").mean()), failed, \
-            torch.from_numpy(SL.view(st, "u0").copy())
+        return float(mx[2]), float(mx[3]), float(bound.cost.mean()), bound.failed > 0.5, torch.from_numpy(bound.u0.copy())
 
     def _sweep(self, X0, L0, UL, d, delta, obstacles, omask):
         kern = self._kernel(obstacles.shape[1])
