@@ -83,10 +83,13 @@ def _parser() -> argparse.ArgumentParser:
                          "solvers per robot, so 10,000 robots take very long")
     sc.add_argument("--graph", choices=("ring", "random"), default="ring")
     sc.add_argument("--steps", type=int, default=20, help="timed control steps per size (default 20)")
-    sc.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    sc.add_argument("--threads", type=int, default=None,
+                    help="threads (torch's, and DLPC's compiled sweep for >= 256 robots); default: all cores")
+    sc.add_argument("--backend", choices=("auto", "torch", "compiled"), default="auto",
+                    help="DLPC: the compiled sweep (auto, default) or the torch learner")
     sc.add_argument("--seed", type=int, default=0)
     sc.add_argument("--autodiff", action="store_true",
-                    help="DLPC Jacobians by torch.func instead of the closed form (same values, slower)")
+                    help="DLPC Jacobians by torch.func instead of the closed form (torch learner; same values, slower)")
     sc.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     sc.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -98,12 +101,14 @@ def _scale(args: argparse.Namespace) -> int:
     names = [c.strip() for c in args.controller.split(",") if c.strip()]
     sizes = {c: (args.nmpc_robots if c == "nmpc" and args.nmpc_robots else args.robots) for c in names}
     cfgs = [ScaleConfig(controller=c, robots=sizes[c], graph=args.graph, steps=args.steps,
-                        threads=args.threads, seed=args.seed, autodiff=args.autodiff) for c in names]
+                        threads=args.threads, seed=args.seed, autodiff=args.autodiff, backend=args.backend)
+            for c in names]
     docs = []
     for cfg in cfgs:
         doc = measure_scale(cfg, progress=not args.quiet)
         docs.append(doc)
-        print(f"{cfg.controller}:")
+        how = f"{doc['backend']} backend, " if "backend" in doc else ""
+        print(f"{cfg.controller} ({how}{cfg.threads} thread{'s' if cfg.threads > 1 else ''}):")
         print(f"{'robots':>8} {'µs/robot/step median':>21} {'p95':>9} {'s/step':>8} {'peak RSS MB':>12} "
               f"{'mean e [m]':>11}")
         for r in doc["results"]:

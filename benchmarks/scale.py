@@ -26,25 +26,37 @@ fast solver (every robot builds its solvers once, before the timed steps)."""
 
 @dataclass(frozen=True)
 class ScaleConfig:
-    """Settings: controller, team sizes, graph, timed and warm-up steps, torch threads, seed, and
-    whether the Jacobians come from torch.func (``autodiff``) or from their closed form."""
+    """Settings: controller, team sizes, graph, timed and warm-up steps, threads, seed, DLPC's
+    backend (``"auto"``: the compiled sweep; ``"torch"``: the torch learner; see
+    :class:`~baselines.dlpc.DLPCController`) and whether the torch learner's Jacobians come from
+    torch.func (``autodiff``, torch backend only) or from their closed form.
+
+    ``threads``: torch's thread count, which DLPC's compiled sweep also uses for teams of ≥ 256
+    robots; None (default): every core this process may use."""
 
     controller: str = "dlpc"
     robots: tuple[int, ...] = (100, 1000, 10000)
     graph: str = "ring"
     steps: int = 20
     warmup: int = 2
-    threads: int = 1
+    threads: int | None = None
     seed: int = 0
     autodiff: bool = False
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
         if self.graph not in ("ring", "random"):
             raise ValueError(f"graph must be 'ring' or 'random', got {self.graph!r}")
-        if self.steps < 1 or self.warmup < 0 or self.threads < 1:
+        if self.steps < 1 or self.warmup < 0 or (self.threads is not None and self.threads < 1):
             raise ValueError("steps and threads must be positive, warmup non-negative")
+        if self.backend not in ("auto", "torch", "compiled"):
+            raise ValueError(f"backend must be 'auto', 'torch' or 'compiled', got {self.backend!r}")
+        if self.threads is None:
+            from formation_env.native import available_cores
+
+            object.__setattr__(self, "threads", available_cores())
 
 
 def _peak_rss_mb() -> float:
@@ -65,7 +77,7 @@ def _one_size(n: int, cfg: ScaleConfig) -> dict:
     if cfg.controller == "dlpc":
         from baselines.dlpc import DLPCConfig, DLPCController
 
-        policy = DLPCController(sc, config=DLPCConfig(autodiff=cfg.autodiff))
+        policy = DLPCController(sc, config=DLPCConfig(autodiff=cfg.autodiff), backend=cfg.backend)
     else:
         from controllers import ConsensusNMPC
 
@@ -88,6 +100,7 @@ def _one_size(n: int, cfg: ScaleConfig) -> dict:
               "mean_consensus_error": float(np.mean(errors))}
     if cfg.controller == "dlpc":
         record.update({k: stats[k] for k in ("gamma_a_max", "gamma_c_max", "retries", "reinitialisations")})
+        record["backend"] = policy.team.backend
     else:
         record.update(failures=stats["failures"], rescues=stats["rescues"])
     return record
@@ -119,6 +132,7 @@ def measure_scale(cfg: ScaleConfig, progress: bool = True) -> dict:
            "timed_steps": cfg.steps, "results": results}
     if cfg.controller == "dlpc":
         doc["jacobians"] = "torch.func" if cfg.autodiff else "closed-form"
+        doc["backend"] = results[0]["backend"] if results else cfg.backend
     return doc
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from baselines.cli import main as train_main
 from baselines.dlpc import PRETRAINED_CASE3, DLPCController, load_checkpoint
 from formation_env import make_scenario
@@ -70,3 +72,11 @@ def test_scale_benchmark_writes_json(tmp_path, capsys):
         assert r["us_per_robot_step"]["median"] > 0 and r["us_per_robot_step"]["p95"] >= r["us_per_robot_step"]["median"]
         assert r["peak_rss_mb"] > 0
     assert "µs/robot/step" in capsys.readouterr().out
+    assert doc["backend"] == "compiled" and doc["threads"] >= 1
+    # the torch learner on the same teams: same closed loop (same mean error), its backend recorded
+    assert bench_main(["scale", "--controller", "dlpc", "--robots", "4,8", "--steps", "2", "--quiet",
+                       "--backend", "torch", "--threads", "1", "--out", str(tmp_path / "torch")]) == 0
+    ref = json.loads((tmp_path / "torch" / "scale.json").read_text())
+    assert ref["backend"] == "torch" and ref["threads"] == 1
+    for a, b in zip(doc["results"], ref["results"]):
+        assert a["mean_consensus_error"] == pytest.approx(b["mean_consensus_error"], rel=1e-9)
