@@ -36,6 +36,7 @@ import numpy as np
 
 from formation_env.native import compile_library
 
+from . import terms
 from .config import DLPCConfig
 
 __all__ = ["SweepKernel", "BoundSweep", "sweep_kernel", "MAX_COMPILED_SLOTS", "WEIGHT_ORDER", "PARAM_NAMES"]
@@ -182,29 +183,16 @@ def _obstacles(p, x, obs, omask, safe):
     """Force field (body frame) [2], stage barrier value and its position gradient [2]."""
     if not safe:
         return [0, 0], 0, [0, 0]
-    rs, d0 = p["force_radius"], p["force_radius"] + p["force_margin"]
-    g0 = 1.0 / (d0 * (d0 - rs))
-    g0p = -(2 * d0 - rs) / (d0 * (d0 - rs)) ** 2
     mu, rng = p["barrier_mu"], p["barrier_range"]
     gw = [0, 0]
     value, grad = 0, [0, 0]
     for k, (cx, cy, rad) in enumerate(obs):
         dc = [x[0] - cx, x[1] - cy]
         d = ca.fmax(ca.sqrt(dc[0] * dc[0] + dc[1] * dc[1]), 1e-9)
-        far = d >= d0
-        g = ca.if_else(far, 1.0 / (d * (ca.if_else(far, d, d0 + 1.0) - rs)), g0 + g0p * (d - d0))
+        g = terms.force_gain(d, p["force_radius"], p["force_margin"], terms.CASADI)
         active = omask[k] * (d < p["barrier_range"])
         gw = [gw[0] + dc[0] * (g * active), gw[1] + dc[1] * (g * active)]
-        o = rad + p["barrier_margin"]
-        q0 = o + p["barrier_quad_margin"]
-        inner = d < q0
-        dd = ca.if_else(inner, q0, d)
-        val = mu * (-ca.log(ca.fmax(dd - o, 1e-12)) + ca.log(rng))
-        der = -mu / (dd - o)
-        der2 = mu / (q0 - o) ** 2
-        h = d - q0
-        val = ca.if_else(inner, val + der * h + 0.5 * der2 * h * h, val)
-        der = ca.if_else(inner, der + der2 * h, der)
+        val, der = terms.stage_barrier(d, rad + p["barrier_margin"], p["barrier_quad_margin"], mu, rng, terms.CASADI)
         value = value + val * active
         grad = [grad[0] + (der * active / d) * dc[0], grad[1] + (der * active / d) * dc[1]]
     gw = [-gw[0], -gw[1]]
@@ -214,18 +202,9 @@ def _obstacles(p, x, obs, omask, safe):
 
 def _input_barrier(p, u):
     umax = (p["umax_a"], p["umax_w"])
-    s0 = p["input_relax"]
     val_sum, grads = 0, []
     for k in range(2):
-        s = u[k] / umax[k]
-        inside = ca.fabs(s) <= s0
-        sc = ca.if_else(inside, s, ca.sign(s) * s0)
-        val = -ca.log1p(-sc * sc)
-        der = 2 * sc / (1 - sc * sc)
-        der2 = (2 + 2 * s0 * s0) / (1 - s0 * s0) ** 2
-        h = s - sc
-        val = val + der * h + 0.5 * der2 * h * h
-        der = der + der2 * h
+        val, der = terms.input_barrier(u[k] / umax[k], p["input_relax"], terms.CASADI)
         val_sum = val_sum + val
         grads.append(p["input_mu"] * der / umax[k])
     return p["input_mu"] * val_sum, grads

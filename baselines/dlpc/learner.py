@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch.func import jacrev, vmap
 
+from . import terms
 from .config import DLPCConfig
 from .kernel import MAX_COMPILED_SLOTS, BoundSweep, SweepKernel, sweep_kernel
 
@@ -253,30 +254,16 @@ def _obstacle_terms(cfg: DLPCConfig, x: torch.Tensor, obstacles: torch.Tensor, o
     """
     dc = x[:, None, :2] - obstacles[..., :2]          # [n,M,2], pointing away from the obstacle
     d = torch.linalg.vector_norm(dc, dim=-1).clamp_min(1e-9)
-    rs, d0 = cfg.force_radius, cfg.force_radius + cfg.force_margin
-    g0 = 1.0 / (d0 * (d0 - rs))
-    g0p = -(2 * d0 - rs) / (d0 * (d0 - rs)) ** 2
-    far = d >= d0
-    g = torch.where(far, 1.0 / (d * (torch.where(far, d, d0 + 1.0) - rs)), g0 + g0p * (d - d0))
+    g = terms.force_gain(d, cfg.force_radius, cfg.force_margin, terms.TORCH)
     active = omask * (d < cfg.barrier_range)
     grad_world = -_slot_sum(dc * (g * active)[..., None])         # ∇B_x, signed directions
     c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
     ff = torch.stack([c * grad_world[:, 0] + s * grad_world[:, 1], -s * grad_world[:, 0] + c * grad_world[:, 1]], 1)
     # stage barrier μ(−log(d − o) + log range), quadratic below barrier_quad, 0 beyond range
-    mu, rng = cfg.barrier_mu, cfg.barrier_range
-    o = obstacles[..., 2] + cfg.barrier_margin
-    q0 = o + cfg.barrier_quad_margin
-    inner = d < q0
-    dd = torch.where(inner, q0, d)
-    val = mu * (-torch.log((dd - o).clamp_min(1e-12)) + math.log(rng))
-    der = -mu / (dd - o)
-    der2 = mu / (q0 - o) ** 2
-    h = d - q0
-    val = torch.where(inner, val + der * h + 0.5 * der2 * h * h, val)
-    der = torch.where(inner, der + der2 * h, der)
-    on = active
-    value = _slot_sum(val * on)
-    grad = _slot_sum((der * on / d)[..., None] * dc)
+    val, der = terms.stage_barrier(d, obstacles[..., 2] + cfg.barrier_margin, cfg.barrier_quad_margin,
+                                   cfg.barrier_mu, cfg.barrier_range, terms.TORCH)
+    value = _slot_sum(val * active)
+    grad = _slot_sum((der * active / d)[..., None] * dc)
     return ff, value, grad
 
 
@@ -292,16 +279,7 @@ def _slot_sum(x: torch.Tensor) -> torch.Tensor:
 
 def _input_barrier(cfg: DLPCConfig, u: torch.Tensor, umax: torch.Tensor):
     """Recentred log barrier −log(1 − s²) per component (s = u/u_max), quadratic beyond input_relax."""
-    s = u / umax
-    s0 = cfg.input_relax
-    inside = s.abs() <= s0
-    sc = torch.where(inside, s, torch.sign(s) * s0)
-    val = -torch.log1p(-sc * sc)
-    der = 2 * sc / (1 - sc * sc)
-    der2 = (2 + 2 * s0 * s0) / (1 - s0 * s0) ** 2
-    h = s - sc
-    val = val + der * h + 0.5 * der2 * h * h
-    der = der + der2 * h
+    val, der = terms.input_barrier(u / umax, cfg.input_relax, terms.TORCH)
     return cfg.input_mu * val.sum(1), cfg.input_mu * der / umax
 
 
