@@ -56,6 +56,17 @@ def test_pretrained_case3_ships_and_loads():
     doc = load_checkpoint(PRETRAINED_CASE3)
     assert doc["scenario_family"] == "case3" and doc["training_steps"] > 0
     assert PRETRAINED_CASE3.stat().st_size < 100_000
+    # it is a training result: better than the initial weights, re-evaluated here (not read back)
+    from baselines.dlpc import DLPCConfig
+    from baselines.dlpc.train import evaluate_weights
+
+    assert doc["extra"]["best_episode"] > 0
+    cfg = DLPCConfig.from_dict(doc["config"])
+    trained = evaluate_weights("case3", doc["weights"], cfg, None)
+    initial = evaluate_weights("case3", DLPCController("case3", config=cfg).shared_weights(), cfg, None)
+    assert trained["clean"] and trained["mean_consensus_error"] < 0.8 * initial["mean_consensus_error"]
+    best = [e for e in doc["extra"]["evaluations"] if e["episode"] == doc["extra"]["best_episode"]][0]
+    assert trained["mean_consensus_error"] == pytest.approx(best["mean_consensus_error"], rel=1e-6)
     DLPCController("case3", weights=PRETRAINED_CASE3, online=False)
 
 

@@ -40,14 +40,15 @@ class DLPCConfig:
         and several times faster (no autograd, no matrix inverse); True: by torch.func (``jacrev``
         under ``vmap``) and the chain rule
     coupling : include the coupling blocks C_ij (a neighbour's error acting on e_i⁺) in the critic's
-        target, as the description's neighbourhood Jacobian F_i does (default True). With them the
-        slot costates of a neighbour's error turn strongly negative (robot i's error falls when a
-        neighbour lags); on complete graphs with unpinned robots (cases 1.2, 2.2) the actor's summed
-        costate then flips sign and the team drives backwards (mean error ≈ 1.5 m). False (a
-        deviation) lets the neighbour blocks evolve by the neighbour's own A_j only: it keeps those
-        teams together (mean error ≈ 0.15–0.19 m) and tracks the leader better on case 3, but with
-        a larger case-3 formation IAE and, from random initial weights, a collision on case 3
-    safe : force-field and barrier terms on/off
+        target, as the description's neighbourhood Jacobian F_i does. Default False (a deviation):
+        the neighbour blocks evolve by the neighbour's own A_j only. With the blocks (True) the slot
+        costate of a neighbour's error turns negative (robot i's error falls when that neighbour
+        lags) and offsets the neighbour's own costate in its actor: two robots on a straight line
+        without obstacles fall steadily behind the leader (1.1 m after 9 s, 1.8 m after 30 s;
+        without the blocks they catch up to 5 mm), and on complete graphs with unpinned robots
+        (cases 1.2, 2.2) the team drives backwards (mean error ≈ 1.5 m against 0.15–0.19 m). The
+        blocks give the lower case-3 table IAE (both robots lag alike, which that metric, without
+        the leader, does not see)    safe : force-field and barrier terms on/off
     force_radius : r_s of the force field [m]; ``force_margin``: linear extension inside r_s + margin
     force_init : initial W_x (2×2, row-major, rows (a, ω), columns the body-frame force (ahead,
         left)) of the actor's force-field term. With signed directions the default
@@ -85,7 +86,7 @@ class DLPCConfig:
     max_failures: int = 30
     jacobians: str = "exact"
     autodiff: bool = False
-    coupling: bool = True
+    coupling: bool = False
     safe: bool = True
     force_radius: float = 1.0
     force_margin: float = 0.1
