@@ -1,4 +1,5 @@
-"""DLPC: distributed learning-based predictive control (Zhang et al., T-RO 2025), batched in PyTorch.
+"""DLPC: distributed learning-based predictive control (Zhang et al., T-RO 2025), batched in PyTorch
+(``learner``) and as a compiled sweep of the same maths (``kernel``, the default where it applies).
 
 See ``docs/dlpc.md``. Public API: :class:`DLPCController`, :class:`DLPCConfig`,
 :func:`save_checkpoint`, :func:`load_checkpoint`, :func:`train`, :data:`PRETRAINED_CASE3`.
