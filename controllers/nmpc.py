@@ -19,7 +19,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -69,12 +69,21 @@ class StepRecord:
     solve_s: float
 
 
+class _LayerResult(NamedTuple):
+    """A layer's outcome in the statistics (the virtual layer's; the solvers return their own)."""
+
+    success: bool
+    status: str
+    fallback: str | None
+    rescued: bool = False
+
+
 @dataclass
 class _Stats:
     times: list[float] = field(default_factory=list)
     failures: int = 0
     rescues: int = 0
-    layer_failures: dict[str, int] = field(default_factory=lambda: {"formation": 0, "tracking": 0})
+    layer_failures: dict[str, int] = field(default_factory=lambda: {"formation": 0, "virtual": 0, "tracking": 0})
     fallbacks: dict[str, int] = field(default_factory=lambda: {"shifted": 0, "brake": 0})
     statuses: dict[str, int] = field(default_factory=dict)
 
@@ -154,8 +163,13 @@ class RobotController:
         else:
             sol = self.formation.solve(data)
         velocity = sol.velocity
-        u = self.virtual.step(velocity, self._virtual_bound)
-        results = [("formation", sol)]
+        results: list[tuple[str, Any]] = [("formation", sol)]
+        try:
+            u = self.virtual.step(velocity, self._virtual_bound)
+        except FloatingPointError as exc:  # a reference far outside the unicycle's range: hold it, brake
+            velocity = np.zeros(2)
+            u = np.zeros(2)
+            results.append(("virtual", _LayerResult(False, f"integration failed ({exc})", "brake")))
         if self.tracking is not None:
             # reference acceleration: a_k = 0.8·(ẏ_d,k − ẏ_d,k−1)/dt + 0.2·a_{k−1} (recipe §2)
             self._acceleration = 0.8 * (velocity - self.broadcast) / self.dt + 0.2 * self._acceleration
@@ -169,12 +183,12 @@ class RobotController:
         st = self.stats
         st.times.append(elapsed)
         for layer, res in results:
-            key = res.status if layer == "formation" else f"tracking: {res.status}"
+            key = res.status if layer == "formation" else f"{layer}: {res.status}"
             st.statuses[key] = st.statuses.get(key, 0) + 1
             st.rescues += int(res.rescued)
             if not res.success:
                 if st.failures == 0:
-                    logger.warning("robot_%d, step %d: %s solve failed (%s); fallback %s (further failures "
+                    logger.warning("robot_%d, step %d: %s layer failed (%s); fallback %s (further failures "
                                    "of this robot are counted in statistics())", self.index, step, layer,
                                    res.status, res.fallback)
                 st.failures += 1

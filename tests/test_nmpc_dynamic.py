@@ -72,7 +72,7 @@ def test_corrected_formation_weights_are_retuned():
 def test_tracking_failures_fall_back_to_braking():
     sc, ctl, log, m = _run("case1.1", "seed", "ipopt", max_cycles=10, solver_options={"ipopt.max_iter": 0})
     stats = ctl.statistics()
-    assert all(r["layer_failures"] == {"formation": 10, "tracking": 10} for r in stats["robots"].values())
+    assert all(r["layer_failures"] == {"formation": 10, "virtual": 0, "tracking": 10} for r in stats["robots"].values())
     assert ctl.failures == 2 * 10 * sc.n
     np.testing.assert_array_equal(log.poses[-1], log.poses[0])  # at rest: braking keeps it at rest
 
@@ -82,3 +82,24 @@ def test_braking_torque_slows_the_wheels():
     x = np.array([0.0, 0.0, 0.3, 4.0, 2.0])
     tau = braking_torque(x, p, 0.1, 0.25)
     assert np.all(np.abs(tau) <= 0.25) and tau[0] < 0 and tau[1] < 0
+
+
+def test_a_velocity_reference_out_of_the_unicycles_range_brakes_instead_of_raising():
+    # a (mis-tuned) formation layer can demand tens of m/s; the virtual unicycle's integrator then
+    # refuses the step: the robot brakes, the failure is counted, nothing is raised out of the episode
+    from controllers.formation import FormationSolution
+
+    env = formation_env.parallel_env(scenario="case1.1", max_cycles=3)
+    ctl = ConsensusNMPC("case1.1")
+    robot = ctl.controllers[0]
+    wild = lambda data: FormationSolution(np.zeros((robot.formation.M, 2)), np.array([1e7, 3e6]), True, "forced", None)
+    robot.formation.solve = wild
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        actions = ctl.act(obs)
+        assert all(np.isfinite(a).all() for a in actions.values())
+        obs, *_ = env.step(actions)
+    stats = ctl.statistics()
+    assert stats["robots"]["robot_0"]["layer_failures"]["virtual"] == 3
+    assert stats["robots"]["robot_1"]["layer_failures"]["virtual"] == 0
+    assert stats["fallbacks"]["brake"] >= 3 and np.allclose(robot.broadcast, 0.0)
