@@ -43,8 +43,9 @@ def _parser() -> argparse.ArgumentParser:
     cp = sub.add_parser("compare", help="several controllers on one scenario: accuracy, safety, compute")
     cp.add_argument("--scenario", default="case3", help="registered name or TOML file (default case3)")
     cp.add_argument("--plant", choices=("dynamic", "kinematic"), default=None)
-    cp.add_argument("--controllers", default="nmpc,nmpc-seed,dlpc",
-                    help="comma-separated: nmpc, nmpc-seed, nmpc-noconsensus, dlpc, dlpc-pretrained, dlpc-frozen, ppo:PATH")
+    cp.add_argument("--controllers", default=None,
+                    help="comma-separated: nmpc, nmpc-seed, nmpc-noconsensus, dlpc, dlpc-pretrained, dlpc-frozen, "
+                         "ppo:PATH (default nmpc,nmpc-seed,dlpc, and dlpc-pretrained on case3)")
     cp.add_argument("--seed", type=int, default=0)
     cp.add_argument("--max-cycles", type=int, default=None, help="shorten the episode (steps)")
     cp.add_argument("--out", type=Path, default=Path("out/compare"))
@@ -123,9 +124,10 @@ def _scale(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from .compare import compare, parse_controllers, table_lines, verdict_lines, write_outputs
+    from .compare import compare, default_controllers, parse_controllers, table_lines, verdict_lines, write_outputs
 
-    doc, logs = compare(args.scenario, parse_controllers(args.controllers), plant=args.plant, seed=args.seed,
+    names = args.controllers if args.controllers is not None else default_controllers(args.scenario)
+    doc, logs = compare(args.scenario, parse_controllers(names), plant=args.plant, seed=args.seed,
                         max_cycles=args.max_cycles, progress=not args.quiet)
     print("\n".join(table_lines(doc) + [""] + verdict_lines(doc)))
     for path in write_outputs(doc, logs, args.out):

@@ -24,7 +24,7 @@ from formation_env.plots import plot_comparison, plot_error_comparison, plot_err
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode, table_errors
 
 __all__ = ["CONTROLLERS", "PUBLISHED_TABLE8", "make_controller", "run_controller", "compare", "write_outputs",
-           "write_run", "parse_controllers", "table_lines", "verdict_lines"]
+           "write_run", "parse_controllers", "table_lines", "verdict_lines", "default_controllers"]
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +60,13 @@ class _Timed:
         actions = self.policy.act(observations) if hasattr(self.policy, "act") else self.policy(observations)
         self.times.append(time.perf_counter() - t0)
         return actions
+
+
+def default_controllers(scenario: str | Path | Scenario) -> str:
+    """``nmpc,nmpc-seed,dlpc``, plus ``dlpc-pretrained`` on the registered ``case3`` (the scenario the
+    shipped DLPC checkpoint was trained on)."""
+    names = "nmpc,nmpc-seed,dlpc"
+    return names + ",dlpc-pretrained" if isinstance(scenario, str) and scenario == "case3" else names
 
 
 def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv) -> tuple[Any, dict[str, Any]]:

@@ -76,4 +76,8 @@ def test_no_arguments_run_the_case3_comparison(monkeypatch):
     monkeypatch.setattr(cli, "_compare", fake_compare)
     assert cli.main([]) == 0
     assert seen["command"] == "compare" and seen["scenario"] == "case3"
-    assert seen["controllers"] == "nmpc,nmpc-seed,dlpc"
+    assert seen["controllers"] is None  # resolved per scenario:
+    from benchmarks.compare import default_controllers
+
+    assert default_controllers("case3") == "nmpc,nmpc-seed,dlpc,dlpc-pretrained"
+    assert default_controllers("case1.1") == "nmpc,nmpc-seed,dlpc"
