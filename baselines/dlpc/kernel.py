@@ -13,7 +13,7 @@ Per predicted step (robot i; the torch code's ``_predict_step``):
 - gather x_j⁺ of the in-neighbours;
 - ``B1``: e_i⁺, the position rows of A_i, B_i, J_i, their norm bounds, the safe terms at x_i⁺,
   the failure test;
-- gather (e_j⁺, A_j, J_j, bounds) of the in-neighbours;
+- gather (e_j⁺, A_j, J_j, their bounds, σ(e_j⁺)) of the in-neighbours;
 - ``B2``: z_i⁺, σ(z_i⁺), the critic's costate Λ(t+1) (or the terminal costate at t = N − 1);
 - scatter: the costates of e_i held by i's out-neighbours flow back to i;
 - ``C``: the critic target, Γ monitors and rate shrink, one actor and one critic update, cost.
@@ -39,15 +39,13 @@ from formation_env.native import compile_library
 from . import terms
 from .config import DLPCConfig
 
-__all__ = ["SweepKernel", "BoundSweep", "sweep_kernel", "MAX_COMPILED_SLOTS", "WEIGHT_ORDER", "PARAM_NAMES"]
+__all__ = ["SweepKernel", "BoundSweep", "sweep_kernel", "MAX_COMPILED_SLOTS", "PARAM_NAMES"]
 
 logger = logging.getLogger(__name__)
 
 MAX_COMPILED_SLOTS = 8
 """Largest neighbour-slot count K compiled (the critic's (4K+4)² weights are unrolled; beyond
 this the torch learner runs)."""
-
-WEIGHT_ORDER = ("Wa", "ba", "Wc", "bc", "Wx", "Wcx")
 
 PARAM_NAMES = ("tau", "offset", "leader_offset", "gamma", "q", "r", "alpha_a", "alpha_c", "alpha_x", "alpha_cx",
                "error_bound", "monitor_cap", "force_radius", "force_margin", "barrier_mu", "barrier_margin",
@@ -342,7 +340,13 @@ class SweepKernel:
         self.weight_fields = self.weight_layout(K)
         self.const_fields = _Layout([("a", K), ("mask", K), ("b", 1), ("w", 1), ("g", 1), ("d", 2 * K), ("delta", 2),
                                      ("UL", 2), ("P", 16), ("obs", 3 * M), ("omask", M)])
-        self.export_len = 26
+        # the block each robot sends after B1: en … sen, contiguous in the row
+        export = ("en", "Atop", "J", "normA", "normJ", "sen")
+        SL = self.state_fields
+        self.export = {k: SL.offset[k] - SL.offset["en"] for k in export}
+        self.export_len = SL.offset["sen"] + SL.size["sen"] - SL.offset["en"]
+        if self.export_len != sum(SL.size[k] for k in export):
+            raise AssertionError("the exported fields must be contiguous")
         self.gather_len = max(1, K * self.export_len)
         self._segments: dict[str, list[tuple[int, int, int]]] = {}
         phases = self._phases()
@@ -431,7 +435,7 @@ class SweepKernel:
         out["I1"] = fn("I1", row)
         # I2: features and the critic at the measured state
         row = list(st0)
-        exp = neighbours(8)
+        exp = neighbours(8)  # the start's gather: (e_j, σ(e_j)), contiguous fields e, se
         z, sig = features(S(row, "e"), [x[0:4] for x in exp], S(row, "se"), [x[4:8] for x in exp])
         SL.set(row, "z", z)
         SL.set(row, "sig", sig)
@@ -480,7 +484,12 @@ class SweepKernel:
         row = list(st0)
         exp = neighbours(self.export_len)
         en, Xn = S(row, "en"), S(row, "Xn")
-        zn, sign = features(en, [x[0:4] for x in exp], S(row, "sen"), [x[22:26] for x in exp])
+        xo = self.export
+
+        def sent(x, name, size):  # a field of a neighbour's exported block
+            return x[xo[name]:xo[name] + size]
+
+        zn, sign = features(en, [sent(x, "en", 4) for x in exp], S(row, "sen"), [sent(x, "sen", 4) for x in exp])
         SL.set(row, "zn", zn)
         SL.set(row, "sign", sign)
         lam_c = critic(sign, S(row, "ffn"))
@@ -508,14 +517,14 @@ class SweepKernel:
         nbound = []
         for s in range(K):
             ex = exp[s]
-            An = [[v * mask[s] for v in ex[4:8]], [v * mask[s] for v in ex[8:12]]]
+            An = _mat([v * mask[s] for v in sent(ex, "Atop", 8)], 2, 4)
             fk = _top_tv(An, lam[4 * (s + 1):4 * (s + 2)], True)
             if self.coupling:
-                Jn = [ex[12:16], ex[16:20]]
+                Jn = _mat(sent(ex, "J", 8), 2, 4)
                 m0, m1 = a[s] * m0c, a[s] * m1c
                 fk = [fk[k] + Jn[0][k] * m0 + Jn[1][k] * m1 for k in range(4)]
             ft += fk
-            nbound.append(ca.fmax(a[s] * ex[21], ex[20] * mask[s]))
+            nbound.append(ca.fmax(a[s] * sent(ex, "normJ", 1)[0], sent(ex, "normA", 1)[0] * mask[s]))
         target = [2 * q * zz + gam * f for zz, f in zip(z, ft)]
         if self.safe:
             corr = _t2v(_mat(S(row, "Etop"), 2, 4), S(row, "bgrad"))
