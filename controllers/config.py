@@ -223,7 +223,8 @@ class SolverConfig:
             raise ValueError(f"rescue must be a bool, got {self.rescue!r}")
 
     def nlpsol_options(self, profile: str, backend: str | None = None) -> tuple[str, dict[str, Any]]:
-        """``(plugin, options)`` for ``casadi.nlpsol``: silent, never raising on a failed solve.
+        """``(plugin, options)`` for ``casadi.nlpsol``: silent; IPOPT never raises on a failed solve,
+        ``sqpmethod`` does (``error_on_fail``, caught by :mod:`controllers.solve`).
 
         ``backend`` overrides :attr:`backend` (the rescue solver is IPOPT without the extra options).
         """
@@ -248,7 +249,9 @@ class SolverConfig:
                 "max_iter": 50,
                 "tol_pr": 1e-8,
                 "tol_du": 1e-8,
-                "error_on_fail": False,
+                # a failed SQP solve raises (caught by the layer): a successful one then needs no
+                # stats() call, which costs ≈ 10 µs (see controllers.solve)
+                "error_on_fail": True,
                 "calc_lam_p": False,
                 "show_eval_warnings": False,
             }

@@ -230,7 +230,7 @@ class FormationProblem(CheckedSolves):
             rescue_plugin, rescue_opts = cfg.solver.nlpsol_options(cfg.profile, "ipopt")
             self.rescue_solver = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
         self._g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
-        self._bind_solvers(lbg=self._lbg, ubg=self._ubg)
+        self._bind_solvers(bool(opts.get("error_on_fail")), lbg=self._lbg, ubg=self._ubg)
         self._norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
         self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (3, m) column-major = rows of (m, 3)
 

@@ -11,7 +11,10 @@ to CasADi ``DM`` costs ≈ 10–20 µs per argument. Each solver is therefore ev
 ``casadi.FunctionBuffer`` bound once to numpy arrays (:meth:`CheckedSolves._bind_solvers`): the
 constant bounds are written once, a solve copies x0, p and the multipliers into the bound input
 arrays, and the results appear in the bound output arrays, without any conversion. Same numbers as
-a plain call; the solver's statistics come from the buffer's own memory object.
+a plain call; the solver's statistics come from the buffer's own memory object. Reading them
+costs ≈ 10 µs (a dict of ≈ 30 entries), so the SQP solvers are built with ``error_on_fail``: a
+failed solve raises (caught here; its status is then read from the statistics) and a solve that
+returns has succeeded.
 """
 
 from __future__ import annotations
@@ -25,6 +28,9 @@ import numpy as np
 __all__ = ["Attempt", "CheckedSolves", "dm_vector"]
 
 logger = logging.getLogger(__name__)
+
+SUCCESS_STATUS = "Solve_Succeeded"
+"""``sqpmethod``'s return status of a successful solve (the only one it reports as a success)."""
 
 
 def dm_vector(value: Any) -> np.ndarray:
@@ -59,10 +65,16 @@ class Attempt(NamedTuple):
 
 
 class _BoundSolver:
-    """An nlpsol evaluated on caller-owned numpy buffers (``Function.buffer``)."""
+    """An nlpsol evaluated on caller-owned numpy buffers (``Function.buffer``).
 
-    def __init__(self, solver: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> None:
+    ``raises_on_fail``: the solver was built with ``error_on_fail`` (a failed solve raises), so a
+    solve that returns succeeded without asking for its statistics.
+    """
+
+    def __init__(self, solver: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray],
+                 raises_on_fail: bool = False) -> None:
         self.name = solver.name()
+        self.raises_on_fail = bool(raises_on_fail)
         self.buffer, self.evaluate = solver.buffer()
         for i, n in enumerate(solver.name_in()):
             self.buffer.set_arg(i, memoryview(inputs[n]))
@@ -83,9 +95,10 @@ class CheckedSolves:
     _lbg: np.ndarray
     _ubg: np.ndarray
 
-    def _bind_solvers(self, **bounds: np.ndarray) -> None:
+    def _bind_solvers(self, raises_on_fail: bool = False, **bounds: np.ndarray) -> None:
         """Bind ``solver`` (and, at its first use, ``rescue_solver``) to shared numpy buffers; write the
-        constant bounds (``lbg=…``, ``lbx=…``; unset ``lbx``/``ubx`` are ∓inf)."""
+        constant bounds (``lbg=…``, ``lbx=…``; unset ``lbx``/``ubx`` are ∓inf). ``raises_on_fail``:
+        ``solver`` was built with ``error_on_fail`` (the rescue, IPOPT, never is)."""
         s = self.solver
         self._in = {n: np.zeros(s.nnz_in(n)) for n in s.name_in()}
         self._out = {n: np.zeros(s.nnz_out(n)) for n in s.name_out()}
@@ -93,7 +106,7 @@ class CheckedSolves:
         for k, v in bounds.items():
             self._in[k][:] = np.asarray(v, dtype=float).ravel()
         self._g_window = (self._lbg - 1e-6, self._ubg + 1e-6)
-        self._bound = _BoundSolver(s, self._in, self._out)
+        self._bound = _BoundSolver(s, self._in, self._out, raises_on_fail)
         self._bound_rescue: _BoundSolver | None = None  # bound on first use (its memory is IPOPT's)
 
     def _within_bounds(self, gval: np.ndarray, tol: float = 1e-6) -> bool:
@@ -110,12 +123,22 @@ class CheckedSolves:
     def _attempt(self, solver: _BoundSolver) -> Attempt:
         """One solve on the current input buffers."""
         try:
-            solver.evaluate()
-            stats = solver.stats()
-            status = str(stats.get("return_status", "unknown"))
+            try:
+                solver.evaluate()
+            except RuntimeError as exc:
+                if not solver.raises_on_fail:
+                    raise
+                # error_on_fail: the solve failed (its status is in the statistics) or raised inside
+                status = str(solver.stats().get("return_status", "")) or f"exception: {exc}"
+                return Attempt(False, status, None, None, None, None)
+            if solver.raises_on_fail:
+                ok, status = True, SUCCESS_STATUS
+            else:
+                stats = solver.stats()
+                ok, status = bool(stats.get("success", False)), str(stats.get("return_status", "unknown"))
             out = self._out
             x, g = out["x"].copy(), out["g"].copy()
-            ok = bool(stats.get("success", False)) and bool(np.isfinite(x).all()) and bool(np.isfinite(g).all())
+            ok = ok and bool(np.isfinite(x).all()) and bool(np.isfinite(g).all())
             if ok and not self._within_bounds(g):
                 ok, status = False, status + " (constraint violation)"
             return Attempt(ok, status, x, g, out["lam_x"].copy(), out["lam_g"].copy())

@@ -255,7 +255,8 @@ class TrackingProblem(CheckedSolves):
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
         self._lbx = np.r_[np.full(2 * N, -np.inf), 1e-9]
         self._ubx = np.r_[np.full(2 * N, np.inf), 1.0 - 1e-9]
-        self._bind_solvers(lbg=self._lbg, ubg=self._ubg, lbx=self._lbx, ubx=self._ubx)
+        self._bind_solvers(bool(opts.get("error_on_fail")), lbg=self._lbg, ubg=self._ubg, lbx=self._lbx,
+                           ubx=self._ubx)
         self.n_g = int(gexpr.numel())
         self._obs_vec = self.obstacles.reshape(-1)
         self.reset()
