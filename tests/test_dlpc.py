@@ -294,3 +294,21 @@ def test_two_robots_learning_online_catch_up_with_the_leader():
     err = np.linalg.norm(consensus_errors(log), axis=-1)      # [T, robots]
     assert err[:40].max() > 0.2                                # the start transient
     assert np.all(err[-20:] < 0.05), err[-20:]
+
+
+def test_bad_observations_get_a_clear_error():
+    env = fe.parallel_env(scenario="case3")
+    obs, _ = env.reset(seed=0)
+    policy = DLPCController("case3")
+    with pytest.raises(ValueError, match="missing observation of robot_1"):
+        policy.act({"robot_0": obs["robot_0"]})
+    with pytest.raises(ValueError, match="same length"):
+        policy.act({"robot_0": obs["robot_0"], "robot_1": obs["robot_1"][:-1]})
+    with pytest.raises(ValueError, match="do not match"):
+        policy.act({a: o[:-1] for a, o in obs.items()})
+    bad = dict(obs)
+    bad["robot_1"] = obs["robot_1"].copy()
+    bad["robot_1"][3] = np.nan
+    with pytest.raises(ValueError, match="robot_1 contains NaN"):
+        policy.act(bad)
+    assert all(np.isfinite(v).all() for v in policy.act(obs).values())  # still usable
