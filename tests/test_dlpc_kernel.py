@@ -100,3 +100,19 @@ def test_backend_choice_and_errors(monkeypatch):
     assert auto.team.backend == "torch" and all(np.isfinite(v).all() for v in act.values())
     with pytest.raises(RuntimeError, match="could not be compiled"):
         DLPCController("case3", backend="compiled").act(obs)
+
+
+def test_compiled_sweep_on_two_threads_matches_torch():
+    # from PARALLEL_MIN_ROBOTS robots on, the sweep's robot loops run on torch's thread count (OpenMP)
+    from baselines.dlpc.learner import PARALLEL_MIN_ROBOTS
+
+    sc = generate_scenario(PARALLEL_MIN_ROBOTS + 44, graph="ring", obstacles=1, plant="kinematic", seed=1,
+                           duration=20.0)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        pols, worst = _lockstep(sc, DLPCConfig(), 4)
+        assert pols["compiled"].team._threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    _assert_same(pols, worst)
