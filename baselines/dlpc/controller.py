@@ -95,7 +95,6 @@ class DLPCController:
         ang = np.where(valid, np.arctan2(rel[..., 1], rel[..., 0]), np.inf)
         length = np.where(valid, np.linalg.norm(rel, axis=-1), np.inf)
         order = np.lexsort((length, ang), axis=-1) if self.k_obs else np.zeros((n, 0), dtype=int)
-        self._slot_order = order                                     # obs slot feeding model slot s
         nbr = np.tile(np.arange(n)[:, None], (1, k_model))
         mask = np.zeros((n, k_model))
         aw = np.zeros((n, k_model))

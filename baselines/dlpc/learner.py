@@ -39,6 +39,8 @@ import numpy as np
 import torch
 from torch.func import jacrev, vmap
 
+from formation_env.dynamics import PARALLEL_MIN_BATCH
+
 from . import terms
 from .config import DLPCConfig
 from .kernel import MAX_COMPILED_SLOTS, BoundSweep, SweepKernel, sweep_kernel
@@ -48,13 +50,13 @@ __all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "l
            "riccati_solution", "riccati_weights", "linearised_error_model"]
 
 DTYPE = torch.float64
-PARALLEL_MIN_ROBOTS = 256
-"""Smallest team whose compiled sweep runs on torch's intra-op thread count (1 thread below)."""
+PARALLEL_MIN_ROBOTS = PARALLEL_MIN_BATCH
+"""Smallest team whose compiled sweep runs on torch's intra-op thread count (1 thread below; the
+simulator's threshold)."""
 BACKENDS = ("auto", "torch", "compiled")
 """``"auto"``: the compiled sweep (:mod:`~baselines.dlpc.kernel`) where the options allow it and a C
 compiler is found, else torch; ``"torch"``: always the torch code; ``"compiled"``: the compiled sweep
 or an error."""
-_WEIGHT_DIMS = {"Wa": 2, "ba": 1, "Wc": 2, "bc": 1, "Wx": 2, "Wcx": 2}  # dims of one robot's weights
 
 
 # ------------------------------------------------------------------------------- per-robot maths
@@ -419,7 +421,7 @@ class TeamLearner:
 
     def _rows(self, name: str, v: torch.Tensor) -> torch.Tensor:
         v = v.to(DTYPE)
-        if v.dim() == _WEIGHT_DIMS[name] + 1:
+        if v.dim() == len(self._weight_shapes()[name]) + 1:  # per robot [n, …]
             return v
         return v.expand(self.n, *v.shape)
 
