@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
 
 from .cbf import dtcbf_chain
+from .compiled import compile_sqp
 from .config import NMPCConfig
 from .solve import CheckedSolves
 
@@ -36,8 +38,7 @@ __all__ = ["LocalData", "FormationSolution", "FormationProblem", "consensus_term
 logger = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class LocalData:
+class LocalData(NamedTuple):
     """What robot i knows at one step (world frame).
 
     Attributes
@@ -54,28 +55,32 @@ class LocalData:
     position: np.ndarray
 
 
-def consensus_terms(position: np.ndarray, offset: np.ndarray, neighbours: list[tuple[float, np.ndarray, np.ndarray,
-                    np.ndarray]], leader_gain: float, leader_position: np.ndarray | None,
-                    leader_velocity: np.ndarray | None) -> LocalData:
+def consensus_terms(position: Sequence[float], offset: Sequence[float],
+                    neighbours: Sequence[tuple[float, Sequence[float], Sequence[float], Sequence[float]]],
+                    leader_gain: float, leader_position: Sequence[float] | None,
+                    leader_velocity: Sequence[float] | None) -> LocalData:
     """Recipe §4 step 2 for one robot.
 
-    ``neighbours``: ``(a_ij, p_j, Δ_j, ṗ_j)`` per received in-neighbour; the leader's position and
-    velocity are used only when ``leader_gain > 0``. Returns e, h, g with the robot's own position.
+    ``neighbours``: ``(a_ij, p_j, Δ_j, ṗ_j)`` per received in-neighbour (pairs: tuples or arrays);
+    the leader's position and velocity are used only when ``leader_gain > 0``. Returns e, h, g with
+    the robot's own position. Scalar arithmetic in the order of the vector formula (the same numbers).
     """
-    p = np.asarray(position, dtype=float)
-    d = np.asarray(offset, dtype=float)
-    e = np.zeros(2)
-    h = np.zeros(2)
-    g = 0.0
+    px, py = float(position[0]), float(position[1])
+    dx, dy = float(offset[0]), float(offset[1])
+    ex = ey = hx = hy = g = 0.0
     for a, pj, dj, vj in neighbours:
-        e += a * ((p - pj) - (d - dj))
-        h -= a * np.asarray(vj, dtype=float)
+        ex += a * ((px - pj[0]) - (dx - dj[0]))
+        ey += a * ((py - pj[1]) - (dy - dj[1]))
+        hx -= a * vj[0]
+        hy -= a * vj[1]
         g += a
     if leader_gain > 0:
-        e += leader_gain * ((p - np.asarray(leader_position, dtype=float)) - d)
-        h -= leader_gain * np.asarray(leader_velocity, dtype=float)
+        ex += leader_gain * ((px - leader_position[0]) - dx)
+        ey += leader_gain * ((py - leader_position[1]) - dy)
+        hx -= leader_gain * leader_velocity[0]
+        hy -= leader_gain * leader_velocity[1]
         g += leader_gain
-    return LocalData(e=e, h=h, g=float(g), position=p)
+    return LocalData(e=np.array([ex, ey]), h=np.array([hx, hy]), g=float(g), position=np.array([px, py]))
 
 
 def cbf_residuals(position: np.ndarray, velocity: np.ndarray, obstacles: np.ndarray, dt: float, gamma_hat: float,
@@ -88,8 +93,7 @@ def cbf_residuals(position: np.ndarray, velocity: np.ndarray, obstacles: np.ndar
     return np.array([float(c) for c in conds]).reshape(substeps, len(obstacles))
 
 
-@dataclass(frozen=True)
-class FormationSolution:
+class FormationSolution(NamedTuple):
     """Result of one formation solve.
 
     Attributes
@@ -120,6 +124,16 @@ def _sqrt_psd(m: np.ndarray) -> np.ndarray:
     return (v * np.sqrt(np.maximum(w, 0.0))) @ v.T
 
 
+def _shifted(a: np.ndarray, k: int, out: np.ndarray) -> np.ndarray:
+    """``a`` without its first ``k`` entries (rows), its last ``k`` repeated, written into ``out``
+    (a new array when ``out`` has another shape or is ``a`` itself)."""
+    if out.shape != a.shape or out is a:
+        out = np.empty_like(a)
+    out[:-k] = a[k:]
+    out[-k:] = a[-k:]
+    return out
+
+
 class FormationProblem(CheckedSolves):
     """The formation NLP of one robot, built once, solved every step.
 
@@ -130,11 +144,14 @@ class FormationProblem(CheckedSolves):
     dt : control step [s]
     stale_speed_term : v⁰ in every speed term (seed case-3 bug)
     name : solver name (for logs)
+    native : evaluate the ``fast`` back-end's SQP as compiled C (:mod:`controllers.compiled`; the same
+        iterates as CasADi's ``sqpmethod``, which is used when no C compiler works)
     """
 
     def __init__(self, config: NMPCConfig, obstacles: np.ndarray, dt: float, stale_speed_term: bool,
-                 name: str = "formation") -> None:
+                 name: str = "formation", native: bool = True) -> None:
         self.config = config
+        self.native = bool(native)
         self.dt = float(dt)
         self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
         self.stale = bool(stale_speed_term) and config.profile == "seed"
@@ -208,7 +225,7 @@ class FormationProblem(CheckedSolves):
             lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", int(gexpr.numel()))
             lag = lam_f * cost + ca.dot(lam_g, gexpr)
             hess = ca.hessian(lag, x)[0] + _GN_REGULARISATION * ca.SX.eye(2 * M)
-            opts["hess_lag"] = ca.Function(f"{name}_hess", [x, params, lam_f, lam_g], [ca.densify(hess)],
+            opts["hess_lag"] = ca.Function("formation_hess", [x, params, lam_f, lam_g], [ca.densify(hess)],
                                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         elif hess_mode == "gauss-newton":
             # Gauss–Newton Hessian 2JᵀJ of the cost plus the convex part of the speed terms' own
@@ -221,7 +238,7 @@ class FormationProblem(CheckedSolves):
             for v_k, gap in speed_gaps:
                 hess += 2.0 * w.rho * ca.fmax(gap, 0.0) * ca.hessian(v_k, x)[0]
             hess = lam_f * hess
-            opts["hess_lag"] = ca.Function(f"{name}_hess_gn", [x, params, lam_f, lam_g], [ca.densify(hess)],
+            opts["hess_lag"] = ca.Function("formation_hess_gn", [x, params, lam_f, lam_g], [ca.densify(hess)],
                                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         self.backend = cfg.solver.backend
         self.solver = ca.nlpsol(name, plugin, nlp, opts)
@@ -230,7 +247,9 @@ class FormationProblem(CheckedSolves):
             rescue_plugin, rescue_opts = cfg.solver.nlpsol_options(cfg.profile, "ipopt")
             self.rescue_solver = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
         self._g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
-        self._bind_solvers(bool(opts.get("error_on_fail")), lbg=self._lbg, ubg=self._ubg)
+        compiled = compile_sqp(nlp, opts, name) if self.native and plugin == "sqpmethod" else None
+        self.compiled = compiled is not None
+        self._bind_solvers(bool(opts.get("error_on_fail")), compiled, lbg=self._lbg, ubg=self._ubg)
         self._norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
         self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (3, m) column-major = rows of (m, 3)
 
@@ -250,16 +269,18 @@ class FormationProblem(CheckedSolves):
 
     def velocity_of(self, data: LocalData, z0: np.ndarray) -> np.ndarray:
         """Ṗ̃ = (−h + z)/g [m/s] for a node value ``z0`` (2,)."""
-        return (-data.h + np.asarray(z0, dtype=float)) / data.g
+        h, g = data.h, data.g
+        return np.array([(-float(h[0]) + float(z0[0])) / g, (-float(h[1]) + float(z0[1])) / g])
 
     # ------------------------------------------------------------------ solve
     def solve(self, data: LocalData) -> FormationSolution:
         """Solve the formation NLP for this step; never raises (failures fall back, see the class doc)."""
         p = self.parameters(data)
-        guess = self._z_guess.copy()
+        guess = self._z_guess
         if self.seed:
             # first-step trap (recipe §4): a zero norm argument at the guess makes IPOPT's first
             # derivative 0/0; start those nodes from a tiny non-zero guess instead.
+            guess = guess.copy()
             args = np.asarray(self._norm_args(guess.ravel(), p)).T  # (M, 2)
             zero = np.linalg.norm(args, axis=1) < 1e-12
             guess[zero] += self.config.seed_guess
@@ -279,14 +300,10 @@ class FormationProblem(CheckedSolves):
         self._plan_age = 0
         if self.seed:  # unshifted warm start (recipe §4 step 3)
             self._z_guess, self._lam_g, self._lam_x = z.copy(), lam_g, lam_x
-        else:
-            self._z_guess = np.vstack([z[1:], z[-1:]])
-            self._lam_x = np.concatenate([lam_x[2:], lam_x[-2:]])
-            if self._block is not None:
-                blocks = lam_g.reshape(self.M, self._block)
-                self._lam_g = np.vstack([blocks[1:], blocks[-1:]]).ravel()
-            else:
-                self._lam_g = lam_g
+        else:  # shifted by one node, the last node repeated (into arrays of their own)
+            self._z_guess = _shifted(z, 1, self._z_guess)
+            self._lam_x = _shifted(lam_x, 2, self._lam_x)
+            self._lam_g = lam_g if self._block is None else _shifted(lam_g, self._block, self._lam_g)
 
     def _fallback(self, data: LocalData, p: np.ndarray, status: str) -> FormationSolution:
         """Previous plan shifted if it still satisfies the constraints now, else brake (Ṗ̃⁰ = 0)."""

@@ -114,7 +114,7 @@ class RobotController:
         obstacles = np.column_stack([scenario.obstacle_array[:, :2], scenario.safe_radii]) \
             if scenario.obstacles else np.zeros((0, 3))
         self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
-                                          name=f"formation_{index}")
+                                          name=f"formation_{index}", native=native)
         self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_OFFSET, native=native)
         self.plant = plant
         # kinematic plant: the robot *is* its virtual unicycle, so the latter obeys the action bounds too
@@ -148,16 +148,17 @@ class RobotController:
     def act(self, obs: np.ndarray, inbox: dict[int, Message], step: int) -> np.ndarray:
         """One control step from the own observation and the in-neighbours' messages; returns (v, ω)."""
         t0 = time.perf_counter()
-        position = np.asarray(obs[_POS], dtype=float)
-        neighbours = [(self.weights[j], np.array(m.position), np.array(m.offset), np.array(m.velocity))
-                      for j, m in inbox.items() if j in self.weights]
+        weights = self.weights
+        neighbours = [(weights[j], m.position, m.offset, m.velocity) for j, m in inbox.items() if j in weights]
         leader_pos = leader_vel = None
+        gain = 0.0
         if self.leader_gain > 0 and obs[_LEADER_MASK] > 0:
-            leader_pos = position + np.asarray(obs[_LEADER_REL], dtype=float)
-            leader_vel = np.asarray(obs[_LEADER_VEL], dtype=float)
-        gain = self.leader_gain if leader_pos is not None else 0.0
-        data = consensus_terms(position, np.asarray(obs[_OFFSET], dtype=float), neighbours, gain, leader_pos,
-                               leader_vel)
+            rel = obs[_LEADER_REL]
+            leader_pos = (float(obs[0]) + float(rel[0]), float(obs[1]) + float(rel[1]))
+            leader_vel = obs[_LEADER_VEL]
+            gain = self.leader_gain
+        data = consensus_terms(obs[_POS], obs[_OFFSET], neighbours, gain, leader_pos, leader_vel)
+        position = data.position
         if data.g <= 0:  # nothing received: hold still
             sol = FormationSolution(np.zeros((self.formation.M, 2)), np.zeros(2), False, "no information", "brake")
         else:
@@ -182,10 +183,12 @@ class RobotController:
         elapsed = time.perf_counter() - t0
         st = self.stats
         st.times.append(elapsed)
+        statuses = st.statuses
         for layer, res in results:
             key = res.status if layer == "formation" else f"{layer}: {res.status}"
-            st.statuses[key] = st.statuses.get(key, 0) + 1
-            st.rescues += int(res.rescued)
+            statuses[key] = statuses.get(key, 0) + 1
+            if res.rescued:
+                st.rescues += 1
             if not res.success:
                 if st.failures == 0:
                     logger.warning("robot_%d, step %d: %s layer failed (%s); fallback %s (further failures "

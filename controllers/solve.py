@@ -71,6 +71,9 @@ class _BoundSolver:
     solve that returns succeeded without asking for its statistics.
     """
 
+    checked = False
+    """Whether a solve that returns is known to be finite and within 1e-6 of its bounds (never here)."""
+
     def __init__(self, solver: ca.Function, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray],
                  raises_on_fail: bool = False) -> None:
         self.name = solver.name()
@@ -95,10 +98,11 @@ class CheckedSolves:
     _lbg: np.ndarray
     _ubg: np.ndarray
 
-    def _bind_solvers(self, raises_on_fail: bool = False, **bounds: np.ndarray) -> None:
+    def _bind_solvers(self, raises_on_fail: bool = False, compiled: Any = None, **bounds: np.ndarray) -> None:
         """Bind ``solver`` (and, at its first use, ``rescue_solver``) to shared numpy buffers; write the
         constant bounds (``lbg=…``, ``lbx=…``; unset ``lbx``/``ubx`` are ∓inf). ``raises_on_fail``:
-        ``solver`` was built with ``error_on_fail`` (the rescue, IPOPT, never is)."""
+        ``solver`` was built with ``error_on_fail`` (the rescue, IPOPT, never is). ``compiled``: a
+        :class:`controllers.compiled.CompiledSQP` of the same solve, evaluated instead of ``solver``."""
         s = self.solver
         self._in = {n: np.zeros(s.nnz_in(n)) for n in s.name_in()}
         self._out = {n: np.zeros(s.nnz_out(n)) for n in s.name_out()}
@@ -106,7 +110,8 @@ class CheckedSolves:
         for k, v in bounds.items():
             self._in[k][:] = np.asarray(v, dtype=float).ravel()
         self._g_window = (self._lbg - 1e-6, self._ubg + 1e-6)
-        self._bound = _BoundSolver(s, self._in, self._out, raises_on_fail)
+        self._bound = compiled.bind(self._in, self._out) if compiled is not None else \
+            _BoundSolver(s, self._in, self._out, raises_on_fail)
         self._bound_rescue: _BoundSolver | None = None  # bound on first use (its memory is IPOPT's)
 
     def _within_bounds(self, gval: np.ndarray, tol: float = 1e-6) -> bool:
@@ -131,13 +136,15 @@ class CheckedSolves:
                 # error_on_fail: the solve failed (its status is in the statistics) or raised inside
                 status = str(solver.stats().get("return_status", "")) or f"exception: {exc}"
                 return Attempt(False, status, None, None, None, None)
+            out = self._out
+            x, g = out["x"].copy(), out["g"].copy()
+            if solver.checked:  # the evaluation itself verified convergence, finiteness and bounds
+                return Attempt(True, SUCCESS_STATUS, x, g, out["lam_x"].copy(), out["lam_g"].copy())
             if solver.raises_on_fail:
                 ok, status = True, SUCCESS_STATUS
             else:
                 stats = solver.stats()
                 ok, status = bool(stats.get("success", False)), str(stats.get("return_status", "unknown"))
-            out = self._out
-            x, g = out["x"].copy(), out["g"].copy()
             ok = ok and bool(np.isfinite(x).all()) and bool(np.isfinite(g).all())
             if ok and not self._within_bounds(g):
                 ok, status = False, status + " (constraint violation)"

@@ -19,8 +19,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -146,8 +145,7 @@ def one_step_prediction(prediction: str, params: RobotParams, dt: float, name: s
     return ca.Function(name, [x, u], [ode(x0=x, p=u)["xf"]], ["x", "u"], ["x_next"])
 
 
-@dataclass(frozen=True)
-class TrackingSolution:
+class TrackingSolution(NamedTuple):
     """Result of one tracking solve.
 
     Attributes

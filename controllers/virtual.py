@@ -40,29 +40,43 @@ class VirtualUnicycle:
         self.offset = float(offset)
         self._integrator = BatchIntegrator("kinematic", RobotParams(), self.dt, offset=self.offset,
                                            native=native, threads=1)
-        self.state = np.zeros(3)
+        self._x = np.zeros((1, 3))  # the state, stepped in place
+        self._u = np.zeros((1, 2))
+        self._step = self._integrator.bind(self._x, self._u, self._x)
+
+    @property
+    def state(self) -> np.ndarray:
+        """``[x, y, θ]`` of point C [m, m, rad] (3,), a view updated by every :meth:`step`."""
+        return self._x[0]
 
     def reset(self, pose: np.ndarray) -> None:
         """Start at ``pose`` ``[x, y, θ]`` (point C) [m, m, rad]."""
-        self.state = np.asarray(pose, dtype=float).reshape(3).copy()
+        self._x[0] = np.asarray(pose, dtype=float).reshape(3)
 
     def commands(self, velocity: np.ndarray) -> np.ndarray:
         """Unicycle commands ``[v, ω]`` [m/s, rad/s] that give point C the world velocity ``velocity`` (2,)."""
-        c, s = math.cos(self.state[2]), math.sin(self.state[2])
-        xd, yd = float(velocity[0]), float(velocity[1])
-        return np.array([c * xd + s * yd, (-s * xd + c * yd) / self.offset])
+        return np.array(self._commands(float(velocity[0]), float(velocity[1])))
+
+    def _commands(self, xd: float, yd: float) -> tuple[float, float]:
+        theta = float(self._x[0, 2])
+        c, s = math.cos(theta), math.sin(theta)
+        return c * xd + s * yd, (-s * xd + c * yd) / self.offset
 
     def step(self, velocity: np.ndarray, bound: np.ndarray | None = None) -> np.ndarray:
         """Drive the virtual unicycle with reference ``velocity`` (2,) for dt; returns the ``[v, ω]`` used.
 
         ``bound`` (2,): symmetric limits of (v, ω) — on the kinematic plant the robot's action bounds,
-        so that the virtual unicycle and the robot it commands stay identical.
+        so that the virtual unicycle and the robot it commands stay identical. Raises
+        ``FloatingPointError`` (state unchanged) when the commands are beyond the model's range.
         """
-        u = self.commands(velocity)
+        v, w = self._commands(float(velocity[0]), float(velocity[1]))
         if bound is not None:
-            u = np.clip(u, -bound, bound)
-        self.state = self._integrator.step(self.state[None, :], u[None, :])[0]
-        return u
+            bv, bw = float(bound[0]), float(bound[1])
+            v, w = min(max(v, -bv), bv), min(max(w, -bw), bw)
+        u = self._u[0]
+        u[0], u[1] = v, w
+        self._step()
+        return u.copy()
 
     def point_velocity(self, u: np.ndarray) -> np.ndarray:
         """World velocity (2,) of point C under commands ``u`` at the current heading [m/s]."""

@@ -285,6 +285,8 @@ int formation_env_batch(long long int n, const double* x, const double* u, doubl
 """
 
 
+_TOO_FAST = f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: its speed has left the model's range"
+
 PARALLEL_MIN_BATCH = 256
 """Smallest batch that is split over several threads by default."""
 
@@ -316,9 +318,19 @@ class _NativeStep:
     def __call__(self, x: np.ndarray, u: np.ndarray, dt: float, threads: int = 1) -> np.ndarray:
         out = np.empty_like(x)
         if self._fn(x.shape[0], x.ctypes.data, u.ctypes.data, out.ctypes.data, dt, threads):
-            raise FloatingPointError(f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: "
-                                     "its speed has left the model's range")
+            raise FloatingPointError(_TOO_FAST)
         return out
+
+    def bound(self, x: np.ndarray, u: np.ndarray, out: np.ndarray, dt: float) -> Callable[[], None]:
+        """A call that steps the rows of ``x`` under ``u`` into ``out`` (C-contiguous float64; one thread)."""
+        fn = self._fn
+        args = (ctypes.c_longlong(x.shape[0]), ctypes.c_void_p(x.ctypes.data), ctypes.c_void_p(u.ctypes.data),
+                ctypes.c_void_p(out.ctypes.data), ctypes.c_double(dt), ctypes.c_int(1))
+
+        def step() -> None:
+            if fn(*args):
+                raise FloatingPointError(_TOO_FAST)
+        return step
 
 
 @functools.lru_cache(maxsize=64)
@@ -385,8 +397,7 @@ class BatchIntegrator:
             return self._f(x, u, self.dt, threads)
         counts = substeps_for_state(self.plant, x, u, self.params, self.dt)
         if counts.max(initial=0) > MAX_SUBSTEPS:
-            raise FloatingPointError(f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: "
-                                     "its speed has left the model's range")
+            raise FloatingPointError(_TOO_FAST)
         out = np.empty_like(x)
         for count in np.unique(counts):
             rows = np.flatnonzero(counts == count)
@@ -394,6 +405,22 @@ class BatchIntegrator:
             res = f(ca.DM(x[rows].T), ca.DM(u[rows].T)).full()
             out[rows] = np.asarray(res).reshape(self.nx, rows.size).T
         return out
+
+    def bind(self, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> Callable[[], None]:
+        """A call without arguments that writes the step of ``x`` ``(n, nx)`` under ``u`` ``(n, 2)`` into
+        ``out`` ``(n, nx)``, for a caller that steps the same buffers many times (C-contiguous float64,
+        kept alive by the caller). Single-threaded; raises like :meth:`step`."""
+        for name, arr, shape in (("x", x, (x.shape[0], self.nx)), ("u", u, (x.shape[0], 2)),
+                                 ("out", out, (x.shape[0], self.nx))):
+            if arr.dtype != np.float64 or not arr.flags.c_contiguous or arr.shape != shape:
+                raise ValueError(f"{name} must be a C-contiguous float64 array of shape {shape}, got "
+                                 f"{arr.dtype} {arr.shape}")
+        if self._f is not None:
+            return self._f.bound(x, u, out, self.dt)
+
+        def step() -> None:
+            out[:] = self.step(x, u)
+        return step
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()

@@ -248,3 +248,28 @@ def test_inverse_dynamics_inverts_the_model():
         np.testing.assert_allclose(inverse_dynamics(x[3], x[4], acc[0], acc[1], P), u, atol=1e-12)
     v, w = 0.7, -1.3
     np.testing.assert_allclose(body_velocity(*wheel_speeds(v, w, P), P), (v, w), atol=1e-12)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bound_step_matches_step_in_place_and_refuses_bad_buffers(native):
+    rng = np.random.default_rng(8)
+    x = np.array([s for s, _ in _random_states(rng, 4)])
+    u = rng.uniform(-0.25, 0.25, (4, 2))
+    integ = BatchIntegrator("dynamic", P, 0.1, native=native)
+    expected = integ.step(x, u)
+    state, inputs = x.copy(), u.copy()
+    step = integ.bind(state, inputs, state)  # in place: the buffer is read before it is written
+    step()
+    np.testing.assert_array_equal(state, expected)
+    inputs[:] = 0.0
+    step()  # the bound call reads the buffers' current values
+    np.testing.assert_array_equal(state, integ.step(expected, np.zeros((4, 2))))
+    fast = np.array([[0.0, 0.0, 0.0, 5e4, -5e4]])
+    before = fast.copy()
+    with pytest.raises(FloatingPointError, match="left the model's range"):
+        integ.bind(fast, np.zeros((1, 2)), fast)()
+    np.testing.assert_array_equal(fast, before)
+    with pytest.raises(ValueError, match="u must be a C-contiguous float64 array of shape"):
+        integ.bind(state, np.zeros((4, 3)), state)
+    with pytest.raises(ValueError, match="x must be"):
+        integ.bind(state.astype(np.float32), inputs, state)

@@ -1,0 +1,121 @@
+"""The formation layer's compiled SQP (controllers.compiled) against CasADi's sqpmethod object."""
+
+import numpy as np
+import pytest
+
+import controllers.compiled as compiled_module
+import formation_env
+from controllers.config import NMPCConfig
+from controllers.formation import FormationProblem, LocalData
+from controllers.nmpc import ConsensusNMPC
+from formation_env.rollout import run_episode
+
+OBSTACLES = np.array([[3.0, 1.05, 0.1]])
+
+
+def _closed_loop_data(scenario: str, robot: int, max_cycles: int | None = None, **options) -> list[LocalData]:
+    """The LocalData robot ``robot`` solved for along a closed loop (corrected, fast)."""
+    sc = formation_env.make_scenario(scenario)
+    ctl = ConsensusNMPC(sc, **options)
+    seen: list[LocalData] = []
+    problem = ctl.controllers[robot].formation
+    solve = problem.solve
+
+    def spy(data):
+        seen.append(data)
+        return solve(data)
+
+    problem.solve = spy
+    run_episode(formation_env.parallel_env(scenario=sc, max_cycles=max_cycles), ctl, seed=0)
+    return seen, ctl.controllers[robot].formation
+
+
+@pytest.mark.parametrize("scenario,max_cycles,options", [
+    ("case3", None, {}),
+    ("case3", None, {"cbf": "horizon"}),
+    ("case3", 60, {"profile": "seed", "solver": "fast"}),
+    ("case1.2", 40, {"prediction": "rk4"}),
+])
+def test_compiled_sqp_gives_the_iterates_of_sqpmethod(scenario, max_cycles, options):
+    """Fed the same local data, a compiled and a CasADi-object formation problem keep the same plans,
+    warm starts and outcomes step after step (the generated SQP loop is CasADi's own; its second-order
+    correction is coded apart from the object's, so iterates may differ in the last digits: both stop
+    within the KKT tolerance 1e-8 of the same point)."""
+    seen, used = _closed_loop_data(scenario, 0, max_cycles, **options)
+    assert used.compiled
+    obstacles = used.obstacles
+    pair = [FormationProblem(used.config, obstacles, used.dt, used.stale, native=native) for native in (True, False)]
+    assert [p.compiled for p in pair] == [True, False]
+    assert len(seen) >= 40
+    for data in seen:
+        a, b = (p.solve(data) for p in pair)
+        assert (a.success, a.fallback, a.rescued) == (b.success, b.fallback, b.rescued)
+        np.testing.assert_allclose(a.z, b.z, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(a.velocity, b.velocity, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(pair[0]._lam_g, pair[1]._lam_g, rtol=1e-6, atol=1e-6)
+
+
+def test_compiled_sqp_reports_non_convergence_and_non_finite_results():
+    cfg = NMPCConfig.build("kinematic", rescue=False, solver_options={"max_iter": 0})
+    prob = FormationProblem(cfg, OBSTACLES, 0.05, stale_speed_term=False)
+    assert prob.compiled
+    data = LocalData(e=np.array([0.3, 0.0]), h=np.array([-2.0, 0.0]), g=2.0, position=np.array([2.0, 1.0]))
+    sol = prob.solve(data)
+    assert not sol.success and sol.fallback == "brake"
+    assert sol.status.startswith("Not_Converged (primal infeasibility")
+    np.testing.assert_array_equal(sol.velocity, np.zeros(2))
+    # NaN in the data: the solve must not pass as converged (fmax-based norms skip NaN)
+    prob = FormationProblem(NMPCConfig.build("kinematic", rescue=False), OBSTACLES, 0.05, stale_speed_term=False)
+    bad = data._replace(e=np.array([np.nan, 0.0]))
+    sol = prob.solve(bad)
+    assert not sol.success and sol.status == "Non_Finite_Result"
+    assert prob.solve(data).success  # and the problem is still usable
+
+
+def test_robots_share_one_library_and_keep_their_own_buffers():
+    sc = formation_env.make_scenario("case3")
+    ctl = ConsensusNMPC(sc)
+    libs = {c.formation._bound.path for c in ctl.controllers}
+    assert len(libs) == 1
+    a, b = (c.formation for c in ctl.controllers)
+    assert a._in["x0"].ctypes.data != b._in["x0"].ctypes.data
+
+
+def test_without_a_compiler_the_sqpmethod_object_is_used(monkeypatch, caplog):
+    def broken(*args, **kwargs):
+        raise RuntimeError("no C compiler found (set CC)")
+
+    monkeypatch.setattr(compiled_module, "compile_library", broken)
+    prob = FormationProblem(NMPCConfig.build("kinematic"), OBSTACLES, 0.05, stale_speed_term=False)
+    assert not prob.compiled
+    assert "could not compile the SQP solver" in caplog.text
+    data = LocalData(e=np.array([0.3, 0.0]), h=np.array([-2.0, 0.0]), g=2.0, position=np.array([2.0, 1.0]))
+    assert prob.solve(data).success
+
+
+def test_native_false_uses_no_compiled_code():
+    sc = formation_env.make_scenario("case3")
+    ctl = ConsensusNMPC(sc, native=False)
+    assert not any(c.formation.compiled for c in ctl.controllers)
+    assert not any(c.virtual._integrator.is_native for c in ctl.controllers)
+
+
+def test_controllers_in_threads_do_not_share_the_solver_scratch():
+    """Two teams solving at once in two threads get what each gets alone (the library's static SQP
+    scratch is used under the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    sc = formation_env.make_scenario("case3")
+
+    def episode(seed_offset: float) -> np.ndarray:
+        start = np.array(sc.initial_poses, dtype=float)
+        start[:, 1] += seed_offset
+        scn = sc.with_(initial_poses=start.tolist())
+        return run_episode(formation_env.parallel_env(scenario=scn), ConsensusNMPC(scn), seed=0).poses
+
+    offsets = (0.0, 0.03)
+    alone = [episode(o) for o in offsets]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        together = list(pool.map(episode, offsets))
+    for a, b in zip(alone, together):
+        np.testing.assert_array_equal(a, b)
