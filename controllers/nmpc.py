@@ -121,7 +121,7 @@ class RobotController:
         self._virtual_bound = scenario.bounds.action_high("kinematic") if plant == "kinematic" else None
         self.params = scenario.robot
         self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
-                                        name=f"tracking_{index}") if plant == "dynamic" else None
+                                        name=f"tracking_{index}", native=native) if plant == "dynamic" else None
         self._initial_broadcast = np.array(scenario.initial_broadcast_velocities[index], dtype=float)
         self.record = record
         self.reset()

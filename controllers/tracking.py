@@ -28,12 +28,14 @@ from formation_env.dynamics import (
     body_velocity,
     continuous_dynamics,
     discrete_step,
+    discrete_step_mx,
     inverse_dynamics,
     kinematic_rates,
 )
 from formation_env.params import RobotParams
 
 from .cbf import dtcbf_chain
+from .compiled import compile_sqp
 from .config import CVODES_OPTIONS, PREDICTIONS, NMPCConfig
 from .solve import CheckedSolves, dm_vector
 
@@ -190,20 +192,54 @@ class TrackingProblem(CheckedSolves):
     dt : control step [s]
     torque_bound : |τ| bound [N·m]
     name : solver name
+    native : evaluate the ``fast`` back-end's SQP as compiled C (:mod:`controllers.compiled`) when
+        the prediction is RK4 (CVODES cannot be generated)
     """
 
     def __init__(self, config: NMPCConfig, params: RobotParams, obstacles: np.ndarray, dt: float, torque_bound: float,
-                 name: str = "tracking") -> None:
+                 name: str = "tracking", native: bool = True) -> None:
         self.config, self.p, self.dt = config, params, float(dt)
         self.torque_bound = float(torque_bound)
         self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
         self.seed = config.profile == "seed"
-        w = config.tracking
-        self.N = N = w.horizon
-        m_obs = self.obstacles.shape[0]
+        self.N = N = config.tracking.horizon
         self.prediction = config.tracking_prediction
         # the CVODES integrator can only be called from MX graphs; RK4 keeps the (faster) SX graph
         sym = ca.MX if self.prediction == "cvodes" else ca.SX
+        nlp, hess, lbg, ubg = self._nlp(sym, one_step_prediction(self.prediction, params, dt, name=f"{name}_plant"))
+        plugin, opts = config.solver.nlpsol_options(config.profile)
+        self.backend = config.solver.backend
+        if plugin == "sqpmethod" and "max_iter" not in dict(config.solver.options):
+            opts["max_iter"] = TRACKING_SQP_MAX_ITER
+        if plugin == "sqpmethod":
+            opts["hess_lag"] = hess
+        self.solver = ca.nlpsol(name, plugin, nlp, opts)
+        self.rescue_solver = None
+        if self.backend == "fast" and config.solver.rescue:
+            rp, ro = config.solver.nlpsol_options(config.profile, "ipopt")
+            self.rescue_solver = ca.nlpsol(f"{name}_rescue", rp, nlp, ro)
+        compiled = None
+        if native and plugin == "sqpmethod" and self.prediction == "rk4":
+            # generated from the same NLP in MX with the RK4 sub-step as one called function: the
+            # unrolled SX graph would make C code that takes minutes to compile
+            mx_nlp, mx_hess, _, _ = self._nlp(ca.MX, discrete_step_mx("dynamic", params, dt))
+            compiled = compile_sqp(mx_nlp, {**opts, "hess_lag": mx_hess}, name)
+        self.compiled = compiled is not None
+        self._g_fun = ca.Function(f"{name}_g", [nlp["x"], nlp["p"]], [nlp["g"]])
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._lbx = np.r_[np.full(2 * N, -np.inf), 1e-9]
+        self._ubx = np.r_[np.full(2 * N, np.inf), 1.0 - 1e-9]
+        self._bind_solvers(bool(opts.get("error_on_fail")), compiled, lbg=self._lbg, ubg=self._ubg, lbx=self._lbx,
+                           ubx=self._ubx)
+        self.n_g = int(nlp["g"].numel())
+        self._obs_vec = self.obstacles.reshape(-1)
+        self.reset()
+
+    def _nlp(self, sym: Any, predict: ca.Function) -> tuple[dict[str, Any], ca.Function, list[float], list[float]]:
+        """The tracking NLP in ``sym`` (SX or MX) with the one-step plant prediction ``predict``:
+        ``({"x", "p", "f", "g"}, the QPs' Hessian function, lbg, ubg)``."""
+        params, dt, w, N = self.p, self.dt, self.config.tracking, self.N
+        m_obs = self.obstacles.shape[0]
         xi = sym.sym("xi", 2, N)
         gam = sym.sym("gamma")
         x, y_d, v_d, a_d = sym.sym("x", 5), sym.sym("y_d", 2), sym.sym("v_d", 2), sym.sym("a_d", 2)
@@ -223,41 +259,21 @@ class TrackingProblem(CheckedSolves):
         cost += w.beta * ca.bilin(pc, e_k, e_k) + 0.5 * w.zeta * (gam - w.gamma_bar) ** 2
         tau = ca.vertcat(*io_torque_expr(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], [a_d[0], a_d[1]],
                                          [xi[0, 0], xi[1, 0]], params))
-        x_next = one_step_prediction(self.prediction, params, dt, name=f"{name}_plant")(x, tau)
+        x_next = predict(x, tau)
         g, lbg, ubg = [tau], [-self.torque_bound] * 2, [self.torque_bound] * 2
-        ns = config.cbf_substeps
-        conds = dtcbf_chain(x[:2], x_next[:2], obs, m_obs, ns, gam)
+        conds = dtcbf_chain(x[:2], x_next[:2], obs, m_obs, self.config.cbf_substeps, gam)
         g += conds
         lbg += [0.0] * len(conds)
         ubg += [ca.inf] * len(conds)
         z = ca.vertcat(ca.vec(xi), gam)
         gexpr = ca.vertcat(*g)
-        nlp = {"x": z, "p": par, "f": cost, "g": gexpr}
-        plugin, opts = config.solver.nlpsol_options(config.profile)
-        self.backend = config.solver.backend
-        if plugin == "sqpmethod" and "max_iter" not in dict(config.solver.options):
-            opts["max_iter"] = TRACKING_SQP_MAX_ITER
-        if plugin == "sqpmethod":
-            # the cost is quadratic in (Ξ, γ): its exact Hessian (constant, PSD) without the constraints'
-            # curvature keeps every QP convex
-            lam_f, lam_g = sym.sym("lam_f"), sym.sym("lam_g", int(gexpr.numel()))
-            hess = lam_f * (ca.hessian(cost, z)[0] + 1e-8 * sym.eye(2 * N + 1))
-            opts["hess_lag"] = ca.Function(f"{name}_hess", [z, par, lam_f, lam_g], [ca.densify(hess)],
-                                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
-        self.solver = ca.nlpsol(name, plugin, nlp, opts)
-        self.rescue_solver = None
-        if self.backend == "fast" and config.solver.rescue:
-            rp, ro = config.solver.nlpsol_options(config.profile, "ipopt")
-            self.rescue_solver = ca.nlpsol(f"{name}_rescue", rp, nlp, ro)
-        self._g_fun = ca.Function(f"{name}_g", [z, par], [gexpr])
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._lbx = np.r_[np.full(2 * N, -np.inf), 1e-9]
-        self._ubx = np.r_[np.full(2 * N, np.inf), 1.0 - 1e-9]
-        self._bind_solvers(bool(opts.get("error_on_fail")), lbg=self._lbg, ubg=self._ubg, lbx=self._lbx,
-                           ubx=self._ubx)
-        self.n_g = int(gexpr.numel())
-        self._obs_vec = self.obstacles.reshape(-1)
-        self.reset()
+        # the cost is quadratic in (Ξ, γ): its exact Hessian (constant, PSD) without the constraints'
+        # curvature keeps every QP convex (used by the sqpmethod back-end)
+        lam_f, lam_g = sym.sym("lam_f"), sym.sym("lam_g", int(gexpr.numel()))
+        hess = lam_f * (ca.hessian(cost, z)[0] + 1e-8 * sym.eye(2 * N + 1))
+        hess_fn = ca.Function("tracking_hess", [z, par, lam_f, lam_g], [ca.densify(hess)],
+                              ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        return {"x": z, "p": par, "f": cost, "g": gexpr}, hess_fn, lbg, ubg
 
     def reset(self) -> None:
         """Forget warm starts (start of an episode): first guess Ξ = 0, γ = 0.5."""

@@ -233,6 +233,23 @@ def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: i
     return ca.Function(f"{plant}_step", [x, u], [out], ["x", "u"], ["x_next"])
 
 
+def discrete_step_mx(plant: str, params: RobotParams | None, dt: float, substeps: int | None = None,
+                     offset: float | None = None) -> ca.Function:
+    """:func:`discrete_step` as an MX function that calls one SX RK4 sub-step ``substeps`` times: the
+    same arithmetic, but an NLP built on it keeps one sub-step (and its derivatives) in its graph and
+    in its generated C code instead of ``substeps`` unrolled copies."""
+    check_plant(plant)
+    p = params or RobotParams()
+    n = substeps or substeps_for(dt)
+    lift, substep, unlift, _ = _native_parts(plant, p, _offset_for(plant, p, offset))
+    x = ca.MX.sym("x", _STATE_DIM[plant])
+    u = ca.MX.sym("u", 2)
+    z = lift(x)
+    for _ in range(n):
+        z = substep(z, u, dt / n)
+    return ca.Function(f"{plant}_step_mx", [x, u], [unlift(z)], ["x", "u"], ["x_next"])
+
+
 def _native_parts(plant: str, p: RobotParams, offset: float) -> list[ca.Function]:
     """CasADi functions compiled into the simulator: lift, one RK4 sub-step, unlift, stiffness."""
     nx = _STATE_DIM[plant]

@@ -8,6 +8,7 @@ import formation_env
 from controllers.config import NMPCConfig
 from controllers.formation import FormationProblem, LocalData
 from controllers.nmpc import ConsensusNMPC
+from controllers.tracking import TrackingProblem
 from formation_env.rollout import run_episode
 
 OBSTACLES = np.array([[3.0, 1.05, 0.1]])
@@ -55,6 +56,36 @@ def test_compiled_sqp_gives_the_iterates_of_sqpmethod(scenario, max_cycles, opti
         np.testing.assert_allclose(pair[0]._lam_g, pair[1]._lam_g, rtol=1e-6, atol=1e-6)
 
 
+def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod():
+    """The tracking SQP is generated from the same NLP written in MX (one RK4 sub-step called 25
+    times instead of 25 unrolled copies): fed the same states and references along a closed loop of
+    case 1.2, it gives the object's torques and outcomes."""
+    sc = formation_env.make_scenario("case1.2")
+    ctl = ConsensusNMPC(sc)
+    used = ctl.controllers[0].tracking
+    assert used.compiled
+    seen = []
+    solve = used.solve
+
+    def spy(*args):
+        seen.append(tuple(np.array(a, dtype=float) for a in args))
+        return solve(*args)
+
+    used.solve = spy
+    run_episode(formation_env.parallel_env(scenario=sc, max_cycles=150), ctl, seed=0)
+    pair = [TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, native=native)
+            for native in (True, False)]
+    assert [p.compiled for p in pair] == [True, False]
+    for args in seen:
+        a, b = (p.solve(*args) for p in pair)
+        assert (a.success, a.fallback, a.rescued) == (b.success, b.fallback, b.rescued)
+        np.testing.assert_allclose(a.torque, b.torque, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.xi, b.xi, rtol=0, atol=1e-7)
+    # CVODES inside the NLP cannot be generated: the object is used
+    cvodes = NMPCConfig.build("dynamic", prediction="cvodes")
+    assert not TrackingProblem(cvodes, sc.robot, used.obstacles, sc.dt, sc.bounds.torque).compiled
+
+
 def test_compiled_sqp_reports_non_convergence_and_non_finite_results():
     cfg = NMPCConfig.build("kinematic", rescue=False, solver_options={"max_iter": 0})
     prob = FormationProblem(cfg, OBSTACLES, 0.05, stale_speed_term=False)
@@ -97,6 +128,8 @@ def test_native_false_uses_no_compiled_code():
     sc = formation_env.make_scenario("case3")
     ctl = ConsensusNMPC(sc, native=False)
     assert not any(c.formation.compiled for c in ctl.controllers)
+    dyn = ConsensusNMPC("case1.1", native=False)
+    assert not any(c.tracking.compiled or c.formation.compiled for c in dyn.controllers)
     assert not any(c.virtual._integrator.is_native for c in ctl.controllers)
 
 
