@@ -144,8 +144,8 @@ class FormationProblem(CheckedSolves):
     dt : control step [s]
     stale_speed_term : v⁰ in every speed term (seed case-3 bug)
     name : solver name (for logs)
-    native : evaluate the ``fast`` back-end's SQP as compiled C (:mod:`controllers.compiled`; the same
-        iterates as CasADi's ``sqpmethod``, which is used when no C compiler works)
+    native : evaluate the ``fast`` back-end's SQP as compiled C (:mod:`controllers.compiled`; the
+        algorithm of CasADi's ``sqpmethod`` object, which is used when no C compiler works)
     """
 
     def __init__(self, config: NMPCConfig, obstacles: np.ndarray, dt: float, stale_speed_term: bool,
