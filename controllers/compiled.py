@@ -4,7 +4,8 @@ CasADi generates C for the whole SQP solve of an NLP (its functions, derivatives
 the SQP loop): the same algorithm and, on this machine, the same numbers as the ``sqpmethod``
 object, without its per-call and per-iteration bookkeeping (≈ 30 % less time per formation solve).
 The library is compiled with :func:`formation_env.native.compile_library` (cached on disk, keyed
-by the source), and robots whose problems are the same share it: the source does not name the robot.
+by the source); problems with the same key (:func:`compile_sqp`) are generated and loaded once per
+process, so the robots of a team share one library, each with its own buffers.
 
 The generated SQP loop does not report why it stopped, so the compiled function also evaluates the
 solver's own convergence test at the point it returns: primal infeasibility
@@ -23,8 +24,10 @@ own work arrays.
 from __future__ import annotations
 
 import ctypes
+import functools
 import logging
 import math
+from collections.abc import Callable, Hashable
 from typing import Any
 
 import casadi as ca
@@ -65,9 +68,10 @@ class _BoundCompiled:
 
     raises_on_fail = True
 
-    def __init__(self, sqp: CompiledSQP, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> None:
-        self.name = sqp.name
-        self.path = sqp.path
+    def __init__(self, sqp: CompiledSQP, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray],
+                 name: str) -> None:
+        self.name = name
+        self.sqp = sqp
         self._tol = (sqp.tol_pr, sqp.tol_du)
         # a converged solve is then finite and within 1e-6 of its bounds (what CheckedSolves checks)
         self.checked = sqp.tol_pr <= 1e-6
@@ -115,11 +119,9 @@ class CompiledSQP:
     nlp : ``{"x", "p", "f", "g"}`` expressions (SX or MX without calls that cannot be generated)
     opts : the ``sqpmethod`` options (any function in them, e.g. ``hess_lag``, must not name the robot
         if robots are to share the library)
-    name : name used in logs and statuses
     """
 
-    def __init__(self, nlp: dict[str, Any], opts: dict[str, Any], name: str = _NAME) -> None:
-        self.name = name
+    def __init__(self, nlp: dict[str, Any], opts: dict[str, Any]) -> None:
         self.tol_pr = float(opts.get("tol_pr", 1e-6))
         self.tol_du = float(opts.get("tol_du", 1e-6))
         solver = ca.nlpsol("sqp", "sqpmethod", nlp, opts)
@@ -141,15 +143,47 @@ class CompiledSQP:
         self.function = fn
         self.work = (wrapper.sz_arg(), wrapper.sz_res(), wrapper.sz_iw(), wrapper.sz_w())
 
-    def bind(self, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> _BoundCompiled:
-        """An evaluator on the solver-shaped buffers ``inputs`` (x0, p, lbx, …) and ``outputs`` (x, g, …)."""
-        return _BoundCompiled(self, inputs, outputs)
+    def bind(self, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray],
+             name: str = _NAME) -> _BoundCompiled:
+        """An evaluator on the solver-shaped buffers ``inputs`` (x0, p, lbx, …) and ``outputs`` (x, g, …);
+        ``name`` is used in logs."""
+        return _BoundCompiled(self, inputs, outputs, name)
 
 
-def compile_sqp(nlp: dict[str, Any], opts: dict[str, Any], name: str) -> CompiledSQP | None:
-    """A :class:`CompiledSQP`, or None (logged once per call) when it cannot be generated or built."""
+class _Problem:
+    """A problem to compile, equal to another when their keys are (what the memo compares)."""
+
+    def __init__(self, key: Hashable, build: Callable[[], tuple[dict[str, Any], dict[str, Any]]]) -> None:
+        self.key, self.build = key, build
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Problem) and other.key == self.key
+
+
+def _build(problem: _Problem) -> CompiledSQP | None:
     try:
-        return CompiledSQP(nlp, opts, name)
+        return CompiledSQP(*problem.build())
     except (RuntimeError, OSError) as exc:
-        logger.warning("%s: could not compile the SQP solver (%s); using CasADi's sqpmethod", name, exc)
+        logger.warning("could not compile the SQP solver (%s); using CasADi's sqpmethod", exc)
         return None
+
+
+_shared = functools.lru_cache(maxsize=64)(_build)
+"""Memoised :func:`_build`: the robots of a team (and later teams) with the same problem share one."""
+
+
+def compile_sqp(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]], key: Hashable | None = None,
+                ) -> CompiledSQP | None:
+    """The :class:`CompiledSQP` of the ``(nlp, opts)`` that ``build()`` returns, or None (logged) when
+    it cannot be generated or built. ``key``: everything the problem depends on, hashable; problems
+    with equal keys are generated and loaded once per process (an unhashable or None key: every call
+    generates its code again, and the disk cache still avoids the compile)."""
+    problem = _Problem(key, build)
+    try:
+        hash(key)
+    except TypeError:
+        key = None
+    return _build(problem) if key is None else _shared(problem)

@@ -247,7 +247,9 @@ class FormationProblem(CheckedSolves):
             rescue_plugin, rescue_opts = cfg.solver.nlpsol_options(cfg.profile, "ipopt")
             self.rescue_solver = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
         self._g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
-        compiled = compile_sqp(nlp, opts, name) if self.native and plugin == "sqpmethod" else None
+        compiled = None
+        if self.native and plugin == "sqpmethod":  # the NLP is a function of these alone
+            compiled = compile_sqp(lambda: (nlp, opts), ("formation", cfg, m_obs, dt, self.stale))
         self.compiled = compiled is not None
         self._bind_solvers(bool(opts.get("error_on_fail")), compiled, lbg=self._lbg, ubg=self._ubg)
         self._norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])

@@ -110,7 +110,7 @@ class CheckedSolves:
         for k, v in bounds.items():
             self._in[k][:] = np.asarray(v, dtype=float).ravel()
         self._g_window = (self._lbg - 1e-6, self._ubg + 1e-6)
-        self._bound = compiled.bind(self._in, self._out) if compiled is not None else \
+        self._bound = compiled.bind(self._in, self._out, s.name()) if compiled is not None else \
             _BoundSolver(s, self._in, self._out, raises_on_fail)
         self._bound_rescue: _BoundSolver | None = None  # bound on first use (its memory is IPOPT's)
 

@@ -222,8 +222,13 @@ class TrackingProblem(CheckedSolves):
         if native and plugin == "sqpmethod" and self.prediction == "rk4":
             # generated from the same NLP in MX with the RK4 sub-step as one called function: the
             # unrolled SX graph would make C code that takes minutes to compile
-            mx_nlp, mx_hess, _, _ = self._nlp(ca.MX, discrete_step_mx("dynamic", params, dt))
-            compiled = compile_sqp(mx_nlp, {**opts, "hess_lag": mx_hess}, name)
+            def build() -> tuple[dict[str, Any], dict[str, Any]]:
+                mx_nlp, mx_hess, _, _ = self._nlp(ca.MX, discrete_step_mx("dynamic", params, dt))
+                return mx_nlp, {**opts, "hess_lag": mx_hess}
+
+            # the NLP is a function of these alone
+            compiled = compile_sqp(build, ("tracking", config, params, self.obstacles.shape[0], self.dt,
+                                           self.torque_bound))
         self.compiled = compiled is not None
         self._g_fun = ca.Function(f"{name}_g", [nlp["x"], nlp["p"]], [nlp["g"]])
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)

@@ -106,8 +106,10 @@ def test_compiled_sqp_reports_non_convergence_and_non_finite_results():
 def test_robots_share_one_library_and_keep_their_own_buffers():
     sc = formation_env.make_scenario("case3")
     ctl = ConsensusNMPC(sc)
-    libs = {c.formation._bound.path for c in ctl.controllers}
-    assert len(libs) == 1
+    shared = {id(c.formation._bound.sqp) for c in ctl.controllers}
+    assert len(shared) == 1  # generated and loaded once
+    assert ConsensusNMPC(sc).controllers[0].formation._bound.sqp is ctl.controllers[0].formation._bound.sqp
+    assert {c.formation._bound.name for c in ctl.controllers} == {"formation_0", "formation_1"}
     a, b = (c.formation for c in ctl.controllers)
     assert a._in["x0"].ctypes.data != b._in["x0"].ctypes.data
 
@@ -117,7 +119,11 @@ def test_without_a_compiler_the_sqpmethod_object_is_used(monkeypatch, caplog):
         raise RuntimeError("no C compiler found (set CC)")
 
     monkeypatch.setattr(compiled_module, "compile_library", broken)
-    prob = FormationProblem(NMPCConfig.build("kinematic"), OBSTACLES, 0.05, stale_speed_term=False)
+    compiled_module._shared.cache_clear()  # problems compiled by earlier tests are memoised
+    try:
+        prob = FormationProblem(NMPCConfig.build("kinematic"), OBSTACLES, 0.05, stale_speed_term=False)
+    finally:
+        compiled_module._shared.cache_clear()  # do not leave the failure memoised for later tests
     assert not prob.compiled
     assert "could not compile the SQP solver" in caplog.text
     data = LocalData(e=np.array([0.3, 0.0]), h=np.array([-2.0, 0.0]), g=2.0, position=np.array([2.0, 1.0]))
