@@ -105,6 +105,7 @@ class DLPCController:
         # observation columns of Δ_j − Δ_i of each model slot (negated into d = Δ_i − Δ_j; 0 if empty)
         cols = OWN + LEADER + SLOT * order[..., None] + np.array([6, 7])
         self._slot_cols = cols.reshape(n, -1)
+        self._slot_rows = np.arange(n)[:, None]  # with _slot_cols: fancy indexing, cheaper than take_along_axis
         self._slot_sign = -np.repeat(valid[rows, order].astype(float), 2, axis=1)
         self._pinned = sc.b > 0
         self._relay_nbr, self._relay_mask = nbr, mask
@@ -170,35 +171,44 @@ class DLPCController:
         lb = obs[:, OWN:OWN + LEADER]
         d = np.zeros((n, 2 * self.k_model))
         if self.k_obs:  # Δ_i − Δ_j of each model slot, read from the neighbour slots
-            d[:, :2 * self.k_obs] = np.take_along_axis(obs, self._slot_cols, 1) * self._slot_sign
+            d[:, :2 * self.k_obs] = obs[self._slot_rows, self._slot_cols] * self._slot_sign
         ob = obs[:, need:].reshape(n, m, OBST)
         obstacles = np.concatenate([pos[:, None, :] + ob[..., 1:3], ob[..., 3:4]], axis=-1)
         # leader: pinned robots measure it, the others relay their in-neighbours' estimates
+        # (columns written into fresh arrays: np.column_stack costs ≈ 3 µs a call on small teams)
         th_l = np.arctan2(lb[:, 5], lb[:, 4])
-        est = np.column_stack([th_l, lb[:, 6] * np.cos(th_l) + lb[:, 7] * np.sin(th_l), lb[:, 8]])
+        est = np.empty((n, 3))
+        est[:, 0] = th_l
+        est[:, 1] = lb[:, 6] * np.cos(th_l) + lb[:, 7] * np.sin(th_l)
+        est[:, 2] = lb[:, 8]
         pinned = self._pinned
         if not pinned.all():
+            relay = np.empty((n, 3))
             if self._leader_est is None:
-                relay = np.column_stack([th, v, np.zeros(n)])
+                relay[:, 0], relay[:, 1], relay[:, 2] = th, v, 0.0
             else:
                 prev, nbr, mk = self._leader_est, self._relay_nbr, self._relay_mask
                 cnt = np.maximum(mk.sum(1), 1)
-                relay = np.column_stack([
-                    np.arctan2((np.sin(prev[nbr, 0]) * mk).sum(1), (np.cos(prev[nbr, 0]) * mk).sum(1)),
-                    (prev[nbr, 1] * mk).sum(1) / cnt, (prev[nbr, 2] * mk).sum(1) / cnt])
+                relay[:, 0] = np.arctan2((np.sin(prev[nbr, 0]) * mk).sum(1), (np.cos(prev[nbr, 0]) * mk).sum(1))
+                relay[:, 1] = (prev[nbr, 1] * mk).sum(1) / cnt
+                relay[:, 2] = (prev[nbr, 2] * mk).sum(1) / cnt
                 lonely = mk.sum(1) == 0
                 relay[lonely] = prev[lonely]
             est = np.where(pinned[:, None], est, relay)
         self._leader_est = est
-        L = np.column_stack([np.where(pinned[:, None], pos + lb[:, 2:4], pos), est[:, :2]])
-        UL = np.column_stack([np.zeros(n), est[:, 2]])
+        L = np.empty((n, 4))
+        L[:, :2] = np.where(pinned[:, None], pos + lb[:, 2:4], pos)
+        L[:, 2:] = est[:, :2]
+        UL = np.zeros((n, 2))
+        UL[:, 1] = est[:, 2]
         if self.plant == "kinematic":
             if self._speed is None:
                 self._speed = v.copy()
             speed = self._speed
         else:
             speed = v
-        X = np.column_stack([pos, th, speed])
+        X = np.empty((n, 4))
+        X[:, :2], X[:, 2], X[:, 3] = pos, th, speed
         return obs, X, L, UL, d.reshape(n, self.k_model, 2), obs[:, 6:8], obstacles, ob[..., 0], v, om
 
     # ------------------------------------------------------------------ acting

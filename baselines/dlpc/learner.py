@@ -591,7 +591,8 @@ class TeamLearner:
         mon = bound.mon
         mx = mon.max(0)
         self._last_raw = (float(mx[0]), float(mx[1]), int(round(float(mon[:, 4].sum()))))
-        return float(mx[2]), float(mx[3]), float(bound.cost.mean()), bound.failed > 0.5, torch.from_numpy(bound.u0.copy())
+        cost = float(bound.cost.sum()) / self.n  # the mean (np.mean costs ≈ 4 µs on small teams)
+        return float(mx[2]), float(mx[3]), cost, bound.failed > 0.5, torch.from_numpy(bound.u0.copy())
 
     def _sweep(self, X0, L0, UL, d, delta, obstacles, omask):
         kern = self._kernel(obstacles.shape[1])
