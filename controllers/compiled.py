@@ -33,6 +33,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from formation_env.casadi_lock import serialised
 from formation_env.native import compile_library
 
 from .solve import SUCCESS_STATUS
@@ -175,6 +176,7 @@ _shared = functools.lru_cache(maxsize=64)(_build)
 """Memoised :func:`_build`: the robots of a team (and later teams) with the same problem share one."""
 
 
+@serialised
 def compile_sqp(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]], key: Hashable | None = None,
                 ) -> CompiledSQP | None:
     """The :class:`CompiledSQP` of the ``(nlp, opts)`` that ``build()`` returns, or None (logged) when

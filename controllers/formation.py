@@ -28,6 +28,8 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
+from formation_env.casadi_lock import serialised
+
 from .cbf import dtcbf_chain
 from .compiled import compile_sqp
 from .config import NMPCConfig
@@ -148,6 +150,7 @@ class FormationProblem(CheckedSolves):
         algorithm of CasADi's ``sqpmethod`` object, which is used when no C compiler works)
     """
 
+    @serialised
     def __init__(self, config: NMPCConfig, obstacles: np.ndarray, dt: float, stale_speed_term: bool,
                  name: str = "formation", native: bool = True) -> None:
         self.config = config

@@ -23,6 +23,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from formation_env.casadi_lock import serialised
 from formation_env.dynamics import wheel_speeds
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
@@ -225,6 +226,7 @@ class ConsensusNMPC:
     ``(2,)`` arrays keyed by agent.
     """
 
+    @serialised  # CasADi's symbolic layer is not thread-safe (formation_env.casadi_lock)
     def __init__(self, scenario: str | Path | Scenario, profile: str = "corrected", solver: str = "fast",
                  plant: str | None = None, native: bool = True, record: bool = False, **options: Any) -> None:
         self.scenario = resolve_scenario(scenario)

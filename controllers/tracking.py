@@ -32,6 +32,7 @@ from formation_env.dynamics import (
     inverse_dynamics,
     kinematic_rates,
 )
+from formation_env.casadi_lock import serialised
 from formation_env.params import RobotParams
 
 from .cbf import dtcbf_chain
@@ -126,6 +127,7 @@ def io_torque_expr(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], 
     return inverse_dynamics(phr, phl, n0, n1, p)
 
 
+@serialised
 def one_step_prediction(prediction: str, params: RobotParams, dt: float, name: str = "plant_step") -> ca.Function:
     """``F(x, u) -> x⁺``: the dynamic plant's state (5,) after ``dt`` [s] with the torques ``u`` (2,) [N·m]
     held (ZOH).
@@ -184,6 +186,14 @@ class TrackingProblem(CheckedSolves):
     Ξ = 0, γ = 0.5. The ``fast`` back-end stops SQP after :data:`TRACKING_SQP_MAX_ITER` iterations
     (then the IPOPT rescue).
 
+    Condensed form (``condensed``, the ``fast`` back-end's default): only ξ⁰ and γ enter the
+    constraints, and the cost is an unconstrained convex quadratic in ξ¹ … ξ^{N−1} (R_c ≻ 0). Those
+    are eliminated exactly: with the cost ½vᵀWv in v = [η⁰; ξ⁰; ξ¹ … ξ^{N−1}] (W constant), the
+    minimiser over the rest is ``K [η⁰; ξ⁰]`` with K = −W_rr⁻¹W_r0, and the NLP keeps the variables
+    (ξ⁰, γ) with the cost ½[η⁰; ξ⁰]ᵀ(W_00 − W_0r W_rr⁻¹ W_r0)[η⁰; ξ⁰] + ½ζ(γ − γ̄)², the same
+    constraints and the same optimum (each QP is 3 variables instead of 2N + 1). The whole plan Ξ is
+    recovered from K. Tested against the full NLP.
+
     Parameters
     ----------
     config : controller configuration (profile, solver, ``tracking`` weights, ``cbf_substeps``)
@@ -194,16 +204,23 @@ class TrackingProblem(CheckedSolves):
     name : solver name
     native : evaluate the ``fast`` back-end's SQP as compiled C (:mod:`controllers.compiled`) when
         the prediction is RK4 (CVODES cannot be generated)
+    condensed : solve the condensed NLP in (ξ⁰, γ) (see above); None: for the ``fast`` back-end only
+        (IPOPT solves the NLP as published)
     """
 
+    @serialised
     def __init__(self, config: NMPCConfig, params: RobotParams, obstacles: np.ndarray, dt: float, torque_bound: float,
-                 name: str = "tracking", native: bool = True) -> None:
+                 name: str = "tracking", native: bool = True, condensed: bool | None = None) -> None:
         self.config, self.p, self.dt = config, params, float(dt)
         self.torque_bound = float(torque_bound)
         self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
         self.seed = config.profile == "seed"
         self.N = N = config.tracking.horizon
         self.prediction = config.tracking_prediction
+        self.condensed = config.solver.backend == "fast" if condensed is None else bool(condensed)
+        # decision vector: [vec(Ξ), γ] (2N + 1), or [ξ⁰, γ] (3) condensed
+        self.n_z = 3 if self.condensed else 2 * N + 1
+        self._reduced_hessian, self._plan_gain = _condensation(config.tracking, self.dt)
         # the CVODES integrator can only be called from MX graphs; RK4 keeps the (faster) SX graph
         sym = ca.MX if self.prediction == "cvodes" else ca.SX
         nlp, hess, lbg, ubg = self._nlp(sym, one_step_prediction(self.prediction, params, dt, name=f"{name}_plant"))
@@ -228,12 +245,12 @@ class TrackingProblem(CheckedSolves):
 
             # the NLP is a function of these alone
             compiled = compile_sqp(build, ("tracking", config, params, self.obstacles.shape[0], self.dt,
-                                           self.torque_bound))
+                                           self.torque_bound, self.condensed))
         self.compiled = compiled is not None
         self._g_fun = ca.Function(f"{name}_g", [nlp["x"], nlp["p"]], [nlp["g"]])
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._lbx = np.r_[np.full(2 * N, -np.inf), 1e-9]
-        self._ubx = np.r_[np.full(2 * N, np.inf), 1.0 - 1e-9]
+        self._lbx = np.r_[np.full(self.n_z - 1, -np.inf), 1e-9]
+        self._ubx = np.r_[np.full(self.n_z - 1, np.inf), 1.0 - 1e-9]
         self._bind_solvers(bool(opts.get("error_on_fail")), compiled, lbg=self._lbg, ubg=self._ubg, lbx=self._lbx,
                            ubx=self._ubx)
         self.n_g = int(nlp["g"].numel())
@@ -245,23 +262,19 @@ class TrackingProblem(CheckedSolves):
         ``({"x", "p", "f", "g"}, the QPs' Hessian function, lbg, ubg)``."""
         params, dt, w, N = self.p, self.dt, self.config.tracking, self.N
         m_obs = self.obstacles.shape[0]
-        xi = sym.sym("xi", 2, N)
+        xi = sym.sym("xi", 2, 1 if self.condensed else N)
         gam = sym.sym("gamma")
         x, y_d, v_d, a_d = sym.sym("x", 5), sym.sym("y_d", 2), sym.sym("v_d", 2), sym.sym("a_d", 2)
         obs = sym.sym("obs", 3, m_obs)
         par = ca.vertcat(x, y_d, v_d, a_d, ca.vec(obs))
         xs = [x[i] for i in range(5)]
         eta = ca.vertcat(*_tracking_state_terms(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], params, ca.cos, ca.sin))
-        ad = np.block([[np.eye(2), dt * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
-        bd = np.vstack([0.5 * dt * dt * np.eye(2), dt * np.eye(2)])
-        q, r, pc = ca.DM(np.array(w.Q_c)), ca.DM(np.array(w.R_c)), ca.DM(w.P_c)
-        cost = 0
-        e_k = eta
-        for k in range(N):
-            cost += ca.bilin(q, e_k, e_k)
-            e_k = ca.mtimes(ca.DM(ad), e_k) + ca.mtimes(ca.DM(bd), xi[:, k])
-            cost += 0.5 * ca.bilin(r, xi[:, k], xi[:, k])
-        cost += w.beta * ca.bilin(pc, e_k, e_k) + 0.5 * w.zeta * (gam - w.gamma_bar) ** 2
+        gamma_cost = 0.5 * w.zeta * (gam - w.gamma_bar) ** 2
+        if self.condensed:
+            head = ca.vertcat(eta, xi)
+            cost = 0.5 * ca.bilin(ca.DM(self._reduced_hessian), head, head) + gamma_cost
+        else:
+            cost = _horizon_cost(w, dt, eta, xi, gamma_cost)
         tau = ca.vertcat(*io_torque_expr(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], [a_d[0], a_d[1]],
                                          [xi[0, 0], xi[1, 0]], params))
         x_next = predict(x, tau)
@@ -275,18 +288,31 @@ class TrackingProblem(CheckedSolves):
         # the cost is quadratic in (Ξ, γ): its exact Hessian (constant, PSD) without the constraints'
         # curvature keeps every QP convex (used by the sqpmethod back-end)
         lam_f, lam_g = sym.sym("lam_f"), sym.sym("lam_g", int(gexpr.numel()))
-        hess = lam_f * (ca.hessian(cost, z)[0] + 1e-8 * sym.eye(2 * N + 1))
+        hess = lam_f * (ca.hessian(cost, z)[0] + 1e-8 * sym.eye(self.n_z))
         hess_fn = ca.Function("tracking_hess", [z, par, lam_f, lam_g], [ca.densify(hess)],
                               ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         return {"x": z, "p": par, "f": cost, "g": gexpr}, hess_fn, lbg, ubg
 
     def reset(self) -> None:
         """Forget warm starts (start of an episode): first guess Ξ = 0, γ = 0.5."""
-        self._guess = np.r_[np.zeros(2 * self.N), 0.5]
+        self._guess = np.r_[np.zeros(self.n_z - 1), 0.5]
         self._lam_g = np.zeros(self.n_g)
-        self._lam_x = np.zeros(2 * self.N + 1)
-        self._last: np.ndarray | None = None
+        self._lam_x = np.zeros(self.n_z)
+        self._last: np.ndarray | None = None  # the last plan [vec(Ξ), γ] (2N + 1)
         self._age = 0
+
+    def _decision(self, plan: np.ndarray) -> np.ndarray:
+        """The NLP's decision vector for a whole plan ``[vec(Ξ), γ]`` (2N + 1,)."""
+        return np.array([plan[0], plan[1], plan[-1]]) if self.condensed else plan
+
+    def _plan(self, sol: np.ndarray, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray) -> np.ndarray:
+        """The whole plan ``[vec(Ξ), γ]`` (2N + 1,) of a solution ``sol`` of the NLP (condensed: ξ¹ … ξ^{N−1}
+        recovered from η⁰ and ξ⁰)."""
+        if not self.condensed:
+            return sol
+        eta = _tracking_state_terms(x, y_d, v_d, self.p, math.cos, math.sin)
+        rest = self._plan_gain @ np.array([*eta, sol[0], sol[1]])
+        return np.concatenate((sol[:2], rest, sol[2:]))
 
     def solve(self, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray, a_d: np.ndarray) -> TrackingSolution:
         """Torques for the state ``x`` (5,) and the reference y_d, ẏ_d, ÿ_d (2,) each; never raises."""
@@ -297,15 +323,19 @@ class TrackingProblem(CheckedSolves):
             att = self._solve_checked(self._guess, par)
         if att.ok:
             sol, lam_g, lam_x, status = att.x, att.lam_g, att.lam_x, att.status
-            self._last, self._age = sol.copy(), 0
+            plan = self._plan(sol, par[:5], par[5:7], par[7:9])
+            self._last, self._age = plan if plan is not sol else plan.copy(), 0
             if self.seed:
                 self._guess, self._lam_g, self._lam_x = sol.copy(), lam_g, lam_x
+            elif self.condensed:  # the next guess is the plan's ξ¹ (ξ⁰ has no bounds: λ_x of γ only)
+                self._guess = np.array([plan[2], plan[3], sol[-1]])
+                self._lam_g, self._lam_x = lam_g, lam_x
             else:
                 n2 = 2 * self.N  # shift by one node (np.concatenate: np.r_ costs ≈ 10 µs a call)
                 self._guess = np.concatenate((sol[2:n2], sol[n2 - 2:n2], sol[-1:]))
                 self._lam_g, self._lam_x = lam_g, np.concatenate((lam_x[2:n2], lam_x[n2 - 2:]))
             # τ(ξ⁰) is the first block of g, which the solver returns at its solution
-            return TrackingSolution(att.g[:2].copy(), sol[:-1].reshape(self.N, 2), float(sol[-1]), True,
+            return TrackingSolution(att.g[:2].copy(), plan[:-1].reshape(self.N, 2), float(sol[-1]), True,
                                     status, None, att.rescued)
         return self._fallback(x, par, att.status)
 
@@ -316,17 +346,17 @@ class TrackingProblem(CheckedSolves):
             xi = self._last[:-1].reshape(self.N, 2)
             cand = np.r_[np.vstack([xi[age:], np.repeat(xi[-1:], age, axis=0)]).ravel(), self._last[-1]]
             try:
-                gval = dm_vector(self._g_fun(cand, par))  # τ(ξ⁰) first, then the CBF conditions
+                gval = dm_vector(self._g_fun(self._decision(cand), par))  # τ(ξ⁰) first, then the CBF conditions
                 if self._within_bounds(gval):
                     self._age = age
-                    self._guess = cand.copy()
+                    self._guess = self._decision(cand).copy()
                     return TrackingSolution(gval[:2], cand[:-1].reshape(self.N, 2), float(cand[-1]),
                                             False, status, "shifted")
             except Exception:  # noqa: BLE001
                 pass
         self._last, self._age = None, 0
-        self._guess = np.r_[np.zeros(2 * self.N), 0.5]
-        self._lam_g, self._lam_x = np.zeros(self.n_g), np.zeros(2 * self.N + 1)
+        self._guess = np.r_[np.zeros(self.n_z - 1), 0.5]
+        self._lam_g, self._lam_x = np.zeros(self.n_g), np.zeros(self.n_z)
         return TrackingSolution(braking_torque(x, self.p, self.dt, self.torque_bound), np.zeros((self.N, 2)), 0.5,
                                 False, status, "brake")
 
@@ -348,3 +378,31 @@ def _tracking_state_terms(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence
     dx, dy = y_d[0] - x[0], y_d[1] - x[1]
     e0, e1 = c * dx + s * dy, -s * dx + c * dy
     return e0, e1, w * e1 + (c * yd_dot[0] + s * yd_dot[1]) - v, -w * e0 + (-s * yd_dot[0] + c * yd_dot[1]) - D * w
+
+
+def _horizon_cost(w: Any, dt: float, eta: Any, xi: Any, extra: Any = 0.0) -> Any:
+    """Σ_{k<N}[η^kᵀQ_cη^k + ½ξ^kᵀR_cξ^k] + (βη^NᵀP_cη^N + ``extra``) on the double-integrator
+    prediction η^{k+1} = A_dη^k + B_dξ^k from η⁰ = ``eta`` (4,) with ``xi`` (2, N) (CasADi expressions)."""
+    ad = ca.DM(np.block([[np.eye(2), dt * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]]))
+    bd = ca.DM(np.vstack([0.5 * dt * dt * np.eye(2), dt * np.eye(2)]))
+    q, r, pc = ca.DM(np.array(w.Q_c)), ca.DM(np.array(w.R_c)), ca.DM(w.P_c)
+    cost = 0
+    e_k = eta
+    for k in range(xi.shape[1]):
+        cost += ca.bilin(q, e_k, e_k)
+        e_k = ca.mtimes(ad, e_k) + ca.mtimes(bd, xi[:, k])
+        cost += 0.5 * ca.bilin(r, xi[:, k], xi[:, k])
+    return cost + (w.beta * ca.bilin(pc, e_k, e_k) + extra)
+
+
+def _condensation(w: Any, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(S, K)`` of the condensed tracking cost (see :class:`TrackingProblem`): the reduced Hessian S
+    (6, 6) in [η⁰; ξ⁰] and the gain K (2N − 2, 6) with [ξ¹; …; ξ^{N−1}] = K [η⁰; ξ⁰]."""
+    n = w.horizon
+    eta, xi = ca.SX.sym("eta", 4), ca.SX.sym("xi", 2, n)
+    v = ca.vertcat(eta, ca.vec(xi))
+    hess = np.array(ca.evalf(ca.hessian(_horizon_cost(w, dt, eta, xi), v)[0]))  # cost = ½vᵀWv exactly
+    head, rest = slice(0, 6), slice(6, 4 + 2 * n)
+    gain = -np.linalg.solve(hess[rest, rest], hess[rest, head])
+    reduced = hess[head, head] + hess[head, rest] @ gain
+    return 0.5 * (reduced + reduced.T), gain

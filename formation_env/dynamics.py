@@ -39,6 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .casadi_lock import serialised
 from .native import available_cores, compile_library
 from .params import RobotParams
 
@@ -199,6 +200,7 @@ def substeps_for_state(plant: str, x: np.ndarray, u: np.ndarray, p: RobotParams,
     return np.maximum(substeps_for(dt), np.ceil(dt / MAX_SUBSTEP * scale - 1e-9)).astype(np.int64)
 
 
+@serialised
 def continuous_dynamics(plant: str, params: RobotParams | None = None,
                         offset: float | None = None) -> ca.Function:
     """CasADi function ``f(x, u) -> ẋ`` of the continuous dynamics (Eq. 36 or Eq. 28).
@@ -218,6 +220,7 @@ def continuous_dynamics(plant: str, params: RobotParams | None = None,
     return ca.Function(f"{plant}_rates", [x, u], [ca.vertcat(*out)], ["x", "u"], ["xdot"])
 
 
+@serialised
 def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: int | None = None,
                   offset: float | None = None) -> ca.Function:
     """CasADi function ``F(x, u) -> x⁺``: RK4 over ``dt`` seconds with ``u`` held (uncompiled SX)."""
@@ -233,6 +236,7 @@ def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: i
     return ca.Function(f"{plant}_step", [x, u], [out], ["x", "u"], ["x_next"])
 
 
+@serialised
 def discrete_step_mx(plant: str, params: RobotParams | None, dt: float, substeps: int | None = None,
                      offset: float | None = None) -> ca.Function:
     """:func:`discrete_step` as an MX function that calls one SX RK4 sub-step ``substeps`` times: the
@@ -351,6 +355,7 @@ class _NativeStep:
 
 
 @functools.lru_cache(maxsize=64)
+@serialised
 def _native_backend(plant: str, params: RobotParams, offset: float) -> _NativeStep | None:
     """Memoised compiled simulator for the model, or None (with a warning) if it cannot be built."""
     try:
@@ -361,6 +366,7 @@ def _native_backend(plant: str, params: RobotParams, offset: float) -> _NativeSt
 
 
 @functools.lru_cache(maxsize=256)
+@serialised
 def _vm_step(plant: str, params: RobotParams, dt: float, substeps: int, offset: float, n: int) -> ca.Function:
     """Memoised CasADi-VM step for ``n`` robots with a fixed sub-step count."""
     f = discrete_step(plant, params, dt, substeps, offset)

@@ -76,11 +76,18 @@ def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod():
     pair = [TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, native=native)
             for native in (True, False)]
     assert [p.compiled for p in pair] == [True, False]
+    stalled = 0
     for args in seen:
         a, b = (p.solve(*args) for p in pair)
-        assert (a.success, a.fallback, a.rescued) == (b.success, b.fallback, b.rescued)
+        assert (a.success, a.fallback) == (b.success, b.fallback)
+        if a.rescued != b.rescued:
+            # the object's step-size test stopped it just short of the tolerance (the generated loop
+            # has no such test and converged): the IPOPT rescue then finds the same point
+            assert "Search_Direction_Becomes_Too_Small" in (b.status if b.rescued else a.status)
+            stalled += 1
         np.testing.assert_allclose(a.torque, b.torque, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.xi, b.xi, rtol=0, atol=1e-7)
+    assert stalled <= 2
     # CVODES inside the NLP cannot be generated: the object is used
     cvodes = NMPCConfig.build("dynamic", prediction="cvodes")
     assert not TrackingProblem(cvodes, sc.robot, used.obstacles, sc.dt, sc.bounds.torque).compiled
@@ -158,3 +165,27 @@ def test_controllers_in_threads_do_not_share_the_solver_scratch():
         together = list(pool.map(episode, offsets))
     for a, b in zip(alone, together):
         np.testing.assert_array_equal(a, b)
+
+
+def test_teams_can_be_built_in_threads_at_once():
+    """CasADi's symbolic layer is not thread-safe and its bindings release the GIL: without
+    ``formation_env.casadi_lock`` two threads building controllers at once crashed the interpreter
+    in about one run in three of this size."""
+    import threading
+
+    sc = formation_env.make_scenario("case3")
+    ConsensusNMPC(sc)  # compiled code built and loaded once
+    barrier = threading.Barrier(2)
+    built: list[int] = []
+
+    def build() -> None:
+        barrier.wait()
+        for _ in range(40):
+            built.append(len(ConsensusNMPC(sc).controllers))
+
+    threads = [threading.Thread(target=build) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert built == [sc.n] * 80

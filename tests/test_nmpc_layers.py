@@ -178,6 +178,8 @@ def test_buffered_solves_match_a_plain_solver_call(backend):
         # at this state (CBF and a torque bound active) the fast SQP stops at its cap and IPOPT rescues
         solver = tp.rescue_solver if sol.rescued else tp.solver
         ref = solver(x0=x0, p=par, lbg=tp._lbg, ubg=tp._ubg, lbx=tp._lbx, ubx=tp._ubx, lam_x0=lam_x, lam_g0=lam_g)
-        np.testing.assert_allclose(np.r_[sol.xi.ravel(), sol.gamma], np.asarray(ref["x"]).ravel(), rtol=0,
-                                   atol=1e-12)
+        # the fast back-end solves the condensed NLP in (ξ⁰, γ)
+        assert tp.condensed == (backend == "fast")
+        np.testing.assert_allclose(tp._decision(np.r_[sol.xi.ravel(), sol.gamma]), np.asarray(ref["x"]).ravel(),
+                                   rtol=0, atol=1e-12)
         np.testing.assert_allclose(sol.torque, np.asarray(ref["g"]).ravel()[:2], rtol=0, atol=1e-12)

@@ -101,3 +101,65 @@ def test_cvodes_and_rk4_tracking_solves_agree_with_an_active_cbf(solver):
     np.testing.assert_allclose(sols["cvodes"].torque, sols["rk4"].torque, atol=1e-5)
     np.testing.assert_allclose(sols["cvodes"].xi, sols["rk4"].xi, atol=1e-4)
     assert abs(sols["cvodes"].gamma - sols["rk4"].gamma) < 1e-5
+
+
+def test_condensed_cost_is_the_horizon_cost_minimised_over_the_later_inputs():
+    """S and K of the condensed tracking NLP: at ξ¹…ξ^{N−1} = K[η⁰; ξ⁰] the horizon cost equals
+    ½[η⁰; ξ⁰]ᵀS[η⁰; ξ⁰], its gradient in those inputs is zero, and moving them only costs more."""
+    import casadi as ca
+
+    from controllers.config import NMPCConfig
+    from controllers.tracking import _condensation, _horizon_cost
+
+    w, dt = NMPCConfig.build("dynamic").tracking, 0.1
+    n = w.horizon
+    reduced, gain = _condensation(w, dt)
+    assert reduced.shape == (6, 6) and gain.shape == (2 * n - 2, 6)
+    eta, xi = ca.SX.sym("eta", 4), ca.SX.sym("xi", 2, n)
+    cost = _horizon_cost(w, dt, eta, xi)
+    f = ca.Function("f", [eta, ca.vec(xi)], [cost, ca.gradient(cost, ca.vec(xi))])
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        head = rng.normal(size=6)
+        plan = np.r_[head[4:], gain @ head]
+        value, grad = (np.asarray(v).ravel() for v in f(head[:4], plan))
+        np.testing.assert_allclose(value, 0.5 * head @ reduced @ head, rtol=1e-12)
+        np.testing.assert_allclose(grad[2:], 0.0, atol=1e-10)
+        moved = plan + np.r_[0.0, 0.0, 0.1 * rng.normal(size=2 * n - 2)]
+        assert float(f(head[:4], moved)[0]) > value[0]
+
+
+def test_condensed_and_full_tracking_nlps_agree_along_a_closed_loop():
+    """The fast back-end's condensed NLP in (ξ⁰, γ) and the full NLP in (Ξ, γ), fed the states and
+    references of a closed loop of case 2.1 (robot_0 passes the obstacle, its DTCBF active), give the
+    same torques and plans."""
+    import formation_env
+    from controllers import ConsensusNMPC
+    from controllers.tracking import TrackingProblem
+    from formation_env.rollout import run_episode
+
+    sc = formation_env.make_scenario("case2.1")
+    ctl = ConsensusNMPC(sc)
+    used = ctl.controllers[0].tracking
+    assert used.condensed and used.n_z == 3
+    seen = []
+    solve = used.solve
+
+    def spy(*args):
+        seen.append(tuple(np.array(a, dtype=float) for a in args))
+        return solve(*args)
+
+    used.solve = spy
+    run_episode(formation_env.parallel_env(scenario=sc, max_cycles=200), ctl, seed=0)
+    full = TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, condensed=False)
+    cond = TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque)
+    assert not full.condensed and full.n_z == 2 * full.N + 1
+    active = 0
+    for args in seen:
+        a, b = cond.solve(*args), full.solve(*args)
+        assert a.success and b.success, (a.status, b.status)
+        np.testing.assert_allclose(a.torque, b.torque, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(a.xi, b.xi, rtol=0, atol=1e-5)
+        assert abs(a.gamma - b.gamma) < 1e-6
+        active += bool(np.abs(cond._lam_g[2:]).max() > 1e-6)
+    assert len(seen) == 200 and active >= 3

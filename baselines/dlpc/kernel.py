@@ -34,6 +34,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from formation_env.casadi_lock import serialised
 from formation_env.native import compile_library
 
 from . import terms
@@ -673,6 +674,7 @@ class BoundSweep:
 
 
 @functools.lru_cache(maxsize=32)
+@serialised
 def sweep_kernel(K: int, M: int, safe: bool, coupling: bool, enforce_monitors: bool) -> SweepKernel | None:
     """Memoised :class:`SweepKernel`, or None (logged) if it cannot be compiled or K is too large."""
     if K > MAX_COMPILED_SLOTS:
