@@ -97,7 +97,7 @@ class _BoundCompiled:
         if fn(arg, res, iw, w, 0):
             self._status = "evaluation failed"
             raise RuntimeError(self._status)
-        primal, dual, total = self.kkt
+        primal, dual, total = self.kkt.tolist()
         if primal < self._tol[0] and dual < self._tol[1] and math.isfinite(total):
             self._status = SUCCESS_STATUS
             return

@@ -119,6 +119,9 @@ class FormationSolution(NamedTuple):
 _GN_REGULARISATION = 1e-8
 """Multiple of the identity added to the Gauss–Newton Hessian (z^{M−1} is free in ``seed``)."""
 
+# the parameter vector p = [e (2), h (2), g, p_i (2), z_prev⁰ (2), obstacles (3m)]
+_P_E, _P_H, _P_G, _P_POS, _P_ZPREV, _P_OBS = slice(0, 2), slice(2, 4), 4, slice(5, 7), 7, 9
+
 
 def _sqrt_psd(m: np.ndarray) -> np.ndarray:
     """Symmetric square root of a PSD matrix, so that xᵀMx = ‖√M x‖²."""
@@ -126,14 +129,11 @@ def _sqrt_psd(m: np.ndarray) -> np.ndarray:
     return (v * np.sqrt(np.maximum(w, 0.0))) @ v.T
 
 
-def _shifted(a: np.ndarray, k: int, out: np.ndarray) -> np.ndarray:
-    """``a`` without its first ``k`` entries (rows), its last ``k`` repeated, written into ``out``
-    (a new array when ``out`` has another shape or is ``a`` itself)."""
-    if out.shape != a.shape or out is a:
-        out = np.empty_like(a)
+def _shifted(a: np.ndarray, k: int, out: np.ndarray) -> None:
+    """Write ``a`` without its first ``k`` entries (rows), its last ``k`` repeated, into ``out`` (same
+    shape, not overlapping ``a``)."""
     out[:-k] = a[k:]
     out[-k:] = a[-k:]
-    return out
 
 
 class FormationProblem(CheckedSolves):
@@ -257,14 +257,19 @@ class FormationProblem(CheckedSolves):
         self._bind_solvers(bool(opts.get("error_on_fail")), compiled, lbg=self._lbg, ubg=self._ubg)
         self._norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
         self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (3, m) column-major = rows of (m, 3)
+        # the warm start lives in the solver's bound input arrays (views, written in place), so a
+        # solve copies nothing in: x0 as (M, 2), the multipliers, and z⁰ of the last step inside p
+        inp = self._in
+        inp["p"][_P_OBS:] = self._obs_vec
+        self._z_guess = inp["x0"].reshape(self.M, 2)
+        self._lam_x, self._lam_g = inp["lam_x0"], inp["lam_g0"]
+        self._z_prev0 = inp["p"][_P_ZPREV:_P_OBS]
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget warm starts and the previous plan (start of an episode)."""
-        self._z_guess = np.zeros((self.M, 2))
-        self._lam_g = np.zeros(self.n_g)
-        self._lam_x = np.zeros(2 * self.M)
-        self._z_prev0 = np.zeros(2)
+        for a in (self._z_guess, self._lam_g, self._lam_x, self._z_prev0):
+            a.fill(0.0)
         self._last_plan: np.ndarray | None = None
         self._plan_age = 0
 
@@ -280,19 +285,21 @@ class FormationProblem(CheckedSolves):
     # ------------------------------------------------------------------ solve
     def solve(self, data: LocalData) -> FormationSolution:
         """Solve the formation NLP for this step; never raises (failures fall back, see the class doc)."""
-        p = self.parameters(data)
+        p = self._in["p"]  # this step's data written into the bound parameters (z_prev⁰ is there)
+        p[_P_E] = data.e
+        p[_P_H] = data.h
+        p[_P_G] = data.g
+        p[_P_POS] = data.position
         guess = self._z_guess
         if self.seed:
             # first-step trap (recipe §4): a zero norm argument at the guess makes IPOPT's first
             # derivative 0/0; start those nodes from a tiny non-zero guess instead.
-            guess = guess.copy()
             args = np.asarray(self._norm_args(guess.ravel(), p)).T  # (M, 2)
-            zero = np.linalg.norm(args, axis=1) < 1e-12
-            guess[zero] += self.config.seed_guess
+            guess[np.linalg.norm(args, axis=1) < 1e-12] += self.config.seed_guess
         if self.backend == "fast" or not self.seed:
-            att = self._solve_checked(guess.ravel(), p, self._lam_x, self._lam_g)
+            att = self._solve_checked(self._in["x0"], p, self._lam_x, self._lam_g)
         else:
-            att = self._solve_checked(guess.ravel(), p)
+            att = self._solve_checked(self._in["x0"], p)
         if att.ok:
             z = att.x.reshape(self.M, 2)
             self._accept(z, att.lam_x, att.lam_g)
@@ -300,15 +307,18 @@ class FormationProblem(CheckedSolves):
         return self._fallback(data, p, att.status)
 
     def _accept(self, z: np.ndarray, lam_x: np.ndarray, lam_g: np.ndarray) -> None:
-        self._z_prev0 = z[0].copy()
+        self._z_prev0[:] = z[0]
         self._last_plan = z.copy()
         self._plan_age = 0
         if self.seed:  # unshifted warm start (recipe §4 step 3)
-            self._z_guess, self._lam_g, self._lam_x = z.copy(), lam_g, lam_x
-        else:  # shifted by one node, the last node repeated (into arrays of their own)
-            self._z_guess = _shifted(z, 1, self._z_guess)
-            self._lam_x = _shifted(lam_x, 2, self._lam_x)
-            self._lam_g = lam_g if self._block is None else _shifted(lam_g, self._block, self._lam_g)
+            self._z_guess[:], self._lam_g[:], self._lam_x[:] = z, lam_g, lam_x
+        else:  # shifted by one node, the last node repeated (written into the input arrays)
+            _shifted(z, 1, self._z_guess)
+            _shifted(lam_x, 2, self._lam_x)
+            if self._block is None:
+                self._lam_g[:] = lam_g
+            else:
+                _shifted(lam_g, self._block, self._lam_g)
 
     def _fallback(self, data: LocalData, p: np.ndarray, status: str) -> FormationSolution:
         """Previous plan shifted if it still satisfies the constraints now, else brake (Ṗ̃⁰ = 0)."""
@@ -329,9 +339,9 @@ class FormationProblem(CheckedSolves):
         if kind == "brake":
             self._last_plan = None
             self._plan_age = 0
-        self._z_prev0 = z[0].copy()
-        self._z_guess = z.copy()
-        self._lam_g = np.zeros(self.n_g)
-        self._lam_x = np.zeros(2 * self.M)
+        self._z_prev0[:] = z[0]
+        self._z_guess[:] = z
+        self._lam_g.fill(0.0)
+        self._lam_x.fill(0.0)
         logger.debug("formation solve failed (%s); fallback: %s", status, kind)
         return FormationSolution(z, self.velocity_of(data, z[0]), False, status, kind)

@@ -144,21 +144,23 @@ class RobotController:
             c, s = float(obs[2]), float(obs[3])
             self.virtual.reset(np.array([obs[0], obs[1], math.atan2(s, c)], dtype=float))
             self._started = True
-        return Message.make(self.index, step, obs[_POS], obs[_OFFSET], self.broadcast)
+        o, b = obs.tolist(), self.broadcast.tolist()
+        return Message(self.index, step, (o[0], o[1]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]))
 
     def act(self, obs: np.ndarray, inbox: dict[int, Message], step: int) -> np.ndarray:
         """One control step from the own observation and the in-neighbours' messages; returns (v, ω)."""
         t0 = time.perf_counter()
+        o = obs.tolist()  # Python floats: cheaper to index than the array
         weights = self.weights
         neighbours = [(weights[j], m.position, m.offset, m.velocity) for j, m in inbox.items() if j in weights]
         leader_pos = leader_vel = None
         gain = 0.0
-        if self.leader_gain > 0 and obs[_LEADER_MASK] > 0:
-            rel = obs[_LEADER_REL]
-            leader_pos = (float(obs[0]) + float(rel[0]), float(obs[1]) + float(rel[1]))
-            leader_vel = obs[_LEADER_VEL]
+        if self.leader_gain > 0 and o[_LEADER_MASK] > 0:
+            rel = o[_LEADER_REL]
+            leader_pos = (o[0] + rel[0], o[1] + rel[1])
+            leader_vel = o[_LEADER_VEL]
             gain = self.leader_gain
-        data = consensus_terms(obs[_POS], obs[_OFFSET], neighbours, gain, leader_pos, leader_vel)
+        data = consensus_terms(o[_POS], o[_OFFSET], neighbours, gain, leader_pos, leader_vel)
         position = data.position
         if data.g <= 0:  # nothing received: hold still
             sol = FormationSolution(np.zeros((self.formation.M, 2)), np.zeros(2), False, "no information", "brake")
@@ -175,8 +177,8 @@ class RobotController:
         if self.tracking is not None:
             # reference acceleration: a_k = 0.8·(ẏ_d,k − ẏ_d,k−1)/dt + 0.2·a_{k−1} (recipe §2)
             self._acceleration = 0.8 * (velocity - self.broadcast) / self.dt + 0.2 * self._acceleration
-            phi = wheel_speeds(float(obs[4]), float(obs[5]), self.params)  # from the observed (v, ω)
-            x = np.array([position[0], position[1], math.atan2(float(obs[3]), float(obs[2])), phi[0], phi[1]])
+            phi = wheel_speeds(o[4], o[5], self.params)  # from the observed (v, ω)
+            x = np.array([position[0], position[1], math.atan2(o[3], o[2]), phi[0], phi[1]])
             tsol = self.tracking.solve(x, self.virtual.state[:2].copy(), velocity, self._acceleration)
             u = tsol.torque
             results.append(("tracking", tsol))

@@ -156,18 +156,15 @@ class CheckedSolves:
     def _solve_checked(self, x0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None = None,
                        lam_g0: np.ndarray | None = None) -> Attempt:
         """The solver from ``x0`` with parameters ``p`` (and the multipliers, zero when None), then the
-        rescue solver from the same point if it failed."""
+        rescue solver from the same point if it failed. An argument that is the bound input array
+        itself (``self._in[name]``) is not copied."""
         inp = self._in
-        inp["x0"][:] = x0
-        inp["p"][:] = p
-        if lam_x0 is None:
-            inp["lam_x0"].fill(0.0)
-        else:
-            inp["lam_x0"][:] = lam_x0
-        if lam_g0 is None:
-            inp["lam_g0"].fill(0.0)
-        else:
-            inp["lam_g0"][:] = lam_g0
+        for name, value in (("x0", x0), ("p", p), ("lam_x0", lam_x0), ("lam_g0", lam_g0)):
+            buf = inp[name]
+            if value is None:
+                buf.fill(0.0)
+            elif value is not buf:
+                buf[:] = value
         first = self._attempt(self._bound)
         if first.ok or self.rescue_solver is None:
             return first
