@@ -179,7 +179,7 @@ class RobotController:
             self._acceleration = 0.8 * (velocity - self.broadcast) / self.dt + 0.2 * self._acceleration
             phi = wheel_speeds(o[4], o[5], self.params)  # from the observed (v, ω)
             x = np.array([position[0], position[1], math.atan2(o[3], o[2]), phi[0], phi[1]])
-            tsol = self.tracking.solve(x, self.virtual.state[:2].copy(), velocity, self._acceleration)
+            tsol = self.tracking.solve(x, self.virtual.state[:2], velocity, self._acceleration)
             u = tsol.torque
             results.append(("tracking", tsol))
         self.broadcast = velocity.copy()

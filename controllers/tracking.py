@@ -172,6 +172,10 @@ class TrackingSolution(NamedTuple):
     rescued: bool = False
 
 
+# the parameter vector p = [x (5), y_d (2), ẏ_d (2), ÿ_d (2), obstacles (3m)]
+_P_X, _P_YD, _P_VD, _P_AD, _P_OBS = slice(0, 5), slice(5, 7), slice(7, 9), slice(9, 11), 11
+
+
 class TrackingProblem(CheckedSolves):
     """Tracking NMPC-β of one robot (recipe §4 step 5), built once, solved every step.
 
@@ -255,6 +259,10 @@ class TrackingProblem(CheckedSolves):
                            ubx=self._ubx)
         self.n_g = int(nlp["g"].numel())
         self._obs_vec = self.obstacles.reshape(-1)
+        # the warm start lives in the solver's bound input arrays (written in place): a solve copies
+        # nothing in; p = [x (5), y_d (2), ẏ_d (2), ÿ_d (2), obstacles (3m)]
+        self._in["p"][_P_OBS:] = self._obs_vec
+        self._guess, self._lam_x, self._lam_g = self._in["x0"], self._in["lam_x0"], self._in["lam_g0"]
         self.reset()
 
     def _nlp(self, sym: Any, predict: ca.Function) -> tuple[dict[str, Any], ca.Function, list[float], list[float]]:
@@ -295,17 +303,21 @@ class TrackingProblem(CheckedSolves):
 
     def reset(self) -> None:
         """Forget warm starts (start of an episode): first guess Ξ = 0, γ = 0.5."""
-        self._guess = np.r_[np.zeros(self.n_z - 1), 0.5]
-        self._lam_g = np.zeros(self.n_g)
-        self._lam_x = np.zeros(self.n_z)
+        self._cold_start()
         self._last: np.ndarray | None = None  # the last plan [vec(Ξ), γ] (2N + 1)
         self._age = 0
+
+    def _cold_start(self) -> None:
+        """Guess Ξ = 0, γ = 0.5 and zero multipliers."""
+        for a in (self._guess, self._lam_g, self._lam_x):
+            a.fill(0.0)
+        self._guess[-1] = 0.5
 
     def _decision(self, plan: np.ndarray) -> np.ndarray:
         """The NLP's decision vector for a whole plan ``[vec(Ξ), γ]`` (2N + 1,)."""
         return np.array([plan[0], plan[1], plan[-1]]) if self.condensed else plan
 
-    def _plan(self, sol: np.ndarray, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray) -> np.ndarray:
+    def _plan(self, sol: np.ndarray, x: Sequence[float], y_d: Sequence[float], v_d: Sequence[float]) -> np.ndarray:
         """The whole plan ``[vec(Ξ), γ]`` (2N + 1,) of a solution ``sol`` of the NLP (condensed: ξ¹ … ξ^{N−1}
         recovered from η⁰ and ξ⁰)."""
         if not self.condensed:
@@ -316,24 +328,34 @@ class TrackingProblem(CheckedSolves):
 
     def solve(self, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray, a_d: np.ndarray) -> TrackingSolution:
         """Torques for the state ``x`` (5,) and the reference y_d, ẏ_d, ÿ_d (2,) each; never raises."""
-        par = np.concatenate([np.asarray(x, float), y_d, v_d, a_d, self._obs_vec])
+        par = self._in["p"]  # written in place
+        par[_P_X] = x
+        par[_P_YD] = y_d
+        par[_P_VD] = v_d
+        par[_P_AD] = a_d
         if self.backend == "fast" or not self.seed:
             att = self._solve_checked(self._guess, par, self._lam_x, self._lam_g)
         else:
             att = self._solve_checked(self._guess, par)
         if att.ok:
             sol, lam_g, lam_x, status = att.x, att.lam_g, att.lam_x, att.status
-            plan = self._plan(sol, par[:5], par[5:7], par[7:9])
-            self._last, self._age = plan if plan is not sol else plan.copy(), 0
-            if self.seed:
-                self._guess, self._lam_g, self._lam_x = sol.copy(), lam_g, lam_x
-            elif self.condensed:  # the next guess is the plan's ξ¹ (ξ⁰ has no bounds: λ_x of γ only)
-                self._guess = np.array([plan[2], plan[3], sol[-1]])
-                self._lam_g, self._lam_x = lam_g, lam_x
+            if self.condensed:
+                data = par[:_P_AD.start].tolist()  # x, y_d, ẏ_d as Python floats
+                plan = self._plan(sol, data[_P_X], data[_P_YD], data[_P_VD])
             else:
-                n2 = 2 * self.N  # shift by one node (np.concatenate: np.r_ costs ≈ 10 µs a call)
-                self._guess = np.concatenate((sol[2:n2], sol[n2 - 2:n2], sol[-1:]))
-                self._lam_g, self._lam_x = lam_g, np.concatenate((lam_x[2:n2], lam_x[n2 - 2:]))
+                plan = sol.copy()
+            self._last, self._age = plan, 0
+            guess = self._guess
+            self._lam_g[:] = lam_g
+            if self.seed:
+                guess[:], self._lam_x[:] = sol, lam_x
+            elif self.condensed:  # the next guess is the plan's ξ¹ (ξ⁰ has no bounds: λ_x of γ only)
+                guess[0], guess[1], guess[2] = plan[2], plan[3], sol[-1]
+                self._lam_x[:] = lam_x
+            else:  # shift by one node
+                n2 = 2 * self.N
+                guess[:n2 - 2], guess[n2 - 2:n2], guess[-1] = sol[2:n2], sol[n2 - 2:n2], sol[-1]
+                self._lam_x[:n2 - 2], self._lam_x[n2 - 2:] = lam_x[2:n2], lam_x[n2 - 2:]
             # τ(ξ⁰) is the first block of g, which the solver returns at its solution
             return TrackingSolution(att.g[:2].copy(), plan[:-1].reshape(self.N, 2), float(sol[-1]), True,
                                     status, None, att.rescued)
@@ -349,14 +371,13 @@ class TrackingProblem(CheckedSolves):
                 gval = dm_vector(self._g_fun(self._decision(cand), par))  # τ(ξ⁰) first, then the CBF conditions
                 if self._within_bounds(gval):
                     self._age = age
-                    self._guess = self._decision(cand).copy()
+                    self._guess[:] = self._decision(cand)
                     return TrackingSolution(gval[:2], cand[:-1].reshape(self.N, 2), float(cand[-1]),
                                             False, status, "shifted")
             except Exception:  # noqa: BLE001
                 pass
         self._last, self._age = None, 0
-        self._guess = np.r_[np.zeros(self.n_z - 1), 0.5]
-        self._lam_g, self._lam_x = np.zeros(self.n_g), np.zeros(self.n_z)
+        self._cold_start()
         return TrackingSolution(braking_torque(x, self.p, self.dt, self.torque_bound), np.zeros((self.N, 2)), 0.5,
                                 False, status, "brake")
 
