@@ -56,23 +56,12 @@ def test_compiled_sqp_gives_the_iterates_of_sqpmethod(scenario, max_cycles, opti
         np.testing.assert_allclose(pair[0]._lam_g, pair[1]._lam_g, rtol=1e-6, atol=1e-6)
 
 
-def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod():
+def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod(record_tracking_inputs):
     """The tracking SQP is generated from the same NLP written in MX (one RK4 sub-step called 25
     times instead of 25 unrolled copies): fed the same states and references along a closed loop of
     case 1.2, it gives the object's torques and outcomes."""
-    sc = formation_env.make_scenario("case1.2")
-    ctl = ConsensusNMPC(sc)
-    used = ctl.controllers[0].tracking
+    sc, used, seen = record_tracking_inputs("case1.2", 150)
     assert used.compiled
-    seen = []
-    solve = used.solve
-
-    def spy(*args):
-        seen.append(tuple(np.array(a, dtype=float) for a in args))
-        return solve(*args)
-
-    used.solve = spy
-    run_episode(formation_env.parallel_env(scenario=sc, max_cycles=150), ctl, seed=0)
     pair = [TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, native=native)
             for native in (True, False)]
     assert [p.compiled for p in pair] == [True, False]

@@ -129,28 +129,14 @@ def test_condensed_cost_is_the_horizon_cost_minimised_over_the_later_inputs():
         assert float(f(head[:4], moved)[0]) > value[0]
 
 
-def test_condensed_and_full_tracking_nlps_agree_along_a_closed_loop():
+def test_condensed_and_full_tracking_nlps_agree_along_a_closed_loop(record_tracking_inputs):
     """The fast back-end's condensed NLP in (ξ⁰, γ) and the full NLP in (Ξ, γ), fed the states and
     references of a closed loop of case 2.1 (robot_0 passes the obstacle, its DTCBF active), give the
     same torques and plans."""
-    import formation_env
-    from controllers import ConsensusNMPC
     from controllers.tracking import TrackingProblem
-    from formation_env.rollout import run_episode
 
-    sc = formation_env.make_scenario("case2.1")
-    ctl = ConsensusNMPC(sc)
-    used = ctl.controllers[0].tracking
+    sc, used, seen = record_tracking_inputs("case2.1", 200)
     assert used.condensed and used.n_z == 3
-    seen = []
-    solve = used.solve
-
-    def spy(*args):
-        seen.append(tuple(np.array(a, dtype=float) for a in args))
-        return solve(*args)
-
-    used.solve = spy
-    run_episode(formation_env.parallel_env(scenario=sc, max_cycles=200), ctl, seed=0)
     full = TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, condensed=False)
     cond = TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque)
     assert not full.condensed and full.n_z == 2 * full.N + 1
