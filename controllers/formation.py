@@ -273,9 +273,15 @@ class FormationProblem(CheckedSolves):
         self._last_plan: np.ndarray | None = None
         self._plan_age = 0
 
-    def parameters(self, data: LocalData) -> np.ndarray:
-        """The NLP parameter vector for ``data``."""
-        return np.concatenate([data.e, data.h, [data.g], data.position, self._z_prev0, self._obs_vec])
+    def parameters(self, data: LocalData, out: np.ndarray | None = None) -> np.ndarray:
+        """The NLP parameter vector for ``data`` (with the last step's z⁰ and the obstacles), written
+        into ``out`` (default: a new array)."""
+        p = self._in["p"].copy() if out is None else out
+        p[_P_E] = data.e
+        p[_P_H] = data.h
+        p[_P_G] = data.g
+        p[_P_POS] = data.position
+        return p
 
     def velocity_of(self, data: LocalData, z0: np.ndarray) -> np.ndarray:
         """Ṗ̃ = (−h + z)/g [m/s] for a node value ``z0`` (2,)."""
@@ -285,11 +291,7 @@ class FormationProblem(CheckedSolves):
     # ------------------------------------------------------------------ solve
     def solve(self, data: LocalData) -> FormationSolution:
         """Solve the formation NLP for this step; never raises (failures fall back, see the class doc)."""
-        p = self._in["p"]  # this step's data written into the bound parameters (z_prev⁰ is there)
-        p[_P_E] = data.e
-        p[_P_H] = data.h
-        p[_P_G] = data.g
-        p[_P_POS] = data.position
+        p = self.parameters(data, self._in["p"])  # into the bound parameters (z_prev⁰ is there)
         guess = self._z_guess
         if self.seed:
             # first-step trap (recipe §4): a zero norm argument at the guess makes IPOPT's first
