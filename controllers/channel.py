@@ -9,9 +9,8 @@ Delays, packet loss or noise can later be added in :meth:`MessageChannel.exchang
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
@@ -20,9 +19,9 @@ from formation_env.graph import as_csr
 __all__ = ["Message", "MessageChannel"]
 
 
-@dataclass(frozen=True)
-class Message:
-    """What robot ``sender`` tells its out-neighbours at control step ``step``.
+class Message(NamedTuple):
+    """What robot ``sender`` tells its out-neighbours at control step ``step`` (immutable; a named
+    tuple: built every step for every robot, ≈ 3× cheaper than a frozen dataclass).
 
     Attributes
     ----------

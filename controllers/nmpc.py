@@ -279,8 +279,9 @@ class ConsensusNMPC:
         self.channel.exchange()
         # the tracking solver meets the torque bounds to its constraint tolerance (~1e-8): clip that round-off
         high = self._action_high
-        actions = {a: np.clip(c.act(o, self.channel.inbox(c.index), step), -high, high)
-                   for a, c, o in zip(self.agents, self.controllers, obs)}
+        low = -high
+        actions = {a: np.minimum(np.maximum(c.act(o, self.channel.inbox(c.index), step), low), high)
+                   for a, c, o in zip(self.agents, self.controllers, obs)}  # ufuncs: np.clip costs ≈ 2× more
         self._step += 1
         return actions
 
