@@ -135,9 +135,10 @@ def test_native_false_uses_no_compiled_code():
     assert not any(c.virtual._integrator.is_native for c in ctl.controllers)
 
 
-def test_controllers_in_threads_do_not_share_the_solver_scratch():
-    """Two teams solving at once in two threads get what each gets alone (the library's static SQP
-    scratch is used under the GIL)."""
+@pytest.mark.parametrize("solver", ["fast", "ipopt"])
+def test_controllers_in_threads_do_not_share_the_solver_scratch(solver):
+    """Two teams solving at once in two threads get what each gets alone (the compiled library's
+    static SQP scratch is used under the GIL; IPOPT keeps its state per solver)."""
     from concurrent.futures import ThreadPoolExecutor
 
     sc = formation_env.make_scenario("case3")
@@ -146,7 +147,7 @@ def test_controllers_in_threads_do_not_share_the_solver_scratch():
         start = np.array(sc.initial_poses, dtype=float)
         start[:, 1] += seed_offset
         scn = sc.with_(initial_poses=start.tolist())
-        return run_episode(formation_env.parallel_env(scenario=scn), ConsensusNMPC(scn), seed=0).poses
+        return run_episode(formation_env.parallel_env(scenario=scn), ConsensusNMPC(scn, solver=solver), seed=0).poses
 
     offsets = (0.0, 0.03)
     alone = [episode(o) for o in offsets]
