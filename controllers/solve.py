@@ -10,7 +10,8 @@ Per-call overhead matters at these sizes (one SQP solve is 40–300 µs): conver
 to CasADi ``DM`` costs ≈ 10–20 µs per argument. Each solver is therefore evaluated through a
 ``casadi.FunctionBuffer`` bound once to numpy arrays (:meth:`CheckedSolves._bind_solvers`): the
 constant bounds are written once, a solve copies x0, p and the multipliers into the bound input
-arrays, and the results appear in the bound output arrays, without any conversion. Same numbers as
+arrays (nothing, when a layer keeps its warm start in those arrays, as both layers do), and the
+results appear in the bound output arrays, without any conversion. Same numbers as
 a plain call; the solver's statistics come from the buffer's own memory object. Reading them
 costs ≈ 10 µs (a dict of ≈ 30 entries), so the SQP solvers are built with ``error_on_fail``: a
 failed solve raises (caught here; its status is then read from the statistics) and a solve that
