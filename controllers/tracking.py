@@ -224,7 +224,8 @@ class TrackingProblem(CheckedSolves):
         self.condensed = config.solver.backend == "fast" if condensed is None else bool(condensed)
         # decision vector: [vec(Ξ), γ] (2N + 1), or [ξ⁰, γ] (3) condensed
         self.n_z = 3 if self.condensed else 2 * N + 1
-        self._reduced_hessian, self._plan_gain = _condensation(config.tracking, self.dt)
+        if self.condensed:
+            self._reduced_hessian, self._plan_gain = _condensation(config.tracking, self.dt)
         # the CVODES integrator can only be called from MX graphs; RK4 keeps the (faster) SX graph
         sym = ca.MX if self.prediction == "cvodes" else ca.SX
         nlp, hess, lbg, ubg = self._nlp(sym, one_step_prediction(self.prediction, params, dt, name=f"{name}_plant"))
@@ -260,7 +261,7 @@ class TrackingProblem(CheckedSolves):
         self.n_g = int(nlp["g"].numel())
         self._obs_vec = self.obstacles.reshape(-1)
         # the warm start lives in the solver's bound input arrays (written in place): a solve copies
-        # nothing in; p = [x (5), y_d (2), ẏ_d (2), ÿ_d (2), obstacles (3m)]
+        # nothing in
         self._in["p"][_P_OBS:] = self._obs_vec
         self._guess, self._lam_x, self._lam_g = self._in["x0"], self._in["lam_x0"], self._in["lam_g0"]
         self.reset()
@@ -318,10 +319,8 @@ class TrackingProblem(CheckedSolves):
         return np.array([plan[0], plan[1], plan[-1]]) if self.condensed else plan
 
     def _plan(self, sol: np.ndarray, x: Sequence[float], y_d: Sequence[float], v_d: Sequence[float]) -> np.ndarray:
-        """The whole plan ``[vec(Ξ), γ]`` (2N + 1,) of a solution ``sol`` of the NLP (condensed: ξ¹ … ξ^{N−1}
-        recovered from η⁰ and ξ⁰)."""
-        if not self.condensed:
-            return sol
+        """The whole plan ``[vec(Ξ), γ]`` (2N + 1,) of a solution ``sol`` = [ξ⁰, γ] of the condensed NLP
+        (ξ¹ … ξ^{N−1} recovered from η⁰ and ξ⁰)."""
         eta = _tracking_state_terms(x, y_d, v_d, self.p, math.cos, math.sin)
         rest = self._plan_gain @ np.array([*eta, sol[0], sol[1]])
         return np.concatenate((sol[:2], rest, sol[2:]))
