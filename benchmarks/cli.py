@@ -2,7 +2,8 @@
 
 Sub-commands: ``compare`` (controllers side by side on one scenario), ``run`` (one closed-loop run),
 ``reproduce`` (the dissertation's tables with the consensus NMPC), ``scale`` (a controller's time per
-robot and memory at growing team sizes) and ``throughput`` (environment speed). With no sub-command
+robot and memory at growing team sizes), ``throughput`` (environment speed) and ``sweep`` (scenario
+families on Ray: ``sweep --spec FILE``, ``sweep report DIR``, ``sweep bench``). With no sub-command
 it runs ``compare --scenario case3`` (NMPC against DLPC, Table 8 beside ours).
 """
 
@@ -93,7 +94,99 @@ def _parser() -> argparse.ArgumentParser:
                     help="DLPC Jacobians by torch.func instead of the closed form (torch learner; same values, slower)")
     sc.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     sc.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw = sub.add_parser("sweep", help="a scenario family on Ray: `sweep --spec FILE`, `sweep report DIR`, "
+                                      "`sweep bench --spec FILE`")
+    sw_sub = sw.add_subparsers(dest="sweep_command")
+    swr = sw_sub.add_parser("run", help="run a sweep spec (the default: `formation-bench sweep --spec FILE`)")
+    swr.add_argument("--spec", type=Path, required=True, help="sweep spec (TOML; format in docs/sweeps.md)")
+    swr.add_argument("--out", type=Path, default=None, help="sweep folder (default out/sweeps/<spec name>)")
+    swr.add_argument("--workers", type=_int_at_least(1), default=None,
+                     help="runs in parallel (default: all cores, or the cluster's CPUs)")
+    swr.add_argument("--address", default=None, help="HOST:PORT of a Ray cluster (`ray start --head`); "
+                                                     "default: a local Ray instance")
+    swr.add_argument("--retries", type=_int_at_least(0), default=2,
+                     help="retries of a run whose worker process died (default 2)")
+    swr.add_argument("--no-resume", action="store_true", help="run every run again, even those already recorded")
+    swr.add_argument("--retry-failed", action="store_true", help="run again the recorded runs that did not end ok")
+    swr.add_argument("--quiet", action="store_true", help="no progress bar")
+    swp = sw_sub.add_parser("report", help="rebuild report.md and the figures from a sweep folder's Parquet")
+    swp.add_argument("folder", type=Path, help="sweep folder (or one Parquet file)")
+    swp.add_argument("--pairs", default=None,
+                     help="comma-separated label pairs A:B to compare (default: the spec's, else every pair)")
+    swp.add_argument("--out", type=Path, default=None, help="where to write the report (default: the folder)")
+    swb = sw_sub.add_parser("bench", help="runs per minute of the engine with 1 and 2 workers, and its overhead "
+                                          "over bare closed-loop runs")
+    swb.add_argument("--spec", type=Path, default=Path("sweeps/smoke.toml"), help="default sweeps/smoke.toml")
+    swb.add_argument("--workers", type=_int_list, default=(1, 2), help="worker counts to time (default 1,2)")
+    swb.add_argument("--repeats", type=_int_at_least(1), default=3,
+                     help="timed passes of each configuration, the best reported (default 3)")
+    swb.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
+    swb.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
+
+
+def _int_at_least(minimum: int):
+    """An argparse type: an integer >= ``minimum``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
+    return parse
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from .sweep import load_spec
+
+    if args.sweep_command == "report":
+        return _sweep_report(args)
+    if args.sweep_command == "bench":
+        from .sweep.bench import format_bench, measure_engine
+
+        doc = measure_engine(load_spec(args.spec), args.workers, repeats=args.repeats, progress=not args.quiet)
+        print("\n".join(format_bench(doc)))
+        print(f"wrote {atomic_write_json(args.out / 'sweep_bench.json', doc)}")
+        return 0
+    from .sweep import run_sweep
+
+    spec = load_spec(args.spec)
+    result = run_sweep(spec, args.out, workers=args.workers, address=args.address, retries=args.retries,
+                       resume=not args.no_resume, retry_failed=args.retry_failed, progress=not args.quiet)
+    st = result.status
+    print(f"{spec.name}: {result.total} runs, {result.skipped} already recorded, {result.ran} run now "
+          f"({st.get('ok', 0)} ok, {st.get('error', 0)} error, {st.get('timeout', 0)} timeout; "
+          f"{result.penetrations} with a penetration) in {result.wall_s:.0f} s")
+    print(f"wrote {result.folder / 'results'}" + (f" and {result.report}" if result.report else ""))
+    return 0
+
+
+def _sweep_report(args: argparse.Namespace) -> int:
+    from .sweep import build_report, load_spec, read_results
+    from .sweep.store import latest
+
+    folder = args.folder
+    table = latest(read_results(folder))
+    if len(table) == 0:
+        raise ValueError(f"{folder}: no sweep results (expected results/part-*.parquet or a Parquet file)")
+    spec_file = folder / "spec.toml" if folder.is_dir() else None
+    spec = load_spec(spec_file) if spec_file is not None and spec_file.is_file() else None
+    if args.pairs is not None:
+        pairs = []
+        for item in args.pairs.split(","):
+            a, sep, b = item.strip().partition(":")
+            if not sep or not a or not b:
+                raise ValueError(f"--pairs: expected LABEL:LABEL items, got {item!r}")
+            pairs.append((a, b))
+    else:
+        pairs = list(spec.pairs) if spec is not None else None
+    out = args.out or (folder if folder.is_dir() else folder.parent)
+    path = build_report(table, out, pairs=pairs, title=spec.name if spec else folder.name,
+                        description=spec.description if spec else "")
+    print(f"wrote {path}")
+    return 0
 
 
 def _scale(args: argparse.Namespace) -> int:
@@ -187,11 +280,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
         argv = ["compare", "--scenario", "case3"]
+    if argv[0] == "sweep" and (len(argv) == 1 or argv[1] not in ("run", "report", "bench", "-h", "--help")):
+        argv.insert(1, "run")  # `formation-bench sweep --spec FILE` runs the spec
     args = _parser().parse_args(argv)
     try:
         if args.command == "scale":
             return _scale(args)
-        handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run}
+        handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run, "sweep": _sweep}
         return handlers.get(args.command, _throughput)(args)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"formation-bench: error: {exc}", file=sys.stderr)

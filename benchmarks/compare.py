@@ -8,32 +8,30 @@ is a warm-up and is left out, and it is reported per robot per control step.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import logging
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
-from formation_env import FormationEnv, Scenario, parallel_env, resolve_scenario
+from formation_env import Scenario, parallel_env, resolve_scenario
 from formation_env._io import atomic_write_text
 from formation_env.plots import plot_comparison, plot_error_comparison, plot_errors, plot_trajectories, write_animation
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode, table_errors
 
-__all__ = ["CONTROLLERS", "PUBLISHED_TABLE8", "make_controller", "run_controller", "compare", "write_outputs",
-           "write_run", "parse_controllers", "table_lines", "verdict_lines", "default_controllers"]
+from .policies import CONTROLLERS, controller_kind, env_scenario, make_controller, solver_counters
+
+__all__ = ["CONTROLLERS", "PUBLISHED_TABLE8", "NonFiniteAction", "RunResult", "RunTimeout", "closed_loop",
+           "make_controller", "run_controller", "compare", "write_outputs", "write_run", "parse_controllers",
+           "table_lines", "verdict_lines", "default_controllers"]
 
 logger = logging.getLogger(__name__)
-
-CONTROLLERS: tuple[str, ...] = ("nmpc", "nmpc-seed", "nmpc-noconsensus", "dlpc", "dlpc-pretrained", "dlpc-frozen")
-"""Controller names (plus ``ppo:PATH``): ``nmpc`` = corrected profile, fast solver; ``nmpc-seed`` =
-seed profile, IPOPT; ``nmpc-noconsensus`` = ``nmpc`` whose robots track the leader only (A = 0,
-b = 1 for the controller); ``dlpc`` = DLPC with its defaults (Riccati initial weights, learning
-online); ``dlpc-pretrained`` = learning online from the shipped case-3 weights; ``dlpc-frozen`` = the
-shipped weights, frozen."""
 
 PUBLISHED_TABLE8: Mapping[str, Mapping[str, Mapping[str, float]]] = MappingProxyType({
     "nmpc": {"robot_0": {"x": 0.024, "y": 0.032}, "robot_1": {"x": 0.026, "y": 0.032}},
@@ -42,11 +40,21 @@ PUBLISHED_TABLE8: Mapping[str, Mapping[str, Mapping[str, float]]] = MappingProxy
 """Table 8 of the dissertation (case 3): IAE per robot and axis."""
 
 
-class _Timed:
-    """Wraps a policy and records the wall time of each ``act`` call [s]."""
+class RunTimeout(RuntimeError):
+    """A run passed its time limit (raised between control steps)."""
 
-    def __init__(self, policy: Any) -> None:
+
+class NonFiniteAction(ValueError):
+    """A controller returned a NaN or infinite action."""
+
+
+class _Timed:
+    """Wraps a policy: records the wall time of each ``act`` call [s], refuses non-finite actions and
+    stops the episode once ``deadline`` (a ``time.perf_counter()`` value) has passed."""
+
+    def __init__(self, policy: Any, deadline: float | None = None) -> None:
         self.policy = policy
+        self.deadline = deadline
         self.times: list[float] = []
 
     def reset(self) -> None:
@@ -57,8 +65,14 @@ class _Timed:
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         t0 = time.perf_counter()
+        if self.deadline is not None and t0 > self.deadline:
+            raise RunTimeout(f"time limit passed after {len(self.times)} steps")
         actions = self.policy.act(observations) if hasattr(self.policy, "act") else self.policy(observations)
         self.times.append(time.perf_counter() - t0)
+        for agent, a in actions.items():
+            if not np.isfinite(np.asarray(a, dtype=float)).all():
+                raise NonFiniteAction(f"the controller returned a non-finite action for {agent} at step "
+                                      f"{len(self.times) - 1}: {np.asarray(a).tolist()}")
         return actions
 
 
@@ -69,53 +83,47 @@ def default_controllers(scenario: str | Path | Scenario) -> str:
     return names + ",dlpc-pretrained" if isinstance(scenario, str) and scenario == "case3" else names
 
 
-def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv) -> tuple[Any, dict[str, Any]]:
-    """The policy for a controller name and the parameters it runs with (recorded in the JSON)."""
-    if name in ("nmpc", "nmpc-seed", "nmpc-noconsensus"):
-        from controllers import ConsensusNMPC
+@dataclass(frozen=True)
+class RunResult:
+    """One closed-loop run.
 
-        profile, solver = ("seed", "ipopt") if name == "nmpc-seed" else ("corrected", "fast")
-        sc = scenario
-        if name == "nmpc-noconsensus":
-            sc = scenario.with_(adjacency=np.zeros((scenario.n, scenario.n)), leader_gains=np.ones(scenario.n))
-        return ConsensusNMPC(sc, profile=profile, solver=solver, plant=plant), \
-            {"profile": profile, "solver": solver, "consensus": name != "nmpc-noconsensus"}
-    if name == "dlpc":
-        from baselines.dlpc import DLPCController
+    Attributes
+    ----------
+    record : the run's entry of ``compare.json`` (metrics, compute, parameters)
+    log : the episode log (its ``scenario`` is the one the metrics were taken on)
+    metrics : :func:`~formation_env.rollout.episode_metrics` of the log
+    counters : :func:`~benchmarks.policies.solver_counters` of the policy
+    """
 
-        policy = DLPCController(scenario, plant=plant)
-        return policy, {"weights": f"initial ({policy.config.init})", "online": True}
-    if name in ("dlpc-pretrained", "dlpc-frozen"):
-        from baselines.dlpc import PRETRAINED_CASE3, DLPCController
-
-        online = name == "dlpc-pretrained"
-        return DLPCController(scenario, weights=PRETRAINED_CASE3, online=online, plant=plant), \
-            {"weights": "pretrained case3", "online": online}
-    if name.startswith("ppo:"):
-        from baselines.ppo import PPOPolicy
-
-        path = name[4:]
-        if not Path(path).is_file() and not Path(path).with_suffix(".zip").is_file():
-            raise ValueError(f"controller {name!r}: no PPO model at {path}")
-        return PPOPolicy.load(path, env=env), {"model": path}
-    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)} or ppo:PATH")
-
-
-def _failures(policy: Any) -> int:
-    stats = getattr(policy, "statistics", None)
-    if not callable(stats):
-        return 0
-    s = stats()
-    return int(s.get("failures", 0)) + int(s.get("retries", 0)) + int(s.get("reinitialisations", 0))
+    record: dict[str, Any]
+    log: EpisodeLog
+    metrics: dict[str, Any]
+    counters: dict[str, int]
 
 
 def run_controller(name: str, scenario: Scenario, plant: str, seed: int, max_cycles: int | None = None,
                    progress: bool = False, gif: Path | None = None) -> tuple[dict[str, Any], EpisodeLog]:
-    """One closed-loop run; returns its record (metrics, compute, parameters) and the log."""
-    env = parallel_env(scenario=scenario, plant=plant, max_cycles=max_cycles,
-                       render_mode="rgb_array" if gif else None)
-    policy, params = make_controller(name, scenario, plant, env)
-    timed = _Timed(policy)
+    """One closed-loop run of a controller with its defaults; returns its record and the log."""
+    result = closed_loop(name, scenario, plant, seed, max_cycles=max_cycles, progress=progress, gif=gif)
+    return result.record, result.log
+
+
+def closed_loop(name: str, scenario: Scenario, plant: str, seed: int | None, *, max_cycles: int | None = None,
+                progress: bool = False, gif: Path | None = None, options: Mapping[str, Any] | None = None,
+                env_options: Mapping[str, Any] | None = None, time_limit: float | None = None) -> RunResult:
+    """One closed-loop run of controller ``name`` on ``scenario`` with the env reset to ``seed``.
+
+    ``options`` override the controller's defaults (:mod:`benchmarks.policies`), ``env_options`` are
+    :class:`~formation_env.EnvConfig` fields. ``time_limit`` [s] counts from the call (building the
+    controller included); passing it raises :class:`RunTimeout` between two control steps. A
+    non-finite action raises :class:`NonFiniteAction`. The metrics are taken on ``scenario``'s graph,
+    also when the env runs another one (``nmpc-noconsensus``).
+    """
+    deadline = None if time_limit is None else time.perf_counter() + time_limit
+    env = parallel_env(scenario=env_scenario(name, scenario), plant=plant, max_cycles=max_cycles,
+                       render_mode="rgb_array" if gif else None, **dict(env_options or {}))
+    policy, params = make_controller(name, scenario, plant, env, options)
+    timed = _Timed(policy, deadline)
     frames = []
     if gif:
         inner = timed.act
@@ -124,9 +132,10 @@ def run_controller(name: str, scenario: Scenario, plant: str, seed: int, max_cyc
             frames.append(env.render_frame())
             return inner(obs)
         timed.act = act_and_record  # type: ignore[method-assign]
-    log = run_episode(env, timed, seed=seed, progress=progress)
+    log = dataclasses.replace(run_episode(env, timed, seed=seed, progress=progress), scenario=scenario)
     metrics = episode_metrics(log)
     per_robot_us = 1e6 * np.array(timed.times[1:] or timed.times) / scenario.n
+    counters = solver_counters(policy)
     record = {
         "iae": metrics["iae"],
         "mean_consensus_error": metrics["mean_consensus_error"],
@@ -136,14 +145,14 @@ def run_controller(name: str, scenario: Scenario, plant: str, seed: int, max_cyc
         "d_safe": metrics["d_safe"],
         "min_inter_robot_distance": metrics["min_inter_robot_distance"],
         "collisions": metrics["collisions"],
-        "failures": _failures(policy),
+        "failures": counters["failures"],
         "parameters": params,
     }
     if gif:
         frames.append(env.render_frame())
         write_animation(frames, scenario, gif, fps=env.metadata["render_fps"])
     env.close()
-    return record, log
+    return RunResult(record, log, metrics, counters)
 
 
 def compare(scenario: str | Path | Scenario, controllers: Sequence[str], plant: str | None = None, seed: int = 0,
@@ -250,9 +259,7 @@ def parse_controllers(text: str) -> list[str]:
     """``"nmpc,dlpc,ppo:out/m.zip"`` → names; unknown names raise ``ValueError``."""
     names = [c.strip() for c in text.split(",") if c.strip()]
     for c in names:
-        if c not in CONTROLLERS and not c.startswith("ppo:"):
-            raise ValueError(f"unknown controller {c!r}; choose from {', '.join(CONTROLLERS)} or ppo:PATH")
+        controller_kind(c)
     if not names:
         raise ValueError("no controller given")
     return names
-

@@ -24,7 +24,6 @@ own work arrays.
 from __future__ import annotations
 
 import ctypes
-import functools
 import logging
 import math
 from collections.abc import Callable, Hashable
@@ -36,7 +35,7 @@ import numpy as np
 from formation_env.casadi_lock import serialised
 from formation_env.native import compile_library
 
-from .solve import SUCCESS_STATUS
+from .solve import SUCCESS_STATUS, shared
 
 __all__ = ["CompiledSQP", "compile_sqp"]
 
@@ -151,29 +150,12 @@ class CompiledSQP:
         return _BoundCompiled(self, inputs, outputs, name)
 
 
-class _Problem:
-    """A problem to compile, equal to another when their keys are (what the memo compares)."""
-
-    def __init__(self, key: Hashable, build: Callable[[], tuple[dict[str, Any], dict[str, Any]]]) -> None:
-        self.key, self.build = key, build
-
-    def __hash__(self) -> int:
-        return hash(self.key)
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, _Problem) and other.key == self.key
-
-
-def _build(problem: _Problem) -> CompiledSQP | None:
+def _build(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]]) -> CompiledSQP | None:
     try:
-        return CompiledSQP(*problem.build())
+        return CompiledSQP(*build())
     except (RuntimeError, OSError) as exc:
         logger.warning("could not compile the SQP solver (%s); using CasADi's sqpmethod", exc)
         return None
-
-
-_shared = functools.lru_cache(maxsize=64)(_build)
-"""Memoised :func:`_build`: the robots of a team (and later teams) with the same problem share one."""
 
 
 @serialised
@@ -183,9 +165,4 @@ def compile_sqp(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]], key:
     it cannot be generated or built. ``key``: everything the problem depends on, hashable; problems
     with equal keys are generated and loaded once per process (an unhashable or None key: every call
     generates its code again, and the disk cache still avoids the compile)."""
-    problem = _Problem(key, build)
-    try:
-        hash(key)
-    except TypeError:
-        key = None
-    return _build(problem) if key is None else _shared(problem)
+    return shared(None if key is None else ("compiled-sqp", key), lambda: _build(build))

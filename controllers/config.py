@@ -342,7 +342,9 @@ class NMPCConfig:
     def build(cls, plant: str, profile: str = "corrected", solver: str = "fast",
               **overrides: Any) -> "NMPCConfig":
         """Config with the recipe's weights for ``plant``; ``overrides`` are fields of this class
-        (``hessian``, ``rescue`` and ``solver_options`` set those of :class:`SolverConfig`). Unknown names raise ``TypeError``."""
+        (``hessian``, ``rescue`` and ``solver_options`` set those of :class:`SolverConfig`; ``formation``
+        and ``tracking`` take weights objects or mappings of the fields to change in the plant's
+        default weights, e.g. ``formation={"S_e": 50.0}``). Unknown names raise ``TypeError``."""
         known = {f.name for f in fields(cls)} - {"profile", "solver"}
         solver_options = overrides.pop("solver_options", None)
         hessian = overrides.pop("hessian", "gauss-newton")
@@ -356,4 +358,17 @@ class NMPCConfig:
             raise ValueError(f"hessian={hessian!r} applies to the 'fast' solver only (IPOPT uses the exact Hessian)")
         base = cls(profile=profile, solver=SolverConfig(solver, hessian, solver_options, rescue),
                    formation=FormationWeights.for_scenario(plant, profile))
+        for name in ("formation", "tracking"):  # a mapping overrides some fields of the default weights
+            value = overrides.get(name)
+            if isinstance(value, Mapping):
+                overrides[name] = _replace_fields(getattr(base, name), value, name)
         return replace(base, **overrides)
+
+
+def _replace_fields(obj: Any, changes: Mapping[str, Any], owner: str) -> Any:
+    """``replace(obj, **changes)`` with unknown field names reported as ``ValueError`` naming them."""
+    known = {f.name for f in fields(obj)}
+    unknown = sorted(set(changes) - known)
+    if unknown:
+        raise ValueError(f"{owner}: unknown field(s) {unknown}; known: {sorted(known)}")
+    return replace(obj, **changes)

@@ -33,7 +33,7 @@ from formation_env.casadi_lock import serialised
 from .cbf import dtcbf_chain
 from .compiled import compile_sqp
 from .config import NMPCConfig
-from .solve import CheckedSolves
+from .solve import CheckedSolves, shared
 
 __all__ = ["LocalData", "FormationSolution", "FormationProblem", "consensus_terms", "cbf_residuals"]
 
@@ -165,6 +165,29 @@ class FormationProblem(CheckedSolves):
 
     # ------------------------------------------------------------------ construction
     def _build(self, name: str) -> None:
+        # the NLP is a function of these alone: robots with the same key share its functions and solvers
+        key = (self.config, self.obstacles.shape[0], self.dt, self.stale)
+        built = shared(("formation", self.native, *key), lambda: self._functions(name, key))
+        (self.solver, self.rescue_solver, compiled, self._g_fun, self._norm_args, lbg, ubg, self._block,
+         error_on_fail) = built
+        self.backend = self.config.solver.backend
+        self.compiled = compiled is not None
+        self.n_g = len(lbg)
+        self._lbg = np.array(lbg)
+        self._ubg = np.array(ubg)
+        self._bind_solvers(error_on_fail, compiled, name, lbg=self._lbg, ubg=self._ubg)
+        self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (3, m) column-major = rows of (m, 3)
+        # the warm start lives in the solver's bound input arrays (views, written in place), so a
+        # solve copies nothing in: x0 as (M, 2), the multipliers, and z⁰ of the last step inside p
+        inp = self._in
+        inp["p"][_P_OBS:] = self._obs_vec
+        self._z_guess = inp["x0"].reshape(self.M, 2)
+        self._lam_x, self._lam_g = inp["lam_x0"], inp["lam_g0"]
+        self._z_prev0 = inp["p"][_P_ZPREV:_P_OBS]
+
+    def _functions(self, name: str, key: tuple) -> tuple:
+        """``(solver, rescue solver or None, CompiledSQP or None, g(x, p), the velocity references
+        (x, p), lbg, ubg, the shiftable constraint block or None, error_on_fail)``."""
         cfg, w = self.config, self.config.formation
         M, dt, m_obs = self.M, self.dt, self.obstacles.shape[0]
         z = ca.SX.sym("z", 2, M)
@@ -215,10 +238,7 @@ class FormationProblem(CheckedSolves):
                 lbg += [-cfg.speed_box] * 2
                 ubg += [cfg.speed_box] * 2
         gexpr = ca.vertcat(*blocks)
-        self._block = ns * m_obs + 2 if n_cbf_nodes > 1 else None  # shiftable block size (horizon CBF)
-        self.n_g = int(gexpr.numel())
-        self._lbg = np.array(lbg)
-        self._ubg = np.array(ubg)
+        block = ns * m_obs + 2 if n_cbf_nodes > 1 else None  # shiftable block size (horizon CBF)
         nlp = {"x": ca.vec(z), "p": params, "f": cost, "g": gexpr}
         plugin, opts = cfg.solver.nlpsol_options(cfg.profile)
         hess_mode = cfg.solver.hessian if plugin == "sqpmethod" else None
@@ -243,27 +263,17 @@ class FormationProblem(CheckedSolves):
             hess = lam_f * hess
             opts["hess_lag"] = ca.Function("formation_hess_gn", [x, params, lam_f, lam_g], [ca.densify(hess)],
                                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
-        self.backend = cfg.solver.backend
-        self.solver = ca.nlpsol(name, plugin, nlp, opts)
-        self.rescue_solver = None
-        if self.backend == "fast" and cfg.solver.rescue:
+        solver = ca.nlpsol(name, plugin, nlp, opts)
+        rescue = None
+        if cfg.solver.backend == "fast" and cfg.solver.rescue:
             rescue_plugin, rescue_opts = cfg.solver.nlpsol_options(cfg.profile, "ipopt")
-            self.rescue_solver = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
-        self._g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
+            rescue = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
+        g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
         compiled = None
-        if self.native and plugin == "sqpmethod":  # the NLP is a function of these alone
-            compiled = compile_sqp(lambda: (nlp, opts), ("formation", cfg, m_obs, dt, self.stale))
-        self.compiled = compiled is not None
-        self._bind_solvers(bool(opts.get("error_on_fail")), compiled, lbg=self._lbg, ubg=self._ubg)
-        self._norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
-        self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (3, m) column-major = rows of (m, 3)
-        # the warm start lives in the solver's bound input arrays (views, written in place), so a
-        # solve copies nothing in: x0 as (M, 2), the multipliers, and z⁰ of the last step inside p
-        inp = self._in
-        inp["p"][_P_OBS:] = self._obs_vec
-        self._z_guess = inp["x0"].reshape(self.M, 2)
-        self._lam_x, self._lam_g = inp["lam_x0"], inp["lam_g0"]
-        self._z_prev0 = inp["p"][_P_ZPREV:_P_OBS]
+        if self.native and plugin == "sqpmethod":
+            compiled = compile_sqp(lambda: (nlp, opts), ("formation", *key))
+        norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
+        return solver, rescue, compiled, g_fun, norm_args, lbg, ubg, block, bool(opts.get("error_on_fail"))
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:

@@ -82,6 +82,7 @@ class _LayerResult(NamedTuple):
 @dataclass
 class _Stats:
     times: list[float] = field(default_factory=list)
+    solves: int = 0
     failures: int = 0
     rescues: int = 0
     layer_failures: dict[str, int] = field(default_factory=lambda: {"formation": 0, "virtual": 0, "tracking": 0})
@@ -187,6 +188,7 @@ class RobotController:
         st = self.stats
         st.times.append(elapsed)
         statuses = st.statuses
+        st.solves += 1 + (self.tracking is not None)  # formation, and tracking on the dynamic plant
         for layer, res in results:
             key = res.status if layer == "formation" else f"{layer}: {res.status}"
             statuses[key] = statuses.get(key, 0) + 1
@@ -302,8 +304,9 @@ class ConsensusNMPC:
     def statistics(self) -> dict[str, Any]:
         """Per-robot control-time statistics (ms) and failure counts since the last reset.
 
-        Returns ``{"solve_ms": {"median", "p95", "max"}, "failures", "rescues", "fallbacks",
-        "robots": {agent: {...}}}`` (``rescues``: fast solves that failed and IPOPT then solved);
+        Returns ``{"solve_ms": {"median", "p95", "max"}, "solves", "failures", "rescues", "fallbacks",
+        "robots": {agent: {...}}}`` (``solves``: layer solves, formation and tracking; ``rescues``:
+        fast solves that failed and IPOPT then solved);
         the time is one robot's whole control step (formation solve, virtual layer and, on the
         dynamic plant, the tracking solve).
         """
@@ -315,7 +318,8 @@ class ConsensusNMPC:
 
         robots = {}
         for a, c in zip(self.agents, self.controllers):
-            robots[a] = {"solve_ms": summary(np.array(c.stats.times)), "failures": c.stats.failures,
+            robots[a] = {"solve_ms": summary(np.array(c.stats.times)), "solves": c.stats.solves,
+                         "failures": c.stats.failures,
                          "layer_failures": dict(c.stats.layer_failures), "rescues": c.stats.rescues,
                          "fallbacks": dict(c.stats.fallbacks), "statuses": dict(c.stats.statuses)}
         all_t = np.concatenate([np.array(c.stats.times) for c in self.controllers]) if self.controllers else np.zeros(0)
@@ -323,5 +327,6 @@ class ConsensusNMPC:
         for c in self.controllers:
             for k, v in c.stats.fallbacks.items():
                 fallbacks[k] = fallbacks.get(k, 0) + v
-        return {"solve_ms": summary(all_t), "failures": self.failures,
+        return {"solve_ms": summary(all_t), "solves": sum(c.stats.solves for c in self.controllers),
+                "failures": self.failures,
                 "rescues": sum(c.stats.rescues for c in self.controllers), "fallbacks": fallbacks, "robots": robots}

@@ -20,18 +20,58 @@ returns has succeeded.
 
 from __future__ import annotations
 
+import functools
 import logging
+from collections.abc import Callable, Hashable
 from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["Attempt", "CheckedSolves", "dm_vector"]
+__all__ = ["Attempt", "CheckedSolves", "clear_shared", "dm_vector", "shared"]
 
 logger = logging.getLogger(__name__)
 
 SUCCESS_STATUS = "Solve_Succeeded"
 """``sqpmethod``'s return status of a successful solve (the only one it reports as a success)."""
+
+
+class _Keyed:
+    """A build, equal to another when their keys are (what the memo compares)."""
+
+    def __init__(self, key: Hashable, build: Callable[[], Any]) -> None:
+        self.key, self.build = key, build
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Keyed) and other.key == self.key
+
+
+@functools.lru_cache(maxsize=128)
+def _memo(keyed: _Keyed) -> Any:
+    return keyed.build()
+
+
+def shared(key: Hashable | None, build: Callable[[], Any]) -> Any:
+    """``build()``, once per process for each ``key`` (everything the result depends on, hashable).
+
+    The layers build their CasADi functions and solvers through this, so the robots of a team (and
+    later teams) with the same problem share them; each robot binds its own buffers and warm
+    starts. An unhashable or None key builds every time. Call it under
+    :func:`formation_env.casadi_lock.serialised` (CasADi's graph building is not thread-safe).
+    """
+    try:
+        hash(key)
+    except TypeError:
+        key = None
+    return build() if key is None else _memo(_Keyed(key, build))
+
+
+def clear_shared() -> None:
+    """Forget every memoised build of :func:`shared` (their memory is freed once no robot holds them)."""
+    _memo.cache_clear()
 
 
 def dm_vector(value: Any) -> np.ndarray:
@@ -99,11 +139,13 @@ class CheckedSolves:
     _lbg: np.ndarray
     _ubg: np.ndarray
 
-    def _bind_solvers(self, raises_on_fail: bool = False, compiled: Any = None, **bounds: np.ndarray) -> None:
-        """Bind ``solver`` (and, at its first use, ``rescue_solver``) to shared numpy buffers; write the
-        constant bounds (``lbg=…``, ``lbx=…``; unset ``lbx``/``ubx`` are ∓inf). ``raises_on_fail``:
+    def _bind_solvers(self, raises_on_fail: bool = False, compiled: Any = None, name: str | None = None,
+                      **bounds: np.ndarray) -> None:
+        """Bind ``solver`` (and, at its first use, ``rescue_solver``) to this layer's numpy buffers; write
+        the constant bounds (``lbg=…``, ``lbx=…``; unset ``lbx``/``ubx`` are ∓inf). ``raises_on_fail``:
         ``solver`` was built with ``error_on_fail`` (the rescue, IPOPT, never is). ``compiled``: a
-        :class:`controllers.compiled.CompiledSQP` of the same solve, evaluated instead of ``solver``."""
+        :class:`controllers.compiled.CompiledSQP` of the same solve, evaluated instead of ``solver``.
+        ``name``: this layer's name in logs (default the solver's; solvers are shared by robots)."""
         s = self.solver
         self._in = {n: np.zeros(s.nnz_in(n)) for n in s.name_in()}
         self._out = {n: np.zeros(s.nnz_out(n)) for n in s.name_out()}
@@ -111,7 +153,7 @@ class CheckedSolves:
         for k, v in bounds.items():
             self._in[k][:] = np.asarray(v, dtype=float).ravel()
         self._g_window = (self._lbg - 1e-6, self._ubg + 1e-6)
-        self._bound = compiled.bind(self._in, self._out, s.name()) if compiled is not None else \
+        self._bound = compiled.bind(self._in, self._out, name or s.name()) if compiled is not None else \
             _BoundSolver(s, self._in, self._out, raises_on_fail)
         self._bound_rescue: _BoundSolver | None = None  # bound on first use (its memory is IPOPT's)
 

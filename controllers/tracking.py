@@ -38,7 +38,7 @@ from formation_env.params import RobotParams
 from .cbf import dtcbf_chain
 from .compiled import compile_sqp
 from .config import CVODES_OPTIONS, PREDICTIONS, NMPCConfig
-from .solve import CheckedSolves, dm_vector
+from .solve import CheckedSolves, dm_vector, shared
 
 __all__ = ["output_jacobian", "tracking_state", "io_linearising_torque", "io_torque_expr", "braking_torque",
            "one_step_prediction", "TrackingProblem", "TrackingSolution", "TRACKING_SQP_MAX_ITER"]
@@ -226,20 +226,40 @@ class TrackingProblem(CheckedSolves):
         self.n_z = 3 if self.condensed else 2 * N + 1
         if self.condensed:
             self._reduced_hessian, self._plan_gain = _condensation(config.tracking, self.dt)
+        self.backend = config.solver.backend
+        # the NLP is a function of these alone: robots with the same key share its functions and solvers
+        key = (config, params, self.obstacles.shape[0], self.dt, self.torque_bound, self.condensed)
+        self.solver, self.rescue_solver, compiled, self._g_fun, lbg, ubg, error_on_fail = shared(
+            ("tracking", native, *key), lambda: self._functions(name, native, key))
+        self.compiled = compiled is not None
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._lbx = np.r_[np.full(self.n_z - 1, -np.inf), 1e-9]
+        self._ubx = np.r_[np.full(self.n_z - 1, np.inf), 1.0 - 1e-9]
+        self._bind_solvers(error_on_fail, compiled, name, lbg=self._lbg, ubg=self._ubg, lbx=self._lbx, ubx=self._ubx)
+        self.n_g = len(lbg)
+        self._obs_vec = self.obstacles.reshape(-1)
+        # the warm start lives in the solver's bound input arrays (written in place): a solve copies
+        # nothing in
+        self._in["p"][_P_OBS:] = self._obs_vec
+        self._guess, self._lam_x, self._lam_g = self._in["x0"], self._in["lam_x0"], self._in["lam_g0"]
+        self.reset()
+
+    def _functions(self, name: str, native: bool, key: tuple) -> tuple:
+        """``(solver, rescue solver or None, CompiledSQP or None, g(x, p), lbg, ubg, error_on_fail)``."""
+        config, params, dt = self.config, self.p, self.dt
         # the CVODES integrator can only be called from MX graphs; RK4 keeps the (faster) SX graph
         sym = ca.MX if self.prediction == "cvodes" else ca.SX
         nlp, hess, lbg, ubg = self._nlp(sym, one_step_prediction(self.prediction, params, dt, name=f"{name}_plant"))
         plugin, opts = config.solver.nlpsol_options(config.profile)
-        self.backend = config.solver.backend
         if plugin == "sqpmethod" and "max_iter" not in dict(config.solver.options):
             opts["max_iter"] = TRACKING_SQP_MAX_ITER
         if plugin == "sqpmethod":
             opts["hess_lag"] = hess
-        self.solver = ca.nlpsol(name, plugin, nlp, opts)
-        self.rescue_solver = None
+        solver = ca.nlpsol(name, plugin, nlp, opts)
+        rescue = None
         if self.backend == "fast" and config.solver.rescue:
             rp, ro = config.solver.nlpsol_options(config.profile, "ipopt")
-            self.rescue_solver = ca.nlpsol(f"{name}_rescue", rp, nlp, ro)
+            rescue = ca.nlpsol(f"{name}_rescue", rp, nlp, ro)
         compiled = None
         if native and plugin == "sqpmethod" and self.prediction == "rk4":
             # generated from the same NLP in MX with the RK4 sub-step as one called function: the
@@ -248,23 +268,9 @@ class TrackingProblem(CheckedSolves):
                 mx_nlp, mx_hess, _, _ = self._nlp(ca.MX, discrete_step_mx("dynamic", params, dt))
                 return mx_nlp, {**opts, "hess_lag": mx_hess}
 
-            # the NLP is a function of these alone
-            compiled = compile_sqp(build, ("tracking", config, params, self.obstacles.shape[0], self.dt,
-                                           self.torque_bound, self.condensed))
-        self.compiled = compiled is not None
-        self._g_fun = ca.Function(f"{name}_g", [nlp["x"], nlp["p"]], [nlp["g"]])
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._lbx = np.r_[np.full(self.n_z - 1, -np.inf), 1e-9]
-        self._ubx = np.r_[np.full(self.n_z - 1, np.inf), 1.0 - 1e-9]
-        self._bind_solvers(bool(opts.get("error_on_fail")), compiled, lbg=self._lbg, ubg=self._ubg, lbx=self._lbx,
-                           ubx=self._ubx)
-        self.n_g = int(nlp["g"].numel())
-        self._obs_vec = self.obstacles.reshape(-1)
-        # the warm start lives in the solver's bound input arrays (written in place): a solve copies
-        # nothing in
-        self._in["p"][_P_OBS:] = self._obs_vec
-        self._guess, self._lam_x, self._lam_g = self._in["x0"], self._in["lam_x0"], self._in["lam_g0"]
-        self.reset()
+            compiled = compile_sqp(build, ("tracking", *key))
+        g_fun = ca.Function(f"{name}_g", [nlp["x"], nlp["p"]], [nlp["g"]])
+        return solver, rescue, compiled, g_fun, lbg, ubg, bool(opts.get("error_on_fail"))
 
     def _nlp(self, sym: Any, predict: ca.Function) -> tuple[dict[str, Any], ca.Function, list[float], list[float]]:
         """The tracking NLP in ``sym`` (SX or MX) with the one-step plant prediction ``predict``:

@@ -9,6 +9,7 @@ cheap; ``graph="complete"`` is dense by nature (n² edges) and only sensible for
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import numbers
@@ -21,7 +22,7 @@ from .dynamics import PLANTS
 from .leader import LeaderProfile, leader_trajectory
 from .scenario import Obstacle, Scenario
 
-__all__ = ["SHAPES", "GRAPHS", "LEADERS", "generate_scenario", "formation_offsets", "communication_graph"]
+__all__ = ["SHAPES", "GRAPHS", "LEADERS", "check_generator_args", "generate_scenario", "formation_offsets", "communication_graph"]
 
 logger = logging.getLogger(__name__)
 
@@ -155,6 +156,43 @@ def _place_obstacles(k: int, path: np.ndarray, starts: np.ndarray, radius: float
     return [Obstacle(float(c[0]), float(c[1]), radius) for c in centres]
 
 
+def check_generator_args(**kwargs: Any) -> dict[str, Any]:
+    """Validate :func:`generate_scenario`'s arguments (all but ``name``) without generating anything.
+
+    Missing arguments take their defaults; ``n`` is required. Returns the arguments, numbers
+    converted to ``int`` / ``float``. Raises ``ValueError`` naming the argument (``TypeError`` for an
+    unknown one). Obstacles that cannot be placed are found only by generating.
+    """
+    defaults = {k: p.default for k, p in inspect.signature(generate_scenario).parameters.items()
+                if k not in ("n", "name")}
+    unknown = sorted(set(kwargs) - set(defaults) - {"n"})
+    if unknown:
+        raise TypeError(f"unknown generator argument(s) {unknown}; known: {['n', *defaults]}")
+    if "n" not in kwargs:
+        raise ValueError("n (the number of robots) is required")
+    a = {**defaults, **kwargs}
+    out = dict(a, n=_count("n", a["n"], 1), obstacles=_count("obstacles", a["obstacles"], 0))
+    _choice("shape", a["shape"], SHAPES)
+    _choice("graph", a["graph"], GRAPHS)
+    _choice("leader", a["leader"], LEADERS)
+    _choice("plant", a["plant"], PLANTS)
+    seed = a["seed"]
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    for key in ("dt", "duration", "spacing", "obstacle_radius"):
+        out[key] = _real(key, a[key], positive=True)
+    for key in ("speed", "robot_radius", "start_noise"):
+        out[key] = _real(key, a[key])
+    if out["duration"] < out["dt"]:
+        raise ValueError(f"duration ({out['duration']}) must be at least one step dt ({out['dt']})")
+    # Two starts move by at most 2·√2·start_noise towards each other; keep their discs apart.
+    limit = (out["spacing"] - 2.0 * out["robot_radius"]) / (2.0 * math.sqrt(2.0))
+    if out["n"] > 1 and out["start_noise"] >= limit:
+        raise ValueError(f"start_noise must be below (spacing - 2*robot_radius) / (2*sqrt(2)) = {limit:.4g} m "
+                         f"so that robots cannot start overlapping, got {out['start_noise']}")
+    return out
+
+
 def generate_scenario(
     n: int,
     *,
@@ -207,26 +245,12 @@ def generate_scenario(
         An invalid argument (the message names it and the allowed values), a ``start_noise`` so large
         that robots could start overlapping, or obstacles that cannot be placed.
     """
-    n = _count("n", n, 1)
-    k = _count("obstacles", obstacles, 0)
-    _choice("shape", shape, SHAPES)
-    _choice("graph", graph, GRAPHS)
-    _choice("leader", leader, LEADERS)
-    _choice("plant", plant, PLANTS)
-    dt = _real("dt", dt, positive=True)
-    duration = _real("duration", duration, positive=True)
-    if duration < dt:
-        raise ValueError(f"duration ({duration}) must be at least one step dt ({dt})")
-    spacing = _real("spacing", spacing, positive=True)
-    speed = _real("speed", speed)
-    robot_radius = _real("robot_radius", robot_radius)
-    obstacle_radius = _real("obstacle_radius", obstacle_radius, positive=True)
-    start_noise = _real("start_noise", start_noise)
-    # Two starts move by at most 2·√2·start_noise towards each other; keep their discs apart.
-    limit = (spacing - 2.0 * robot_radius) / (2.0 * math.sqrt(2.0))
-    if n > 1 and start_noise >= limit:
-        raise ValueError(f"start_noise must be below (spacing - 2*robot_radius) / (2*sqrt(2)) = {limit:.4g} m "
-                         f"so that robots cannot start overlapping, got {start_noise}")
+    args = check_generator_args(n=n, shape=shape, graph=graph, obstacles=obstacles, leader=leader, seed=seed,
+                                plant=plant, dt=dt, duration=duration, spacing=spacing, speed=speed,
+                                robot_radius=robot_radius, obstacle_radius=obstacle_radius,
+                                start_noise=start_noise)
+    n, k, dt, duration, spacing, speed = (args[a] for a in ("n", "obstacles", "dt", "duration", "spacing", "speed"))
+    robot_radius, obstacle_radius, start_noise = args["robot_radius"], args["obstacle_radius"], args["start_noise"]
     if name is None:
         name = f"gen-{shape}-{graph}-{leader}-n{n}-k{k}-seed{seed}"
 

@@ -27,6 +27,8 @@ __all__ = [
     "obstacle_distances",
     "min_inter_robot_distance",
     "robot_contacts",
+    "contact_pairs",
+    "onsets",
 ]
 
 DENSE_LIMIT = 256
@@ -154,3 +156,20 @@ def robot_contacts(positions: np.ndarray, radius: float) -> np.ndarray:
         found[second[close]] = True
     hit[order] = found
     return hit
+
+
+def contact_pairs(positions: np.ndarray, radius: float) -> set[tuple[int, int]]:
+    """Pairs ``(i, j)``, i < j, of robots within ``2 · radius`` of each other (positions (n, 2))."""
+    n = positions.shape[0]
+    if radius <= 0 or n < 2:
+        return set()
+    return {(int(i), int(j)) for i, j in cKDTree(positions).query_pairs(2.0 * radius)}
+
+
+def onsets(flags: np.ndarray) -> int:
+    """Number of False → True transitions along the first (time) axis of boolean ``flags`` (T, ...),
+    a flag already True at t = 0 counting as one."""
+    flags = np.asarray(flags, dtype=bool)
+    if flags.shape[0] == 0:
+        return 0
+    return int(flags[0].sum() + (flags[1:] & ~flags[:-1]).sum())

@@ -22,25 +22,28 @@ from ._io import atomic_path
 from .render import Renderer, RenderFrame, robot_colors
 from .scenario import Scenario
 
-__all__ = ["plot_trajectories", "plot_errors", "plot_comparison", "plot_error_comparison", "write_animation"]
+__all__ = ["CONTROLLER_COLORS", "new_figure", "save_figure", "plot_trajectories", "plot_errors", "plot_comparison", "plot_error_comparison", "write_animation"]
 
 logger = logging.getLogger(__name__)
 
 PathLike = str | os.PathLike
 _ROBOT_STYLES = ("-", "--", ":", "-.")
-_CONTROLLER_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2",
-                      "#17becf", "#bcbd22", "#7f7f7f")
+CONTROLLER_COLORS: tuple[str, ...] = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b",
+                                      "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
+"""Colours of controllers in comparison figures, in order."""
 #: Above this many robots the per-robot legend entries and the formation polygon are left out.
 _MAX_LEGEND_ROBOTS = 10
 
 
-def _new_figure(width: float, height: float, dpi: int = 120) -> Figure:
+def new_figure(width: float, height: float, dpi: int = 120) -> Figure:
+    """A figure of ``width`` × ``height`` inches on its own Agg canvas (no pyplot state)."""
     fig = Figure(figsize=(width, height), dpi=dpi)
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save(fig: Figure, path: PathLike | None) -> None:
+def save_figure(fig: Figure, path: PathLike | None) -> None:
+    """Write ``fig`` as a PNG to ``path`` atomically (nothing when ``path`` is None)."""
     if path is None:
         return
     with atomic_path(path, suffix=".png") as tmp:
@@ -101,7 +104,7 @@ def _xy_figure(arrays: Sequence[np.ndarray], scenario: Scenario) -> Figure:
     dx, dy = (np.ptp(pts, axis=0) if len(pts) else np.ones(2)) + 1e-9
     axes_w = 6.0
     height = float(np.clip(axes_w * dy / dx * 1.1 + 1.0, 3.8, 8.0))
-    return _new_figure(axes_w + 2.2, height)
+    return new_figure(axes_w + 2.2, height)
 
 
 def _legend_outside(ax: Axes, handles: list, texts: list[str]) -> None:
@@ -168,7 +171,7 @@ def plot_trajectories(positions: np.ndarray, leader_positions: np.ndarray, scena
     _finish_xy(ax, title)
     _legend_outside(ax, handles, texts)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
     return fig
 
 
@@ -195,7 +198,7 @@ def plot_errors(times: np.ndarray, errors: np.ndarray, *, labels: Sequence[str] 
     n = err.shape[1]
     names = _robot_labels(labels, n)
     colors = robot_colors(n)
-    fig = _new_figure(7.0, 5.0)
+    fig = new_figure(7.0, 5.0)
     axes = fig.subplots(2, 1, sharex=True)
     for k, (ax, comp) in enumerate(zip(axes, ("x", "y"))):
         for i in range(n):
@@ -211,7 +214,7 @@ def plot_errors(times: np.ndarray, errors: np.ndarray, *, labels: Sequence[str] 
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
     return fig
 
 
@@ -246,7 +249,7 @@ def plot_comparison(runs: Mapping[str, np.ndarray], leader_positions: np.ndarray
     handles: list = []
     texts: list[str] = []
     for c, (name, p) in enumerate(arrays.items()):
-        color = _CONTROLLER_COLORS[c % len(_CONTROLLER_COLORS)]
+        color = CONTROLLER_COLORS[c % len(CONTROLLER_COLORS)]
         for i in range(n):
             ax.plot(p[:, i, 0], p[:, i, 1], color=color, linestyle=_ROBOT_STYLES[i % len(_ROBOT_STYLES)],
                     linewidth=1.3, alpha=0.9, zorder=2)
@@ -266,7 +269,7 @@ def plot_comparison(runs: Mapping[str, np.ndarray], leader_positions: np.ndarray
     _finish_xy(ax, title)
     _legend_outside(ax, handles + h, texts + t)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
     return fig
 
 
@@ -288,7 +291,7 @@ def plot_error_comparison(times: np.ndarray | Mapping[str, np.ndarray], runs: Ma
     if not runs:
         raise ValueError("runs is empty")
     k = len(runs)
-    fig = _new_figure(max(4.0, 3.2 * k), 5.0)
+    fig = new_figure(max(4.0, 3.2 * k), 5.0)
     axes = np.asarray(fig.subplots(2, k, sharex="col", sharey="row", squeeze=False))
     for c, (name, e) in enumerate(runs.items()):
         err = _positions(f"runs[{name!r}]", e)
@@ -311,7 +314,7 @@ def plot_error_comparison(times: np.ndarray | Mapping[str, np.ndarray], runs: Ma
     if axes[0, 0].get_legend_handles_labels()[0]:
         axes[0, -1].legend(loc="upper right", fontsize="small", framealpha=0.85)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
     return fig
 
 

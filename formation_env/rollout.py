@@ -14,7 +14,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from .env import FormationEnv
-from .metrics import consensus_error, iae, min_inter_robot_distance, obstacle_distances, table_error
+from .metrics import (consensus_error, contact_pairs, iae, min_inter_robot_distance, obstacle_distances, onsets,
+                      table_error)
 from .scenario import Scenario
 
 __all__ = ["Policy", "EpisodeLog", "run_episode", "episode_metrics"]
@@ -125,8 +126,14 @@ def episode_metrics(log: EpisodeLog) -> dict[str, Any]:
     of Eq. 38 over robots and samples, leader term included) [m], ``min_obstacle_distance``
     (closest approach of a point C to an obstacle centre) [m], ``d_safe`` (safe radius of that
     obstacle) [m], ``min_obstacle_clearance`` (smallest distance minus safe radius) [m],
-    ``min_inter_robot_distance`` [m], ``collisions`` (number of collision onsets over all robots),
+    ``min_inter_robot_distance`` [m], ``collisions`` (number of collision onsets over all robots, as
+    the env flags them), ``obstacle_collisions`` (onsets of a robot inside an obstacle's safe radius,
+    summed over robots), ``robot_collisions`` (onsets of a pair of robots closer than
+    2 · robot_radius, counted once per pair), ``final_consensus_error`` (mean ‖e_i‖ of Eq. 38 after
+    the last step) [m], ``final_formation_error`` (mean ‖p_i − p_L − Δ_i‖ after the last step) [m],
     ``saturated_steps`` (robot-steps with a clipped action) and ``steps``.
+
+    The samples include the start and the state after the last step (T + 1 samples).
     """
     sc = log.scenario
     errors = iae(table_errors(log), sc.dt)
@@ -135,15 +142,22 @@ def episode_metrics(log: EpisodeLog) -> dict[str, Any]:
         "mean_consensus_error": float(np.linalg.norm(consensus_errors(log), axis=-1).mean()),
     }
     pos = log.poses[..., :2]
+    final = consensus_error(pos[-1], log.offsets[-1], log.leader[-1, :2], sc.graph_operator(), sc.b)
+    out.update(final_consensus_error=float(np.linalg.norm(final, axis=-1).mean()),
+               final_formation_error=float(np.linalg.norm(pos[-1] - log.offsets[-1] - log.leader[-1, :2],
+                                                          axis=-1).mean()))
     if sc.obstacles:
         dist = obstacle_distances(pos, sc.obstacle_array)  # (T+1, n, m)
         clearance = dist - sc.safe_radii
         k = int(np.unravel_index(np.argmin(dist), dist.shape)[-1])
         out.update(min_obstacle_distance=float(dist.min()), d_safe=float(sc.safe_radii[k]),
-                   min_obstacle_clearance=float(clearance.min()))
+                   min_obstacle_clearance=float(clearance.min()),
+                   obstacle_collisions=onsets((clearance < 0).any(axis=-1)))
     else:
-        out.update(min_obstacle_distance=float("inf"), d_safe=None, min_obstacle_clearance=float("inf"))
-    onsets = log.collided & ~np.vstack([np.zeros((1, sc.n), dtype=bool), log.collided[:-1]])
-    out.update(min_inter_robot_distance=min_inter_robot_distance(pos), collisions=int(onsets.sum()),
-               saturated_steps=int(log.saturated.sum()), steps=log.steps)
+        out.update(min_obstacle_distance=float("inf"), d_safe=None, min_obstacle_clearance=float("inf"),
+                   obstacle_collisions=0)
+    pairs = [contact_pairs(p, sc.robot_radius) for p in pos]
+    pair_onsets = sum(len(now - before) for before, now in zip([set()] + pairs[:-1], pairs))
+    out.update(min_inter_robot_distance=min_inter_robot_distance(pos), collisions=onsets(log.collided),
+               robot_collisions=pair_onsets, saturated_steps=int(log.saturated.sum()), steps=log.steps)
     return out

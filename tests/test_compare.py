@@ -4,6 +4,9 @@ import json
 import subprocess
 import sys
 
+import numpy as np
+import pytest
+
 from benchmarks.cli import main as bench_main
 
 _KEYS = {"iae", "mean_consensus_error", "compute_us_per_robot_step", "min_obstacle_distance", "d_safe",
@@ -75,3 +78,38 @@ def test_scale_with_both_controllers_writes_each_json_and_the_plot(tmp_path):
             assert r["peak_rss_mb"] > 0 and r["mean_consensus_error"] >= 0
     assert (tmp_path / "scale.png").stat().st_size > 1000
     assert bench_main(["scale", "--controller", "mpc", "--robots", "3", "--out", str(tmp_path)]) == 2
+
+
+def test_no_consensus_runs_the_env_without_a_graph_too():
+    import formation_env
+    from benchmarks.compare import closed_loop
+    from benchmarks.policies import env_scenario
+
+    sc = formation_env.make_scenario("case1.2")
+    twin = env_scenario("nmpc-noconsensus", sc)
+    assert not twin.A.any() and (twin.b == 1).all() and (twin.metric_A_sparse != sc.A_sparse).nnz == 0
+    result = closed_loop("nmpc-noconsensus", sc, "dynamic", 0, max_cycles=30)
+    moved = np.linalg.norm(result.log.poses[-1, :, :2] - result.log.poses[0, :, :2], axis=1)
+    assert (moved > 0.1).all(), moved  # robots 1 and 2 (b_i = 0 in case 1.2) hear the leader too
+    assert result.log.scenario is sc  # the metrics are taken on the family's scenario
+
+
+def test_controllers_by_path_and_factory_and_their_options():
+    import formation_env
+    from baselines.dlpc import PRETRAINED_CASE3
+    from benchmarks.compare import closed_loop
+    from benchmarks.policies import check_controller
+
+    sc = formation_env.make_scenario("case3")
+    result = closed_loop(f"dlpc:{PRETRAINED_CASE3}", sc, "kinematic", 0, max_cycles=5, options={"online": False})
+    assert result.record["parameters"]["online"] is False and result.metrics["steps"] == 5
+    result = closed_loop("py:sweep_faults:zero", sc, "kinematic", 0, max_cycles=3)
+    assert np.allclose(result.log.actions, 0.0)
+    result = closed_loop("nmpc", sc, "kinematic", 0, max_cycles=3, options={"formation": {"S_e": 50.0}})
+    assert result.record["parameters"]["formation"] == {"S_e": 50.0}
+    for name, options, message in [("nmpc", {"cbff": "horizon"}, "cbff"), ("nmpc", {"formation": {"S_x": 1}}, "S_x"),
+                                   ("dlpc", {"alpha": 1.0}, "alpha"), ("dlpc", {"backend": "gpu"}, "backend"),
+                                   ("ppo:m.zip", {"greedy": True}, "greedy"), ("mpc", {}, "unknown controller"),
+                                   ("py:nowhere:f", {}, "cannot import"), ("ppo:", {}, "needs a path")]:
+        with pytest.raises(ValueError, match=message):
+            check_controller(name, options)

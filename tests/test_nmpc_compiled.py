@@ -6,6 +6,7 @@ import pytest
 import controllers.compiled as compiled_module
 import formation_env
 from controllers.config import NMPCConfig
+from controllers.solve import clear_shared
 from controllers.formation import FormationProblem, LocalData
 from controllers.nmpc import ConsensusNMPC
 from controllers.tracking import TrackingProblem
@@ -115,11 +116,11 @@ def test_without_a_compiler_the_sqpmethod_object_is_used(monkeypatch, caplog):
         raise RuntimeError("no C compiler found (set CC)")
 
     monkeypatch.setattr(compiled_module, "compile_library", broken)
-    compiled_module._shared.cache_clear()  # problems compiled by earlier tests are memoised
+    clear_shared()  # problems built by earlier tests are memoised
     try:
         prob = FormationProblem(NMPCConfig.build("kinematic"), OBSTACLES, 0.05, stale_speed_term=False)
     finally:
-        compiled_module._shared.cache_clear()  # do not leave the failure memoised for later tests
+        clear_shared()  # do not leave the failure memoised for later tests
     assert not prob.compiled
     assert "could not compile the SQP solver" in caplog.text
     data = LocalData(e=np.array([0.3, 0.0]), h=np.array([-2.0, 0.0]), g=2.0, position=np.array([2.0, 1.0]))

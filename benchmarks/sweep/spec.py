@@ -1,0 +1,393 @@
+"""Sweep specs: a TOML file naming scenario families, controllers and episode seeds.
+
+The format is documented in ``docs/sweeps.md``. Unknown keys are errors at every level, and every
+error names the file and the key. :func:`load_spec` reads and validates a spec without building any
+controller; :meth:`SweepSpec.runs` expands it into :class:`RunTask` s, one per (scenario, controller,
+episode seed), each keyed by a content hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import numbers
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from formation_env import EnvConfig, Scenario, make_scenario, scenario_names
+from formation_env.generator import check_generator_args, generate_scenario
+from formation_env.scenario_io import load_scenario, scenario_to_toml
+
+from ..policies import check_controller
+
+__all__ = ["GRID_KEYS", "ControllerEntry", "ScenarioSource", "RunTask", "SweepSpec", "load_spec", "spec_from_toml",
+           "digest"]
+
+GRID_KEYS: tuple[str, ...] = ("n", "shape", "graph", "obstacles", "leader", "plant", "speed", "duration", "seed",
+                              "dt", "spacing", "robot_radius", "obstacle_radius", "start_noise")
+"""Keys of a ``[[grid]]`` table: the keyword arguments of :func:`formation_env.generator.generate_scenario`."""
+_TOP_KEYS = ("name", "description", "seeds", "time_limit", "max_cycles", "env", "grid", "cases", "files",
+             "controllers", "report")
+_CONTROLLER_KEYS = ("label", "name", "options")
+_REPORT_KEYS = ("pairs",)
+_ENV_KEYS = tuple(f.name for f in fields(EnvConfig))
+DEFAULT_TIME_LIMIT = 600.0
+"""Per-run time limit [s] when a spec gives none."""
+
+
+def digest(payload: Any) -> str:
+    """A short, stable content hash of a JSON-able value (sorted keys)."""
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:24]
+
+
+def _freeze(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return tuple((k, _freeze(v)) for k, v in sorted(value.items()))
+    if isinstance(value, list):
+        return tuple(_freeze(v) for v in value)
+    return value
+
+
+def _thaw(value: Any) -> Any:
+    if isinstance(value, tuple) and all(isinstance(v, tuple) and len(v) == 2 and isinstance(v[0], str)
+                                        for v in value) and value:
+        return {k: _thaw(v) for k, v in value}
+    if isinstance(value, tuple):
+        return [_thaw(v) for v in value]
+    return value
+
+
+@dataclass(frozen=True)
+class ControllerEntry:
+    """A controller of the sweep: a label, a name as ``compare`` takes it, and option overrides.
+
+    ``options`` are stored frozen (sorted key/value tuples); :attr:`options_dict` gives them back.
+    """
+
+    label: str
+    name: str
+    options: tuple = ()
+
+    @property
+    def options_dict(self) -> dict[str, Any]:
+        """The option overrides as a dict (nested tables as dicts)."""
+        return {k: _thaw(v) for k, v in self.options}
+
+    @property
+    def options_json(self) -> str:
+        """The option overrides as JSON text (sorted keys)."""
+        return json.dumps(self.options_dict, sort_keys=True)
+
+
+@dataclass(frozen=True)
+class ScenarioSource:
+    """One scenario of the family and where it came from.
+
+    Attributes
+    ----------
+    source : ``"grid"``, ``"case"`` or ``"file"``
+    params : the generator's keyword arguments (grid), ``{"case": name}`` or ``{"file": path}``
+    scenario : the scenario, or None when the generator refused these parameters
+    error : the generator's message when it refused them
+    """
+
+    source: str
+    params: tuple
+    scenario: Scenario | None
+    error: str | None = None
+
+    @property
+    def params_dict(self) -> dict[str, Any]:
+        return dict(self.params)
+
+    @property
+    def key(self) -> str:
+        """Content hash of the scenario (its TOML text), or of the parameters when it could not be built."""
+        if self.scenario is None:
+            return digest({"unbuilt": self.params_dict})
+        return digest({"scenario": scenario_to_toml(self.scenario)})
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One run of a sweep: a scenario, a controller, an episode seed.
+
+    Attributes
+    ----------
+    key : content hash of (scenario, controller label, name and options, seed, env options,
+        max_cycles, code version): the resume key
+    scenario : the scenario source
+    controller : the controller entry
+    seed : episode seed (``env.reset(seed=...)``)
+    time_limit : [s] for the run, building the controller included
+    max_cycles : episode length cap (steps), None for the scenario's duration
+    env : :class:`~formation_env.EnvConfig` options, frozen
+    code_version : version of the code that runs it
+    """
+
+    key: str
+    scenario: ScenarioSource
+    controller: ControllerEntry
+    seed: int
+    time_limit: float
+    max_cycles: int | None
+    env: tuple
+    code_version: str
+
+    @property
+    def cost(self) -> float:
+        """A rough relative cost (robot-steps, ×3 for a dynamic-plant NMPC) to start long runs first."""
+        sc = self.scenario.scenario
+        if sc is None:
+            return 0.0
+        steps = min(sc.steps, self.max_cycles or sc.steps)
+        heavy = 3.0 if sc.plant == "dynamic" and self.controller.name.startswith("nmpc") else 1.0
+        return sc.n * steps * heavy
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A validated sweep spec (see ``docs/sweeps.md``).
+
+    Attributes
+    ----------
+    name : the sweep's name (default output directory ``out/sweeps/<name>``)
+    description : free text
+    seeds : episode seeds
+    time_limit : per-run limit [s]
+    max_cycles : optional cap on every episode's steps
+    env : EnvConfig options of every run, frozen
+    grids : generator grids, each a tuple of (key, values) with values a tuple
+    cases : registered scenario names
+    files : scenario TOML files (resolved against the spec's folder)
+    controllers : the controllers, labels unique
+    pairs : controller-label pairs compared in the report (default: every pair)
+    source : where the spec came from (file name)
+    text : the spec's TOML text
+    """
+
+    name: str
+    description: str
+    seeds: tuple[int, ...]
+    time_limit: float
+    max_cycles: int | None
+    env: tuple
+    grids: tuple[tuple[tuple[str, tuple], ...], ...]
+    cases: tuple[str, ...]
+    files: tuple[Path, ...]
+    controllers: tuple[ControllerEntry, ...]
+    pairs: tuple[tuple[str, str], ...]
+    source: str = "<string>"
+    text: str = ""
+
+    @property
+    def labels(self) -> list[str]:
+        return [c.label for c in self.controllers]
+
+    def scenarios(self) -> list[ScenarioSource]:
+        """Every scenario of the spec: the grids' cartesian products, then the cases, then the files."""
+        out: list[ScenarioSource] = []
+        for grid in self.grids:
+            keys = [k for k, _ in grid]
+            for values in itertools.product(*(v for _, v in grid)):
+                params = dict(zip(keys, values))
+                frozen = tuple(sorted(params.items()))
+                try:
+                    out.append(ScenarioSource("grid", frozen, generate_scenario(**params)))
+                except ValueError as exc:
+                    out.append(ScenarioSource("grid", frozen, None, str(exc)))
+        out += [ScenarioSource("case", (("case", c),), make_scenario(c)) for c in self.cases]
+        out += [ScenarioSource("file", (("file", str(f)),), load_scenario(f)) for f in self.files]
+        return out
+
+    def runs(self, code_version: str) -> list[RunTask]:
+        """Every run of the spec (scenarios × controllers × seeds), in that order."""
+        tasks = []
+        for src in self.scenarios():
+            skey = src.key
+            for c in self.controllers:
+                for seed in self.seeds:
+                    key = digest({"scenario": skey, "label": c.label, "controller": c.name,
+                                  "options": c.options_dict, "seed": seed, "env": dict(self.env),
+                                  "max_cycles": self.max_cycles, "code": code_version})
+                    tasks.append(RunTask(key, src, c, seed, self.time_limit, self.max_cycles, self.env,
+                                         code_version))
+        return tasks
+
+
+# ------------------------------------------------------------------------------------------ parsing
+class _Reader:
+    """Typed access to a spec's values; every error names the source and the key."""
+
+    def __init__(self, src: str) -> None:
+        self.src = src
+
+    def fail(self, where: str, message: str) -> ValueError:
+        return ValueError(f"{self.src}: {where}: {message}")
+
+    def keys(self, table: Mapping[str, Any], known: Sequence[str], where: str) -> None:
+        unknown = [k for k in table if k not in known]
+        if unknown:
+            names = ", ".join(repr(k) for k in unknown)
+            raise ValueError(f"{self.src}: unknown key{'s' if len(unknown) > 1 else ''} {names} in {where}; "
+                             f"known: {', '.join(known)}")
+
+    def table(self, value: Any, where: str) -> Mapping[str, Any]:
+        if not isinstance(value, dict):
+            raise self.fail(where, f"must be a table, got {value!r}")
+        return value
+
+    def string(self, value: Any, where: str) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise self.fail(where, f"must be a non-empty string, got {value!r}")
+        return value
+
+    def strings(self, value: Any, where: str) -> tuple[str, ...]:
+        if not isinstance(value, list):
+            raise self.fail(where, f"must be a list of strings, got {value!r}")
+        return tuple(self.string(v, f"{where}[{i}]") for i, v in enumerate(value))
+
+    def integer(self, value: Any, where: str, minimum: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise self.fail(where, f"must be an integer >= {minimum}, got {value!r}")
+        return value
+
+    def number(self, value: Any, where: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) or value <= 0:
+            raise self.fail(where, f"must be a positive finite number, got {value!r}")
+        return float(value)
+
+
+def _grid(r: _Reader, table: Any, where: str) -> tuple[tuple[str, tuple], ...]:
+    table = r.table(table, where)
+    r.keys(table, GRID_KEYS, where)
+    if "n" not in table:
+        raise r.fail(f"{where}.n", "is required (the team sizes)")
+    grid = []
+    for key in GRID_KEYS:  # a fixed key order: the same spec always expands in the same order
+        if key not in table:
+            continue
+        values = table[key] if isinstance(table[key], list) else [table[key]]
+        if not values:
+            raise r.fail(f"{where}.{key}", "must not be an empty list")
+        for i, v in enumerate(values):
+            if isinstance(v, (dict, list)):
+                raise r.fail(f"{where}.{key}[{i}]", f"must be a single value, got {v!r}")
+        grid.append((key, tuple(values)))
+    keys = [k for k, _ in grid]
+    for values in itertools.product(*(v for _, v in grid)):  # every combination, cheaply (nothing generated)
+        try:
+            check_generator_args(**dict(zip(keys, values)))
+        except (ValueError, TypeError) as exc:
+            raise r.fail(where, f"{dict(zip(keys, values))}: {exc}") from None
+    return tuple(grid)
+
+
+def _controller(r: _Reader, table: Any, where: str) -> ControllerEntry:
+    table = r.table(table, where)
+    r.keys(table, _CONTROLLER_KEYS, where)
+    if "name" not in table:
+        raise r.fail(f"{where}.name", "is required (a controller name as `compare` takes it)")
+    name = r.string(table["name"], f"{where}.name")
+    label = r.string(table.get("label", name), f"{where}.label")
+    options = r.table(table.get("options", {}), f"{where}.options")
+    try:
+        check_controller(name, options)
+    except ValueError as exc:
+        raise r.fail(f"{where}.options" if options and "unknown controller" not in str(exc) else f"{where}.name",
+                     str(exc)) from None
+    return ControllerEntry(label, name, _freeze(options))
+
+
+def spec_from_toml(text: str, source: str = "<string>", base: Path | None = None) -> SweepSpec:
+    """Parse and validate a sweep spec from TOML text; ``base`` resolves relative scenario files."""
+    r = _Reader(source)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{source}: malformed TOML: {exc}") from None
+    r.keys(data, _TOP_KEYS, "the top level")
+    if "name" not in data:
+        raise r.fail("name", "is required")
+    name = r.string(data["name"], "name")
+    if "/" in name or name in (".", ".."):
+        raise r.fail("name", f"must not contain '/' (it names the output folder), got {name!r}")
+    seeds = data.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds:
+        raise r.fail("seeds", f"must be a non-empty list of integers, got {seeds!r}")
+    seeds = tuple(r.integer(s, f"seeds[{i}]", 0) for i, s in enumerate(seeds))
+    if len(set(seeds)) != len(seeds):
+        raise r.fail("seeds", f"lists a seed twice: {list(seeds)}")
+    time_limit = r.number(data.get("time_limit", DEFAULT_TIME_LIMIT), "time_limit")
+    max_cycles = None if "max_cycles" not in data else r.integer(data["max_cycles"], "max_cycles", 1)
+    env = r.table(data.get("env", {}), "[env]")
+    r.keys(env, _ENV_KEYS, "[env]")
+    try:
+        EnvConfig(**env)
+    except (ValueError, TypeError) as exc:
+        raise r.fail("[env]", str(exc)) from None
+    grids_raw = data.get("grid", [])
+    if not isinstance(grids_raw, list):
+        raise r.fail("grid", "must be an array of tables ([[grid]])")
+    grids = tuple(_grid(r, g, f"grid[{i}]") for i, g in enumerate(grids_raw))
+    cases = r.strings(data.get("cases", []), "cases")
+    for i, c in enumerate(cases):
+        if c not in scenario_names():
+            raise r.fail(f"cases[{i}]", f"unknown case {c!r}; registered: {', '.join(scenario_names())}")
+    base = base or Path(".")
+    files = tuple((base / f) for f in r.strings(data.get("files", []), "files"))
+    for i, f in enumerate(files):
+        try:
+            load_scenario(f)
+        except (OSError, ValueError) as exc:
+            raise r.fail(f"files[{i}]", str(exc)) from None
+    if not grids and not cases and not files:
+        raise r.fail("the top level", "names no scenario: give [[grid]] tables, cases or files")
+    raw = data.get("controllers")
+    if not isinstance(raw, list) or not raw:
+        raise r.fail("controllers", "must be a non-empty array of tables ([[controllers]])")
+    controllers = tuple(_controller(r, c, f"controllers[{i}]") for i, c in enumerate(raw))
+    labels = [c.label for c in controllers]
+    for i, lab in enumerate(labels):
+        if labels.index(lab) != i:
+            raise r.fail(f"controllers[{i}].label", f"{lab!r} is used twice; give each controller its own label")
+    report = r.table(data.get("report", {}), "[report]")
+    r.keys(report, _REPORT_KEYS, "[report]")
+    if "pairs" in report:
+        pairs_raw = report["pairs"]
+        if not isinstance(pairs_raw, list):
+            raise r.fail("report.pairs", "must be a list of [label, label] pairs")
+        pairs = []
+        for i, p in enumerate(pairs_raw):
+            if not isinstance(p, list) or len(p) != 2 or p[0] == p[1]:
+                raise r.fail(f"report.pairs[{i}]", f"must be two different labels, got {p!r}")
+            for lab in p:
+                if lab not in labels:
+                    raise r.fail(f"report.pairs[{i}]", f"unknown label {lab!r}; labels: {', '.join(labels)}")
+            pairs.append((p[0], p[1]))
+    else:
+        pairs = list(itertools.combinations(labels, 2))
+    return SweepSpec(name=name, description=str(data.get("description", "")), seeds=seeds, time_limit=time_limit,
+                     max_cycles=max_cycles, env=tuple(sorted(env.items())), grids=grids, cases=cases, files=files,
+                     controllers=controllers, pairs=tuple(pairs), source=source, text=text)
+
+
+def load_spec(path: str | Path) -> SweepSpec:
+    """Read a sweep spec file; scenario files in it are relative to the spec's folder.
+
+    Raises ``ValueError`` (naming the file and the key) for an invalid spec, ``OSError`` when the
+    file cannot be read.
+    """
+    path = Path(path)
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not valid UTF-8: {exc}") from None
+    return spec_from_toml(text, str(path), base=path.parent)
