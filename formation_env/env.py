@@ -1,4 +1,4 @@
-"""# Formation environment (`formation_v0`)
+"""# Formation environment (`formation_v1`)
 
 A PettingZoo `ParallelEnv` of `n` differential-drive robots that must hold a formation around a
 virtual leader while avoiding circular obstacles. All robots act at once, every `dt` seconds; the
@@ -27,10 +27,14 @@ missing or unknown agent raise `ValueError` naming the agent.
 | 10:19 | leader block: `mask, b_i, p_L − p_i (2), cos θ_L, sin θ_L, broadcast velocity [ẋ_L, ẏ_L, θ̇_L]`; all zero when `b_i = 0` |
 | 19:19+8K | K neighbour slots: `mask, a_ij, p_j − p_i (2), ṗ_j − ṗ_i (2), Δ_j − Δ_i (2)`; in-neighbours in index order, zero-padded |
 | …+4M | M obstacle slots, nearest first by clearance: `mask, c_k − p_i (2), d_safe,k` |
+| …+5R | R nearby-robot slots, nearest first: `mask, p_j − p_i (2), ṗ_j − ṗ_i (2)` of any other robot within `sensing_radius` (default 2 m), zero-padded |
 
-`K` = `max_neighbours` (default: the largest in-degree of the scenario's graph) and `M` =
-`obstacle_slots` (default 2). `state()` returns the global state: every robot's plant state, the
-leader pose and broadcast velocity, and the time.
+`K` = `max_neighbours` (default: the largest in-degree of the scenario's graph), `M` =
+`obstacle_slots` (default 2) and `R` = `nearby_slots` (default 4); `env.layout` (an
+`formation_env.layout.ObsLayout`) gives every block's slice. Velocities `ṗ` are those of point C.
+`state()` returns the global state: every robot's plant state, the leader pose and broadcast
+velocity, and the time. Version 1 (`formation_v1`) added the nearby-robot slots at the end;
+`nearby_slots=0` gives version 0's layout.
 
 ## Reward of robot i
 
@@ -63,8 +67,10 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
+from scipy.spatial import cKDTree
 
 from .dynamics import BatchIntegrator, body_velocity, check_plant, kinematic_rates, state_dim
+from .layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
 from .leader import broadcast_velocity, leader_trajectory
 from .metrics import add_leader_term, body_frame_abs, disagreement, obstacle_offsets, robot_contacts
 from .registry import resolve_scenario
@@ -74,18 +80,10 @@ if TYPE_CHECKING:
     from .render import RenderFrame
 
 __all__ = ["EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
-           "OBS_NEIGHBOUR", "OBS_OBSTACLE"]
+           "OBS_NEIGHBOUR", "OBS_OBSTACLE", "OBS_NEARBY", "ObsLayout"]
 
 logger = logging.getLogger(__name__)
 
-OBS_OWN = 10
-"""Width of the own block of an observation."""
-OBS_LEADER = 9
-"""Width of the leader block."""
-OBS_NEIGHBOUR = 8
-"""Width of one neighbour slot."""
-OBS_OBSTACLE = 4
-"""Width of one obstacle slot."""
 
 _START_ATTEMPTS = 100
 
@@ -101,6 +99,9 @@ class EnvConfig:
     terminate_on_collision : end the episode for all robots at the first collision
     max_neighbours : neighbour slots K in the observation (None: the largest in-degree)
     obstacle_slots : obstacle slots M in the observation
+    nearby_slots : nearby-robot slots R in the observation (any robot within ``sensing_radius``,
+        nearest first; graph neighbours included)
+    sensing_radius : range [m] within which a robot senses another robot's position and velocity
     start_noise : half-width [m] of uniform noise added to the start positions at each reset
     heading_noise : half-width [rad] of uniform noise added to the start headings at each reset
     trail_length : number of past positions drawn by the renderer
@@ -115,6 +116,8 @@ class EnvConfig:
     terminate_on_collision: bool = False
     max_neighbours: int | None = None
     obstacle_slots: int = 2
+    nearby_slots: int = 4
+    sensing_radius: float = 2.0
     start_noise: float = 0.0
     heading_noise: float = 0.0
     trail_length: int = 200
@@ -129,7 +132,10 @@ class EnvConfig:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
                     or value < 0:
                 raise ValueError(f"{name} must be a finite non-negative number, got {value!r}")
-        for name in ("obstacle_slots", "trail_length", "render_width", "render_height"):
+        if isinstance(self.sensing_radius, bool) or not isinstance(self.sensing_radius, (int, float)) \
+                or not math.isfinite(self.sensing_radius) or self.sensing_radius <= 0:
+            raise ValueError(f"sensing_radius must be a finite positive number, got {self.sensing_radius!r}")
+        for name in ("obstacle_slots", "nearby_slots", "trail_length", "render_width", "render_height"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
@@ -159,7 +165,7 @@ class FormationEnv(ParallelEnv):
 
     metadata = {
         "render_modes": ["human", "rgb_array"],
-        "name": "formation_v0",
+        "name": "formation_v1",
         "is_parallelizable": True,
         "render_fps": 10,
     }
@@ -224,9 +230,9 @@ class FormationEnv(ParallelEnv):
         self._leader_vel = np.empty((0, 3))
         self._extend_leader(min(self.max_cycles, 4096))
 
-        k, m = self._nbr_index.shape[1], self.config.obstacle_slots
-        self.obs_dim = OBS_OWN + OBS_LEADER + OBS_NEIGHBOUR * k + OBS_OBSTACLE * m
-        low, high = self._observation_bounds(k, m)
+        self.layout = ObsLayout(self._nbr_index.shape[1], self.config.obstacle_slots, self.config.nearby_slots)
+        self.obs_dim = self.layout.size
+        low, high = self._observation_bounds(self.layout)
         obs_space = spaces.Box(low, high, dtype=np.float32)
         act_space = spaces.Box(-u_high.astype(np.float32), u_high.astype(np.float32), dtype=np.float32)
         # clip to the float32 bounds of the space, so an action exactly at the bound is not "saturated"
@@ -264,13 +270,14 @@ class FormationEnv(ParallelEnv):
             raise ValueError(f"unknown agent {agent!r}; agents are robot_0 … robot_{self.n - 1}") from None
 
     @staticmethod
-    def _observation_bounds(k: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    def _observation_bounds(layout: ObsLayout) -> tuple[np.ndarray, np.ndarray]:
         inf = np.inf
         own = [(-inf, inf)] * 2 + [(-1, 1)] * 2 + [(-inf, inf)] * 6
         leader = [(0, 1), (0, inf), (-inf, inf), (-inf, inf), (-1, 1), (-1, 1)] + [(-inf, inf)] * 3
         nbr = [(0, 1), (0, inf)] + [(-inf, inf)] * 6
         obs = [(0, 1), (-inf, inf), (-inf, inf), (0, inf)]
-        rows = own + leader + nbr * k + obs * m
+        near = [(0, 1)] + [(-inf, inf)] * 4
+        rows = own + leader + nbr * layout.neighbours + obs * layout.obstacles + near * layout.nearby
         low, high = np.array(rows, dtype=np.float64).T
         return low.astype(np.float32), high.astype(np.float32)
 
@@ -522,10 +529,11 @@ class FormationEnv(ParallelEnv):
         lead_shared = np.array([math.cos(lp[2]), math.sin(lp[2]), *self._leader_vel[self._k]])
         parts = [pos, cs, vel, offsets, c["consensus"], self._leader_static,
                  self._pinned_col * (lp[:2] - pos), self._pinned_col * lead_shared]
-        if self._n_slots:
+        if self._n_slots or self.layout.nearby:
             xd, yd, _ = kinematic_rates(cs[:, 0], cs[:, 1], vel[:, 0], vel[:, 1], self._d)  # velocity of C
             own = np.empty((self.n, 6))
             own[:, :2], own[:, 2], own[:, 3], own[:, 4:] = pos, xd, yd, offsets
+        if self._n_slots:
             rel = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
             parts.append(np.concatenate([self._nbr_static, rel], axis=2).reshape(self.n, -1))
         if self._obstacle_slots_used:
@@ -536,8 +544,33 @@ class FormationEnv(ParallelEnv):
             parts.append(block.reshape(self.n, -1))
         if self._obstacle_padding is not None:
             parts.append(self._obstacle_padding)
+        if self.layout.nearby:
+            parts.append(self._nearby_block(own[:, :4]))
         obs = np.concatenate(parts, axis=1, dtype=np.float32)
         return dict(zip(self.agents, obs))
+
+    def _nearby_block(self, pv: np.ndarray) -> np.ndarray:
+        """Nearby-robot slots (n, 5R) from positions and velocities of point C ``pv`` (n, 4): the R
+        nearest other robots within the sensing radius, nearest first, ``[1, p_j − p_i, ṗ_j − ṗ_i]``;
+        empty slots are zero."""
+        n, r = self.n, self.layout.nearby
+        block = np.zeros((n, r, OBS_NEARBY))
+        if n < 2:
+            return block.reshape(n, -1)
+        k = min(r, n - 1)
+        pos = pv[:, :2]
+        if n <= 64:
+            d2 = np.square(pos[:, None, :] - pos[None, :, :]).sum(axis=2)
+            np.fill_diagonal(d2, np.inf)
+            idx = np.argsort(d2, axis=1, kind="stable")[:, :k]
+            dist = np.sqrt(np.take_along_axis(d2, idx, axis=1))
+        else:
+            dist, idx = cKDTree(pos).query(pos, k=k + 1)
+            dist, idx = dist[:, 1:].reshape(n, k), idx[:, 1:].reshape(n, k)  # without the robot itself
+        seen = dist <= self.config.sensing_radius
+        block[:, :k, 0] = seen
+        block[:, :k, 1:] = np.where(seen[:, :, None], pv[idx] - pv[:, None, :], 0.0)
+        return block.reshape(n, -1)
 
     def _infos(self, saturated: np.ndarray) -> dict[str, dict]:
         c = self._cache

@@ -109,7 +109,7 @@ def test_observation_layout():
     sc = env.scenario
     pos = sc.positions0
     o0, o1 = obs["robot_0"], obs["robot_1"]
-    assert env.obs_dim == OBS_OWN + OBS_LEADER + 2 * OBS_NEIGHBOUR + 2 * 4
+    assert env.obs_dim == OBS_OWN + OBS_LEADER + 2 * OBS_NEIGHBOUR + 2 * 4 + 4 * 5 == env.layout.size
     np.testing.assert_allclose(o0[0:2], pos[0], atol=1e-6)
     np.testing.assert_allclose(o0[2:4], [1.0, 0.0])
     np.testing.assert_allclose(o0[6:8], sc.offsets_array[0])
@@ -130,7 +130,45 @@ def test_observation_layout():
     obst = sc.obstacles[0]
     np.testing.assert_allclose(o0[o:o + 4], [1, obst.x - pos[0, 0], obst.y - pos[0, 1], 0.30], atol=1e-6)
     assert np.all(o0[o + 4:o + 8] == 0)
+    # nearby robots within 2 m of robot_0, nearest first: robot_2 (2.04 m) is out of range, robot_1 too
+    near = o0[env.layout.nearby_block].reshape(4, 5)
+    dist = np.linalg.norm(pos[1:] - pos[0], axis=1)
+    assert (dist > 2.0).all() and np.all(near == 0)
+    o2 = obs["robot_2"]  # robot_2's nearest is robot_0 (2.04 m > 2): none sensed either
+    assert np.all(o2[env.layout.nearby_block] == 0)
     assert env.state().shape == env.state_space.shape
+
+
+@pytest.mark.parametrize("n", [5, 80])
+def test_nearby_slots_hold_the_nearest_robots_within_range(n):
+    from formation_env.generator import generate_scenario
+
+    sc = generate_scenario(n, shape="grid", graph="ring", spacing=0.8, seed=2)
+    env = formation_env.parallel_env(scenario=sc, nearby_slots=3, sensing_radius=1.0, plant="kinematic")
+    env.reset(seed=0)
+    act = {a: np.array([0.3, 0.2 * i / n]) for i, a in enumerate(env.agents)}
+    obs = env.step(act)[0]
+    pos, vel = env.poses[:, :2], env.velocities
+    theta = env.poses[:, 2]
+    pdot = np.column_stack([vel[:, 0] * np.cos(theta) - sc.robot.D * vel[:, 1] * np.sin(theta),
+                            vel[:, 0] * np.sin(theta) + sc.robot.D * vel[:, 1] * np.cos(theta)])
+    for i in range(n):
+        near = obs[f"robot_{i}"][env.layout.nearby_block].reshape(3, 5)
+        d = np.linalg.norm(pos - pos[i], axis=1)
+        d[i] = np.inf
+        order = [j for j in np.argsort(d, kind="stable")[:3] if d[j] <= 1.0]
+        assert near[:, 0].sum() == len(order)
+        for slot, j in enumerate(order):
+            np.testing.assert_allclose(near[slot, 1:3], pos[j] - pos[i], atol=1e-5)
+            np.testing.assert_allclose(near[slot, 3:5], pdot[j] - pdot[i], atol=1e-5)
+        assert np.all(near[len(order):] == 0)
+
+
+def test_nearby_slots_zero_is_the_version_0_layout():
+    env = formation_env.parallel_env(scenario="case3", nearby_slots=0)
+    assert env.obs_dim == OBS_OWN + OBS_LEADER + OBS_NEIGHBOUR + 2 * 4
+    with pytest.raises(ValueError, match="sensing_radius"):
+        formation_env.parallel_env(scenario="case3", sensing_radius=0.0)
 
 
 def test_step_matches_the_model_and_reward_formula():

@@ -14,7 +14,7 @@ from baselines.cli import main as train_main
 from baselines.ppo import PPOConfig, PPOPolicy, _is_better, evaluate, make_env, zero_action_policy
 
 TINY = ["--timesteps", "1024", "--envs", "2", "--eval-every", "512", "--eval-episodes", "2", "--quiet"]
-CASE3_OBS = 35  # 10 own + 9 leader + 1 neighbour slot · 8 + 2 obstacle slots · 4
+CASE3_OBS = 55  # 10 own + 9 leader + 1 neighbour slot · 8 + 2 obstacle slots · 4 + 4 nearby slots · 5
 
 
 def _train(out, *extra):
@@ -148,18 +148,18 @@ def test_corrupt_model_file(run, tmp_path, kind):
 
 
 def test_observation_size_mismatch_names_both_sizes(run):
-    wide = formation_env.parallel_env(scenario="case3", obstacle_slots=3)  # 35 + 4 values
-    with pytest.raises(ValueError, match=r"expects 35 values per robot, the environment gives 39"):
+    wide = formation_env.parallel_env(scenario="case3", obstacle_slots=3)  # 55 + 4 values
+    with pytest.raises(ValueError, match=r"expects 55 values per robot, the environment gives 59"):
         PPOPolicy.load(run / "best_model.zip", env=wide)
     policy = PPOPolicy.load(run / "best_model.zip")
     obs, _ = wide.reset(seed=0)
-    with pytest.raises(ValueError, match=r"expects 35 values per robot, the observation of robot_0 gives 39"):
+    with pytest.raises(ValueError, match=r"expects 55 values per robot, the observation of robot_0 gives 59"):
         policy.act(obs)
-    short = {"robot_0": np.zeros(35, np.float32), "robot_1": np.zeros(34, np.float32)}
-    with pytest.raises(ValueError, match=r"expects 35 values per robot, the observation of robot_1 gives 34"):
+    short = {"robot_0": np.zeros(55, np.float32), "robot_1": np.zeros(54, np.float32)}
+    with pytest.raises(ValueError, match=r"expects 55 values per robot, the observation of robot_1 gives 54"):
         policy.act(short)
-    bigger, _ = formation_env.parallel_env(scenario="case1.2").reset(seed=0)  # 2 neighbour slots: 43
-    with pytest.raises(ValueError, match=r"expects 35 .* gives 43"):
+    bigger, _ = formation_env.parallel_env(scenario="case1.2").reset(seed=0)  # 2 neighbour slots: 63
+    with pytest.raises(ValueError, match=r"expects 55 .* gives 63"):
         policy.act(bigger)
 
 

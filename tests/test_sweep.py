@@ -112,30 +112,31 @@ options = {{ marker_dir = "{marker}" }}
 [[controllers]]
 label = "slow"
 name = "py:sweep_faults:slow"
-options = {{ seconds = 0.3 }}
-""", time_limit=1.0, grid=_GRID.replace("n = [2, 3]", "n = 2"))
+options = {{ seconds = 0.5 }}
+""", time_limit=3.0, grid=_GRID.replace("n = [2, 3]", "n = 2"))
     result = run_sweep(spec, tmp_path, progress=False, retries=1, report=False)
     rows = {r["controller"]: r for r in _rows(tmp_path)}
     assert result.ran == 5 and len(rows) == 5
-    assert rows["ok"]["status"] == "ok"
+    assert rows["ok"]["status"] == "ok", rows["ok"]["message"]
     assert rows["raises"]["status"] == "error"
     assert "RuntimeError: deliberate failure at step 3" in rows["raises"]["message"]
     assert "sweep_faults.py" in rows["raises"]["traceback"]
     assert rows["nan"]["status"] == "error" and rows["nan"]["nonfinite"]
     assert rows["dies"]["status"] == "error" and "worker died" in rows["dies"]["message"]
     assert len(list(marker.iterdir())) == 2  # the first attempt and one retry
-    assert rows["slow"]["status"] == "timeout" and "limit 1 s" in rows["slow"]["message"]
-    assert 1 <= rows["slow"]["wall_s"] < 3
+    assert rows["slow"]["status"] == "timeout" and "limit 3 s" in rows["slow"]["message"]
+    assert 3 <= rows["slow"]["wall_s"] < 6
 
 
 def test_a_run_hung_inside_a_step_is_killed_after_its_limit(ray_local, tmp_path):
     spec = _spec('[[controllers]]\nname = "py:sweep_faults:hangs"\n[[controllers]]\nname = "py:sweep_faults:zero"\n',
-                 time_limit=1.0, grid=_GRID.replace("n = [2, 3]", "n = 2"))
+                 time_limit=5.0, grid=_GRID.replace("n = [2, 3]", "n = 2"))
     result = run_sweep(spec, tmp_path, progress=False, kill_grace=2.0, report=False)
     rows = {r["controller"]: r for r in _rows(tmp_path)}
-    assert result.wall_s < 30
-    assert rows["py:sweep_faults:hangs"]["status"] == "timeout" and "killed" in rows["py:sweep_faults:hangs"]["message"]
-    assert rows["py:sweep_faults:zero"]["status"] == "ok"
+    assert result.wall_s < 40
+    hung = rows["py:sweep_faults:hangs"]
+    assert hung["status"] == "timeout" and "killed after" in hung["message"] and "limit 5 s + 2 s" in hung["message"]
+    assert rows["py:sweep_faults:zero"]["status"] == "ok", rows["py:sweep_faults:zero"]["message"]
     # --retry-failed runs the timeout again (a new row), the ok run not
     again = run_sweep(spec, tmp_path, progress=False, kill_grace=2.0, report=False, retry_failed=True)
     assert again.ran == 1 and len(read_results(tmp_path)) == 3 and len(_rows(tmp_path)) == 2

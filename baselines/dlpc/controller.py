@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from formation_env.dynamics import inverse_dynamics, wheel_speeds
+from formation_env.layout import OBS_LEADER, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
@@ -31,7 +32,7 @@ from .learner import DTYPE, StepMonitor, TeamLearner, riccati_solution, riccati_
 
 __all__ = ["DLPCController"]
 
-OWN, LEADER, SLOT, OBST = 10, 9, 8, 4
+OWN, LEADER, SLOT, OBST = OBS_OWN, OBS_LEADER, OBS_NEIGHBOUR, OBS_OBSTACLE
 
 
 class DLPCController:
@@ -48,6 +49,7 @@ class DLPCController:
     config : a ``DLPCConfig``; default: the checkpoint's, else the paper's defaults
     max_neighbours : neighbour slots K of the env's observation (None: the largest in-degree)
     obstacle_slots : obstacle slots M of the env's observation (the env's default 2)
+    nearby_slots : nearby-robot slots R of the env's observation (the env's default 4)
     max_restarts : sweep restarts per control step after a failure (the failure rule)
     backend : ``"auto"`` (default): the compiled sweep of :mod:`~baselines.dlpc.kernel` (the same
         maths as the torch code, one native call per control step) where the options allow it
@@ -57,8 +59,8 @@ class DLPCController:
 
     def __init__(self, scenario: Scenario | str | Path, weights: None | str | Path | dict = None,
                  online: bool = True, plant: str | None = None, config: DLPCConfig | None = None,
-                 max_neighbours: int | None = None, obstacle_slots: int = 2, max_restarts: int = 3,
-                 backend: str = "auto") -> None:
+                 max_neighbours: int | None = None, obstacle_slots: int = 2, nearby_slots: int = 4,
+                 max_restarts: int = 3, backend: str = "auto") -> None:
         self.scenario = sc = resolve_scenario(scenario)
         self._agents = tuple(sc.agents)  # (the scenario builds the list on every call)
         self.plant = plant or sc.plant
@@ -69,6 +71,7 @@ class DLPCController:
         nbr_obs, a_obs = sc.neighbours(max_neighbours)
         self.k_obs = nbr_obs.shape[1]
         self.m_obs = int(obstacle_slots)
+        self.layout = ObsLayout(self.k_obs, self.m_obs, nearby_slots)
         self.checkpoint: dict[str, Any] | None = None
         init = None
         k_model = max(self.k_obs, 0)
@@ -158,13 +161,16 @@ class DLPCController:
             raise ValueError(f"missing observation of {exc.args[0]}") from None
         except ValueError:
             raise ValueError("observations must all have the same length") from None
-        need = OWN + LEADER + SLOT * self.k_obs
-        if obs.ndim != 2 or obs.shape[1] < need or (obs.shape[1] - need) % OBST:
-            raise ValueError(f"observations of shape {obs.shape[1:]} do not match {self.k_obs} neighbour slots")
+        layout = self.layout
+        if obs.ndim != 2 or obs.shape[1] != layout.size:
+            raise ValueError(f"observations of shape {obs.shape[1:]} do not match the layout of {layout.neighbours} "
+                             f"neighbour, {layout.obstacles} obstacle and {layout.nearby} nearby-robot slots "
+                             f"({layout.size} values); pass the env's max_neighbours, obstacle_slots and "
+                             "nearby_slots")
         finite = np.isfinite(obs).all(1)
         if not finite.all():
             raise ValueError(f"observation of {self._agents[int(np.argmin(finite))]} contains NaN or inf")
-        n, m = obs.shape[0], (obs.shape[1] - need) // OBST
+        n, m, need = obs.shape[0], layout.obstacles, layout.obstacle_start
         pos = obs[:, 0:2]
         th = np.arctan2(obs[:, 3], obs[:, 2])
         v, om = obs[:, 4], obs[:, 5]
@@ -172,7 +178,7 @@ class DLPCController:
         d = np.zeros((n, 2 * self.k_model))
         if self.k_obs:  # Δ_i − Δ_j of each model slot, read from the neighbour slots
             d[:, :2 * self.k_obs] = obs[self._slot_rows, self._slot_cols] * self._slot_sign
-        ob = obs[:, need:].reshape(n, m, OBST)
+        ob = obs[:, need:layout.nearby_start].reshape(n, m, OBST)
         obstacles = np.concatenate([pos[:, None, :] + ob[..., 1:3], ob[..., 3:4]], axis=-1)
         # leader: pinned robots measure it, the others relay their in-neighbours' estimates
         # (columns written into fresh arrays: np.column_stack costs ≈ 3 µs a call on small teams)
