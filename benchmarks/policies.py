@@ -38,7 +38,7 @@ PREFIXES: tuple[str, ...] = ("dlpc:", "ppo:", "py:")
 
 _NMPC: Mapping[str, tuple[str, str]] = MappingProxyType({
     "nmpc": ("corrected", "fast"), "nmpc-seed": ("seed", "ipopt"), "nmpc-noconsensus": ("corrected", "fast")})
-_DLPC_KWARGS = ("weights", "online", "backend", "max_restarts")
+_DLPC_KWARGS = ("weights", "online", "backend", "max_restarts", "robot_barrier", "robot_margin", "robot_range")
 _PPO_KWARGS = ("deterministic",)
 
 

@@ -1,12 +1,25 @@
-"""Discrete-time control barrier functions (Eq. 47–48 and the tracking layer's DTCBF)."""
+"""Discrete-time control barrier functions (Eq. 47–48, the tracking layer's DTCBF) and the pieces of
+the safety constraints of the ``corrected`` profile.
+
+Every function builds CasADi expressions (SX or MX) from its arguments.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
-__all__ = ["barrier", "dtcbf_chain"]
+__all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "slot_condition",
+           "set_nearby", "sinc", "EMPTY_SLOT"]
+
+EMPTY_SLOT = (0.0, 1e2, 0.0)
+"""The parameters ``[mask, x, y]`` of an empty nearby-robot slot: masked, and placed far away so that
+nothing it enters is near a singularity."""
+_SLACK = 1e2
+"""What a masked slot adds to its barrier condition [m]: far more than any displacement in a step, so
+the condition is inactive, but its gradient is not zero (a zero row would make the QP degenerate)."""
 
 
 def barrier(p: Any, obstacles: Any, j: int) -> Any:
@@ -14,19 +27,80 @@ def barrier(p: Any, obstacles: Any, j: int) -> Any:
     return ca.norm_2(p - obstacles[:2, j]) - obstacles[2, j]
 
 
-def dtcbf_chain(start: Any, end: Any, obstacles: Any, m: int, substeps: int, gamma: Any) -> list[Any]:
-    """DTCBF conditions along the straight segment start → end in ``substeps`` equal sub-steps.
-
-    With P_s = start + (s / substeps)(end − start), returns the expressions
-    ``h(P_s) − (1 − γ) h(P_{s−1})`` (required ≥ 0) for s = 1 … substeps and each of the m obstacles,
-    ordered by sub-step, then obstacle.
-    """
-    prev = [barrier(start, obstacles, j) for j in range(m)]
+def dtcbf_path(points: list[Any], obstacles: Any, m: int, gamma: Any) -> list[Any]:
+    """DTCBF conditions ``h(P_s) − (1 − γ) h(P_{s−1})`` (required ≥ 0) along the points P_0 … P_S,
+    for s = 1 … S and each of the m obstacles, ordered by point, then obstacle."""
+    prev = [barrier(points[0], obstacles, j) for j in range(m)]
     out = []
-    for s in range(1, substeps + 1):
-        p_s = start + (s / substeps) * (end - start)
+    for p_s in points[1:]:
         for j in range(m):
             h_s = barrier(p_s, obstacles, j)
             out.append(h_s - (1.0 - gamma) * prev[j])
             prev[j] = h_s
     return out
+
+
+def dtcbf_chain(start: Any, end: Any, obstacles: Any, m: int, substeps: int, gamma: Any) -> list[Any]:
+    """DTCBF conditions along the straight segment start → end in ``substeps`` equal sub-steps
+    (:func:`dtcbf_path` of P_s = start + (s / substeps)(end − start))."""
+    points = [start] + [start + (s / substeps) * (end - start) for s in range(1, substeps + 1)]
+    return dtcbf_path(points, obstacles, m, gamma)
+
+
+def sinc(x: Any) -> Any:
+    """sin(x)/x, smooth through 0 (its Taylor series near 0)."""
+    return ca.if_else(x * x < 1e-6, 1.0 - x * x / 6.0 + x ** 4 / 120.0, ca.sin(x) / x)
+
+
+def arc_positions(position: Any, theta: Any, velocity: Any, offset: float, dt: float, substeps: int) -> list[Any]:
+    """Exact positions of point C of an offset-point unicycle (Eq. 28) at s·dt/substeps, s = 1 … substeps,
+    when it is driven over dt with the commands that give point C the world velocity ``velocity`` at
+    heading ``theta``: ``v = cos θ ẋ + sin θ ẏ``, ``ω = (−sin θ ẋ + cos θ ẏ)/offset``, held.
+
+    The axle centre moves on a circular arc; point C is ``offset`` ahead of it.
+    """
+    c, s = ca.cos(theta), ca.sin(theta)
+    v = c * velocity[0] + s * velocity[1]
+    w = (-s * velocity[0] + c * velocity[1]) / offset
+    axle = position - offset * ca.vertcat(c, s)
+    out = []
+    for k in range(1, substeps + 1):
+        t = k * dt / substeps
+        half = 0.5 * w * t
+        chord = v * t * sinc(half)  # ∫ v (cos, sin)(θ + ω τ) dτ over [0, t], as a chord
+        out.append(axle + chord * ca.vertcat(ca.cos(theta + half), ca.sin(theta + half))
+                   + offset * ca.vertcat(ca.cos(theta + 2.0 * half), ca.sin(theta + 2.0 * half)))
+    return out
+
+
+def pair_condition(position: Any, end: Any, other: Any, distance: float, gamma: Any) -> Any:
+    """Robot i's half of the discrete-time barrier between two robots (required ≥ 0):
+    ``[2 (p_i − p_j)·(p_i⁺ − p_i) + (γ/2)(‖p_i − p_j‖² − d²)] / (2‖p_i − p_j‖)`` (the division, by a
+    constant of the step, only scales the condition to metres).
+
+    With h = ‖p_i − p_j‖² − d², the identity ``h⁺ = h + 2Δ·(δ_i − δ_j) + ‖δ_i − δ_j‖²`` (Δ = p_i − p_j,
+    δ the displacements over the step, any paths) shows that when both robots keep their halves,
+    ``h⁺ ≥ (1 − γ) h``: the pair never comes closer than d at a step, whatever the other robot does
+    within its half. A robot that stands still always keeps its half while h ≥ 0.
+    """
+    delta = position - other
+    norm2 = ca.sumsqr(delta)
+    return (2.0 * ca.dot(delta, end - position) + 0.5 * gamma * (norm2 - distance ** 2)) / (2.0 * ca.sqrt(norm2 + 1e-12))
+
+
+def slot_condition(position: Any, end: Any, slot: Any, distance: float, gamma: Any) -> Any:
+    """:func:`pair_condition` for a nearby-robot slot ``[mask, p_j − p_i]`` (3,): the condition itself
+    when the mask is 1, made inactive (``+`` a large constant) when it is 0."""
+    return pair_condition(position, end, position + slot[1:], distance, gamma) + (1.0 - slot[0]) * _SLACK
+
+
+def set_nearby(out: np.ndarray, rows: np.ndarray | None) -> None:
+    """Write nearby-robot rows ``[mask, p_j − p_i]`` (R, 3) into the parameter view ``out`` (R, 3);
+    rows with mask ≤ 0, and every row when ``rows`` is None, become :data:`EMPTY_SLOT`."""
+    if rows is None:
+        out[:] = EMPTY_SLOT
+        return
+    out[:] = rows
+    empty = out[:, 0] <= 0
+    if empty.any():
+        out[empty] = EMPTY_SLOT

@@ -37,7 +37,7 @@ from formation_env.native import compile_library
 
 from .solve import SUCCESS_STATUS, shared
 
-__all__ = ["CompiledSQP", "compile_sqp"]
+__all__ = ["CompiledSQP", "compile_sqp", "compiled_function"]
 
 logger = logging.getLogger(__name__)
 
@@ -166,3 +166,20 @@ def compile_sqp(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]], key:
     with equal keys are generated and loaded once per process (an unhashable or None key: every call
     generates its code again, and the disk cache still avoids the compile)."""
     return shared(None if key is None else ("compiled-sqp", key), lambda: _build(build))
+
+
+@serialised
+def compiled_function(fn: ca.Function) -> ca.Function:
+    """``fn`` as generated C, compiled once (disk cache) and loaded as a CasADi ``external`` with the same
+    inputs and outputs; ``fn`` itself (logged) when no C compiler works. Memoise it with
+    :func:`controllers.solve.shared` where the same function is built often."""
+    name = fn.name()
+    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False, "casadi_real": "double",
+                                         "casadi_int": "long long int"})
+    gen.add(fn)
+    try:
+        path = compile_library(gen.dump(), name, (("-O2",),))
+        return ca.external(name, str(path))
+    except (RuntimeError, OSError) as exc:
+        logger.warning("could not compile %s (%s); evaluating it in CasADi's virtual machine", name, exc)
+        return fn

@@ -22,8 +22,10 @@ __all__ = [
     "SOLVERS",
     "CBF_MODES",
     "PREDICTIONS",
+    "WEIGHT_SCALINGS",
     "CVODES_OPTIONS",
     "SPEED_BOX",
+    "DYNAMIC_SPEED_BOX",
     "FormationWeights",
     "TrackingWeights",
     "SolverConfig",
@@ -39,8 +41,14 @@ PREDICTIONS: tuple[str, ...] = ("rk4", "cvodes")
 CVODES_OPTIONS: Mapping[str, Any] = MappingProxyType({"abstol": 1e-10, "reltol": 1e-8})
 """Tolerances of the CVODES one-step prediction (``prediction="cvodes"``)."""
 HESSIANS: tuple[str, ...] = ("gauss-newton", "exact-regularised", "exact")
+WEIGHT_SCALINGS: tuple[str, ...] = ("degree", "none")
 SPEED_BOX: float = 88.69
 """Bound [m/s] on each Cartesian component of the formation layer's velocity reference (recipe §1)."""
+DYNAMIC_SPEED_BOX: float = 1.0
+"""``corrected`` on the ``dynamic`` plant: the bound [m/s] on each component of the velocity reference.
+A torque-level robot brakes at ≈ 2 m/s² (the paper's robot, 0.25 N·m), so from this speed it stops in
+≈ 0.25 m, and two robots that close head-on at full speed still brake in time once they sense each
+other within the default 2 m sensing radius; the published bound (88.69 m/s) never binds."""
 
 SEED_IPOPT_OPTIONS: Mapping[str, Any] = MappingProxyType({
     "tol": 1e-8,
@@ -274,7 +282,9 @@ class NMPCConfig:
     cbf : ``"first"`` (DTCBF at k = 0 only, in ``cbf_substeps`` sub-steps) or ``"horizon"`` (every k;
         ``corrected`` only — ``seed`` always uses ``"first"``)
     cbf_substeps : sub-steps of the DTCBF over one step (recipe: 5)
-    speed_box : bound [m/s] on each component of the velocity reference (seed: k = 0 only)
+    speed_box : bound [m/s] on each component of the velocity reference (seed: k = 0 only); None:
+        :data:`SPEED_BOX` (the published bound), or :data:`DYNAMIC_SPEED_BOX` for ``corrected`` on the
+        ``dynamic`` plant (:meth:`build` resolves it)
     stale_speed_term : use v⁰ in every speed term of the horizon (the case-3 bug of the published
         code); None: on for ``seed`` on the ``kinematic`` plant, off otherwise. Always off for ``corrected``
     norm_epsilon : smoothing ε [m/s] of the speed norm ``√(‖x‖² + ε²)`` in ``corrected``
@@ -287,6 +297,20 @@ class NMPCConfig:
         (``formation_env.dynamics.discrete_step``, the simulator's RK4 and sub-steps; p⁺ agrees with
         CVODES's to ≈ 1e-7 m), or None: ``"cvodes"`` for ``seed``, ``"rk4"`` for ``corrected`` (see
         :attr:`tracking_prediction`)
+    weight_scaling : ``corrected`` only. ``"degree"`` (default): each robot's Q_e, R_e (so P_e) and
+        S_e are divided by g_i², where g_i = Σ_j a_ij + b_i, so that every robot solves the same
+        problem in its *normalised* error e_i/g_i (a weighted mean of its disagreements) and its
+        velocity, whatever its degree; ``"none"``: the weights as given
+    robot_margin : ``corrected`` only: distance [m] kept between two robots' safe discs (pairs closer
+        than 2·robot_radius + robot_margin are what the inter-robot barrier keeps out); the barrier is
+        on with ``nearby_slots > 0`` in the observation
+    passing_speed : ``corrected`` only: near another robot the formation cost gains a linear term
+        that prefers a velocity to the right of the direction to it, of weight 2ρ·passing_speed, so
+        that on its own it asks for about this sideways speed [m/s]; two robots that meet head-on
+        then pass each other instead of stopping face to face (0 switches it off)
+    backup_horizon : ``corrected``, ``dynamic`` plant only: length [s] of the braking manoeuvre whose
+        whole path the tracking layer keeps out of every obstacle's safe radius (0 switches the
+        backup barrier off; the one-step DTCBF remains)
     """
 
     profile: str = "corrected"
@@ -295,11 +319,15 @@ class NMPCConfig:
     tracking: TrackingWeights = field(default_factory=TrackingWeights)
     cbf: str = "first"
     cbf_substeps: int = 5
-    speed_box: float = SPEED_BOX
+    speed_box: float | None = None
     stale_speed_term: bool | None = None
     norm_epsilon: float = 1e-4
     seed_guess: float = 1e-6
     prediction: str | None = None
+    weight_scaling: str = "degree"
+    robot_margin: float = 0.05
+    passing_speed: float = 0.2
+    backup_horizon: float = 0.8
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -316,6 +344,8 @@ class NMPCConfig:
             raise ValueError("the seed profile enforces the DTCBF at k = 0 only (cbf='first')")
         if isinstance(self.cbf_substeps, bool) or not isinstance(self.cbf_substeps, int) or self.cbf_substeps < 1:
             raise ValueError(f"cbf_substeps must be a positive integer, got {self.cbf_substeps!r}")
+        if self.speed_box is None:
+            object.__setattr__(self, "speed_box", SPEED_BOX)
         object.__setattr__(self, "speed_box", _positive("NMPCConfig", "speed_box", self.speed_box))
         object.__setattr__(self, "norm_epsilon", _positive("NMPCConfig", "norm_epsilon", self.norm_epsilon))
         object.__setattr__(self, "seed_guess", _positive("NMPCConfig", "seed_guess", self.seed_guess))
@@ -323,6 +353,21 @@ class NMPCConfig:
             raise ValueError(f"stale_speed_term must be None or a bool, got {self.stale_speed_term!r}")
         if self.prediction is not None and self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be None or one of {PREDICTIONS}, got {self.prediction!r}")
+        if self.weight_scaling not in WEIGHT_SCALINGS:
+            raise ValueError(f"weight_scaling must be one of {WEIGHT_SCALINGS}, got {self.weight_scaling!r}")
+        for name in ("robot_margin", "passing_speed", "backup_horizon"):
+            object.__setattr__(self, name, _positive("NMPCConfig", name, getattr(self, name), allow_zero=True))
+
+    @property
+    def safety(self) -> bool:
+        """Whether the layers add the safety constraints of the ``corrected`` profile (the exact
+        kinematic DTCBF and input bounds, the inter-robot barrier, the braking backup barrier)."""
+        return self.profile == "corrected"
+
+    @property
+    def degree_scaled(self) -> bool:
+        """Whether the formation weights are divided by g_i² (``weight_scaling="degree"``, corrected)."""
+        return self.profile == "corrected" and self.weight_scaling == "degree"
 
     @property
     def tracking_prediction(self) -> str:
@@ -356,6 +401,8 @@ class NMPCConfig:
             raise ValueError("stale_speed_term=True applies to the 'seed' profile only")
         if solver == "ipopt" and hessian != "gauss-newton":
             raise ValueError(f"hessian={hessian!r} applies to the 'fast' solver only (IPOPT uses the exact Hessian)")
+        if overrides.get("speed_box") is None:
+            overrides["speed_box"] = DYNAMIC_SPEED_BOX if profile == "corrected" and plant == "dynamic" else SPEED_BOX
         base = cls(profile=profile, solver=SolverConfig(solver, hessian, solver_options, rescue),
                    formation=FormationWeights.for_scenario(plant, profile))
         for name in ("formation", "tracking"):  # a mapping overrides some fields of the default weights

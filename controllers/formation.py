@@ -30,10 +30,11 @@ import numpy as np
 
 from formation_env.casadi_lock import serialised
 
-from .cbf import dtcbf_chain
+from .cbf import arc_positions, dtcbf_chain, dtcbf_path, set_nearby, slot_condition
 from .compiled import compile_sqp
 from .config import NMPCConfig
 from .solve import CheckedSolves, shared
+from .virtual import VIRTUAL_OFFSET
 
 __all__ = ["LocalData", "FormationSolution", "FormationProblem", "consensus_terms", "cbf_residuals"]
 
@@ -49,12 +50,17 @@ class LocalData(NamedTuple):
     h : (2,) drift ``−(Σ_j a_ij ṗ_j + b_i ṗ_L)`` [m/s]
     g : scalar gain ``Σ_j a_ij + b_i`` (> 0)
     position : (2,) own position p_i of point C [m]
+    heading : heading θ_v of the robot's virtual unicycle [rad] (used on the kinematic plant)
+    nearby : (R, 3) rows ``[mask, p_j − p_i]`` of the robots sensed nearby (mask 1: a robot, 0: an
+        empty slot) [m]; None: none sensed
     """
 
     e: np.ndarray
     h: np.ndarray
     g: float
     position: np.ndarray
+    heading: float = 0.0
+    nearby: np.ndarray | None = None
 
 
 def consensus_terms(position: Sequence[float], offset: Sequence[float],
@@ -86,12 +92,20 @@ def consensus_terms(position: Sequence[float], offset: Sequence[float],
 
 
 def cbf_residuals(position: np.ndarray, velocity: np.ndarray, obstacles: np.ndarray, dt: float, gamma_hat: float,
-                  substeps: int) -> np.ndarray:
-    """Sub-step DTCBF residuals (the constraints of :func:`controllers.cbf.dtcbf_chain`, evaluated) ``h(P_s) − (1 − γ̂) h(P_{s−1})`` (substeps, m) along
-    ``P_s = p + (s/substeps)·dt·velocity``; ``h(p) = ‖p − c‖ − d_safe``; obstacles rows ``[x, y, d_safe]``."""
+                  substeps: int, heading: float | None = None, offset: float = VIRTUAL_OFFSET) -> np.ndarray:
+    """Sub-step DTCBF residuals ``h(P_s) − (1 − γ̂) h(P_{s−1})`` (substeps, m), ``h(p) = ‖p − c‖ − d_safe``,
+    obstacles rows ``[x, y, d_safe]``: along the chord ``P_s = p + (s/substeps)·dt·velocity`` (the
+    constraints of :func:`controllers.cbf.dtcbf_chain`, evaluated), or, with ``heading``, along the
+    exact path of the offset-point unicycle driven with that velocity reference (the corrected
+    profile's constraint on the kinematic plant, :func:`controllers.cbf.arc_positions`)."""
     start = ca.DM(np.asarray(position, float))
-    end = start + dt * ca.DM(np.asarray(velocity, float))
-    conds = dtcbf_chain(start, end, ca.DM(np.asarray(obstacles, float).T), len(obstacles), substeps, gamma_hat)
+    obs = ca.DM(np.asarray(obstacles, float).T)
+    if heading is None:
+        end = start + dt * ca.DM(np.asarray(velocity, float))
+        conds = dtcbf_chain(start, end, obs, len(obstacles), substeps, gamma_hat)
+    else:
+        path = arc_positions(start, float(heading), ca.DM(np.asarray(velocity, float)), offset, dt, substeps)
+        conds = dtcbf_path([start, *path], obs, len(obstacles), gamma_hat)
     return np.array([float(c) for c in conds]).reshape(substeps, len(obstacles))
 
 
@@ -119,7 +133,8 @@ class FormationSolution(NamedTuple):
 _GN_REGULARISATION = 1e-8
 """Multiple of the identity added to the Gauss–Newton Hessian (z^{M−1} is free in ``seed``)."""
 
-# the parameter vector p = [e (2), h (2), g, p_i (2), z_prev⁰ (2), obstacles (3m)]
+# the parameter vector p = [e (2), h (2), g, p_i (2), z_prev⁰ (2), obstacles (3m), θ_v, nearby robots (3R:
+# mask, p_j − p_i)]
 _P_E, _P_H, _P_G, _P_POS, _P_ZPREV, _P_OBS = slice(0, 2), slice(2, 4), 4, slice(5, 7), 7, 9
 
 
@@ -152,7 +167,9 @@ class FormationProblem(CheckedSolves):
 
     @serialised
     def __init__(self, config: NMPCConfig, obstacles: np.ndarray, dt: float, stale_speed_term: bool,
-                 name: str = "formation", native: bool = True) -> None:
+                 name: str = "formation", native: bool = True, plant: str = "dynamic", nearby: int = 0,
+                 robot_radius: float = 0.0, unicycle_bounds: tuple[float, float] | None = None,
+                 offset: float = VIRTUAL_OFFSET) -> None:
         self.config = config
         self.native = bool(native)
         self.dt = float(dt)
@@ -160,13 +177,26 @@ class FormationProblem(CheckedSolves):
         self.stale = bool(stale_speed_term) and config.profile == "seed"
         self.M = config.formation.horizon
         self.seed = config.profile == "seed"
+        safe = config.safety
+        # corrected on the kinematic plant: the robot is its virtual unicycle; its exact motion over
+        # the step (an arc) and its input bounds enter the NLP
+        self.exact_arc = safe and plant == "kinematic"
+        self.unicycle_bounds = tuple(float(b) for b in unicycle_bounds) \
+            if self.exact_arc and unicycle_bounds is not None \
+            else None
+        self.offset = float(offset)
+        self.R = int(nearby) if safe else 0
+        self.pair_distance = 2.0 * float(robot_radius) + config.robot_margin
+        self._p_theta = _P_OBS + 3 * self.obstacles.shape[0]
+        self._p_near = slice(self._p_theta + 1, self._p_theta + 1 + 3 * self.R)
         self._build(name)
         self.reset()
 
     # ------------------------------------------------------------------ construction
     def _build(self, name: str) -> None:
         # the NLP is a function of these alone: robots with the same key share its functions and solvers
-        key = (self.config, self.obstacles.shape[0], self.dt, self.stale)
+        key = (self.config, self.obstacles.shape[0], self.dt, self.stale, self.exact_arc, self.unicycle_bounds,
+               self.offset, self.R, self.pair_distance)
         built = shared(("formation", self.native, *key), lambda: self._functions(name, key))
         (self.solver, self.rescue_solver, compiled, self._g_fun, self._norm_args, lbg, ubg, self._block,
          error_on_fail) = built
@@ -180,7 +210,9 @@ class FormationProblem(CheckedSolves):
         # the warm start lives in the solver's bound input arrays (views, written in place), so a
         # solve copies nothing in: x0 as (M, 2), the multipliers, and z⁰ of the last step inside p
         inp = self._in
-        inp["p"][_P_OBS:] = self._obs_vec
+        inp["p"][_P_OBS:self._p_theta] = self._obs_vec
+        self._near = inp["p"][self._p_near].reshape(self.R, 3)
+        set_nearby(self._near, None)
         self._z_guess = inp["x0"].reshape(self.M, 2)
         self._lam_x, self._lam_g = inp["lam_x0"], inp["lam_g0"]
         self._z_prev0 = inp["p"][_P_ZPREV:_P_OBS]
@@ -189,13 +221,17 @@ class FormationProblem(CheckedSolves):
         """``(solver, rescue solver or None, CompiledSQP or None, g(x, p), the velocity references
         (x, p), lbg, ubg, the shiftable constraint block or None, error_on_fail)``."""
         cfg, w = self.config, self.config.formation
-        M, dt, m_obs = self.M, self.dt, self.obstacles.shape[0]
+        M, dt, m_obs, R = self.M, self.dt, self.obstacles.shape[0], self.R
         z = ca.SX.sym("z", 2, M)
         e0, hv, pos, zprev = (ca.SX.sym(n, 2) for n in ("e0", "h", "p", "zprev"))
         g = ca.SX.sym("g")
         obs = ca.SX.sym("obs", 3, m_obs)
-        params = ca.vertcat(e0, hv, g, pos, zprev, ca.vec(obs))
+        theta = ca.SX.sym("theta")
+        near = ca.SX.sym("near", 3, R)
+        params = ca.vertcat(e0, hv, g, pos, zprev, ca.vec(obs), theta, ca.vec(near))
         eps2 = cfg.norm_epsilon ** 2
+        # weights divided by g² (corrected): the same problem in e/g and the velocity for every degree
+        scale = 1.0 / g if cfg.degree_scaled else 1.0
 
         def norm(v: ca.SX) -> ca.SX:
             return ca.norm_2(v) if self.seed else ca.sqrt(ca.sumsqr(v) + eps2)
@@ -208,17 +244,17 @@ class FormationProblem(CheckedSolves):
             e.append(e[-1] + dt * (z[:, 0] if self.seed else z[:, k]))
         # the cost as a sum of squares Σ r² (exact), which also gives the Gauss–Newton Hessian 2JᵀJ
         rQ, rP, rS = (ca.DM(_sqrt_psd(m)) for m in (np.array(w.Q_e), w.beta * w.P_e, np.array(w.S_e)))
-        res = [rQ @ e[k] for k in range(M)] + [rP @ e[M]]
+        res = [scale * (rQ @ e[k]) for k in range(M)] + [scale * (rP @ e[M])]
         speed_gaps = []  # (v^k − v̄) of each speed term, for the convex part of its curvature
         n_rate = M - 1 if self.seed else M
         rate_w = math.sqrt(0.5) if self.seed else 1.0
         for k in range(n_rate):
             dz = z[:, k] - (zprev if k == 0 else z[:, k - 1])
             v_k = norm(vel[0] if self.stale else vel[k])
-            res += [rate_w * (rS @ dz), math.sqrt(w.rho) * (v_k - vbar)]
+            res += [scale * rate_w * (rS @ dz), math.sqrt(w.rho) * (v_k - vbar)]
             speed_gaps.append((v_k, v_k - vbar))
         residual = ca.vertcat(*res)
-        cost = ca.sumsqr(residual)
+        cost = ca.sumsqr(residual) + self._passing_cost(pos, near, vel[0])
         # constraints, node-major blocks: [DTCBF sub-steps × obstacles, box (2)] for each constrained node
         n_cbf_nodes = M if (not self.seed and cfg.cbf == "horizon") else 1
         n_box_nodes = 1 if self.seed else M
@@ -228,7 +264,11 @@ class FormationProblem(CheckedSolves):
         start = pos
         for k in range(max(n_cbf_nodes, n_box_nodes)):
             if k < n_cbf_nodes:
-                conds = dtcbf_chain(start, start + dt * vel[k], obs, m_obs, ns, gam)
+                if k == 0 and self.exact_arc:  # the unicycle's own sub-step positions, not a chord
+                    path = arc_positions(pos, theta, vel[0], self.offset, dt, ns)
+                    conds = dtcbf_path([pos, *path], obs, m_obs, gam)
+                else:
+                    conds = dtcbf_chain(start, start + dt * vel[k], obs, m_obs, ns, gam)
                 blocks += conds
                 lbg += [0.0] * len(conds)
                 ubg += [ca.inf] * len(conds)
@@ -237,8 +277,20 @@ class FormationProblem(CheckedSolves):
                 blocks.append(vel[k])
                 lbg += [-cfg.speed_box] * 2
                 ubg += [cfg.speed_box] * 2
+        n_nodes = sum(int(b.numel()) for b in blocks)  # node-major part; the step-0 extras follow
+        end = arc_positions(pos, theta, vel[0], self.offset, dt, 1)[-1] if self.exact_arc else pos + dt * vel[0]
+        for j in range(R):  # inter-robot barrier, split between the two robots (each keeps its half)
+            blocks.append(slot_condition(pos, end, near[:, j], self.pair_distance, gam))
+            lbg.append(0.0)
+            ubg.append(ca.inf)
+        if self.unicycle_bounds is not None:  # the commands (v, ω) of Ṗ̃⁰ within the robot's bounds
+            v_max, w_max = self.unicycle_bounds
+            c, s_ = ca.cos(theta), ca.sin(theta)
+            blocks += [c * vel[0][0] + s_ * vel[0][1], (-s_ * vel[0][0] + c * vel[0][1]) / self.offset]
+            lbg += [-v_max, -w_max]
+            ubg += [v_max, w_max]
         gexpr = ca.vertcat(*blocks)
-        block = ns * m_obs + 2 if n_cbf_nodes > 1 else None  # shiftable block size (horizon CBF)
+        block = (ns * m_obs + 2, n_nodes) if n_cbf_nodes > 1 else None  # shiftable block size (horizon CBF)
         nlp = {"x": ca.vec(z), "p": params, "f": cost, "g": gexpr}
         plugin, opts = cfg.solver.nlpsol_options(cfg.profile)
         hess_mode = cfg.solver.hessian if plugin == "sqpmethod" else None
@@ -275,6 +327,22 @@ class FormationProblem(CheckedSolves):
         norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
         return solver, rescue, compiled, g_fun, norm_args, lbg, ubg, block, bool(opts.get("error_on_fail"))
 
+    def _passing_cost(self, pos: ca.SX, near: ca.SX, vel0: ca.SX) -> ca.SX:
+        """``−κ Σ_j w_j (r_j · Ṗ̃⁰)``, κ = 2ρ·passing_speed: r_j the unit vector to the right of the
+        direction to robot j, w_j rising from 0 at 1 m beyond the barrier's distance to 1 at it (a
+        function of the parameters)."""
+        kappa = 2.0 * self.config.formation.rho * self.config.passing_speed
+        if not self.R or kappa == 0:
+            return 0.0
+        out = 0.0
+        for j in range(self.R):
+            rel = near[1:, j]
+            dist = ca.sqrt(ca.sumsqr(rel) + 1e-12)
+            weight = near[0, j] * ca.fmax(0.0, 1.0 - (dist - self.pair_distance)) ** 2
+            right = ca.vertcat(rel[1], -rel[0]) / dist
+            out -= kappa * weight * ca.dot(right, vel0)
+        return out
+
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget warm starts and the previous plan (start of an episode)."""
@@ -291,6 +359,9 @@ class FormationProblem(CheckedSolves):
         p[_P_H] = data.h
         p[_P_G] = data.g
         p[_P_POS] = data.position
+        p[self._p_theta] = data.heading
+        if self.R:
+            set_nearby(p[self._p_near].reshape(self.R, 3), data.nearby)
         return p
 
     def velocity_of(self, data: LocalData, z0: np.ndarray) -> np.ndarray:
@@ -329,8 +400,10 @@ class FormationProblem(CheckedSolves):
             _shifted(lam_x, 2, self._lam_x)
             if self._block is None:
                 self._lam_g[:] = lam_g
-            else:
-                _shifted(lam_g, self._block, self._lam_g)
+            else:  # node blocks shifted by one; the step-0 extras kept
+                size, nodes = self._block
+                _shifted(lam_g[:nodes], size, self._lam_g[:nodes])
+                self._lam_g[nodes:] = lam_g[nodes:]
 
     def _fallback(self, data: LocalData, p: np.ndarray, status: str) -> FormationSolution:
         """Previous plan shifted if it still satisfies the constraints now, else brake (Ṗ̃⁰ = 0)."""

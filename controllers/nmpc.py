@@ -28,7 +28,7 @@ from formation_env.dynamics import wheel_speeds
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
-from formation_env.env import OBS_LEADER, OBS_OWN
+from formation_env.layout import OBS_NEARBY, OBS_OWN, ObsLayout
 
 from .channel import Message, MessageChannel
 from .config import NMPCConfig
@@ -43,7 +43,6 @@ logger = logging.getLogger(__name__)
 # observation layout (formation_env.env): own block and leader block
 _POS, _CS, _OFFSET = slice(0, 2), slice(2, 4), slice(6, 8)
 _LEADER_MASK, _LEADER_REL, _LEADER_VEL = OBS_OWN, slice(OBS_OWN + 2, OBS_OWN + 4), slice(OBS_OWN + 6, OBS_OWN + 8)
-_MIN_OBS = OBS_OWN + OBS_LEADER
 
 
 @dataclass(frozen=True)
@@ -102,10 +101,11 @@ class RobotController:
     plant : the plant being controlled
     native : compiled virtual-layer integration
     record : keep a :class:`StepRecord` per step
+    layout : the observation layout (where the nearby-robot slots are); None: no nearby robots read
     """
 
     def __init__(self, index: int, scenario: Scenario, config: NMPCConfig, plant: str, native: bool = True,
-                 record: bool = False) -> None:
+                 record: bool = False, layout: ObsLayout | None = None) -> None:
         self.index = index
         self.config = config
         self.dt = scenario.dt
@@ -115,15 +115,21 @@ class RobotController:
         self.leader_gain = float(scenario.b[index])
         obstacles = np.column_stack([scenario.obstacle_array[:, :2], scenario.safe_radii]) \
             if scenario.obstacles else np.zeros((0, 3))
-        self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
-                                          name=f"formation_{index}", native=native)
-        self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_OFFSET, native=native)
-        self.plant = plant
         # kinematic plant: the robot *is* its virtual unicycle, so the latter obeys the action bounds too
         self._virtual_bound = scenario.bounds.action_high("kinematic") if plant == "kinematic" else None
+        self._near = layout.nearby_block if layout is not None and layout.nearby else None
+        self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
+                                          name=f"formation_{index}", native=native, plant=plant,
+                                          nearby=layout.nearby if self._near is not None else 0,
+                                          robot_radius=scenario.robot_radius, unicycle_bounds=self._virtual_bound,
+                                          offset=VIRTUAL_OFFSET)
+        self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_OFFSET, native=native)
+        self.plant = plant
         self.params = scenario.robot
         self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
-                                        name=f"tracking_{index}", native=native) if plant == "dynamic" else None
+                                        name=f"tracking_{index}", native=native,
+                                        nearby=layout.nearby if self._near is not None else 0,
+                                        robot_radius=scenario.robot_radius) if plant == "dynamic" else None
         self._initial_broadcast = np.array(scenario.initial_broadcast_velocities[index], dtype=float)
         self.record = record
         self.reset()
@@ -148,6 +154,12 @@ class RobotController:
         o, b = obs.tolist(), self.broadcast.tolist()
         return Message(self.index, step, (o[0], o[1]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]))
 
+    def _nearby(self, obs: np.ndarray) -> np.ndarray | None:
+        """The nearby-robot slots of the observation as rows ``[mask, p_j − p_i]`` (R, 3) (a view)."""
+        if self._near is None:
+            return None
+        return obs[self._near].reshape(-1, OBS_NEARBY)[:, :3]
+
     def act(self, obs: np.ndarray, inbox: dict[int, Message], step: int) -> np.ndarray:
         """One control step from the own observation and the in-neighbours' messages; returns (v, ω)."""
         t0 = time.perf_counter()
@@ -162,6 +174,7 @@ class RobotController:
             leader_vel = o[_LEADER_VEL]
             gain = self.leader_gain
         data = consensus_terms(o[_POS], o[_OFFSET], neighbours, gain, leader_pos, leader_vel)
+        data = data._replace(heading=float(self.virtual.state[2]), nearby=self._nearby(obs))
         position = data.position
         if data.g <= 0:  # nothing received: hold still
             sol = FormationSolution(np.zeros((self.formation.M, 2)), np.zeros(2), False, "no information", "brake")
@@ -180,7 +193,7 @@ class RobotController:
             self._acceleration = 0.8 * (velocity - self.broadcast) / self.dt + 0.2 * self._acceleration
             phi = wheel_speeds(o[4], o[5], self.params)  # from the observed (v, ω)
             x = np.array([position[0], position[1], math.atan2(o[3], o[2]), phi[0], phi[1]])
-            tsol = self.tracking.solve(x, self.virtual.state[:2], velocity, self._acceleration)
+            tsol = self.tracking.solve(x, self.virtual.state[:2], velocity, self._acceleration, data.nearby)
             u = tsol.torque
             results.append(("tracking", tsol))
         self.broadcast = velocity.copy()
@@ -220,6 +233,8 @@ class ConsensusNMPC:
         scenario's default
     native : compiled integration of the virtual unicycles
     record : keep per-step diagnostics in ``controllers[i].history``
+    max_neighbours, obstacle_slots, nearby_slots : the env's observation layout (its options of the
+        same names; defaults: the env's); observations of another length are refused
     **options : fields of :class:`~controllers.config.NMPCConfig` (``formation``, ``cbf``,
         ``cbf_substeps``, ``speed_box``, ``stale_speed_term``, ``norm_epsilon``, ``seed_guess``,
         ``tracking``, ``prediction``: the tracking NLP's one-step plant prediction, ``"cvodes"`` or
@@ -232,8 +247,11 @@ class ConsensusNMPC:
 
     @serialised  # CasADi's symbolic layer is not thread-safe (formation_env.casadi_lock)
     def __init__(self, scenario: str | Path | Scenario, profile: str = "corrected", solver: str = "fast",
-                 plant: str | None = None, native: bool = True, record: bool = False, **options: Any) -> None:
+                 plant: str | None = None, native: bool = True, record: bool = False,
+                 max_neighbours: int | None = None, obstacle_slots: int = 2, nearby_slots: int = 4,
+                 **options: Any) -> None:
         self.scenario = resolve_scenario(scenario)
+        self.layout = ObsLayout(self.scenario.neighbours(max_neighbours)[0].shape[1], obstacle_slots, nearby_slots)
         self.plant = plant if plant is not None else self.scenario.plant
         if self.plant not in ("dynamic", "kinematic"):
             raise ValueError(f"plant must be 'dynamic' or 'kinematic', got {self.plant!r}")
@@ -248,8 +266,8 @@ class ConsensusNMPC:
                            self.scenario.robot.D, VIRTUAL_OFFSET)
         self.agents = self.scenario.agents
         self.channel = MessageChannel(self.scenario.A_sparse)
-        self.controllers = [RobotController(i, self.scenario, self.config, self.plant, native=native, record=record)
-                            for i in range(self.scenario.n)]
+        self.controllers = [RobotController(i, self.scenario, self.config, self.plant, native=native, record=record,
+                                            layout=self.layout) for i in range(self.scenario.n)]
         self._action_high = self.scenario.bounds.action_high(self.plant)
         self.reset()
 
@@ -269,10 +287,13 @@ class ConsensusNMPC:
         if missing:
             raise ValueError(f"missing observation(s) for {missing[:5]}")
         obs = [np.asarray(observations[a], dtype=float) for a in self.agents]
+        size = self.layout.size
         for a, o in zip(self.agents, obs):  # validate everything before any message is posted
-            if o.ndim != 1 or o.size < _MIN_OBS:
-                raise ValueError(f"observation of {a} must be a vector of at least {_MIN_OBS} values "
-                                 f"(the env's layout), got shape {o.shape}")
+            if o.shape != (size,):
+                raise ValueError(f"observation of {a} must be a vector of {size} values (the env's layout with "
+                                 f"{self.layout.neighbours} neighbour, {self.layout.obstacles} obstacle and "
+                                 f"{self.layout.nearby} nearby-robot slots), got shape {o.shape}; pass the env's "
+                                 "max_neighbours, obstacle_slots and nearby_slots")
             if not np.isfinite(o).all():
                 raise ValueError(f"observation of {a} contains NaN or inf")
         step = self._step

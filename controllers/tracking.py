@@ -35,8 +35,9 @@ from formation_env.dynamics import (
 from formation_env.casadi_lock import serialised
 from formation_env.params import RobotParams
 
-from .cbf import dtcbf_chain
-from .compiled import compile_sqp
+from .backup import backup_clearance, backup_step, backup_steps, braking_torque
+from .cbf import barrier, dtcbf_chain, set_nearby, slot_condition
+from .compiled import compile_sqp, compiled_function
 from .config import CVODES_OPTIONS, PREDICTIONS, NMPCConfig
 from .solve import CheckedSolves, dm_vector, shared
 
@@ -172,7 +173,8 @@ class TrackingSolution(NamedTuple):
     rescued: bool = False
 
 
-# the parameter vector p = [x (5), y_d (2), ẏ_d (2), ÿ_d (2), obstacles (3m)]
+# the parameter vector p = [x (5), y_d (2), ẏ_d (2), ÿ_d (2), obstacles (3m), backup clearance h_B (m),
+# nearby robots (3R: mask, p_j − p_i)] (h_B and the nearby robots: corrected only)
 _P_X, _P_YD, _P_VD, _P_AD, _P_OBS = slice(0, 5), slice(5, 7), slice(7, 9), slice(9, 11), 11
 
 
@@ -214,12 +216,22 @@ class TrackingProblem(CheckedSolves):
 
     @serialised
     def __init__(self, config: NMPCConfig, params: RobotParams, obstacles: np.ndarray, dt: float, torque_bound: float,
-                 name: str = "tracking", native: bool = True, condensed: bool | None = None) -> None:
+                 name: str = "tracking", native: bool = True, condensed: bool | None = None, nearby: int = 0,
+                 robot_radius: float = 0.0) -> None:
         self.config, self.p, self.dt = config, params, float(dt)
         self.torque_bound = float(torque_bound)
         self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        m_obs = self.obstacles.shape[0]
         self.seed = config.profile == "seed"
         self.N = N = config.tracking.horizon
+        self.R = int(nearby) if config.safety else 0
+        self.pair_distance = 2.0 * float(robot_radius) + config.robot_margin
+        # the braking backup barrier (corrected): J steps of the manoeuvre after the step
+        self.backup = backup_steps(config.backup_horizon, self.dt) \
+            if config.safety and config.backup_horizon > 0 and (m_obs or self.R) else 0
+        n_hb = m_obs if self.backup else 0
+        self._p_hb = slice(_P_OBS + 3 * m_obs, _P_OBS + 3 * m_obs + n_hb)
+        self._p_near = slice(self._p_hb.stop, self._p_hb.stop + 3 * self.R)
         self.prediction = config.tracking_prediction
         self.condensed = config.solver.backend == "fast" if condensed is None else bool(condensed)
         # decision vector: [vec(Ξ), γ] (2N + 1), or [ξ⁰, γ] (3) condensed
@@ -228,7 +240,7 @@ class TrackingProblem(CheckedSolves):
             self._reduced_hessian, self._plan_gain = _condensation(config.tracking, self.dt)
         self.backend = config.solver.backend
         # the NLP is a function of these alone: robots with the same key share its functions and solvers
-        key = (config, params, self.obstacles.shape[0], self.dt, self.torque_bound, self.condensed)
+        key = (config, params, m_obs, self.dt, self.torque_bound, self.condensed, self.R, self.pair_distance)
         self.solver, self.rescue_solver, compiled, self._g_fun, lbg, ubg, error_on_fail = shared(
             ("tracking", native, *key), lambda: self._functions(name, native, key))
         self.compiled = compiled is not None
@@ -240,7 +252,22 @@ class TrackingProblem(CheckedSolves):
         self._obs_vec = self.obstacles.reshape(-1)
         # the warm start lives in the solver's bound input arrays (written in place): a solve copies
         # nothing in
-        self._in["p"][_P_OBS:] = self._obs_vec
+        self._in["p"][_P_OBS:self._p_hb.start] = self._obs_vec
+        self._hb = self._in["p"][self._p_hb]  # the backup clearance h_B(x), written before each solve
+        self._near = self._in["p"][self._p_near].reshape(self.R, 3)  # nearby robots [mask, p_j − p_i]
+        if self.backup and m_obs:
+            def build() -> ca.Function:
+                fn = backup_clearance(params, self.dt, self.torque_bound, self.backup, m_obs)
+                return compiled_function(fn) if native else fn
+
+            clearance = shared(("backup_clearance", native, params, self.dt, self.torque_bound, self.backup, m_obs),
+                               build)
+            self._hb_x = np.zeros(5)
+            self._hb_buffer, self._hb_eval = clearance.buffer()
+            self._hb_buffer.set_arg(0, memoryview(self._hb_x))
+            self._hb_buffer.set_arg(1, memoryview(self._obs_vec))
+            self._hb_out = np.zeros(m_obs)
+            self._hb_buffer.set_res(0, memoryview(self._hb_out))
         self._guess, self._lam_x, self._lam_g = self._in["x0"], self._in["lam_x0"], self._in["lam_g0"]
         self.reset()
 
@@ -281,7 +308,9 @@ class TrackingProblem(CheckedSolves):
         gam = sym.sym("gamma")
         x, y_d, v_d, a_d = sym.sym("x", 5), sym.sym("y_d", 2), sym.sym("v_d", 2), sym.sym("a_d", 2)
         obs = sym.sym("obs", 3, m_obs)
-        par = ca.vertcat(x, y_d, v_d, a_d, ca.vec(obs))
+        hb = sym.sym("h_b", self._p_hb.stop - self._p_hb.start)
+        near = sym.sym("near", 3, self.R)
+        par = ca.vertcat(x, y_d, v_d, a_d, ca.vec(obs), hb, ca.vec(near))
         xs = [x[i] for i in range(5)]
         eta = ca.vertcat(*_tracking_state_terms(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], params, ca.cos, ca.sin))
         gamma_cost = 0.5 * w.zeta * (gam - w.gamma_bar) ** 2
@@ -295,6 +324,18 @@ class TrackingProblem(CheckedSolves):
         x_next = predict(x, tau)
         g, lbg, ubg = [tau], [-self.torque_bound] * 2, [self.torque_bound] * 2
         conds = dtcbf_chain(x[:2], x_next[:2], obs, m_obs, self.config.cbf_substeps, gam)
+        xb = x_next
+        if self.backup:  # the braking manoeuvre from x⁺ keeps out of every safe radius (see controllers.backup)
+            brake = backup_step(params, dt, self.torque_bound)
+            for i in range(self.backup + 1):
+                if i:
+                    xb = brake(xb)
+                if self._p_hb.stop > self._p_hb.start:
+                    conds += [barrier(xb[:2], obs, k) - (1.0 - gam) * hb[k] for k in range(m_obs)]
+        for j in range(self.R):  # robot i's half of each pair barrier at x⁺, and (γ = 1) where braking stops it
+            conds.append(slot_condition(x[:2], x_next[:2], near[:, j], self.pair_distance, gam))
+            if self.backup:
+                conds.append(slot_condition(x[:2], xb[:2], near[:, j], self.pair_distance, 1.0))
         g += conds
         lbg += [0.0] * len(conds)
         ubg += [ca.inf] * len(conds)
@@ -331,13 +372,21 @@ class TrackingProblem(CheckedSolves):
         rest = self._plan_gain @ np.array([*eta, sol[0], sol[1]])
         return np.concatenate((sol[:2], rest, sol[2:]))
 
-    def solve(self, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray, a_d: np.ndarray) -> TrackingSolution:
-        """Torques for the state ``x`` (5,) and the reference y_d, ẏ_d, ÿ_d (2,) each; never raises."""
+    def solve(self, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray, a_d: np.ndarray,
+              nearby: np.ndarray | None = None) -> TrackingSolution:
+        """Torques for the state ``x`` (5,) and the reference y_d, ẏ_d, ÿ_d (2,) each; ``nearby``: rows
+        ``[mask, p_j − p_i]`` (R, 3) of the robots sensed nearby (None: none). Never raises."""
         par = self._in["p"]  # written in place
         par[_P_X] = x
         par[_P_YD] = y_d
         par[_P_VD] = v_d
         par[_P_AD] = a_d
+        if self._hb.size:
+            self._hb_x[:] = x
+            self._hb_eval()
+            self._hb[:] = self._hb_out
+        if self.R:
+            set_nearby(self._near, nearby)
         if self.backend == "fast" or not self.seed:
             att = self._solve_checked(self._guess, par, self._lam_x, self._lam_g)
         else:
@@ -385,14 +434,6 @@ class TrackingProblem(CheckedSolves):
         self._cold_start()
         return TrackingSolution(braking_torque(x, self.p, self.dt, self.torque_bound), np.zeros((self.N, 2)), 0.5,
                                 False, status, "brake")
-
-
-def braking_torque(x: np.ndarray, p: RobotParams, dt: float, bound: float) -> np.ndarray:
-    """Torques (2,) [N·m] that bring the wheels toward rest within one step, τ = M̄(−Φ/dt) + C̄Φ, clipped
-    to ±``bound``."""
-    phi = np.asarray(x, float)[3:5]
-    tau = np.array(inverse_dynamics(phi[0], phi[1], -phi[0] / dt, -phi[1] / dt, p))
-    return np.clip(tau, -bound, bound)
 
 
 def _tracking_state_terms(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], p: RobotParams,

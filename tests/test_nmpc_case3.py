@@ -42,7 +42,9 @@ def _assert_dtcbf_along(ctl, sc, log):
         assert len(c.history) == log.steps
         for k, rec in enumerate(c.history):
             np.testing.assert_allclose(rec.position, log.poses[k, i, :2], atol=1e-6)  # float32 observation
-            res = cbf_residuals(log.poses[k, i, :2], rec.velocity, obstacles, sc.dt, gamma, 5)
+            # corrected: on the exact path of the unicycle (the robot's heading is its virtual unicycle's)
+            heading = log.poses[k, i, 2] if c.formation.exact_arc else None
+            res = cbf_residuals(log.poses[k, i, :2], rec.velocity, obstacles, sc.dt, gamma, 5, heading=heading)
             assert res.min() >= -1e-6, (i, k, res.min())
 
 

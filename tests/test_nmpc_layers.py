@@ -169,11 +169,12 @@ def test_buffered_solves_match_a_plain_solver_call(backend):
         assert sol.success
         np.testing.assert_allclose(sol.z.ravel(), np.asarray(ref["x"]).ravel(), rtol=0, atol=1e-12)
     tp = TrackingProblem(cfg, RobotParams(), obstacles, 0.1, 0.25)
-    x = np.array([0.665, 0.02, 0.0, 8.0, 8.0])
+    x = np.array([0.665, 0.02, 0.0, 6.0, 6.0])  # 0.3 m/s, 0.035 m from the safe radius: can still stop
     for y_d in ([0.9, 0.02], [0.92, 0.03]):
-        par = np.concatenate([x, y_d, [0.6, 0.0], [0.0, 0.0], obstacles.ravel()])
         x0, lam_x, lam_g = tp._guess.copy(), tp._lam_x.copy(), tp._lam_g.copy()
         sol = tp.solve(x, np.array(y_d), np.array([0.6, 0.0]), np.zeros(2))
+        par = tp._in["p"].copy()  # the parameters of that solve (with the backup clearance h_B of x)
+        np.testing.assert_array_equal(par[:14], np.concatenate([x, y_d, [0.6, 0.0], [0.0, 0.0], obstacles.ravel()]))
         assert sol.success
         # at this state (CBF and a torque bound active) the fast SQP stops at its cap and IPOPT rescues
         solver = tp.rescue_solver if sol.rescued else tp.solver

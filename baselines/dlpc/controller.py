@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from formation_env.dynamics import inverse_dynamics, wheel_speeds
-from formation_env.layout import OBS_LEADER, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
+from formation_env.layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
@@ -50,6 +50,10 @@ class DLPCController:
     max_neighbours : neighbour slots K of the env's observation (None: the largest in-degree)
     obstacle_slots : obstacle slots M of the env's observation (the env's default 2)
     nearby_slots : nearby-robot slots R of the env's observation (the env's default 4)
+    robot_barrier : treat the robots sensed nearby like obstacles of radius 2·robot_radius +
+        ``robot_margin`` [m] at their sensed positions (the same force field and stage barrier as the
+        obstacles, in extra slots), so that DLPC avoids other robots in the spirit of its obstacle
+        barrier; a robot counts only while it is closer than ``robot_range`` [m] beyond that radius
     max_restarts : sweep restarts per control step after a failure (the failure rule)
     backend : ``"auto"`` (default): the compiled sweep of :mod:`~baselines.dlpc.kernel` (the same
         maths as the torch code, one native call per control step) where the options allow it
@@ -60,7 +64,8 @@ class DLPCController:
     def __init__(self, scenario: Scenario | str | Path, weights: None | str | Path | dict = None,
                  online: bool = True, plant: str | None = None, config: DLPCConfig | None = None,
                  max_neighbours: int | None = None, obstacle_slots: int = 2, nearby_slots: int = 4,
-                 max_restarts: int = 3, backend: str = "auto") -> None:
+                 max_restarts: int = 3, backend: str = "auto", robot_barrier: bool = True,
+                 robot_margin: float = 0.05, robot_range: float = 0.5) -> None:
         self.scenario = sc = resolve_scenario(scenario)
         self._agents = tuple(sc.agents)  # (the scenario builds the list on every call)
         self.plant = plant or sc.plant
@@ -72,6 +77,9 @@ class DLPCController:
         self.k_obs = nbr_obs.shape[1]
         self.m_obs = int(obstacle_slots)
         self.layout = ObsLayout(self.k_obs, self.m_obs, nearby_slots)
+        self._robot_barrier = bool(robot_barrier) and self.layout.nearby > 0
+        self._robot_distance = 2.0 * sc.robot_radius + float(robot_margin)
+        self._robot_range = float(robot_range)
         self.checkpoint: dict[str, Any] | None = None
         init = None
         k_model = max(self.k_obs, 0)
@@ -180,6 +188,17 @@ class DLPCController:
             d[:, :2 * self.k_obs] = obs[self._slot_rows, self._slot_cols] * self._slot_sign
         ob = obs[:, need:layout.nearby_start].reshape(n, m, OBST)
         obstacles = np.concatenate([pos[:, None, :] + ob[..., 1:3], ob[..., 3:4]], axis=-1)
+        omask = ob[..., 0]
+        if self._robot_barrier:  # robots sensed nearby: barrier slots of radius 2·robot_radius + margin
+            near = obs[:, layout.nearby_start:].reshape(n, layout.nearby, OBS_NEARBY)
+            robots = np.empty((n, layout.nearby, 3))
+            robots[..., :2] = pos[:, None, :] + near[..., 1:3]
+            robots[..., 2] = self._robot_distance
+            obstacles = np.concatenate([obstacles, robots], axis=1)
+            # only robots closer than robot_range beyond that radius count: formation neighbours at
+            # their spacing are left alone
+            close = np.hypot(near[..., 1], near[..., 2]) < self._robot_distance + self._robot_range
+            omask = np.concatenate([omask, near[..., 0] * close], axis=1)
         # leader: pinned robots measure it, the others relay their in-neighbours' estimates
         # (columns written into fresh arrays: np.column_stack costs ≈ 3 µs a call on small teams)
         th_l = np.arctan2(lb[:, 5], lb[:, 4])
@@ -215,7 +234,7 @@ class DLPCController:
             speed = v
         X = np.empty((n, 4))
         X[:, :2], X[:, 2], X[:, 3] = pos, th, speed
-        return obs, X, L, UL, d.reshape(n, self.k_model, 2), obs[:, 6:8], obstacles, ob[..., 0], v, om
+        return obs, X, L, UL, d.reshape(n, self.k_model, 2), obs[:, 6:8], obstacles, omask, v, om
 
     # ------------------------------------------------------------------ acting
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

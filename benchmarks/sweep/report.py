@@ -25,7 +25,7 @@ from formation_env.plots import CONTROLLER_COLORS, new_figure, save_figure
 
 from .store import PENETRATION_TOLERANCE
 
-__all__ = ["FINAL_ERROR_TARGET", "build_report", "win_rate", "controller_summary", "pairwise"]
+__all__ = ["FINAL_ERROR_TARGET", "build_report", "win_rate", "controller_summary", "pairwise", "ranking"]
 
 FINAL_ERROR_TARGET = 0.05
 """Final mean consensus error [m] under which a run counts as converged in the report."""
@@ -104,6 +104,19 @@ def controller_summary(rows: _Rows, label: str) -> dict[str, Any]:
         "us_median": float(np.median(rows["us_median"][ok])) if ok.any() else math.nan,
         "us_p95": float(np.median(rows["us_p95"][ok])) if ok.any() else math.nan,
     }
+
+
+def ranking(summaries: dict[str, dict[str, Any]]) -> list[str]:
+    """Labels best first: fewest unsafe or unfinished runs (penetrations, runs with a robot collision,
+    errors, timeouts), then the largest share of converged runs, then the lowest median IAE per robot."""
+    def key(label: str) -> tuple[float, float, float]:
+        s = summaries[label]
+        bad = s["penetrations"] + s["runs_with_robot_collisions"] + s["error"] + s["timeout"]
+        conv = s["converged_share"] if math.isfinite(s["converged_share"]) else -1.0
+        iae = s["iae_per_robot_median"] if math.isfinite(s["iae_per_robot_median"]) else math.inf
+        return (bad, -conv, iae)
+
+    return sorted(summaries, key=key)
 
 
 def _matched(rows: _Rows, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
@@ -325,6 +338,18 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
                          f"{_ci(r['final'])} | {_fmt(r['iae_ratio_median'])} |")
         lines += ["", "![pairs](pairs.png)", ""]
         _plot_pairs(results, folder / "pairs.png")
+    options = {lab: opt for lab, opt in zip(rows["controller"].tolist(), rows["controller_options"].tolist())}
+    lines += ["## Ranking", "", "Best first: fewest unsafe or unfinished runs (penetrations, runs with a robot "
+              f"collision, errors, timeouts), then the largest share of runs with a final error under "
+              f"{FINAL_ERROR_TARGET:g} m, then the lowest median IAE per robot.", "",
+              "| rank | controller | unsafe or unfinished runs | final error < target | IAE per robot | options |",
+              "|---|---|---|---|---|---|"]
+    for rank, lab in enumerate(ranking(summaries), 1):
+        sm = summaries[lab]
+        bad = sm["penetrations"] + sm["runs_with_robot_collisions"] + sm["error"] + sm["timeout"]
+        lines.append(f"| {rank} | {lab} | {bad} | {_fmt(100 * sm['converged_share'], '.0f')} % | "
+                     f"{_fmt(sm['iae_per_robot_median'])} | `{options.get(lab) or '{}'}` |")
+    lines += [""]
     lines += _worst_lines(rows) + _error_lines(rows)
     _plot_safety(rows, labels, folder / "safety.png")
     _plot_accuracy(rows, labels, folder / "accuracy.png")

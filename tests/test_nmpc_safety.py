@@ -1,0 +1,120 @@
+"""Safety of the corrected consensus NMPC beyond the paper's cases: obstacles under the input bounds,
+other robots, and solver failures."""
+
+import math
+
+import numpy as np
+import pytest
+
+import formation_env
+from benchmarks.compare import closed_loop
+from controllers import ConsensusNMPC, NMPCConfig
+from controllers.backup import backup_clearance, backup_step, backup_steps, braking_torque
+from controllers.solve import Attempt
+from formation_env import LeaderProfile, Obstacle, Scenario
+from formation_env.dynamics import BatchIntegrator
+from formation_env.generator import generate_scenario
+from formation_env.params import RobotParams
+from formation_env.rollout import episode_metrics, run_episode
+
+TOL = 1e-3  # the acceptance's tolerance on the distance to an obstacle's safe radius [m]
+
+
+def test_the_generated_team_that_entered_an_obstacle_stays_clear():
+    sc = generate_scenario(8, shape="circle", graph="random", obstacles=1, leader="straight", plant="dynamic",
+                           seed=1020, duration=10.0, speed=0.4)
+    result = closed_loop("nmpc", sc, "dynamic", 0)
+    m, c = result.metrics, result.counters
+    assert m["min_obstacle_clearance"] >= -TOL, m["min_obstacle_clearance"]
+    assert m["robot_collisions"] == 0 and m["obstacle_collisions"] == 0
+    assert c["failures"] <= 0.001 * c["solves"] + 1
+
+
+def _head_on(plant):
+    return Scenario(name=f"head-on-{plant}", initial_poses=((-2.0, 0.0, 0.0), (2.0, 0.0, math.pi)),
+                    offsets=((2.0, 0.0), (-2.0, 0.0)), adjacency=((0, 0), (0, 0)), leader_gains=(1, 1),
+                    leader=LeaderProfile(start=(0.0, 0.0, 0.0), speed=0.0), robot_radius=0.05, dt=0.1,
+                    duration=25.0, plant=plant)
+
+
+@pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
+def test_a_head_on_pair_passes_each_other(plant):
+    sc = _head_on(plant)
+    ctl = ConsensusNMPC(sc)
+    log = run_episode(formation_env.parallel_env(scenario=sc), ctl, seed=0)
+    m = episode_metrics(log)
+    assert m["min_inter_robot_distance"] >= 2 * sc.robot_radius + 0.5 * ctl.config.robot_margin
+    assert m["robot_collisions"] == 0
+    np.testing.assert_allclose(log.poses[-1, :, :2], sc.offsets_array, atol=0.05)  # each reached the other side
+    assert ctl.failures == 0
+
+
+class _FailFrom:
+    """The NMPC, with every solve of both layers failing from ``step`` on (the fallbacks then act)."""
+
+    def __init__(self, ctl, step):
+        self.ctl, self.step, self.k = ctl, step, 0
+
+    def reset(self):
+        self.ctl.reset()
+        self.k = 0
+
+    def act(self, obs):
+        if self.k == self.step:
+            failed = Attempt(False, "forced failure", None, None, None, None)
+            for c in self.ctl.controllers:
+                for layer in (c.formation, c.tracking):
+                    if layer is not None:
+                        layer._solve_checked = lambda *args, **kwargs: failed
+        self.k += 1
+        return self.ctl.act(obs)
+
+
+@pytest.mark.parametrize("plant, speed", [("dynamic", 0.5), ("dynamic", 1.0), ("kinematic", 1.0)])
+def test_a_robot_whose_solves_all_fail_from_some_step_on_stays_out(plant, speed):
+    # one robot driving straight at an obstacle on the leader's path; every solve fails once it is close
+    sc = Scenario(name="doomed", initial_poses=((0.0, 0.0, 0.0),), offsets=((0.0, 0.0),), adjacency=((0,),),
+                  leader_gains=(1,), leader=LeaderProfile(start=(0.3, 0.0, 0.0), speed=speed),
+                  obstacles=(Obstacle(3.0, 0.0, 0.25),), robot_radius=0.05, dt=0.1, duration=8.0, plant=plant)
+    ctl = ConsensusNMPC(sc)
+    env = formation_env.parallel_env(scenario=sc)
+    probe = run_episode(env, ConsensusNMPC(sc), seed=0)  # where the robot is when it gets close
+    dist = np.linalg.norm(probe.poses[:, 0, :2] - [3.0, 0.0], axis=1) - 0.3
+    first = int(np.argmax(dist < 0.5))  # 0.5 m from the safe radius, still approaching
+    assert 0 < first < probe.steps
+    log = run_episode(env, _FailFrom(ctl, first), seed=0)
+    m = episode_metrics(log)
+    assert ctl.failures >= log.steps - first  # every step from there on fell back
+    assert m["min_obstacle_clearance"] >= -TOL, m["min_obstacle_clearance"]
+    speed_end = np.linalg.norm(np.diff(log.poses[-3:, 0, :2], axis=0), axis=1) / sc.dt
+    assert speed_end.max() < 1e-2  # braked to rest
+
+
+def test_the_backup_manoeuvre_is_the_braking_fallback_and_stops_the_robot():
+    p, dt, bound = RobotParams(), 0.1, 0.25
+    step = backup_step(p, dt, bound)
+    sim = BatchIntegrator("dynamic", p, dt)
+    x = np.array([0.0, 0.0, 0.3, 28.0, 30.0])  # ≈ 1.45 m/s, turning
+    for _ in range(backup_steps(0.8, dt)):
+        tau = braking_torque(x, p, dt, bound)
+        assert np.all(np.abs(tau) <= bound)
+        x_env = sim.step(x[None, :], tau[None, :])[0]
+        x_backup = np.asarray(step(x)).ravel()
+        np.testing.assert_allclose(x_backup, x_env, atol=1e-4)  # the prediction is the plant's step
+        x = x_env
+    assert np.abs(x[3:]).max() < 1e-3  # at rest within the default horizon
+    # the clearance of the manoeuvre is the smallest along it
+    obs = np.array([[1.2, 0.0, 0.3]])
+    h = float(backup_clearance(p, dt, bound, 8, 1)(np.array([0.0, 0.0, 0.0, 20.0, 20.0]), obs.T.ravel()))
+    assert 0.0 < h < 1.2 - 0.3
+
+
+def test_safety_options_are_validated_and_the_seed_profile_ignores_them():
+    with pytest.raises(ValueError, match="weight_scaling"):
+        NMPCConfig.build("dynamic", weight_scaling="sqrt")
+    with pytest.raises(ValueError, match="robot_margin"):
+        NMPCConfig.build("dynamic", robot_margin=-0.1)
+    seed = NMPCConfig.build("dynamic", profile="seed", solver="ipopt")
+    assert not seed.safety and not seed.degree_scaled and seed.speed_box == 88.69
+    corrected = NMPCConfig.build("dynamic")
+    assert corrected.safety and corrected.degree_scaled and corrected.speed_box == 1.0
