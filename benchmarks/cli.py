@@ -114,6 +114,8 @@ def _parser() -> argparse.ArgumentParser:
     swp.add_argument("--pairs", default=None,
                      help="comma-separated label pairs A:B to compare (default: the spec's, else every pair)")
     swp.add_argument("--out", type=Path, default=None, help="where to write the report (default: the folder)")
+    swp.add_argument("--name", default="report",
+                     help="the report's file name without .md; figures get it as a prefix (default report)")
     swb = sw_sub.add_parser("bench", help="runs per minute of the engine with 1 and 2 workers, and its overhead "
                                           "over bare closed-loop runs")
     swb.add_argument("--spec", type=Path, default=Path("sweeps/smoke.toml"), help="default sweeps/smoke.toml")
@@ -168,6 +170,8 @@ def _sweep_report(args: argparse.Namespace) -> int:
     from .sweep.store import latest
 
     folder = args.folder
+    if not args.name or "/" in args.name or args.name.startswith("."):
+        raise ValueError(f"--name must be a plain file name, got {args.name!r}")
     table = latest(read_results(folder))
     if len(table) == 0:
         raise ValueError(f"{folder}: no sweep results (expected results/part-*.parquet or a Parquet file)")
@@ -183,8 +187,13 @@ def _sweep_report(args: argparse.Namespace) -> int:
     else:
         pairs = list(spec.pairs) if spec is not None else None
     out = args.out or (folder if folder.is_dir() else folder.parent)
+    if spec is not None:  # the rows of the spec's runs with the current code (as the sweep's own report)
+        from .sweep import spec_rows
+
+        current = spec_rows(spec, folder)
+        table = current if len(current) else table
     path = build_report(table, out, pairs=pairs, title=spec.name if spec else folder.name,
-                        description=spec.description if spec else "")
+                        description=spec.description if spec else "", name=args.name)
     print(f"wrote {path}")
     return 0
 

@@ -11,16 +11,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "slot_condition",
-           "set_nearby", "sinc", "EMPTY_SLOT"]
-
-EMPTY_SLOT = (0.0, 1e2, 0.0)
-"""The parameters ``[mask, x, y]`` of an empty nearby-robot slot: masked, and placed far away so that
-nothing it enters is near a singularity."""
-_SLACK = 1e2
-"""What a masked slot adds to its barrier condition [m]: far more than any displacement in a step, so
-the condition is inactive, but its gradient is not zero (a zero row would make the QP degenerate)."""
-
+__all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "pair_slots",
+           "slot_condition", "set_nearby", "sinc", "PAIR_SLOT", "EMPTY_SLOT", "BRAKING_DECELERATION"]
 
 def barrier(p: Any, obstacles: Any, j: int) -> Any:
     """h(p) = ‖p − c_j‖ − d_safe,j for obstacle column j of ``obstacles`` (3 × m: x, y, d_safe)."""
@@ -73,30 +65,67 @@ def arc_positions(position: Any, theta: Any, velocity: Any, offset: float, dt: f
     return out
 
 
-def pair_condition(position: Any, end: Any, other: Any, distance: float, gamma: Any) -> Any:
+def pair_condition(position: Any, end: Any, other: Any, distance: float, gamma: Any, reference: Any = 0.0) -> Any:
     """Robot i's half of the discrete-time barrier between two robots (required ≥ 0):
-    ``[2 (p_i − p_j)·(p_i⁺ − p_i) + (γ/2)(‖p_i − p_j‖² − d²)] / (2‖p_i − p_j‖)`` (the division, by a
+    ``[2 (p_i − p_j)·(p_i⁺ − p_i − c) + (γ/2)(‖p_i − p_j‖² − d²)] / (2‖p_i − p_j‖)`` (the division, by a
     constant of the step, only scales the condition to metres).
 
     With h = ‖p_i − p_j‖² − d², the identity ``h⁺ = h + 2Δ·(δ_i − δ_j) + ‖δ_i − δ_j‖²`` (Δ = p_i − p_j,
-    δ the displacements over the step, any paths) shows that when both robots keep their halves,
-    ``h⁺ ≥ (1 − γ) h``: the pair never comes closer than d at a step, whatever the other robot does
-    within its half. A robot that stands still always keeps its half while h ≥ 0.
+    δ the displacements over the step, along any paths) shows that when both robots keep their halves
+    with the same reference displacement c (it cancels in the sum), ``h⁺ ≥ (1 − γ) h``: the pair never
+    comes closer than d at a step, whatever the other robot does within its half. Both robots compute
+    c from what they both sense, their two velocities (:func:`pair_slots`), so that two robots moving
+    together are not slowed. A robot that moves by c always keeps its half while h ≥ 0.
     """
     delta = position - other
     norm2 = ca.sumsqr(delta)
-    return (2.0 * ca.dot(delta, end - position) + 0.5 * gamma * (norm2 - distance ** 2)) / (2.0 * ca.sqrt(norm2 + 1e-12))
+    return ((2.0 * ca.dot(delta, end - position - reference) + 0.5 * gamma * (norm2 - distance ** 2))
+            / (2.0 * ca.sqrt(norm2 + 1e-12)))
 
 
-def slot_condition(position: Any, end: Any, slot: Any, distance: float, gamma: Any) -> Any:
-    """:func:`pair_condition` for a nearby-robot slot ``[mask, p_j − p_i]`` (3,): the condition itself
-    when the mask is 1, made inactive (``+`` a large constant) when it is 0."""
-    return pair_condition(position, end, position + slot[1:], distance, gamma) + (1.0 - slot[0]) * _SLACK
+PAIR_SLOT = 7
+"""Parameters of one nearby-robot slot: ``[mask, p_j − p_i (2), c (2), c_stop (2)]`` (:func:`pair_slots`)."""
+EMPTY_SLOT = (0.0, 1e2, 0.0, 0.0, 0.0, 0.0, 0.0)
+"""The parameters of an empty nearby-robot slot: masked, and placed far away so that nothing it
+enters is near a singularity."""
+_SLACK = 1e2
+"""What a masked slot adds to its barrier condition [m]: far more than any displacement in a step, so
+the condition is inactive, but its gradient is not zero (a zero row would make the QP degenerate)."""
+BRAKING_DECELERATION = 2.0
+"""Deceleration [m/s²] of the common stopping reference of two robots (any value both use is exact)."""
+
+
+def _stop(v: np.ndarray) -> np.ndarray:
+    return v * np.linalg.norm(v, axis=-1, keepdims=True) / (2.0 * BRAKING_DECELERATION)
+
+
+def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray:
+    """Nearby-robot parameters (R, :data:`PAIR_SLOT`) from the observation's slots (R, 5: mask,
+    p_j − p_i, ṗ_j − ṗ_i) and the robot's own velocity ṗ_i (2,) [m/s]: the reference displacements both
+    robots of a pair compute alike, ``c = dt (ṗ_i + ṗ_j)/2`` for the step and, for where braking stops
+    them, the mean of the two stopping displacements ``ṗ‖ṗ‖/(2a)``."""
+    slots = np.asarray(slots, dtype=float)
+    own = np.asarray(velocity, dtype=float)
+    other = own + slots[:, 3:5]
+    out = np.empty((len(slots), PAIR_SLOT))
+    out[:, :3] = slots[:, :3]
+    out[:, 3:5] = 0.5 * dt * (own + other)
+    out[:, 5:7] = 0.5 * (_stop(own[None, :]) + _stop(other))
+    return out
+
+
+def slot_condition(position: Any, end: Any, slot: Any, distance: float, gamma: Any, stop: bool = False) -> Any:
+    """:func:`pair_condition` for a nearby-robot slot (:data:`PAIR_SLOT` parameters): with the step's
+    reference c, or with ``stop`` the stopping reference; made inactive (``+`` a large constant) when
+    the slot's mask is 0."""
+    reference = slot[5:7] if stop else slot[3:5]
+    return (pair_condition(position, end, position + slot[1:3], distance, gamma, reference)
+            + (1.0 - slot[0]) * _SLACK)
 
 
 def set_nearby(out: np.ndarray, rows: np.ndarray | None) -> None:
-    """Write nearby-robot rows ``[mask, p_j − p_i]`` (R, 3) into the parameter view ``out`` (R, 3);
-    rows with mask ≤ 0, and every row when ``rows`` is None, become :data:`EMPTY_SLOT`."""
+    """Write nearby-robot rows (R, :data:`PAIR_SLOT`) into the parameter view ``out``; rows with mask
+    ≤ 0, and every row when ``rows`` is None, become :data:`EMPTY_SLOT`."""
     if rows is None:
         out[:] = EMPTY_SLOT
         return

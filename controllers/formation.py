@@ -30,7 +30,7 @@ import numpy as np
 
 from formation_env.casadi_lock import serialised
 
-from .cbf import arc_positions, dtcbf_chain, dtcbf_path, set_nearby, slot_condition
+from .cbf import PAIR_SLOT, arc_positions, dtcbf_chain, dtcbf_path, set_nearby, slot_condition
 from .compiled import compile_sqp
 from .config import NMPCConfig
 from .solve import CheckedSolves, shared
@@ -51,8 +51,9 @@ class LocalData(NamedTuple):
     g : scalar gain ``Σ_j a_ij + b_i`` (> 0)
     position : (2,) own position p_i of point C [m]
     heading : heading θ_v of the robot's virtual unicycle [rad] (used on the kinematic plant)
-    nearby : (R, 3) rows ``[mask, p_j − p_i]`` of the robots sensed nearby (mask 1: a robot, 0: an
-        empty slot) [m]; None: none sensed
+    nearby : (R, :data:`~controllers.cbf.PAIR_SLOT`) barrier parameters of the robots sensed nearby
+        (:func:`controllers.cbf.pair_slots`: mask, p_j − p_i, the pair's reference displacements);
+        None: none sensed
     """
 
     e: np.ndarray
@@ -130,11 +131,14 @@ class FormationSolution(NamedTuple):
     rescued: bool = False
 
 
+PASSING_BAND = 0.3
+"""Distance [m] beyond the inter-robot barrier's within which the passing preference acts."""
+
 _GN_REGULARISATION = 1e-8
 """Multiple of the identity added to the Gauss–Newton Hessian (z^{M−1} is free in ``seed``)."""
 
-# the parameter vector p = [e (2), h (2), g, p_i (2), z_prev⁰ (2), obstacles (3m), θ_v, nearby robots (3R:
-# mask, p_j − p_i)]
+# the parameter vector p = [e (2), h (2), g, p_i (2), z_prev⁰ (2), obstacles (3m), θ_v,
+# nearby robots (PAIR_SLOT·R, controllers.cbf.pair_slots)]
 _P_E, _P_H, _P_G, _P_POS, _P_ZPREV, _P_OBS = slice(0, 2), slice(2, 4), 4, slice(5, 7), 7, 9
 
 
@@ -188,7 +192,7 @@ class FormationProblem(CheckedSolves):
         self.R = int(nearby) if safe else 0
         self.pair_distance = 2.0 * float(robot_radius) + config.robot_margin
         self._p_theta = _P_OBS + 3 * self.obstacles.shape[0]
-        self._p_near = slice(self._p_theta + 1, self._p_theta + 1 + 3 * self.R)
+        self._p_near = slice(self._p_theta + 1, self._p_theta + 1 + PAIR_SLOT * self.R)
         self._build(name)
         self.reset()
 
@@ -211,7 +215,7 @@ class FormationProblem(CheckedSolves):
         # solve copies nothing in: x0 as (M, 2), the multipliers, and z⁰ of the last step inside p
         inp = self._in
         inp["p"][_P_OBS:self._p_theta] = self._obs_vec
-        self._near = inp["p"][self._p_near].reshape(self.R, 3)
+        self._near = inp["p"][self._p_near].reshape(self.R, PAIR_SLOT)
         set_nearby(self._near, None)
         self._z_guess = inp["x0"].reshape(self.M, 2)
         self._lam_x, self._lam_g = inp["lam_x0"], inp["lam_g0"]
@@ -227,7 +231,7 @@ class FormationProblem(CheckedSolves):
         g = ca.SX.sym("g")
         obs = ca.SX.sym("obs", 3, m_obs)
         theta = ca.SX.sym("theta")
-        near = ca.SX.sym("near", 3, R)
+        near = ca.SX.sym("near", PAIR_SLOT, R)
         params = ca.vertcat(e0, hv, g, pos, zprev, ca.vec(obs), theta, ca.vec(near))
         eps2 = cfg.norm_epsilon ** 2
         # weights divided by g² (corrected): the same problem in e/g and the velocity for every degree
@@ -329,16 +333,16 @@ class FormationProblem(CheckedSolves):
 
     def _passing_cost(self, pos: ca.SX, near: ca.SX, vel0: ca.SX) -> ca.SX:
         """``−κ Σ_j w_j (r_j · Ṗ̃⁰)``, κ = 2ρ·passing_speed: r_j the unit vector to the right of the
-        direction to robot j, w_j rising from 0 at 1 m beyond the barrier's distance to 1 at it (a
-        function of the parameters)."""
+        direction to robot j, w_j rising from 0 at :data:`PASSING_BAND` beyond the barrier's distance
+        to 1 at it (a function of the parameters; robots at formation spacing are not touched)."""
         kappa = 2.0 * self.config.formation.rho * self.config.passing_speed
         if not self.R or kappa == 0:
             return 0.0
         out = 0.0
         for j in range(self.R):
-            rel = near[1:, j]
+            rel = near[1:3, j]
             dist = ca.sqrt(ca.sumsqr(rel) + 1e-12)
-            weight = near[0, j] * ca.fmax(0.0, 1.0 - (dist - self.pair_distance)) ** 2
+            weight = near[0, j] * ca.fmax(0.0, 1.0 - (dist - self.pair_distance) / PASSING_BAND) ** 2
             right = ca.vertcat(rel[1], -rel[0]) / dist
             out -= kappa * weight * ca.dot(right, vel0)
         return out
@@ -361,7 +365,7 @@ class FormationProblem(CheckedSolves):
         p[_P_POS] = data.position
         p[self._p_theta] = data.heading
         if self.R:
-            set_nearby(p[self._p_near].reshape(self.R, 3), data.nearby)
+            set_nearby(p[self._p_near].reshape(self.R, PAIR_SLOT), data.nearby)
         return p
 
     def velocity_of(self, data: LocalData, z0: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from formation_env.scenario import Scenario
 
 from formation_env.layout import OBS_NEARBY, OBS_OWN, ObsLayout
 
+from .cbf import pair_slots
 from .channel import Message, MessageChannel
 from .config import NMPCConfig
 from .formation import FormationProblem, FormationSolution, consensus_terms
@@ -154,11 +155,14 @@ class RobotController:
         o, b = obs.tolist(), self.broadcast.tolist()
         return Message(self.index, step, (o[0], o[1]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]))
 
-    def _nearby(self, obs: np.ndarray) -> np.ndarray | None:
-        """The nearby-robot slots of the observation as rows ``[mask, p_j − p_i]`` (R, 3) (a view)."""
+    def _nearby(self, obs: np.ndarray, o: list[float]) -> np.ndarray | None:
+        """The barrier parameters (R, :data:`~controllers.cbf.PAIR_SLOT`) of the robots sensed nearby,
+        from the observation (``o``: the same as Python floats)."""
         if self._near is None:
             return None
-        return obs[self._near].reshape(-1, OBS_NEARBY)[:, :3]
+        c, s, v, w = o[2], o[3], o[4], o[5]  # own point-C velocity from heading, v and ω
+        d = self.params.D
+        return pair_slots(obs[self._near].reshape(-1, OBS_NEARBY), (v * c - d * w * s, v * s + d * w * c), self.dt)
 
     def act(self, obs: np.ndarray, inbox: dict[int, Message], step: int) -> np.ndarray:
         """One control step from the own observation and the in-neighbours' messages; returns (v, ω)."""
@@ -174,7 +178,7 @@ class RobotController:
             leader_vel = o[_LEADER_VEL]
             gain = self.leader_gain
         data = consensus_terms(o[_POS], o[_OFFSET], neighbours, gain, leader_pos, leader_vel)
-        data = data._replace(heading=float(self.virtual.state[2]), nearby=self._nearby(obs))
+        data = data._replace(heading=float(self.virtual.state[2]), nearby=self._nearby(obs, o))
         position = data.position
         if data.g <= 0:  # nothing received: hold still
             sol = FormationSolution(np.zeros((self.formation.M, 2)), np.zeros(2), False, "no information", "brake")

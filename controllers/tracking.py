@@ -36,7 +36,7 @@ from formation_env.casadi_lock import serialised
 from formation_env.params import RobotParams
 
 from .backup import backup_clearance, backup_step, backup_steps, braking_torque
-from .cbf import barrier, dtcbf_chain, set_nearby, slot_condition
+from .cbf import PAIR_SLOT, barrier, dtcbf_chain, set_nearby, slot_condition
 from .compiled import compile_sqp, compiled_function
 from .config import CVODES_OPTIONS, PREDICTIONS, NMPCConfig
 from .solve import CheckedSolves, dm_vector, shared
@@ -174,7 +174,7 @@ class TrackingSolution(NamedTuple):
 
 
 # the parameter vector p = [x (5), y_d (2), ẏ_d (2), ÿ_d (2), obstacles (3m), backup clearance h_B (m),
-# nearby robots (3R: mask, p_j − p_i)] (h_B and the nearby robots: corrected only)
+# nearby robots (PAIR_SLOT·R)] (h_B and the nearby robots: corrected only)
 _P_X, _P_YD, _P_VD, _P_AD, _P_OBS = slice(0, 5), slice(5, 7), slice(7, 9), slice(9, 11), 11
 
 
@@ -231,7 +231,7 @@ class TrackingProblem(CheckedSolves):
             if config.safety and config.backup_horizon > 0 and (m_obs or self.R) else 0
         n_hb = m_obs if self.backup else 0
         self._p_hb = slice(_P_OBS + 3 * m_obs, _P_OBS + 3 * m_obs + n_hb)
-        self._p_near = slice(self._p_hb.stop, self._p_hb.stop + 3 * self.R)
+        self._p_near = slice(self._p_hb.stop, self._p_hb.stop + PAIR_SLOT * self.R)
         self.prediction = config.tracking_prediction
         self.condensed = config.solver.backend == "fast" if condensed is None else bool(condensed)
         # decision vector: [vec(Ξ), γ] (2N + 1), or [ξ⁰, γ] (3) condensed
@@ -254,7 +254,7 @@ class TrackingProblem(CheckedSolves):
         # nothing in
         self._in["p"][_P_OBS:self._p_hb.start] = self._obs_vec
         self._hb = self._in["p"][self._p_hb]  # the backup clearance h_B(x), written before each solve
-        self._near = self._in["p"][self._p_near].reshape(self.R, 3)  # nearby robots [mask, p_j − p_i]
+        self._near = self._in["p"][self._p_near].reshape(self.R, PAIR_SLOT)  # the nearby robots' barriers
         if self.backup and m_obs:
             def build() -> ca.Function:
                 fn = backup_clearance(params, self.dt, self.torque_bound, self.backup, m_obs)
@@ -309,7 +309,7 @@ class TrackingProblem(CheckedSolves):
         x, y_d, v_d, a_d = sym.sym("x", 5), sym.sym("y_d", 2), sym.sym("v_d", 2), sym.sym("a_d", 2)
         obs = sym.sym("obs", 3, m_obs)
         hb = sym.sym("h_b", self._p_hb.stop - self._p_hb.start)
-        near = sym.sym("near", 3, self.R)
+        near = sym.sym("near", PAIR_SLOT, self.R)
         par = ca.vertcat(x, y_d, v_d, a_d, ca.vec(obs), hb, ca.vec(near))
         xs = [x[i] for i in range(5)]
         eta = ca.vertcat(*_tracking_state_terms(xs, [y_d[0], y_d[1]], [v_d[0], v_d[1]], params, ca.cos, ca.sin))
@@ -335,7 +335,7 @@ class TrackingProblem(CheckedSolves):
         for j in range(self.R):  # robot i's half of each pair barrier at x⁺, and (γ = 1) where braking stops it
             conds.append(slot_condition(x[:2], x_next[:2], near[:, j], self.pair_distance, gam))
             if self.backup:
-                conds.append(slot_condition(x[:2], xb[:2], near[:, j], self.pair_distance, 1.0))
+                conds.append(slot_condition(x[:2], xb[:2], near[:, j], self.pair_distance, 1.0, stop=True))
         g += conds
         lbg += [0.0] * len(conds)
         ubg += [ca.inf] * len(conds)
@@ -374,8 +374,9 @@ class TrackingProblem(CheckedSolves):
 
     def solve(self, x: np.ndarray, y_d: np.ndarray, v_d: np.ndarray, a_d: np.ndarray,
               nearby: np.ndarray | None = None) -> TrackingSolution:
-        """Torques for the state ``x`` (5,) and the reference y_d, ẏ_d, ÿ_d (2,) each; ``nearby``: rows
-        ``[mask, p_j − p_i]`` (R, 3) of the robots sensed nearby (None: none). Never raises."""
+        """Torques for the state ``x`` (5,) and the reference y_d, ẏ_d, ÿ_d (2,) each; ``nearby``: the
+        barrier parameters (R, :data:`~controllers.cbf.PAIR_SLOT`) of the robots sensed nearby (None:
+        none). Never raises."""
         par = self._in["p"]  # written in place
         par[_P_X] = x
         par[_P_YD] = y_d

@@ -281,14 +281,17 @@ def _error_lines(rows: _Rows, limit: int = 10) -> list[str]:
 
 
 def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str, str]] | None = None,
-                 title: str = "sweep", description: str = "") -> Path:
-    """Write ``report.md`` and the figures (``safety.png``, ``accuracy.png``, ``compute.png``,
-    ``pairs.png``) into ``folder`` from a results table; returns the report's path.
+                 title: str = "sweep", description: str = "", name: str = "report") -> Path:
+    """Write ``<name>.md`` and its figures (``safety.png``, ``accuracy.png``, ``compute.png``,
+    ``pairs.png``, prefixed ``<name>_`` unless ``name`` is ``"report"``) into ``folder`` from a
+    results table; returns the report's path.
 
     ``pairs``: controller labels compared pairwise (default every pair); pairs naming a label
     without runs are left out.
     """
     folder = Path(folder)
+    prefix = "" if name == "report" else f"{name}_"
+    fig = {k: f"{prefix}{k}.png" for k in ("safety", "accuracy", "compute", "pairs")}
     rows = _Rows(table)
     if rows.n_rows == 0:
         raise ValueError(f"{folder}: no results to report on")
@@ -313,7 +316,7 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
                      f"{s['robot_collisions']} ({s['runs_with_robot_collisions']}) |")
     lines += ["", f"Penetration: closer than d_safe − {PENETRATION_TOLERANCE:g} m to an obstacle at some step. "
               "Collision counts are onsets (a robot entering a safe disc; a pair of robots coming closer than "
-              "twice the robot radius).", "", "![safety](safety.png)", "",
+              "twice the robot radius).", "", f"![safety]({fig['safety']})", "",
               "## Accuracy, solver health and compute", "",
               f"| controller | IAE per robot, median [m·s] | final error, median [m] | final error < "
               f"{FINAL_ERROR_TARGET:g} m | solver failures | rescues | fallbacks | µs/robot-step median | p95 |",
@@ -325,7 +328,7 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
     lines += ["", "IAE: the tables' metric (body frame, leader term omitted), x + y, summed over robots and "
               "divided by n. Final error: mean ‖e_i‖ of Eq. 38 after the last step. Solver failures: share of "
               "solves. Compute: wall time of `act` per robot-step, first step excluded.", "",
-              "![accuracy](accuracy.png)", "", "![compute](compute.png)", ""]
+              f"![accuracy]({fig['accuracy']})", "", f"![compute]({fig['compute']})", ""]
     results = [pairwise(rows, a, b) for a, b in pairs]
     if results:
         lines += ["## Pairwise comparisons", "",
@@ -336,8 +339,8 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
         for r in results:
             lines.append(f"| {r['a']} | {r['b']} | {r['runs']} | {_ci(r['iae'])} | {_ci(r['iae_graph'])} | "
                          f"{_ci(r['final'])} | {_fmt(r['iae_ratio_median'])} |")
-        lines += ["", "![pairs](pairs.png)", ""]
-        _plot_pairs(results, folder / "pairs.png")
+        lines += ["", f"![pairs]({fig['pairs']})", ""]
+        _plot_pairs(results, folder / fig["pairs"])
     options = {lab: opt for lab, opt in zip(rows["controller"].tolist(), rows["controller_options"].tolist())}
     lines += ["## Ranking", "", "Best first: fewest unsafe or unfinished runs (penetrations, runs with a robot "
               f"collision, errors, timeouts), then the largest share of runs with a final error under "
@@ -351,7 +354,7 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
                      f"{_fmt(sm['iae_per_robot_median'])} | `{options.get(lab) or '{}'}` |")
     lines += [""]
     lines += _worst_lines(rows) + _error_lines(rows)
-    _plot_safety(rows, labels, folder / "safety.png")
-    _plot_accuracy(rows, labels, folder / "accuracy.png")
-    _plot_compute(rows, labels, folder / "compute.png")
-    return atomic_write_text(folder / "report.md", "\n".join(lines))
+    _plot_safety(rows, labels, folder / fig["safety"])
+    _plot_accuracy(rows, labels, folder / fig["accuracy"])
+    _plot_compute(rows, labels, folder / fig["compute"])
+    return atomic_write_text(folder / f"{name}.md", "\n".join(lines))
