@@ -387,12 +387,17 @@ class NMPCConfig:
     def build(cls, plant: str, profile: str = "corrected", solver: str = "fast",
               **overrides: Any) -> "NMPCConfig":
         """Config with the recipe's weights for ``plant``; ``overrides`` are fields of this class
-        (``hessian``, ``rescue`` and ``solver_options`` set those of :class:`SolverConfig`; ``formation``
+        (``hessian``, ``rescue`` and ``solver_options`` set those of :class:`SolverConfig`; ``hessian``
+        defaults to ``"exact-regularised"`` for ``corrected`` + ``fast`` on the kinematic plant, where the
+        SQP converges in fewer iterations with it, else ``"gauss-newton"``; ``formation``
         and ``tracking`` take weights objects or mappings of the fields to change in the plant's
         default weights, e.g. ``formation={"S_e": 50.0}``). Unknown names raise ``TypeError``."""
         known = {f.name for f in fields(cls)} - {"profile", "solver"}
         solver_options = overrides.pop("solver_options", None)
-        hessian = overrides.pop("hessian", "gauss-newton")
+        hessian = overrides.pop("hessian", None)
+        if hessian is None:  # corrected on the kinematic plant: the constraints' curvature helps the SQP
+            hessian = "exact-regularised" if profile == "corrected" and plant == "kinematic" and solver == "fast" \
+                else "gauss-newton"
         rescue = overrides.pop("rescue", True)
         unknown = sorted(set(overrides) - known)
         if unknown:
