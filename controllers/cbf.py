@@ -11,8 +11,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "arc_points", "path_residuals",
-           "pair_condition", "pair_slots",
+__all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "pair_slots",
            "slot_condition", "set_nearby", "sinc", "PAIR_SLOT", "EMPTY_SLOT", "BRAKING_DECELERATION"]
 
 def barrier(p: Any, obstacles: Any, j: int) -> Any:
@@ -48,8 +47,7 @@ def sinc(x: Any) -> Any:
 def arc_positions(position: Any, theta: Any, velocity: Any, offset: float, dt: float, substeps: int) -> list[Any]:
     """Exact positions of point C of an offset-point unicycle (Eq. 28) at s·dt/substeps, s = 1 … substeps,
     when it is driven over dt with the commands that give point C the world velocity ``velocity`` at
-    heading ``theta``: ``v = cos θ ẋ + sin θ ẏ``, ``ω = (−sin θ ẋ + cos θ ẏ)/offset``, held. CasADi
-    expressions; :func:`arc_points` is the same for numbers.
+    heading ``theta``: ``v = cos θ ẋ + sin θ ẏ``, ``ω = (−sin θ ẋ + cos θ ẏ)/offset``, held.
 
     The axle centre moves on a circular arc; point C is ``offset`` ahead of it.
     """
@@ -65,27 +63,6 @@ def arc_positions(position: Any, theta: Any, velocity: Any, offset: float, dt: f
         out.append(axle + chord * ca.vertcat(ca.cos(theta + half), ca.sin(theta + half))
                    + offset * ca.vertcat(ca.cos(theta + 2.0 * half), ca.sin(theta + 2.0 * half)))
     return out
-
-
-def arc_points(position: np.ndarray, theta: float, velocity: np.ndarray, offset: float, dt: float,
-               substeps: int) -> np.ndarray:
-    """:func:`arc_positions` for numbers: the points P_1 … P_S (S, 2) [m]."""
-    c, s = np.cos(theta), np.sin(theta)
-    v = c * velocity[0] + s * velocity[1]
-    w = (-s * velocity[0] + c * velocity[1]) / offset
-    t = dt * np.arange(1, substeps + 1) / substeps
-    half = 0.5 * w * t
-    chord = v * t * np.sinc(half / np.pi)  # numpy's sinc is sin(πx)/(πx)
-    axle = np.asarray(position, dtype=float) - offset * np.array([c, s])
-    return (axle + (chord * np.array([np.cos(theta + half), np.sin(theta + half)])).T
-            + offset * np.array([np.cos(theta + 2.0 * half), np.sin(theta + 2.0 * half)]).T)
-
-
-def path_residuals(points: np.ndarray, obstacles: np.ndarray, gamma: float) -> np.ndarray:
-    """:func:`dtcbf_path` for numbers: ``h(P_s) − (1 − γ) h(P_{s−1})`` (S, m) for the points P_0 … P_S
-    (S + 1, 2) and obstacles rows ``[x, y, d_safe]`` (m, 3)."""
-    h = np.linalg.norm(points[:, None, :] - obstacles[None, :, :2], axis=-1) - obstacles[None, :, 2]
-    return h[1:] - (1.0 - gamma) * h[:-1]
 
 
 def pair_condition(position: Any, end: Any, other: Any, distance: float, gamma: Any, reference: Any = 0.0) -> Any:

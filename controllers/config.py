@@ -147,14 +147,16 @@ class FormationWeights:
     @classmethod
     def for_scenario(cls, plant: str, profile: str = "seed") -> "FormationWeights":
         """The weights for a plant: the recipe's (case 3 on ``kinematic``, cases 1/2 on ``dynamic``)
-        for ``profile="seed"``; for ``"corrected"`` retuned for the correct error prediction:
-        Q_e = 20I instead of 5I on ``dynamic``, S_e = 5I instead of 50I on ``kinematic`` (the recipe's
-        were tuned on the seed's prediction e^{k+1} = e^k + dt·z⁰ and make the corrected formation
-        layer sluggish: 2–3× the seed's IAE)."""
+        for ``profile="seed"``; for ``"corrected"`` the ones tuned on the training families
+        ``sweeps/tune-kinematic.toml`` and ``sweeps/tune-dynamic.toml`` for the corrected error
+        prediction and the degree-normalised weights (``NMPCConfig.weight_scaling``): Q_e =
+        diag(400, 80), S_e = 50I on ``kinematic`` (the recipe's Q_e ×4), Q_e = 320I, S_e = 200I on
+        ``dynamic`` (the recipe's ×64 and ×4: the weights are divided by g_i², 4–9 on the paper's
+        graphs)."""
         if plant == "kinematic":
             base = cls.case3()
-            return replace(base, S_e=5.0) if profile == "corrected" else base
-        return cls(Q_e=20.0) if profile == "corrected" else cls.case12()
+            return replace(base, Q_e=(400.0, 80.0)) if profile == "corrected" else base
+        return cls(Q_e=320.0, S_e=200.0) if profile == "corrected" else cls.case12()
 
 
 @dataclass(frozen=True)

@@ -312,3 +312,22 @@ def test_bad_observations_get_a_clear_error():
     with pytest.raises(ValueError, match="robot_1 contains NaN"):
         policy.act(bad)
     assert all(np.isfinite(v).all() for v in policy.act(obs).values())  # still usable
+
+
+def test_robots_sensed_nearby_become_barrier_slots_only_when_close():
+    sc = make_scenario("case3").with_(initial_poses=((0.0, 1.0, 0.0), (0.3, 0.8, 0.0)), robot_radius=0.05)
+    env = fe.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    policy = DLPCController(sc)
+    _, X, _, _, _, _, obstacles, omask, _, _ = policy._parse(obs)
+    m = policy.layout.obstacles
+    assert obstacles.shape == (2, m + policy.layout.nearby, 3) and omask.shape == (2, m + policy.layout.nearby)
+    # robot_1 is 0.36 m from robot_0: inside 2·0.05 + 0.05 + 0.5 m, so each is the other's barrier slot
+    np.testing.assert_allclose(obstacles[0, m, :2], X[1, :2], atol=1e-6)
+    np.testing.assert_allclose(obstacles[0, m, 2], 2 * 0.05 + 0.05)
+    assert omask[0, m] == 1 and omask[1, m] == 1 and not omask[:, m + 1:].any()
+    far = sc.with_(initial_poses=((0.0, 1.0, 0.0), (0.0, 0.0, 0.0)))  # 1 m apart: left alone
+    _, _, _, _, _, _, _, omask, _, _ = DLPCController(far)._parse(fe.parallel_env(scenario=far).reset(seed=0)[0])
+    assert not omask[:, m:].any()
+    off = DLPCController(sc, robot_barrier=False)
+    assert off._parse(obs)[6].shape[1] == m
