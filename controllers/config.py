@@ -150,13 +150,14 @@ class FormationWeights:
         for ``profile="seed"``; for ``"corrected"`` the ones tuned on the training families
         ``sweeps/tune-kinematic.toml`` and ``sweeps/tune-dynamic.toml`` for the corrected error
         prediction and the degree-normalised weights (``NMPCConfig.weight_scaling``): Q_e =
-        diag(400, 80), S_e = 50I on ``kinematic`` (the recipe's Q_e ×4), Q_e = 320I, S_e = 200I on
-        ``dynamic`` (the recipe's ×64 and ×4: the weights are divided by g_i², 4–9 on the paper's
-        graphs)."""
+        diag(400, 80), S_e = 50I on ``kinematic`` (the recipe's Q_e ×4); Q_e = 20I on ``dynamic``
+        (the recipe's ×4). On the dynamic plant the family's best candidate (Q_e = 320I, S_e =
+        200I) is not the default: from the large initial offsets of cases 1.1 and 2.1 its virtual
+        followers outrun the torque-limited robots until the IO linearisation degenerates."""
         if plant == "kinematic":
             base = cls.case3()
             return replace(base, Q_e=(400.0, 80.0)) if profile == "corrected" else base
-        return cls(Q_e=320.0, S_e=200.0) if profile == "corrected" else cls.case12()
+        return cls(Q_e=20.0) if profile == "corrected" else cls.case12()
 
 
 @dataclass(frozen=True)
