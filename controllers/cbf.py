@@ -99,18 +99,30 @@ def _stop(v: np.ndarray) -> np.ndarray:
     return v * np.linalg.norm(v, axis=-1, keepdims=True) / (2.0 * BRAKING_DECELERATION)
 
 
+def _common(a: np.ndarray, b: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """The motion (R, 2) two robots share, from theirs ``a``, ``b`` (R, 2) and the unit line ``n`` (R, 2)
+    between them: across the line their mean; along it the smaller of the two when both go the same
+    way (a convoy), else none (neither may push the other). Symmetric in the two robots."""
+    pa, pb = (a * n).sum(axis=1), (b * n).sum(axis=1)
+    along = np.where(pa * pb > 0, np.sign(pa) * np.minimum(np.abs(pa), np.abs(pb)), 0.0)
+    mean = 0.5 * (a + b)
+    return along[:, None] * n + mean - (mean * n).sum(axis=1)[:, None] * n
+
+
 def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray:
     """Nearby-robot parameters (R, :data:`PAIR_SLOT`) from the observation's slots (R, 5: mask,
     p_j − p_i, ṗ_j − ṗ_i) and the robot's own velocity ṗ_i (2,) [m/s]: the reference displacements both
-    robots of a pair compute alike, ``c = dt (ṗ_i + ṗ_j)/2`` for the step and, for where braking stops
-    them, the mean of the two stopping displacements ``ṗ‖ṗ‖/(2a)``."""
+    robots of a pair compute alike (:func:`_common` of their velocities over dt for the step, of their
+    stopping displacements ``ṗ‖ṗ‖/(2a)`` for where braking stops them)."""
     slots = np.asarray(slots, dtype=float)
-    own = np.asarray(velocity, dtype=float)
+    own = np.broadcast_to(np.asarray(velocity, dtype=float), (len(slots), 2))
     other = own + slots[:, 3:5]
+    rel = slots[:, 1:3]
+    n = -rel / np.maximum(np.linalg.norm(rel, axis=1, keepdims=True), 1e-9)
     out = np.empty((len(slots), PAIR_SLOT))
     out[:, :3] = slots[:, :3]
-    out[:, 3:5] = 0.5 * dt * (own + other)
-    out[:, 5:7] = 0.5 * (_stop(own[None, :]) + _stop(other))
+    out[:, 3:5] = dt * _common(own, other, n)
+    out[:, 5:7] = _common(_stop(own), _stop(other), n)
     return out
 
 

@@ -65,7 +65,8 @@ def test_corrected_formation_weights_are_retuned():
 
     assert np.allclose(NMPCConfig.build("dynamic", profile="corrected").formation.Q_e, 20 * np.eye(2))
     assert np.allclose(NMPCConfig.build("dynamic", profile="seed", solver="ipopt").formation.Q_e, 5 * np.eye(2))
-    assert np.allclose(NMPCConfig.build("kinematic", profile="corrected").formation.S_e, 5 * np.eye(2))
+    kinematic = NMPCConfig.build("kinematic", profile="corrected").formation
+    assert np.allclose(kinematic.Q_e, np.diag([400.0, 80.0])) and np.allclose(kinematic.S_e, 50 * np.eye(2))
     assert NMPCConfig.build("kinematic", profile="seed", solver="ipopt").formation == FormationWeights.case3()
 
 
