@@ -30,6 +30,8 @@ class Message(NamedTuple):
     position : (2,) position of the sender's point C at this step [m]
     offset : (2,) the sender's formation offset Δ_j [m]
     velocity : (2,) the sender's broadcast (virtual) velocity Ṗ̃_j from the previous step [m/s]
+    leader : the sender's estimate ``(x, y, ẋ, ẏ)`` of the leader from the previous step and the hops
+        it travelled, ``(hops, estimate)`` (:mod:`controllers.leader`); None: none (or no relay)
     """
 
     sender: int
@@ -37,6 +39,7 @@ class Message(NamedTuple):
     position: tuple[float, float]
     offset: tuple[float, float]
     velocity: tuple[float, float]
+    leader: tuple[int, tuple[float, float, float, float]] | None = None
 
     @classmethod
     def make(cls, sender: int, step: int, position: Any, offset: Any, velocity: Any) -> "Message":

@@ -1,8 +1,8 @@
 """Compiled SQP solves: a layer's ``sqpmethod`` + ``qrqp`` solver generated as C and built once.
 
 CasADi generates C for the whole SQP solve of an NLP (its functions, derivatives, the QP solver and
-the SQP loop): the same algorithm and, on this machine, the same numbers as the ``sqpmethod``
-object, without its per-call and per-iteration bookkeeping (≈ 30 % less time per formation solve).
+the SQP loop): the same algorithm and the same iterates as the ``sqpmethod`` object to round-off
+(tested), without its per-call and per-iteration bookkeeping.
 The library is compiled with :func:`formation_env.native.compile_library` (cached on disk, keyed
 by the source); problems with the same key (:func:`compile_sqp`) are generated and loaded once per
 process, so the robots of a team share one library, each with its own buffers.

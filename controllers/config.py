@@ -23,9 +23,12 @@ __all__ = [
     "CBF_MODES",
     "PREDICTIONS",
     "WEIGHT_SCALINGS",
+    "PINNINGS",
     "CVODES_OPTIONS",
     "SPEED_BOX",
     "DYNAMIC_SPEED_BOX",
+    "VELOCITY_MIXING",
+    "OBSTACLE_MARGIN",
     "FormationWeights",
     "TrackingWeights",
     "SolverConfig",
@@ -42,6 +45,7 @@ CVODES_OPTIONS: Mapping[str, Any] = MappingProxyType({"abstol": 1e-10, "reltol":
 """Tolerances of the CVODES one-step prediction (``prediction="cvodes"``)."""
 HESSIANS: tuple[str, ...] = ("gauss-newton", "exact-regularised", "exact")
 WEIGHT_SCALINGS: tuple[str, ...] = ("degree", "none")
+PINNINGS: tuple[str, ...] = ("scenario", "degree")
 SPEED_BOX: float = 88.69
 """Bound [m/s] on each Cartesian component of the formation layer's velocity reference (recipe §1)."""
 DYNAMIC_SPEED_BOX: float = 1.0
@@ -49,6 +53,12 @@ DYNAMIC_SPEED_BOX: float = 1.0
 A torque-level robot brakes at ≈ 2 m/s² (the paper's robot, 0.25 N·m), so from this speed it stops in
 ≈ 0.25 m, and two robots that close head-on at full speed still brake in time once they sense each
 other within the default 2 m sensing radius; the published bound (88.69 m/s) never binds."""
+
+OBSTACLE_MARGIN: float = 1e-4
+"""``corrected``: margin [m] on every obstacle's safe radius inside the controller (:attr:`NMPCConfig.obstacle_margin`)."""
+VELOCITY_MIXING: float = 0.5
+"""``corrected``: share α of the neighbours' velocities in the drift of the velocity reference (the
+rest is the robot's own previous reference), :attr:`NMPCConfig.velocity_mixing`."""
 
 SEED_IPOPT_OPTIONS: Mapping[str, Any] = MappingProxyType({
     "tol": 1e-8,
@@ -314,6 +324,25 @@ class NMPCConfig:
     backup_horizon : ``corrected``, ``dynamic`` plant only: length [s] of the braking manoeuvre whose
         whole path the tracking layer keeps out of every obstacle's safe radius (0 switches the
         backup barrier off; the one-step DTCBF remains)
+    velocity_mixing : α ∈ (0, 1], the share of the in-neighbours' (and the leader's) velocities in the
+        drift h of the velocity reference; the rest is the robot's own previous reference (a lazy
+        Jacobi velocity consensus, :func:`controllers.formation.mixed_drift`). None: ½ for
+        ``corrected`` (no antiphase oscillation on bipartite graphs: even rings, grids; tuned on
+        ``sweeps/tune-consensus.toml``), 1 for ``seed`` (Eq. 41 as published; ``seed`` accepts only 1)
+    obstacle_margin : ``corrected`` only: distance [m] added to every obstacle's safe radius inside
+        the controller, so that the few-µm mismatch between the controller's prediction of the step
+        and the simulator's integration never takes a robot that rides the barrier's boundary inside
+        the true safe radius. None: :data:`OBSTACLE_MARGIN` for ``corrected``, 0 for ``seed``
+    pinning : ``corrected`` only: the weight of the leader term in each robot's error and drift.
+        ``"scenario"``: b_i as given (Eq. 38); ``"degree"``: b_i · max(1, Σ_j a_ij), so that a robot
+        that hears the leader weighs it as much as all its in-neighbours together. With b_i alone,
+        one pinned robot among many neighbours passes the leader's motion on to the team at a rate
+        that falls like 1/n² on a complete graph.
+    leader_relay : ``corrected`` only: every robot also broadcasts its estimate of the leader's state,
+        relayed along the graph by fewest hops (:mod:`controllers.leader`), and a robot that does not
+        hear the leader adds the leader term of Eq. 38 with that estimate and the weight b = 1 (×
+        :meth:`pinning_scale`). ``False``: the leader reaches the team only through Eq. 38's averaging.
+        None: on for ``corrected`` (tuned on ``sweeps/tune-consensus.toml``), off for ``seed``
     """
 
     profile: str = "corrected"
@@ -331,6 +360,10 @@ class NMPCConfig:
     robot_margin: float = 0.05
     passing_speed: float = 0.2
     backup_horizon: float = 0.8
+    velocity_mixing: float | None = None
+    pinning: str = "scenario"
+    obstacle_margin: float | None = None
+    leader_relay: bool | None = None
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -360,6 +393,35 @@ class NMPCConfig:
             raise ValueError(f"weight_scaling must be one of {WEIGHT_SCALINGS}, got {self.weight_scaling!r}")
         for name in ("robot_margin", "passing_speed", "backup_horizon"):
             object.__setattr__(self, name, _positive("NMPCConfig", name, getattr(self, name), allow_zero=True))
+        mixing = self.velocity_mixing
+        if mixing is None:
+            mixing = 1.0 if self.profile == "seed" else VELOCITY_MIXING
+        mixing = _positive("NMPCConfig", "velocity_mixing", mixing)
+        if mixing > 1.0:
+            raise ValueError(f"NMPCConfig.velocity_mixing must lie in (0, 1], got {mixing}")
+        if self.profile == "seed" and mixing != 1.0:
+            raise ValueError(f"the seed profile uses Eq. 41's drift as published (velocity_mixing = 1), got {mixing}")
+        object.__setattr__(self, "velocity_mixing", mixing)
+        margin = self.obstacle_margin
+        if margin is None:
+            margin = 0.0 if self.profile == "seed" else OBSTACLE_MARGIN
+        object.__setattr__(self, "obstacle_margin", _positive("NMPCConfig", "obstacle_margin", margin, allow_zero=True))
+        if self.profile == "seed" and self.obstacle_margin != 0.0:
+            raise ValueError("the seed profile keeps the published safe radii (obstacle_margin = 0)")
+        if self.pinning not in PINNINGS:
+            raise ValueError(f"pinning must be one of {PINNINGS}, got {self.pinning!r}")
+        if self.profile == "seed" and self.pinning != "scenario":
+            raise ValueError("the seed profile weighs the leader by b_i as published (pinning='scenario')")
+        if self.leader_relay is None:
+            object.__setattr__(self, "leader_relay", self.profile == "corrected")
+        if not isinstance(self.leader_relay, bool):
+            raise ValueError(f"leader_relay must be a bool, got {self.leader_relay!r}")
+        if self.profile == "seed" and self.leader_relay:
+            raise ValueError("the seed profile has no leader relay (leader_relay applies to corrected only)")
+
+    def pinning_scale(self, in_degree: float) -> float:
+        """Factor on b_i for a robot of in-degree Σ_j a_ij (:attr:`pinning`)."""
+        return max(1.0, float(in_degree)) if self.pinning == "degree" else 1.0
 
     @property
     def safety(self) -> bool:

@@ -36,7 +36,7 @@ from .config import NMPCConfig
 from .solve import CheckedSolves, shared
 from .virtual import VIRTUAL_OFFSET
 
-__all__ = ["LocalData", "FormationSolution", "FormationProblem", "consensus_terms", "cbf_residuals"]
+__all__ = ["LocalData", "FormationSolution", "FormationProblem", "consensus_terms", "mixed_drift", "cbf_residuals"]
 
 logger = logging.getLogger(__name__)
 
@@ -90,6 +90,24 @@ def consensus_terms(position: Sequence[float], offset: Sequence[float],
         hy -= leader_gain * leader_velocity[1]
         g += leader_gain
     return LocalData(e=np.array([ex, ey]), h=np.array([hx, hy]), g=float(g), position=np.array([px, py]))
+
+
+def mixed_drift(data: LocalData, own_velocity: Sequence[float], mixing: float) -> LocalData:
+    """``data`` with the drift of a *lazy* velocity consensus: ``h ← α h − (1 − α) g ṗ_i⁻``.
+
+    The velocity reference Ṗ̃ = (−h + z)/g then follows α × the weighted mean of the in-neighbours'
+    (and the leader's) velocities plus (1 − α) × the robot's own previous reference ``own_velocity``
+    (2,) [m/s]. With α = ``mixing`` = 1 this is Eq. 41's drift unchanged. Every robot updating from its
+    neighbours' previous velocities is a Jacobi iteration whose matrix D⁻¹A has the eigenvalue −1 on a
+    bipartite graph (an even ring, a grid): robots of alternate parity then swing in antiphase for
+    ever. With α = ½ the iteration's spectrum lies in [0, 1] on every graph, so that mode decays.
+    """
+    if mixing >= 1.0 or data.g <= 0:
+        return data
+    keep = (1.0 - mixing) * data.g
+    h = data.h
+    return data._replace(h=np.array([mixing * float(h[0]) - keep * float(own_velocity[0]),
+                                     mixing * float(h[1]) - keep * float(own_velocity[1])]))
 
 
 def cbf_residuals(position: np.ndarray, velocity: np.ndarray, obstacles: np.ndarray, dt: float, gamma_hat: float,

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -33,7 +35,8 @@ from formation_env.layout import OBS_NEARBY, OBS_OWN, ObsLayout
 from .cbf import pair_slots
 from .channel import Message, MessageChannel
 from .config import NMPCConfig
-from .formation import FormationProblem, FormationSolution, consensus_terms
+from .formation import FormationProblem, FormationSolution, consensus_terms, mixed_drift
+from .leader import relay_estimate
 from .tracking import TrackingProblem
 from .virtual import VIRTUAL_OFFSET, VirtualUnicycle
 
@@ -88,6 +91,21 @@ class _Stats:
     layer_failures: dict[str, int] = field(default_factory=lambda: {"formation": 0, "virtual": 0, "tracking": 0})
     fallbacks: dict[str, int] = field(default_factory=lambda: {"shifted": 0, "brake": 0})
     statuses: dict[str, int] = field(default_factory=dict)
+    recent: deque = field(default_factory=lambda: deque(maxlen=RECENT_MESSAGES))
+
+
+RECENT_MESSAGES = 8
+"""Full messages of the latest failed or rescued solves kept per robot (``statistics()["robots"][a]["recent"]``)."""
+
+_DETAIL = re.compile(r" \(|: ")
+
+
+def status_category(status: str) -> str:
+    """A solver status without its details (the numbers, the exception's text), so that the counts of
+    ``statistics()`` have a bounded set of keys: the text up to the first `` (`` or ``: ``, digits
+    replaced by ``#``, at most 80 characters."""
+    head = _DETAIL.split(status, maxsplit=1)[0]
+    return re.sub(r"\d+", "#", head)[:80]
 
 
 class RobotController:
@@ -113,8 +131,11 @@ class RobotController:
         a = scenario.A_sparse
         row = slice(a.indptr[index], a.indptr[index + 1])
         self.weights = dict(zip(a.indices[row].tolist(), a.data[row].tolist()))
-        self.leader_gain = float(scenario.b[index])
-        obstacles = np.column_stack([scenario.obstacle_array[:, :2], scenario.safe_radii]) \
+        scale = config.pinning_scale(sum(self.weights.values()))
+        self.leader_gain = float(scenario.b[index]) * scale
+        # the leader relay: robots that do not hear the leader weigh its relayed estimate like b_i = 1
+        self._relay_gain = (self.leader_gain or scale) if config.leader_relay else 0.0
+        obstacles = np.column_stack([scenario.obstacle_array[:, :2], scenario.safe_radii + config.obstacle_margin]) \
             if scenario.obstacles else np.zeros((0, 3))
         # kinematic plant: the robot *is* its virtual unicycle, so the latter obeys the action bounds too
         self._virtual_bound = scenario.bounds.action_high("kinematic") if plant == "kinematic" else None
@@ -145,6 +166,7 @@ class RobotController:
         self._started = False
         self.stats = _Stats()
         self.history: list[StepRecord] = []
+        self.leader_estimate: tuple[int, tuple[float, float, float, float]] | None = None
 
     def message(self, obs: np.ndarray, step: int) -> Message:
         """This step's message: own position and offset (from the observation), previous broadcast."""
@@ -153,7 +175,8 @@ class RobotController:
             self.virtual.reset(np.array([obs[0], obs[1], math.atan2(s, c)], dtype=float))
             self._started = True
         o, b = obs.tolist(), self.broadcast.tolist()
-        return Message(self.index, step, (o[0], o[1]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]))
+        return Message(self.index, step, (o[0], o[1]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]),
+                       self.leader_estimate)
 
     def _nearby(self, obs: np.ndarray, o: list[float]) -> np.ndarray | None:
         """The barrier parameters (R, :data:`~controllers.cbf.PAIR_SLOT`) of the robots sensed nearby,
@@ -177,7 +200,15 @@ class RobotController:
             leader_pos = (o[0] + rel[0], o[1] + rel[1])
             leader_vel = o[_LEADER_VEL]
             gain = self.leader_gain
-        data = consensus_terms(o[_POS], o[_OFFSET], neighbours, gain, leader_pos, leader_vel)
+        if self._relay_gain > 0:
+            observed = None if leader_pos is None else (*leader_pos, *leader_vel)
+            received = [m.leader for m in inbox.values() if m.leader is not None]
+            self.leader_estimate = known = relay_estimate(observed, received, self.leader_estimate, self.dt)
+            if known is not None and leader_pos is None:
+                x, y, u, v = known[1]
+                leader_pos, leader_vel, gain = (x, y), (u, v), self._relay_gain
+        data = mixed_drift(consensus_terms(o[_POS], o[_OFFSET], neighbours, gain, leader_pos, leader_vel),
+                           self.broadcast, self.config.velocity_mixing)
         data = data._replace(heading=float(self.virtual.state[2]), nearby=self._nearby(obs, o))
         position = data.position
         if data.g <= 0:  # nothing received: hold still
@@ -207,8 +238,11 @@ class RobotController:
         statuses = st.statuses
         st.solves += 1 + (self.tracking is not None)  # formation, and tracking on the dynamic plant
         for layer, res in results:
-            key = res.status if layer == "formation" else f"{layer}: {res.status}"
+            category = status_category(res.status)
+            key = category if layer == "formation" else f"{layer}: {category}"
             statuses[key] = statuses.get(key, 0) + 1
+            if res.rescued or not res.success:
+                st.recent.append((step, layer, res.status))
             if res.rescued:
                 st.rescues += 1
             if not res.success:
@@ -331,7 +365,9 @@ class ConsensusNMPC:
 
         Returns ``{"solve_ms": {"median", "p95", "max"}, "solves", "failures", "rescues", "fallbacks",
         "robots": {agent: {...}}}`` (``solves``: layer solves, formation and tracking; ``rescues``:
-        fast solves that failed and IPOPT then solved);
+        fast solves that failed and IPOPT then solved); per robot also ``statuses`` (solves counted
+        by :func:`status_category`) and ``recent`` (``(step, layer, full status)`` of the last
+        :data:`RECENT_MESSAGES` failed or rescued solves);
         the time is one robot's whole control step (formation solve, virtual layer and, on the
         dynamic plant, the tracking solve).
         """
@@ -346,7 +382,8 @@ class ConsensusNMPC:
             robots[a] = {"solve_ms": summary(np.array(c.stats.times)), "solves": c.stats.solves,
                          "failures": c.stats.failures,
                          "layer_failures": dict(c.stats.layer_failures), "rescues": c.stats.rescues,
-                         "fallbacks": dict(c.stats.fallbacks), "statuses": dict(c.stats.statuses)}
+                         "fallbacks": dict(c.stats.fallbacks), "statuses": dict(c.stats.statuses),
+                         "recent": list(c.stats.recent)}
         all_t = np.concatenate([np.array(c.stats.times) for c in self.controllers]) if self.controllers else np.zeros(0)
         fallbacks: dict[str, int] = {}
         for c in self.controllers:

@@ -9,9 +9,10 @@ import formation_env
 from controllers.channel import Message, MessageChannel
 from controllers.config import FormationWeights, NMPCConfig, SolverConfig, TrackingWeights
 from controllers.formation import FormationProblem, LocalData, cbf_residuals, consensus_terms
-from controllers.nmpc import ConsensusNMPC
+from controllers.nmpc import RECENT_MESSAGES, ConsensusNMPC, status_category
 from controllers.virtual import VirtualUnicycle
 from formation_env.dynamics import kinematic_rates
+from formation_env.rollout import run_episode
 
 
 def test_formation_terminal_weight_from_care():
@@ -184,3 +185,20 @@ def test_buffered_solves_match_a_plain_solver_call(backend):
         np.testing.assert_allclose(tp._decision(np.r_[sol.xi.ravel(), sol.gamma]), np.asarray(ref["x"]).ravel(),
                                    rtol=0, atol=1e-12)
         np.testing.assert_allclose(sol.torque, np.asarray(ref["g"]).ravel()[:2], rtol=0, atol=1e-12)
+
+
+def test_statistics_count_statuses_by_category_and_keep_the_latest_messages():
+    assert status_category("rescued by ipopt after Not_Converged (primal infeasibility 0.00e+00, dual "
+                           "infeasibility 2.67e-05)") == "rescued by ipopt after Not_Converged"
+    assert status_category("Error in Function::call at f.cpp:1458: boom") == "Error in Function::call at f.cpp:#"
+    sc = formation_env.make_scenario("case3")
+    ctl = ConsensusNMPC(sc, solver_options={"max_iter": 1})  # SQP stops early: rescues with varied details
+    run_episode(formation_env.parallel_env(scenario=sc, max_cycles=60), ctl, seed=0)
+    stats = ctl.statistics()
+    assert stats["rescues"] > 0
+    for robot in stats["robots"].values():
+        assert sum(robot["statuses"].values()) == robot["solves"]
+        assert len(robot["statuses"]) <= 4 and not any(ch.isdigit() for key in robot["statuses"] for ch in key)
+        assert len(robot["recent"]) <= RECENT_MESSAGES
+    recent = [m for r in stats["robots"].values() for m in r["recent"]]
+    assert recent and all(layer == "formation" and "ipopt" in text for _, layer, text in recent)

@@ -203,8 +203,10 @@ def test_report_builds_from_a_parquet_file(tmp_path):
             row = dict.fromkeys(SCHEMA.names)
             row.update(key=f"{label}{i}", controller=label, controller_name=label, scenario=f"s{i}",
                        scenario_key=f"s{i}", seed=0, n=3 + i % 3, edges=4, obstacles=1, plant="dynamic", speed=0.25,
+                       graph=("ring", "complete")[i % 2],
                        robot_radius=0.05, status="ok", iae_x_sum=scale * (1 + rng.random()), iae_y_sum=0.0,
-                       final_consensus_error=scale * 0.01, min_obstacle_clearance=0.1, penetration=False,
+                       final_consensus_error=scale * 0.01, final_formation_error=scale ** 3 * 0.01,
+                       min_obstacle_clearance=0.1, penetration=False,
                        min_inter_robot_distance=0.5, obstacle_collisions=0, robot_collisions=0, solves=100,
                        solver_failures=0, rescues=0, fallbacks=0, us_median=100.0 * scale, us_p95=150.0 * scale,
                        nonfinite=False)
@@ -216,6 +218,9 @@ def test_report_builds_from_a_parquet_file(tmp_path):
     report = (tmp_path / "rep" / "report.md").read_text()
     assert "| a | 40 | 39 | 1 | 0 |" in report and "ValueError: boom" in report
     assert re.search(r"\| a \| b \| 39 \| 100 % \[100, 100\]", report)  # a is better on every matched run
+    # by team: a's runs all within 0.05 m of their slots, b's (0.08 m) none; a wins every matched run
+    assert "| dynamic | ring | 20 | 100 % / 100 % | 100 % / 0 % | 100 % (n=19) |" in report
+    assert "| dynamic | complete | 20 | 100 % / 100 % | 100 % / 0 % | 100 % (n=20) |" in report
     for name in ("safety.png", "accuracy.png", "compute.png", "pairs.png"):
         assert (tmp_path / "rep" / name).stat().st_size > 5000
     with pytest.raises(ValueError, match="no results"):

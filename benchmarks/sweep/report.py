@@ -85,6 +85,7 @@ def controller_summary(rows: _Rows, label: str) -> dict[str, Any]:
     n = rows["n"]
     with_obstacles = ok & (rows["obstacles"] > 0)
     final = rows["final_consensus_error"][ok]
+    formation = rows["final_formation_error"][ok]
     solves = float(np.nansum(rows["solves"][ok]))
     failures = float(np.nansum(rows["solver_failures"][ok]))
     return {
@@ -99,6 +100,8 @@ def controller_summary(rows: _Rows, label: str) -> dict[str, Any]:
         "iae_per_robot_median": float(np.median((_iae_total(rows) / n)[ok])) if ok.any() else math.nan,
         "final_error_median": float(np.median(final)) if final.size else math.nan,
         "converged_share": float((final < FINAL_ERROR_TARGET).mean()) if final.size else math.nan,
+        "formation_error_median": float(np.median(formation)) if formation.size else math.nan,
+        "in_formation_share": float((formation < FINAL_ERROR_TARGET).mean()) if formation.size else math.nan,
         "failure_share": failures / solves if solves else 0.0,
         "rescues": int(np.nansum(rows["rescues"][ok])), "fallbacks": int(np.nansum(rows["fallbacks"][ok])),
         "us_median": float(np.median(rows["us_median"][ok])) if ok.any() else math.nan,
@@ -250,6 +253,40 @@ def _ci(w: dict[str, float]) -> str:
     return f"{100 * w['rate']:.0f} % [{100 * w['low']:.0f}, {100 * w['high']:.0f}] (n={w['n']})"
 
 
+def _team_lines(rows: _Rows, labels: list[str], pairs: Sequence[tuple[str, str]]) -> list[str]:
+    """The "By team" section: per (plant, graph), each controller's shares of runs under the final-error
+    target (Eq. 38 / formation error) and each pair's IAE win rate."""
+    ok = rows["status"] == "ok"
+    teams = sorted({(str(p), str(g)) for p, g in zip(rows["plant"].tolist(), rows["graph"].tolist())})
+    if len(teams) < 2:
+        return []
+    head = [f"{lab}: Eq. 38 / formation < {FINAL_ERROR_TARGET:g} m" for lab in labels] + \
+        [f"IAE win rate {a} vs {b}" for a, b in pairs]
+    lines = ["## By team", "", "Shares of runs under the final-error target and pairwise IAE win rates (as above, "
+             "without intervals) per plant and graph.", "",
+             "| plant | graph | runs | " + " | ".join(head) + " |", "|---|---|---|" + "---|" * len(head)]
+    iae = _iae_total(rows)
+    for plant, graph in teams:
+        team = ok & (rows["plant"] == plant) & (rows["graph"] == graph)
+        cells = []
+        for lab in labels:
+            mine = team & (rows["controller"] == lab)
+            if not mine.any():
+                cells.append("–")
+                continue
+            final = (rows["final_consensus_error"][mine] < FINAL_ERROR_TARGET).mean()
+            formation = (rows["final_formation_error"][mine] < FINAL_ERROR_TARGET).mean()
+            cells.append(f"{100 * final:.0f} % / {100 * formation:.0f} %")
+        for a, b in pairs:
+            ia, ib = _matched(rows, a, b)
+            keep = team[ia]
+            wins = win_rate(iae[ia][keep], iae[ib][keep]) if keep.any() else None
+            cells.append(f"{100 * wins['rate']:.0f} % (n={int(keep.sum())})" if wins else "–")
+        runs = int(len(set(rows["scenario_key"][team].tolist())))
+        lines.append(f"| {plant} | {graph} | {runs} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def _worst_lines(rows: _Rows, limit: int = 10) -> list[str]:
     ok = rows["status"] == "ok"
     bad = np.flatnonzero(ok & (rows["penetration"] | (rows["robot_collisions"] > 0)))
@@ -319,15 +356,20 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
               "twice the robot radius).", "", f"![safety]({fig['safety']})", "",
               "## Accuracy, solver health and compute", "",
               f"| controller | IAE per robot, median [m·s] | final error, median [m] | final error < "
-              f"{FINAL_ERROR_TARGET:g} m | solver failures | rescues | fallbacks | µs/robot-step median | p95 |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              f"{FINAL_ERROR_TARGET:g} m | formation error, median [m] | formation error < {FINAL_ERROR_TARGET:g} m | "
+              "solver failures | rescues | fallbacks | µs/robot-step median | p95 |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for lab, s in summaries.items():
         lines.append(f"| {lab} | {_fmt(s['iae_per_robot_median'])} | {_fmt(s['final_error_median'])} | "
-                     f"{_fmt(100 * s['converged_share'], '.0f')} % | {_fmt(100 * s['failure_share'], '.3f')} % | "
+                     f"{_fmt(100 * s['converged_share'], '.0f')} % | {_fmt(s['formation_error_median'])} | "
+                     f"{_fmt(100 * s['in_formation_share'], '.0f')} % | {_fmt(100 * s['failure_share'], '.3f')} % | "
                      f"{s['rescues']} | {s['fallbacks']} | {_fmt(s['us_median'], '.0f')} | {_fmt(s['us_p95'], '.0f')} |")
     lines += ["", "IAE: the tables' metric (body frame, leader term omitted), x + y, summed over robots and "
-              "divided by n. Final error: mean ‖e_i‖ of Eq. 38 after the last step. Solver failures: share of "
-              "solves. Compute: wall time of `act` per robot-step, first step excluded.", "",
+              "divided by n. Final error: mean ‖e_i‖ of Eq. 38 after the last step. Formation error: mean "
+              "‖p_i − p_L − Δ_i‖ after the last step, each robot's distance from its slot (Eq. 38's e_i sums "
+              "g_i disagreements: on a complete graph it magnifies small residuals about n-fold, and a team "
+              "that lags its leader together shows only in the pinned robots' terms). Solver failures: share "
+              "of solves. Compute: wall time of `act` per robot-step, first step excluded.", "",
               f"![accuracy]({fig['accuracy']})", "", f"![compute]({fig['compute']})", ""]
     results = [pairwise(rows, a, b) for a, b in pairs]
     if results:
@@ -341,6 +383,7 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
                          f"{_ci(r['final'])} | {_fmt(r['iae_ratio_median'])} |")
         lines += ["", f"![pairs]({fig['pairs']})", ""]
         _plot_pairs(results, folder / fig["pairs"])
+    lines += _team_lines(rows, labels, pairs)
     options = {lab: opt for lab, opt in zip(rows["controller"].tolist(), rows["controller_options"].tolist())}
     lines += ["## Ranking", "", "Best first: fewest unsafe or unfinished runs (penetrations, runs with a robot "
               f"collision, errors, timeouts), then the largest share of runs with a final error under "
