@@ -208,7 +208,8 @@ class PPOPolicy:
 
     @classmethod
     def load(cls, path: str | Path, env: FormationEnv | None = None, deterministic: bool = True) -> PPOPolicy:
-        """Load a model saved by :func:`train` (or any SB3 ``PPO.save``).
+        """Load a model saved by :func:`train` (or any SB3 ``PPO.save``); ``path`` may be the training
+        folder, whose ``best_model.zip`` (else ``last_model.zip``) is then loaded.
 
         Raises ``FileNotFoundError`` for a missing file, ``ValueError`` for a file that is not a
         readable PPO model and, when ``env`` is given, for observation or action spaces that do not
@@ -217,6 +218,11 @@ class PPOPolicy:
         from stable_baselines3 import PPO
 
         path = Path(path)
+        if path.is_dir():  # a training folder (formation-train ppo --out DIR): its best model, else its last
+            found = [path / f for f in ("best_model.zip", "last_model.zip") if (path / f).is_file()]
+            if not found:
+                raise FileNotFoundError(f"{path}: a folder without best_model.zip or last_model.zip")
+            path = found[0]
         if not path.exists() and path.with_suffix(".zip").is_file():
             path = path.with_suffix(".zip")  # SB3 saves "name" as "name.zip"
         if not path.exists():

@@ -4,13 +4,14 @@ Sub-commands: ``compare`` (controllers side by side on one scenario), ``run`` (o
 ``reproduce`` (the dissertation's tables with the consensus NMPC), ``scale`` (a controller's time per
 robot and memory at growing team sizes), ``throughput`` (environment speed) and ``sweep`` (scenario
 families on Ray: ``sweep --spec FILE``, ``sweep report DIR``, ``sweep bench``). With no sub-command
-it runs ``compare --scenario case3`` (NMPC against DLPC, Table 8 beside ours).
+(options alone included) it runs ``compare``, by default on case3 (NMPC against DLPC, Table 8 beside ours).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,8 +37,12 @@ def _parser() -> argparse.ArgumentParser:
     tp = sub.add_parser("throughput", help="env steps/s with random actions at several team sizes")
     tp.add_argument("--robots", type=_int_list, default=(3, 100, 1000), help="team sizes (default 3,100,1000)")
     tp.add_argument("--plant", choices=("dynamic", "kinematic"), default="dynamic")
-    tp.add_argument("--seconds", type=float, default=2.0, help="timed seconds per size (default 2)")
-    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--seconds", type=_positive_float, default=2.0, help="timed seconds per size (default 2)")
+    tp.add_argument("--seed", type=_int_at_least(0), default=0)
+    tp.add_argument("--threads", type=_int_at_least(1), default=None,
+                    help="the env's threads for >= 256 robots (default: OMP_NUM_THREADS, else 1)")
+    tp.add_argument("--contention", action="store_true",
+                    help="measure on 1 thread, with --threads, and with --threads while one core is kept busy")
     tp.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -47,8 +52,8 @@ def _parser() -> argparse.ArgumentParser:
     cp.add_argument("--controllers", default=None,
                     help="comma-separated: nmpc, nmpc-seed, nmpc-noconsensus, dlpc, dlpc-pretrained, dlpc-frozen, "
                          "ppo:PATH (default nmpc,nmpc-seed,dlpc, and dlpc-pretrained on case3)")
-    cp.add_argument("--seed", type=int, default=0)
-    cp.add_argument("--max-cycles", type=int, default=None, help="shorten the episode (steps)")
+    cp.add_argument("--seed", type=_int_at_least(0), default=0)
+    cp.add_argument("--max-cycles", type=_int_at_least(1), default=None, help="shorten the episode (steps)")
     cp.add_argument("--out", type=Path, default=Path("out/compare"))
     cp.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -56,8 +61,8 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument("--scenario", default="case3")
     rn.add_argument("--plant", choices=("dynamic", "kinematic"), default=None)
     rn.add_argument("--controller", default="nmpc")
-    rn.add_argument("--seed", type=int, default=0)
-    rn.add_argument("--max-cycles", type=int, default=None)
+    rn.add_argument("--seed", type=_int_at_least(0), default=0)
+    rn.add_argument("--max-cycles", type=_int_at_least(1), default=None, help="shorten the episode (steps)")
     rn.add_argument("--gif", action="store_true", help="also write run.gif")
     rn.add_argument("--out", type=Path, default=Path("out/run"))
     rn.add_argument("--quiet", action="store_true")
@@ -84,14 +89,17 @@ def _parser() -> argparse.ArgumentParser:
                     help="team sizes for nmpc when both controllers run (default: --robots); NMPC builds "
                          "solvers per robot, so 10,000 robots take very long")
     sc.add_argument("--graph", choices=("ring", "random"), default="ring")
-    sc.add_argument("--steps", type=int, default=20, help="timed control steps per size (default 20)")
-    sc.add_argument("--threads", type=int, default=None,
-                    help="threads (torch's, and DLPC's compiled sweep for >= 256 robots); default: all cores")
+    sc.add_argument("--steps", type=_int_at_least(1), default=20, help="timed control steps per size (default 20)")
+    sc.add_argument("--threads", type=_int_at_least(1), default=None,
+                    help="threads (torch's, and DLPC's compiled sweep for >= 256 robots); default: OMP_NUM_THREADS, "
+                         "else 1")
     sc.add_argument("--backend", choices=("auto", "torch", "compiled"), default="auto",
                     help="DLPC: the compiled sweep (auto, default) or the torch learner")
-    sc.add_argument("--seed", type=int, default=0)
+    sc.add_argument("--seed", type=_int_at_least(0), default=0)
     sc.add_argument("--autodiff", action="store_true",
                     help="DLPC Jacobians by torch.func instead of the closed form (torch learner; same values, slower)")
+    sc.add_argument("--contention", action="store_true",
+                    help="time on 1 thread, with --threads, and with --threads while one core is kept busy")
     sc.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     sc.add_argument("--quiet", action="store_true", help="no progress bar")
     sw = sub.add_parser("sweep", help="a scenario family on Ray: `sweep --spec FILE`, `sweep report DIR`, "
@@ -125,6 +133,17 @@ def _parser() -> argparse.ArgumentParser:
     swb.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     swb.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
+
+
+def _positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
 
 
 def _int_at_least(minimum: int):
@@ -204,7 +223,8 @@ def _scale(args: argparse.Namespace) -> int:
     names = [c.strip() for c in args.controller.split(",") if c.strip()]
     sizes = {c: (args.nmpc_robots if c == "nmpc" and args.nmpc_robots else args.robots) for c in names}
     cfgs = [ScaleConfig(controller=c, robots=sizes[c], graph=args.graph, steps=args.steps,
-                        threads=args.threads, seed=args.seed, autodiff=args.autodiff, backend=args.backend)
+                        threads=args.threads, seed=args.seed, autodiff=args.autodiff, backend=args.backend,
+                        contention=args.contention)
             for c in names]
     docs = []
     for cfg in cfgs:
@@ -212,12 +232,15 @@ def _scale(args: argparse.Namespace) -> int:
         docs.append(doc)
         how = f"{doc['backend']} backend, " if "backend" in doc else ""
         print(f"{cfg.controller} ({how}{cfg.threads} thread{'s' if cfg.threads > 1 else ''}):")
-        print(f"{'robots':>8} {'µs/robot/step median':>21} {'p95':>9} {'s/step':>8} {'peak RSS MB':>12} "
-              f"{'mean e [m]':>11}")
+        print(f"{'robots':>8} {'setting':>20} {'threads':>8} {'µs/robot/step median':>21} {'p95':>9} {'s/step':>8} "
+              f"{'peak RSS MB':>12} {'mean e [m]':>11}")
         for r in doc["results"]:
             u = r["us_per_robot_step"]
-            print(f"{r['robots']:>8} {u['median']:>21.2f} {u['p95']:>9.2f} {r['s_per_step_median']:>8.3f} "
-                  f"{r['peak_rss_mb']:>12.0f} {r['mean_consensus_error']:>11.4f}")
+            print(f"{r['robots']:>8} {r.get('setting', 'default'):>20} {r['threads']:>8} {u['median']:>21.2f} "
+                  f"{u['p95']:>9.2f} {r['s_per_step_median']:>8.3f} {r['peak_rss_mb']:>12.0f} "
+                  f"{r['mean_consensus_error']:>11.4f}")
+        for line in _contention_lines(doc["results"], "us_per_robot_step", higher_is_better=False):
+            print(line)
         name = "scale.json" if len(cfgs) == 1 else f"scale_{cfg.controller}.json"
         print(f"wrote {atomic_write_json(args.out / name, doc)}")
     plot_scale(docs, args.out / "scale.png")
@@ -242,7 +265,11 @@ def _run(args: argparse.Namespace) -> int:
 
     from .compare import parse_controllers, run_controller, write_run
 
-    (name,) = parse_controllers(args.controller)
+    names = parse_controllers(args.controller)
+    if len(names) != 1:
+        raise ValueError(f"run takes one controller, got {len(names)} ({', '.join(names)}); "
+                         "use `formation-bench compare --controllers ...` for several")
+    (name,) = names
     sc = resolve_scenario(args.scenario)
     gif = args.out / "run.gif" if args.gif else None
     record, log = run_controller(name, sc, args.plant or sc.plant, args.seed, args.max_cycles,
@@ -270,14 +297,37 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _contention_lines(records: list[dict], key: str, higher_is_better: bool) -> list[str]:
+    """Per size, how much slower the default is than 1 thread, idle and with a busy core."""
+    lines = []
+    by_size: dict[int, dict[str, float]] = {}
+    for r in records:
+        if "setting" in r:
+            value = r[key] if not isinstance(r[key], dict) else r[key]["median"]
+            by_size.setdefault(r["robots"], {})[r["setting"]] = value
+    for n, v in by_size.items():
+        one = v.get("1 thread")
+        if not one:
+            continue
+        def slowdown(x: float) -> float:
+            return one / x if higher_is_better else x / one
+        lines.append(f"{n} robots: default {slowdown(v['default']):.2f}× the time of 1 thread; with a busy core "
+                     f"{slowdown(v['default, busy core']):.2f}×")
+    return lines
+
+
 def _throughput(args: argparse.Namespace) -> int:
     from .throughput import ThroughputConfig, measure_throughput
 
-    cfg = ThroughputConfig(robots=args.robots, plant=args.plant, min_seconds=args.seconds, seed=args.seed)
+    cfg = ThroughputConfig(robots=args.robots, plant=args.plant, min_seconds=args.seconds, seed=args.seed,
+                           threads=args.threads, contention=args.contention)
     results = measure_throughput(cfg, progress=not args.quiet)
-    print(f"{'robots':>8} {'plant':>10} {'env steps/s':>14} {'robot-steps/s':>15}")
+    print(f"{'robots':>8} {'plant':>10} {'setting':>20} {'threads':>8} {'env steps/s':>14} {'robot-steps/s':>15}")
     for r in results:
-        print(f"{r['robots']:>8} {r['plant']:>10} {r['steps_per_s']:>14,.0f} {r['robot_steps_per_s']:>15,.0f}")
+        print(f"{r['robots']:>8} {r['plant']:>10} {r.get('setting', 'default'):>20} {r['threads']:>8} "
+              f"{r['steps_per_s']:>14,.0f} {r['robot_steps_per_s']:>15,.0f}")
+    for line in _contention_lines(results, "steps_per_s", higher_is_better=True):
+        print(line)
     path = atomic_write_json(args.out / "throughput.json", results)
     print(f"wrote {path}")
     return 0
@@ -287,8 +337,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``formation-bench``; returns the exit status."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv:
-        argv = ["compare", "--scenario", "case3"]
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
+        argv = ["compare", *argv]  # no sub-command: `compare` (default scenario case3) with these options
     if argv[0] == "sweep" and (len(argv) == 1 or argv[1] not in ("run", "report", "bench", "-h", "--help")):
         argv.insert(1, "run")  # `formation-bench sweep --spec FILE` runs the spec
     args = _parser().parse_args(argv)

@@ -177,7 +177,7 @@ def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv
         from baselines.ppo import PPOPolicy
 
         path = name[4:]
-        if not Path(path).is_file() and not Path(path).with_suffix(".zip").is_file():
+        if not Path(path).exists() and not Path(path).with_suffix(".zip").is_file():
             raise ValueError(f"controller {name!r}: no PPO model at {path}")
         return PPOPolicy.load(path, env=env, **options), {"model": path, **options}
     policy = _factory(name)(scenario, plant, env, **options)

@@ -13,9 +13,11 @@ import multiprocessing as mp
 import resource
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from .contention import SETTINGS, busy_core
 
 __all__ = ["ScaleConfig", "measure_scale", "plot_scale", "CONTROLLERS"]
 
@@ -31,8 +33,10 @@ class ScaleConfig:
     :class:`~baselines.dlpc.DLPCController`) and whether the torch learner's Jacobians come from
     torch.func (``autodiff``, torch backend only) or from their closed form.
 
-    ``threads``: torch's thread count, which DLPC's compiled sweep also uses for teams of ≥ 256
-    robots; None (default): every core this process may use."""
+    ``threads``: torch's thread count and that of DLPC's compiled sweep for teams of ≥ 256 robots;
+    None (default): :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``, else 1).
+    ``contention``: time every size three ways (:data:`benchmarks.contention.SETTINGS`): on one
+    thread, with ``threads``, and with ``threads`` while the benchmark keeps one core busy."""
 
     controller: str = "dlpc"
     robots: tuple[int, ...] = (100, 1000, 10000)
@@ -43,6 +47,7 @@ class ScaleConfig:
     seed: int = 0
     autodiff: bool = False
     backend: str = "auto"
+    contention: bool = False
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -53,10 +58,9 @@ class ScaleConfig:
             raise ValueError("steps and threads must be positive, warmup non-negative")
         if self.backend not in ("auto", "torch", "compiled"):
             raise ValueError(f"backend must be 'auto', 'torch' or 'compiled', got {self.backend!r}")
-        if self.threads is None:
-            from formation_env.native import available_cores
+        from formation_env.native import resolve_threads
 
-            object.__setattr__(self, "threads", available_cores())
+        object.__setattr__(self, "threads", resolve_threads(self.threads))
 
 
 def _peak_rss_mb() -> float:
@@ -77,7 +81,8 @@ def _one_size(n: int, cfg: ScaleConfig) -> dict:
     if cfg.controller == "dlpc":
         from baselines.dlpc import DLPCConfig, DLPCController
 
-        policy = DLPCController(sc, config=DLPCConfig(autodiff=cfg.autodiff), backend=cfg.backend)
+        policy = DLPCController(sc, config=DLPCConfig(autodiff=cfg.autodiff), backend=cfg.backend,
+                                threads=cfg.threads)
     else:
         from controllers import ConsensusNMPC
 
@@ -118,16 +123,23 @@ def measure_scale(cfg: ScaleConfig, progress: bool = True) -> dict:
     from tqdm.auto import tqdm
 
     ctx = mp.get_context("spawn")
+    settings = SETTINGS if cfg.contention else (("default", False, False),)
     results = []
     for n in tqdm(cfg.robots, desc=f"scale {cfg.controller}", unit="size", disable=not progress):
-        queue = ctx.Queue()
-        proc = ctx.Process(target=_worker, args=(n, cfg, queue))
-        proc.start()
-        status, value = queue.get()
-        proc.join()
-        if status != "ok":
-            raise RuntimeError(f"{n} robots: {value}")
-        results.append(value)
+        for label, single, busy in settings:
+            run = replace(cfg, threads=1) if single else cfg
+            queue = ctx.Queue()
+            with busy_core(busy):
+                proc = ctx.Process(target=_worker, args=(n, run, queue))
+                proc.start()
+                status, value = queue.get()
+                proc.join()
+            if status != "ok":
+                raise RuntimeError(f"{n} robots: {value}")
+            value["threads"] = run.threads
+            if cfg.contention:
+                value.update(setting=label, busy_core=busy)
+            results.append(value)
     doc = {"controller": cfg.controller, "graph": cfg.graph, "horizon": 10, "threads": cfg.threads,
            "timed_steps": cfg.steps, "results": results}
     if cfg.controller == "dlpc":
@@ -147,9 +159,10 @@ def plot_scale(docs: list[dict], path) -> None:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     for doc in docs:
-        n = [r["robots"] for r in doc["results"]]
-        med = np.array([r["us_per_robot_step"]["median"] for r in doc["results"]])
-        p95 = np.array([r["us_per_robot_step"]["p95"] for r in doc["results"]])
+        rows = [r for r in doc["results"] if r.get("setting", "default") == "default"]
+        n = [r["robots"] for r in rows]
+        med = np.array([r["us_per_robot_step"]["median"] for r in rows])
+        p95 = np.array([r["us_per_robot_step"]["p95"] for r in rows])
         ax.errorbar(n, med, yerr=[np.zeros_like(med), p95 - med], marker="o", capsize=3, label=doc["controller"])
     ax.set_xscale("log")
     ax.set_yscale("log")

@@ -8,8 +8,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formation_env.dynamics import PARALLEL_MIN_BATCH
 from formation_env.env import FormationEnv
 from formation_env.generator import generate_scenario
+from formation_env.native import resolve_threads
+
+from .contention import SETTINGS, busy_core
 
 __all__ = ["ThroughputConfig", "measure_throughput"]
 
@@ -27,6 +31,9 @@ class ThroughputConfig:
     min_seconds : time spent in ``env.step`` per team size (at least ``min_steps`` steps)
     min_steps : minimum number of timed steps per team size
     seed : seed of the scenario generator, the env and the random actions
+    threads : the env's ``threads`` (None: its default, :func:`formation_env.native.default_threads`)
+    contention : measure every size three ways (:data:`benchmarks.contention.SETTINGS`): on one
+        thread, with ``threads``, and with ``threads`` while the benchmark keeps one core busy
     """
 
     robots: tuple[int, ...] = (3, 100, 1000)
@@ -34,14 +41,16 @@ class ThroughputConfig:
     min_seconds: float = 2.0
     min_steps: int = 50
     seed: int = 0
+    threads: int | None = None
+    contention: bool = False
 
 
-def _one_size(n: int, cfg: ThroughputConfig) -> dict:
+def _one_size(n: int, cfg: ThroughputConfig, threads: int | None = None) -> dict:
     # 20 s episodes (200 steps): random torques random-walk the speeds, so longer episodes would
     # measure robots far outside any realistic speed range (which the integrator sub-steps finely).
     scenario = generate_scenario(n, shape="grid", graph="ring", obstacles=2, seed=cfg.seed, plant=cfg.plant,
                                  duration=20.0)
-    env = FormationEnv(scenario, plant=cfg.plant)
+    env = FormationEnv(scenario, plant=cfg.plant, threads=threads)
     env.reset(seed=cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     high = env.action_space(env.possible_agents[0]).high
@@ -59,18 +68,26 @@ def _one_size(n: int, cfg: ThroughputConfig) -> dict:
             steps += 1
     env.close()
     rate = steps / timed
-    return {"robots": n, "plant": cfg.plant, "steps_per_s": rate, "robot_steps_per_s": rate * n}
+    return {"robots": n, "plant": cfg.plant, "threads": resolve_threads(threads) if n >= PARALLEL_MIN_BATCH else 1,
+            "steps_per_s": rate, "robot_steps_per_s": rate * n}
 
 
 def measure_throughput(cfg: ThroughputConfig, progress: bool = True) -> list[dict]:
     """Measure env steps/s (time inside ``env.step`` only) for each team size of ``cfg``.
 
-    Returns one record per size: ``{"robots", "plant", "steps_per_s", "robot_steps_per_s"}``.
+    Returns one record per size (and setting, with ``contention``): ``{"robots", "plant", "threads",
+    "steps_per_s", "robot_steps_per_s"}``, plus ``"setting"`` and ``"busy_core"`` with ``contention``.
     """
     from tqdm.auto import tqdm
 
+    settings = SETTINGS if cfg.contention else (("default", False, False),)
     results = []
     for n in tqdm(cfg.robots, desc="throughput", unit="size", disable=not progress):
-        results.append(_one_size(int(n), cfg))
-        logger.info("n=%d: %.0f steps/s", n, results[-1]["steps_per_s"])
+        for label, single, busy in settings:
+            with busy_core(busy):
+                record = _one_size(int(n), cfg, 1 if single else cfg.threads)
+            if cfg.contention:
+                record.update(setting=label, busy_core=busy)
+            results.append(record)
+            logger.info("n=%d (%s): %.0f steps/s", n, label, record["steps_per_s"])
     return results

@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 
 from .casadi_lock import serialised
-from .native import available_cores, compile_library
+from .native import compile_library, resolve_threads
 from .params import RobotParams
 
 __all__ = [
@@ -384,8 +384,9 @@ class BatchIntegrator:
     offset : look-ahead of the kinematic model [m] (default ``params.D``)
     native : run CasADi's generated C code, compiled once (falls back to the CasADi VM on failure);
         both backends take ``substeps_for_state`` sub-steps per robot and agree to round-off
-    threads : threads for large batches (native backend only); None = all available cores for
-        batches of at least :data:`PARALLEL_MIN_BATCH` robots, 1 below that
+    threads : threads for batches of at least :data:`PARALLEL_MIN_BATCH` robots (native backend
+        only; 1 below that), capped at the process's cores; None:
+        :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``, else 1)
     """
 
     def __init__(self, plant: str, params: RobotParams, dt: float,
@@ -416,7 +417,7 @@ class BatchIntegrator:
         if x.ndim != 2 or x.shape[1] != self.nx or u.shape != (x.shape[0], 2):
             raise ValueError(f"expected x of shape (n, {self.nx}) and u of shape (n, 2), got {x.shape} and {u.shape}")
         if self._f is not None:
-            threads = self.threads or (available_cores() if x.shape[0] >= PARALLEL_MIN_BATCH else 1)
+            threads = resolve_threads(self.threads) if x.shape[0] >= PARALLEL_MIN_BATCH else 1
             return self._f(x, u, self.dt, threads)
         counts = substeps_for_state(self.plant, x, u, self.params, self.dt)
         if counts.max(initial=0) > MAX_SUBSTEPS:

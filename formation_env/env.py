@@ -48,8 +48,9 @@ at `max_cycles` steps (default: the scenario's `duration / dt`).
 
 `formation_error` (the tables' metric `[|e_x|, |e_y|]`, body frame, leader term omitted),
 `obstacle_clearance` (smallest distance to an obstacle centre minus its safe radius; inf without
-obstacles), `collision`, `saturated`; `out_of_range` (True) on the step where a robot left the
-model's range (speeds far beyond any real robot's), which terminates the episode. The consensus error `e_i` of Eq. 38 is in the observation
+obstacles), `collision`, `saturated`, `out_of_range` (True on the step where a robot left the
+model's range, speeds far beyond any real robot's, which terminates the episode). Every step's infos
+and reset()'s have these same keys. The consensus error `e_i` of Eq. 38 is in the observation
 (slice 8:10). No wall-clock values.
 """
 
@@ -73,6 +74,7 @@ from .dynamics import BatchIntegrator, body_velocity, check_plant, kinematic_rat
 from .layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
 from .leader import broadcast_velocity, leader_trajectory
 from .metrics import add_leader_term, body_frame_abs, disagreement, obstacle_offsets, robot_contacts
+from .numbers import REAL_KINDS, real_array
 from .registry import resolve_scenario
 from .scenario import Scenario
 
@@ -86,6 +88,14 @@ logger = logging.getLogger(__name__)
 
 
 _START_ATTEMPTS = 100
+
+
+def _real_action(agent: str, value: Any) -> np.ndarray:
+    """``value`` as a float64 (2,) action, or ``ValueError`` naming ``agent`` (:mod:`formation_env.numbers`)."""
+    arr = real_array(value, f"action of {agent}")
+    if arr.shape != (2,):
+        raise ValueError(f"action of {agent} must have shape (2,), got shape {arr.shape}")
+    return arr
 
 
 @dataclass(frozen=True)
@@ -107,8 +117,9 @@ class EnvConfig:
     trail_length : number of past positions drawn by the renderer
     render_width, render_height : size of rendered frames [px]
     native : run the dynamics as compiled native code (falls back to the CasADi VM without a C compiler)
-    threads : threads of the native dynamics; None = all cores for teams of 256 robots or more, else 1
-        (set 1 when running many environments in parallel processes)
+    threads : threads of the native dynamics for teams of 256 robots or more (1 below that), capped
+        at the process's cores; None: :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``
+        if set, else 1, so that environments in parallel processes never oversubscribe the cores)
     """
 
     control_weight: float = 0.01
@@ -372,24 +383,26 @@ class FormationEnv(ParallelEnv):
         """Start an episode; ``seed`` re-seeds the env's own RNG (None continues it).
 
         ``options`` may hold ``"initial_poses"``: (n, 3) start poses ``[x_c, y_c, θ]`` that replace the
-        scenario's (and its start noise) for this episode. Other keys are reported with a warning.
+        scenario's (and its start noise) for this episode. Other keys are ignored with a warning, not
+        refused: PettingZoo's API checks pass an arbitrary option and expect ``reset`` to take it. A
+        rejected call (bad ``initial_poses``) changes nothing, not even the RNG.
         """
-        if seed is not None:
-            self.np_random, self._np_random_seed = seeding.np_random(seed)
-            for i, space in enumerate({id(s): s for s in self.action_spaces.values()}.values()):
-                space.seed(seed + i)  # so that action_space(a).sample() repeats after reset(seed)
         if options is not None and not isinstance(options, dict):
             raise ValueError(f"reset() options must be a dict, got {type(options).__name__}")
         options = dict(options or {})
         poses = options.pop("initial_poses", None)
         if options:
-            logger.warning("reset(): ignoring unknown option(s) %s; known: ['initial_poses']", sorted(options))
+            logger.warning("reset(): ignoring unknown option(s) %s; known: ['initial_poses']", sorted(map(str, options)))
         if poses is not None:
-            poses = np.array(poses, dtype=float)
+            poses = real_array(poses, "options['initial_poses']")
             if poses.shape != (self.n, 3) or not np.isfinite(poses).all():
                 raise ValueError(f"options['initial_poses'] must be a finite ({self.n}, 3) array, "
                                  f"got shape {poses.shape}")
             self.scenario.check_clear_of_obstacles(poses[:, :2])
+        if seed is not None:
+            self.np_random, self._np_random_seed = seeding.np_random(seed)
+            for i, space in enumerate({id(s): s for s in self.action_spaces.values()}.values()):
+                space.seed(seed + i)  # so that action_space(a).sample() repeats after reset(seed)
         self.agents = list(self.possible_agents)
         self._k = 0
         self._x = np.zeros((self.n, self._nx))
@@ -449,10 +462,7 @@ class FormationEnv(ParallelEnv):
         truncate = self._k >= self.max_cycles
         agents = self.agents
         observations = self._observations()
-        infos = self._infos(saturated)
-        if diverged:
-            for info in infos.values():
-                info["out_of_range"] = True
+        infos = self._infos(saturated, diverged)
         rewards = dict(zip(agents, reward.tolist()))
         terminations = dict.fromkeys(agents, terminate)
         truncations = dict.fromkeys(agents, truncate and not terminate)
@@ -473,19 +483,15 @@ class FormationEnv(ParallelEnv):
             if missing:
                 raise ValueError(f"missing action(s) for {missing[:5]}")
             actions = {a: actions[a] for a in agents}
-        try:
-            u = np.array(list(actions.values()), dtype=np.float64)
-        except (TypeError, ValueError):
-            u = None
+        values = list(actions.values())
+        u = None
+        if all(type(v) is np.ndarray and v.dtype.kind in REAL_KINDS for v in values):  # the common case
+            try:
+                u = np.array(values, dtype=np.float64)
+            except ValueError:
+                u = None
         if u is None or u.shape != (len(agents), 2):
-            for a, value in actions.items():
-                try:
-                    arr = np.asarray(value, dtype=np.float64)
-                except (TypeError, ValueError):
-                    raise ValueError(f"action of {a} must be numeric with shape (2,), got {value!r}") from None
-                if arr.shape != (2,):
-                    raise ValueError(f"action of {a} must have shape (2,), got shape {arr.shape}")
-            raise ValueError("actions must each have shape (2,)")
+            u = np.stack([_real_action(a, value) for a, value in actions.items()])
         if not np.isfinite(u).all():
             bad = agents[int(np.flatnonzero(~np.isfinite(u).all(axis=1))[0])]
             raise ValueError(f"action of {bad} contains NaN or inf: {actions[bad]!r}")
@@ -572,9 +578,12 @@ class FormationEnv(ParallelEnv):
         block[:, :k, 1:] = np.where(seen[:, :, None], pv[idx] - pv[:, None, :], 0.0)
         return block.reshape(n, -1)
 
-    def _infos(self, saturated: np.ndarray) -> dict[str, dict]:
+    def _infos(self, saturated: np.ndarray, out_of_range: bool = False) -> dict[str, dict]:
+        """Every agent's info, with the same keys at every step and at reset (wrappers such as
+        TorchRL's build their specs from reset()'s)."""
         c = self._cache
-        return {a: {"formation_error": f, "obstacle_clearance": cl, "collision": co, "saturated": sa}
+        return {a: {"formation_error": f, "obstacle_clearance": cl, "collision": co, "saturated": sa,
+                    "out_of_range": out_of_range}
                 for a, f, cl, co, sa in zip(self.possible_agents, c["table"].tolist(), c["clearance"].tolist(),
                                             c["collided"].tolist(), saturated.tolist())}
 

@@ -16,6 +16,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order
 
+from .numbers import REAL_KINDS, real_array
+
 __all__ = [
     "as_csr",
     "validate_graph",
@@ -33,12 +35,11 @@ def as_csr(adjacency: Any, n: int | None = None, field: str = "adjacency") -> sp
     non-square shape, a size other than ``n``, or NaN/inf entries.
     """
     if sp.issparse(adjacency):
+        if adjacency.dtype.kind not in REAL_KINDS + "b":
+            raise ValueError(f"{field} must be real numbers (float or integer), got dtype {adjacency.dtype}")
         a = sp.csr_matrix(adjacency, dtype=float)
     else:
-        try:
-            dense = np.asarray(adjacency, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{field} must be a numeric n×n matrix, got {adjacency!r}") from exc
+        dense = real_array(adjacency, field, allow_bool=True)
         if dense.ndim != 2:
             raise ValueError(f"{field} must be a square n×n matrix, got shape {dense.shape}")
         a = sp.csr_matrix(dense)

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .dynamics import BatchIntegrator, kinematic_rates
+from .numbers import is_real_scalar, real_array
 from .params import RobotParams
 
 __all__ = ["LeaderProfile", "leader_trajectory", "broadcast_velocity"]
@@ -38,14 +39,13 @@ class LeaderProfile:
     offset: float = 0.11
 
     def __post_init__(self) -> None:
-        start = tuple(float(v) for v in np.asarray(self.start, dtype=float).ravel())
+        start = tuple(real_array(self.start, "leader.start").ravel().tolist())
         if len(start) != 3:
             raise ValueError(f"leader.start must be (x, y, theta), got {self.start!r}")
         object.__setattr__(self, "start", start)
         for name in ("speed", "omega", "amplitude", "frequency", "offset"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-                    or not math.isfinite(value):
+            if not is_real_scalar(value) or not math.isfinite(float(real_array(value, f"leader.{name}"))):
                 raise ValueError(f"leader.{name} must be a finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
         if not all(math.isfinite(v) for v in start):

@@ -16,7 +16,7 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["COMPILE_FLAGS", "compile_library", "available_cores"]
+__all__ = ["COMPILE_FLAGS", "compile_library", "available_cores", "default_threads", "resolve_threads"]
 
 COMPILE_FLAGS: tuple[tuple[str, ...], ...] = (("-O2", "-fopenmp"), ("-O2", "-Wno-unknown-pragmas"))
 """Tried in order: with OpenMP (multi-threaded batches), then without."""
@@ -28,6 +28,21 @@ def available_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+def default_threads() -> int:
+    """Threads of the compiled batch loops when none are asked for: ``OMP_NUM_THREADS`` if it is set
+    (its first value), else 1, and never more than :func:`available_cores`. One thread by default
+    because several experiments (or sweep workers) usually share the machine, and a spinning OpenMP
+    team on a taken core is many times slower than one thread."""
+    text = os.environ.get("OMP_NUM_THREADS", "").split(",")[0].strip()
+    asked = int(text) if text.isdigit() and int(text) > 0 else 1
+    return min(asked, available_cores())
+
+
+def resolve_threads(threads: int | None) -> int:
+    """``threads`` capped at :func:`available_cores` (the process's CPU affinity); None: :func:`default_threads`."""
+    return default_threads() if threads is None else max(1, min(int(threads), available_cores()))
 
 
 def _cache_dir() -> Path:

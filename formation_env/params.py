@@ -12,6 +12,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .numbers import is_real_scalar, real_array
+
 __all__ = ["RobotParams"]
 
 
@@ -43,10 +45,10 @@ class RobotParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-                    or not math.isfinite(value) or value <= 0:
+            ok = is_real_scalar(value) and math.isfinite(number := float(real_array(value, f"RobotParams.{f.name}")))
+            if not ok or number <= 0:
                 raise ValueError(f"RobotParams.{f.name} must be a finite positive number, got {value!r}")
-            object.__setattr__(self, f.name, float(value))
+            object.__setattr__(self, f.name, number)
 
     @property
     def m(self) -> float:

@@ -18,18 +18,24 @@ import scipy.sparse as sp
 
 from .graph import as_csr, laplacian, neighbour_table, pinned_laplacian, validate_graph
 from .leader import LeaderProfile
+from .numbers import is_real_scalar, real_array
 from .params import RobotParams
 
-__all__ = ["Obstacle", "Bounds", "Scenario", "Edges", "OFFSET_FRAMES"]
+__all__ = ["Obstacle", "Bounds", "Scenario", "Edges", "OFFSET_FRAMES", "MAX_STEPS"]
 
 OFFSET_FRAMES: tuple[str, ...] = ("world", "leader")
+MAX_STEPS: float = 1e9
+"""Most control steps an episode may have (``duration / dt``)."""
 
 
 def _finite_number(owner: str, name: str, value: Any, *, positive: bool = False,
                    non_negative: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+    if not is_real_scalar(value):
         raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:
+        raise ValueError(f"{owner}.{name} is beyond float range: {value!r}") from None
     if not math.isfinite(value):
         raise ValueError(f"{owner}.{name} must be finite, got {value}")
     if positive and value <= 0:
@@ -41,13 +47,11 @@ def _finite_number(owner: str, name: str, value: Any, *, positive: bool = False,
 
 def _table(name: str, value: Any, shape: tuple[int | None, ...]) -> tuple:
     """Validate an array-like of the given shape (None = any length) and return nested tuples."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"Scenario.{name} must be numeric, got {value!r}") from exc
+    arr = real_array(value, f"Scenario.{name}")
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "×".join("n" if s is None else str(s) for s in shape)
-        raise ValueError(f"Scenario.{name} must have shape {want}, got {arr.shape}")
+        robots = f" (one row per robot; initial_poses lists {shape[0]})" if name != "initial_poses" else ""
+        raise ValueError(f"Scenario.{name} must have shape {want}{robots}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"Scenario.{name} contains NaN or inf")
     return tuple(map(tuple, arr.tolist())) if arr.ndim == 2 else tuple(arr.tolist())
@@ -184,6 +188,8 @@ class Scenario:
             raise ValueError(f"Scenario.bounds must be a Bounds, got {type(self.bounds).__name__}")
         if not isinstance(self.robot, RobotParams):
             raise ValueError(f"Scenario.robot must be a RobotParams, got {type(self.robot).__name__}")
+        if isinstance(self.obstacles, (Obstacle, str, bytes)) or not hasattr(self.obstacles, "__iter__"):
+            raise ValueError(f"Scenario.obstacles must be a sequence of Obstacle, got {self.obstacles!r}")
         obstacles = tuple(self.obstacles)
         for k, obs in enumerate(obstacles):
             if not isinstance(obs, Obstacle):
@@ -195,6 +201,9 @@ class Scenario:
         if self.duration < self.dt:
             raise ValueError(f"Scenario.duration ({self.duration}) must be at least one step dt ({self.dt})")
         ratio = self.duration / self.dt
+        if not ratio <= MAX_STEPS:
+            raise ValueError(f"Scenario.duration / dt = {self.duration:g} / {self.dt:g} gives {ratio:.3g} steps; "
+                             f"at most {MAX_STEPS:g}")
         if abs(ratio - round(ratio)) > 1e-6 * ratio:
             raise ValueError(f"Scenario.duration ({self.duration}) must be a whole number of steps dt ({self.dt})")
         if self.plant not in PLANTS:
@@ -305,7 +314,8 @@ class Scenario:
             i, k = np.argwhere(inside)[0]
             raise ValueError(
                 f"robot_{i} starts at ({positions[i, 0]:.4g}, {positions[i, 1]:.4g}), inside the safe radius "
-                f"{self.safe_radii[k]:.4g} m of obstacle {k} at ({obs[k, 0]:.4g}, {obs[k, 1]:.4g})"
+                f"{self.safe_radii[k]:.4g} m (its radius {obs[k, 2]:.4g} + robot_radius {self.robot_radius:.4g}) "
+                f"of obstacle {k} at ({obs[k, 0]:.4g}, {obs[k, 1]:.4g})"
             )
 
     def with_(self, **changes: Any) -> "Scenario":

@@ -27,6 +27,8 @@ offset = 0.11                 # leader's point ahead of its axle [m]; default 0.
 adjacency = [[0, 1, 1], [1, 0, 1], [1, 1, 0]]  # n x n; a_ij > 0: robot i receives robot j
 leader_gains = [1, 0, 0]      # n; b_i > 0: robot i receives the leader
 # metric_adjacency = [...]    # optional n x n graph of the formation metric; default: adjacency
+# A sparse graph may be given as edges = [[i, j, a_ij], ...] instead of adjacency (and
+# metric_edges instead of metric_adjacency); save_scenario writes that form when it is smaller.
 
 [bounds]                      # optional input bounds, symmetric; defaults shown
 torque = 0.25                 # |tau| <= torque [N·m] (dynamic plant)
@@ -71,11 +73,15 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
 
 from ._io import atomic_write_text
 from .leader import LeaderProfile
@@ -91,11 +97,15 @@ _TOP_KEYS = ("name", "dt", "duration", "plant", "robot_radius", "offsets_frame",
 _TOP_NUMBERS = ("dt", "duration", "robot_radius")
 _TOP_STRINGS = ("name", "plant", "offsets_frame")
 _LEADER_KEYS = tuple(f.name for f in fields(LeaderProfile))
-_GRAPH_KEYS = ("adjacency", "leader_gains", "metric_adjacency")
+_GRAPH_KEYS = ("adjacency", "edges", "leader_gains", "metric_adjacency", "metric_edges")
 _BOUNDS_KEYS = tuple(f.name for f in fields(Bounds))
 _ROBOT_PARAM_KEYS = tuple(f.name for f in fields(RobotParams))
 _ROBOTS_KEYS = ("start", "offset", "broadcast_velocity")
 _OBSTACLE_KEYS = ("center", "radius")
+_FILE_KEYS = {"initial_broadcast_velocities": "robots[].broadcast_velocity", "initial_poses": "robots[].start",
+              "offsets": "robots[].offset", "metric_adjacency": "graph.metric_adjacency",
+              "adjacency": "graph.adjacency", "leader_gains": "graph.leader_gains"}
+"""Scenario fields and the scenario file's keys that give them (for error messages)."""
 
 
 # ---------------------------------------------------------------------------------------- reading
@@ -111,10 +121,17 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def _float(src: str, value: Any, field: str) -> float:
+    try:
+        return float(value)
+    except OverflowError:
+        raise ValueError(f"{src}: {field} is beyond float range (an integer of {len(str(value))} digits)") from None
+
+
 def _number(src: str, value: Any, field: str) -> float:
     if not _is_number(value):
         raise ValueError(f"{src}: {field} must be a number, got {value!r}")
-    return float(value)
+    return _float(src, value, field)
 
 
 def _string(src: str, value: Any, field: str) -> str:
@@ -136,13 +153,33 @@ def _vector(src: str, value: Any, field: str, length: int | None = None) -> list
     for k, v in enumerate(value):
         if not _is_number(v):
             raise ValueError(f"{src}: {field}[{k}] must be a number, got {v!r}")
-    return [float(v) for v in value]
+    return [_float(src, v, f"{field}[{k}]") for k, v in enumerate(value)]
 
 
 def _matrix(src: str, value: Any, field: str) -> list[list[float]]:
     if not isinstance(value, list):
         raise ValueError(f"{src}: {field} must be a list of rows (lists of numbers), got {value!r}")
     return [_vector(src, row, f"{field}[{k}]") for k, row in enumerate(value)]
+
+
+def _edge_list(src: str, value: Any, field: str, n: int) -> sp.csr_matrix:
+    """``[[i, j, a_ij], ...]`` (robot indices, a weight) as an n×n sparse adjacency."""
+    if not isinstance(value, list):
+        raise ValueError(f"{src}: {field} must be a list of [i, j, weight] triples, got {value!r}")
+    rows, cols, weights = [], [], []
+    for k, edge in enumerate(value):
+        where = f"{field}[{k}]"
+        if not isinstance(edge, list) or len(edge) != 3:
+            raise ValueError(f"{src}: {where} must be [i, j, weight], got {edge!r}")
+        for name, index in (("i", edge[0]), ("j", edge[1])):
+            if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < n:
+                raise ValueError(f"{src}: {where}: {name} must be a robot index 0 … {n - 1}, got {index!r}")
+        rows.append(edge[0])
+        cols.append(edge[1])
+        weights.append(_number(src, edge[2], f"{where} weight"))
+    if len(set(zip(rows, cols))) != len(rows):
+        raise ValueError(f"{src}: {field} lists an edge (i, j) more than once")
+    return sp.csr_matrix((weights, (rows, cols)), shape=(n, n))
 
 
 def _array_of_tables(src: str, value: Any, field: str) -> list[Mapping[str, Any]]:
@@ -172,9 +209,14 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str) -> Scenario:
         missing += ["graph.adjacency", "graph.leader_gains"]
     else:
         graph = _table(src, graph, "graph")
-        missing += [f"graph.{k}" for k in ("adjacency", "leader_gains") if k not in graph]
+        missing += ["graph.leader_gains"] if "leader_gains" not in graph else []
+        if "adjacency" not in graph and "edges" not in graph:
+            missing.append("graph.adjacency (or graph.edges)")
     _missing(src, missing)
     _check_keys(src, graph, _GRAPH_KEYS, "[graph]")
+    for dense, sparse in (("adjacency", "edges"), ("metric_adjacency", "metric_edges")):
+        if dense in graph and sparse in graph:
+            raise ValueError(f"{src}: give graph.{dense} or graph.{sparse}, not both")
 
     kwargs: dict[str, Any] = {}
     for key in _TOP_STRINGS:
@@ -184,10 +226,13 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str) -> Scenario:
         if key in data:
             kwargs[key] = _number(src, data[key], key)
 
-    kwargs["adjacency"] = _matrix(src, graph["adjacency"], "graph.adjacency")
+    n_robots = len(data["robots"]) if isinstance(data["robots"], list) else 0
+    for dense, sparse in (("adjacency", "edges"), ("metric_adjacency", "metric_edges")):
+        if dense in graph:
+            kwargs[dense] = _matrix(src, graph[dense], f"graph.{dense}")
+        elif sparse in graph:
+            kwargs[dense] = _edge_list(src, graph[sparse], f"graph.{sparse}", n_robots)
     kwargs["leader_gains"] = _vector(src, graph["leader_gains"], "graph.leader_gains")
-    if "metric_adjacency" in graph:
-        kwargs["metric_adjacency"] = _matrix(src, graph["metric_adjacency"], "graph.metric_adjacency")
 
     if "leader" in data:
         table = _table(src, data["leader"], "leader")
@@ -204,7 +249,10 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str) -> Scenario:
         if key in data:
             table = _table(src, data[key], key)
             _check_keys(src, table, known, f"[{key}]")
-            kwargs[key] = _build(cls, src, {k: _number(src, v, f"{key}.{k}") for k, v in table.items()})
+            try:
+                kwargs[key] = _build(cls, src, {k: _number(src, v, f"{key}.{k}") for k, v in table.items()})
+            except ValueError as exc:  # name the file's key ([robot] m_p), not the class's field
+                raise ValueError(str(exc).replace(f"{cls.__name__}.", f"{key}.")) from None
 
     robots = _array_of_tables(src, data["robots"], "robots")
     if not robots:
@@ -233,10 +281,19 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str) -> Scenario:
         _missing(src, [f"obstacles[{k}].{key}" for key in _OBSTACLE_KEYS if key not in table])
         x, y = _vector(src, table["center"], f"obstacles[{k}].center", 2)
         radius = _number(src, table["radius"], f"obstacles[{k}].radius")
-        obstacles.append(_build(Obstacle, src, dict(x=x, y=y, radius=radius)))
+        try:
+            obstacles.append(_build(Obstacle, src, dict(x=x, y=y, radius=radius)))
+        except ValueError as exc:  # name the file's entry
+            raise ValueError(str(exc).replace("obstacle.", f"obstacles[{k}].")) from None
     kwargs["obstacles"] = tuple(obstacles)
 
-    return _build(Scenario, src, kwargs)
+    try:
+        return _build(Scenario, src, kwargs)
+    except ValueError as exc:  # name the file's keys, not the class's fields
+        message = str(exc)
+        for name, key in _FILE_KEYS.items():
+            message = re.sub(rf"\bScenario\.{name}\b", key, message)
+        raise ValueError(message) from None
 
 
 def scenario_from_toml(text: str, source: str = "<string>") -> Scenario:
@@ -312,6 +369,16 @@ def _fmt_matrix(rows: Sequence[Sequence[float]]) -> str:
     return "[\n" + "".join(f"    {_fmt_vector(row)},\n" for row in rows) + "]"
 
 
+def _fmt_graph(dense: str, sparse: str, edges: Sequence[tuple[int, int, float]], n: int) -> str:
+    """The graph as an n×n matrix, or as its ``[i, j, a_ij]`` list where that has fewer numbers."""
+    if 3 * len(edges) < n * n:
+        return f"{sparse} = [" + "".join(f"\n    [{i}, {j}, {_fmt_float(w)}]," for i, j, w in edges) + "\n]"
+    matrix = np.zeros((n, n))
+    for i, j, w in edges:
+        matrix[i, j] = w
+    return f"{dense} = {_fmt_matrix(matrix.tolist())}"
+
+
 def scenario_to_toml(scenario: Scenario) -> str:
     """Serialise a scenario as a TOML document that :func:`scenario_from_toml` reads back equal.
 
@@ -337,10 +404,10 @@ def scenario_to_toml(scenario: Scenario) -> str:
     for name in _LEADER_KEYS:
         value = getattr(s.leader, name)
         out.append(f"{name} = {_fmt_vector(value) if name == 'start' else _fmt_float(value)}")
-    out += ["", "[graph]", f"adjacency = {_fmt_matrix(s.A.tolist())}",
+    out += ["", "[graph]", _fmt_graph("adjacency", "edges", s.adjacency, s.n),
             f"leader_gains = {_fmt_vector(s.leader_gains)}"]
     if s.metric_adjacency != s.adjacency:
-        out.append(f"metric_adjacency = {_fmt_matrix(s.metric_A_sparse.toarray().tolist())}")
+        out.append(_fmt_graph("metric_adjacency", "metric_edges", s.metric_adjacency, s.n))
     for table, obj, keys in (("bounds", s.bounds, _BOUNDS_KEYS), ("robot", s.robot, _ROBOT_PARAM_KEYS)):
         out += ["", f"[{table}]"] + [f"{k} = {_fmt_float(getattr(obj, k))}" for k in keys]
     for i, (pose, offset, velocity) in enumerate(zip(s.initial_poses, s.offsets, s.initial_broadcast_velocities)):

@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from baselines.cli import main as train_main
 from benchmarks.cli import main as bench_main
 
@@ -81,3 +83,53 @@ def test_no_arguments_run_the_case3_comparison(monkeypatch):
 
     assert default_controllers("case3") == "nmpc,nmpc-seed,dlpc,dlpc-pretrained"
     assert default_controllers("case1.1") == "nmpc,nmpc-seed,dlpc"
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["compare", "--seed", "-1"], "--seed"),
+    (["run", "--seed", "-1"], "--seed"),
+    (["throughput", "--seed", "-3"], "--seed"),
+    (["throughput", "--seconds", "-1"], "--seconds"),
+    (["throughput", "--seconds", "nan"], "--seconds"),
+    (["compare", "--max-cycles", "0"], "--max-cycles"),
+    (["scale", "--steps", "0"], "--steps"),
+    (["scale", "--threads", "-2"], "--threads"),
+])
+def test_bad_options_are_refused_naming_the_option(argv, option, capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench_main(argv)
+    assert exc.value.code == 2
+    assert option in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--controller", "nmpc,dlpc"], "run takes one controller, got 2"),
+    (["compare", "--controllers", "ppo:"], "ppo: needs a path"),
+    (["compare", "--controllers", "ppo:/nonexistent/model"], "no PPO model at /nonexistent/model"),
+])
+def test_bad_controllers_are_refused_with_a_message(argv, message, capsys):
+    assert bench_main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_options_without_a_sub_command_go_to_compare(monkeypatch, tmp_path):
+    seen = {}
+
+    def fake_compare(args):
+        seen.update(vars(args))
+        return 0
+
+    monkeypatch.setattr("benchmarks.cli._compare", fake_compare)
+    assert bench_main(["--out", str(tmp_path), "--max-cycles", "3"]) == 0
+    assert seen["command"] == "compare" and seen["out"] == tmp_path and seen["max_cycles"] == 3
+    assert seen["scenario"] == "case3"
+
+
+def test_throughput_contention_measures_three_settings(tmp_path, capsys):
+    argv = ["throughput", "--robots", "3", "--seconds", "0.05", "--contention", "--quiet", "--out", str(tmp_path)]
+    assert bench_main(argv) == 0
+    records = json.loads((tmp_path / "throughput.json").read_text())
+    assert [(r["setting"], r["busy_core"], r["threads"]) for r in records] == \
+        [("1 thread", False, 1), ("default", False, 1), ("default, busy core", True, 1)]
+    assert "with a busy core" in capsys.readouterr().out

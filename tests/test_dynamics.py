@@ -273,3 +273,15 @@ def test_bound_step_matches_step_in_place_and_refuses_bad_buffers(native):
         integ.bind(state, np.zeros((4, 3)), state)
     with pytest.raises(ValueError, match="x must be"):
         integ.bind(state.astype(np.float32), inputs, state)
+
+
+def test_thread_defaults_are_one_unless_asked_and_never_exceed_the_cores(monkeypatch):
+    from formation_env.native import available_cores, default_threads, resolve_threads
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert default_threads() == 1 and resolve_threads(None) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "64,2")
+    assert default_threads() == min(64, available_cores())
+    monkeypatch.setenv("OMP_NUM_THREADS", "many")
+    assert default_threads() == 1
+    assert resolve_threads(10 ** 6) == available_cores() and resolve_threads(1) == 1

@@ -265,7 +265,15 @@ def test_truncation_at_max_cycles_for_all_robots():
     ({"robot_0": [0.0, 0.0], "robot_1": [np.inf, 0.0]}, "robot_1 contains NaN or inf"),
     ({"robot_0": [0.0, 0.0, 0.0], "robot_1": [0.0, 0.0]}, "robot_0 must have shape"),
     ({"robot_0": 1.0, "robot_1": [0.0, 0.0]}, "robot_0 must have shape"),
-    ({"robot_0": "fast", "robot_1": [0.0, 0.0]}, "robot_0 must be numeric"),
+    ({"robot_0": "fast", "robot_1": [0.0, 0.0]}, "robot_0 must be real numbers"),
+    ({"robot_0": np.array(["0.1", "0.2"]), "robot_1": [0.0, 0.0]}, "robot_0 must be real numbers"),
+    ({"robot_0": [0.0, 0.0], "robot_1": [b"1", b"2"]}, "robot_1 must be real numbers"),
+    ({"robot_0": np.array([0.1 + 1e-3j, 0.0]), "robot_1": [0.0, 0.0]}, "robot_0 must be real numbers"),
+    ({"robot_0": np.array([1, 2], dtype="datetime64[s]"), "robot_1": [0.0, 0.0]}, "robot_0 must be real"),
+    ({"robot_0": np.array([1, 2], dtype="timedelta64[s]"), "robot_1": [0.0, 0.0]}, "robot_0 must be real"),
+    ({"robot_0": [10 ** 400, 0], "robot_1": [0.0, 0.0]}, "robot_0 has a value beyond float range"),
+    ({"robot_0": np.zeros(2), "robot_1": np.array([True, False])}, "robot_1 must be real numbers.*bool"),
+    ({"robot_0": [0.0, 0.0], "robot_1": [None, 0.0]}, "robot_1 must be real numbers"),
     ({"robot_0": [0.0, 0.0], "robot_1": [0.0, 0.0], "robot_7": [0.0, 0.0]}, "unknown agent.*robot_7"),
     ({"robot_0": [0.0, 0.0]}, "missing action.*robot_1"),
     ([[0.0, 0.0], [0.0, 0.0]], "dict keyed by agent"),
@@ -273,8 +281,19 @@ def test_truncation_at_max_cycles_for_all_robots():
 def test_bad_actions_raise_clear_errors(bad, match):
     env = formation_env.parallel_env(scenario="case3")
     env.reset(seed=0)
+    before = env.plant_state.copy()
     with pytest.raises(ValueError, match=match):
         env.step(bad)
+    np.testing.assert_array_equal(env.plant_state, before)  # a rejected step changes nothing
+    assert env.step_count == 0
+
+
+@pytest.mark.parametrize("action", [[1, 0], (np.float32(0.1), 2), np.array([1, 0], dtype=np.int8), [10 ** 20, 0]])
+def test_real_actions_of_any_numeric_type_are_taken(action):
+    env = formation_env.parallel_env(scenario="case3")
+    env.reset(seed=0)
+    env.step({a: action for a in env.agents})
+    assert env.step_count == 1
 
 
 def test_bad_construction_arguments():
@@ -355,13 +374,16 @@ def test_unbounded_acceleration_ends_the_episode_cleanly():
     """No friction in the model: a constant uneven torque spins the robot up until it leaves the
     model's range; the episode then terminates with a flag instead of raising."""
     env = formation_env.parallel_env(scenario="case1.2", max_cycles=2000)
-    env.reset(seed=0)
+    _, first = env.reset(seed=0)
+    keys = {a: set(info) for a, info in first.items()}
+    assert not any(info["out_of_range"] for info in first.values())
     for k in range(2000):
         _, _, term, trunc, infos = env.step({a: np.array([0.25, 0.2]) for a in env.agents})
+        assert {a: set(info) for a, info in infos.items()} == keys  # the same keys at every step (TorchRL)
         if not env.agents:
             break
     assert all(term.values()) and not any(trunc.values()) and k < 1999
-    assert all(info.get("out_of_range") for info in infos.values())
+    assert all(info["out_of_range"] for info in infos.values())
     assert np.isfinite(env.plant_state).all()
 
 

@@ -126,8 +126,8 @@ def test_stochastic_policy_samples(run):
 def test_missing_model_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="PPO model file not found.*nope.zip"):
         PPOPolicy.load(tmp_path / "nope.zip")
-    with pytest.raises(ValueError, match="not a file"):
-        PPOPolicy.load(tmp_path)  # a directory is not a model file
+    with pytest.raises(FileNotFoundError, match="folder without best_model.zip or last_model.zip"):
+        PPOPolicy.load(tmp_path)  # a folder without a model
 
 
 @pytest.mark.parametrize("kind", ["garbage", "empty", "other-zip", "truncated"])
@@ -250,3 +250,11 @@ def test_trainer_choice(capsys):
     assert "choose a trainer" in capsys.readouterr().err
     assert train_main(["dlpc", "--anything"]) == 2
     assert "--scenario" in capsys.readouterr().err
+
+
+def test_a_training_folder_loads_its_best_model(run, tmp_path):
+    policy = PPOPolicy.load(run)  # the folder formation-train ppo --out wrote
+    best = PPOPolicy.load(run / "best_model.zip")
+    obs = {"robot_0": np.full(policy.obs_dim, 0.1, np.float32), "robot_1": np.zeros(policy.obs_dim, np.float32)}
+    for a, u in policy.act(obs).items():
+        np.testing.assert_array_equal(u, best.act(obs)[a])

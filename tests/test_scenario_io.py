@@ -222,7 +222,7 @@ def test_missing_file_is_an_os_error(tmp_path: Path) -> None:
     [
         (lambda t: t.replace('name = "mini"\n', ""), "name"),
         (lambda t: t[: t.index("[[robots]]")], "robots"),
-        (lambda t: t.replace("adjacency = [[0, 1], [1, 0]]\n", ""), "graph.adjacency"),
+        (lambda t: t.replace("adjacency = [[0, 1], [1, 0]]\n", ""), "graph.adjacency (or graph.edges)"),
         (lambda t: t.replace("leader_gains = [1, 0]\n", ""), "graph.leader_gains"),
         (lambda t: t.replace("start = [0.0, 1.0, 0.0]\n", ""), "robots[1].start"),
         (lambda t: t.replace("offset = [-1.0, 0.0]\n", ""), "robots[0].offset"),
@@ -323,10 +323,10 @@ def test_scenario_validation_errors_get_the_file_prefix(old: str, new: str, frag
 
 def test_sub_object_validation_errors_get_the_file_prefix(tmp_path: Path) -> None:
     path = _write(tmp_path, MINIMAL + "\n[robot]\nm_p = -1.0\n")
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: RobotParams\.m_p"):
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: robot\.m_p"):  # the file's key
         load_scenario(path)
     path = _write(tmp_path, MINIMAL + "\n[[obstacles]]\ncenter = [9.0, 9.0]\nradius = -1.0\n")
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: obstacle\.radius"):
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: obstacles\[0\]\.radius"):
         load_scenario(path)
 
 
@@ -390,3 +390,18 @@ def test_scenarios_are_plain_values() -> None:
     s = load_scenario(EXAMPLE)
     assert isinstance(s, Scenario)
     assert hash(s) == hash(load_scenario(EXAMPLE))
+
+
+def test_sparse_graphs_are_written_as_edges_and_read_back_equal():
+    from formation_env.generator import generate_scenario
+
+    ring = generate_scenario(300, graph="ring", seed=2, duration=1.0)
+    text = scenario_to_toml(ring)
+    assert "edges = [" in text and "adjacency" not in text
+    assert len(text) < 300 * 300  # the dense matrix alone would take 300² numbers
+    assert scenario_from_toml(text) == ring
+    dense = generate_scenario(5, graph="complete", seed=2, duration=1.0)
+    assert "adjacency = [" in scenario_to_toml(dense) and scenario_from_toml(scenario_to_toml(dense)) == dense
+    both = text.replace("leader_gains =", "adjacency = [[0.0]]\nleader_gains =", 1)
+    with pytest.raises(ValueError, match="graph.adjacency or graph.edges, not both"):
+        scenario_from_toml(both)

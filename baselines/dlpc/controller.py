@@ -59,13 +59,16 @@ class DLPCController:
         maths as the torch code, one native call per control step) where the options allow it
         (closed-form Jacobians, at most 8 neighbour slots) and a C compiler is found, else the torch
         learner; ``"torch"``: always the torch learner; ``"compiled"``: the compiled sweep or an error
+    threads : threads of the compiled sweep for teams of 256 robots or more, capped at the process's
+        cores; None: :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``, else 1). The
+        torch learner uses torch's own thread setting
     """
 
     def __init__(self, scenario: Scenario | str | Path, weights: None | str | Path | dict = None,
                  online: bool = True, plant: str | None = None, config: DLPCConfig | None = None,
                  max_neighbours: int | None = None, obstacle_slots: int = 2, nearby_slots: int = 4,
                  max_restarts: int = 3, backend: str = "auto", robot_barrier: bool = True,
-                 robot_margin: float = 0.05, robot_range: float = 0.5) -> None:
+                 robot_margin: float = 0.05, robot_range: float = 0.5, threads: int | None = None) -> None:
         self.scenario = sc = resolve_scenario(scenario)
         self._agents = tuple(sc.agents)  # (the scenario builds the list on every call)
         self.plant = plant or sc.plant
@@ -139,7 +142,10 @@ class DLPCController:
         self.riccati_gains = K
         if init is None and cfg.init == "riccati":
             init = riccati_weights(cfg, P, K, mask)
-        self.team = TeamLearner(cfg, nbr, mask, aw, self.b, tau, p.D, sc.leader.offset, umax, P, init, backend)
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be None or a positive integer, got {threads!r}")
+        self.team = TeamLearner(cfg, nbr, mask, aw, self.b, tau, p.D, sc.leader.offset, umax, P, init, backend,
+                                threads=threads)
         self._init = {k: v.clone() for k, v in self.team.initial.items()}
         self.reset()
 

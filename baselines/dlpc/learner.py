@@ -40,6 +40,7 @@ import torch
 from torch.func import jacrev, vmap
 
 from formation_env.dynamics import PARALLEL_MIN_BATCH
+from formation_env.native import resolve_threads
 
 from . import terms
 from .config import DLPCConfig
@@ -354,7 +355,8 @@ class TeamLearner:
 
     def __init__(self, cfg: DLPCConfig, nbr: np.ndarray, mask: np.ndarray, a: np.ndarray, b: np.ndarray,
                  tau: float, offset: float, leader_offset: float, umax: np.ndarray, P: np.ndarray,
-                 init: dict[str, torch.Tensor] | None = None, backend: str = "auto") -> None:
+                 init: dict[str, torch.Tensor] | None = None, backend: str = "auto", threads: int | None = None) -> None:
+        self.threads = threads
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         compilable = not cfg.autodiff and cfg.jacobians == "exact" and nbr.shape[1] <= MAX_COMPILED_SLOTS
@@ -583,7 +585,9 @@ class TeamLearner:
         return self._bound
 
     def _threads(self) -> int:
-        return torch.get_num_threads() if self.n >= PARALLEL_MIN_ROBOTS else 1
+        """Threads of the compiled sweep: :func:`formation_env.native.resolve_threads` of the asked
+        count for teams of :data:`PARALLEL_MIN_ROBOTS` or more, 1 below."""
+        return resolve_threads(self.threads) if self.n >= PARALLEL_MIN_ROBOTS else 1
 
     def _compiled_sweep(self, bound: BoundSweep, X0, L0, UL, d, delta, obstacles, omask):
         bound.load(X0, L0, UL, d, delta, obstacles, omask)
