@@ -15,9 +15,9 @@ from formation_env.generator import generate_scenario
 torch.set_num_threads(1)
 
 
-def _lockstep(sc, config, steps, plant=None):
+def _lockstep(sc, config, steps, plant=None, threads=None):
     """Run a torch and a compiled controller on the same observations (the torch one drives)."""
-    pols = {b: DLPCController(sc, config=config, plant=plant, backend=b) for b in ("torch", "compiled")}
+    pols = {b: DLPCController(sc, config=config, plant=plant, backend=b, threads=threads) for b in ("torch", "compiled")}
     assert pols["torch"].team.backend == "torch" and pols["compiled"].team.backend == "compiled"
     env = fe.parallel_env(scenario=sc, plant=plant)
     obs, _ = env.reset(seed=0)
@@ -102,17 +102,15 @@ def test_backend_choice_and_errors(monkeypatch):
         DLPCController("case3", backend="compiled").act(obs)
 
 
-def test_compiled_sweep_on_two_threads_matches_torch():
-    # from PARALLEL_MIN_ROBOTS robots on, the sweep's robot loops run on torch's thread count (OpenMP)
+def test_compiled_sweep_on_two_threads_matches_torch(monkeypatch):
+    # from PARALLEL_MIN_ROBOTS robots on, the sweep's robot loops run on the asked threads (OpenMP)
     from baselines.dlpc.learner import PARALLEL_MIN_ROBOTS
+    from formation_env.native import available_cores
 
     sc = generate_scenario(PARALLEL_MIN_ROBOTS + 44, graph="ring", obstacles=1, plant="kinematic", seed=1,
                            duration=20.0)
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        pols, worst = _lockstep(sc, DLPCConfig(), 4)
-        assert pols["compiled"].team._threads() == 2
-    finally:
-        torch.set_num_threads(before)
+    pols, worst = _lockstep(sc, DLPCConfig(), 4, threads=2)
+    assert pols["compiled"].team._threads() == min(2, available_cores())
     _assert_same(pols, worst)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert DLPCController(sc).team._threads() == 1  # one thread unless asked

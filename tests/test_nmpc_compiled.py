@@ -87,10 +87,13 @@ def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod(record_tracking_in
         assert (a.success, a.fallback) == (b.success, b.fallback)
         if a.rescued != b.rescued:
             # the object's step-size test stopped it just short of the tolerance (the generated loop
-            # has no such test and converged), or one of them stepped, through the braking manoeuvre's
-            # prediction, to where the model overflows: the IPOPT rescue then finds the same point
+            # has no such test and converged), one of them stepped, through the braking manoeuvre's
+            # prediction, to where the model overflows, or the two loops' second-order corrections
+            # (coded apart) took one of them to its iteration limit: the IPOPT rescue then finds the
+            # same point (checked below, to IPOPT's tolerance)
             status = b.status if b.rescued else a.status
-            assert "Search_Direction_Becomes_Too_Small" in status or "Non_Finite_Result" in status, status
+            assert any(s in status for s in ("Search_Direction_Becomes_Too_Small", "Non_Finite_Result",
+                                             "Not_Converged")), status
             stalled += 1
         # IPOPT's tolerance (1e-8) where one of them was rescued, else the same SQP to round-off
         np.testing.assert_allclose(a.torque, b.torque, rtol=0, atol=1e-7 if a.rescued != b.rescued else 1e-9)

@@ -1,0 +1,42 @@
+"""The env inside other RL libraries' own adapters: TorchRL's PettingZooWrapper (pinned in the dev extra)."""
+
+import warnings
+
+import pytest
+import torch
+
+import formation_env
+
+with warnings.catch_warnings():  # torchrl warns that its C++ extension does not load with this torch
+    warnings.simplefilter("ignore")
+    from torchrl.envs import PettingZooWrapper
+    from torchrl.envs.utils import check_env_specs
+
+
+def _spinning(td):
+    """A policy that holds an uneven torque on every robot: the robots spin up until they leave the
+    model's range and the episode terminates with ``out_of_range``."""
+    td.set(("robot", "action"), torch.tensor([0.25, 0.2]).expand(3, 2).clone())
+    return td
+
+
+@pytest.mark.parametrize("plant", ["dynamic", "kinematic"])
+def test_torchrl_wrapper_passes_its_spec_check_and_rolls_across_episode_ends(plant):
+    env = PettingZooWrapper(env=formation_env.parallel_env(scenario="case1.2", plant=plant, max_cycles=5))
+    assert env.group_map == {"robot": ["robot_0", "robot_1", "robot_2"]}
+    check_env_specs(env)
+    td = env.rollout(12, break_when_any_done=False)  # across two episode ends (auto-reset)
+    assert td.batch_size == torch.Size([12])
+    assert int(td["next", "truncated"].sum()) == 2
+    assert torch.isfinite(td["next", "robot", "observation"]).all()
+
+
+def test_torchrl_rollout_to_an_out_of_range_end():
+    env = PettingZooWrapper(env=formation_env.parallel_env(scenario="case1.2", max_cycles=2000))
+    td = env.rollout(2000, policy=_spinning, break_when_any_done=True)
+    assert td.batch_size[0] < 2000  # ended by the model's range, not by the step limit
+    assert bool(td["next", "terminated"][-1]) and not bool(td["next", "truncated"][-1])
+    assert bool(td["next", "robot", "info", "out_of_range"][-1].all())
+    assert not bool(td["next", "robot", "info", "out_of_range"][:-1].any())
+    after = env.rollout(3, policy=_spinning, break_when_any_done=False)  # the wrapper resets and goes on
+    assert after.batch_size == torch.Size([3])
