@@ -1,4 +1,5 @@
-"""The env inside other RL libraries' own adapters: TorchRL's PettingZooWrapper (pinned in the dev extra)."""
+"""The env inside other RL libraries' own adapters (pinned in the dev extra): TorchRL's PettingZooWrapper and
+RLlib's ParallelPettingZooEnv."""
 
 import warnings
 
@@ -40,3 +41,32 @@ def test_torchrl_rollout_to_an_out_of_range_end():
     assert not bool(td["next", "robot", "info", "out_of_range"][:-1].any())
     after = env.rollout(3, policy=_spinning, break_when_any_done=False)  # the wrapper resets and goes on
     assert after.batch_size == torch.Size([3])
+
+
+def test_rllib_runs_one_ppo_iteration_with_one_shared_policy():
+    import math
+
+    import ray
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+    from ray.tune.registry import register_env
+
+    def make(_config):
+        return ParallelPettingZooEnv(formation_env.parallel_env(scenario="case3", max_cycles=20))
+
+    register_env("formation_case3", make)
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    try:
+        config = (PPOConfig().environment("formation_case3").framework("torch")
+                  .env_runners(num_env_runners=0)  # sample in the driver: one process
+                  .training(train_batch_size=40, minibatch_size=20, num_epochs=1)
+                  .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent, *args, **kwargs: "shared"))
+        algo = config.build_algo()
+        result = algo.train()
+        algo.stop()
+    finally:
+        ray.shutdown()
+    assert result["training_iteration"] == 1
+    assert result["env_runners"]["num_env_steps_sampled_lifetime"] >= 40  # across episode ends (20 steps each)
+    losses = result["learners"]["shared"]
+    assert math.isfinite(losses["total_loss"]) and math.isfinite(losses["policy_loss"])
