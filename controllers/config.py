@@ -161,9 +161,10 @@ class FormationWeights:
         ``sweeps/tune-kinematic.toml`` and ``sweeps/tune-dynamic.toml`` for the corrected error
         prediction and the degree-normalised weights (``NMPCConfig.weight_scaling``): Q_e =
         diag(400, 80), S_e = 50I on ``kinematic`` (the recipe's Q_e ×4); Q_e = 20I on ``dynamic``
-        (the recipe's ×4). On the dynamic plant the family's best candidate (Q_e = 320I, S_e =
-        200I) is not the default: from the large initial offsets of cases 1.1 and 2.1 its virtual
-        followers outrun the torque-limited robots until the IO linearisation degenerates."""
+        (the recipe's ×4). Stiffer dynamic-plant candidates that the family ranks first (it starts
+        every robot near its slot) are not the default: from the large initial offsets of cases
+        1.1–2.2 their virtual followers outrun the torque-limited robots until the tracking problems
+        turn infeasible (docs/nmpc.md, "Weights that carry over")."""
         if plant == "kinematic":
             base = cls.case3()
             return replace(base, Q_e=(400.0, 80.0)) if profile == "corrected" else base
