@@ -14,6 +14,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from formation_env.native import passive_openmp_waits
+
 __all__ = ["main"]
 
 PROG = "formation-train"
@@ -112,6 +114,7 @@ def _dlpc(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``formation-train``; returns the exit status."""
+    passive_openmp_waits()  # before anything loads OpenMP (torch)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     parser = _parser()
     try:

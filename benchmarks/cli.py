@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from formation_env._io import atomic_write_json
+from formation_env.native import passive_openmp_waits
 
 __all__ = ["main"]
 
@@ -335,6 +336,7 @@ def _throughput(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``formation-bench``; returns the exit status."""
+    passive_openmp_waits()  # before anything loads OpenMP (torch)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):

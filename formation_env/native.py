@@ -16,7 +16,8 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["COMPILE_FLAGS", "compile_library", "available_cores", "default_threads", "resolve_threads"]
+__all__ = ["COMPILE_FLAGS", "compile_library", "available_cores", "default_threads", "resolve_threads",
+           "passive_openmp_waits"]
 
 COMPILE_FLAGS: tuple[tuple[str, ...], ...] = (("-O2", "-fopenmp"), ("-O2", "-Wno-unknown-pragmas"))
 """Tried in order: with OpenMP (multi-threaded batches), then without."""
@@ -28,6 +29,18 @@ def available_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+def passive_openmp_waits() -> None:
+    """Let OpenMP threads sleep at a barrier instead of spinning (``OMP_WAIT_POLICY=PASSIVE``) unless
+    the user set ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT``. Beside another job, a spinning team whose
+    partner has lost its core burns the remaining one waiting, and a threaded step becomes several
+    times slower than one thread; sleeping costs a little on an idle machine. OpenMP reads the setting
+    once, when its runtime loads (torch's, at ``import torch``), so only a program's entry point can
+    make it: the command-line tools call this first; a script that asks for threads sets the variable
+    itself (``formation-bench scale --contention`` measures the difference)."""
+    if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
 
 def default_threads() -> int:

@@ -285,3 +285,21 @@ def test_thread_defaults_are_one_unless_asked_and_never_exceed_the_cores(monkeyp
     monkeypatch.setenv("OMP_NUM_THREADS", "many")
     assert default_threads() == 1
     assert resolve_threads(10 ** 6) == available_cores() and resolve_threads(1) == 1
+
+
+def test_the_command_line_tools_ask_for_passive_openmp_waits_unless_the_user_chose(monkeypatch):
+    import os
+
+    from formation_env.native import passive_openmp_waits
+
+    for var in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT"):
+        monkeypatch.delenv(var, raising=False)
+    passive_openmp_waits()
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    passive_openmp_waits()
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+    monkeypatch.delenv("OMP_WAIT_POLICY")
+    monkeypatch.setenv("GOMP_SPINCOUNT", "1000")
+    passive_openmp_waits()
+    assert "OMP_WAIT_POLICY" not in os.environ
