@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import logging
+import math
 import os
 import time
 from collections import deque
@@ -103,7 +104,7 @@ def ray_session(workers: int | None = None, address: str | None = None) -> Itera
             if address:
                 ray.init(address=address, **opts)
             else:
-                ray.init(num_cpus=workers or _cores(), **opts)
+                ray.init(num_cpus=workers or _cores(), resources={SLOTS: 1.0}, **opts)
         except ConnectionError as exc:
             raise RuntimeError(f"cannot reach the Ray cluster at {address!r}: {exc}") from exc
         started = True
@@ -111,7 +112,8 @@ def ray_session(workers: int | None = None, address: str | None = None) -> Itera
     try:
         cpus = int(ray.cluster_resources().get("CPU", 1))
         board = ray.remote(num_cpus=0)(_start_board()).remote()
-        yield RaySession(min(workers, cpus) if workers else cpus, board)
+        slots = ray.cluster_resources().get(SLOTS, 0.0) >= 1.0
+        yield RaySession(min(workers, cpus) if workers else cpus, board, slots)
     finally:
         if board is not None:
             ray.kill(board)
@@ -140,10 +142,18 @@ def _start_board() -> type:
 
 @dataclass(frozen=True)
 class RaySession:
-    """A Ray session for sweeps: the number of workers to keep busy and the start board actor."""
+    """A Ray session for sweeps: the number of workers to keep busy, the start board actor, and
+    whether the instance has the :data:`SLOTS` resource (a local instance this module started)."""
 
     workers: int
     board: Any
+    slots: bool = False
+
+
+SLOTS = "sweep_slots"
+"""A custom resource of 1.0 on the local Ray instances started here: a run that asks for 1/k of it
+lets at most k runs execute at once while more wait queued (so fewer workers than CPUs still find
+their next run waiting, without a round trip to the driver)."""
 
 
 def _remote_execute(task: RunTask, board: Any) -> dict[str, Any]:
@@ -165,8 +175,9 @@ def run_tasks(tasks: list[RunTask], writer: ResultWriter, session: RaySession, *
     queued per worker, so a worker starts its next run without waiting for the driver); every row
     goes to ``writer``. Returns the counts of statuses and penetrations.
 
-    ``workers`` below the session's runs that many at a time, with nothing queued (a queued run
-    would start on a free CPU)."""
+    ``workers`` below the session's runs that many at a time: on a session with the :data:`SLOTS`
+    resource each run asks for 1/``workers`` of it and one more per worker waits queued; elsewhere
+    nothing is queued (a queued run would start on a free CPU)."""
     import ray
     from ray.exceptions import RayError, TaskCancelledError
     from tqdm.auto import tqdm
@@ -175,6 +186,9 @@ def run_tasks(tasks: list[RunTask], writer: ResultWriter, session: RaySession, *
     board = session.board
     if workers is None or workers >= session.workers:
         workers, in_flight = session.workers, 2 * session.workers
+    elif session.slots:  # at most `workers` at once (1/workers each, rounded down), the rest queued
+        remote = remote.options(resources={SLOTS: math.floor(1e4 / workers) / 1e4})
+        in_flight = 2 * workers
     else:
         in_flight = workers
     taking = board.take.remote()  # polled without blocking: the actor may still be starting
