@@ -22,6 +22,12 @@ def is_real_scalar(value: Any) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
+def _short(value: Any, limit: int = 200) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a rejected matrix may be large)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + f"… ({len(text)} characters)"
+
+
 def _has_bool(items: list | tuple) -> bool:
     """Whether a (nested) list holds a bool, or a boolean array, that numpy would silently make a number."""
     for v in items:
@@ -33,24 +39,25 @@ def _has_bool(items: list | tuple) -> bool:
 
 def real_array(value: Any, name: str, allow_bool: bool = False) -> np.ndarray:
     """``value`` as a float64 array, or ``ValueError`` naming ``name`` and what is wrong (see the module);
-    ``allow_bool``: accept a boolean array too (an adjacency matrix), as 0 and 1."""
+    ``allow_bool``: accept an all-boolean array or list too (an adjacency matrix), as 0 and 1."""
     if isinstance(value, (str, bytes)):
-        raise ValueError(f"{name} must be real numbers, got the string {value!r}")
-    if isinstance(value, (list, tuple)) and _has_bool(value):  # numpy would turn True into 1.0
-        raise ValueError(f"{name} must be real numbers, got a bool in {value!r}")
+        raise ValueError(f"{name} must be real numbers, got the string {_short(value)}")
+    if isinstance(value, (list, tuple)) and _has_bool(value) \
+            and not (allow_bool and np.asarray(value).dtype.kind == "b"):  # numpy would make True 1.0
+        raise ValueError(f"{name} must be real numbers, got a bool in {_short(value)}")
     try:
         arr = np.asarray(value)
     except (TypeError, ValueError, OverflowError) as exc:
-        raise ValueError(f"{name} must be real numbers, got {value!r} ({exc})") from None
+        raise ValueError(f"{name} must be real numbers, got {_short(value)} ({exc})") from None
     if arr.dtype.kind == "O":  # ragged, mixed, or Python integers beyond int64
         items = arr.ravel().tolist()
         if not all(is_real_scalar(v) for v in items):
-            raise ValueError(f"{name} must be real numbers of one shape, got {value!r}")
+            raise ValueError(f"{name} must be real numbers of one shape, got {_short(value)}")
         try:
             return np.array(arr.tolist(), dtype=np.float64)
         except OverflowError:
             digits = max(len(str(abs(v))) for v in items if isinstance(v, int))
             raise ValueError(f"{name} has a value beyond float range (an integer of {digits} digits)") from None
     if arr.dtype.kind not in REAL_KINDS and not (allow_bool and arr.dtype.kind == "b"):
-        raise ValueError(f"{name} must be real numbers (float or integer), got dtype {arr.dtype}: {value!r}")
+        raise ValueError(f"{name} must be real numbers (float or integer), got dtype {arr.dtype}: {_short(value)}")
     return arr.astype(np.float64)
