@@ -14,6 +14,7 @@ the virtual follower's position, velocity and filtered acceleration into wheel t
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import re
@@ -100,6 +101,7 @@ RECENT_MESSAGES = 8
 _DETAIL = re.compile(r" \(|: ")
 
 
+@functools.lru_cache(maxsize=512)  # called per layer and step; statuses repeat
 def status_category(status: str) -> str:
     """A solver status without its details (the numbers, the exception's text), so that the counts of
     ``statistics()`` have a bounded set of keys: the text up to the first `` (`` or ``: ``, digits
