@@ -22,7 +22,8 @@ from .dynamics import PLANTS
 from .leader import LeaderProfile, leader_trajectory
 from .scenario import Obstacle, Scenario
 
-__all__ = ["SHAPES", "GRAPHS", "LEADERS", "check_generator_args", "generate_scenario", "formation_offsets", "communication_graph"]
+__all__ = ["SHAPES", "GRAPHS", "LEADERS", "check_generator_args", "generate_scenario", "formation_offsets",
+           "communication_graph"]
 
 logger = logging.getLogger(__name__)
 
@@ -130,10 +131,17 @@ def communication_graph(n: int, graph: str = "ring",
 
 
 def _place_obstacles(k: int, path: np.ndarray, starts: np.ndarray, radius: float, safe: float,
-                     rng: np.random.Generator) -> list[Obstacle]:
+                     rng: np.random.Generator, offsets: np.ndarray, clear_by: float | None) -> list[Obstacle]:
     steps = len(path) - 1
-    lo = math.ceil(_PATH_WINDOW[0] * steps)
-    hi = max(lo, math.floor(_PATH_WINDOW[1] * steps))
+    if clear_by is None:
+        lo = math.ceil(_PATH_WINDOW[0] * steps)
+        hi = max(lo, math.floor(_PATH_WINDOW[1] * steps))
+        late = np.empty((0, 2))
+    else:
+        # Obstacles anywhere on the leader's path before `clear_by` that no robot's reference
+        # (leader position + Δ_i) comes near after it.
+        lo, hi = min(1, steps), max(min(1, steps), math.floor(clear_by * steps))
+        late = (path[hi + 1:, None, :2] + offsets[None]).reshape(-1, 2)
     centres: list[np.ndarray] = []
     budget = _ATTEMPTS_PER_OBSTACLE * k
     attempts = 0
@@ -141,8 +149,9 @@ def _place_obstacles(k: int, path: np.ndarray, starts: np.ndarray, radius: float
         if attempts >= budget:
             raise ValueError(
                 f"obstacles={k}: placed only {len(centres)} obstacle(s) on the leader's path clear of the "
-                f"robot starts and of each other after {budget} attempts; use fewer obstacles, a longer "
-                "duration, a faster leader or a smaller obstacle_radius"
+                f"robot starts and of each other{'' if clear_by is None else ', passed by every reference by clear_by'}"
+                f" after {budget} attempts; use fewer obstacles, a longer duration, a faster leader"
+                f"{'' if clear_by is None else ', a later clear_by'} or a smaller obstacle_radius"
             )
         attempts += 1
         x, y, theta = path[rng.integers(lo, hi + 1)]
@@ -151,6 +160,8 @@ def _place_obstacles(k: int, path: np.ndarray, starts: np.ndarray, radius: float
         if np.min(np.hypot(*(starts - c).T)) <= safe + _START_CLEARANCE:
             continue
         if any(math.hypot(*(c - other)) <= 2.0 * safe for other in centres):
+            continue
+        if len(late) and np.min(np.hypot(*(late - c).T)) <= safe + _START_CLEARANCE:
             continue
         centres.append(c)
     return [Obstacle(float(c[0]), float(c[1]), radius) for c in centres]
@@ -183,6 +194,10 @@ def check_generator_args(**kwargs: Any) -> dict[str, Any]:
         out[key] = _real(key, a[key], positive=True)
     for key in ("speed", "robot_radius", "start_noise"):
         out[key] = _real(key, a[key])
+    if a["clear_by"] is not None:
+        out["clear_by"] = _real("clear_by", a["clear_by"], positive=True)
+        if out["clear_by"] > 1.0:
+            raise ValueError(f"clear_by must be None or a fraction in (0, 1] of the episode, got {a['clear_by']!r}")
     if out["duration"] < out["dt"]:
         raise ValueError(f"duration ({out['duration']}) must be at least one step dt ({out['dt']})")
     # Two starts move by at most 2·√2·start_noise towards each other; keep their discs apart.
@@ -209,6 +224,7 @@ def generate_scenario(
     robot_radius: float = 0.05,
     obstacle_radius: float = 0.25,
     start_noise: float = 0.1,
+    clear_by: float | None = None,
     name: str | None = None,
 ) -> Scenario:
     """A random formation scenario, deterministic for a given ``seed``.
@@ -232,6 +248,10 @@ def generate_scenario(
     robot_radius, obstacle_radius : [m]
     start_noise : half-width of the uniform noise on each start coordinate [m]; when positive the
         start headings also get uniform noise of ±0.1 rad
+    clear_by : None, or a fraction in (0, 1] of the episode: the obstacles are then dropped anywhere on
+        the leader's path before it, and only where no robot's reference (leader position + Δ_i) comes
+        within 0.5 m of their safe discs after it, so the team has the rest of the episode to re-form
+        and the final error measures settling, not an avoidance under way
     name : scenario name (default: built from the arguments)
 
     Returns
@@ -248,7 +268,7 @@ def generate_scenario(
     args = check_generator_args(n=n, shape=shape, graph=graph, obstacles=obstacles, leader=leader, seed=seed,
                                 plant=plant, dt=dt, duration=duration, spacing=spacing, speed=speed,
                                 robot_radius=robot_radius, obstacle_radius=obstacle_radius,
-                                start_noise=start_noise)
+                                start_noise=start_noise, clear_by=clear_by)
     n, k, dt, duration, spacing, speed = (args[a] for a in ("n", "obstacles", "dt", "duration", "spacing", "speed"))
     robot_radius, obstacle_radius, start_noise = args["robot_radius"], args["obstacle_radius"], args["start_noise"]
     if name is None:
@@ -271,7 +291,8 @@ def generate_scenario(
         path, _ = leader_trajectory(profile, dt, steps)
         # keep clear of the robots' starts and of the leader's start
         starts = np.vstack([poses[:, :2], path[:1, :2]])
-        placed = _place_obstacles(k, path, starts, obstacle_radius, obstacle_radius + robot_radius, rng)
+        placed = _place_obstacles(k, path, starts, obstacle_radius, obstacle_radius + robot_radius, rng,
+                                  offsets, args["clear_by"])
 
     scenario = Scenario(
         name=name, initial_poses=poses, offsets=offsets, adjacency=adjacency, leader_gains=gains,

@@ -200,6 +200,27 @@ def test_obstacles_keep_the_start_margin_when_robots_are_near_the_path() -> None
         assert np.hypot(s.positions0[:, 0] - x, s.positions0[:, 1] - y).min() > d_safe + 0.5
 
 
+@pytest.mark.parametrize("shape, n, clear_by", [("circle", 15, 0.7), ("grid", 30, 0.7), ("line", 8, 0.5)])
+def test_clear_by_keeps_every_reference_clear_after_it(shape: str, n: int, clear_by: float) -> None:
+    for seed in range(5):
+        s = generate_scenario(n, shape=shape, obstacles=2, seed=seed, speed=0.5, duration=25.0, clear_by=clear_by)
+        path, _ = leader_trajectory(s.leader, s.dt, s.steps)
+        refs = path[:, None, :2] + np.asarray(s.offsets)[None]  # (T + 1, n, 2)
+        cut = math.floor(clear_by * s.steps)
+        for (x, y, r), d_safe in zip(s.obstacle_array, s.safe_radii):
+            d_path = np.hypot(path[:, 0] - x, path[:, 1] - y)
+            assert d_path.min() < 0.5 * r + 1e-9 and int(np.argmin(d_path)) <= cut + 5  # on the path, before the cut
+            d_ref = np.hypot(refs[cut + 1:, :, 0] - x, refs[cut + 1:, :, 1] - y)
+            assert d_ref.min() > d_safe + 0.5
+            assert np.hypot(*(s.positions0 - [x, y]).T).min() > d_safe + 0.5
+
+
+def test_clear_by_that_cannot_be_met_raises() -> None:
+    # a 30-robot circle is 9.6 m across: its last reference passes an obstacle long after the leader
+    with pytest.raises(ValueError, match="passed by every reference by clear_by.*a later clear_by"):
+        generate_scenario(30, shape="circle", obstacles=1, speed=0.5, duration=20.0, clear_by=0.5)
+
+
 def test_impossible_obstacles_raise() -> None:
     with pytest.raises(ValueError, match=r"obstacles=40: placed only \d+ obstacle"):
         generate_scenario(3, obstacles=40, duration=20.0)
@@ -230,6 +251,9 @@ def test_generated_scenarios_round_trip_through_toml() -> None:
         (dict(n=3, obstacle_radius=0.0), r"obstacle_radius must be positive"),
         (dict(n=3, start_noise=-0.1), r"start_noise must be non-negative"),
         (dict(n=3, start_noise=0.4), r"start_noise must be below"),
+        (dict(n=3, clear_by=0.0), r"clear_by must be positive"),
+        (dict(n=3, clear_by=1.5), r"clear_by must be None or a fraction in \(0, 1\]"),
+        (dict(n=3, clear_by="late"), r"clear_by must be a finite number"),
     ],
 )
 def test_bad_arguments(kwargs: dict, pattern: str) -> None:

@@ -253,3 +253,16 @@ def test_cli_sweep_run_and_report(ray_local, tmp_path, capsys):
     assert "Sweep `cli`" in (out / "report.md").read_text()
     assert bench_main(["sweep", "report", str(tmp_path / "nothing")]) == 2
     assert bench_main(["sweep", "--spec", str(tmp_path / "missing.toml")]) == 2
+
+
+def test_grid_keys_are_the_generator_arguments() -> None:
+    import inspect
+
+    from benchmarks.sweep.spec import GRID_KEYS
+    from formation_env.generator import generate_scenario
+
+    assert set(GRID_KEYS) == set(inspect.signature(generate_scenario).parameters) - {"name"}
+    spec = spec_from_toml('name = "g"\n[[grid]]\nn = 4\nobstacles = 1\nclear_by = 0.6\nduration = 20.0\n'
+                          '[[controllers]]\nname = "nmpc"\n')
+    (src,) = spec.scenarios()
+    assert src.params_dict["clear_by"] == 0.6 and len(src.scenario.obstacles) == 1

@@ -29,7 +29,7 @@ __all__ = ["GRID_KEYS", "ControllerEntry", "ScenarioSource", "RunTask", "SweepSp
            "digest"]
 
 GRID_KEYS: tuple[str, ...] = ("n", "shape", "graph", "obstacles", "leader", "plant", "speed", "duration", "seed",
-                              "dt", "spacing", "robot_radius", "obstacle_radius", "start_noise")
+                              "dt", "spacing", "robot_radius", "obstacle_radius", "start_noise", "clear_by")
 """Keys of a ``[[grid]]`` table: the keyword arguments of :func:`formation_env.generator.generate_scenario`."""
 _TOP_KEYS = ("name", "description", "seeds", "time_limit", "max_cycles", "env", "grid", "cases", "files",
              "controllers", "report")
