@@ -1,4 +1,6 @@
-# Set-up and entry points. `make bench` and `make test` create the virtual environment on first use.
+# Set-up and entry points. `make bench`, `make test`, `make test-fast` and `make lint` create the virtual
+# environment on first use. `make test` (what CI runs) lints, then runs every test; `make test-fast` leaves
+# out the tests marked `slow`.
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -8,7 +10,7 @@ PYTEST_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: bench test venv clean
+.PHONY: bench test test-fast lint venv clean
 
 venv: $(STAMP)
 
@@ -22,8 +24,14 @@ $(STAMP): pyproject.toml
 bench: $(STAMP)
 	$(BIN)/formation-bench compare --scenario case3 $(BENCH_ARGS)
 
-test: $(STAMP)
+lint: $(STAMP)
+	$(BIN)/ruff check --extend-exclude "$(VENV)" .
+
+test: lint
 	MPLBACKEND=Agg $(BIN)/python -m pytest $(PYTEST_ARGS)
 
+test-fast: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -51,7 +51,7 @@ logger = logging.getLogger(__name__)
 # ----------------------------------------------------------------------------------- configuration
 @dataclass(frozen=True)
 class PPOConfig:
-    """Everything that defines a PPO training run; the defaults are the shipped recipe.
+    """Everything that defines a PPO training run; the defaults are the shipped training setup.
 
     Attributes
     ----------

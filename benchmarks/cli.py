@@ -3,7 +3,8 @@
 Sub-commands: ``compare`` (controllers side by side on one scenario), ``run`` (one closed-loop run),
 ``reproduce`` (the dissertation's tables with the consensus NMPC), ``scale`` (a controller's time per
 robot and memory at growing team sizes), ``throughput`` (environment speed) and ``sweep`` (scenario
-families on Ray: ``sweep --spec FILE``, ``sweep report DIR``, ``sweep bench``). With no sub-command
+families on Ray: ``sweep --spec FILE``, ``sweep report DIR``, ``sweep bench``) and ``docs`` (the measured
+figures of README.md and docs/*.md, regenerated from the benchmarks' JSON). With no sub-command
 (options alone included) it runs ``compare``, by default on case3 (NMPC against DLPC, Table 8 beside ours).
 """
 
@@ -70,8 +71,10 @@ def _parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("reproduce", help="Tables 4, 6 and 8 with the consensus NMPC")
     rp.add_argument("--profile", choices=("seed", "corrected"), default="seed")
-    rp.add_argument("--solver", choices=("ipopt", "fast"), default=None,
-                    help="default: ipopt for seed, fast for corrected")
+    from formation_env._deprecation import renamed_choice  # --solver fast: the former name of sqp
+    rp.add_argument("--solver", choices=("ipopt", "sqp"), default=None,
+                    type=renamed_choice("--solver", {"fast": "sqp"}, logging.getLogger(__name__)),
+                    help="default: ipopt for seed, sqp for corrected (fast: the former name of sqp)")
     rp.add_argument("--prediction", choices=("rk4", "cvodes"), default=None,
                     help="tracking NLP's one-step plant prediction (default: cvodes for seed, rk4 for corrected)")
     rp.add_argument("--cases", default="1.1,1.2,2.1,2.2,3", help="comma-separated (default: all five)")
@@ -133,7 +136,34 @@ def _parser() -> argparse.ArgumentParser:
                      help="timed passes of each configuration, the best reported (default 3)")
     swb.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     swb.add_argument("--quiet", action="store_true", help="no progress bars")
+    dc = sub.add_parser("docs", help="regenerate the measured figures of README.md and docs/*.md from the "
+                                     "benchmarks' JSON (docs/data), or check them")
+    dc_mode = dc.add_mutually_exclusive_group()
+    dc_mode.add_argument("--from", dest="source", type=Path, default=None, metavar="DIR",
+                         help="read the benchmark outputs under DIR (e.g. out), copy them to docs/data, then rewrite")
+    dc_mode.add_argument("--check", action="store_true",
+                         help="write nothing; exit 1 naming every block that differs from what docs/data gives")
+    dc.add_argument("--root", type=Path, default=None, help="the checkout (default: the one this package runs from)")
     return parser
+
+
+def _docs(args: argparse.Namespace) -> int:
+    from .docs import ROOT, check_docs, update_docs
+
+    root = args.root or ROOT
+    if args.check:
+        problems = check_docs(root)
+        for line in problems:
+            print(f"formation-bench docs: {line}", file=sys.stderr)
+        if not problems:
+            print("docs: every generated block matches docs/data")
+        return 1 if problems else 0
+    written = update_docs(root, out=args.source)
+    for path in written:
+        print(f"wrote {path}")
+    if not written:
+        print("docs: every generated block is up to date")
+    return 0
 
 
 def _positive_float(text: str) -> float:
@@ -347,7 +377,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "scale":
             return _scale(args)
-        handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run, "sweep": _sweep}
+        handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run, "sweep": _sweep, "docs": _docs}
         return handlers.get(args.command, _throughput)(args)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"formation-bench: error: {exc}", file=sys.stderr)

@@ -182,7 +182,8 @@ def table_lines(doc: dict[str, Any]) -> list[str]:
     rows = []
     published = doc.get("published", {})
     for name, rec in doc["controllers"].items():
-        rows.append([name] + [f"{rec['iae'][a]['x']:.4f}" for a in agents] + [f"{rec['iae'][a]['y']:.4f}" for a in agents]
+        rows.append([name] + [f"{rec['iae'][a]['x']:.4f}" for a in agents]
+                    + [f"{rec['iae'][a]['y']:.4f}" for a in agents]
                     + [f"{rec['mean_consensus_error']:.4f}", f"{rec['compute_us_per_robot_step']['median']:.0f}",
                        f"{rec['compute_us_per_robot_step']['p95']:.0f}",
                        f"{rec['min_obstacle_distance']:.4f} (d_safe {rec['d_safe']})",

@@ -1,6 +1,6 @@
 """Controllers by name, with option overrides: the one factory behind ``compare``, ``run`` and ``sweep``.
 
-Names: ``nmpc`` (corrected profile, fast solver), ``nmpc-seed`` (seed profile, IPOPT),
+Names: ``nmpc`` (corrected profile, SQP solver), ``nmpc-seed`` (seed profile, IPOPT),
 ``nmpc-noconsensus`` (``nmpc`` on the scenario without a graph: A = 0 and every b_i = 1, for the env
 and the controller alike, the tables' metric graph kept), ``dlpc`` (Riccati initial weights, learning
 online), ``dlpc-pretrained`` (learning online from the shipped case-3 weights), ``dlpc-frozen`` (the
@@ -9,7 +9,8 @@ PPO model) and ``py:MODULE:ATTR`` (any factory ``f(scenario, plant, env, **optio
 
 Options override a controller's defaults: for the NMPCs the keyword arguments of
 :class:`~controllers.ConsensusNMPC` (fields of :class:`~controllers.config.NMPCConfig`, ``profile``,
-``solver``; ``formation`` / ``tracking`` as tables of weight fields); for the DLPCs ``weights``,
+``solver``, whose former value ``"fast"`` is read as ``"sqp"`` with a ``DeprecationWarning``;
+``formation`` / ``tracking`` as tables of weight fields); for the DLPCs ``weights``,
 ``online``, ``backend``, ``max_restarts`` and any :class:`~baselines.dlpc.config.DLPCConfig` field; for
 PPO ``deterministic``. Unknown options raise ``ValueError`` naming them.
 """
@@ -28,8 +29,8 @@ import scipy.sparse as sp
 
 from formation_env import FormationEnv, Scenario
 
-__all__ = ["CONTROLLERS", "PREFIXES", "check_controller", "controller_kind", "env_scenario", "make_controller", "no_consensus",
-           "solver_counters"]
+__all__ = ["CONTROLLERS", "PREFIXES", "check_controller", "controller_kind", "env_scenario", "make_controller",
+           "no_consensus", "solver_counters"]
 
 CONTROLLERS: tuple[str, ...] = ("nmpc", "nmpc-seed", "nmpc-noconsensus", "dlpc", "dlpc-pretrained", "dlpc-frozen")
 """Registered controller names (see the module docstring)."""
@@ -37,7 +38,7 @@ PREFIXES: tuple[str, ...] = ("dlpc:", "ppo:", "py:")
 """Name prefixes that take a path (``dlpc:``, ``ppo:``) or an import path (``py:``)."""
 
 _NMPC: Mapping[str, tuple[str, str]] = MappingProxyType({
-    "nmpc": ("corrected", "fast"), "nmpc-seed": ("seed", "ipopt"), "nmpc-noconsensus": ("corrected", "fast")})
+    "nmpc": ("corrected", "sqp"), "nmpc-seed": ("seed", "ipopt"), "nmpc-noconsensus": ("corrected", "sqp")})
 _DLPC_KWARGS = ("weights", "online", "backend", "max_restarts", "robot_barrier", "robot_margin", "robot_range")
 _PPO_KWARGS = ("deterministic",)
 
@@ -57,7 +58,8 @@ def controller_kind(name: str) -> str:
     for prefix in ("ppo:", "py:"):
         if name.startswith(prefix):
             if len(name) == len(prefix):
-                raise ValueError(f"controller {name!r}: {prefix[:-1]}: needs a {'path' if prefix == 'ppo:' else 'MODULE:ATTR'}")
+                what = "path" if prefix == "ppo:" else "MODULE:ATTR"
+                raise ValueError(f"controller {name!r}: {prefix[:-1]}: needs a {what}")
             return prefix[:-1]
     raise ValueError(f"unknown controller {name!r}; choose from {_known_names()}")
 
@@ -75,9 +77,12 @@ def env_scenario(name: str, scenario: Scenario) -> Scenario:
 
 
 def _split_nmpc(name: str, options: Mapping[str, Any]) -> tuple[str, str, dict[str, Any]]:
+    """``(profile, solver, other options)``; a former solver name is replaced by its new one (warned)."""
+    from controllers.config import resolve_solver
+
     profile, solver = _NMPC[name]
     rest = dict(options)
-    return rest.pop("profile", profile), rest.pop("solver", solver), rest
+    return rest.pop("profile", profile), resolve_solver(rest.pop("solver", solver), stacklevel=3), rest
 
 
 def _split_dlpc(options: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -155,7 +160,7 @@ def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv
         policy = ConsensusNMPC(env_scenario(name, scenario), profile=profile, solver=solver, plant=plant, **rest)
         return policy, {"profile": profile, "solver": solver, "consensus": name != "nmpc-noconsensus", **rest}
     if kind == "dlpc":
-        from baselines.dlpc import PRETRAINED_CASE3, DLPCConfig, DLPCController
+        from baselines.dlpc import PRETRAINED_CASE3, DLPCController
 
         kwargs, cfg = _split_dlpc(options)
         if name.startswith("dlpc:"):
@@ -191,7 +196,7 @@ def solver_counters(policy: Any) -> dict[str, int]:
     """``solves``, ``failures``, ``rescues`` and ``fallbacks`` of an episode, from the policy's
     ``statistics()`` (zeros for a policy without one).
 
-    NMPC: layer solves (formation, and tracking on the dynamic plant), failed solves, fast solves
+    NMPC: layer solves (formation, and tracking on the dynamic plant), failed solves, SQP solves
     rescued by IPOPT, fallback actions used. DLPC: robot-steps, sweep failures (retries and
     re-initialisations), re-initialisations as fallbacks.
     """

@@ -1,7 +1,7 @@
 """Reproduction of the dissertation's Tables 4, 6 and 8 with the consensus NMPC.
 
 Each case study runs closed loop in the environment with :class:`controllers.ConsensusNMPC`; the
-tables' IAE (recipe §5) is printed beside the published values, with the closest obstacle
+tables' IAE (fidelity §5) is printed beside the published values, with the closest obstacle
 approach, solver failures and the control time per robot per step.
 """
 
@@ -15,6 +15,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from controllers.config import SOLVER_ALIASES, resolve_solver
 from formation_env import make_scenario, parallel_env
 from formation_env.plots import plot_errors, plot_trajectories
 from formation_env.rollout import episode_metrics, run_episode, table_errors
@@ -46,7 +47,9 @@ class ReproduceConfig:
     Attributes
     ----------
     profile : ``"seed"`` (bug-compatible with the published code) or ``"corrected"``
-    solver : ``"ipopt"`` or ``"fast"``; None: IPOPT for ``seed``, the fast SQP for ``corrected``
+    solver : ``"ipopt"`` or ``"sqp"``; None: IPOPT for ``seed``, SQP for ``corrected``. The former
+        name ``"fast"`` is read as ``"sqp"`` (``DeprecationWarning``), and documents that name
+        ``"sqp"``
     cases : case numbers to run (subset of :data:`CASES`)
     figures : write the PNG figures per case
     prediction : the tracking NLP's one-step plant prediction (``"cvodes"`` or ``"rk4"``, see
@@ -65,12 +68,13 @@ class ReproduceConfig:
     def __post_init__(self) -> None:
         if self.profile not in ("seed", "corrected"):
             raise ValueError(f"profile must be 'seed' or 'corrected', got {self.profile!r}")
-        if self.solver not in (None, "ipopt", "fast"):
-            raise ValueError(f"solver must be 'ipopt' or 'fast', got {self.solver!r}")
+        object.__setattr__(self, "solver", resolve_solver(self.solver, stacklevel=3))
+        if self.solver not in (None, "ipopt", "sqp"):
+            raise ValueError(f"solver must be 'ipopt' or 'sqp', got {self.solver!r}")
         unknown = [c for c in self.cases if c not in CASES]
         if unknown or not self.cases:
             raise ValueError(f"unknown case(s) {unknown or list(self.cases)}; choose from {', '.join(CASES)}")
-        default = "ipopt" if self.profile == "seed" else "fast"
+        default = "ipopt" if self.profile == "seed" else "sqp"
         object.__setattr__(self, "solver_resolved", self.solver or default)
         if self.prediction not in (None, "rk4", "cvodes"):
             raise ValueError(f"prediction must be 'rk4' or 'cvodes', got {self.prediction!r}")
@@ -134,19 +138,20 @@ def timing_comparison(cases: Sequence[str], out: Path, progress: bool = True,
 
     Returns ``{"configs": [{"profile", "solver", "prediction", "cases": {case: {"median", "p95"}}}, ...],
     "seed_ipopt_rk4": {..., "same_run": [cases]}, "speedup": {case: median(seed+ipopt, CVODES) /
-    median(corrected+fast)}, "speedup_vs_rk4": {case: median(seed+ipopt, RK4) / median(corrected+fast)},
-    "tracking_layer": {case: bool}}`` (times in ms).
+    median(corrected+sqp)}, "speedup_vs_rk4": {case: median(seed+ipopt, RK4) / median(corrected+sqp)},
+    "tracking_layer": {case: bool}}`` (times in ms). A ``done`` document written with the former
+    solver name ``"fast"`` is read as ``"sqp"``.
     """
     def run(profile: str, solver: str, prediction: str | None = None,
             only: Sequence[str] = tuple(cases)) -> dict[str, Any]:
         cfg = ReproduceConfig(profile=profile, solver=solver, cases=tuple(only), figures=False, prediction=prediction)
-        if done is not None and (done["profile"], done["solver"], done.get("prediction")) == (
+        if done is not None and (done["profile"], _solver_name(done["solver"]), done.get("prediction")) == (
                 profile, solver, cfg.prediction_resolved) and set(only) <= set(done["cases"]):
             return {c: done["cases"][c] for c in only}
         return reproduce(cfg, out, progress)["cases"]
 
     configs, tracking = [], {}
-    for profile, solver in (("seed", "ipopt"), ("seed", "fast"), ("corrected", "ipopt"), ("corrected", "fast")):
+    for profile, solver in (("seed", "ipopt"), ("seed", "sqp"), ("corrected", "ipopt"), ("corrected", "sqp")):
         recs = run(profile, solver)
         tracking.update({c: bool(r.get("tracking_layer", True)) for c, r in recs.items()})
         configs.append({"profile": profile, "solver": solver,
@@ -155,12 +160,12 @@ def timing_comparison(cases: Sequence[str], out: Path, progress: bool = True,
     dynamic = [c for c in cases if tracking[c]]
     rk4 = run("seed", "ipopt", "rk4", dynamic) if dynamic else {}
     base_rk4 = {c: (rk4[c]["solve_ms"] if c in rk4 else configs[0]["cases"][c]) for c in cases}
-    base, fast = configs[0]["cases"], configs[3]["cases"]
+    base, sqp = configs[0]["cases"], configs[3]["cases"]
     return {"configs": configs,
             "seed_ipopt_rk4": {"profile": "seed", "solver": "ipopt", "prediction": "rk4", "cases": base_rk4,
                                "same_run": [c for c in cases if not tracking[c]]},
-            "speedup": {c: base[c]["median"] / fast[c]["median"] for c in cases},
-            "speedup_vs_rk4": {c: base_rk4[c]["median"] / fast[c]["median"] for c in cases},
+            "speedup": {c: base[c]["median"] / sqp[c]["median"] for c in cases},
+            "speedup_vs_rk4": {c: base_rk4[c]["median"] / sqp[c]["median"] for c in cases},
             "tracking_layer": tracking}
 
 
@@ -175,10 +180,10 @@ def format_timing(doc: dict[str, Any]) -> list[str]:
     for cfg in rows:
         cells = " ".join(f"{cfg['cases'][c]['median']:>7.2f} / {cfg['cases'][c]['p95']:<5.2f}" for c in cases)
         lines.append(f"  {cfg['profile']:<10} {cfg['solver']:<6} {cfg.get('prediction', ''):<8} {cells}")
-    lines.append("  speed-up corrected+fast vs seed+ipopt (CVODES inside the tracking NLP, as published): " +
+    lines.append("  speed-up corrected+sqp vs seed+ipopt (CVODES inside the tracking NLP, as published): " +
                  ", ".join(f"case {c} {r:.1f}×" for c, r in doc["speedup"].items()))
     if "speedup_vs_rk4" in doc:
-        lines.append("  speed-up corrected+fast vs seed+ipopt with prediction=rk4 (cheaper baseline): " +
+        lines.append("  speed-up corrected+sqp vs seed+ipopt with prediction=rk4 (cheaper baseline): " +
                      ", ".join(f"case {c} {r:.1f}×" for c, r in doc["speedup_vs_rk4"].items()))
     plain = [c for c, t in doc.get("tracking_layer", {}).items() if not t]
     if plain:
@@ -206,6 +211,12 @@ def format_report(doc: dict[str, Any]) -> list[str]:
                 ok = "   yes" if abs(iae["x"] - px) <= tol and abs(iae["y"] - py) <= tol else "   NO"
             lines.append(f"  {agent:<8} {iae['x']:>8.4f} {px:>6.3f} {iae['y']:>8.4f} {py:>6.3f}{ok}")
     return lines
+
+
+def _solver_name(name: str) -> str:
+    """A solver name read from a document: a former name (``"fast"``) as its new one, silently (old
+    documents stay readable; new ones are written with the new names)."""
+    return SOLVER_ALIASES.get(name, name)
 
 
 def parse_cases(text: str) -> Sequence[str]:

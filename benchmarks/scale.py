@@ -22,8 +22,8 @@ from .contention import SETTINGS, busy_core
 __all__ = ["ScaleConfig", "measure_scale", "plot_scale", "CONTROLLERS"]
 
 CONTROLLERS = ("dlpc", "nmpc")
-"""``dlpc``: DLPC with its defaults (Riccati initial weights, learning online); ``nmpc``: consensus NMPC, corrected profile,
-fast solver (every robot builds its solvers once, before the timed steps)."""
+"""``dlpc``: DLPC with its defaults (Riccati initial weights, learning online); ``nmpc``: consensus NMPC,
+corrected profile, SQP solver (every robot builds its solvers once, before the timed steps)."""
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,9 @@ def _one_size(n: int, cfg: ScaleConfig) -> dict:
     else:
         from controllers import ConsensusNMPC
 
-        policy = ConsensusNMPC(sc, profile="corrected", solver="fast")
+        policy = ConsensusNMPC(sc, profile="corrected", solver="sqp")
+    own = env.layout.own
+    error_cols = slice(own.stop - 2, own.stop)  # the own block ends with the consensus error e_i (2) [m]
     obs, _ = env.reset(seed=cfg.seed)
     times, errors = [], []
     for k in range(cfg.warmup + cfg.steps):
@@ -95,7 +97,7 @@ def _one_size(n: int, cfg: ScaleConfig) -> dict:
         dt = time.perf_counter() - t0
         if k >= cfg.warmup:
             times.append(dt)
-            errors.append(float(np.mean(np.linalg.norm(np.stack(list(obs.values()))[:, 8:10], axis=1))))
+            errors.append(float(np.mean(np.linalg.norm(np.stack(list(obs.values()))[:, error_cols], axis=1))))
         obs, *_ = env.step(actions)
     env.close()
     per = np.array(times) / n * 1e6

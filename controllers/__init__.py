@@ -1,6 +1,6 @@
 """Consensus NMPC with IO linearisation and DTCBFs for nonholonomic WMR formations.
 
-``ConsensusNMPC(scenario, profile="corrected", solver="fast")`` is a policy for
+``ConsensusNMPC(scenario, profile="corrected", solver="sqp")`` is a policy for
 :mod:`formation_env` (``act(observations) -> actions``). Layers: :mod:`controllers.channel`
 (messages between robots), :mod:`controllers.formation` (formation NLP, Eq. 38–49),
 :mod:`controllers.virtual` (virtual unicycles), :mod:`controllers.tracking` (IO linearisation and the

@@ -11,6 +11,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from formation_env._deprecation import renamed_keywords
+
 __all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "pair_slots",
            "slot_condition", "set_nearby", "sinc", "PAIR_SLOT", "EMPTY_SLOT", "BRAKING_DECELERATION"]
 
@@ -44,24 +46,25 @@ def sinc(x: Any) -> Any:
     return ca.if_else(x * x < 1e-6, 1.0 - x * x / 6.0 + x ** 4 / 120.0, ca.sin(x) / x)
 
 
-def arc_positions(position: Any, theta: Any, velocity: Any, offset: float, dt: float, substeps: int) -> list[Any]:
+@renamed_keywords(offset="lookahead")
+def arc_positions(position: Any, theta: Any, velocity: Any, lookahead: float, dt: float, substeps: int) -> list[Any]:
     """Exact positions of point C of an offset-point unicycle (Eq. 28) at s·dt/substeps, s = 1 … substeps,
     when it is driven over dt with the commands that give point C the world velocity ``velocity`` at
-    heading ``theta``: ``v = cos θ ẋ + sin θ ẏ``, ``ω = (−sin θ ẋ + cos θ ẏ)/offset``, held.
+    heading ``theta``: ``v = cos θ ẋ + sin θ ẏ``, ``ω = (−sin θ ẋ + cos θ ẏ)/lookahead``, held.
 
-    The axle centre moves on a circular arc; point C is ``offset`` ahead of it.
+    The axle centre moves on a circular arc; point C is ``lookahead`` ahead of it.
     """
     c, s = ca.cos(theta), ca.sin(theta)
     v = c * velocity[0] + s * velocity[1]
-    w = (-s * velocity[0] + c * velocity[1]) / offset
-    axle = position - offset * ca.vertcat(c, s)
+    w = (-s * velocity[0] + c * velocity[1]) / lookahead
+    axle = position - lookahead * ca.vertcat(c, s)
     out = []
     for k in range(1, substeps + 1):
         t = k * dt / substeps
         half = 0.5 * w * t
         chord = v * t * sinc(half)  # ∫ v (cos, sin)(θ + ω τ) dτ over [0, t], as a chord
         out.append(axle + chord * ca.vertcat(ca.cos(theta + half), ca.sin(theta + half))
-                   + offset * ca.vertcat(ca.cos(theta + 2.0 * half), ca.sin(theta + 2.0 * half)))
+                   + lookahead * ca.vertcat(ca.cos(theta + 2.0 * half), ca.sin(theta + 2.0 * half)))
     return out
 
 

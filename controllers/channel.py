@@ -1,6 +1,6 @@
 """The communication channel between robot controllers: the only way robot data crosses robots.
 
-Each control step is synchronous (recipe §4 step 1, a Jacobi update): every robot posts one
+Each control step is synchronous (fidelity §4 step 1, a Jacobi update): every robot posts one
 :class:`Message` (its current position and offset, and the virtual velocity it computed at the
 previous step), then :meth:`MessageChannel.exchange` freezes the posted messages into one snapshot,
 and each robot reads from it only the messages of its in-neighbours in A (``a_ij > 0``: i receives j).

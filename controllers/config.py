@@ -1,7 +1,7 @@
 """Configuration of the consensus NMPC: profiles, solver back-ends, weights (frozen dataclasses).
 
 Derived matrices (the CLF terminal weights ``P_e`` and ``P_c`` from the CARE) are computed on
-access, never stored. Defaults are the recipe's (``shared/docs/seed-recipe.md`` §2–4):
+access, never stored. Defaults are the published code's (``docs/fidelity.md`` §2–4):
 :meth:`FormationWeights.for_scenario` picks the case-1/2 weights on the ``dynamic`` plant and the
 case-3 weights on the ``kinematic`` plant.
 """
@@ -17,9 +17,13 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from formation_env._deprecation import warn_renamed
+
 __all__ = [
     "PROFILES",
     "SOLVERS",
+    "SOLVER_ALIASES",
+    "resolve_solver",
     "CBF_MODES",
     "PREDICTIONS",
     "WEIGHT_SCALINGS",
@@ -37,7 +41,10 @@ __all__ = [
 ]
 
 PROFILES: tuple[str, ...] = ("seed", "corrected")
-SOLVERS: tuple[str, ...] = ("ipopt", "fast")
+SOLVERS: tuple[str, ...] = ("ipopt", "sqp")
+"""Numerical back-ends of the NLPs: IPOPT (interior point) or CasADi's ``sqpmethod`` (SQP with ``qrqp``)."""
+SOLVER_ALIASES: Mapping[str, str] = MappingProxyType({"fast": "sqp"})
+"""Former solver names and their new names: accepted everywhere a solver is named, with a ``DeprecationWarning``."""
 CBF_MODES: tuple[str, ...] = ("first", "horizon")
 PREDICTIONS: tuple[str, ...] = ("rk4", "cvodes")
 """One-step plant predictions of the tracking NLP's DTCBF: fixed-step RK4 or a CVODES ODE solve."""
@@ -46,8 +53,11 @@ CVODES_OPTIONS: Mapping[str, Any] = MappingProxyType({"abstol": 1e-10, "reltol":
 HESSIANS: tuple[str, ...] = ("gauss-newton", "exact-regularised", "exact")
 WEIGHT_SCALINGS: tuple[str, ...] = ("degree", "none")
 PINNINGS: tuple[str, ...] = ("scenario", "degree")
+PINNING: str = "degree"
+"""``corrected``: the leader term's weight (:attr:`NMPCConfig.pinning`; chosen on the training split
+``sweeps/safety-train.toml``, where it keeps every robot of a complete graph near its slot)."""
 SPEED_BOX: float = 88.69
-"""Bound [m/s] on each Cartesian component of the formation layer's velocity reference (recipe §1)."""
+"""Bound [m/s] on each Cartesian component of the formation layer's velocity reference (fidelity §1)."""
 DYNAMIC_SPEED_BOX: float = 1.0
 """``corrected`` on the ``dynamic`` plant: the bound [m/s] on each component of the velocity reference.
 A torque-level robot brakes at ≈ 2 m/s² (the paper's robot, 0.25 N·m), so from this speed it stops in
@@ -55,7 +65,8 @@ A torque-level robot brakes at ≈ 2 m/s² (the paper's robot, 0.25 N·m), so fr
 other within the default 2 m sensing radius; the published bound (88.69 m/s) never binds."""
 
 OBSTACLE_MARGIN: float = 1e-4
-"""``corrected``: margin [m] on every obstacle's safe radius inside the controller (:attr:`NMPCConfig.obstacle_margin`)."""
+"""``corrected``: margin [m] on every obstacle's safe radius inside the controller
+(:attr:`NMPCConfig.obstacle_margin`)."""
 VELOCITY_MIXING: float = 0.5
 """``corrected``: share α of the neighbours' velocities in the drift of the velocity reference (the
 rest is the robot's own previous reference), :attr:`NMPCConfig.velocity_mixing`."""
@@ -68,7 +79,18 @@ SEED_IPOPT_OPTIONS: Mapping[str, Any] = MappingProxyType({
     "max_iter": 120,
     "hessian_approximation": "exact",
 })
-"""IPOPT options of recipe §4 step 7 (printing is silenced separately)."""
+"""IPOPT options of fidelity §4 step 7 (printing is silenced separately)."""
+
+
+def resolve_solver(name: str, *, stacklevel: int = 2) -> str:
+    """``name`` with a former solver name (:data:`SOLVER_ALIASES`) replaced by its new one, warning
+    ``DeprecationWarning`` (``stacklevel`` as for :func:`formation_env._deprecation.warn_renamed`);
+    anything else is returned unchanged (validated where it is used)."""
+    new = SOLVER_ALIASES.get(name) if isinstance(name, str) else None
+    if new is None:
+        return name
+    warn_renamed(f"solver {name!r}", f"solver {new!r}", stacklevel=stacklevel + 1)
+    return new
 
 
 def _matrix(name: str, value: Any, size: int) -> tuple[tuple[float, ...], ...]:
@@ -156,12 +178,12 @@ class FormationWeights:
 
     @classmethod
     def for_scenario(cls, plant: str, profile: str = "seed") -> "FormationWeights":
-        """The weights for a plant: the recipe's (case 3 on ``kinematic``, cases 1/2 on ``dynamic``)
+        """The weights for a plant: the published code's (case 3 on ``kinematic``, cases 1/2 on ``dynamic``)
         for ``profile="seed"``; for ``"corrected"`` the ones tuned on the training families
         ``sweeps/tune-kinematic.toml`` and ``sweeps/tune-dynamic.toml`` for the corrected error
         prediction and the degree-normalised weights (``NMPCConfig.weight_scaling``): Q_e =
-        diag(400, 80), S_e = 50I on ``kinematic`` (the recipe's Q_e ×4); Q_e = 20I on ``dynamic``
-        (the recipe's ×4). Stiffer dynamic-plant candidates that the family ranks first (it starts
+        diag(400, 80), S_e = 50I on ``kinematic`` (the published Q_e ×4); Q_e = 20I on ``dynamic``
+        (the published ×4). Stiffer dynamic-plant candidates that the family ranks first (it starts
         every robot near its slot) are not the default: from the large initial offsets of cases
         1.1–2.2 their virtual followers outrun the torque-limited robots until the tracking problems
         turn infeasible (docs/nmpc.md, "Weights that carry over")."""
@@ -173,7 +195,7 @@ class FormationWeights:
 
 @dataclass(frozen=True)
 class TrackingWeights:
-    """Weights of the tracking NMPC-β (Eq. 50–64; recipe §2).
+    """Weights of the tracking NMPC-β (Eq. 50–64; fidelity §2).
 
     Attributes
     ----------
@@ -216,25 +238,27 @@ class SolverConfig:
 
     Attributes
     ----------
-    backend : ``"ipopt"`` (interior point, the faithful choice) or ``"fast"`` (CasADi ``sqpmethod``
-        with the ``qrqp`` QP solver, warm-started with primal and dual values)
-    hessian : Hessian of the ``fast`` back-end's QPs: ``"gauss-newton"`` (default; 2JᵀJ of the cost
+    backend : ``"ipopt"`` (interior point, the faithful choice) or ``"sqp"`` (CasADi ``sqpmethod``
+        with the ``qrqp`` QP solver, warm-started with primal and dual values); the former name
+        ``"fast"`` is accepted for ``"sqp"``, with a ``DeprecationWarning``
+    hessian : Hessian of the ``sqp`` back-end's QPs: ``"gauss-newton"`` (default; 2JᵀJ of the cost
         written as a sum of squares, constraint curvature left out: every QP is convex),
         ``"exact-regularised"`` (exact Hessian of the Lagrangian + 1e-8·I, no convexification), or
         ``"exact"`` (CasADi's own, combine with ``convexify_strategy`` in ``options``)
-    rescue : ``fast`` only: when an SQP solve fails, solve the same NLP again with IPOPT (built once,
-        recipe options) before falling back; cold starts and sharp turns are where SQP fails
+    rescue : ``sqp`` only: when an SQP solve fails, solve the same NLP again with IPOPT (built once,
+        the published options) before falling back; cold starts and sharp turns are where SQP fails
     options : extra CasADi ``nlpsol`` options merged over the defaults (plugin options nested as
         CasADi expects, e.g. ``{"ipopt.max_iter": 0}`` or ``{"max_iter": 0}`` for ``sqpmethod``);
         meant for experiments and tests (e.g. forcing failures)
     """
 
-    backend: str = "fast"
+    backend: str = "sqp"
     hessian: str = "gauss-newton"
     options: Any = None
     rescue: bool = True
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "backend", resolve_solver(self.backend, stacklevel=3))
         if self.backend not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.backend!r}")
         if self.hessian not in HESSIANS:
@@ -289,13 +313,13 @@ class NMPCConfig:
 
     Attributes
     ----------
-    profile : ``"seed"`` (bug-compatible with the published code, recipe §4) or ``"corrected"``
+    profile : ``"seed"`` (bug-compatible with the published code, fidelity §4) or ``"corrected"``
     solver : the numerical back-end
     formation : formation-layer weights
     tracking : tracking-layer weights (``dynamic`` plant)
     cbf : ``"first"`` (DTCBF at k = 0 only, in ``cbf_substeps`` sub-steps) or ``"horizon"`` (every k;
         ``corrected`` only — ``seed`` always uses ``"first"``)
-    cbf_substeps : sub-steps of the DTCBF over one step (recipe: 5)
+    cbf_substeps : sub-steps of the DTCBF over one step (published: 5)
     speed_box : bound [m/s] on each component of the velocity reference (seed: k = 0 only); None:
         :data:`SPEED_BOX` (the published bound), or :data:`DYNAMIC_SPEED_BOX` for ``corrected`` on the
         ``dynamic`` plant (:meth:`build` resolves it)
@@ -303,7 +327,7 @@ class NMPCConfig:
         code); None: on for ``seed`` on the ``kinematic`` plant, off otherwise. Always off for ``corrected``
     norm_epsilon : smoothing ε [m/s] of the speed norm ``√(‖x‖² + ε²)`` in ``corrected``
     seed_guess : tiny non-zero start of the ``seed`` solves whose speed norm is 0/0 at the guess
-        (the first-step trap of recipe §4)
+        (the first-step trap of fidelity §4)
     prediction : one-step plant prediction p⁺ under τ(ξ⁰) inside the tracking NLP (``dynamic`` plant):
         ``"cvodes"`` (a CasADi CVODES integrator of ``formation_env.dynamics.continuous_dynamics`` over
         dt, :data:`CVODES_OPTIONS`, the ODE solve inside the NLP as in the published code; IPOPT then
@@ -334,11 +358,12 @@ class NMPCConfig:
         the controller, so that the few-µm mismatch between the controller's prediction of the step
         and the simulator's integration never takes a robot that rides the barrier's boundary inside
         the true safe radius. None: :data:`OBSTACLE_MARGIN` for ``corrected``, 0 for ``seed``
-    pinning : ``corrected`` only: the weight of the leader term in each robot's error and drift.
-        ``"scenario"``: b_i as given (Eq. 38); ``"degree"``: b_i · max(1, Σ_j a_ij), so that a robot
-        that hears the leader weighs it as much as all its in-neighbours together. With b_i alone,
-        one pinned robot among many neighbours passes the leader's motion on to the team at a rate
-        that falls like 1/n² on a complete graph.
+    pinning : the weight of the leader term in each robot's error and drift. ``"scenario"``: b_i as
+        given (Eq. 38; the only choice of ``seed``); ``"degree"``: b_i · max(1, Σ_j a_ij), so that a
+        robot that hears the leader weighs it as much as all its in-neighbours together. With b_i
+        alone the team's common motion answers the leader with a gain of about 1/n on a complete
+        graph and keeps its own momentum through the velocity consensus, so the whole team swings
+        slowly about its slots. None: :data:`PINNING` for ``corrected``, ``"scenario"`` for ``seed``
     leader_relay : ``corrected`` only: every robot also broadcasts its estimate of the leader's state,
         relayed along the graph by fewest hops (:mod:`controllers.leader`), and a robot that does not
         hear the leader adds the leader term of Eq. 38 with that estimate and the weight b = 1 (×
@@ -362,7 +387,7 @@ class NMPCConfig:
     passing_speed: float = 0.2
     backup_horizon: float = 0.8
     velocity_mixing: float | None = None
-    pinning: str = "scenario"
+    pinning: str | None = None
     obstacle_margin: float | None = None
     leader_relay: bool | None = None
 
@@ -409,6 +434,8 @@ class NMPCConfig:
         object.__setattr__(self, "obstacle_margin", _positive("NMPCConfig", "obstacle_margin", margin, allow_zero=True))
         if self.profile == "seed" and self.obstacle_margin != 0.0:
             raise ValueError("the seed profile keeps the published safe radii (obstacle_margin = 0)")
+        if self.pinning is None:
+            object.__setattr__(self, "pinning", "scenario" if self.profile == "seed" else PINNING)
         if self.pinning not in PINNINGS:
             raise ValueError(f"pinning must be one of {PINNINGS}, got {self.pinning!r}")
         if self.profile == "seed" and self.pinning != "scenario":
@@ -450,28 +477,31 @@ class NMPCConfig:
         return plant == "kinematic" if self.stale_speed_term is None else self.stale_speed_term
 
     @classmethod
-    def build(cls, plant: str, profile: str = "corrected", solver: str = "fast",
+    def build(cls, plant: str, profile: str = "corrected", solver: str = "sqp",
               **overrides: Any) -> "NMPCConfig":
-        """Config with the recipe's weights for ``plant``; ``overrides`` are fields of this class
+        """Config with the published weights for ``plant``; ``overrides`` are fields of this class
         (``hessian``, ``rescue`` and ``solver_options`` set those of :class:`SolverConfig`; ``hessian``
-        defaults to ``"exact-regularised"`` for ``corrected`` + ``fast`` on the kinematic plant, where the
+        defaults to ``"exact-regularised"`` for ``corrected`` + ``sqp`` on the kinematic plant, where the
         SQP converges in fewer iterations with it, else ``"gauss-newton"``; ``formation``
         and ``tracking`` take weights objects or mappings of the fields to change in the plant's
-        default weights, e.g. ``formation={"S_e": 50.0}``). Unknown names raise ``TypeError``."""
+        default weights, e.g. ``formation={"S_e": 50.0}``). Unknown names raise ``TypeError``; the
+        former solver name ``"fast"`` is read as ``"sqp"`` (``DeprecationWarning``)."""
+        solver = resolve_solver(solver)
         known = {f.name for f in fields(cls)} - {"profile", "solver"}
         solver_options = overrides.pop("solver_options", None)
         hessian = overrides.pop("hessian", None)
         if hessian is None:  # corrected on the kinematic plant: the constraints' curvature helps the SQP
-            hessian = "exact-regularised" if profile == "corrected" and plant == "kinematic" and solver == "fast" \
+            hessian = "exact-regularised" if profile == "corrected" and plant == "kinematic" and solver == "sqp" \
                 else "gauss-newton"
         rescue = overrides.pop("rescue", True)
         unknown = sorted(set(overrides) - known)
         if unknown:
-            raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known | {'solver_options', 'hessian', 'rescue'})}")
+            extra = {"solver_options", "hessian", "rescue"}
+            raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known | extra)}")
         if profile != "seed" and overrides.get("stale_speed_term"):
             raise ValueError("stale_speed_term=True applies to the 'seed' profile only")
         if solver == "ipopt" and hessian != "gauss-newton":
-            raise ValueError(f"hessian={hessian!r} applies to the 'fast' solver only (IPOPT uses the exact Hessian)")
+            raise ValueError(f"hessian={hessian!r} applies to the 'sqp' solver only (IPOPT uses the exact Hessian)")
         if overrides.get("speed_box") is None:
             overrides["speed_box"] = DYNAMIC_SPEED_BOX if profile == "corrected" and plant == "dynamic" else SPEED_BOX
         base = cls(profile=profile, solver=SolverConfig(solver, hessian, solver_options, rescue),

@@ -4,7 +4,7 @@ velocity-consensus term, the CLF terminal cost and the DTCBF obstacle constraint
 One :class:`FormationProblem` per robot builds its CasADi solver once (``nlpsol`` with parameters)
 and solves it every step from that robot's local data (:class:`LocalData`). The two profiles:
 
-``seed`` (recipe §4 step 3, bug-compatible)
+``seed`` (fidelity §4 step 3, bug-compatible)
     e^{k+1} = e^k + dt·z⁰ (the first block at every k); cost
     Σ_{k<M} e^kᵀQ_e e^k + β e^MᵀP_e e^M + Σ_{k≤M−2}[0.5 Δz^kᵀS_e Δz^k + ρ(v^k − v̄)²] with Euclidean
     norms (v⁰ in every speed term on the kinematic plant: the case-3 bug); DTCBF in sub-steps at k = 0
@@ -15,7 +15,7 @@ and solves it every step from that robot's local data (:class:`LocalData`). The 
     with the smooth norm √(‖·‖² + ε²); box on every Ṗ̃^k; DTCBF at k = 0 or at every k (sub-steps on
     the straight predicted path P^{k+1} = P^k + dt·Ṗ̃^k); warm start shifted by one node.
 
-Velocity reference: Ṗ̃^k = (−h + z^k)/g (Eq. 41), with h, g of recipe §4 step 2.
+Velocity reference: Ṗ̃^k = (−h + z^k)/g (Eq. 41), with h, g of fidelity §4 step 2.
 """
 
 from __future__ import annotations
@@ -28,13 +28,14 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
+from formation_env._deprecation import renamed_keywords, warn_renamed
 from formation_env.casadi_lock import serialised
 
 from .cbf import PAIR_SLOT, arc_positions, dtcbf_chain, dtcbf_path, set_nearby, slot_condition
 from .compiled import compile_sqp
 from .config import NMPCConfig
 from .solve import CheckedSolves, shared
-from .virtual import VIRTUAL_OFFSET
+from .virtual import VIRTUAL_LOOKAHEAD
 
 __all__ = ["LocalData", "FormationSolution", "FormationProblem", "consensus_terms", "mixed_drift", "cbf_residuals"]
 
@@ -110,20 +111,21 @@ def mixed_drift(data: LocalData, own_velocity: Sequence[float], mixing: float) -
                                      mixing * float(h[1]) - keep * float(own_velocity[1])]))
 
 
+@renamed_keywords(offset="lookahead")
 def cbf_residuals(position: np.ndarray, velocity: np.ndarray, obstacles: np.ndarray, dt: float, gamma_hat: float,
-                  substeps: int, heading: float | None = None, offset: float = VIRTUAL_OFFSET) -> np.ndarray:
+                  substeps: int, heading: float | None = None, lookahead: float = VIRTUAL_LOOKAHEAD) -> np.ndarray:
     """Sub-step DTCBF residuals ``h(P_s) − (1 − γ̂) h(P_{s−1})`` (substeps, m), ``h(p) = ‖p − c‖ − d_safe``,
     obstacles rows ``[x, y, d_safe]``: along the chord ``P_s = p + (s/substeps)·dt·velocity`` (the
     constraints of :func:`controllers.cbf.dtcbf_chain`, evaluated), or, with ``heading``, along the
-    exact path of the offset-point unicycle driven with that velocity reference (the corrected
-    profile's constraint on the kinematic plant, :func:`controllers.cbf.arc_positions`)."""
+    exact path of the offset-point unicycle (point C ``lookahead`` m ahead) driven with that velocity
+    reference (the corrected profile's constraint on the kinematic plant, :func:`controllers.cbf.arc_positions`)."""
     start = ca.DM(np.asarray(position, float))
     obs = ca.DM(np.asarray(obstacles, float).T)
     if heading is None:
         end = start + dt * ca.DM(np.asarray(velocity, float))
         conds = dtcbf_chain(start, end, obs, len(obstacles), substeps, gamma_hat)
     else:
-        path = arc_positions(start, float(heading), ca.DM(np.asarray(velocity, float)), offset, dt, substeps)
+        path = arc_positions(start, float(heading), ca.DM(np.asarray(velocity, float)), lookahead, dt, substeps)
         conds = dtcbf_path([start, *path], obs, len(obstacles), gamma_hat)
     return np.array([float(c) for c in conds]).reshape(substeps, len(obstacles))
 
@@ -138,7 +140,7 @@ class FormationSolution(NamedTuple):
     success : whether the solver reported success (False: a fallback was used)
     status : the solver's return status (or the exception's text)
     fallback : ``None``, ``"shifted"`` (previous plan shifted) or ``"brake"`` (Ṗ̃⁰ = 0)
-    rescued : the fast solver failed and the IPOPT rescue solve succeeded
+    rescued : the SQP solver failed and the IPOPT rescue solve succeeded
     """
 
     z: np.ndarray
@@ -183,15 +185,22 @@ class FormationProblem(CheckedSolves):
     dt : control step [s]
     stale_speed_term : v⁰ in every speed term (seed case-3 bug)
     name : solver name (for logs)
-    native : evaluate the ``fast`` back-end's SQP as compiled C (:mod:`controllers.compiled`; the
+    native : evaluate the ``sqp`` back-end's SQP as compiled C (:mod:`controllers.compiled`; the
         algorithm of CasADi's ``sqpmethod`` object, which is used when no C compiler works)
+    plant : the plant controlled (``"kinematic"``: the exact arc of the step and the unicycle's bounds)
+    nearby : nearby-robot slots read (``corrected``: the inter-robot barrier)
+    robot_radius : the robots' radius [m]
+    unicycle_bounds : bounds of the virtual unicycle's (v, ω) [m/s, rad/s] (kinematic plant)
+    lookahead : look-ahead distance D of the virtual unicycle's point C [m] (former keyword and
+        attribute ``offset``, with a ``DeprecationWarning``)
     """
 
+    @renamed_keywords(offset="lookahead")
     @serialised
     def __init__(self, config: NMPCConfig, obstacles: np.ndarray, dt: float, stale_speed_term: bool,
                  name: str = "formation", native: bool = True, plant: str = "dynamic", nearby: int = 0,
                  robot_radius: float = 0.0, unicycle_bounds: tuple[float, float] | None = None,
-                 offset: float = VIRTUAL_OFFSET) -> None:
+                 lookahead: float = VIRTUAL_LOOKAHEAD) -> None:
         self.config = config
         self.native = bool(native)
         self.dt = float(dt)
@@ -206,7 +215,7 @@ class FormationProblem(CheckedSolves):
         self.unicycle_bounds = tuple(float(b) for b in unicycle_bounds) \
             if self.exact_arc and unicycle_bounds is not None \
             else None
-        self.offset = float(offset)
+        self.lookahead = float(lookahead)
         self.R = int(nearby) if safe else 0
         self.pair_distance = 2.0 * float(robot_radius) + config.robot_margin
         self._p_theta = _P_OBS + 3 * self.obstacles.shape[0]
@@ -218,7 +227,7 @@ class FormationProblem(CheckedSolves):
     def _build(self, name: str) -> None:
         # the NLP is a function of these alone: robots with the same key share its functions and solvers
         key = (self.config, self.obstacles.shape[0], self.dt, self.stale, self.exact_arc, self.unicycle_bounds,
-               self.offset, self.R, self.pair_distance)
+               self.lookahead, self.R, self.pair_distance)
         built = shared(("formation", self.native, *key), lambda: self._functions(name, key))
         (self.solver, self.rescue_solver, compiled, self._g_fun, self._norm_args, lbg, ubg, self._block,
          error_on_fail) = built
@@ -287,7 +296,7 @@ class FormationProblem(CheckedSolves):
         for k in range(max(n_cbf_nodes, n_box_nodes)):
             if k < n_cbf_nodes:
                 if k == 0 and self.exact_arc:  # the unicycle's own sub-step positions, not a chord
-                    path = arc_positions(pos, theta, vel[0], self.offset, dt, ns)
+                    path = arc_positions(pos, theta, vel[0], self.lookahead, dt, ns)
                     conds = dtcbf_path([pos, *path], obs, m_obs, gam)
                 else:
                     conds = dtcbf_chain(start, start + dt * vel[k], obs, m_obs, ns, gam)
@@ -300,7 +309,7 @@ class FormationProblem(CheckedSolves):
                 lbg += [-cfg.speed_box] * 2
                 ubg += [cfg.speed_box] * 2
         n_nodes = sum(int(b.numel()) for b in blocks)  # node-major part; the step-0 extras follow
-        end = arc_positions(pos, theta, vel[0], self.offset, dt, 1)[-1] if self.exact_arc else pos + dt * vel[0]
+        end = arc_positions(pos, theta, vel[0], self.lookahead, dt, 1)[-1] if self.exact_arc else pos + dt * vel[0]
         for j in range(R):  # inter-robot barrier, split between the two robots (each keeps its half)
             blocks.append(slot_condition(pos, end, near[:, j], self.pair_distance, gam))
             lbg.append(0.0)
@@ -308,7 +317,7 @@ class FormationProblem(CheckedSolves):
         if self.unicycle_bounds is not None:  # the commands (v, ω) of Ṗ̃⁰ within the robot's bounds
             v_max, w_max = self.unicycle_bounds
             c, s_ = ca.cos(theta), ca.sin(theta)
-            blocks += [c * vel[0][0] + s_ * vel[0][1], (-s_ * vel[0][0] + c * vel[0][1]) / self.offset]
+            blocks += [c * vel[0][0] + s_ * vel[0][1], (-s_ * vel[0][0] + c * vel[0][1]) / self.lookahead]
             lbg += [-v_max, -w_max]
             ubg += [v_max, w_max]
         gexpr = ca.vertcat(*blocks)
@@ -339,7 +348,7 @@ class FormationProblem(CheckedSolves):
                                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         solver = ca.nlpsol(name, plugin, nlp, opts)
         rescue = None
-        if cfg.solver.backend == "fast" and cfg.solver.rescue:
+        if cfg.solver.backend == "sqp" and cfg.solver.rescue:
             rescue_plugin, rescue_opts = cfg.solver.nlpsol_options(cfg.profile, "ipopt")
             rescue = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
         g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
@@ -366,6 +375,12 @@ class FormationProblem(CheckedSolves):
         return out
 
     # ------------------------------------------------------------------ state
+    @property
+    def offset(self) -> float:
+        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
+        warn_renamed("FormationProblem.offset", "FormationProblem.lookahead")
+        return self.lookahead
+
     def reset(self) -> None:
         """Forget warm starts and the previous plan (start of an episode)."""
         for a in (self._z_guess, self._lam_g, self._lam_x, self._z_prev0):
@@ -397,11 +412,11 @@ class FormationProblem(CheckedSolves):
         p = self.parameters(data, self._in["p"])  # into the bound parameters (z_prev⁰ is there)
         guess = self._z_guess
         if self.seed:
-            # first-step trap (recipe §4): a zero norm argument at the guess makes IPOPT's first
+            # first-step trap (fidelity §4): a zero norm argument at the guess makes IPOPT's first
             # derivative 0/0; start those nodes from a tiny non-zero guess instead.
             args = np.asarray(self._norm_args(guess.ravel(), p)).T  # (M, 2)
             guess[np.linalg.norm(args, axis=1) < 1e-12] += self.config.seed_guess
-        if self.backend == "fast" or not self.seed:
+        if self.backend == "sqp" or not self.seed:
             att = self._solve_checked(self._in["x0"], p, self._lam_x, self._lam_g)
         else:
             att = self._solve_checked(self._in["x0"], p)
@@ -415,7 +430,7 @@ class FormationProblem(CheckedSolves):
         self._z_prev0[:] = z[0]
         self._last_plan = z.copy()
         self._plan_age = 0
-        if self.seed:  # unshifted warm start (recipe §4 step 3)
+        if self.seed:  # unshifted warm start (fidelity §4 step 3)
             self._z_guess[:], self._lam_g[:], self._lam_x[:] = z, lam_g, lam_x
         else:  # shifted by one node, the last node repeated (written into the input arrays)
             _shifted(z, 1, self._z_guess)

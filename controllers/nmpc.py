@@ -1,7 +1,7 @@
 """Consensus NMPC with IO linearisation and DTCBFs (dissertation §4.2–4.4, Algorithm 1) as a policy.
 
-``ConsensusNMPC(scenario, profile="corrected", solver="fast")`` holds one controller per robot.
-Each step (recipe §4): every robot posts its position, offset and previous virtual velocity on the
+``ConsensusNMPC(scenario, profile="corrected", solver="sqp")`` holds one controller per robot.
+Each step (fidelity §4): every robot posts its position, offset and previous virtual velocity on the
 :class:`~controllers.channel.MessageChannel`; the channel delivers one synchronous snapshot; each
 robot then computes its consensus error from its own observation, its in-neighbours' messages and
 (when ``b_i > 0``) the leader block of its observation, solves its formation NLP, drives its virtual
@@ -26,20 +26,20 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from formation_env._deprecation import renamed_keywords
 from formation_env.casadi_lock import serialised
-from formation_env.dynamics import wheel_speeds
+from formation_env.dynamics import check_backend, native_backend, wheel_speeds
+from formation_env.layout import OBS_NEARBY, OBS_OWN, ObsLayout
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
-from formation_env.layout import OBS_NEARBY, OBS_OWN, ObsLayout
-
 from .cbf import pair_slots
 from .channel import Message, MessageChannel
-from .config import NMPCConfig
+from .config import NMPCConfig, resolve_solver
 from .formation import FormationProblem, FormationSolution, consensus_terms, mixed_drift
 from .leader import relay_estimate
 from .tracking import TrackingProblem
-from .virtual import VIRTUAL_OFFSET, VirtualUnicycle
+from .virtual import VIRTUAL_LOOKAHEAD, VirtualUnicycle
 
 __all__ = ["ConsensusNMPC", "RobotController", "StepRecord"]
 
@@ -120,13 +120,18 @@ class RobotController:
     scenario : the task (its row i of A, b_i, the obstacle map, dt)
     config : controller configuration
     plant : the plant being controlled
-    native : compiled virtual-layer integration
+    backend : ``"native"`` (compiled C: the virtual unicycle's step and the SQP solves; the CasADi VM
+        where no C compiler works) or ``"casadi"`` (:data:`formation_env.dynamics.BACKENDS`; the
+        former ``native`` flag still works, with a ``DeprecationWarning``)
     record : keep a :class:`StepRecord` per step
     layout : the observation layout (where the nearby-robot slots are); None: no nearby robots read
     """
 
-    def __init__(self, index: int, scenario: Scenario, config: NMPCConfig, plant: str, native: bool = True,
+    @renamed_keywords(native=("backend", native_backend))
+    def __init__(self, index: int, scenario: Scenario, config: NMPCConfig, plant: str, backend: str = "native",
                  record: bool = False, layout: ObsLayout | None = None) -> None:
+        backend = check_backend(backend, stacklevel=3)
+        native = backend == "native"
         self.index = index
         self.config = config
         self.dt = scenario.dt
@@ -146,8 +151,8 @@ class RobotController:
                                           name=f"formation_{index}", native=native, plant=plant,
                                           nearby=layout.nearby if self._near is not None else 0,
                                           robot_radius=scenario.robot_radius, unicycle_bounds=self._virtual_bound,
-                                          offset=VIRTUAL_OFFSET)
-        self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_OFFSET, native=native)
+                                          lookahead=VIRTUAL_LOOKAHEAD)
+        self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_LOOKAHEAD, backend=backend)
         self.plant = plant
         self.params = scenario.robot
         self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
@@ -172,7 +177,7 @@ class RobotController:
 
     def message(self, obs: np.ndarray, step: int) -> Message:
         """This step's message: own position and offset (from the observation), previous broadcast."""
-        if not self._started:  # the virtual follower starts at the robot's pose (recipe §2)
+        if not self._started:  # the virtual follower starts at the robot's pose (fidelity §2)
             c, s = float(obs[2]), float(obs[3])
             self.virtual.reset(np.array([obs[0], obs[1], math.atan2(s, c)], dtype=float))
             self._started = True
@@ -226,7 +231,7 @@ class RobotController:
             u = np.zeros(2)
             results.append(("virtual", _LayerResult(False, f"integration failed ({exc})", "brake")))
         if self.tracking is not None:
-            # reference acceleration: a_k = 0.8·(ẏ_d,k − ẏ_d,k−1)/dt + 0.2·a_{k−1} (recipe §2)
+            # reference acceleration: a_k = 0.8·(ẏ_d,k − ẏ_d,k−1)/dt + 0.2·a_{k−1} (fidelity §2)
             self._acceleration = 0.8 * (velocity - self.broadcast) / self.dt + 0.2 * self._acceleration
             phi = wheel_speeds(o[4], o[5], self.params)  # from the observed (v, ω)
             x = np.array([position[0], position[1], math.atan2(o[3], o[2]), phi[0], phi[1]])
@@ -268,10 +273,13 @@ class ConsensusNMPC:
     ----------
     scenario : a :class:`~formation_env.scenario.Scenario`, a registered name or a TOML path
     profile : ``"corrected"`` (default) or ``"seed"`` (bug-compatible with the published code)
-    solver : ``"fast"`` (sqpmethod + qrqp, warm-started) or ``"ipopt"``
+    solver : ``"sqp"`` (sqpmethod + qrqp, warm-started) or ``"ipopt"``; the former name ``"fast"``
+        is read as ``"sqp"``, with a ``DeprecationWarning``
     plant : the env's plant (``"kinematic"``: actions (v, ω); ``"dynamic"``: wheel torques); None: the
         scenario's default
-    native : compiled integration of the virtual unicycles
+    backend : ``"native"`` (default: the virtual unicycles' steps and the SQP solves run as compiled
+        C, the CasADi VM where no C compiler works) or ``"casadi"`` (everything in CasADi's VM); the
+        former ``native=True/False`` still works, with a ``DeprecationWarning``
     record : keep per-step diagnostics in ``controllers[i].history``
     max_neighbours, obstacle_slots, nearby_slots : the env's observation layout (its options of the
         same names; defaults: the env's); observations of another length are refused
@@ -285,28 +293,31 @@ class ConsensusNMPC:
     ``(2,)`` arrays keyed by agent.
     """
 
+    @renamed_keywords(native=("backend", native_backend))
     @serialised  # CasADi's symbolic layer is not thread-safe (formation_env.casadi_lock)
-    def __init__(self, scenario: str | Path | Scenario, profile: str = "corrected", solver: str = "fast",
-                 plant: str | None = None, native: bool = True, record: bool = False,
+    def __init__(self, scenario: str | Path | Scenario, profile: str = "corrected", solver: str = "sqp",
+                 plant: str | None = None, backend: str = "native", record: bool = False,
                  max_neighbours: int | None = None, obstacle_slots: int = 2, nearby_slots: int = 4,
                  **options: Any) -> None:
+        solver = resolve_solver(solver, stacklevel=4)
+        backend = check_backend(backend, stacklevel=4)
         self.scenario = resolve_scenario(scenario)
         self.layout = ObsLayout(self.scenario.neighbours(max_neighbours)[0].shape[1], obstacle_slots, nearby_slots)
         self.plant = plant if plant is not None else self.scenario.plant
         if self.plant not in ("dynamic", "kinematic"):
             raise ValueError(f"plant must be 'dynamic' or 'kinematic', got {self.plant!r}")
         self.config = NMPCConfig.build(self.plant, profile=profile, solver=solver, **options)
-        if self.config.profile == "seed" and self.config.solver.backend == "fast":
-            logger.warning("profile 'seed' with the 'fast' solver is not faithful to the published code (its "
+        if self.config.profile == "seed" and self.config.solver.backend == "sqp":
+            logger.warning("profile 'seed' with the 'sqp' solver is not faithful to the published code (its "
                            "non-smooth norm and free last node defeat SQP; in case 3 robot_0 deadlocks at the "
                            "obstacle); use solver='ipopt' to reproduce the tables")
-        if self.plant == "kinematic" and abs(self.scenario.robot.D - VIRTUAL_OFFSET) > 1e-12:
-            logger.warning("the robots' offset D = %g differs from the virtual unicycle's %g: on the kinematic "
+        if self.plant == "kinematic" and abs(self.scenario.robot.D - VIRTUAL_LOOKAHEAD) > 1e-12:
+            logger.warning("the robots' look-ahead D = %g differs from the virtual unicycle's %g: on the kinematic "
                            "plant the robots will not follow their virtual unicycles exactly",
-                           self.scenario.robot.D, VIRTUAL_OFFSET)
+                           self.scenario.robot.D, VIRTUAL_LOOKAHEAD)
         self.agents = self.scenario.agents
         self.channel = MessageChannel(self.scenario.A_sparse)
-        self.controllers = [RobotController(i, self.scenario, self.config, self.plant, native=native, record=record,
+        self.controllers = [RobotController(i, self.scenario, self.config, self.plant, backend=backend, record=record,
                                             layout=self.layout) for i in range(self.scenario.n)]
         self._action_high = self.scenario.bounds.action_high(self.plant)
         self.reset()
@@ -367,7 +378,7 @@ class ConsensusNMPC:
 
         Returns ``{"solve_ms": {"median", "p95", "max"}, "solves", "failures", "rescues", "fallbacks",
         "robots": {agent: {...}}}`` (``solves``: layer solves, formation and tracking; ``rescues``:
-        fast solves that failed and IPOPT then solved); per robot also ``statuses`` (solves counted
+        SQP solves that failed and IPOPT then solved); per robot also ``statuses`` (solves counted
         by :func:`status_category`) and ``recent`` (``(step, layer, full status)`` of the last
         :data:`RECENT_MESSAGES` failed or rescued solves);
         the time is one robot's whole control step (formation solve, virtual layer and, on the

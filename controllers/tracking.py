@@ -1,11 +1,11 @@
-"""Tracking layer (Eq. 50–64, recipe §4 step 5): input-output linearisation of the Lagrangian robot
+"""Tracking layer (Eq. 50–64, fidelity §4 step 5): input-output linearisation of the Lagrangian robot
 to the double-integrator auxiliary system, and the tracking NMPC-β (:class:`TrackingProblem`).
 
 Building blocks: the output Jacobian ``S_y``, the tracking state ``η = [e; ė]`` with
 ``e = R(θ)ᵀ(y_d − y)``, and the map ξ → ν → τ that makes ``ë = ξ`` exactly on the real model
 (:func:`io_linearising_torque`, and :func:`io_torque_expr` for CasADi expressions).
 
-Derivation (recipe §4 step 5): with S_w = ω J₂, J₂ = [[0, −1], [1, 0]] and ``ẏ = S_y Φ``,
+Derivation (fidelity §4 step 5): with S_w = ω J₂, J₂ = [[0, −1], [1, 0]] and ``ẏ = S_y Φ``,
 ``ë = ω²e − 2S_w ė − R(θ)ᵀ(S_w S_y Φ − ÿ_d) + T ν`` with ``T = −(R(θ)ᵀS_y + (r/2b) J₂ e [1, −1])``,
 so ``ν = T⁻¹(−ω²e + 2S_w ė − R(θ)ᵀ(ÿ_d − S_w S_y Φ) + ξ)`` — the code's sign (Eq. 55 prints −Ĩ, a
 slip) — and ``τ = (M̄ν + C̄Φ)/N_g`` with ``C̄Φ = c̄ ω [φ̇_l, −φ̇_r]`` (Eq. 35, 64). The numpy functions take the
@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
+from formation_env.casadi_lock import serialised
 from formation_env.dynamics import (
     body_velocity,
     continuous_dynamics,
@@ -32,7 +33,6 @@ from formation_env.dynamics import (
     inverse_dynamics,
     kinematic_rates,
 )
-from formation_env.casadi_lock import serialised
 from formation_env.params import RobotParams
 
 from .backup import backup_clearance, backup_step, backup_steps, braking_torque
@@ -47,7 +47,7 @@ __all__ = ["output_jacobian", "tracking_state", "io_linearising_torque", "io_tor
 logger = logging.getLogger(__name__)
 
 TRACKING_SQP_MAX_ITER: int = 10
-"""SQP iteration cap of the ``fast`` tracking solve (formation: 50). 99 % of the tracking solves take one
+"""SQP iteration cap of the ``sqp`` tracking solve (formation: 50). 99 % of the tracking solves take one
 iteration; the ones that fail (``Search_Direction_Becomes_Too_Small`` where the CBF and a torque bound
 are active: the QP Hessian leaves out the constraints' curvature) took up to 22 iterations, ≈ 35 ms,
 before the IPOPT rescue. With the cap they reach the rescue after ≤ 10 (same closed loop)."""
@@ -161,7 +161,7 @@ class TrackingSolution(NamedTuple):
     success : whether the solve succeeded (False: a fallback was used)
     status : the solver's return status
     fallback : ``None``, ``"shifted"`` or ``"brake"``
-    rescued : the fast solver failed and the IPOPT rescue solve succeeded
+    rescued : the SQP solver failed and the IPOPT rescue solve succeeded
     """
 
     torque: np.ndarray
@@ -179,7 +179,7 @@ _P_X, _P_YD, _P_VD, _P_AD, _P_OBS = slice(0, 5), slice(5, 7), slice(7, 9), slice
 
 
 class TrackingProblem(CheckedSolves):
-    """Tracking NMPC-β of one robot (recipe §4 step 5), built once, solved every step.
+    """Tracking NMPC-β of one robot (fidelity §4 step 5), built once, solved every step.
 
     Variables ξ⁰ … ξ^{N−1} ∈ ℝ² and γ ∈ [1e-9, 1 − 1e-9]; cost Σ_{k<N} η^kᵀQ_cη^k + β η^NᵀP_cη^N
     + 0.5·ΞᵀR_cΞ + 0.5·ζ(γ − γ̄)² on the double-integrator prediction η^{k+1} = A_dη^k + B_dξ^k;
@@ -189,10 +189,10 @@ class TrackingProblem(CheckedSolves):
     a CVODES ODE solve, the ``seed`` default as in the published code, or the simulator's RK4, the
     ``corrected`` default; ``NMPCConfig.prediction``): P_s = p + (s/5)(p⁺ − p). Warm start: the
     previous solution, unshifted (``seed``) or shifted by one node (``corrected``); first guess
-    Ξ = 0, γ = 0.5. The ``fast`` back-end stops SQP after :data:`TRACKING_SQP_MAX_ITER` iterations
+    Ξ = 0, γ = 0.5. The ``sqp`` back-end stops SQP after :data:`TRACKING_SQP_MAX_ITER` iterations
     (then the IPOPT rescue).
 
-    Condensed form (``condensed``, the ``fast`` back-end's default): only ξ⁰ and γ enter the
+    Condensed form (``condensed``, the ``sqp`` back-end's default): only ξ⁰ and γ enter the
     constraints, and the cost is an unconstrained convex quadratic in ξ¹ … ξ^{N−1} (R_c ≻ 0). Those
     are eliminated exactly: with the cost ½vᵀWv in v = [η⁰; ξ⁰; ξ¹ … ξ^{N−1}] (W constant), the
     minimiser over the rest is ``K [η⁰; ξ⁰]`` with K = −W_rr⁻¹W_r0, and the NLP keeps the variables
@@ -208,9 +208,9 @@ class TrackingProblem(CheckedSolves):
     dt : control step [s]
     torque_bound : |τ| bound [N·m]
     name : solver name
-    native : evaluate the ``fast`` back-end's SQP as compiled C (:mod:`controllers.compiled`) when
+    native : evaluate the ``sqp`` back-end's SQP as compiled C (:mod:`controllers.compiled`) when
         the prediction is RK4 (CVODES cannot be generated)
-    condensed : solve the condensed NLP in (ξ⁰, γ) (see above); None: for the ``fast`` back-end only
+    condensed : solve the condensed NLP in (ξ⁰, γ) (see above); None: for the ``sqp`` back-end only
         (IPOPT solves the NLP as published)
     """
 
@@ -233,7 +233,7 @@ class TrackingProblem(CheckedSolves):
         self._p_hb = slice(_P_OBS + 3 * m_obs, _P_OBS + 3 * m_obs + n_hb)
         self._p_near = slice(self._p_hb.stop, self._p_hb.stop + PAIR_SLOT * self.R)
         self.prediction = config.tracking_prediction
-        self.condensed = config.solver.backend == "fast" if condensed is None else bool(condensed)
+        self.condensed = config.solver.backend == "sqp" if condensed is None else bool(condensed)
         # decision vector: [vec(Ξ), γ] (2N + 1), or [ξ⁰, γ] (3) condensed
         self.n_z = 3 if self.condensed else 2 * N + 1
         if self.condensed:
@@ -284,7 +284,7 @@ class TrackingProblem(CheckedSolves):
             opts["hess_lag"] = hess
         solver = ca.nlpsol(name, plugin, nlp, opts)
         rescue = None
-        if self.backend == "fast" and config.solver.rescue:
+        if self.backend == "sqp" and config.solver.rescue:
             rp, ro = config.solver.nlpsol_options(config.profile, "ipopt")
             rescue = ca.nlpsol(f"{name}_rescue", rp, nlp, ro)
         compiled = None
@@ -388,7 +388,7 @@ class TrackingProblem(CheckedSolves):
             self._hb[:] = self._hb_out
         if self.R:
             set_nearby(self._near, nearby)
-        if self.backend == "fast" or not self.seed:
+        if self.backend == "sqp" or not self.seed:
             att = self._solve_checked(self._guess, par, self._lam_x, self._lam_g)
         else:
             att = self._solve_checked(self._guess, par)

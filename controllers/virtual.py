@@ -1,4 +1,4 @@
-"""Virtual layer (§4.4.1, recipe §4 step 4): one virtual offset-point unicycle per robot, driven
+"""Virtual layer (§4.4.1, fidelity §4 step 4): one virtual offset-point unicycle per robot, driven
 by the formation layer's velocity reference.
 
 The reference Ṗ̃ (world frame, m/s) is turned into unicycle commands with the *virtual* heading θ_v,
@@ -11,16 +11,25 @@ with these (v, ω) and so follows the virtual unicycle exactly.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
-from formation_env.dynamics import BatchIntegrator, kinematic_rates
+from formation_env._deprecation import renamed_keywords, warn_renamed
+from formation_env.dynamics import BatchIntegrator, check_backend, kinematic_rates, native_backend
 from formation_env.params import RobotParams
 
-__all__ = ["VIRTUAL_OFFSET", "VirtualUnicycle"]
+__all__ = ["VIRTUAL_LOOKAHEAD", "VirtualUnicycle"]
 
-VIRTUAL_OFFSET: float = 0.11
-"""Look-ahead offset D of the virtual unicycle [m] (recipe §4 step 4)."""
+VIRTUAL_LOOKAHEAD: float = 0.11
+"""Look-ahead distance D of the virtual unicycle's point C [m] (fidelity §4 step 4)."""
+
+
+def __getattr__(name: str) -> Any:
+    if name == "VIRTUAL_OFFSET":  # the former name of VIRTUAL_LOOKAHEAD
+        warn_renamed("controllers.virtual.VIRTUAL_OFFSET", "VIRTUAL_LOOKAHEAD")
+        return VIRTUAL_LOOKAHEAD
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class VirtualUnicycle:
@@ -29,20 +38,31 @@ class VirtualUnicycle:
     Parameters
     ----------
     dt : step [s]
-    offset : look-ahead distance D [m]
-    native : use the compiled simulator step (falls back to the CasADi VM)
+    lookahead : look-ahead distance D of point C [m]
+    backend : the simulator step's backend (:data:`formation_env.dynamics.BACKENDS`): ``"native"``
+        (compiled, the CasADi VM where it cannot be built) or ``"casadi"``
+
+    The former keywords ``offset`` (now ``lookahead``) and ``native`` (a bool; now ``backend``) and
+    the attribute ``offset`` still work, with a ``DeprecationWarning``.
     """
 
-    def __init__(self, dt: float, offset: float = VIRTUAL_OFFSET, native: bool = True) -> None:
-        if not offset > 0:
-            raise ValueError(f"the virtual unicycle's offset must be positive, got {offset!r}")
+    @renamed_keywords(offset="lookahead", native=("backend", native_backend))
+    def __init__(self, dt: float, lookahead: float = VIRTUAL_LOOKAHEAD, backend: str = "native") -> None:
+        if not lookahead > 0:
+            raise ValueError(f"the virtual unicycle's lookahead must be positive, got {lookahead!r}")
         self.dt = float(dt)
-        self.offset = float(offset)
-        self._integrator = BatchIntegrator("kinematic", RobotParams(), self.dt, offset=self.offset,
-                                           native=native, threads=1)
+        self.lookahead = float(lookahead)
+        self._integrator = BatchIntegrator("kinematic", RobotParams(), self.dt, lookahead=self.lookahead,
+                                           backend=check_backend(backend, stacklevel=3), threads=1)
         self._x = np.zeros((1, 3))  # the state, stepped in place
         self._u = np.zeros((1, 2))
         self._step = self._integrator.bind(self._x, self._u, self._x)
+
+    @property
+    def offset(self) -> float:
+        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
+        warn_renamed("VirtualUnicycle.offset", "VirtualUnicycle.lookahead")
+        return self.lookahead
 
     @property
     def state(self) -> np.ndarray:
@@ -60,7 +80,7 @@ class VirtualUnicycle:
     def _commands(self, xd: float, yd: float) -> tuple[float, float]:
         theta = float(self._x[0, 2])
         c, s = math.cos(theta), math.sin(theta)
-        return c * xd + s * yd, (-s * xd + c * yd) / self.offset
+        return c * xd + s * yd, (-s * xd + c * yd) / self.lookahead
 
     def step(self, velocity: np.ndarray, bound: np.ndarray | None = None) -> np.ndarray:
         """Drive the virtual unicycle with reference ``velocity`` (2,) for dt; returns the ``[v, ω]`` used.
@@ -80,5 +100,5 @@ class VirtualUnicycle:
 
     def point_velocity(self, u: np.ndarray) -> np.ndarray:
         """World velocity (2,) of point C under commands ``u`` at the current heading [m/s]."""
-        xd, yd, _ = kinematic_rates(math.cos(self.state[2]), math.sin(self.state[2]), u[0], u[1], self.offset)
+        xd, yd, _ = kinematic_rates(math.cos(self.state[2]), math.sin(self.state[2]), u[0], u[1], self.lookahead)
         return np.array([xd, yd])

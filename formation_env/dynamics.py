@@ -11,7 +11,7 @@ Plants
     in rad, wheel speeds in rad/s), input wheel torques ``[τ_r, τ_l]`` in N·m.
     ``q̇ = S(q)Φ`` (Eq. 31) and ``M̄Φ̇ + C̄Φ = N_g τ`` (Eq. 35) with ``C̄Φ = c̄ ω [φ̇_l, −φ̇_r]``.
 ``kinematic``
-    Offset-point unicycle of Eq. 28 (point C is ``offset`` metres ahead of the axle): state
+    Offset-point unicycle of Eq. 28 (point C is ``lookahead`` metres ahead of the axle): state
     ``[x_c, y_c, θ]``, input ``[v, ω]`` (m/s, rad/s).
 
 Integration (zero-order hold)
@@ -23,8 +23,8 @@ reference for |v| ≤ 1 m/s, |ω| ≤ 2 rad/s and admissible torques) and shorte
 faster (:func:`substeps_for_state`; tested to |v| ≤ 10 m/s, |ω| ≤ 20 rad/s). A robot that would
 need more than :data:`MAX_SUBSTEPS` sub-steps in one step has left the model's range.
 The simulator evaluates CasADi's generated C code of that step, compiled once with the system C
-compiler and cached; without a compiler it falls back to CasADi's virtual machine (same numbers,
-slower).
+compiler and cached (``backend="native"``); without a compiler, or with ``backend="casadi"``, it runs
+CasADi's virtual machine (same numbers, slower).
 """
 
 from __future__ import annotations
@@ -39,12 +39,16 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._deprecation import renamed_keywords, warn_renamed
 from .casadi_lock import serialised
 from .native import compile_library, resolve_threads
 from .params import RobotParams
 
 __all__ = [
     "PLANTS",
+    "BACKENDS",
+    "check_backend",
+    "native_backend",
     "MAX_SUBSTEP",
     "state_dim",
     "substeps_for",
@@ -62,6 +66,9 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 PLANTS: tuple[str, ...] = ("dynamic", "kinematic")
+BACKENDS: tuple[str, ...] = ("native", "casadi")
+"""How the simulator (and the NMPC's compiled parts) evaluate CasADi functions: ``"native"`` (CasADi's
+generated C, compiled once; the CasADi VM where no C compiler works) or ``"casadi"`` (the CasADi VM)."""
 MAX_SUBSTEP: float = 0.004
 """Longest RK4 sub-step [s]; ``substeps_for(dt) = ceil(dt / MAX_SUBSTEP)``."""
 REFERENCE_RATE: float = 6.5
@@ -79,6 +86,23 @@ def state_dim(plant: str) -> int:
     """Dimension of the plant state (5 for ``dynamic``, 3 for ``kinematic``)."""
     check_plant(plant)
     return _STATE_DIM[plant]
+
+
+def check_backend(backend: str, *, stacklevel: int = 2) -> str:
+    """``backend`` if it is one of :data:`BACKENDS`, else ``ValueError``. A bool (the former ``native``
+    flag) is accepted with a ``DeprecationWarning``: True is ``"native"``, False ``"casadi"``."""
+    if isinstance(backend, bool):
+        warn_renamed(f"backend={backend!r} (the former native flag)", f"backend={native_backend(backend)!r}",
+                     stacklevel=stacklevel + 1)
+        return native_backend(backend)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    return backend
+
+
+def native_backend(native: Any) -> str:
+    """The backend that the former ``native`` flag selects: ``"native"`` for a true value, else ``"casadi"``."""
+    return "native" if native else "casadi"
 
 
 def check_plant(plant: str) -> str:
@@ -131,9 +155,10 @@ def wheel_speeds(v: Any, w: Any, p: RobotParams) -> tuple[Any, Any]:
     return (v + p.b * w) / p.r, (v - p.b * w) / p.r
 
 
-def kinematic_rates(c: Any, s: Any, v: Any, w: Any, offset: float) -> tuple[Any, Any, Any]:
-    """Rates ``(ẋ_c, ẏ_c, θ̇)`` of the offset-point unicycle (Eq. 28) for point C ``offset`` m ahead."""
-    return v * c - offset * w * s, v * s + offset * w * c, w
+@renamed_keywords(offset="lookahead")
+def kinematic_rates(c: Any, s: Any, v: Any, w: Any, lookahead: float) -> tuple[Any, Any, Any]:
+    """Rates ``(ẋ_c, ẏ_c, θ̇)`` of the offset-point unicycle (Eq. 28) for point C ``lookahead`` m ahead."""
+    return v * c - lookahead * w * s, v * s + lookahead * w * c, w
 
 
 def body_velocity(phi_r: Any, phi_l: Any, p: RobotParams) -> tuple[Any, Any]:
@@ -141,13 +166,14 @@ def body_velocity(phi_r: Any, phi_l: Any, p: RobotParams) -> tuple[Any, Any]:
     return 0.5 * p.r * (phi_r + phi_l), p.r_over_2b * (phi_r - phi_l)
 
 
-def point_velocity(theta: np.ndarray, v: np.ndarray, w: np.ndarray, offset: float) -> np.ndarray:
-    """World-frame velocity of point C, shape ``theta.shape + (2,)`` [m/s]."""
-    xd, yd, _ = kinematic_rates(np.cos(theta), np.sin(theta), v, w, offset)
+@renamed_keywords(offset="lookahead")
+def point_velocity(theta: np.ndarray, v: np.ndarray, w: np.ndarray, lookahead: float) -> np.ndarray:
+    """World-frame velocity of point C ``lookahead`` m ahead of the axle, shape ``theta.shape + (2,)`` [m/s]."""
+    xd, yd, _ = kinematic_rates(np.cos(theta), np.sin(theta), v, w, lookahead)
     return np.stack([xd, yd], axis=-1)
 
 
-def _lifted_rates(plant: str, p: RobotParams, offset: float) -> Callable[[Sequence, Sequence], list]:
+def _lifted_rates(plant: str, p: RobotParams, lookahead: float) -> Callable[[Sequence, Sequence], list]:
     """Rates of the lifted state ``[x, y, θ, c, s, (φ_r, φ_l)]`` for RK4 without trig calls."""
     if plant == "dynamic":
         def rates(z: Sequence, u: Sequence) -> list:
@@ -155,7 +181,7 @@ def _lifted_rates(plant: str, p: RobotParams, offset: float) -> Callable[[Sequen
             return [xd, yd, w, -z[4] * w, z[3] * w, ar, al]
     else:
         def rates(z: Sequence, u: Sequence) -> list:
-            xd, yd, w = kinematic_rates(z[3], z[4], u[0], u[1], offset)
+            xd, yd, w = kinematic_rates(z[3], z[4], u[0], u[1], lookahead)
             return [xd, yd, w, -z[4] * w, z[3] * w]
     return rates
 
@@ -170,8 +196,9 @@ def _rk4(rates: Callable[[Sequence, Sequence], list], z: list, u: Sequence, h: f
     return z
 
 
-def _offset_for(plant: str, p: RobotParams, offset: float | None) -> float:
-    return p.D if offset is None else float(offset)
+def _lookahead_for(p: RobotParams, lookahead: float | None) -> float:
+    """Look-ahead distance of the kinematic model [m]: ``lookahead``, else ``p.D``."""
+    return p.D if lookahead is None else float(lookahead)
 
 
 def _abs(z: Any) -> Any:
@@ -200,12 +227,13 @@ def substeps_for_state(plant: str, x: np.ndarray, u: np.ndarray, p: RobotParams,
     return np.maximum(substeps_for(dt), np.ceil(dt / MAX_SUBSTEP * scale - 1e-9)).astype(np.int64)
 
 
+@renamed_keywords(offset="lookahead")
 @serialised
 def continuous_dynamics(plant: str, params: RobotParams | None = None,
-                        offset: float | None = None) -> ca.Function:
+                        lookahead: float | None = None) -> ca.Function:
     """CasADi function ``f(x, u) -> ẋ`` of the continuous dynamics (Eq. 36 or Eq. 28).
 
-    ``offset`` is the look-ahead distance of the kinematic model (default ``params.D``).
+    ``lookahead`` is the look-ahead distance [m] of the kinematic model (default ``params.D``).
     """
     check_plant(plant)
     p = params or RobotParams()
@@ -216,14 +244,16 @@ def continuous_dynamics(plant: str, params: RobotParams | None = None,
     if plant == "dynamic":
         out = dynamic_rates(c, s, x[3], x[4], u[0], u[1], p)
     else:
-        out = kinematic_rates(c, s, u[0], u[1], _offset_for(plant, p, offset))
+        out = kinematic_rates(c, s, u[0], u[1], _lookahead_for(p, lookahead))
     return ca.Function(f"{plant}_rates", [x, u], [ca.vertcat(*out)], ["x", "u"], ["xdot"])
 
 
+@renamed_keywords(offset="lookahead")
 @serialised
 def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: int | None = None,
-                  offset: float | None = None) -> ca.Function:
-    """CasADi function ``F(x, u) -> x⁺``: RK4 over ``dt`` seconds with ``u`` held (uncompiled SX)."""
+                  lookahead: float | None = None) -> ca.Function:
+    """CasADi function ``F(x, u) -> x⁺``: RK4 over ``dt`` seconds with ``u`` held (uncompiled SX);
+    ``lookahead`` [m] as in :func:`continuous_dynamics`."""
     check_plant(plant)
     p = params or RobotParams()
     n = substeps or substeps_for(dt)
@@ -231,21 +261,22 @@ def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: i
     x = ca.SX.sym("x", nx)
     u = ca.SX.sym("u", 2)
     z = [x[0], x[1], x[2], ca.cos(x[2]), ca.sin(x[2])] + [x[i] for i in range(3, nx)]
-    z = _rk4(_lifted_rates(plant, p, _offset_for(plant, p, offset)), z, [u[0], u[1]], dt / n, n)
+    z = _rk4(_lifted_rates(plant, p, _lookahead_for(p, lookahead)), z, [u[0], u[1]], dt / n, n)
     out = ca.vertcat(z[0], z[1], z[2], *z[5:])
     return ca.Function(f"{plant}_step", [x, u], [out], ["x", "u"], ["x_next"])
 
 
+@renamed_keywords(offset="lookahead")
 @serialised
 def discrete_step_mx(plant: str, params: RobotParams | None, dt: float, substeps: int | None = None,
-                     offset: float | None = None) -> ca.Function:
+                     lookahead: float | None = None) -> ca.Function:
     """:func:`discrete_step` as an MX function that calls one SX RK4 sub-step ``substeps`` times: the
     same arithmetic, but an NLP built on it keeps one sub-step (and its derivatives) in its graph and
     in its generated C code instead of ``substeps`` unrolled copies."""
     check_plant(plant)
     p = params or RobotParams()
     n = substeps or substeps_for(dt)
-    lift, substep, unlift, _ = _native_parts(plant, p, _offset_for(plant, p, offset))
+    lift, substep, unlift, _ = _native_parts(plant, p, _lookahead_for(p, lookahead))
     x = ca.MX.sym("x", _STATE_DIM[plant])
     u = ca.MX.sym("u", 2)
     z = lift(x)
@@ -254,7 +285,7 @@ def discrete_step_mx(plant: str, params: RobotParams | None, dt: float, substeps
     return ca.Function(f"{plant}_step_mx", [x, u], [unlift(z)], ["x", "u"], ["x_next"])
 
 
-def _native_parts(plant: str, p: RobotParams, offset: float) -> list[ca.Function]:
+def _native_parts(plant: str, p: RobotParams, lookahead: float) -> list[ca.Function]:
     """CasADi functions compiled into the simulator: lift, one RK4 sub-step, unlift, stiffness."""
     nx = _STATE_DIM[plant]
     x = ca.SX.sym("x", nx)
@@ -263,7 +294,7 @@ def _native_parts(plant: str, p: RobotParams, offset: float) -> list[ca.Function
     z = ca.SX.sym("z", nz)
     h = ca.SX.sym("h")
     lifted = [x[0], x[1], x[2], ca.cos(x[2]), ca.sin(x[2])] + [x[i] for i in range(3, nx)]
-    one = _rk4(_lifted_rates(plant, p, offset), [z[i] for i in range(nz)], [u[0], u[1]], h, 1)
+    one = _rk4(_lifted_rates(plant, p, lookahead), [z[i] for i in range(nz)], [u[0], u[1]], h, 1)
     return [
         ca.Function("fe_lift", [x], [ca.vertcat(*lifted)]),
         ca.Function("fe_substep", [z, u, h], [ca.vertcat(*one)]),
@@ -356,10 +387,10 @@ class _NativeStep:
 
 @functools.lru_cache(maxsize=64)
 @serialised
-def _native_backend(plant: str, params: RobotParams, offset: float) -> _NativeStep | None:
+def _native_backend(plant: str, params: RobotParams, lookahead: float) -> _NativeStep | None:
     """Memoised compiled simulator for the model, or None (with a warning) if it cannot be built."""
     try:
-        return _NativeStep(_native_parts(plant, params, offset), _STATE_DIM[plant])
+        return _NativeStep(_native_parts(plant, params, lookahead), _STATE_DIM[plant])
     except (RuntimeError, OSError) as exc:
         logger.warning("could not compile the %s dynamics to native code (%s); using the CasADi VM", plant, exc)
         return None
@@ -367,12 +398,13 @@ def _native_backend(plant: str, params: RobotParams, offset: float) -> _NativeSt
 
 @functools.lru_cache(maxsize=256)
 @serialised
-def _vm_step(plant: str, params: RobotParams, dt: float, substeps: int, offset: float, n: int) -> ca.Function:
+def _vm_step(plant: str, params: RobotParams, dt: float, substeps: int, lookahead: float, n: int) -> ca.Function:
     """Memoised CasADi-VM step for ``n`` robots with a fixed sub-step count."""
-    f = discrete_step(plant, params, dt, substeps, offset)
+    f = discrete_step(plant, params, dt, substeps, lookahead)
     return f.map(n) if n > 1 else f
 
 
+@renamed_keywords(offset="lookahead", native=("backend", native_backend))
 class BatchIntegrator:
     """Integrates a team of robots of one plant over one step of ``dt`` seconds (ZOH), in one call.
 
@@ -381,34 +413,49 @@ class BatchIntegrator:
     plant : ``"dynamic"`` or ``"kinematic"``
     params : robot parameters
     dt : step length [s]
-    offset : look-ahead of the kinematic model [m] (default ``params.D``)
-    native : run CasADi's generated C code, compiled once (falls back to the CasADi VM on failure);
-        both backends take ``substeps_for_state`` sub-steps per robot and agree to round-off
+    lookahead : look-ahead of the kinematic model [m] (default ``params.D``)
+    backend : ``"native"`` (default): CasADi's generated C code, compiled once (the CasADi VM where it
+        cannot be built); ``"casadi"``: the CasADi VM. Both take ``substeps_for_state`` sub-steps per
+        robot and agree to round-off (:data:`BACKENDS`)
     threads : threads for batches of at least :data:`PARALLEL_MIN_BATCH` robots (native backend
         only; 1 below that), capped at the process's cores; None:
         :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``, else 1)
+
+    The former keywords ``offset`` (now ``lookahead``) and ``native`` (a bool; now ``backend``) still
+    work, with a ``DeprecationWarning``.
     """
 
     def __init__(self, plant: str, params: RobotParams, dt: float,
-                 offset: float | None = None, native: bool = True, threads: int | None = None) -> None:
+                 lookahead: float | None = None, backend: str = "native", threads: int | None = None) -> None:
         check_plant(plant)
         if threads is not None and (not isinstance(threads, int) or threads < 1):
             raise ValueError(f"threads must be None or a positive integer, got {threads!r}")
         self.plant, self.params, self.dt = plant, params, float(dt)
-        self.offset = _offset_for(plant, params, offset)
-        self.native = bool(native)
+        self.lookahead = _lookahead_for(params, lookahead)
+        self.backend = check_backend(backend, stacklevel=3)
         self.threads = threads
-        self.substeps = substeps_for(self.dt)
         self.nx = _STATE_DIM[plant]
         self._build()
 
     def _build(self) -> None:
-        self._f = _native_backend(self.plant, self.params, self.offset) if self.native else None
+        self._f = _native_backend(self.plant, self.params, self.lookahead) if self.backend == "native" else None
 
     @property
     def is_native(self) -> bool:
-        """Whether the compiled native backend is in use."""
+        """Whether the compiled native code is in use (``backend="native"`` and it could be built)."""
         return self._f is not None
+
+    @property
+    def offset(self) -> float:
+        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
+        warn_renamed("BatchIntegrator.offset", "BatchIntegrator.lookahead")
+        return self.lookahead
+
+    @property
+    def native(self) -> bool:
+        """Former flag: whether :attr:`backend` is ``"native"`` (``DeprecationWarning``)."""
+        warn_renamed("BatchIntegrator.native", "BatchIntegrator.backend")
+        return self.backend == "native"
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Next states ``(n, nx)`` from states ``x`` ``(n, nx)`` and held inputs ``u`` ``(n, 2)`` (float64)."""
@@ -425,7 +472,7 @@ class BatchIntegrator:
         out = np.empty_like(x)
         for count in np.unique(counts):
             rows = np.flatnonzero(counts == count)
-            f = _vm_step(self.plant, self.params, self.dt, int(count), self.offset, rows.size)
+            f = _vm_step(self.plant, self.params, self.dt, int(count), self.lookahead, rows.size)
             res = f(ca.DM(x[rows].T), ca.DM(u[rows].T)).full()
             out[rows] = np.asarray(res).reshape(self.nx, rows.size).T
         return out
@@ -452,5 +499,9 @@ class BatchIntegrator:
         return state
 
     def __setstate__(self, state: dict) -> None:
+        if "offset" in state:  # pickled before the renames
+            state["lookahead"] = state.pop("offset")
+        if "native" in state:
+            state["backend"] = native_backend(state.pop("native"))
         self.__dict__.update(state)
         self._build()

@@ -46,13 +46,14 @@ at `max_cycles` steps (default: the scenario's `duration / dt`).
 
 ## Infos of robot i
 
-`formation_error` (the tables' metric `[|e_x|, |e_y|]`, body frame, leader term omitted),
+`table_error` (the tables' metric `[|e_x|, |e_y|]`, body frame, metric graph, leader term omitted;
+its former key `formation_error` still reads it, with a `DeprecationWarning`),
 `obstacle_clearance` (smallest distance to an obstacle centre minus its safe radius; inf without
 obstacles), `collision`, `saturated`, `out_of_range` (True on the step where a robot left the
 model's range, speeds far beyond any real robot's, which terminates the episode). Every step's infos
 and reset()'s have these same keys. The consensus error `e_i` of Eq. 38 is in the observation
 (slice 8:10). No wall-clock values.
-"""
+"""  # noqa: E501 (a Markdown document: its table rows are longer than a code line)
 
 from __future__ import annotations
 
@@ -61,6 +62,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, fields
 from pathlib import Path
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -70,7 +72,17 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 from scipy.spatial import cKDTree
 
-from .dynamics import BatchIntegrator, body_velocity, check_plant, kinematic_rates, state_dim
+from ._deprecation import renamed_keywords, warn_renamed
+from .dynamics import (
+    BACKENDS,
+    BatchIntegrator,
+    body_velocity,
+    check_backend,
+    check_plant,
+    kinematic_rates,
+    native_backend,
+    state_dim,
+)
 from .layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
 from .leader import broadcast_velocity, leader_trajectory
 from .metrics import add_leader_term, body_frame_abs, disagreement, obstacle_offsets, robot_contacts
@@ -81,7 +93,7 @@ from .scenario import Scenario
 if TYPE_CHECKING:
     from .render import RenderFrame
 
-__all__ = ["EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
+__all__ = ["AgentInfo", "EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
            "OBS_NEIGHBOUR", "OBS_OBSTACLE", "OBS_NEARBY", "ObsLayout"]
 
 logger = logging.getLogger(__name__)
@@ -98,6 +110,7 @@ def _real_action(agent: str, value: Any) -> np.ndarray:
     return arr
 
 
+@renamed_keywords(native=("backend", native_backend))
 @dataclass(frozen=True)
 class EnvConfig:
     """Options of the environment beyond the scenario (all keyword arguments of the constructor).
@@ -116,7 +129,10 @@ class EnvConfig:
     heading_noise : half-width [rad] of uniform noise added to the start headings at each reset
     trail_length : number of past positions drawn by the renderer
     render_width, render_height : size of rendered frames [px]
-    native : run the dynamics as compiled native code (falls back to the CasADi VM without a C compiler)
+    backend : how the dynamics run, one of :data:`~formation_env.dynamics.BACKENDS`: ``"native"``
+        (default; compiled C, the CasADi VM without a C compiler) or ``"casadi"`` (the CasADi VM). The
+        former ``native`` flag is still accepted (True: ``"native"``, False: ``"casadi"``) and readable
+        as :attr:`native`, with a ``DeprecationWarning``
     threads : threads of the native dynamics for teams of 256 robots or more (1 below that), capped
         at the process's cores; None: :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``
         if set, else 1, so that environments in parallel processes never oversubscribe the cores)
@@ -134,7 +150,7 @@ class EnvConfig:
     trail_length: int = 200
     render_width: int = 640
     render_height: int = 640
-    native: bool = True
+    backend: str = "native"
     threads: int | None = None
 
     def __post_init__(self) -> None:
@@ -160,6 +176,55 @@ class EnvConfig:
                                                 or not isinstance(self.max_neighbours, int)
                                                 or self.max_neighbours < 0):
             raise ValueError(f"max_neighbours must be None or a non-negative integer, got {self.max_neighbours!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+
+    @property
+    def native(self) -> bool:
+        """Former flag: whether :attr:`backend` is ``"native"`` (``DeprecationWarning``)."""
+        warn_renamed("EnvConfig.native", "EnvConfig.backend")
+        return self.backend == "native"
+
+
+def _former_options(options: dict[str, Any], owner: str, stacklevel: int) -> dict[str, Any]:
+    """``options`` with the former ``native`` flag turned into ``backend`` (``DeprecationWarning``,
+    ``stacklevel`` as for :func:`~formation_env._deprecation.warn_renamed`); both: ``TypeError``."""
+    if "native" in options:
+        if "backend" in options:
+            raise TypeError(f"{owner}() got both native= (its former name) and backend=; give backend= only")
+        options = dict(options)
+        backend = native_backend(options.pop("native"))
+        warn_renamed(f"{owner}(native=...)", f"backend={backend!r}", stacklevel=stacklevel)
+        options["backend"] = backend
+    elif isinstance(options.get("backend"), bool):
+        options = {**options, "backend": check_backend(options["backend"], stacklevel=stacklevel)}
+    return options
+
+
+class AgentInfo(dict):
+    """One agent's ``infos`` entry: a plain ``dict`` whose former key ``"formation_error"`` still reads
+    ``"table_error"`` (``info["formation_error"]`` and ``info.get("formation_error")``, with a
+    ``DeprecationWarning``). The former key is not listed among the keys, nor ``in`` the dict."""
+
+    __slots__ = ()
+    _FORMER_KEYS = MappingProxyType({"formation_error": "table_error"})
+
+    def __missing__(self, key: Any) -> Any:
+        new = self._FORMER_KEYS.get(key) if isinstance(key, str) else None
+        if new is None or new not in self:
+            raise KeyError(key)
+        warn_renamed(f"infos[agent][{key!r}]", f"infos[agent][{new!r}]")
+        return self[new]
+
+    def get(self, key: Any, default: Any = None) -> Any:
+        """``dict.get``, with the former key read as :meth:`__missing__` does."""
+        if key in self:
+            return self[key]
+        new = self._FORMER_KEYS.get(key) if isinstance(key, str) else None
+        if new is None or new not in self:
+            return default
+        warn_renamed(f"infos[agent][{key!r}]", f"infos[agent][{new!r}]")
+        return self[new]
 
 
 class FormationEnv(ParallelEnv):
@@ -171,7 +236,8 @@ class FormationEnv(ParallelEnv):
     plant : ``"dynamic"`` or ``"kinematic"``; None uses the scenario's default
     max_cycles : episode length in steps; None uses ``scenario.steps``
     render_mode : None, ``"human"`` or ``"rgb_array"``
-    **options : fields of :class:`EnvConfig`; an unknown name raises ``TypeError``
+    **options : fields of :class:`EnvConfig` (and its former ``native=True/False``, now ``backend``,
+        with a ``DeprecationWarning``); an unknown name raises ``TypeError``
     """
 
     metadata = {
@@ -183,6 +249,7 @@ class FormationEnv(ParallelEnv):
 
     def __init__(self, scenario: str | Path | Scenario = "case3", plant: str | None = None,
                  max_cycles: int | None = None, render_mode: str | None = None, **options: Any) -> None:
+        options = _former_options(options, "FormationEnv", stacklevel=3)
         known = {f.name for f in fields(EnvConfig)}
         unknown = sorted(set(options) - known)
         if unknown:
@@ -233,7 +300,7 @@ class FormationEnv(ParallelEnv):
         self._single_obstacle = np.zeros((self.n, 1), dtype=np.intp)
         self._offsets0 = sc.offsets_array
         u_high = sc.bounds.action_high(self.plant)
-        self._integrator = BatchIntegrator(self.plant, sc.robot, sc.dt, native=self.config.native,
+        self._integrator = BatchIntegrator(self.plant, sc.robot, sc.dt, backend=self.config.backend,
                                            threads=self.config.threads)
         self._nx = state_dim(self.plant)
         self._leader_poses = np.empty((0, 3))
@@ -300,10 +367,10 @@ class FormationEnv(ParallelEnv):
             return
         sc = self.scenario
         if have == 0:
-            poses, commands = leader_trajectory(sc.leader, sc.dt, steps, native=self.config.native)
+            poses, commands = leader_trajectory(sc.leader, sc.dt, steps, backend=self.config.backend)
         else:  # continue from the last known pose, doubling the horizon
             more = max(steps + 1 - have, have)
-            tail, new_cmds = leader_trajectory(sc.leader, sc.dt, more, native=self.config.native,
+            tail, new_cmds = leader_trajectory(sc.leader, sc.dt, more, backend=self.config.backend,
                                                first_step=have - 1, start=self._leader_poses[-1])
             poses = np.vstack([self._leader_poses, tail[1:]])
             commands = np.vstack([self._leader_commands, new_cmds])
@@ -319,7 +386,7 @@ class FormationEnv(ParallelEnv):
 
     @property
     def leader_velocity(self) -> np.ndarray:
-        """The leader's current broadcast velocity ``[ẋ, ẏ, θ̇]`` (3,) (recipe §2)."""
+        """The leader's current broadcast velocity ``[ẋ, ẏ, θ̇]`` (3,) (fidelity §2)."""
         self._extend_leader(self._k)
         return self._leader_vel[self._k].copy()
 
@@ -392,7 +459,8 @@ class FormationEnv(ParallelEnv):
         options = dict(options or {})
         poses = options.pop("initial_poses", None)
         if options:
-            logger.warning("reset(): ignoring unknown option(s) %s; known: ['initial_poses']", sorted(map(str, options)))
+            logger.warning("reset(): ignoring unknown option(s) %s; known: ['initial_poses']",
+                           sorted(map(str, options)))
         if poses is not None:
             poses = real_array(poses, "options['initial_poses']")
             if poses.shape != (self.n, 3) or not np.isfinite(poses).all():
@@ -582,8 +650,8 @@ class FormationEnv(ParallelEnv):
         """Every agent's info, with the same keys at every step and at reset (wrappers such as
         TorchRL's build their specs from reset()'s)."""
         c = self._cache
-        return {a: {"formation_error": f, "obstacle_clearance": cl, "collision": co, "saturated": sa,
-                    "out_of_range": out_of_range}
+        return {a: AgentInfo(table_error=f, obstacle_clearance=cl, collision=co, saturated=sa,
+                             out_of_range=out_of_range)
                 for a, f, cl, co, sa in zip(self.possible_agents, c["table"].tolist(), c["clearance"].tolist(),
                                             c["collided"].tolist(), saturated.tolist())}
 
@@ -646,9 +714,9 @@ raw_env = FormationEnv
 
 def parallel_env(**kwargs: Any) -> FormationEnv:
     """The parallel environment; keyword arguments as :class:`FormationEnv`."""
-    return FormationEnv(**kwargs)
+    return FormationEnv(**_former_options(kwargs, "parallel_env", stacklevel=3))
 
 
 def env(**kwargs: Any) -> AECEnv:
     """The AEC form of the environment (``parallel_to_aec`` with the order-enforcing wrapper)."""
-    return parallel_to_aec(FormationEnv(**kwargs))
+    return parallel_to_aec(FormationEnv(**_former_options(kwargs, "env", stacklevel=3)))

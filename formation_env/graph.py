@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order
+from scipy.sparse.csgraph import laplacian as _csgraph_laplacian
 
 from .numbers import REAL_KINDS, real_array
 
@@ -105,9 +106,13 @@ def validate_graph(adjacency: Any, leader_gains: Any, n: int | None = None) -> N
 
 
 def laplacian(adjacency: Any) -> np.ndarray:
-    """Graph Laplacian L = diag(A·1) − A, dense, shape (n, n)."""
-    a = as_csr(adjacency).toarray()
-    return np.diag(a.sum(axis=1)) - a
+    """Graph Laplacian L = diag(A·1) − A, dense, shape (n, n).
+
+    Row sums (out-degree in scipy's terms: ``a_ij`` is an edge i → j there), since ``a_ij`` weighs
+    what robot i receives from j.
+    """
+    lap = _csgraph_laplacian(as_csr(adjacency).toarray(), use_out_degree=True)
+    return np.add(lap, 0.0, out=lap)  # the negated zeros off the diagonal: −0.0 → 0.0
 
 
 def pinned_laplacian(adjacency: Any, leader_gains: Any) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Virtual leader: an offset-point unicycle driven by a fixed velocity profile (recipe §2)."""
+"""Virtual leader: an offset-point unicycle driven by a fixed velocity profile (fidelity §2)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import BatchIntegrator, kinematic_rates
+from ._deprecation import renamed_keywords, warn_renamed
+from .dynamics import BatchIntegrator, check_backend, kinematic_rates, native_backend
 from .numbers import is_real_scalar, real_array
 from .params import RobotParams
 
 __all__ = ["LeaderProfile", "leader_trajectory", "broadcast_velocity"]
 
 
+@renamed_keywords(offset="lookahead")
 @dataclass(frozen=True)
 class LeaderProfile:
     """The leader's start and velocity profile.
@@ -28,7 +30,8 @@ class LeaderProfile:
     omega : constant part of the yaw rate [rad/s]
     amplitude : amplitude ``a`` of the sinusoidal yaw rate [rad/s]
     frequency : angular frequency ``f`` of the sinusoidal yaw rate [rad/s]
-    offset : distance of the leader's point ahead of its axle [m]
+    lookahead : distance D of the leader's point C ahead of its axle [m] (Eq. 28; the former
+        keyword and attribute ``offset`` still work, with a ``DeprecationWarning``)
     """
 
     start: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -36,22 +39,28 @@ class LeaderProfile:
     omega: float = 0.0
     amplitude: float = 0.0
     frequency: float = 0.0
-    offset: float = 0.11
+    lookahead: float = 0.11
 
     def __post_init__(self) -> None:
         start = tuple(real_array(self.start, "leader.start").ravel().tolist())
         if len(start) != 3:
             raise ValueError(f"leader.start must be (x, y, theta), got {self.start!r}")
         object.__setattr__(self, "start", start)
-        for name in ("speed", "omega", "amplitude", "frequency", "offset"):
+        for name in ("speed", "omega", "amplitude", "frequency", "lookahead"):
             value = getattr(self, name)
             if not is_real_scalar(value) or not math.isfinite(float(real_array(value, f"leader.{name}"))):
                 raise ValueError(f"leader.{name} must be a finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
         if not all(math.isfinite(v) for v in start):
             raise ValueError(f"leader.start contains NaN or inf: {start}")
-        if self.offset < 0:
-            raise ValueError(f"leader.offset must be non-negative, got {self.offset}")
+        if self.lookahead < 0:
+            raise ValueError(f"leader.lookahead must be non-negative, got {self.lookahead}")
+
+    @property
+    def offset(self) -> float:
+        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
+        warn_renamed("LeaderProfile.offset", "LeaderProfile.lookahead")
+        return self.lookahead
 
     @property
     def curved(self) -> bool:
@@ -65,15 +74,19 @@ class LeaderProfile:
         return np.stack([np.full_like(t, self.speed), w], axis=-1)
 
 
-def leader_trajectory(profile: LeaderProfile, dt: float, steps: int, native: bool = True,
+@renamed_keywords(native=("backend", native_backend))
+def leader_trajectory(profile: LeaderProfile, dt: float, steps: int, backend: str = "native",
                       first_step: int = 0, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Leader poses and commands over ``steps`` steps of ``dt`` seconds.
 
     Returns ``(poses, commands)``: poses ``(steps + 1, 3)`` at t = 0, dt, …, commands ``(steps, 2)``
-    held over each step. Integrated with the kinematic model of :mod:`formation_env.dynamics`.
-    To continue a trajectory, pass the step index ``first_step`` and the pose ``start`` reached there.
+    held over each step. Integrated with the kinematic model of :mod:`formation_env.dynamics`
+    (``backend``: one of :data:`~formation_env.dynamics.BACKENDS`; the former ``native`` flag still
+    works, with a ``DeprecationWarning``). To continue a trajectory, pass the step index
+    ``first_step`` and the pose ``start`` reached there.
     """
-    integ = BatchIntegrator("kinematic", RobotParams(), dt, offset=profile.offset, native=native)
+    integ = BatchIntegrator("kinematic", RobotParams(), dt, lookahead=profile.lookahead,
+                            backend=check_backend(backend, stacklevel=3))
     commands = profile.command((first_step + np.arange(steps)) * dt)
     poses = np.empty((steps + 1, 3))
     poses[0] = profile.start if start is None else start
@@ -89,5 +102,5 @@ def broadcast_velocity(poses: np.ndarray, commands: np.ndarray, profile: LeaderP
     """
     prev = np.vstack([[profile.speed, 0.0], commands])[: len(poses)]
     th = poses[:, 2]
-    rates = kinematic_rates(np.cos(th), np.sin(th), prev[:, 0], prev[:, 1], profile.offset)
+    rates = kinematic_rates(np.cos(th), np.sin(th), prev[:, 0], prev[:, 1], profile.lookahead)
     return np.stack(rates, axis=-1)

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import laplacian as csgraph_laplacian
 from scipy.spatial import cKDTree
 
 from .graph import as_csr
@@ -33,12 +34,15 @@ __all__ = [
 
 DENSE_LIMIT = 256
 """Teams up to this size use dense graph operators (faster for small n); larger ones use CSR."""
+CONTACT_DENSE_LIMIT = 16
+"""Teams up to this size find robot contacts from all n² distances (cheaper than building a k-d tree);
+larger ones query a :class:`scipy.spatial.cKDTree`."""
 
 
 def graph_operator(adjacency: Any) -> np.ndarray | sp.csr_matrix:
     """The Laplacian ``L = diag(A·1) − A`` as the fastest operator: dense for small teams, CSR otherwise."""
     a = as_csr(adjacency)
-    lap = sp.diags(np.asarray(a.sum(axis=1)).ravel()) - a
+    lap = csgraph_laplacian(a, use_out_degree=True)  # row sums: a_ij weighs what robot i receives from j
     return lap.toarray() if a.shape[0] <= DENSE_LIMIT else sp.csr_matrix(lap)
 
 
@@ -78,7 +82,7 @@ def body_frame_abs(d: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarra
 
 def table_error(positions: np.ndarray, headings: np.ndarray, offsets: np.ndarray,
                 laplacian: np.ndarray | sp.spmatrix) -> np.ndarray:
-    """The dissertation tables' metric (recipe §5): ``|R(θ_i)ᵀ Σ_j a_ij((p_i − p_j) − (Δ_i − Δ_j))|``.
+    """The dissertation tables' metric (fidelity §5): ``|R(θ_i)ᵀ Σ_j a_ij((p_i − p_j) − (Δ_i − Δ_j))|``.
 
     Per component in robot i's body frame (x longitudinal, y lateral), leader term omitted;
     ``laplacian`` of the *metric* graph. Returns ``(..., n, 2)`` [m].
@@ -120,50 +124,26 @@ def min_inter_robot_distance(positions: np.ndarray) -> float:
 
 
 def robot_contacts(positions: np.ndarray, radius: float) -> np.ndarray:
-    """Boolean (n,) flags of robots within ``2 · radius`` of another robot (positions (n, 2))."""
+    """Boolean (n,) flags of robots within ``2 · radius`` of another robot (positions (n, 2) [m])."""
     n = positions.shape[0]
     hit = np.zeros(n, dtype=bool)
     if radius <= 0 or n < 2:
         return hit
-    if n <= 32:
-        diff = positions[:, None, :] - positions[None, :, :]
-        close = np.square(diff).sum(axis=2) <= (2.0 * radius) ** 2
-        return close.sum(axis=1) > 1  # every robot is within range of itself
-    # Uniform grid of cells of side 2·radius: close pairs lie in the same or adjacent cells. Scan
-    # each cell against itself and four neighbours (half the neighbourhood), all robots at once.
     reach = 2.0 * radius
-    cell = np.floor(positions / reach).astype(np.int64)
-    cell -= cell.min(axis=0)
-    width = int(cell[:, 1].max()) + 3
-    key = (cell[:, 0] + 1) * width + (cell[:, 1] + 1)
-    order = np.argsort(key, kind="stable")
-    skey, spos = key[order], positions[order]
-    found = np.zeros(n, dtype=bool)
-    index = np.arange(n)
-    for shift in (0, width - 1, width, width + 1, 1):
-        lo = np.searchsorted(skey, skey + shift, "left")
-        hi = np.searchsorted(skey, skey + shift, "right")
-        if shift == 0:
-            lo = index + 1  # pairs (i, j > i) inside a cell
-        counts = np.maximum(hi - lo, 0)
-        total = int(counts.sum())
-        if not total:
-            continue
-        first = np.repeat(index, counts)
-        second = np.repeat(lo, counts) + (np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts))
-        close = np.square(spos[first] - spos[second]).sum(axis=1) <= reach**2
-        found[first[close]] = True
-        found[second[close]] = True
-    hit[order] = found
+    if n <= CONTACT_DENSE_LIMIT:
+        diff = positions[:, None, :] - positions[None, :, :]
+        close = np.square(diff).sum(axis=2) <= reach**2
+        return close.sum(axis=1) > 1  # every robot is within range of itself
+    hit[cKDTree(positions).query_pairs(reach, output_type="ndarray").ravel()] = True
     return hit
 
 
 def contact_pairs(positions: np.ndarray, radius: float) -> set[tuple[int, int]]:
-    """Pairs ``(i, j)``, i < j, of robots within ``2 · radius`` of each other (positions (n, 2))."""
+    """Pairs ``(i, j)``, i < j, of robots within ``2 · radius`` of each other (positions (n, 2) [m])."""
     n = positions.shape[0]
     if radius <= 0 or n < 2:
         return set()
-    return {(int(i), int(j)) for i, j in cKDTree(positions).query_pairs(2.0 * radius)}
+    return {(int(i), int(j)) for i, j in cKDTree(positions).query_pairs(2.0 * radius, output_type="ndarray")}
 
 
 def onsets(flags: np.ndarray) -> int:

@@ -12,8 +12,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
@@ -22,7 +22,8 @@ from ._io import atomic_path
 from .render import Renderer, RenderFrame, robot_colors
 from .scenario import Scenario
 
-__all__ = ["CONTROLLER_COLORS", "new_figure", "save_figure", "plot_trajectories", "plot_errors", "plot_comparison", "plot_error_comparison", "write_animation"]
+__all__ = ["CONTROLLER_COLORS", "new_figure", "save_figure", "plot_trajectories", "plot_errors", "plot_comparison",
+           "plot_error_comparison", "write_animation"]
 
 logger = logging.getLogger(__name__)
 

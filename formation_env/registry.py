@@ -1,4 +1,4 @@
-"""The dissertation's case studies (recipe §2–3), by name, and scenario resolution."""
+"""The dissertation's case studies (fidelity §2–3), by name, and scenario resolution."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ _CASE12 = dict(
 def _case12(name: str, curved: bool, consensus: bool) -> Scenario:
     leader = LeaderProfile(start=(1.5, 1.2, 0.0), speed=0.25,
                            amplitude=0.1 if curved else 0.0, frequency=0.05 if curved else 0.0)
-    # The obstacle sits at the leader's position at t = 9.9 s plus an offset (recipe §2).
+    # The obstacle sits at the leader's position at t = 9.9 s plus an offset (fidelity §2).
     poses, _ = leader_trajectory(leader, 0.1, 99)
     dx, dy = (0.0, 1.0) if curved else (0.0, -0.1)
     obstacle = Obstacle(float(poses[99, 0] + dx), float(poses[99, 1] + dy), 0.25)

@@ -14,8 +14,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from .env import FormationEnv
-from .metrics import (consensus_error, contact_pairs, iae, min_inter_robot_distance, obstacle_distances, onsets,
-                      table_error)
+from .metrics import (
+    consensus_error,
+    contact_pairs,
+    iae,
+    min_inter_robot_distance,
+    obstacle_distances,
+    onsets,
+    table_error,
+)
 from .scenario import Scenario
 
 __all__ = ["Policy", "EpisodeLog", "run_episode", "episode_metrics"]
@@ -106,7 +113,7 @@ def run_episode(env: FormationEnv, policy: Policy | Callable[[dict], dict], seed
 
 
 def table_errors(log: EpisodeLog) -> np.ndarray:
-    """The tables' metric at the start of each step (t = 0 … T − 1), (T, n, 2) [m] (recipe §5)."""
+    """The tables' metric at the start of each step (t = 0 … T − 1), (T, n, 2) [m] (fidelity §5)."""
     p = log.poses[:-1]
     return table_error(p[..., :2], p[..., 2], log.offsets[:-1], log.scenario.graph_operator(metric=True))
 

@@ -12,10 +12,9 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
-
-from .dynamics import PLANTS, check_plant
 import scipy.sparse as sp
 
+from .dynamics import PLANTS, check_plant
 from .graph import as_csr, laplacian, neighbour_table, pinned_laplacian, validate_graph
 from .leader import LeaderProfile
 from .numbers import is_real_scalar, real_array
@@ -138,7 +137,7 @@ class Scenario:
     robot : physical parameters of every robot
     initial_broadcast_velocities : (n, 2) velocities the robots broadcast before the first step
         (used by the consensus controllers); zeros when not given
-    metric_adjacency : (n, n) adjacency of the tables' formation metric (recipe §5); defaults to
+    metric_adjacency : (n, n) adjacency of the tables' formation metric (fidelity §5); defaults to
         ``adjacency`` (the no-consensus cases keep the consensus graph here)
     """
 

@@ -21,7 +21,7 @@ speed = 0.25                  # constant speed v [m/s]; default 0.25
 omega = 0.0                   # constant part of the yaw rate [rad/s]; default 0
 amplitude = 0.1               # yaw rate = omega + amplitude * sin(frequency * t) [rad/s]; default 0
 frequency = 0.05              # [rad/s]; default 0
-offset = 0.11                 # leader's point ahead of its axle [m]; default 0.11
+lookahead = 0.11              # leader's point C ahead of its axle [m]; default 0.11 (former key: offset)
 
 [graph]                       # required
 adjacency = [[0, 1, 1], [1, 0, 1], [1, 1, 0]]  # n x n; a_ij > 0: robot i receives robot j
@@ -63,7 +63,9 @@ center = [3.975, 1.1]         # [m]
 radius = 0.25                 # [m]; a robot keeps radius + robot_radius from the centre
 ```
 
-Numbers may be written as integers or floats. Errors (malformed TOML, unknown or missing keys,
+Numbers may be written as integers or floats. A former key name (`offset` under `[leader]`, now
+`lookahead`) is still read, with a `DeprecationWarning` that names the file; giving it together with
+its new name is an error. Errors (malformed TOML, unknown or missing keys,
 wrong types, and anything the `Scenario` constructor rejects, such as a robot starting inside an
 obstacle) raise `ValueError` with the file name in the message.
 """
@@ -71,7 +73,6 @@ obstacle) raise `ValueError` with the file name in the message.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import re
 import tomllib
@@ -82,7 +83,9 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+import tomli_w
 
+from ._deprecation import warn_renamed
 from ._io import atomic_write_text
 from .leader import LeaderProfile
 from .params import RobotParams
@@ -97,6 +100,8 @@ _TOP_KEYS = ("name", "dt", "duration", "plant", "robot_radius", "offsets_frame",
 _TOP_NUMBERS = ("dt", "duration", "robot_radius")
 _TOP_STRINGS = ("name", "plant", "offsets_frame")
 _LEADER_KEYS = tuple(f.name for f in fields(LeaderProfile))
+_LEADER_FORMER_KEYS = {"offset": "lookahead"}
+"""Former ``[leader]`` keys and their new names (read with a ``DeprecationWarning``)."""
 _GRAPH_KEYS = ("adjacency", "edges", "leader_gains", "metric_adjacency", "metric_edges")
 _BOUNDS_KEYS = tuple(f.name for f in fields(Bounds))
 _ROBOT_PARAM_KEYS = tuple(f.name for f in fields(RobotParams))
@@ -201,7 +206,24 @@ def _missing(src: str, names: list[str]) -> None:
         raise ValueError(f"{src}: missing required {noun}: {', '.join(names)}")
 
 
-def _scenario_from_dict(data: Mapping[str, Any], src: str) -> Scenario:
+def _leader_table(src: str, value: Any, stacklevel: int) -> tuple[dict[str, Any], dict[str, str]]:
+    """The ``[leader]`` table with former keys renamed (each warned about, ``stacklevel`` as for
+    :func:`~formation_env._deprecation.warn_renamed`), and the key the file wrote for each entry."""
+    table = dict(_table(src, value, "leader"))
+    written = {k: k for k in table}
+    for old, new in _LEADER_FORMER_KEYS.items():
+        if old in table:
+            if new in table:
+                raise ValueError(f"{src}: [leader] gives both {old} (the former name of {new}) and {new}; "
+                                 f"keep {new} only")
+            warn_renamed(f"{src}: [leader] {old}", f"[leader] {new}", stacklevel=stacklevel)
+            table[new] = table.pop(old)
+            written[new] = written.pop(old)
+    _check_keys(src, table, _LEADER_KEYS, "[leader]")
+    return table, written
+
+
+def _scenario_from_dict(data: Mapping[str, Any], src: str, stacklevel: int) -> Scenario:
     _check_keys(src, data, _TOP_KEYS, "the top level")
     missing = [k for k in ("name", "robots") if k not in data]
     graph = data.get("graph")
@@ -235,14 +257,13 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str) -> Scenario:
     kwargs["leader_gains"] = _vector(src, graph["leader_gains"], "graph.leader_gains")
 
     if "leader" in data:
-        table = _table(src, data["leader"], "leader")
-        _check_keys(src, table, _LEADER_KEYS, "[leader]")
+        table, written = _leader_table(src, data["leader"], stacklevel + 1)
         lk: dict[str, Any] = {}
         for key, value in table.items():
             if key == "start":
                 lk[key] = tuple(_vector(src, value, "leader.start", 3))
             else:
-                lk[key] = _number(src, value, f"leader.{key}")
+                lk[key] = _number(src, value, f"leader.{written[key]}")
         kwargs["leader"] = _build(LeaderProfile, src, lk)
 
     for key, cls, known in (("bounds", Bounds, _BOUNDS_KEYS), ("robot", RobotParams, _ROBOT_PARAM_KEYS)):
@@ -302,18 +323,24 @@ def scenario_from_toml(text: str, source: str = "<string>") -> Scenario:
     Parameters
     ----------
     text : the TOML document
-    source : name used in error messages (a file name)
+    source : name used in error messages and warnings (a file name)
 
     Raises
     ------
     ValueError
         Malformed TOML, unknown / missing keys, wrong types, or an invalid scenario.
     """
+    return _from_text(text, source, stacklevel=3)
+
+
+def _from_text(text: str, source: str, stacklevel: int) -> Scenario:
+    """:func:`scenario_from_toml`; ``stacklevel`` of a former key's warning as for
+    :func:`~formation_env._deprecation.warn_renamed`, counted from here."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{source}: malformed TOML: {exc}") from exc
-    return _scenario_from_dict(data, source)
+    return _scenario_from_dict(data, source, stacklevel + 1)
 
 
 def load_scenario(path: str | os.PathLike[str]) -> Scenario:
@@ -333,50 +360,40 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ValueError(f"{src}: not valid UTF-8: {exc}") from exc
-    scenario = scenario_from_toml(text, src)
+    scenario = _from_text(text, src, stacklevel=3)
     logger.debug("loaded scenario %r (%d robots) from %s", scenario.name, scenario.n, src)
     return scenario
 
 
 # ---------------------------------------------------------------------------------------- writing
-def _fmt_float(value: float) -> str:
-    value = float(value)
-    if math.isnan(value):
-        return "nan"
-    if math.isinf(value):
-        return "inf" if value > 0 else "-inf"
-    return repr(value)  # shortest repr that round-trips; always has '.', 'e' or both
+def _floats(values: Sequence[float]) -> list[float]:
+    return [float(v) for v in values]
 
 
-def _fmt_string(value: str) -> str:
-    escapes = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
-    out = []
-    for ch in value:
-        if ch in escapes:
-            out.append(escapes[ch])
-        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
-            out.append(f"\\u{ord(ch):04X}")
-        else:
-            out.append(ch)
-    return '"' + "".join(out) + '"'
+_NUMBER_ARRAY = re.compile(r"\[\n((?:[ ]+[-+0-9.a-z]+,\n)+)[ ]*\]")
+"""An array of bare numbers as ``tomli_w`` writes it, one element per line (strings never span lines)."""
 
 
-def _fmt_vector(values: Sequence[float]) -> str:
-    return "[" + ", ".join(_fmt_float(v) for v in values) + "]"
+def _inline_number_arrays(text: str) -> str:
+    """Write every array of numbers on one line (vectors inline, a matrix one row per line)."""
+    return _NUMBER_ARRAY.sub(lambda m: "[" + ", ".join(v.strip().rstrip(",") for v in m.group(1).splitlines()) + "]",
+                             text)
 
 
-def _fmt_matrix(rows: Sequence[Sequence[float]]) -> str:
-    return "[\n" + "".join(f"    {_fmt_vector(row)},\n" for row in rows) + "]"
+def _label_robots(text: str) -> str:
+    """``[[robots]]  # robot_i``: the i-th robot table names its agent."""
+    count = iter(range(1 << 62))
+    return re.sub(r"^\[\[robots\]\]$", lambda _: f"[[robots]]  # robot_{next(count)}", text, flags=re.M)
 
 
-def _fmt_graph(dense: str, sparse: str, edges: Sequence[tuple[int, int, float]], n: int) -> str:
+def _graph_entry(dense: str, sparse: str, edges: Sequence[tuple[int, int, float]], n: int) -> dict[str, list]:
     """The graph as an n×n matrix, or as its ``[i, j, a_ij]`` list where that has fewer numbers."""
     if 3 * len(edges) < n * n:
-        return f"{sparse} = [" + "".join(f"\n    [{i}, {j}, {_fmt_float(w)}]," for i, j, w in edges) + "\n]"
+        return {sparse: [[int(i), int(j), float(w)] for i, j, w in edges]}
     matrix = np.zeros((n, n))
     for i, j, w in edges:
         matrix[i, j] = w
-    return f"{dense} = {_fmt_matrix(matrix.tolist())}"
+    return {dense: matrix.tolist()}
 
 
 def scenario_to_toml(scenario: Scenario) -> str:
@@ -384,40 +401,39 @@ def scenario_to_toml(scenario: Scenario) -> str:
 
     Every leader, bounds and robot parameter is written explicitly (so the file does not depend on
     the code's defaults); ``metric_adjacency`` and the robots' ``broadcast_velocity`` are written only
-    where they differ from their defaults. Floats are written with ``repr`` and round-trip exactly.
+    where they differ from their defaults. The document is written by ``tomli_w`` below a one-line
+    comment, with arrays of numbers folded onto one line (a matrix: one row per line) and each
+    ``[[robots]]`` table labelled with its agent; its floats (Python's shortest ``repr``) round-trip
+    exactly.
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario_to_toml expects a Scenario, got {type(scenario).__name__}")
     s = scenario
-    out = [
-        f"# Formation scenario: {s.n} robot{'s' * (s.n != 1)}, {len(s.obstacles)} "
-        f"obstacle{'s' * (len(s.obstacles) != 1)} (written by formation_env.scenario_io)",
-        f"name = {_fmt_string(s.name)}",
-        f"dt = {_fmt_float(s.dt)}",
-        f"duration = {_fmt_float(s.duration)}",
-        f"plant = {_fmt_string(s.plant)}",
-        f"robot_radius = {_fmt_float(s.robot_radius)}",
-        f"offsets_frame = {_fmt_string(s.offsets_frame)}",
-        "",
-        "[leader]",
-    ]
-    for name in _LEADER_KEYS:
-        value = getattr(s.leader, name)
-        out.append(f"{name} = {_fmt_vector(value) if name == 'start' else _fmt_float(value)}")
-    out += ["", "[graph]", _fmt_graph("adjacency", "edges", s.adjacency, s.n),
-            f"leader_gains = {_fmt_vector(s.leader_gains)}"]
+    leader = {name: getattr(s.leader, name) for name in _LEADER_KEYS}
+    graph = _graph_entry("adjacency", "edges", s.adjacency, s.n)
+    graph["leader_gains"] = _floats(s.leader_gains)
     if s.metric_adjacency != s.adjacency:
-        out.append(_fmt_graph("metric_adjacency", "metric_edges", s.metric_adjacency, s.n))
-    for table, obj, keys in (("bounds", s.bounds, _BOUNDS_KEYS), ("robot", s.robot, _ROBOT_PARAM_KEYS)):
-        out += ["", f"[{table}]"] + [f"{k} = {_fmt_float(getattr(obj, k))}" for k in keys]
-    for i, (pose, offset, velocity) in enumerate(zip(s.initial_poses, s.offsets, s.initial_broadcast_velocities)):
-        out += ["", f"[[robots]]  # robot_{i}", f"start = {_fmt_vector(pose)}", f"offset = {_fmt_vector(offset)}"]
+        graph.update(_graph_entry("metric_adjacency", "metric_edges", s.metric_adjacency, s.n))
+    robots = []
+    for pose, offset, velocity in zip(s.initial_poses, s.offsets, s.initial_broadcast_velocities):
+        robot: dict[str, list[float]] = {"start": _floats(pose), "offset": _floats(offset)}
         if any(v != 0.0 for v in velocity):
-            out.append(f"broadcast_velocity = {_fmt_vector(velocity)}")
-    for obs in s.obstacles:
-        out += ["", "[[obstacles]]", f"center = {_fmt_vector((obs.x, obs.y))}",
-                f"radius = {_fmt_float(obs.radius)}"]
-    return "\n".join(out) + "\n"
+            robot["broadcast_velocity"] = _floats(velocity)
+        robots.append(robot)
+    doc: dict[str, Any] = {
+        "name": s.name, "dt": float(s.dt), "duration": float(s.duration), "plant": s.plant,
+        "robot_radius": float(s.robot_radius), "offsets_frame": s.offsets_frame,
+        "leader": {k: _floats(v) if k == "start" else float(v) for k, v in leader.items()},
+        "graph": graph,
+        "bounds": {k: float(getattr(s.bounds, k)) for k in _BOUNDS_KEYS},
+        "robot": {k: float(getattr(s.robot, k)) for k in _ROBOT_PARAM_KEYS},
+        "robots": robots,
+    }
+    if s.obstacles:
+        doc["obstacles"] = [{"center": [float(o.x), float(o.y)], "radius": float(o.radius)} for o in s.obstacles]
+    header = (f"# Formation scenario: {s.n} robot{'s' * (s.n != 1)}, {len(s.obstacles)} "
+              f"obstacle{'s' * (len(s.obstacles) != 1)} (written by formation_env.scenario_io)\n")
+    return header + _label_robots(_inline_number_arrays(tomli_w.dumps(doc)))
 
 
 def save_scenario(scenario: Scenario, path: str | os.PathLike[str]) -> None:

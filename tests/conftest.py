@@ -9,7 +9,7 @@ import pytest
 @pytest.fixture
 def record_tracking_inputs() -> Callable:
     """``record(scenario_name, max_cycles) -> (scenario, robot_0's TrackingProblem, inputs)``: runs a
-    closed loop (corrected, fast) and returns the arguments of every tracking solve of robot_0, as
+    closed loop (corrected, sqp) and returns the arguments of every tracking solve of robot_0, as
     float arrays, in order."""
     import formation_env
     from controllers import ConsensusNMPC

@@ -33,6 +33,7 @@ def test_train_dlpc_requires_a_scenario(capsys):
     assert "--scenario" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_reproduce_case3_writes_json_and_figures(tmp_path, capsys):
     assert bench_main(["reproduce", "--cases", "3", "--quiet", "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "reproduce.json").read_text())
@@ -55,15 +56,25 @@ def test_reproduce_rejects_unknown_cases(capsys):
     assert "unknown case" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_reproduce_timing_compares_all_configurations(tmp_path, capsys):
     assert bench_main(["reproduce", "--cases", "3", "--quiet", "--no-figures", "--timing", "--out", str(tmp_path)]) == 0
     timing = json.loads((tmp_path / "timing.json").read_text())
     assert [(c["profile"], c["solver"]) for c in timing["configs"]] == [
-        ("seed", "ipopt"), ("seed", "fast"), ("corrected", "ipopt"), ("corrected", "fast")]
-    ratio = timing["configs"][0]["cases"]["3"]["median"] / timing["configs"][3]["cases"]["3"]["median"]
-    assert timing["speedup"]["3"] == ratio and ratio > 0
+        ("seed", "ipopt"), ("seed", "sqp"), ("corrected", "ipopt"), ("corrected", "sqp")]
+    medians = {(c["profile"], c["solver"]): c["cases"]["3"]["median"] for c in timing["configs"]}
+    for c in timing["configs"]:
+        assert 0 < c["cases"]["3"]["median"] <= c["cases"]["3"]["p95"] < 1e4, c  # ms per robot-step
+    base, sqp = medians["seed", "ipopt"], medians["corrected", "sqp"]
+    assert timing["speedup"]["3"] == pytest.approx(base / sqp, rel=1e-12)
+    # case 3 has no tracking layer: the RK4 baseline is the same run as seed+ipopt, the same speed-up
+    assert timing["seed_ipopt_rk4"]["same_run"] == ["3"] and timing["tracking_layer"] == {"3": False}
+    assert timing["seed_ipopt_rk4"]["cases"]["3"] == timing["configs"][0]["cases"]["3"]
+    assert timing["speedup_vs_rk4"]["3"] == pytest.approx(base / sqp, rel=1e-12)
     assert not list(tmp_path.glob("*.png"))
-    assert "speed-up corrected+fast vs seed+ipopt" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"speed-up corrected+sqp vs seed+ipopt (CVODES inside the tracking NLP, as published): case 3 " \
+           f"{base / sqp:.1f}×" in out
 
 
 def test_no_arguments_run_the_case3_comparison(monkeypatch):

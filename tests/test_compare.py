@@ -13,6 +13,7 @@ _KEYS = {"iae", "mean_consensus_error", "compute_us_per_robot_step", "min_obstac
          "min_inter_robot_distance", "collisions", "failures", "parameters"}
 
 
+@pytest.mark.slow
 def test_compare_writes_schema_report_and_figures(tmp_path, capsys):
     args = ["compare", "--scenario", "case3", "--controllers", "nmpc,dlpc-frozen", "--max-cycles", "20",
             "--quiet", "--out", str(tmp_path)]
@@ -36,6 +37,7 @@ def test_compare_writes_schema_report_and_figures(tmp_path, capsys):
     assert "nmpc (published)" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_run_writes_json_figures_and_gif(tmp_path):
     args = ["run", "--scenario", "case3", "--controller", "nmpc", "--max-cycles", "10", "--gif", "--quiet",
             "--out", str(tmp_path)]
@@ -50,6 +52,7 @@ def _cli(*args):
     return subprocess.run([sys.executable, "-m", "benchmarks.cli", *args], capture_output=True, text=True)
 
 
+@pytest.mark.slow
 def test_bad_arguments_end_with_one_line(tmp_path):
     bad_toml = tmp_path / "bad.toml"
     bad_toml.write_text("name = 'x'\n[graph\n")
@@ -66,6 +69,7 @@ def test_bad_arguments_end_with_one_line(tmp_path):
         assert len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_scale_with_both_controllers_writes_each_json_and_the_plot(tmp_path):
     args = ["scale", "--controller", "nmpc,dlpc", "--robots", "3,6", "--nmpc-robots", "3", "--steps", "2", "--quiet",
             "--out", str(tmp_path)]
@@ -80,6 +84,7 @@ def test_scale_with_both_controllers_writes_each_json_and_the_plot(tmp_path):
     assert bench_main(["scale", "--controller", "mpc", "--robots", "3", "--out", str(tmp_path)]) == 2
 
 
+@pytest.mark.slow
 def test_no_consensus_runs_the_env_without_a_graph_too():
     import formation_env
     from benchmarks.compare import closed_loop

@@ -27,10 +27,14 @@ def _fd(f, x, eps=1e-6):
     return torch.stack(cols, -1).reshape(*cols[0].shape, *x.shape)
 
 
+@pytest.mark.slow
 def test_autograd_jacobians_match_finite_differences():
     g = torch.Generator().manual_seed(3)
     n, K = 5, 3
-    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)
+
+    def r(*s):
+        return torch.randn(*s, generator=g, dtype=torch.float64)
+
     x, u = r(n, 4), r(n, 2)
     xn, jx, ju = model_jacobians(x, u, 0.05, 0.11)
     for i in range(n):
@@ -43,8 +47,12 @@ def test_autograd_jacobians_match_finite_differences():
     e, js, jn = error_jacobians(xs, xnb, xl, a, b, w, d, delta)
     assert js.shape == (n, 4, 4) and jn.shape == (n, K, 4, 4)
     for i in range(n):
-        f_self = lambda xx: local_error(xx, xnb[i], xl[i], a[i], b[i], w[i], d[i], delta[i])
-        f_nbr = lambda xx: local_error(xs[i], xx, xl[i], a[i], b[i], w[i], d[i], delta[i])
+        def f_self(xx, i=i):
+            return local_error(xx, xnb[i], xl[i], a[i], b[i], w[i], d[i], delta[i])
+
+        def f_nbr(xx, i=i):
+            return local_error(xs[i], xx, xl[i], a[i], b[i], w[i], d[i], delta[i])
+
         assert torch.allclose(e[i], f_self(xs[i]))
         assert torch.allclose(js[i], _fd(f_self, xs[i]), atol=1e-7)
         assert torch.allclose(jn[i], _fd(f_nbr, xnb[i]).permute(1, 0, 2), atol=1e-7)
@@ -55,7 +63,7 @@ def _two_robot():
                                         duration=4.0)
 
 
-@pytest.mark.parametrize("jacobians", ["exact", "approx"])
+@pytest.mark.parametrize("jacobians", ["exact", pytest.param("approx", marks=pytest.mark.slow)])  # approx: torch
 def test_two_robots_converge_with_monitors_below_one(jacobians):
     sc = _two_robot()
     policy = DLPCController(sc, config=DLPCConfig(jacobians=jacobians))
@@ -115,7 +123,10 @@ def test_closed_form_blocks_match_torch_func(jacobians):
     # the closed-form error-space blocks against the chain rule through torch.func Jacobians
     g = torch.Generator().manual_seed(7)
     n, K = 6, 2
-    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)
+
+    def r(*s):
+        return torch.randn(*s, generator=g, dtype=torch.float64)
+
     X, u = r(n, 4), r(n, 2)
     nbr = torch.tensor([[(i + 1) % n, (i + 2) % n] for i in range(n)])
     a, b = r(n, K).abs() + 0.1, r(n).abs()

@@ -12,12 +12,20 @@ from baselines.dlpc import learner as learner_module
 from baselines.dlpc.kernel import MAX_COMPILED_SLOTS
 from formation_env.generator import generate_scenario
 
-torch.set_num_threads(1)
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """torch on one thread while these tests run (the lockstep comparisons), restored after each."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _lockstep(sc, config, steps, plant=None, threads=None):
     """Run a torch and a compiled controller on the same observations (the torch one drives)."""
-    pols = {b: DLPCController(sc, config=config, plant=plant, backend=b, threads=threads) for b in ("torch", "compiled")}
+    pols = {b: DLPCController(sc, config=config, plant=plant, backend=b, threads=threads)
+            for b in ("torch", "compiled")}
     assert pols["torch"].team.backend == "torch" and pols["compiled"].team.backend == "compiled"
     env = fe.parallel_env(scenario=sc, plant=plant)
     obs, _ = env.reset(seed=0)
@@ -43,11 +51,24 @@ def _assert_same(pols, worst, tol=1e-9):
     assert np.allclose(st["costs"], sc["costs"], rtol=1e-8)
 
 
-@pytest.mark.parametrize("changes", [{}, {"coupling": False}, {"safe": False}, {"enforce_monitors": False},
+@pytest.mark.parametrize("changes", [{}, {"coupling": True}, {"safe": False}, {"enforce_monitors": False},
                                      {"init": "random"}])
 def test_compiled_sweep_matches_torch_on_case3(changes):
     pols, worst = _lockstep("case3", DLPCConfig(**changes), 25)
     _assert_same(pols, worst)
+
+
+def test_coupling_blocks_change_what_is_learned():
+    # coupling=True adds the neighbours' errors (C_ij) to the critic's target: same start, other weights
+    runs = {}
+    for coupling in (False, True):
+        pols, worst = _lockstep("case3", DLPCConfig(coupling=coupling), 10)
+        _assert_same(pols, worst)
+        runs[coupling] = pols["compiled"]
+    w_off, w_on = runs[False].shared_weights(), runs[True].shared_weights()
+    assert all(torch.isfinite(w).all() for w in w_on.values())
+    assert not torch.allclose(w_off["Wc"], w_on["Wc"], rtol=1e-6, atol=1e-9)
+    assert runs[False].statistics()["costs"] != runs[True].statistics()["costs"]
 
 
 def test_compiled_sweep_matches_torch_on_random_graph_with_empty_slots_and_obstacles():

@@ -13,6 +13,7 @@ from formation_env import make_scenario
 from formation_env.scenario_io import save_scenario
 
 
+@pytest.mark.slow
 def test_tiny_training_run_and_resume(tmp_path, capsys):
     scen = tmp_path / "short.toml"
     save_scenario(make_scenario("case3").with_(duration=0.5, name="case3"), scen)
@@ -38,6 +39,7 @@ def test_tiny_training_run_and_resume(tmp_path, capsys):
     DLPCController(str(scen), weights=out)
 
 
+@pytest.mark.slow
 def test_cli_errors_are_one_line(tmp_path):
     bad = tmp_path / "bad.dlpc"
     bad.write_bytes(b"nope")
@@ -70,6 +72,7 @@ def test_pretrained_case3_ships_and_loads():
     DLPCController("case3", weights=PRETRAINED_CASE3, online=False)
 
 
+@pytest.mark.slow
 def test_scale_benchmark_writes_json(tmp_path, capsys):
     import json
 
@@ -80,7 +83,8 @@ def test_scale_benchmark_writes_json(tmp_path, capsys):
     doc = json.loads((tmp_path / "scale.json").read_text())
     assert doc["controller"] == "dlpc" and [r["robots"] for r in doc["results"]] == [4, 8]
     for r in doc["results"]:
-        assert r["us_per_robot_step"]["median"] > 0 and r["us_per_robot_step"]["p95"] >= r["us_per_robot_step"]["median"]
+        us = r["us_per_robot_step"]
+        assert us["median"] > 0 and us["p95"] >= us["median"]
         assert r["peak_rss_mb"] > 0
     assert "µs/robot/step" in capsys.readouterr().out
     assert doc["backend"] == "compiled" and doc["threads"] >= 1

@@ -112,14 +112,15 @@ def test_kinematic_step_matches_closed_form():
         np.testing.assert_allclose(integ.step(x[None], np.array([[v, w]]))[0], exact, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_native_and_casadi_vm_agree():
     rng = np.random.default_rng(5)
     x = np.array([s for s, _ in _random_states(rng, 7)] + [s for s, _ in _random_states(rng, 3, 6.0, 12.0)])
     u = rng.uniform(-0.25, 0.25, (10, 2))
     counts = substeps_for_state("dynamic", x, u, P, 0.1)
     assert counts[:7].max() == 25 and counts[7:].min() > 25  # both the base and the adaptive regime
-    native = BatchIntegrator("dynamic", P, 0.1, native=True)
-    vm = BatchIntegrator("dynamic", P, 0.1, native=False)
+    native = BatchIntegrator("dynamic", P, 0.1, backend="native")
+    vm = BatchIntegrator("dynamic", P, 0.1, backend="casadi")
     assert native.is_native and not vm.is_native
     np.testing.assert_allclose(native.step(x, u), vm.step(x, u), rtol=0, atol=1e-12)
     F = discrete_step("dynamic", P, 0.1)
@@ -196,7 +197,7 @@ def test_batch_integrator_validates_shapes():
         BatchIntegrator("hover", P, 0.1)
 
 
-def test_curved_leader_matches_recipe_checkpoints():
+def test_curved_leader_matches_reference_checkpoints():
     prof = LeaderProfile(start=(1.5, 1.2, 0.0), speed=0.25, amplitude=0.1, frequency=0.05)
     poses, commands = leader_trajectory(prof, 0.1, 399)
     np.testing.assert_allclose(poses[99], [3.95787, 1.42180, 0.2377], atol=6e-5)
@@ -236,7 +237,7 @@ def test_out_of_range_speeds_raise_clearly():
     with pytest.raises(FloatingPointError, match="left the model's range"):
         integ.step(x, np.zeros((1, 2)))
     with pytest.raises(FloatingPointError, match="left the model's range"):
-        BatchIntegrator("dynamic", P, 0.1, native=False).step(x, np.zeros((1, 2)))
+        BatchIntegrator("dynamic", P, 0.1, backend="casadi").step(x, np.zeros((1, 2)))
 
 
 def test_inverse_dynamics_inverts_the_model():
@@ -250,12 +251,12 @@ def test_inverse_dynamics_inverts_the_model():
     np.testing.assert_allclose(body_velocity(*wheel_speeds(v, w, P), P), (v, w), atol=1e-12)
 
 
-@pytest.mark.parametrize("native", [True, False])
-def test_bound_step_matches_step_in_place_and_refuses_bad_buffers(native):
+@pytest.mark.parametrize("backend", ["native", "casadi"])
+def test_bound_step_matches_step_in_place_and_refuses_bad_buffers(backend):
     rng = np.random.default_rng(8)
     x = np.array([s for s, _ in _random_states(rng, 4)])
     u = rng.uniform(-0.25, 0.25, (4, 2))
-    integ = BatchIntegrator("dynamic", P, 0.1, native=native)
+    integ = BatchIntegrator("dynamic", P, 0.1, backend=backend)
     expected = integ.step(x, u)
     state, inputs = x.copy(), u.copy()
     step = integ.bind(state, inputs, state)  # in place: the buffer is read before it is written

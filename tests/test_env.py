@@ -124,7 +124,7 @@ def test_observation_layout():
     # Eq. 38 error of robot_1 from what it observes.
     e = (2 * (pos[1] - sc.offsets_array[1]) - (pos[0] - sc.offsets_array[0]) - (pos[2] - sc.offsets_array[2]))
     np.testing.assert_allclose(o1[8:10], e, atol=1e-6)
-    assert infos["robot_1"]["formation_error"] == pytest.approx(np.abs(e).tolist())  # heading 0: world = body
+    assert infos["robot_1"]["table_error"] == pytest.approx(np.abs(e).tolist())  # heading 0: world = body
     # nearest obstacle slot
     o = s + 2 * OBS_NEIGHBOUR
     obst = sc.obstacles[0]
@@ -178,7 +178,7 @@ def test_step_matches_the_model_and_reward_formula():
     act = {"robot_0": np.array([0.1, 0.2]), "robot_1": np.array([-0.25, 0.0]), "robot_2": np.array([0.05, 0.05])}
     obs, rewards, _, _, infos = env.step(act)
     u = np.array(list(act.values()))
-    expected = BatchIntegrator("dynamic", env.scenario.robot, 0.1, native=False).step(x0, u)
+    expected = BatchIntegrator("dynamic", env.scenario.robot, 0.1, backend="casadi").step(x0, u)
     np.testing.assert_allclose(env.plant_state, expected, atol=1e-12)
     for i, a in enumerate(env.possible_agents):
         e = obs[a][8:10].astype(float)

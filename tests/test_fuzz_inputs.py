@@ -141,7 +141,7 @@ def test_fuzzed_scenario_fields_are_refused_naming_the_field():
 
 def test_fuzzed_leader_profiles_are_refused_naming_the_field():
     rng = np.random.default_rng(SEED + 2)
-    names = ("speed", "omega", "amplitude", "frequency", "offset")
+    names = ("speed", "omega", "amplitude", "frequency", "lookahead")
     for _ in range(150):
         if rng.random() < 0.4:
             kwargs, field = {"start": _bad_vector(rng, 3)}, "leader.start"
@@ -157,22 +157,25 @@ _BAD_TOKENS = ('"abc"', "true", str(HUGE), "nan", "inf", "[]", "{ x = 1 }", "-in
 _BAD_VECTORS = ("[1.0]", '[1.0, "x", 2.0]', "[1.0, 2.0, 3.0, 4.0]")
 
 
-def _key_lines(text: str) -> list[tuple[int, str, str]]:
-    """(line index, key, the field name a message must carry) of every one-line ``key = value``."""
+def _key_lines(text: str) -> list[tuple[int, int, str, str]]:
+    """(first line, last line, key, the field name a message must carry) of every ``key = value``; the
+    value of a multi-line array runs to its closing ``]`` at the start of a line."""
+    lines = text.splitlines()
     out, section, counts = [], "", {}
-    for k, line in enumerate(text.splitlines()):
+    for k, line in enumerate(lines):
         head = line.split("#")[0].strip()
         if re.match(r"\[\[?[A-Za-z]", head) is None and not re.match(r"^[A-Za-z_]+ *=", head):
-            continue  # a row of a multi-line matrix
+            continue  # an element or the closing bracket of a multi-line array
         if head.startswith("[["):
             table = head.strip("[]")
             counts[table] = counts.get(table, -1) + 1
             section = f"{table}[{counts[table]}]"
         elif head.startswith("["):
             section = head.strip("[]")
-        elif "=" in head and not head.endswith("["):
+        else:
             key = head.split("=")[0].strip()
-            out.append((k, key, key if not section else f"{section}.{key}"))
+            stop = next(m for m in range(k + 1, len(lines)) if lines[m] == "]") if head.endswith("[") else k
+            out.append((k, stop, key, key if not section else f"{section}.{key}"))
     return out
 
 
@@ -183,20 +186,22 @@ def test_fuzzed_scenario_files_are_refused_naming_the_key():
     scenario_from_toml(text)  # the unmutated file is valid
     lines = text.splitlines()
     keys = _key_lines(text)
+    # vectors are fuzzed too, one line or several
+    assert {"name", "dt", "speed", "start", "offset", "leader_gains", "center"} <= {key for *_, key, _ in keys}
     for _ in range(450):
         mutated = list(lines)
-        k, key, field = keys[rng.integers(len(keys))]
+        k, stop, key, field = keys[rng.integers(len(keys))]
         kind = rng.integers(4)
         if kind <= 1 and key in ("name", "plant", "offsets_frame"):  # string keys: a non-string or bad choice
             choices = ["5", "true", "[1]", '"legged"' if key != "name" else '""']
-            mutated[k] = f"{key} = {rng.choice(choices)}"
+            mutated[k:stop + 1] = [f"{key} = {rng.choice(choices)}"]
         elif kind <= 1:
-            mutated[k] = f"{key} = {rng.choice(_BAD_TOKENS)}"
+            mutated[k:stop + 1] = [f"{key} = {rng.choice(_BAD_TOKENS)}"]
         elif kind == 2:  # an unknown key next to this one
             mutated.insert(k, "spead = 1.0")
             field = "spead"
         else:  # a vector of the wrong length, or a string inside it
-            mutated[k] = f"{key} = {rng.choice(_BAD_VECTORS)}"
+            mutated[k:stop + 1] = [f"{key} = {rng.choice(_BAD_VECTORS)}"]
         with pytest.raises(ValueError, match=re.escape(field)):
             scenario_from_toml("\n".join(mutated))
 

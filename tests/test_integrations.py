@@ -43,6 +43,7 @@ def test_torchrl_rollout_to_an_out_of_range_end():
     assert after.batch_size == torch.Size([3])
 
 
+@pytest.mark.slow
 def test_rllib_runs_one_ppo_iteration_with_one_shared_policy():
     import math
 

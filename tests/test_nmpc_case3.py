@@ -24,6 +24,7 @@ def seed_run():
     return _run("seed", "ipopt")
 
 
+@pytest.mark.slow
 def test_seed_reproduces_table8(seed_run):
     sc, ctl, log, m = seed_run
     assert log.steps == 180
@@ -48,6 +49,7 @@ def _assert_dtcbf_along(ctl, sc, log):
             assert res.min() >= -1e-6, (i, k, res.min())
 
 
+@pytest.mark.slow
 def test_seed_dtcbf_holds_step_by_step(seed_run):
     sc, ctl, log, _ = seed_run
     _assert_dtcbf_along(ctl, sc, log)
@@ -56,7 +58,8 @@ def test_seed_dtcbf_holds_step_by_step(seed_run):
         np.testing.assert_allclose(np.array([r.action for r in c.history]), log.actions[:, i], atol=1e-12)
 
 
-@pytest.mark.parametrize("solver,cbf", [("ipopt", "first"), ("fast", "first"), ("fast", "horizon")])
+@pytest.mark.slow
+@pytest.mark.parametrize("solver,cbf", [("ipopt", "first"), ("sqp", "first"), ("sqp", "horizon")])
 def test_corrected_is_safe(solver, cbf):
     sc, ctl, log, m = _run("corrected", solver, cbf=cbf)
     assert m["min_obstacle_distance"] >= m["d_safe"] - 1e-3
@@ -68,10 +71,12 @@ def test_corrected_is_safe(solver, cbf):
     assert np.isfinite(stats["solve_ms"]["median"]) and stats["solve_ms"]["p95"] >= stats["solve_ms"]["median"]
 
 
-@pytest.mark.parametrize("profile,solver,options", [("seed", "ipopt", {"ipopt.max_iter": 0}),
-                                                    ("corrected", "fast", {"max_iter": 0, "tol_pr": -1.0, "tol_du": -1.0})])
+@pytest.mark.parametrize("profile,solver,options", [
+    ("seed", "ipopt", {"ipopt.max_iter": 0}),
+    ("corrected", "sqp", {"max_iter": 0, "tol_pr": -1.0, "tol_du": -1.0}),
+])
 def test_forced_failures_fall_back_without_raising(profile, solver, options):
-    extra = {"rescue": False} if solver == "fast" else {}
+    extra = {"rescue": False} if solver == "sqp" else {}
     sc, ctl, log, m = _run(profile, solver, max_cycles=15, solver_options=options, **extra)
     assert log.steps == 15
     assert ctl.failures == 15 * sc.n
@@ -93,16 +98,17 @@ def test_reset_clears_statistics_and_repeats(seed_run):
     np.testing.assert_allclose(a.poses, log.poses[:21])
 
 
-def test_fast_failures_are_rescued_by_ipopt():
-    sc, ctl, log, m = _run("corrected", "fast", max_cycles=10,
+def test_sqp_failures_are_rescued_by_ipopt():
+    sc, ctl, log, m = _run("corrected", "sqp", max_cycles=10,
                            solver_options={"max_iter": 0, "tol_pr": -1.0, "tol_du": -1.0})
     stats = ctl.statistics()
     assert ctl.failures == 0 and stats["rescues"] == 10 * sc.n
     assert np.abs(log.actions).max() > 0.5  # real plans, not braking
 
 
-def test_seed_without_the_case3_bug_matches_the_recipe():
-    # recipe §6, "reimplementation (bug fixed)": 0.0272, 0.0322 | 0.0298, 0.0312
+@pytest.mark.slow
+def test_seed_without_the_case3_bug_matches_the_reference_values():
+    # fidelity §6, "reimplementation (bug fixed)": 0.0272, 0.0322 | 0.0298, 0.0312
     _, ctl, _, m = _run("seed", "ipopt", stale_speed_term=False)
     got = [m["iae"][a][axis] for a in ("robot_0", "robot_1") for axis in ("x", "y")]
     np.testing.assert_allclose(got, [0.0272, 0.0322, 0.0298, 0.0312], atol=1e-4)
@@ -117,7 +123,7 @@ def test_kinematic_commands_respect_the_bounds_and_the_robot_follows_its_virtual
     from formation_env.rollout import run_episode
 
     env = FormationEnv("case3", start_noise=1.0, heading_noise=1.5, max_cycles=60)
-    policy = ConsensusNMPC("case3", profile="corrected", solver="fast", record=True)
+    policy = ConsensusNMPC("case3", profile="corrected", solver="sqp", record=True)
     log = run_episode(env, policy, seed=0)
     assert not log.saturated.any()
     gap = np.abs(log.poses[-1, :, :2] - np.array([c.virtual.state[:2] for c in policy.controllers])).max()
@@ -130,7 +136,7 @@ def test_bad_observation_raises_cleanly_and_the_policy_keeps_working():
 
     env = FormationEnv("case3")
     obs, _ = env.reset(seed=0)
-    policy = ConsensusNMPC("case3", profile="corrected", solver="fast")
+    policy = ConsensusNMPC("case3", profile="corrected", solver="sqp")
     bad = dict(obs, robot_1=obs["robot_1"][:1])
     with pytest.raises(ValueError, match="robot_1"):
         policy.act(bad)

@@ -6,9 +6,9 @@ import pytest
 import controllers.compiled as compiled_module
 import formation_env
 from controllers.config import NMPCConfig
-from controllers.solve import clear_shared
 from controllers.formation import FormationProblem, LocalData
 from controllers.nmpc import ConsensusNMPC
+from controllers.solve import clear_shared
 from controllers.tracking import TrackingProblem
 from formation_env.rollout import run_episode
 
@@ -16,7 +16,7 @@ OBSTACLES = np.array([[3.0, 1.05, 0.1]])
 
 
 def _closed_loop_data(scenario: str, robot: int, max_cycles: int | None = None, **options) -> list[LocalData]:
-    """The LocalData robot ``robot`` solved for along a closed loop (corrected, fast)."""
+    """The LocalData robot ``robot`` solved for along a closed loop (corrected, sqp)."""
     sc = formation_env.make_scenario(scenario)
     ctl = ConsensusNMPC(sc, **options)
     seen: list[LocalData] = []
@@ -36,9 +36,9 @@ def _closed_loop_data(scenario: str, robot: int, max_cycles: int | None = None, 
     # the Gauss–Newton QPs are convex, so both loops must reach the same point; with the exact Hessian
     # (the kinematic default) a QP may be indefinite and the two may end at different local optima
     ("case3", None, {"hessian": "gauss-newton"}),
-    ("case3", None, {"cbf": "horizon", "hessian": "gauss-newton"}),
-    ("case3", 60, {"profile": "seed", "solver": "fast"}),
-    ("case1.2", 40, {"prediction": "rk4"}),
+    pytest.param("case3", None, {"cbf": "horizon", "hessian": "gauss-newton"}, marks=pytest.mark.slow),
+    ("case3", 60, {"profile": "seed", "solver": "sqp"}),
+    pytest.param("case1.2", 40, {"prediction": "rk4"}, marks=pytest.mark.slow),
 ])
 def test_compiled_sqp_gives_the_iterates_of_sqpmethod(scenario, max_cycles, options):
     """Fed the same local data, a compiled and a CasADi-object formation problem keep the same plans,
@@ -72,6 +72,7 @@ def test_compiled_sqp_gives_the_iterates_of_sqpmethod(scenario, max_cycles, opti
     assert rescued_apart <= 3
 
 
+@pytest.mark.slow
 def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod(record_tracking_inputs):
     """The tracking SQP is generated from the same NLP written in MX (one RK4 sub-step called 25
     times instead of 25 unrolled copies): fed the same states and references along a closed loop of
@@ -149,16 +150,16 @@ def test_without_a_compiler_the_sqpmethod_object_is_used(monkeypatch, caplog):
     assert prob.solve(data).success
 
 
-def test_native_false_uses_no_compiled_code():
+def test_casadi_backend_uses_no_compiled_code():
     sc = formation_env.make_scenario("case3")
-    ctl = ConsensusNMPC(sc, native=False)
+    ctl = ConsensusNMPC(sc, backend="casadi")
     assert not any(c.formation.compiled for c in ctl.controllers)
-    dyn = ConsensusNMPC("case1.1", native=False)
+    dyn = ConsensusNMPC("case1.1", backend="casadi")
     assert not any(c.tracking.compiled or c.formation.compiled for c in dyn.controllers)
     assert not any(c.virtual._integrator.is_native for c in ctl.controllers)
 
 
-@pytest.mark.parametrize("solver", ["fast", "ipopt"])
+@pytest.mark.parametrize("solver", ["sqp", pytest.param("ipopt", marks=pytest.mark.slow)])
 def test_controllers_in_threads_do_not_share_the_solver_scratch(solver):
     """Two teams solving at once in two threads get what each gets alone (the compiled library's
     static SQP scratch is used under the GIL; IPOPT keeps its state per solver)."""

@@ -97,6 +97,7 @@ def _final_errors(sc, **options):
     return m["final_consensus_error"], m["final_formation_error"]
 
 
+@pytest.mark.slow
 def test_a_large_ring_with_one_pinned_robot_keeps_up_with_a_fast_leader():
     # 16 robots on a ring, robot_0 alone hears a 1 m/s leader: averaging alone leaves the far side
     # metres behind after 15 s; the default (relay, lazy velocity consensus) is in formation
@@ -107,3 +108,20 @@ def test_a_large_ring_with_one_pinned_robot_keeps_up_with_a_fast_leader():
     assert consensus < 0.05 and formation < 0.05
     _, averaged = _final_errors(sc, leader_relay=False, velocity_mixing=1.0)
     assert averaged > 10 * formation
+
+
+def test_corrected_weighs_the_leader_like_all_the_neighbours():
+    cfg = NMPCConfig.build("dynamic")
+    assert cfg.pinning == "degree" and cfg.pinning_scale(5.0) == 5.0 and cfg.pinning_scale(0.0) == 1.0
+    assert NMPCConfig.build("dynamic", pinning="scenario").pinning_scale(5.0) == 1.0
+
+
+def test_a_complete_graph_stays_on_its_slots_with_degree_pinning():
+    # 15 robots, every pair linked, robot_0 pinned: with the leader weighed 1 against 14 neighbours the
+    # whole team swings about its slots in shape (Eq. 38's error hides it); degree pinning holds it there
+    sc = generate_scenario(15, shape="line", graph="complete", obstacles=0, leader="straight", seed=11,
+                           plant="kinematic", speed=0.5, duration=20.0)
+    consensus, formation = _final_errors(sc)
+    assert consensus < 0.05 and formation < 0.02
+    consensus_b, formation_b = _final_errors(sc, pinning="scenario")
+    assert consensus_b < 0.05 and formation_b > 2 * formation

@@ -11,7 +11,7 @@ from formation_env.rollout import episode_metrics, run_episode
 
 # Case 1.2 over its first 180 steps (through the first-step trap and the closest approach at step 149),
 # as computed by this implementation, whose full 400-step run gives 1.920, 0.665 | 1.973, 0.484 |
-# 0.489, 0.759 (recipe §6 reimplementation: 1.920, 0.665 | 1.973, 0.484 | 0.490, 0.759; Table 4:
+# 0.489, 0.759 (fidelity §6 reimplementation: 1.920, 0.665 | 1.973, 0.484 | 0.490, 0.759; Table 4:
 # 1.92, 0.67 | 1.97, 0.48 | 0.49, 0.76). The full reproduction belongs in the benchmark (issue 3).
 SHORT_12 = [1.88278, 0.62679, 1.95397, 0.46485, 0.47094, 0.74012]
 
@@ -28,6 +28,7 @@ def _cells(m):
     return [m["iae"][a][axis] for a in ("robot_0", "robot_1", "robot_2") for axis in ("x", "y")]
 
 
+@pytest.mark.slow
 def test_seed_case12_shortened_closed_loop():
     """Consensus case with the first-step 0/0 trap (robots 2, 3 start with b = 0 and zero velocities).
 
@@ -40,7 +41,8 @@ def test_seed_case12_shortened_closed_loop():
     assert np.abs(log.actions).max() <= sc.bounds.torque * (1 + 1e-6)
 
 
-@pytest.mark.parametrize("solver", ["fast", "ipopt"])
+@pytest.mark.slow
+@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
 def test_corrected_dynamic_short_run_is_safe(solver):
     sc, ctl, log, m = _run("case1.1", "corrected", solver, max_cycles=200)  # robot_0 passes the obstacle
     assert m["d_safe"] - 1e-3 <= m["min_obstacle_distance"] < m["d_safe"] + 0.01  # the CBF was active
@@ -49,12 +51,13 @@ def test_corrected_dynamic_short_run_is_safe(solver):
     assert np.isfinite(log.poses).all()
 
 
+@pytest.mark.slow
 def test_corrected_consensus_beats_no_consensus_on_the_straight_path():
-    """Issue acceptance on full runs (≈ 1.5 s each with `fast`): case 1.2 (consensus) has a strictly
+    """Issue acceptance on full runs (≈ 1.5 s each with `sqp`): case 1.2 (consensus) has a strictly
     lower summed IAE than case 1.1 (leader tracking only), both safe, with the retuned weights."""
     totals = {}
     for name in ("case1.1", "case1.2"):
-        sc, ctl, log, m = _run(name, "corrected", "fast")
+        sc, ctl, log, m = _run(name, "corrected", "sqp")
         assert m["min_obstacle_distance"] >= m["d_safe"] - 1e-3 and ctl.failures == 0
         totals[name] = sum(_cells(m))
     assert totals["case1.2"] < totals["case1.1"]
@@ -93,7 +96,9 @@ def test_a_velocity_reference_out_of_the_unicycles_range_brakes_instead_of_raisi
     env = formation_env.parallel_env(scenario="case1.1", max_cycles=3)
     ctl = ConsensusNMPC("case1.1")
     robot = ctl.controllers[0]
-    wild = lambda data: FormationSolution(np.zeros((robot.formation.M, 2)), np.array([1e7, 3e6]), True, "forced", None)
+    def wild(data):
+        return FormationSolution(np.zeros((robot.formation.M, 2)), np.array([1e7, 3e6]), True, "forced", None)
+
     robot.formation.solve = wild
     obs, _ = env.reset(seed=0)
     for _ in range(3):

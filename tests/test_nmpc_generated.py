@@ -12,7 +12,7 @@ from formation_env.rollout import episode_metrics, run_episode
 
 
 @pytest.mark.parametrize("n_obstacles", [0, 1, 3])
-@pytest.mark.parametrize("solver", ["ipopt", "fast"])
+@pytest.mark.parametrize("solver", ["ipopt", "sqp"])
 def test_formation_problem_any_obstacle_count(n_obstacles, solver):
     obstacles = np.array([[0.5, 0.05, 0.2], [0.4, -0.6, 0.1], [-1.0, 1.0, 0.3]])[:n_obstacles]
     cfg = NMPCConfig.build("kinematic", profile="corrected", solver=solver, cbf="horizon")
@@ -29,7 +29,7 @@ def test_generated_team_closed_loop():
                            plant="kinematic", dt=0.1, duration=20.0)
     assert (sc.b == 0).any()  # some robots only hear neighbours
     env = formation_env.parallel_env(scenario=sc, max_cycles=60)
-    ctl = ConsensusNMPC(sc)  # corrected, fast
+    ctl = ConsensusNMPC(sc)  # corrected, sqp
     log = run_episode(env, ctl, seed=0)
     m = episode_metrics(log)
     assert m["collisions"] == 0 and m["min_obstacle_clearance"] >= -1e-3

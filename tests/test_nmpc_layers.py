@@ -80,7 +80,7 @@ def test_channel_delivers_only_in_neighbours_snapshot():
 def test_closed_loop_messages_are_previous_step_broadcasts():
     sc = formation_env.make_scenario("case3")
     env = formation_env.parallel_env(scenario=sc, max_cycles=8)
-    ctl = ConsensusNMPC(sc, profile="corrected", solver="fast", record=True)
+    ctl = ConsensusNMPC(sc, profile="corrected", solver="sqp", record=True)
     obs, _ = env.reset(seed=0)
     for k in range(8):
         actions = ctl.act(obs)
@@ -127,7 +127,7 @@ def test_virtual_unicycle_inverts_the_kinematic_model():
 
 @pytest.mark.parametrize("backend", ["ipopt"])
 def test_seed_first_step_trap_is_solved(backend):
-    # b_i = 0 with neighbours at rest and a zero guess: the speed norm is 0/0 at the guess (recipe §4)
+    # b_i = 0 with neighbours at rest and a zero guess: the speed norm is 0/0 at the guess (fidelity §4)
     cfg = NMPCConfig.build("dynamic", profile="seed", solver=backend)
     prob = FormationProblem(cfg, np.array([[10.0, 10.0, 0.3]]), 0.1, stale_speed_term=False)
     data = LocalData(e=np.array([0.7, -1.2]), h=np.zeros(2), g=2.0, position=np.zeros(2))
@@ -136,8 +136,8 @@ def test_seed_first_step_trap_is_solved(backend):
     assert np.linalg.norm(sol.z[0]) > 1e-3  # the true optimum, not the returned guess
 
 
-@pytest.mark.parametrize("profile,backend,cbf", [("seed", "ipopt", "first"), ("corrected", "fast", "first"),
-                                                 ("corrected", "fast", "horizon"), ("corrected", "ipopt", "horizon")])
+@pytest.mark.parametrize("profile,backend,cbf", [("seed", "ipopt", "first"), ("corrected", "sqp", "first"),
+                                                 ("corrected", "sqp", "horizon"), ("corrected", "ipopt", "horizon")])
 def test_formation_solution_satisfies_dtcbf(profile, backend, cbf):
     cfg = NMPCConfig.build("kinematic", profile=profile, solver=backend, cbf=cbf)
     obstacles = np.array([[3.0, 1.05, 0.1]])
@@ -150,7 +150,7 @@ def test_formation_solution_satisfies_dtcbf(profile, backend, cbf):
     assert np.all(np.abs(sol.velocity) <= 88.69 + 1e-9)
 
 
-@pytest.mark.parametrize("backend", ["fast", "ipopt"])
+@pytest.mark.parametrize("backend", ["sqp", "ipopt"])
 def test_buffered_solves_match_a_plain_solver_call(backend):
     """The solvers run through a ``casadi.FunctionBuffer`` bound to numpy arrays (no argument
     conversion); the result must be that of an ordinary call with the same arguments, twice in a row
@@ -177,11 +177,11 @@ def test_buffered_solves_match_a_plain_solver_call(backend):
         par = tp._in["p"].copy()  # the parameters of that solve (with the backup clearance h_B of x)
         np.testing.assert_array_equal(par[:14], np.concatenate([x, y_d, [0.6, 0.0], [0.0, 0.0], obstacles.ravel()]))
         assert sol.success
-        # at this state (CBF and a torque bound active) the fast SQP stops at its cap and IPOPT rescues
+        # at this state (CBF and a torque bound active) the SQP stops at its cap and IPOPT rescues
         solver = tp.rescue_solver if sol.rescued else tp.solver
         ref = solver(x0=x0, p=par, lbg=tp._lbg, ubg=tp._ubg, lbx=tp._lbx, ubx=tp._ubx, lam_x0=lam_x, lam_g0=lam_g)
-        # the fast back-end solves the condensed NLP in (ξ⁰, γ)
-        assert tp.condensed == (backend == "fast")
+        # the sqp back-end solves the condensed NLP in (ξ⁰, γ)
+        assert tp.condensed == (backend == "sqp")
         np.testing.assert_allclose(tp._decision(np.r_[sol.xi.ravel(), sol.gamma]), np.asarray(ref["x"]).ravel(),
                                    rtol=0, atol=1e-12)
         np.testing.assert_allclose(sol.torque, np.asarray(ref["g"]).ravel()[:2], rtol=0, atol=1e-12)

@@ -20,6 +20,7 @@ from formation_env.rollout import episode_metrics, run_episode
 TOL = 1e-3  # the acceptance's tolerance on the distance to an obstacle's safe radius [m]
 
 
+@pytest.mark.slow
 def test_the_generated_team_that_entered_an_obstacle_stays_clear():
     sc = generate_scenario(8, shape="circle", graph="random", obstacles=1, leader="straight", plant="dynamic",
                            seed=1020, duration=10.0, speed=0.4)
@@ -37,6 +38,7 @@ def _head_on(plant):
                     duration=25.0, plant=plant)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
 def test_a_head_on_pair_passes_each_other(plant):
     sc = _head_on(plant)
@@ -70,7 +72,8 @@ class _FailFrom:
         return self.ctl.act(obs)
 
 
-@pytest.mark.parametrize("plant, speed", [("dynamic", 0.5), ("dynamic", 1.0), ("kinematic", 1.0)])
+@pytest.mark.parametrize("plant, speed", [("dynamic", 0.5), pytest.param("dynamic", 1.0, marks=pytest.mark.slow),
+                                          ("kinematic", 1.0)])
 def test_a_robot_whose_solves_all_fail_from_some_step_on_stays_out(plant, speed):
     # one robot driving straight at an obstacle on the leader's path; every solve fails once it is close
     sc = Scenario(name="doomed", initial_poses=((0.0, 0.0, 0.0),), offsets=((0.0, 0.0),), adjacency=((0,),),

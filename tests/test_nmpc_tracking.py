@@ -51,7 +51,8 @@ def test_scalar_expression_matches_numpy_and_casadi():
 
     p = RobotParams()
     rng = np.random.default_rng(7)
-    xs, yd, ydd_, ydd2, xis = ca.SX.sym("x", 5), ca.SX.sym("yd", 2), ca.SX.sym("v", 2), ca.SX.sym("a", 2), ca.SX.sym("xi", 2)
+    xs, yd, xis = ca.SX.sym("x", 5), ca.SX.sym("yd", 2), ca.SX.sym("xi", 2)
+    ydd_, ydd2 = ca.SX.sym("v", 2), ca.SX.sym("a", 2)
     sym = ca.Function("tau", [xs, yd, ydd_, ydd2, xis], [ca.vertcat(*io_torque_expr(
         [xs[i] for i in range(5)], [yd[0], yd[1]], [ydd_[0], ydd_[1]], [ydd2[0], ydd2[1]], [xis[0], xis[1]], p))])
     for _ in range(5):
@@ -63,7 +64,7 @@ def test_scalar_expression_matches_numpy_and_casadi():
 
 
 def test_cvodes_and_rk4_one_step_predictions_agree():
-    """The tracking NLP's one-step plant map: CVODES (recipe §1) against the simulator's RK4."""
+    """The tracking NLP's one-step plant map: CVODES (fidelity §1) against the simulator's RK4."""
     from controllers.tracking import one_step_prediction
 
     p = RobotParams()
@@ -79,9 +80,9 @@ def test_cvodes_and_rk4_one_step_predictions_agree():
         one_step_prediction("euler", p, 0.1)
 
 
-@pytest.mark.parametrize("solver", ["ipopt", "fast"])
+@pytest.mark.parametrize("solver", ["ipopt", "sqp"])
 def test_cvodes_and_rk4_tracking_solves_agree_with_an_active_cbf(solver):
-    """The CVODES ODE solve inside the NLP (IPOPT: exact Hessian with second-order sensitivities; fast:
+    """The CVODES ODE solve inside the NLP (IPOPT: exact Hessian with second-order sensitivities; sqp:
     first-order) gives the RK4 NLP's solution where the DTCBF binds."""
     from controllers.config import NMPCConfig
     from controllers.tracking import TrackingProblem
@@ -129,8 +130,9 @@ def test_condensed_cost_is_the_horizon_cost_minimised_over_the_later_inputs():
         assert float(f(head[:4], moved)[0]) > value[0]
 
 
+@pytest.mark.slow
 def test_condensed_and_full_tracking_nlps_agree_along_a_closed_loop(record_tracking_inputs):
-    """The fast back-end's condensed NLP in (ξ⁰, γ) and the full NLP in (Ξ, γ), fed the states and
+    """The sqp back-end's condensed NLP in (ξ⁰, γ) and the full NLP in (Ξ, γ), fed the states and
     references of a closed loop of case 2.1 (robot_0 passes the obstacle, its DTCBF active), give the
     same torques and plans."""
     from controllers.tracking import TrackingProblem

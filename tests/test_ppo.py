@@ -38,6 +38,7 @@ def _numbers(record):
 
 
 # ------------------------------------------------------------------------------------------- training
+@pytest.mark.slow
 def test_smoke_run_writes_models_log_and_curve(run):
     for name in ("best_model.zip", "last_model.zip"):
         assert zipfile.is_zipfile(run / name)
@@ -62,12 +63,14 @@ def test_smoke_run_writes_models_log_and_curve(run):
     assert best["mean_consensus_error"] == min(errors.values()) == errors[best["timesteps"]]
 
 
+@pytest.mark.slow
 def test_cli_prints_a_summary(tmp_path, capsys):
     assert _train(tmp_path / "run", "--eval-episodes", "1") == 0
     out = capsys.readouterr().out
     assert "zero action" in out and "best (t=" in out and "learning_curve.png" in out
 
 
+@pytest.mark.slow
 def test_saved_models_reproduce_their_evaluations(run):
     record = _record(run)
     cfg = PPOConfig(scenario="case3", eval_episodes=2)
@@ -80,6 +83,7 @@ def test_saved_models_reproduce_their_evaluations(run):
     assert zero["mean_consensus_error"] == pytest.approx(record["zero_action"]["mean_consensus_error"])
 
 
+@pytest.mark.slow
 def test_same_seed_same_numbers_other_seed_other_numbers(run, tmp_path):
     assert _train(tmp_path / "again") == 0
     assert _numbers(_record(tmp_path / "again")) == _numbers(_record(run))
@@ -97,6 +101,7 @@ def test_collision_free_evaluation_is_preferred_as_best():
 
 
 # ------------------------------------------------------------------------------------------- policy
+@pytest.mark.slow
 def test_policy_acts_on_the_observation_dict_and_steps_the_env(run):
     env = formation_env.parallel_env(scenario="case3")
     policy = PPOPolicy.load(run / "last_model.zip", env=env)
@@ -116,6 +121,7 @@ def test_policy_acts_on_the_observation_dict_and_steps_the_env(run):
     assert set(rewards) == set(env.possible_agents) and all(np.isfinite(list(rewards.values())))
 
 
+@pytest.mark.slow
 def test_stochastic_policy_samples(run):
     obs, _ = formation_env.parallel_env(scenario="case3").reset(seed=0)
     policy = PPOPolicy.load(run / "last_model.zip", deterministic=False)
@@ -130,6 +136,7 @@ def test_missing_model_file(tmp_path):
         PPOPolicy.load(tmp_path)  # a folder without a model
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["garbage", "empty", "other-zip", "truncated"])
 def test_corrupt_model_file(run, tmp_path, kind):
     path = tmp_path / "model.zip"
@@ -147,6 +154,7 @@ def test_corrupt_model_file(run, tmp_path, kind):
         PPOPolicy.load(path)
 
 
+@pytest.mark.slow
 def test_observation_size_mismatch_names_both_sizes(run):
     wide = formation_env.parallel_env(scenario="case3", obstacle_slots=3)  # 55 + 4 values
     with pytest.raises(ValueError, match=r"expects 55 values per robot, the environment gives 59"):
@@ -163,6 +171,7 @@ def test_observation_size_mismatch_names_both_sizes(run):
         policy.act(bigger)
 
 
+@pytest.mark.slow
 def test_action_space_mismatch(run):
     torque_env = formation_env.parallel_env(scenario="case3", plant="dynamic")  # same 35 values, torques
     with pytest.raises(ValueError, match="action space mismatch"):
@@ -252,6 +261,7 @@ def test_trainer_choice(capsys):
     assert "--scenario" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_training_folder_loads_its_best_model(run, tmp_path):
     policy = PPOPolicy.load(run)  # the folder formation-train ppo --out wrote
     best = PPOPolicy.load(run / "best_model.zip")

@@ -1,6 +1,7 @@
 """The environment trains with mainstream tooling: SuperSuit vectorisation + stable-baselines3 PPO."""
 
 import numpy as np
+import pytest
 import supersuit as ss
 from stable_baselines3 import PPO
 from stable_baselines3.common.utils import set_random_seed
@@ -17,6 +18,7 @@ def _vec_env(copies=2, seed=0):
     return vec
 
 
+@pytest.mark.slow
 def test_ppo_smoke_run_on_case3():
     vec = _vec_env()
     assert vec.num_envs == 2 * 2  # two robots per copy

@@ -193,3 +193,43 @@ def test_robot_contacts_grid_matches_brute_force(radius):
                      np.stack(np.meshgrid(np.arange(6) * 2 * radius, [0.0]), -1).reshape(-1, 2)])
     dense = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(len(pts)) * 1e9
     np.testing.assert_array_equal(robot_contacts(pts, radius), (dense <= 2 * radius).any(axis=1))
+
+
+def test_laplacians_use_row_sums_dense_and_sparse():
+    # a directed, weighted graph: row sums (what robot i receives) differ from column sums
+    from formation_env.graph import laplacian, pinned_laplacian
+
+    rng = np.random.default_rng(7)
+    for n in (4, 300):  # 300: graph_operator's CSR path
+        a = rng.uniform(0.5, 2.0, (n, n)) * (rng.uniform(size=(n, n)) < min(0.5, 8 / n))
+        np.fill_diagonal(a, 0)
+        want = np.diag(a.sum(axis=1)) - a
+        assert not np.allclose(a.sum(axis=1), a.sum(axis=0))
+        np.testing.assert_allclose(laplacian(a), want, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(laplacian(sp.csr_matrix(a)), want, rtol=0, atol=1e-12)
+        op = graph_operator(a)
+        assert sp.issparse(op) == (n > 256)
+        np.testing.assert_allclose(op.toarray() if sp.issparse(op) else op, want, rtol=0, atol=1e-12)
+        b = rng.uniform(0, 1, n)
+        np.testing.assert_allclose(pinned_laplacian(a, b), want + np.diag(b), rtol=0, atol=1e-12)
+    lap = laplacian([[0, 1, 0], [0, 0, 1], [1, 0, 0]])
+    assert not np.signbit(lap[lap == 0]).any()  # no −0.0 entries
+
+
+@pytest.mark.parametrize("n", [2, 3, 16, 17, 40])
+def test_robot_contacts_and_pairs_match_brute_force_on_both_paths(n):
+    # n ≤ 16: all pairwise distances; n > 16: the k-d tree
+    from formation_env.metrics import CONTACT_DENSE_LIMIT, contact_pairs
+
+    assert CONTACT_DENSE_LIMIT == 16
+    rng = np.random.default_rng(n)
+    pts = rng.uniform(0, 0.4 * np.sqrt(n), (n, 2))
+    radius = 0.1
+    pts[1] = pts[0] + [0.19, 0.0]  # one contact at least
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    close = (dist <= 2 * radius) & ~np.eye(n, dtype=bool)
+    assert close[0, 1] and (n < 16 or not close.any(axis=1).all())
+    np.testing.assert_array_equal(robot_contacts(pts, radius), close.any(axis=1))
+    assert contact_pairs(pts, radius) == {(i, j) for i in range(n) for j in range(i + 1, n) if close[i, j]}
+    assert not robot_contacts(pts, 0.0).any() and contact_pairs(pts, 0.0) == set()
+    assert not robot_contacts(pts[:1], radius).any() and contact_pairs(pts[:1], radius) == set()

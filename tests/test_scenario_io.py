@@ -186,7 +186,7 @@ def test_unknown_key_is_named_with_table_and_file(where: str, tmp_path: Path) ->
 
 
 def test_unknown_key_lists_the_known_keys(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"known: start, speed, omega, amplitude, frequency, offset"):
+    with pytest.raises(ValueError, match=r"known: start, speed, omega, amplitude, frequency, lookahead"):
         load_scenario(_write(tmp_path, MINIMAL + "\n[leader]\nspead = 0.3\n"))
 
 

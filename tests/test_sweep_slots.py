@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import pytest
+
 from benchmarks.sweep import load_spec
 from benchmarks.sweep.engine import ray_session, run_tasks
 from benchmarks.sweep.runner import code_version
@@ -10,6 +12,7 @@ from benchmarks.sweep.store import ResultWriter, read_results
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_one_worker_on_a_two_cpu_instance_runs_one_run_at_a_time(tmp_path):
     tasks = load_spec(ROOT / "sweeps" / "smoke.toml").runs(code_version())[:6]
     with ray_session(2) as session:  # a local instance started here has the slot resource

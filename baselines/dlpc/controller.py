@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from formation_env.dynamics import inverse_dynamics, wheel_speeds
-from formation_env.layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
+from formation_env.layout import OBS_NEARBY, OBS_OBSTACLE, ObsLayout
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
@@ -32,7 +32,12 @@ from .learner import DTYPE, StepMonitor, TeamLearner, riccati_solution, riccati_
 
 __all__ = ["DLPCController"]
 
-OWN, LEADER, SLOT, OBST = OBS_OWN, OBS_LEADER, OBS_NEIGHBOUR, OBS_OBSTACLE
+# Columns inside the blocks of :class:`~formation_env.layout.ObsLayout` (the env's table of fields)
+_POS, _COS, _SIN, _V, _OMEGA, _OFFSET = slice(0, 2), 2, 3, 4, 5, slice(6, 8)  # own block
+_L_REL, _L_COS, _L_SIN, _L_VX, _L_VY, _L_OMEGA = slice(2, 4), 4, 5, 6, 7, 8   # leader block: p_L − p_i, θ_L, ṗ_L, θ̇_L
+_N_OFFSET = np.array([6, 7])                                                  # neighbour slot: Δ_j − Δ_i
+_O_REL, _O_SAFE = slice(1, 3), slice(3, 4)                                    # obstacle slot: c_k − p_i, d_safe
+_R_MASK, _R_REL = 0, slice(1, 3)                                              # nearby-robot slot: mask, p_j − p_i
 
 
 class DLPCController:
@@ -117,14 +122,15 @@ class DLPCController:
         mask[:, :self.k_obs] = valid[rows, order]
         aw[:, :self.k_obs] = a_obs[rows, order]
         # observation columns of Δ_j − Δ_i of each model slot (negated into d = Δ_i − Δ_j; 0 if empty)
-        cols = OWN + LEADER + SLOT * order[..., None] + np.array([6, 7])
+        slot_start = np.array([self.layout.neighbour(k).start for k in range(self.k_obs)], dtype=int)
+        cols = slot_start[order][..., None] + _N_OFFSET
         self._slot_cols = cols.reshape(n, -1)
         self._slot_rows = np.arange(n)[:, None]  # with _slot_cols: fancy indexing, cheaper than take_along_axis
         self._slot_sign = -np.repeat(valid[rows, order].astype(float), 2, axis=1)
         self._pinned = sc.b > 0
         self._relay_nbr, self._relay_mask = nbr, mask
         self.b = sc.b
-        tau = sc.dt
+        dt = sc.dt
         p = sc.robot
         self._bounds = sc.bounds
         yaw = sc.bounds.yaw_rate
@@ -136,7 +142,7 @@ class DLPCController:
         P, K = np.empty((n, 4, 4)), np.empty((n, 2, 4))
         for i, key in enumerate(zip(np.round(degree, 12), np.round(w, 12))):
             if key not in cache:
-                cache[key] = riccati_solution(cfg, tau, p.D, key[0], key[1], sc.leader.speed)
+                cache[key] = riccati_solution(cfg, dt, p.D, key[0], key[1], sc.leader.speed)
             P[i], K[i] = cache[key]
         self.terminal_weights = P
         self.riccati_gains = K
@@ -144,7 +150,7 @@ class DLPCController:
             init = riccati_weights(cfg, P, K, mask)
         if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
             raise ValueError(f"threads must be None or a positive integer, got {threads!r}")
-        self.team = TeamLearner(cfg, nbr, mask, aw, self.b, tau, p.D, sc.leader.offset, umax, P, init, backend,
+        self.team = TeamLearner(cfg, nbr, mask, aw, self.b, dt, p.D, sc.leader.lookahead, umax, P, init, backend,
                                 threads=threads)
         self._init = {k: v.clone() for k, v in self.team.initial.items()}
         self.reset()
@@ -184,34 +190,35 @@ class DLPCController:
         finite = np.isfinite(obs).all(1)
         if not finite.all():
             raise ValueError(f"observation of {self._agents[int(np.argmin(finite))]} contains NaN or inf")
-        n, m, need = obs.shape[0], layout.obstacles, layout.obstacle_start
-        pos = obs[:, 0:2]
-        th = np.arctan2(obs[:, 3], obs[:, 2])
-        v, om = obs[:, 4], obs[:, 5]
-        lb = obs[:, OWN:OWN + LEADER]
+        n, m = obs.shape[0], layout.obstacles
+        own, lb = obs[:, layout.own], obs[:, layout.leader]
+        pos = own[:, _POS]
+        th = np.arctan2(own[:, _SIN], own[:, _COS])
+        v, om = own[:, _V], own[:, _OMEGA]
         d = np.zeros((n, 2 * self.k_model))
         if self.k_obs:  # Δ_i − Δ_j of each model slot, read from the neighbour slots
             d[:, :2 * self.k_obs] = obs[self._slot_rows, self._slot_cols] * self._slot_sign
-        ob = obs[:, need:layout.nearby_start].reshape(n, m, OBST)
-        obstacles = np.concatenate([pos[:, None, :] + ob[..., 1:3], ob[..., 3:4]], axis=-1)
+        ob = obs[:, layout.obstacle_start:layout.nearby_start].reshape(n, m, OBS_OBSTACLE)
+        obstacles = np.concatenate([pos[:, None, :] + ob[..., _O_REL], ob[..., _O_SAFE]], axis=-1)
         omask = ob[..., 0]
         if self._robot_barrier:  # robots sensed nearby: barrier slots of radius 2·robot_radius + margin
-            near = obs[:, layout.nearby_start:].reshape(n, layout.nearby, OBS_NEARBY)
+            near = obs[:, layout.nearby_block].reshape(n, layout.nearby, OBS_NEARBY)
+            rel = near[..., _R_REL]
             robots = np.empty((n, layout.nearby, 3))
-            robots[..., :2] = pos[:, None, :] + near[..., 1:3]
+            robots[..., :2] = pos[:, None, :] + rel
             robots[..., 2] = self._robot_distance
             obstacles = np.concatenate([obstacles, robots], axis=1)
             # only robots closer than robot_range beyond that radius count: formation neighbours at
             # their spacing are left alone
-            close = np.hypot(near[..., 1], near[..., 2]) < self._robot_distance + self._robot_range
-            omask = np.concatenate([omask, near[..., 0] * close], axis=1)
+            close = np.hypot(rel[..., 0], rel[..., 1]) < self._robot_distance + self._robot_range
+            omask = np.concatenate([omask, near[..., _R_MASK] * close], axis=1)
         # leader: pinned robots measure it, the others relay their in-neighbours' estimates
         # (columns written into fresh arrays: np.column_stack costs ≈ 3 µs a call on small teams)
-        th_l = np.arctan2(lb[:, 5], lb[:, 4])
+        th_l = np.arctan2(lb[:, _L_SIN], lb[:, _L_COS])
         est = np.empty((n, 3))
         est[:, 0] = th_l
-        est[:, 1] = lb[:, 6] * np.cos(th_l) + lb[:, 7] * np.sin(th_l)
-        est[:, 2] = lb[:, 8]
+        est[:, 1] = lb[:, _L_VX] * np.cos(th_l) + lb[:, _L_VY] * np.sin(th_l)
+        est[:, 2] = lb[:, _L_OMEGA]
         pinned = self._pinned
         if not pinned.all():
             relay = np.empty((n, 3))
@@ -228,7 +235,7 @@ class DLPCController:
             est = np.where(pinned[:, None], est, relay)
         self._leader_est = est
         L = np.empty((n, 4))
-        L[:, :2] = np.where(pinned[:, None], pos + lb[:, 2:4], pos)
+        L[:, :2] = np.where(pinned[:, None], pos + lb[:, _L_REL], pos)
         L[:, 2:] = est[:, :2]
         UL = np.zeros((n, 2))
         UL[:, 1] = est[:, 2]
@@ -240,7 +247,7 @@ class DLPCController:
             speed = v
         X = np.empty((n, 4))
         X[:, :2], X[:, 2], X[:, 3] = pos, th, speed
-        return obs, X, L, UL, d.reshape(n, self.k_model, 2), obs[:, 6:8], obstacles, omask, v, om
+        return obs, X, L, UL, d.reshape(n, self.k_model, 2), own[:, _OFFSET], obstacles, omask, v, om
 
     # ------------------------------------------------------------------ acting
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -253,13 +260,13 @@ class DLPCController:
         # (a, ω) clipped to the bounds (ufuncs: np.clip costs more than the rest on small teams)
         u = np.minimum(np.maximum(u.numpy(), self._u_low), self._u_high)
         bd = self._bounds
-        tau = self.scenario.dt
+        dt = self.scenario.dt
         if self.plant == "kinematic":
-            self._speed = np.minimum(np.maximum(self._speed + tau * u[:, 0], -bd.speed), bd.speed)
+            self._speed = np.minimum(np.maximum(self._speed + dt * u[:, 0], -bd.speed), bd.speed)
             u[:, 0] = self._speed
             out = u
         else:
-            out = self.wheel_torques(v, om, v + tau * u[:, 0], u[:, 1])
+            out = self.wheel_torques(v, om, v + dt * u[:, 0], u[:, 1])
         return dict(zip(self._agents, out))  # rows of a fresh array (no copies: 10,000 cost ≈ 3 ms)
 
     def wheel_torques(self, v: np.ndarray, om: np.ndarray, v_d: np.ndarray, om_d: np.ndarray) -> np.ndarray:

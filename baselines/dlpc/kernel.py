@@ -34,6 +34,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from formation_env._deprecation import renamed_keywords
 from formation_env.casadi_lock import serialised
 from formation_env.native import compile_library
 
@@ -48,7 +49,7 @@ MAX_COMPILED_SLOTS = 8
 """Largest neighbour-slot count K compiled (the critic's (4K+4)² weights are unrolled; beyond
 this the torch learner runs)."""
 
-PARAM_NAMES = ("tau", "offset", "leader_offset", "gamma", "q", "r", "alpha_a", "alpha_c", "alpha_x", "alpha_cx",
+PARAM_NAMES = ("dt", "lookahead", "leader_lookahead", "gamma", "q", "r", "alpha_a", "alpha_c", "alpha_x", "alpha_cx",
                "error_bound", "monitor_cap", "force_radius", "force_margin", "barrier_mu", "barrier_margin",
                "barrier_range", "barrier_quad_margin", "input_mu", "input_relax", "umax_a", "umax_w")
 
@@ -85,10 +86,10 @@ def _mat(v: list, rows: int, cols: int) -> list[list]:
     return [v[r * cols:(r + 1) * cols] for r in range(rows)]
 
 
-def _model(x, u, tau, off):
-    v1 = x[3] + tau * u[0]
+def _model(x, u, dt, off):
+    v1 = x[3] + dt * u[0]
     c, s = ca.cos(x[2]), ca.sin(x[2])
-    return [x[0] + tau * (v1 * c - off * u[1] * s), x[1] + tau * (v1 * s + off * u[1] * c), x[2] + tau * u[1], v1]
+    return [x[0] + dt * (v1 * c - off * u[1] * s), x[1] + dt * (v1 * s + off * u[1] * c), x[2] + dt * u[1], v1]
 
 
 def _error(xi, xn, li, a, b, w, d, delta):
@@ -112,27 +113,27 @@ def _einv_top(th, e, g, w):
             [-s / g, -c / g, (c * e[0] - s * e[1]) / gw, 0]]
 
 
-def _blocks(x, u, e, en, thn, g, w, tau, off):
+def _blocks(x, u, e, en, thn, g, w, dt, off):
     """Position rows of A [2][4], B [2][2] and J [2][4] (``error_space_blocks``)."""
     c, s = ca.cos(x[2]), ca.sin(x[2])
     cn, sn = ca.cos(thn), ca.sin(thn)
-    v1 = x[3] + tau * u[0]
+    v1 = x[3] + dt * u[0]
     om = u[1]
     J = [list(r) for r in _einv_top(x[2], e, g, w)]
-    a0 = tau * (-v1 * s - off * om * c)
-    a1 = tau * (v1 * c - off * om * s)
+    a0 = dt * (-v1 * s - off * om * c)
+    a1 = dt * (v1 * c - off * om * s)
     J[0][2] = J[0][2] - a0 / w
     J[1][2] = J[1][2] - a1 / w
-    J[0][3] = -tau * c / w
-    J[1][3] = -tau * s / w
+    J[0][3] = -dt * c / w
+    J[1][3] = -dt * s / w
     p00, p01, p10, p11 = -g * cn, -g * sn, g * sn, -g * cn
     h0, h1 = en[1], -en[0]
     A = [[p00 * J[0][k] + p01 * J[1][k] for k in range(4)], [p10 * J[0][k] + p11 * J[1][k] for k in range(4)]]
     A[0][2] = A[0][2] - h0 / w
     A[1][2] = A[1][2] - h1 / w
-    t2 = tau * tau
-    B = [[t2 * (p00 * c + p01 * s), tau * off * (-p00 * s + p01 * c) + tau * h0],
-         [t2 * (p10 * c + p11 * s), tau * off * (-p10 * s + p11 * c) + tau * h1]]
+    t2 = dt * dt
+    B = [[t2 * (p00 * c + p01 * s), dt * off * (-p00 * s + p01 * c) + dt * h0],
+         [t2 * (p10 * c + p11 * s), dt * off * (-p10 * s + p11 * c) + dt * h1]]
     return A, B, J
 
 
@@ -369,9 +370,12 @@ class SweepKernel:
         st0, w0, cs, gt = ca.vertsplit(st_s), ca.vertsplit(w_s), ca.vertsplit(c_s), ca.vertsplit(g_s)
         p = dict(zip(PARAM_NAMES, ca.vertsplit(p_s)))
         tp = ca.vertsplit(t_s)
-        S = lambda row, name: SL.get(row, name)
+        S = SL.get
         Wf = {name: WL.get(w0, name) for name in WL.offset}
-        cget = lambda name: CL.get(cs, name)
+
+        def cget(name: str) -> list:
+            return CL.get(cs, name)
+
         a, mask, (b,), (w,), (g,) = cget("a"), cget("mask"), cget("b"), cget("w"), cget("g")
         d = _mat(cget("d"), K, 2)
         delta, UL, Pm = cget("delta"), cget("UL"), _mat(cget("P"), 4, 4)
@@ -379,7 +383,7 @@ class SweepKernel:
         omask = cget("omask")
         Wa, Wc = _mat(Wf["Wa"], 2, nz), _mat(Wf["Wc"], nz, nz)
         Wx, Wcx = _mat(Wf["Wx"], 2, 2), _mat(Wf["Wcx"], 2, 2)
-        tau, off = p["tau"], p["offset"]
+        dt, off = p["dt"], p["lookahead"]
 
         def neighbours(length):
             return [gt[s * length:(s + 1) * length] for s in range(K)]
@@ -455,14 +459,14 @@ class SweepKernel:
         SL.set(row, "u", u)
         SL.set(row, "ubv", [ubv])
         SL.set(row, "ubg", ubg)
-        SL.set(row, "Xn", _model(S(row, "X"), u, tau, off))
-        SL.set(row, "Ln", _model(S(row, "L"), UL, tau, p["leader_offset"]))
+        SL.set(row, "Xn", _model(S(row, "X"), u, dt, off))
+        SL.set(row, "Ln", _model(S(row, "L"), UL, dt, p["leader_lookahead"]))
         out["A"] = fn("A", row)
         # B1: next error, blocks, safe terms at the next point, failure test
         row = list(st0)
         X, Xn, e, u = S(row, "X"), S(row, "Xn"), S(row, "e"), S(row, "u")
         en = _error(Xn, neighbours(4), S(row, "Ln"), a, b, w, d, delta)
-        A, B, J = _blocks(X, u, e, en, Xn[2], g, w, tau, off)
+        A, B, J = _blocks(X, u, e, en, Xn[2], g, w, dt, off)
         SL.set(row, "en", en)
         SL.set(row, "sen", [ca.tanh(v / 2) for v in en])
         SL.set(row, "Atop", A[0] + A[1])
@@ -508,7 +512,7 @@ class SweepKernel:
         A, Bt = _mat(S(row, "Atop"), 2, 4), _mat(S(row, "Btop"), 2, 2)
         z, sig, sign, ff, ffn = S(row, "z"), S(row, "sig"), S(row, "sign"), S(row, "ff"), S(row, "ffn")
         Xn = S(row, "Xn")
-        tail = [-tau * w * lam_e[3], -tau * w * lam_e[2]]
+        tail = [-dt * w * lam_e[3], -dt * w * lam_e[2]]
         btl = [Bt[0][k] * lam_e[0] + Bt[1][k] * lam_e[1] + tail[k] for k in range(2)]
         ubg = S(row, "ubg")
         delta_a = [2 * r * u[k] + ubg[k] + gam * btl[k] for k in range(2)]
@@ -571,8 +575,8 @@ class SweepKernel:
         cost = cost + ca.if_else(tp[1], tp[2] * _dot(en, _matvec(Pm, en)), 0)
         SL.set(row, "cost", [cost])
         SL.set(row, "lam_hat", lam_next)
-        for dst, src in (("X", "Xn"), ("L", "Ln"), ("e", "en"), ("se", "sen"), ("z", "zn"), ("sig", "sign"), ("ff", "ffn"),
-                         ("bval", "bvaln"), ("bgrad", "bgradn")):
+        for dst, src in (("X", "Xn"), ("L", "Ln"), ("e", "en"), ("se", "sen"), ("z", "zn"), ("sig", "sign"),
+                         ("ff", "ffn"), ("bval", "bvaln"), ("bgrad", "bgradn")):
             SL.set(row, dst, S(row, src))
         out["C"] = fn("C", row, wrow)
         return out
@@ -606,9 +610,12 @@ class SweepKernel:
 
     # ---- calls
     @staticmethod
-    def parameters(cfg: DLPCConfig, tau: float, offset: float, leader_offset: float, umax) -> np.ndarray:
-        """The parameter vector (:data:`PARAM_NAMES`)."""
-        values = {"tau": tau, "offset": offset, "leader_offset": leader_offset, "umax_a": float(umax[0]),
+    @renamed_keywords(tau="dt", offset="lookahead", leader_offset="leader_lookahead")
+    def parameters(cfg: DLPCConfig, dt: float, lookahead: float, leader_lookahead: float, umax) -> np.ndarray:
+        """The parameter vector (:data:`PARAM_NAMES`): model step ``dt`` [s], look-ahead of point C of the
+        robots and of the leader [m] (former keywords ``tau``, ``offset``, ``leader_offset``:
+        ``DeprecationWarning``), input bounds ``umax`` and the config's values."""
+        values = {"dt": dt, "lookahead": lookahead, "leader_lookahead": leader_lookahead, "umax_a": float(umax[0]),
                   "umax_w": float(umax[1])}
         return np.array([values[k] if k in values else float(getattr(cfg, k)) for k in PARAM_NAMES])
 
@@ -641,11 +648,10 @@ class BoundSweep:
         self.prm = np.ascontiguousarray(prm, dtype=np.float64)
         self.disc = np.ascontiguousarray(discounts, dtype=np.float64)
         self._ptr = [x.ctypes.data for x in (self.st, self.W, self.cst, self.gat, self.nbr, self.prm, self.disc)]
-        view = lambda layout, arr, name: layout.view(arr, name)
-        self.inputs = {name: view(SL, self.st, name) for name in ("X", "L")}
-        self.inputs.update({name: view(CL, self.cst, name) for name in ("d", "delta", "UL", "obs", "omask")})
-        self.mon, self.failed = view(SL, self.st, "mon"), view(SL, self.st, "failed")[:, 0]
-        self.cost, self.u0 = view(SL, self.st, "cost")[:, 0], view(SL, self.st, "u0")
+        self.inputs = {name: SL.view(self.st, name) for name in ("X", "L")}
+        self.inputs.update({name: CL.view(self.cst, name) for name in ("d", "delta", "UL", "obs", "omask")})
+        self.mon, self.failed = SL.view(self.st, "mon"), SL.view(self.st, "failed")[:, 0]
+        self.cost, self.u0 = SL.view(self.st, "cost")[:, 0], SL.view(self.st, "u0")
 
     def load(self, X, L, UL, d, delta, obstacles, omask) -> None:
         """The measured state X [n,4], leader estimate L [n,4] and this step's inputs (UL [n,2], or

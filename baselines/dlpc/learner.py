@@ -7,10 +7,10 @@ one predicted step of the whole team is a fixed handful of batched operations, s
 linearly with the team.
 
 Per robot (the description's notation): state x = (p_x, p_y, θ, v) of point C, input u = (a, ω),
-explicit Euler with step τ and point C ``offset`` metres ahead of the axle (0 gives the paper's
-unicycle exactly)::
+explicit Euler with step ``dt`` and point C ``lookahead`` (D) metres ahead of the axle (0 gives the
+paper's unicycle exactly)::
 
-    v⁺ = v + τa,  p⁺ = p + τ (v⁺cosθ − Dω sinθ, v⁺sinθ + Dω cosθ),  θ⁺ = θ + τω
+    v⁺ = v + dt·a,  p⁺ = p + dt·(v⁺cosθ − Dω sinθ, v⁺sinθ + Dω cosθ),  θ⁺ = θ + dt·ω
 
 Error of robot i (4-d, body frame), with d_ij = Δ_i − Δ_j, w_i = b_i if b_i > 0 else 1::
 
@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch.func import jacrev, vmap
 
+from formation_env._deprecation import renamed_keywords, warn_renamed
 from formation_env.dynamics import PARALLEL_MIN_BATCH
 from formation_env.native import resolve_threads
 
@@ -46,8 +47,8 @@ from . import terms
 from .config import DLPCConfig
 from .kernel import MAX_COMPILED_SLOTS, BoundSweep, SweepKernel, sweep_kernel
 
-__all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "local_error_batch", "error_space_blocks", "top_tv", "tail_rows_tv",
-           "top_norm_bound", "TeamLearner", "StepMonitor",
+__all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "local_error_batch", "error_space_blocks",
+           "top_tv", "tail_rows_tv", "top_norm_bound", "TeamLearner", "StepMonitor",
            "riccati_solution", "riccati_weights", "linearised_error_model"]
 
 DTYPE = torch.float64
@@ -61,12 +62,18 @@ or an error."""
 
 
 # ------------------------------------------------------------------------------- per-robot maths
-def model_step(x: torch.Tensor, u: torch.Tensor, tau: float, offset: float) -> torch.Tensor:
-    """One Euler step of the unicycle with a speed state (one robot: x (4,), u (2,))."""
-    v1 = x[3] + tau * u[0]
+_FORMER_KEYWORDS = {"tau": "dt", "offset": "lookahead"}
+"""The former keywords of the model functions below (still accepted, with a ``DeprecationWarning``)."""
+
+
+@renamed_keywords(**_FORMER_KEYWORDS)
+def model_step(x: torch.Tensor, u: torch.Tensor, dt: float, lookahead: float) -> torch.Tensor:
+    """One Euler step of ``dt`` [s] of the unicycle with a speed state, point C ``lookahead`` [m]
+    ahead of the axle (one robot: x (4,), u (2,))."""
+    v1 = x[3] + dt * u[0]
     c, s = torch.cos(x[2]), torch.sin(x[2])
-    return torch.stack([x[0] + tau * (v1 * c - offset * u[1] * s), x[1] + tau * (v1 * s + offset * u[1] * c),
-                        x[2] + tau * u[1], v1])
+    return torch.stack([x[0] + dt * (v1 * c - lookahead * u[1] * s), x[1] + dt * (v1 * s + lookahead * u[1] * c),
+                        x[2] + dt * u[1], v1])
 
 
 def local_error(xi: torch.Tensor, xn: torch.Tensor, xl: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
@@ -87,9 +94,10 @@ def _with_value(f):
     return g
 
 
-def model_jacobians(x: torch.Tensor, u: torch.Tensor, tau: float, offset: float):
+@renamed_keywords(**_FORMER_KEYWORDS)
+def model_jacobians(x: torch.Tensor, u: torch.Tensor, dt: float, lookahead: float):
     """Batched x⁺ [n,4], ∂x⁺/∂x [n,4,4], ∂x⁺/∂u [n,4,2] (torch.func)."""
-    f = _with_value(lambda xx, uu: model_step(xx, uu, tau, offset))
+    f = _with_value(lambda xx, uu: model_step(xx, uu, dt, lookahead))
     (jx, ju), xn = vmap(jacrev(f, argnums=(0, 1), has_aux=True))(x, u)
     return xn, jx, ju
 
@@ -109,30 +117,32 @@ def _einv_top(th: torch.Tensor, e: torch.Tensor, g: torch.Tensor, w: torch.Tenso
                         torch.stack([-s / g, -c / g, (c * e[:, 0] - s * e[:, 1]) / gw, z], 1)], 1)
 
 
+@renamed_keywords(**_FORMER_KEYWORDS)
 def error_space_blocks(X: torch.Tensor, u: torch.Tensor, e: torch.Tensor, en: torch.Tensor, thn: torch.Tensor,
-                       g: torch.Tensor, w: torch.Tensor, tau: float, offset: float):
+                       g: torch.Tensor, w: torch.Tensor, dt: float, lookahead: float):
     """Rows 0–1 of A_i [n,2,4], of B_i [n,2,2] and of ∂x_i⁺/∂x_i·(∂e_i/∂x_i)⁻¹ [n,2,4], in closed form.
 
     The same values as the chain rule through :func:`model_jacobians` and :func:`error_jacobians`
     (tested), without a matrix inverse or a product: with ∂e/∂x = [[−gR(θ), h, 0], [0, −w, 0],
     [0, 0, −w]], h = (e_y, −e_x), its inverse is [[−R(θ)ᵀ/g, −R(θ)ᵀh/(gw), 0], [0, −1/w, 0],
     [0, 0, −1/w]]; the heading and speed rows of A are always (0, 0, 1, 0), (0, 0, 0, 1), those of
-    B (0, −wτ), (−wτ, 0) (see :func:`tail_rows_tv`), so only the position rows are returned. ``X`` [n,4] and ``e`` [n,4] at the current point, ``en``, ``thn`` (θ⁺) at
-    the next; ``g`` = Σ_j a_ij + b_i, ``w`` the heading/speed weight.
+    B (0, −w·dt), (−w·dt, 0) (see :func:`tail_rows_tv`), so only the position rows are returned.
+    ``X`` [n,4] and ``e`` [n,4] at the current point, ``en``, ``thn`` (θ⁺) at the next;
+    ``g`` = Σ_j a_ij + b_i, ``w`` the heading/speed weight.
     """
     c, s = torch.cos(X[:, 2]), torch.sin(X[:, 2])
     cn, sn = torch.cos(thn), torch.sin(thn)
-    v1 = X[:, 3] + tau * u[:, 0]
+    v1 = X[:, 3] + dt * u[:, 0]
     om = u[:, 1]
     E = _einv_top(X[:, 2], e, g, w)
     # ∂x⁺/∂x = I + terms in the θ and v columns of the position rows
-    a0 = tau * (-v1 * s - offset * om * c)
-    a1 = tau * (v1 * c - offset * om * s)
+    a0 = dt * (-v1 * s - lookahead * om * c)
+    a1 = dt * (v1 * c - lookahead * om * s)
     J = E.clone()
     J[:, 0, 2] -= a0 / w
     J[:, 1, 2] -= a1 / w
-    J[:, 0, 3] = -tau * c / w
-    J[:, 1, 3] = -tau * s / w
+    J[:, 0, 3] = -dt * c / w
+    J[:, 1, 3] = -dt * s / w
     # rows 0–1 of ∂e⁺/∂x⁺: −g R(θ⁺) on the position, h⁺ = (e_y⁺, −e_x⁺) on θ
     p00, p01, p10, p11 = -g * cn, -g * sn, g * sn, -g * cn
     h0, h1 = en[:, 1], -en[:, 0]
@@ -140,9 +150,9 @@ def error_space_blocks(X: torch.Tensor, u: torch.Tensor, e: torch.Tensor, en: to
                      p10[:, None] * J[:, 0] + p11[:, None] * J[:, 1]], 1)
     A[:, 0, 2] -= h0 / w
     A[:, 1, 2] -= h1 / w
-    t2 = tau * tau
-    B = torch.stack([torch.stack([t2 * (p00 * c + p01 * s), tau * offset * (-p00 * s + p01 * c) + tau * h0], 1),
-                     torch.stack([t2 * (p10 * c + p11 * s), tau * offset * (-p10 * s + p11 * c) + tau * h1], 1)], 1)
+    t2 = dt * dt
+    B = torch.stack([torch.stack([t2 * (p00 * c + p01 * s), dt * lookahead * (-p00 * s + p01 * c) + dt * h0], 1),
+                     torch.stack([t2 * (p10 * c + p11 * s), dt * lookahead * (-p10 * s + p11 * c) + dt * h1], 1)], 1)
     return A, B, J
 
 
@@ -178,14 +188,16 @@ def _mv_stacked(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return _mv(a, v)
 
 
-def _model_batch(x: torch.Tensor, u: torch.Tensor, tau: float, offset: float) -> torch.Tensor:
-    v1 = x[:, 3] + tau * u[:, 0]
+def _model_batch(x: torch.Tensor, u: torch.Tensor, dt: float, lookahead: float) -> torch.Tensor:
+    v1 = x[:, 3] + dt * u[:, 0]
     c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
-    return torch.stack([x[:, 0] + tau * (v1 * c - offset * u[:, 1] * s), x[:, 1] + tau * (v1 * s + offset * u[:, 1] * c),
-                        x[:, 2] + tau * u[:, 1], v1], dim=1)
+    return torch.stack([x[:, 0] + dt * (v1 * c - lookahead * u[:, 1] * s),
+                        x[:, 1] + dt * (v1 * s + lookahead * u[:, 1] * c),
+                        x[:, 2] + dt * u[:, 1], v1], dim=1)
 
 
-def linearised_error_model(tau: float, offset: float, degree: float, w: float,
+@renamed_keywords(**_FORMER_KEYWORDS)
+def linearised_error_model(dt: float, lookahead: float, degree: float, w: float,
                            speed: float) -> tuple[np.ndarray, np.ndarray]:
     """A (4×4), B (4×2) of robot i's error update e⁺ = Ae + Bu linearised at the formation equilibrium.
 
@@ -199,14 +211,15 @@ def linearised_error_model(tau: float, offset: float, degree: float, w: float,
     ww = torch.tensor([w], dtype=DTYPE)
     zb, z2, zd = torch.zeros(1, dtype=DTYPE), torch.zeros(1, 1, 2, dtype=DTYPE), torch.zeros(1, 2, dtype=DTYPE)
     _, js0, _ = error_jacobians(x, x[:, None, :].clone(), x.clone(), deg, zb, ww, z2, zd)
-    x1, jx, ju = model_jacobians(x, u, tau, offset)
+    x1, jx, ju = model_jacobians(x, u, dt, lookahead)
     _, js1, _ = error_jacobians(x1, x1[:, None, :].clone(), x1.clone(), deg, zb, ww, z2, zd)
     A = (js1 @ jx @ torch.linalg.inv(js0))[0].numpy()
     B = (js1 @ ju)[0].numpy()
     return A, B
 
 
-def riccati_solution(cfg: DLPCConfig, tau: float, offset: float, degree: float, w: float,
+@renamed_keywords(**_FORMER_KEYWORDS)
+def riccati_solution(cfg: DLPCConfig, dt: float, lookahead: float, degree: float, w: float,
                      speed: float) -> tuple[np.ndarray, np.ndarray]:
     """P_i (4×4) and the gain K_i (2×4, u = −K e) of the discounted LQR of :func:`linearised_error_model`.
 
@@ -216,7 +229,7 @@ def riccati_solution(cfg: DLPCConfig, tau: float, offset: float, degree: float, 
     """
     from scipy.linalg import solve_discrete_are
 
-    A, B = linearised_error_model(tau, offset, degree, w, speed)
+    A, B = linearised_error_model(dt, lookahead, degree, w, speed)
     g = math.sqrt(cfg.gamma)
     R = cfg.r * np.eye(2)
     try:
@@ -243,7 +256,8 @@ def riccati_weights(cfg: DLPCConfig, P: np.ndarray, K: np.ndarray, mask: np.ndar
     Wc[:, :4, :4] = torch.as_tensor(4.0 * P, dtype=DTYPE)
     eye = 4.0 * cfg.q * torch.eye(4, dtype=DTYPE)
     for s in range(k):
-        Wc[:, 4 * (s + 1):4 * (s + 2), 4 * (s + 1):4 * (s + 2)] = torch.as_tensor(mask[:, s], dtype=DTYPE)[:, None, None] * eye
+        block = slice(4 * (s + 1), 4 * (s + 2))
+        Wc[:, block, block] = torch.as_tensor(mask[:, s], dtype=DTYPE)[:, None, None] * eye
     return {"Wa": Wa, "ba": torch.zeros(n, 2, dtype=DTYPE), "Wc": Wc, "bc": torch.zeros(n, nz, dtype=DTYPE),
             "Wx": torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2).expand(n, 2, 2).clone(),
             "Wcx": torch.zeros(n, 2, 2, dtype=DTYPE)}
@@ -295,9 +309,10 @@ def top_tv(top: torch.Tensor, lam: torch.Tensor, identity_tail: bool) -> torch.T
     return out
 
 
-def tail_rows_tv(b_top: torch.Tensor, lam: torch.Tensor, w: torch.Tensor, tau: float) -> torch.Tensor:
-    """Bᵀλ [n,2] for B with position rows ``b_top`` [n,2,2] and heading/speed rows (0, −wτ), (−wτ, 0)."""
-    tail = torch.stack([lam[:, 3], lam[:, 2]], 1) * (-tau * w)[:, None]
+@renamed_keywords(tau="dt")
+def tail_rows_tv(b_top: torch.Tensor, lam: torch.Tensor, w: torch.Tensor, dt: float) -> torch.Tensor:
+    """Bᵀλ [n,2] for B with position rows ``b_top`` [n,2,2] and heading/speed rows (0, −w·dt), (−w·dt, 0)."""
+    tail = torch.stack([lam[:, 3], lam[:, 2]], 1) * (-dt * w)[:, None]
     return b_top[:, 0] * lam[:, 0, None] + b_top[:, 1] * lam[:, 1, None] + tail
 
 
@@ -344,7 +359,8 @@ class TeamLearner:
     cfg : hyperparameters
     nbr : [n, K] in-neighbour indices (padded slots: the robot itself), ``mask`` [n, K] 1 on real slots
     a, b : [n, K] edge weights a_ij, [n] leader gains
-    tau, offset, leader_offset : model step [s], look-ahead of point C of the robots and of the leader [m]
+    dt, lookahead, leader_lookahead : model step [s], look-ahead of point C of the robots and of the leader [m]
+        (former keywords and attributes ``tau``, ``offset``, ``leader_offset``: ``DeprecationWarning``)
     umax : [2] input bounds (a_max, ω_max)
     P : [n, 4, 4] terminal weights
     init : initial weights: shared (tensors without the robot axis) or per robot ([n, …]); None:
@@ -353,9 +369,11 @@ class TeamLearner:
         ``"torch"`` at the first call if ``"auto"`` and the C code cannot be built)
     """
 
+    @renamed_keywords(**_FORMER_KEYWORDS, leader_offset="leader_lookahead")
     def __init__(self, cfg: DLPCConfig, nbr: np.ndarray, mask: np.ndarray, a: np.ndarray, b: np.ndarray,
-                 tau: float, offset: float, leader_offset: float, umax: np.ndarray, P: np.ndarray,
-                 init: dict[str, torch.Tensor] | None = None, backend: str = "auto", threads: int | None = None) -> None:
+                 dt: float, lookahead: float, leader_lookahead: float, umax: np.ndarray, P: np.ndarray,
+                 init: dict[str, torch.Tensor] | None = None, backend: str = "auto",
+                 threads: int | None = None) -> None:
         self.threads = threads
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -376,7 +394,7 @@ class TeamLearner:
         self.w = torch.where(self.b > 0, self.b, torch.ones_like(self.b))
         self.g = self.a.sum(1) + self.b
         self._all_slots_real = bool(self.mask.all())
-        self.tau, self.offset, self.leader_offset = float(tau), float(offset), float(leader_offset)
+        self.dt, self.lookahead, self.leader_lookahead = float(dt), float(lookahead), float(leader_lookahead)
         self.umax = torch.as_tensor(umax, dtype=DTYPE)
         self.P = torch.as_tensor(P, dtype=DTYPE)
         self.initial = init if init is not None else self.random_weights(cfg, self.K)
@@ -394,12 +412,33 @@ class TeamLearner:
         # scatter targets of the costate blocks: slot (k, s) of robot k holds a costate of e_{nbr[k,s]}
         self._scatter_index = self.nbr.reshape(-1)
 
+    @property
+    def tau(self) -> float:
+        """Former name of :attr:`dt` [s] (``DeprecationWarning``)."""
+        warn_renamed("TeamLearner.tau", "TeamLearner.dt")
+        return self.dt
+
+    @property
+    def offset(self) -> float:
+        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
+        warn_renamed("TeamLearner.offset", "TeamLearner.lookahead")
+        return self.lookahead
+
+    @property
+    def leader_offset(self) -> float:
+        """Former name of :attr:`leader_lookahead` [m] (``DeprecationWarning``)."""
+        warn_renamed("TeamLearner.leader_offset", "TeamLearner.leader_lookahead")
+        return self.leader_lookahead
+
     # ---- weights
     @staticmethod
     def random_weights(cfg: DLPCConfig, K: int) -> dict[str, torch.Tensor]:
         nz = DLPCConfig.feature_size(K)
         g = torch.Generator().manual_seed(cfg.seed)
-        u = lambda *shape: (torch.rand(*shape, generator=g, dtype=DTYPE) * 2 - 1) * cfg.init_scale
+
+        def u(*shape: int) -> torch.Tensor:  # uniform on ±init_scale
+            return (torch.rand(*shape, generator=g, dtype=DTYPE) * 2 - 1) * cfg.init_scale
+
         return {"Wa": u(2, nz), "ba": u(2), "Wc": u(nz, nz), "bc": u(nz),
                 "Wx": torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2), "Wcx": torch.zeros(2, 2, dtype=DTYPE)}
 
@@ -515,27 +554,27 @@ class TeamLearner:
 
     def _blocks(self, X, u, L, UL, e, Js, d, delta, frozen):
         """One predicted step: x⁺, leader⁺, e⁺, the position rows of A [n,2,4] and B [n,2,2], the
-        products λ ↦ C_ijᵀλ [n,K,4] of the coupling blocks, the norm bound of the position rows J of ∂x⁺/∂x·(∂e/∂x)⁻¹ [n] (C_ij = a_ij R(θ_i⁺)J_j),
-        rows 0–1 of (∂e/∂x)⁻¹ now [n,2,4] and at the next point (a callable), and ∂e⁺/∂x⁺ (torch.func
-        only; None otherwise)."""
-        cfg, tau, D = self.cfg, self.tau, self.offset
-        Ln = _model_batch(L, UL, tau, self.leader_offset)
+        products λ ↦ C_ijᵀλ [n,K,4] of the coupling blocks, the norm bound of the position rows J of
+        ∂x⁺/∂x·(∂e/∂x)⁻¹ [n] (C_ij = a_ij R(θ_i⁺)J_j), rows 0–1 of (∂e/∂x)⁻¹ now [n,2,4] and at the
+        next point (a callable), and ∂e⁺/∂x⁺ (torch.func only; None otherwise)."""
+        cfg, dt, D = self.cfg, self.dt, self.lookahead
+        Ln = _model_batch(L, UL, dt, self.leader_lookahead)
         if frozen is not None:  # jacobians="approx": the blocks of the measured state, held
-            Xn = _model_batch(X, u, tau, D)
+            Xn = _model_batch(X, u, dt, D)
             en = local_error_batch(Xn, Xn[self.nbr], Ln, self.a, self.b, self.w, d, delta)
             return (Xn, Ln, en, *frozen)
         if cfg.autodiff:
-            Xn, jx, ju = model_jacobians(X, u, tau, D)
+            Xn, jx, ju = model_jacobians(X, u, dt, D)
             en, Jsn, Jnn = self._errors(Xn, Ln, d, delta)
             Einv = torch.linalg.inv(Js)
             JxE = _mm(jx, Einv)
             C = _mm(Jnn, JxE[self.nbr])[:, :, :2]
-            return (Xn, Ln, en, _mm(Jsn, JxE)[:, :2], _mm(Jsn, ju)[:, :2], lambda lam: top_tv(C, lam[:, None, :], False),
-                    top_norm_bound(JxE[:, :2], False), Einv[:, :2],
+            return (Xn, Ln, en, _mm(Jsn, JxE)[:, :2], _mm(Jsn, ju)[:, :2],
+                    lambda lam: top_tv(C, lam[:, None, :], False), top_norm_bound(JxE[:, :2], False), Einv[:, :2],
                     lambda: torch.linalg.inv(Jsn)[:, :2, :], Jsn)
-        Xn = _model_batch(X, u, tau, D)
+        Xn = _model_batch(X, u, dt, D)
         en = local_error_batch(Xn, Xn[self.nbr], Ln, self.a, self.b, self.w, d, delta)
-        A, B, J = error_space_blocks(X, u, e, en, Xn[:, 2], self.g, self.w, tau, D)
+        A, B, J = error_space_blocks(X, u, e, en, Xn[:, 2], self.g, self.w, dt, D)
         cn, sn = torch.cos(Xn[:, 2]), torch.sin(Xn[:, 2])
         Jn = J[self.nbr]                                                  # [n,K,2,4]
 
@@ -580,7 +619,7 @@ class TeamLearner:
             return None
         statics = {"a": self.a, "mask": self.mask, "b": self.b, "w": self.w, "g": self.g, "P": self.P}
         self._bound = kern.bind(self._packed, self.nbr.numpy(), {k: v.numpy() for k, v in statics.items()},
-                                SweepKernel.parameters(cfg, self.tau, self.offset, self.leader_offset,
+                                SweepKernel.parameters(cfg, self.dt, self.lookahead, self.leader_lookahead,
                                                        self.umax.numpy()), np.array(cfg.discounts))
         return self._bound
 
@@ -660,7 +699,7 @@ class TeamLearner:
         lam_e = lam[:, 0].clone()
         slots = lam[:, 1:] if slot_mask is None else lam[:, 1:] * self.mask[..., None]
         lam_e.index_add_(0, self._scatter_index, slots.reshape(-1, 4))
-        delta_a = 2 * cfg.r * u + ub_grad + g * tail_rows_tv(B, lam_e, self.w, self.tau)
+        delta_a = 2 * cfg.r * u + ub_grad + g * tail_rows_tv(B, lam_e, self.w, self.dt)
         # critic target λ^d = 2Qz + γFᵀΛ(t+1) (+ the barrier's gradient on the own block)
         ftl0 = top_tv(A, lam[:, 0], True)
         ftlk = top_tv(An, lam[:, 1:], True)

@@ -363,7 +363,8 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
         lines.append(f"| {lab} | {_fmt(s['iae_per_robot_median'])} | {_fmt(s['final_error_median'])} | "
                      f"{_fmt(100 * s['converged_share'], '.0f')} % | {_fmt(s['formation_error_median'])} | "
                      f"{_fmt(100 * s['in_formation_share'], '.0f')} % | {_fmt(100 * s['failure_share'], '.3f')} % | "
-                     f"{s['rescues']} | {s['fallbacks']} | {_fmt(s['us_median'], '.0f')} | {_fmt(s['us_p95'], '.0f')} |")
+                     f"{s['rescues']} | {s['fallbacks']} | {_fmt(s['us_median'], '.0f')} | "
+                     f"{_fmt(s['us_p95'], '.0f')} |")
     lines += ["", "IAE: the tables' metric (body frame, leader term omitted), x + y, summed over robots and "
               "divided by n. Final error: mean ‖e_i‖ of Eq. 38 after the last step. Formation error: mean "
               "‖p_i − p_L − Δ_i‖ after the last step, each robot's distance from its slot (Eq. 38's e_i sums "

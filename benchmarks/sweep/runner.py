@@ -22,7 +22,7 @@ import numpy as np
 
 from ..compare import NonFiniteAction, RunTimeout, closed_loop
 from .spec import RunTask
-from .store import PENETRATION_TOLERANCE, empty_row, scenario_columns
+from .store import PENETRATION_TOLERANCE, empty_row
 
 __all__ = ["THREAD_ENV", "code_version", "execute", "single_threaded"]
 

@@ -72,7 +72,7 @@ COLUMNS: tuple[tuple[str, pa.DataType, str], ...] = (
     ("steps", _I, "control steps run"),
     ("solves", _I, "solver calls (NMPC: layer solves; DLPC: robot-steps)"),
     ("solver_failures", _I, "failed solves (NMPC) or failed sweeps (DLPC)"),
-    ("rescues", _I, "fast NMPC solves that failed and IPOPT then solved"),
+    ("rescues", _I, "SQP solves of the NMPC that failed and IPOPT then solved"),
     ("fallbacks", _I, "fallback actions used (NMPC) or weight re-initialisations (DLPC)"),
     ("us_median", _F, "median compute per robot-step [µs], first step excluded"),
     ("us_p95", _F, "95th percentile of the same [µs]"),

@@ -1,0 +1,75 @@
+"""Former names that still work: one warning format, a keyword-renaming decorator, a CLI value converter.
+
+Every former name warns with :class:`DeprecationWarning` (``"OLD is deprecated; use NEW"``), pointed at
+the code that used it.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import warnings
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+from typing import Any, TypeVar
+
+__all__ = ["warn_renamed", "renamed_keywords", "renamed_choice"]
+
+_T = TypeVar("_T")
+
+
+def warn_renamed(old: str, new: str, *, stacklevel: int = 2) -> None:
+    """Warn (``DeprecationWarning``) that ``old`` is now called ``new``.
+
+    ``stacklevel`` counts from the caller of this function, as :func:`warnings.warn` counts from its
+    own caller: 1 names the caller, 2 (default) the caller's caller.
+    """
+    warnings.warn(f"{old} is deprecated; use {new}", DeprecationWarning, stacklevel=stacklevel + 1)
+
+
+def renamed_keywords(**renames: str | tuple[str, Callable[[Any], Any]]) -> Callable[[_T], _T]:
+    """Decorator: a function (or a class, whose ``__init__`` is wrapped) that still takes former keywords.
+
+    ``old="new"``: a call with ``old=x`` warns and passes ``new=x``; ``old=("new", convert)`` passes
+    ``new=convert(x)``. One warning per call names every former keyword it used; giving a former and
+    a new name together raises ``TypeError`` naming both. Calls without a former keyword pay one
+    ``if`` on the keyword dict.
+    """
+    table = {old: (new, None) if isinstance(new, str) else (new[0], new[1]) for old, new in renames.items()}
+
+    def decorate(obj: Any) -> Any:
+        if isinstance(obj, type):
+            obj.__init__ = decorate(obj.__init__)
+            return obj
+        owner = obj.__qualname__.removesuffix(".__init__")
+
+        @functools.wraps(obj)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            if kwargs and not table.keys().isdisjoint(kwargs):
+                used = [k for k in kwargs if k in table]
+                for old in used:
+                    new, convert = table[old]
+                    if new in kwargs:
+                        raise TypeError(f"{owner}() got both {old}= (its former name) and {new}=; give {new}= only")
+                    value = kwargs.pop(old)
+                    kwargs[new] = value if convert is None else convert(value)
+                warn_renamed(f"{owner}({', '.join(f'{k}=...' for k in used)})",
+                             ", ".join(f"{table[k][0]}=..." for k in used), stacklevel=2)
+            return obj(*args, **kwargs)
+        return wrapper
+    return decorate
+
+
+def renamed_choice(option: str, renames: Mapping[str, str], log: logging.Logger) -> Callable[[str], str]:
+    """An ``argparse`` ``type`` for a command-line option whose values were renamed: a former value is
+    replaced by its new name and a warning is logged on ``log`` (the CLI's way of reporting)."""
+    table = MappingProxyType(dict(renames))
+
+    def convert(text: str) -> str:
+        new = table.get(text)
+        if new is None:
+            return text
+        log.warning("%s %s is deprecated; use %s %s", option, text, option, new)
+        return new
+    convert.__name__ = option.lstrip("-").replace("-", "_")
+    return convert
