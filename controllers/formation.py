@@ -28,7 +28,7 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
-from formation_env._deprecation import renamed_keywords, warn_renamed
+from formation_env._deprecation import RenamedAttribute, renamed_keywords
 from formation_env.casadi_lock import serialised
 
 from .cbf import PAIR_SLOT, arc_positions, dtcbf_chain, dtcbf_path, set_nearby, slot_condition
@@ -375,11 +375,7 @@ class FormationProblem(CheckedSolves):
         return out
 
     # ------------------------------------------------------------------ state
-    @property
-    def offset(self) -> float:
-        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
-        warn_renamed("FormationProblem.offset", "FormationProblem.lookahead")
-        return self.lookahead
+    offset = RenamedAttribute("lookahead")
 
     def reset(self) -> None:
         """Forget warm starts and the previous plan (start of an episode)."""

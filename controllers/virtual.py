@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from formation_env._deprecation import renamed_keywords, warn_renamed
+from formation_env._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
 from formation_env.dynamics import BatchIntegrator, check_backend, kinematic_rates, native_backend
 from formation_env.params import RobotParams
 
@@ -58,11 +58,7 @@ class VirtualUnicycle:
         self._u = np.zeros((1, 2))
         self._step = self._integrator.bind(self._x, self._u, self._x)
 
-    @property
-    def offset(self) -> float:
-        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
-        warn_renamed("VirtualUnicycle.offset", "VirtualUnicycle.lookahead")
-        return self.lookahead
+    offset = RenamedAttribute("lookahead")
 
     @property
     def state(self) -> np.ndarray:

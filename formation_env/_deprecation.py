@@ -13,7 +13,7 @@ from collections.abc import Callable, Mapping
 from types import MappingProxyType
 from typing import Any, TypeVar
 
-__all__ = ["warn_renamed", "renamed_keywords", "renamed_choice"]
+__all__ = ["warn_renamed", "renamed_keywords", "renamed_choice", "RenamedAttribute"]
 
 _T = TypeVar("_T")
 
@@ -25,6 +25,27 @@ def warn_renamed(old: str, new: str, *, stacklevel: int = 2) -> None:
     own caller: 1 names the caller, 2 (default) the caller's caller.
     """
     warnings.warn(f"{old} is deprecated; use {new}", DeprecationWarning, stacklevel=stacklevel + 1)
+
+
+class RenamedAttribute:
+    """Class attribute: the former, read-only name of the attribute ``new`` (reading it warns).
+
+    ``offset = RenamedAttribute("lookahead")`` in a class body makes ``obj.offset`` return
+    ``obj.lookahead`` with a :class:`DeprecationWarning` naming both.
+    """
+
+    def __init__(self, new: str) -> None:
+        self.new = new
+        self.__doc__ = f"Former name of :attr:`{new}` (``DeprecationWarning``)."
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.old, self.owner = name, owner.__name__
+
+    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
+        if obj is None:
+            return self
+        warn_renamed(f"{self.owner}.{self.old}", f"{self.owner}.{self.new}")
+        return getattr(obj, self.new)
 
 
 def renamed_keywords(**renames: str | tuple[str, Callable[[Any], Any]]) -> Callable[[_T], _T]:

@@ -39,7 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ._deprecation import renamed_keywords, warn_renamed
+from ._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
 from .casadi_lock import serialised
 from .native import compile_library, resolve_threads
 from .params import RobotParams
@@ -445,11 +445,7 @@ class BatchIntegrator:
         """Whether the compiled native code is in use (``backend="native"`` and it could be built)."""
         return self._f is not None
 
-    @property
-    def offset(self) -> float:
-        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
-        warn_renamed("BatchIntegrator.offset", "BatchIntegrator.lookahead")
-        return self.lookahead
+    offset = RenamedAttribute("lookahead")
 
     @property
     def native(self) -> bool:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._deprecation import renamed_keywords, warn_renamed
+from ._deprecation import RenamedAttribute, renamed_keywords
 from .dynamics import BatchIntegrator, check_backend, kinematic_rates, native_backend
 from .numbers import is_real_scalar, real_array
 from .params import RobotParams
@@ -56,11 +56,7 @@ class LeaderProfile:
         if self.lookahead < 0:
             raise ValueError(f"leader.lookahead must be non-negative, got {self.lookahead}")
 
-    @property
-    def offset(self) -> float:
-        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
-        warn_renamed("LeaderProfile.offset", "LeaderProfile.lookahead")
-        return self.lookahead
+    offset = RenamedAttribute("lookahead")
 
     @property
     def curved(self) -> bool:

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch.func import jacrev, vmap
 
-from formation_env._deprecation import renamed_keywords, warn_renamed
+from formation_env._deprecation import RenamedAttribute, renamed_keywords
 from formation_env.dynamics import PARALLEL_MIN_BATCH
 from formation_env.native import resolve_threads
 
@@ -412,23 +412,11 @@ class TeamLearner:
         # scatter targets of the costate blocks: slot (k, s) of robot k holds a costate of e_{nbr[k,s]}
         self._scatter_index = self.nbr.reshape(-1)
 
-    @property
-    def tau(self) -> float:
-        """Former name of :attr:`dt` [s] (``DeprecationWarning``)."""
-        warn_renamed("TeamLearner.tau", "TeamLearner.dt")
-        return self.dt
+    tau = RenamedAttribute("dt")
 
-    @property
-    def offset(self) -> float:
-        """Former name of :attr:`lookahead` [m] (``DeprecationWarning``)."""
-        warn_renamed("TeamLearner.offset", "TeamLearner.lookahead")
-        return self.lookahead
+    offset = RenamedAttribute("lookahead")
 
-    @property
-    def leader_offset(self) -> float:
-        """Former name of :attr:`leader_lookahead` [m] (``DeprecationWarning``)."""
-        warn_renamed("TeamLearner.leader_offset", "TeamLearner.leader_lookahead")
-        return self.leader_lookahead
+    leader_offset = RenamedAttribute("leader_lookahead")
 
     # ---- weights
     @staticmethod
