@@ -26,6 +26,7 @@ from formation_env.plots import plot_comparison, plot_error_comparison, plot_err
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode, table_errors
 
 from .policies import CONTROLLERS, controller_kind, env_scenario, make_controller, solver_counters
+from .reproduce import PUBLISHED, PUBLISHED_DLPC_CASE3
 
 __all__ = ["CONTROLLERS", "PUBLISHED_TABLE8", "NonFiniteAction", "RunResult", "RunTimeout", "closed_loop",
            "make_controller", "run_controller", "compare", "write_outputs", "write_run", "parse_controllers",
@@ -34,10 +35,10 @@ __all__ = ["CONTROLLERS", "PUBLISHED_TABLE8", "NonFiniteAction", "RunResult", "R
 logger = logging.getLogger(__name__)
 
 PUBLISHED_TABLE8: Mapping[str, Mapping[str, Mapping[str, float]]] = MappingProxyType({
-    "nmpc": {"robot_0": {"x": 0.024, "y": 0.032}, "robot_1": {"x": 0.026, "y": 0.032}},
-    "dlpc": {"robot_0": {"x": 0.067, "y": 0.092}, "robot_1": {"x": 0.067, "y": 0.092}},
+    name: {agent: {"x": x, "y": y} for agent, (x, y) in rows.items()}
+    for name, rows in (("nmpc", PUBLISHED["3"]), ("dlpc", PUBLISHED_DLPC_CASE3))
 })
-"""Table 8 of the dissertation (case 3): IAE per robot and axis."""
+"""Table 8 of the dissertation (case 3): IAE per robot and axis, NMPC and DLPC."""
 
 
 class RunTimeout(RuntimeError):

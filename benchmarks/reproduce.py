@@ -36,8 +36,12 @@ PUBLISHED: Mapping[str, Mapping[str, tuple[float, float]]] = MappingProxyType({
 })
 """Published IAE (x, y) per robot: Tables 4 (cases 1.x), 6 (2.x) and 8 (case 3, NMPC)."""
 
+PUBLISHED_DLPC_CASE3: Mapping[str, tuple[float, float]] = MappingProxyType({
+    "robot_0": (0.067, 0.092), "robot_1": (0.067, 0.092)})
+"""Published IAE (x, y) per robot of DLPC on case 3 (Table 8)."""
+
 TOLERANCE: Mapping[str, float] = MappingProxyType({"1.1": 0.02, "1.2": 0.02, "2.1": 0.02, "2.2": 0.02, "3": 0.002})
-"""Acceptance tolerance of the `seed` profile per cell (issue: ±0.02 for Tables 4/6, ±0.002 for 8)."""
+"""Acceptance tolerance of the `seed` profile per cell (±0.02 for Tables 4 and 6, ±0.002 for Table 8)."""
 
 
 @dataclass(frozen=True)

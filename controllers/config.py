@@ -333,7 +333,7 @@ class NMPCConfig:
         dt, :data:`CVODES_OPTIONS`, the ODE solve inside the NLP as in the published code; IPOPT then
         uses its second-order sensitivities and is several times slower), ``"rk4"``
         (``formation_env.dynamics.discrete_step``, the simulator's RK4 and sub-steps; p⁺ agrees with
-        CVODES's to ≈ 1e-7 m), or None: ``"cvodes"`` for ``seed``, ``"rk4"`` for ``corrected`` (see
+        CVODES's to within 1e-6 m, tested), or None: ``"cvodes"`` for ``seed``, ``"rk4"`` for ``corrected`` (see
         :attr:`tracking_prediction`)
     weight_scaling : ``corrected`` only. ``"degree"`` (default): each robot's Q_e, R_e (so P_e) and
         S_e are divided by g_i², where g_i = Σ_j a_ij + b_i, so that every robot solves the same

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from benchmarks.cli import main as bench_main
+from benchmarks.reproduce import PUBLISHED_DLPC_CASE3
 
 _KEYS = {"iae", "mean_consensus_error", "compute_us_per_robot_step", "min_obstacle_distance", "d_safe",
          "min_inter_robot_distance", "collisions", "failures", "parameters"}
@@ -27,7 +28,7 @@ def test_compare_writes_schema_report_and_figures(tmp_path, capsys):
         assert set(rec["iae"]) == {"robot_0", "robot_1"} and set(rec["iae"]["robot_0"]) == {"x", "y"}
         assert rec["compute_us_per_robot_step"]["p95"] >= rec["compute_us_per_robot_step"]["median"] > 0
         assert rec["min_obstacle_distance"] >= rec["d_safe"] - 1e-3 and rec["collisions"] == 0
-    assert doc["published"]["dlpc"]["robot_0"] == {"x": 0.067, "y": 0.092}
+    assert doc["published"]["dlpc"]["robot_0"] == dict(zip("xy", PUBLISHED_DLPC_CASE3["robot_0"]))
     csv_lines = (tmp_path / "compare.csv").read_text().strip().splitlines()
     assert len(csv_lines) == 3 and csv_lines[0].startswith("controller,iae_robot_0_x")
     report = (tmp_path / "report.md").read_text()

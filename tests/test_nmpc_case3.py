@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 import formation_env
+from benchmarks.reproduce import PUBLISHED as TABLES
 from controllers.formation import cbf_residuals
 from controllers.nmpc import ConsensusNMPC
 from formation_env.rollout import episode_metrics, run_episode
 
-PUBLISHED = {"robot_0": (0.024, 0.032), "robot_1": (0.026, 0.032)}  # Table 8, (x, y)
+PUBLISHED = TABLES["3"]  # Table 8, NMPC: (x, y) per robot
 
 
 def _run(profile, solver, max_cycles=None, **options):

@@ -12,7 +12,7 @@ from formation_env.rollout import episode_metrics, run_episode
 # Case 1.2 over its first 180 steps (through the first-step trap and the closest approach at step 149),
 # as computed by this implementation, whose full 400-step run gives 1.920, 0.665 | 1.973, 0.484 |
 # 0.489, 0.759 (fidelity §6 reimplementation: 1.920, 0.665 | 1.973, 0.484 | 0.490, 0.759; Table 4:
-# 1.92, 0.67 | 1.97, 0.48 | 0.49, 0.76). The full reproduction belongs in the benchmark (issue 3).
+# 1.92, 0.67 | 1.97, 0.48 | 0.49, 0.76). The full reproduction is the benchmark's (formation-bench reproduce).
 SHORT_12 = [1.88278, 0.62679, 1.95397, 0.46485, 0.47094, 0.74012]
 
 
