@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from formation_env.native import passive_openmp_waits
+from wmr_infra.native import passive_openmp_waits
 
 __all__ = ["main"]
 

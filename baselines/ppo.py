@@ -33,10 +33,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from formation_env._io import atomic_path, atomic_write_json
 from formation_env.env import FormationEnv
 from formation_env.registry import resolve_scenario
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode
+from wmr_infra.files import atomic_path, atomic_write_json
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

@@ -17,8 +17,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from formation_env._io import atomic_write_json
-from formation_env.native import passive_openmp_waits
+from wmr_infra.files import atomic_write_json
+from wmr_infra.native import passive_openmp_waits
 
 __all__ = ["main"]
 

@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from formation_env import Scenario, parallel_env, resolve_scenario
-from formation_env._io import atomic_write_text
 from formation_env.plots import plot_comparison, plot_error_comparison, plot_errors, plot_trajectories, write_animation
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode, table_errors
+from wmr_infra.files import atomic_write_text
 
 from .policies import CONTROLLERS, controller_kind, env_scenario, make_controller, solver_counters
 from .reproduce import PUBLISHED, PUBLISHED_DLPC_CASE3
@@ -214,7 +214,7 @@ def verdict_lines(doc: dict[str, Any]) -> list[str]:
 
 def write_outputs(doc: dict[str, Any], logs: dict[str, EpisodeLog], out: Path) -> list[Path]:
     """``compare.json``, ``compare.csv``, ``report.md`` and the PNG figures in ``out``; returns the paths."""
-    from formation_env._io import atomic_write_json
+    from wmr_infra.files import atomic_write_json
 
     written = [atomic_write_json(out / "compare.json", doc)]
     buf = io.StringIO()
@@ -247,7 +247,7 @@ def write_outputs(doc: dict[str, Any], logs: dict[str, EpisodeLog], out: Path) -
 
 def write_run(record: dict[str, Any], log: EpisodeLog, out: Path, name: str) -> list[Path]:
     """``run.json`` and the figures of one run."""
-    from formation_env._io import atomic_write_json
+    from wmr_infra.files import atomic_write_json
 
     doc = {"scenario": log.scenario.name, "plant": log.plant, "dt": log.scenario.dt, "steps": log.steps,
            "controller": name, **record}

@@ -19,7 +19,7 @@ benchmarks wrote) and of the code's published constants (Tables 1, 4, 6 and 8). 
   :class:`formation_env.layout.ObsLayout`; nothing is written.
 
 Nothing is written before every input has been read, checked and rendered; each file is written
-atomically (:mod:`formation_env._io`). A missing or malformed input raises :class:`DocsError` naming
+atomically (:mod:`wmr_infra.files`). A missing or malformed input raises :class:`DocsError` naming
 the file.
 """
 
@@ -35,7 +35,7 @@ from types import MappingProxyType
 from typing import Any
 
 from controllers.config import SOLVER_ALIASES
-from formation_env._io import atomic_write_json, atomic_write_text
+from wmr_infra.files import atomic_write_json, atomic_write_text
 
 __all__ = [
     "BLOCKS",
@@ -253,10 +253,10 @@ SOURCES: tuple[Source, ...] = (
            "formation-bench compare --scenario case3 --controllers " + ",".join(COMPARE_CONTROLLERS) +
            " --out {out}/compare", _check_compare),
     Source("scale-nmpc", "scale/scale_nmpc.json",
-           "formation-bench scale --controller nmpc,dlpc --robots 10,100,1000,10000 --nmpc-robots 10,100 "
+           "formation-bench scale --controller nmpc,dlpc --robots 10,100,1000,10000 --nmpc-robots 10,20,100 "
            "--out {out}/scale", _check_scale("nmpc")),
     Source("scale-dlpc", "scale/scale_dlpc.json",
-           "formation-bench scale --controller nmpc,dlpc --robots 10,100,1000,10000 --nmpc-robots 10,100 "
+           "formation-bench scale --controller nmpc,dlpc --robots 10,100,1000,10000 --nmpc-robots 10,20,100 "
            "--out {out}/scale", _check_scale("dlpc")),
     Source("ppo-case3", "ppo/evaluations.json", "formation-train ppo --scenario case3 --out {out}/ppo", _check_ppo,
            trim=_trim_ppo),

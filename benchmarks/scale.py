@@ -34,7 +34,7 @@ class ScaleConfig:
     torch.func (``autodiff``, torch backend only) or from their closed form.
 
     ``threads``: torch's thread count and that of DLPC's compiled sweep for teams of ≥ 256 robots;
-    None (default): :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``, else 1).
+    None (default): :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``, else 1).
     ``contention``: time every size three ways (:data:`benchmarks.contention.SETTINGS`): on one
     thread, with ``threads``, and with ``threads`` while the benchmark keeps one core busy."""
 
@@ -58,7 +58,7 @@ class ScaleConfig:
             raise ValueError("steps and threads must be positive, warmup non-negative")
         if self.backend not in ("auto", "torch", "compiled"):
             raise ValueError(f"backend must be 'auto', 'torch' or 'compiled', got {self.backend!r}")
-        from formation_env.native import resolve_threads
+        from wmr_infra.native import resolve_threads
 
         object.__setattr__(self, "threads", resolve_threads(self.threads))
 
@@ -155,7 +155,7 @@ def plot_scale(docs: list[dict], path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from formation_env._io import atomic_path
+    from wmr_infra.files import atomic_path
 
     fig = Figure(figsize=(6.0, 4.0), dpi=100)
     FigureCanvasAgg(fig)

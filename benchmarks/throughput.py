@@ -11,7 +11,7 @@ import numpy as np
 from formation_env.dynamics import PARALLEL_MIN_BATCH
 from formation_env.env import FormationEnv
 from formation_env.generator import generate_scenario
-from formation_env.native import resolve_threads
+from wmr_infra.native import resolve_threads
 
 from .contention import SETTINGS, busy_core
 
@@ -31,7 +31,7 @@ class ThroughputConfig:
     min_seconds : time spent in ``env.step`` per team size (at least ``min_steps`` steps)
     min_steps : minimum number of timed steps per team size
     seed : seed of the scenario generator, the env and the random actions
-    threads : the env's ``threads`` (None: its default, :func:`formation_env.native.default_threads`)
+    threads : the env's ``threads`` (None: its default, :func:`wmr_infra.native.default_threads`)
     contention : measure every size three ways (:data:`benchmarks.contention.SETTINGS`): on one
         thread, with ``threads``, and with ``threads`` while the benchmark keeps one core busy
     """

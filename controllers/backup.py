@@ -25,9 +25,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from formation_env.casadi_lock import serialised
 from formation_env.dynamics import discrete_step, inverse_dynamics
 from formation_env.params import RobotParams
+from wmr_infra.casadi_lock import serialised
 
 from .cbf import barrier
 

@@ -3,7 +3,7 @@
 CasADi generates C for the whole SQP solve of an NLP (its functions, derivatives, the QP solver and
 the SQP loop): the same algorithm and the same iterates as the ``sqpmethod`` object to round-off
 (tested), without its per-call and per-iteration bookkeeping.
-The library is compiled with :func:`formation_env.native.compile_library` (cached on disk, keyed
+The library is compiled with :func:`wmr_infra.native.compile_library` (cached on disk, keyed
 by the source); problems with the same key (:func:`compile_sqp`) are generated and loaded once per
 process, so the robots of a team share one library, each with its own buffers.
 
@@ -32,8 +32,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from formation_env.casadi_lock import serialised
-from formation_env.native import compile_library
+from wmr_infra.casadi_lock import serialised
+from wmr_infra.native import compile_library, load_c_function
 
 from .solve import SUCCESS_STATUS, shared
 
@@ -136,11 +136,9 @@ class CompiledSQP:
                                               "casadi_int": "long long int"})
         gen.add(wrapper)
         self.path = compile_library(gen.dump(), _NAME, (("-O2",),))
-        self._lib = ctypes.PyDLL(str(self.path))  # holds the GIL while solving: see the module doc
-        fn = getattr(self._lib, _NAME)
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
-        self.function = fn
+        # calls hold the GIL while solving: see the module doc
+        self.function = load_c_function(self.path, _NAME, ctypes.c_int, [ctypes.c_void_p] * 4 + [ctypes.c_int],
+                                        hold_gil=True)
         self.work = (wrapper.sz_arg(), wrapper.sz_res(), wrapper.sz_iw(), wrapper.sz_w())
 
     def bind(self, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray],

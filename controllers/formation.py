@@ -29,7 +29,7 @@ import casadi as ca
 import numpy as np
 
 from formation_env._deprecation import RenamedAttribute, renamed_keywords
-from formation_env.casadi_lock import serialised
+from wmr_infra.casadi_lock import serialised
 
 from .cbf import PAIR_SLOT, arc_positions, dtcbf_chain, dtcbf_path, set_nearby, slot_condition
 from .compiled import compile_sqp

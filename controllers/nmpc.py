@@ -27,11 +27,11 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from formation_env._deprecation import renamed_keywords
-from formation_env.casadi_lock import serialised
 from formation_env.dynamics import check_backend, native_backend, wheel_speeds
 from formation_env.layout import OBS_NEARBY, OBS_OWN, ObsLayout
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
+from wmr_infra.casadi_lock import serialised
 
 from .cbf import pair_slots
 from .channel import Message, MessageChannel
@@ -294,7 +294,7 @@ class ConsensusNMPC:
     """
 
     @renamed_keywords(native=("backend", native_backend))
-    @serialised  # CasADi's symbolic layer is not thread-safe (formation_env.casadi_lock)
+    @serialised  # CasADi's symbolic layer is not thread-safe (wmr_infra.casadi_lock)
     def __init__(self, scenario: str | Path | Scenario, profile: str = "corrected", solver: str = "sqp",
                  plant: str | None = None, backend: str = "native", record: bool = False,
                  max_neighbours: int | None = None, obstacle_slots: int = 2, nearby_slots: int = 4,

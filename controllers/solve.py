@@ -60,7 +60,7 @@ def shared(key: Hashable | None, build: Callable[[], Any]) -> Any:
     The layers build their CasADi functions and solvers through this, so the robots of a team (and
     later teams) with the same problem share them; each robot binds its own buffers and warm
     starts. An unhashable or None key builds every time. Call it under
-    :func:`formation_env.casadi_lock.serialised` (CasADi's graph building is not thread-safe).
+    :func:`wmr_infra.casadi_lock.serialised` (CasADi's graph building is not thread-safe).
     """
     try:
         hash(key)

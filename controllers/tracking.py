@@ -24,7 +24,6 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
-from formation_env.casadi_lock import serialised
 from formation_env.dynamics import (
     body_velocity,
     continuous_dynamics,
@@ -34,6 +33,7 @@ from formation_env.dynamics import (
     kinematic_rates,
 )
 from formation_env.params import RobotParams
+from wmr_infra.casadi_lock import serialised
 
 from .backup import backup_clearance, backup_step, backup_steps, braking_torque
 from .cbf import PAIR_SLOT, barrier, dtcbf_chain, set_nearby, slot_condition

@@ -1,33 +1,15 @@
-"""One process-wide lock around CasADi's symbolic layer.
+"""Former name of :mod:`wmr_infra.casadi_lock` (the process-wide lock around CasADi's symbolic layer).
 
-CasADi evaluates functions thread-safely (each call has its own memory), but its symbolic
-expressions are reference-counted without atomics and its Python bindings release the GIL, so two
-threads that build expressions or functions at the same time can corrupt them (a segmentation fault
-in ``mtimes``, reproduced with two teams built in two threads). Everything in this package that
-builds CasADi graphs, solvers or generated code does so under :data:`CASADI_LOCK` (re-entrant), so
-controllers and environments may be constructed and run in several threads; evaluation is not
-serialised.
+Importing this module warns (:class:`DeprecationWarning`); its names are the same objects as there
+(one lock for the process).
 """
 
 from __future__ import annotations
 
-import functools
-import threading
-from collections.abc import Callable
-from typing import Any, TypeVar
+from wmr_infra.casadi_lock import CASADI_LOCK, serialised
+
+from ._deprecation import warn_renamed
 
 __all__ = ["CASADI_LOCK", "serialised"]
 
-CASADI_LOCK = threading.RLock()
-"""Held while CasADi expressions, functions or solvers are built (the library's global state)."""
-
-_F = TypeVar("_F", bound=Callable[..., Any])
-
-
-def serialised(fn: _F) -> _F:
-    """``fn`` run under :data:`CASADI_LOCK`."""
-    @functools.wraps(fn)
-    def locked(*args: Any, **kwargs: Any) -> Any:
-        with CASADI_LOCK:
-            return fn(*args, **kwargs)
-    return locked  # type: ignore[return-value]
+warn_renamed("formation_env.casadi_lock", "wmr_infra.casadi_lock")

@@ -39,9 +39,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from wmr_infra.casadi_lock import serialised
+from wmr_infra.native import compile_library, load_c_function, resolve_threads
+
 from ._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
-from .casadi_lock import serialised
-from .native import compile_library, resolve_threads
 from .params import RobotParams
 
 __all__ = [
@@ -360,12 +361,9 @@ class _NativeStep:
             n_iw=max(1, *(f.sz_iw() for f in parts)), n_w=max(1, *(f.sz_w() for f in parts)), nx=nx,
             nz=nx + 2, max_h=repr(MAX_SUBSTEP), ref=repr(REFERENCE_RATE), expo=repr(SUBSTEP_EXPONENT),
             max_sub=MAX_SUBSTEPS)
-        self._lib = ctypes.CDLL(str(compile_library(source, "step")))
-        fn = self._lib.formation_env_batch
-        fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
-                       ctypes.c_int]
-        self._fn = fn
+        self._fn = load_c_function(compile_library(source, "step"), "formation_env_batch", ctypes.c_int,
+                                   [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                    ctypes.c_double, ctypes.c_int])
 
     def __call__(self, x: np.ndarray, u: np.ndarray, dt: float, threads: int = 1) -> np.ndarray:
         out = np.empty_like(x)
@@ -419,7 +417,7 @@ class BatchIntegrator:
         robot and agree to round-off (:data:`BACKENDS`)
     threads : threads for batches of at least :data:`PARALLEL_MIN_BATCH` robots (native backend
         only; 1 below that), capped at the process's cores; None:
-        :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``, else 1)
+        :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``, else 1)
 
     The former keywords ``offset`` (now ``lookahead``) and ``native`` (a bool; now ``backend``) still
     work, with a ``DeprecationWarning``.

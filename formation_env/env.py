@@ -134,7 +134,7 @@ class EnvConfig:
         former ``native`` flag is still accepted (True: ``"native"``, False: ``"casadi"``) and readable
         as :attr:`native`, with a ``DeprecationWarning``
     threads : threads of the native dynamics for teams of 256 robots or more (1 below that), capped
-        at the process's cores; None: :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``
+        at the process's cores; None: :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``
         if set, else 1, so that environments in parallel processes never oversubscribe the cores)
     """
 

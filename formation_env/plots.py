@@ -18,7 +18,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
-from ._io import atomic_path
+from wmr_infra.files import atomic_path
+
 from .render import Renderer, RenderFrame, robot_colors
 from .scenario import Scenario
 

@@ -85,8 +85,9 @@ import numpy as np
 import scipy.sparse as sp
 import tomli_w
 
+from wmr_infra.files import atomic_write_text
+
 from ._deprecation import warn_renamed
-from ._io import atomic_write_text
 from .leader import LeaderProfile
 from .params import RobotParams
 from .scenario import Bounds, Obstacle, Scenario
@@ -437,6 +438,6 @@ def scenario_to_toml(scenario: Scenario) -> str:
 
 
 def save_scenario(scenario: Scenario, path: str | os.PathLike[str]) -> None:
-    """Write a scenario to a TOML file atomically (see :func:`formation_env._io.atomic_path`)."""
+    """Write a scenario to a TOML file atomically (see :func:`wmr_infra.files.atomic_path`)."""
     atomic_write_text(path, scenario_to_toml(scenario))
     logger.debug("saved scenario %r to %s", scenario.name, path)

@@ -126,7 +126,7 @@ def test_backend_choice_and_errors(monkeypatch):
 def test_compiled_sweep_on_two_threads_matches_torch(monkeypatch):
     # from PARALLEL_MIN_ROBOTS robots on, the sweep's robot loops run on the asked threads (OpenMP)
     from baselines.dlpc.learner import PARALLEL_MIN_ROBOTS
-    from formation_env.native import available_cores
+    from wmr_infra.native import available_cores
 
     sc = generate_scenario(PARALLEL_MIN_ROBOTS + 44, graph="ring", obstacles=1, plant="kinematic", seed=1,
                            duration=20.0)

@@ -277,7 +277,7 @@ def test_bound_step_matches_step_in_place_and_refuses_bad_buffers(backend):
 
 
 def test_thread_defaults_are_one_unless_asked_and_never_exceed_the_cores(monkeypatch):
-    from formation_env.native import available_cores, default_threads, resolve_threads
+    from wmr_infra.native import available_cores, default_threads, resolve_threads
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert default_threads() == 1 and resolve_threads(None) == 1
@@ -291,7 +291,7 @@ def test_thread_defaults_are_one_unless_asked_and_never_exceed_the_cores(monkeyp
 def test_the_command_line_tools_ask_for_passive_openmp_waits_unless_the_user_chose(monkeypatch):
     import os
 
-    from formation_env.native import passive_openmp_waits
+    from wmr_infra.native import passive_openmp_waits
 
     for var in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT"):
         monkeypatch.delenv(var, raising=False)

@@ -183,7 +183,7 @@ def test_controllers_in_threads_do_not_share_the_solver_scratch(solver):
 
 def test_teams_can_be_built_in_threads_at_once():
     """CasADi's symbolic layer is not thread-safe and its bindings release the GIL: without
-    ``formation_env.casadi_lock`` two threads building controllers at once crashed the interpreter
+    ``wmr_infra.casadi_lock`` two threads building controllers at once crashed the interpreter
     in about one run in three of this size."""
     import threading
 

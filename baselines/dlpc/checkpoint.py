@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from formation_env._io import atomic_write_bytes
+from wmr_infra.files import atomic_write_bytes
 
 from .config import DLPCConfig
 

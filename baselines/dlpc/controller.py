@@ -65,7 +65,7 @@ class DLPCController:
         (closed-form Jacobians, at most 8 neighbour slots) and a C compiler is found, else the torch
         learner; ``"torch"``: always the torch learner; ``"compiled"``: the compiled sweep or an error
     threads : threads of the compiled sweep for teams of 256 robots or more, capped at the process's
-        cores; None: :func:`formation_env.native.default_threads` (``OMP_NUM_THREADS``, else 1). The
+        cores; None: :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``, else 1). The
         torch learner uses torch's own thread setting
     """
 

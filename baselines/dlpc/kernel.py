@@ -35,8 +35,8 @@ import casadi as ca
 import numpy as np
 
 from formation_env._deprecation import renamed_keywords
-from formation_env.casadi_lock import serialised
-from formation_env.native import compile_library
+from wmr_infra.casadi_lock import serialised
+from wmr_infra.native import compile_library, load_c_function
 
 from . import terms
 from .config import DLPCConfig
@@ -599,14 +599,11 @@ class SweepKernel:
             NARG=max(6, *(f.sz_arg() for f in fs)), NRES=max(2, *(f.sz_res() for f in fs)),
             LAME=SL.offset["lam_e"], LAM=SL.offset["lam"], MASK=CL.offset["mask"], OFF_X=SL.offset["X"],
             OFF_E=SL.offset["e"], OFF_XN=SL.offset["Xn"], OFF_EXPORT=SL.offset["en"], LEN_EXPORT=self.export_len)
-        self._lib = ctypes.CDLL(str(compile_library(source, "dlpc_sweep")))
-        p = ctypes.c_void_p
-        self._sweep = self._lib.dlpc_sweep
-        self._sweep.restype = ctypes.c_int
-        self._sweep.argtypes = [ctypes.c_longlong, ctypes.c_longlong, p, p, p, p, p, p, p, ctypes.c_int]
-        self._policy = self._lib.dlpc_policy
-        self._policy.restype = ctypes.c_int
-        self._policy.argtypes = [ctypes.c_longlong, p, p, p, p, p, p, ctypes.c_int]
+        lib, p = compile_library(source, "dlpc_sweep"), ctypes.c_void_p
+        self._sweep = load_c_function(lib, "dlpc_sweep", ctypes.c_int,
+                                      [ctypes.c_longlong, ctypes.c_longlong, p, p, p, p, p, p, p, ctypes.c_int])
+        self._policy = load_c_function(lib, "dlpc_policy", ctypes.c_int,
+                                       [ctypes.c_longlong, p, p, p, p, p, p, ctypes.c_int])
 
     # ---- calls
     @staticmethod

@@ -41,7 +41,7 @@ from torch.func import jacrev, vmap
 
 from formation_env._deprecation import RenamedAttribute, renamed_keywords
 from formation_env.dynamics import PARALLEL_MIN_BATCH
-from formation_env.native import resolve_threads
+from wmr_infra.native import resolve_threads
 
 from . import terms
 from .config import DLPCConfig
@@ -612,7 +612,7 @@ class TeamLearner:
         return self._bound
 
     def _threads(self) -> int:
-        """Threads of the compiled sweep: :func:`formation_env.native.resolve_threads` of the asked
+        """Threads of the compiled sweep: :func:`wmr_infra.native.resolve_threads` of the asked
         count for teams of :data:`PARALLEL_MIN_ROBOTS` or more, 1 below."""
         return resolve_threads(self.threads) if self.n >= PARALLEL_MIN_ROBOTS else 1
 

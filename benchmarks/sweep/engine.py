@@ -29,7 +29,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from formation_env._io import atomic_write_json, atomic_write_text
+from wmr_infra.files import atomic_write_json, atomic_write_text
 
 from .report import build_report
 from .runner import THREAD_ENV, code_version, execute, single_threaded

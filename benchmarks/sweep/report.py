@@ -20,8 +20,8 @@ import numpy as np
 import pyarrow as pa
 from scipy.stats import bootstrap
 
-from formation_env._io import atomic_write_text
 from formation_env.plots import CONTROLLER_COLORS, new_figure, save_figure
+from wmr_infra.files import atomic_write_text
 
 from .store import PENETRATION_TOLERANCE
 

@@ -28,7 +28,7 @@ __all__ = ["THREAD_ENV", "code_version", "execute", "single_threaded"]
 
 THREAD_ENV: dict[str, str] = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 """Environment of every worker: BLAS and OpenMP at one thread, so K workers use K cores."""
-_PACKAGES = ("formation_env", "controllers", "baselines", "benchmarks")
+_PACKAGES = ("formation_env", "controllers", "baselines", "benchmarks", "wmr_infra")
 
 
 @functools.cache

@@ -18,9 +18,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from formation_env._io import atomic_path
 from formation_env.generator import check_generator_args
 from formation_env.scenario_io import scenario_to_toml
+from wmr_infra.files import atomic_path
 
 from .spec import RunTask, ScenarioSource
 

@@ -1,0 +1,93 @@
+"""The shared infrastructure (:mod:`wmr_infra`): C build cache and ctypes loading, the CasADi lock,
+atomic files, and the former module names in ``formation_env`` that re-export them."""
+
+import ctypes
+import importlib
+import sys
+import threading
+
+import pytest
+
+from wmr_infra.casadi_lock import CASADI_LOCK, serialised
+from wmr_infra.files import atomic_path, atomic_write_json, atomic_write_text
+from wmr_infra.native import compile_library, load_c_function
+
+SOURCE = "int add(int a, int b) { return a + b; }\nint twice(int a) { return 2 * a; }\n"
+
+
+@pytest.fixture
+def library(tmp_path, monkeypatch):
+    """A tiny library built in a cache under ``tmp_path`` (skipped without a C compiler)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    try:
+        return compile_library(SOURCE, "infra_test", (("-O0",),))
+    except RuntimeError as exc:
+        pytest.skip(f"no working C compiler: {exc}")
+
+
+def test_compile_library_caches_by_source_and_flags(library, tmp_path):
+    assert library.parent == tmp_path / "cache" / "wmr-formation" and library.name.startswith("infra_test_")
+    mtime = library.stat().st_mtime_ns
+    assert compile_library(SOURCE, "infra_test", (("-O0",),)) == library  # cached: not rebuilt
+    assert library.stat().st_mtime_ns == mtime
+    assert compile_library(SOURCE, "infra_test", (("-O1",),)) != library
+
+
+def test_compile_library_reports_source_that_does_not_compile(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    with pytest.raises(RuntimeError, match="could not build broken"):
+        compile_library("this is not C", "broken", (("-O0",),))
+
+
+@pytest.mark.parametrize("hold_gil", [False, True])
+def test_load_c_function_sets_the_types(library, hold_gil):
+    add = load_c_function(library, "add", ctypes.c_int, [ctypes.c_int, ctypes.c_int], hold_gil=hold_gil)
+    twice = load_c_function(str(library), "twice", ctypes.c_int, (ctypes.c_int,), hold_gil=hold_gil)
+    assert add(2, 3) == 5 and twice(21) == 42
+    with pytest.raises(ctypes.ArgumentError):
+        add(1.5, 2)  # the argument types are checked
+    with pytest.raises(AttributeError):
+        load_c_function(library, "missing", ctypes.c_int, [])
+
+
+def test_serialised_holds_the_casadi_lock():
+    seen = []
+
+    @serialised
+    def probe(x):
+        """Doc kept."""
+        # an RLock held by this thread: another thread cannot take it
+        other = threading.Thread(target=lambda: seen.append(CASADI_LOCK.acquire(blocking=False)))
+        other.start()
+        other.join()
+        return x
+
+    assert probe(3) == 3 and seen == [False] and probe.__doc__ == "Doc kept."
+
+
+def test_atomic_writes_replace_whole_files_and_keep_permissions(tmp_path):
+    path = atomic_write_text(tmp_path / "sub" / "a.txt", "one")
+    path.chmod(0o600)
+    atomic_write_json(path, {"k": [1, 2]})
+    assert path.read_text() == '{\n  "k": [\n    1,\n    2\n  ]\n}\n' and path.stat().st_mode & 0o777 == 0o600
+    with pytest.raises(ValueError), atomic_path(path) as tmp:
+        tmp.write_text("half")
+        raise ValueError
+    assert path.read_text().startswith("{") and sorted(p.name for p in path.parent.iterdir()) == ["a.txt"]
+
+
+@pytest.mark.parametrize(("old", "new", "names"), [
+    ("formation_env.native", "wmr_infra.native",
+     ["COMPILE_FLAGS", "available_cores", "compile_library", "default_threads", "load_c_function",
+      "passive_openmp_waits", "resolve_threads"]),
+    ("formation_env.casadi_lock", "wmr_infra.casadi_lock", ["CASADI_LOCK", "serialised"]),
+])
+def test_former_modules_warn_at_the_importer_and_re_export(old, new, names, monkeypatch):
+    monkeypatch.delitem(sys.modules, old, raising=False)  # the warning is given when the module first loads
+    with pytest.warns(DeprecationWarning, match=f"{old} is deprecated; use {new}") as rec:
+        __import__(old)  # an import statement's call: the warning names this file
+    shim = sys.modules[old]
+    assert [w.filename for w in rec] == [__file__]
+    target = importlib.import_module(new)
+    assert sorted(shim.__all__) == sorted(target.__all__) == sorted(names)
+    assert all(getattr(shim, n) is getattr(target, n) for n in names)
