@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from formation_env.env import FormationEnv
+from formation_env.numbers import check_int, check_range, check_real
 from formation_env.registry import resolve_scenario
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode
 from wmr_infra.files import atomic_path, atomic_write_json
@@ -115,17 +115,18 @@ class PPOConfig:
     eval_seeds: tuple[int, ...] = field(init=False)
 
     def __post_init__(self) -> None:
+        owner = "PPOConfig"
         for name in ("timesteps", "n_envs", "eval_every", "eval_episodes", "n_steps", "n_minibatches",
                      "n_epochs", "torch_threads"):
-            _check_int(name, getattr(self, name), minimum=1)
+            object.__setattr__(self, name, check_int(owner, name, getattr(self, name), 1))
         for name in ("seed", "eval_seed"):
-            _check_int(name, getattr(self, name), minimum=0)
+            object.__setattr__(self, name, check_int(owner, name, getattr(self, name), 0))
         for name in ("start_noise", "heading_noise", "ent_coef", "vf_coef"):
-            _check_float(name, getattr(self, name), lower=0.0)
+            object.__setattr__(self, name, check_real(owner, name, getattr(self, name), non_negative=True))
         for name in ("learning_rate", "clip_range", "max_grad_norm"):
-            _check_float(name, getattr(self, name), lower=0.0, strict=True)
+            object.__setattr__(self, name, check_real(owner, name, getattr(self, name), positive=True))
         for name in ("gamma", "gae_lambda"):
-            _check_float(name, getattr(self, name), lower=0.0, upper=1.0)
+            object.__setattr__(self, name, check_range(owner, name, getattr(self, name), 0.0, 1.0))
         arch = tuple(self.net_arch)
         if not arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in arch):
             raise ValueError(f"net_arch must be a non-empty sequence of positive integers, got {self.net_arch!r}")
@@ -153,22 +154,6 @@ class PPOConfig:
         out["net_arch"] = list(self.net_arch)
         out["eval_seeds"] = list(self.eval_seeds)
         return out
-
-
-def _check_int(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        word = "positive" if minimum == 1 else "non-negative"
-        raise ValueError(f"{name} must be a {word} integer, got {value!r}")
-
-
-def _check_float(name: str, value: Any, lower: float, upper: float = math.inf, strict: bool = False) -> None:
-    ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) \
-        and (value > lower if strict else value >= lower) and value <= upper
-    if not ok:
-        bound = f"> {lower}" if strict else f">= {lower}"
-        if upper < math.inf:
-            bound += f" and <= {upper}"
-        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
 
 
 # ------------------------------------------------------------------------------------ environments

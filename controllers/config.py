@@ -8,7 +8,6 @@ case-3 weights on the ``kinematic`` plant.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from types import MappingProxyType
@@ -18,6 +17,7 @@ import numpy as np
 import scipy.linalg
 
 from formation_env._deprecation import warn_renamed
+from formation_env.numbers import check_choice, check_int, check_range, check_real
 
 __all__ = [
     "PROFILES",
@@ -107,16 +107,6 @@ def _matrix(name: str, value: Any, size: int) -> tuple[tuple[float, ...], ...]:
     return tuple(map(tuple, arr.tolist()))
 
 
-def _positive(owner: str, name: str, value: Any, *, allow_zero: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-        raise ValueError(f"{owner}.{name} must be a finite {'non-negative' if allow_zero else 'positive'} "
-                         f"number, got {value}")
-    return value
-
-
 def care_terminal_weight(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Solution P of the CARE ``AᵀP + PA − PBR⁻¹BᵀP + Q = 0`` (scipy), symmetrised."""
     p = scipy.linalg.solve_continuous_are(np.asarray(a, float), np.asarray(b, float),
@@ -150,14 +140,11 @@ class FormationWeights:
     def __post_init__(self) -> None:
         for name in ("Q_e", "R_e", "S_e"):
             object.__setattr__(self, name, _matrix(f"FormationWeights.{name}", getattr(self, name), 2))
-        object.__setattr__(self, "beta", _positive("FormationWeights", "beta", self.beta, allow_zero=True))
-        object.__setattr__(self, "rho", _positive("FormationWeights", "rho", self.rho, allow_zero=True))
-        g = self.gamma_hat
-        if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0.0 <= float(g) < 1.0:
-            raise ValueError(f"FormationWeights.gamma_hat must lie in [0, 1), got {g!r}")
-        object.__setattr__(self, "gamma_hat", float(g))
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 2:
-            raise ValueError(f"FormationWeights.horizon must be an integer ≥ 2, got {self.horizon!r}")
+        object.__setattr__(self, "beta", check_real("FormationWeights", "beta", self.beta, non_negative=True))
+        object.__setattr__(self, "rho", check_real("FormationWeights", "rho", self.rho, non_negative=True))
+        object.__setattr__(self, "gamma_hat", check_range("FormationWeights", "gamma_hat", self.gamma_hat, 0.0, 1.0,
+                                                          high_open=True))
+        object.__setattr__(self, "horizon", check_int("FormationWeights", "horizon", self.horizon, 2))
         if np.linalg.eigvalsh(np.array(self.R_e)).min() <= 0:
             raise ValueError("FormationWeights.R_e must be positive definite")
 
@@ -218,11 +205,10 @@ class TrackingWeights:
         object.__setattr__(self, "Q_c", _matrix("TrackingWeights.Q_c", self.Q_c, 4))
         object.__setattr__(self, "R_c", _matrix("TrackingWeights.R_c", self.R_c, 2))
         for name in ("beta", "zeta"):
-            object.__setattr__(self, name, _positive("TrackingWeights", name, getattr(self, name), allow_zero=True))
-        if not 0.0 < float(self.gamma_bar) < 1.0:
-            raise ValueError(f"TrackingWeights.gamma_bar must lie in (0, 1), got {self.gamma_bar!r}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 2:
-            raise ValueError(f"TrackingWeights.horizon must be an integer ≥ 2, got {self.horizon!r}")
+            object.__setattr__(self, name, check_real("TrackingWeights", name, getattr(self, name), non_negative=True))
+        object.__setattr__(self, "gamma_bar", check_range("TrackingWeights", "gamma_bar", self.gamma_bar, 0.0, 1.0,
+                                                          low_open=True, high_open=True))
+        object.__setattr__(self, "horizon", check_int("TrackingWeights", "horizon", self.horizon, 2))
 
     @property
     def P_c(self) -> np.ndarray:
@@ -259,10 +245,8 @@ class SolverConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "backend", resolve_solver(self.backend, stacklevel=3))
-        if self.backend not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {self.backend!r}")
-        if self.hessian not in HESSIANS:
-            raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
+        check_choice("SolverConfig", "backend", self.backend, SOLVERS)
+        check_choice("SolverConfig", "hessian", self.hessian, HESSIANS)
         opts = dict(self.options or {})
         object.__setattr__(self, "options", tuple(sorted(opts.items())))
         if not isinstance(self.rescue, bool):
@@ -392,52 +376,45 @@ class NMPCConfig:
     leader_relay: bool | None = None
 
     def __post_init__(self) -> None:
-        if self.profile not in PROFILES:
-            raise ValueError(f"profile must be one of {PROFILES}, got {self.profile!r}")
+        check_choice("NMPCConfig", "profile", self.profile, PROFILES)
         if not isinstance(self.solver, SolverConfig):
             raise ValueError(f"solver must be a SolverConfig, got {type(self.solver).__name__}")
         if not isinstance(self.formation, FormationWeights):
             raise ValueError(f"formation must be a FormationWeights, got {type(self.formation).__name__}")
         if not isinstance(self.tracking, TrackingWeights):
             raise ValueError(f"tracking must be a TrackingWeights, got {type(self.tracking).__name__}")
-        if self.cbf not in CBF_MODES:
-            raise ValueError(f"cbf must be one of {CBF_MODES}, got {self.cbf!r}")
+        check_choice("NMPCConfig", "cbf", self.cbf, CBF_MODES)
         if self.profile == "seed" and self.cbf != "first":
             raise ValueError("the seed profile enforces the DTCBF at k = 0 only (cbf='first')")
-        if isinstance(self.cbf_substeps, bool) or not isinstance(self.cbf_substeps, int) or self.cbf_substeps < 1:
-            raise ValueError(f"cbf_substeps must be a positive integer, got {self.cbf_substeps!r}")
+        object.__setattr__(self, "cbf_substeps", check_int("NMPCConfig", "cbf_substeps", self.cbf_substeps, 1))
         if self.speed_box is None:
             object.__setattr__(self, "speed_box", SPEED_BOX)
-        object.__setattr__(self, "speed_box", _positive("NMPCConfig", "speed_box", self.speed_box))
-        object.__setattr__(self, "norm_epsilon", _positive("NMPCConfig", "norm_epsilon", self.norm_epsilon))
-        object.__setattr__(self, "seed_guess", _positive("NMPCConfig", "seed_guess", self.seed_guess))
+        for name in ("speed_box", "norm_epsilon", "seed_guess"):
+            object.__setattr__(self, name, check_real("NMPCConfig", name, getattr(self, name), positive=True))
         if self.stale_speed_term is not None and not isinstance(self.stale_speed_term, bool):
             raise ValueError(f"stale_speed_term must be None or a bool, got {self.stale_speed_term!r}")
         if self.prediction is not None and self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be None or one of {PREDICTIONS}, got {self.prediction!r}")
-        if self.weight_scaling not in WEIGHT_SCALINGS:
-            raise ValueError(f"weight_scaling must be one of {WEIGHT_SCALINGS}, got {self.weight_scaling!r}")
+        check_choice("NMPCConfig", "weight_scaling", self.weight_scaling, WEIGHT_SCALINGS)
         for name in ("robot_margin", "passing_speed", "backup_horizon"):
-            object.__setattr__(self, name, _positive("NMPCConfig", name, getattr(self, name), allow_zero=True))
+            object.__setattr__(self, name, check_real("NMPCConfig", name, getattr(self, name), non_negative=True))
         mixing = self.velocity_mixing
         if mixing is None:
             mixing = 1.0 if self.profile == "seed" else VELOCITY_MIXING
-        mixing = _positive("NMPCConfig", "velocity_mixing", mixing)
-        if mixing > 1.0:
-            raise ValueError(f"NMPCConfig.velocity_mixing must lie in (0, 1], got {mixing}")
+        mixing = check_range("NMPCConfig", "velocity_mixing", mixing, 0.0, 1.0, low_open=True)
         if self.profile == "seed" and mixing != 1.0:
             raise ValueError(f"the seed profile uses Eq. 41's drift as published (velocity_mixing = 1), got {mixing}")
         object.__setattr__(self, "velocity_mixing", mixing)
         margin = self.obstacle_margin
         if margin is None:
             margin = 0.0 if self.profile == "seed" else OBSTACLE_MARGIN
-        object.__setattr__(self, "obstacle_margin", _positive("NMPCConfig", "obstacle_margin", margin, allow_zero=True))
+        margin = check_real("NMPCConfig", "obstacle_margin", margin, non_negative=True)
+        object.__setattr__(self, "obstacle_margin", margin)
         if self.profile == "seed" and self.obstacle_margin != 0.0:
             raise ValueError("the seed profile keeps the published safe radii (obstacle_margin = 0)")
         if self.pinning is None:
             object.__setattr__(self, "pinning", "scenario" if self.profile == "seed" else PINNING)
-        if self.pinning not in PINNINGS:
-            raise ValueError(f"pinning must be one of {PINNINGS}, got {self.pinning!r}")
+        check_choice("NMPCConfig", "pinning", self.pinning, PINNINGS)
         if self.profile == "seed" and self.pinning != "scenario":
             raise ValueError("the seed profile weighs the leader by b_i as published (pinning='scenario')")
         if self.leader_relay is None:

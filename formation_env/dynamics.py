@@ -43,6 +43,7 @@ from wmr_infra.casadi_lock import serialised
 from wmr_infra.native import compile_library, load_c_function, resolve_threads
 
 from ._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
+from .numbers import check_choice
 from .params import RobotParams
 
 __all__ = [
@@ -96,9 +97,7 @@ def check_backend(backend: str, *, stacklevel: int = 2) -> str:
         warn_renamed(f"backend={backend!r} (the former native flag)", f"backend={native_backend(backend)!r}",
                      stacklevel=stacklevel + 1)
         return native_backend(backend)
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    return backend
+    return check_choice(None, "backend", backend, BACKENDS)
 
 
 def native_backend(native: Any) -> str:
@@ -108,9 +107,7 @@ def native_backend(native: Any) -> str:
 
 def check_plant(plant: str) -> str:
     """Return ``plant`` if it names a known plant, else raise ``ValueError``."""
-    if plant not in _STATE_DIM:
-        raise ValueError(f"plant must be one of {PLANTS}, got {plant!r}")
-    return plant
+    return check_choice(None, "plant", plant, PLANTS)
 
 
 def substeps_for(dt: float) -> int:

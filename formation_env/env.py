@@ -86,7 +86,7 @@ from .dynamics import (
 from .layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
 from .leader import broadcast_velocity, leader_trajectory
 from .metrics import add_leader_term, body_frame_abs, disagreement, obstacle_offsets, robot_contacts
-from .numbers import REAL_KINDS, real_array
+from .numbers import REAL_KINDS, check_choice, check_int, check_real, real_array
 from .registry import resolve_scenario
 from .scenario import Scenario
 
@@ -155,17 +155,10 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         for name in ("control_weight", "collision_penalty", "start_noise", "heading_noise"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                    or value < 0:
-                raise ValueError(f"{name} must be a finite non-negative number, got {value!r}")
-        if isinstance(self.sensing_radius, bool) or not isinstance(self.sensing_radius, (int, float)) \
-                or not math.isfinite(self.sensing_radius) or self.sensing_radius <= 0:
-            raise ValueError(f"sensing_radius must be a finite positive number, got {self.sensing_radius!r}")
+            check_real("EnvConfig", name, getattr(self, name), non_negative=True)
+        check_real("EnvConfig", "sensing_radius", self.sensing_radius, positive=True)
         for name in ("obstacle_slots", "nearby_slots", "trail_length", "render_width", "render_height"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+            check_int("EnvConfig", name, getattr(self, name), 0)
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
                                          or self.threads < 1):
             raise ValueError(f"threads must be None or a positive integer, got {self.threads!r}")
@@ -176,8 +169,7 @@ class EnvConfig:
                                                 or not isinstance(self.max_neighbours, int)
                                                 or self.max_neighbours < 0):
             raise ValueError(f"max_neighbours must be None or a non-negative integer, got {self.max_neighbours!r}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        check_choice("EnvConfig", "backend", self.backend, BACKENDS)
 
     @property
     def native(self) -> bool:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import inspect
 import logging
 import math
-import numbers
 from typing import Any
 
 import numpy as np
@@ -20,6 +19,7 @@ import scipy.sparse as sp
 
 from .dynamics import PLANTS
 from .leader import LeaderProfile, leader_trajectory
+from .numbers import check_choice, check_int, check_real
 from .scenario import Obstacle, Scenario
 
 __all__ = ["SHAPES", "GRAPHS", "LEADERS", "check_generator_args", "generate_scenario", "formation_offsets",
@@ -40,26 +40,6 @@ _PATH_WINDOW = (0.2, 0.9)
 _ATTEMPTS_PER_OBSTACLE = 200
 
 
-def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> str:
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, allowed))}; got {value!r}")
-    return value
-
-
-def _count(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
-def _real(name: str, value: Any, *, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if value < 0 or (positive and value == 0):
-        raise ValueError(f"{name} must be {'positive' if positive else 'non-negative'}, got {value!r}")
-    return float(value)
-
-
 def formation_offsets(n: int, shape: str = "wedge", spacing: float = 1.0) -> np.ndarray:
     """Formation offsets Δ (n, 2) [m] relative to the leader, for a leader heading along +x.
 
@@ -69,9 +49,9 @@ def formation_offsets(n: int, shape: str = "wedge", spacing: float = 1.0) -> np.
     ``"grid"`` — rows of ``ceil(sqrt(n))`` columns behind the leader. No two slots, and no slot and
     the leader's point, are closer than ``spacing``.
     """
-    n = _count("n", n, 1)
-    _choice("shape", shape, SHAPES)
-    s = _real("spacing", spacing, positive=True)
+    n = check_int("formation_offsets", "n", n, 1)
+    check_choice("formation_offsets", "shape", shape, SHAPES)
+    s = check_real("formation_offsets", "spacing", spacing, positive=True)
     i = np.arange(n)
     if shape == "line":
         return np.stack([np.full(n, -s), (i - (n - 1) / 2) * s], axis=1)
@@ -98,8 +78,8 @@ def communication_graph(n: int, graph: str = "ring",
     ``"complete"``: every pair; ``"random"``: a random spanning tree plus about n/2 random extra
     edges (needs ``rng``). Every graph is connected, so the leader reaches every robot.
     """
-    n = _count("n", n, 1)
-    _choice("graph", graph, GRAPHS)
+    n = check_int("communication_graph", "n", n, 1)
+    check_choice("communication_graph", "graph", graph, GRAPHS)
     idx = np.arange(n)
     if graph == "ring":
         if n == 1:
@@ -182,20 +162,19 @@ def check_generator_args(**kwargs: Any) -> dict[str, Any]:
     if "n" not in kwargs:
         raise ValueError("n (the number of robots) is required")
     a = {**defaults, **kwargs}
-    out = dict(a, n=_count("n", a["n"], 1), obstacles=_count("obstacles", a["obstacles"], 0))
-    _choice("shape", a["shape"], SHAPES)
-    _choice("graph", a["graph"], GRAPHS)
-    _choice("leader", a["leader"], LEADERS)
-    _choice("plant", a["plant"], PLANTS)
-    seed = a["seed"]
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    owner = "generate_scenario"
+    out = dict(a, n=check_int(owner, "n", a["n"], 1), obstacles=check_int(owner, "obstacles", a["obstacles"], 0))
+    check_choice(owner, "shape", a["shape"], SHAPES)
+    check_choice(owner, "graph", a["graph"], GRAPHS)
+    check_choice(owner, "leader", a["leader"], LEADERS)
+    check_choice(owner, "plant", a["plant"], PLANTS)
+    check_int(owner, "seed", a["seed"], 0)
     for key in ("dt", "duration", "spacing", "obstacle_radius"):
-        out[key] = _real(key, a[key], positive=True)
+        out[key] = check_real(owner, key, a[key], positive=True)
     for key in ("speed", "robot_radius", "start_noise"):
-        out[key] = _real(key, a[key])
+        out[key] = check_real(owner, key, a[key], non_negative=True)
     if a["clear_by"] is not None:
-        out["clear_by"] = _real("clear_by", a["clear_by"], positive=True)
+        out["clear_by"] = check_real(owner, "clear_by", a["clear_by"], positive=True)
         if out["clear_by"] > 1.0:
             raise ValueError(f"clear_by must be None or a fraction in (0, 1] of the episode, got {a['clear_by']!r}")
     if out["duration"] < out["dt"]:

@@ -9,7 +9,7 @@ import numpy as np
 
 from ._deprecation import RenamedAttribute, renamed_keywords
 from .dynamics import BatchIntegrator, check_backend, kinematic_rates, native_backend
-from .numbers import is_real_scalar, real_array
+from .numbers import check_real, real_array
 from .params import RobotParams
 
 __all__ = ["LeaderProfile", "leader_trajectory", "broadcast_velocity"]
@@ -47,14 +47,10 @@ class LeaderProfile:
             raise ValueError(f"leader.start must be (x, y, theta), got {self.start!r}")
         object.__setattr__(self, "start", start)
         for name in ("speed", "omega", "amplitude", "frequency", "lookahead"):
-            value = getattr(self, name)
-            if not is_real_scalar(value) or not math.isfinite(float(real_array(value, f"leader.{name}"))):
-                raise ValueError(f"leader.{name} must be a finite number, got {value!r}")
-            object.__setattr__(self, name, float(value))
+            object.__setattr__(self, name, check_real("leader", name, getattr(self, name),
+                                                      non_negative=name == "lookahead"))
         if not all(math.isfinite(v) for v in start):
             raise ValueError(f"leader.start contains NaN or inf: {start}")
-        if self.lookahead < 0:
-            raise ValueError(f"leader.lookahead must be non-negative, got {self.lookahead}")
 
     offset = RenamedAttribute("lookahead")
 

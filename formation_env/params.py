@@ -7,12 +7,11 @@ primary value can never leave a derived one stale.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .numbers import is_real_scalar, real_array
+from .numbers import check_real
 
 __all__ = ["RobotParams"]
 
@@ -44,11 +43,7 @@ class RobotParams:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            value = getattr(self, f.name)
-            ok = is_real_scalar(value) and math.isfinite(number := float(real_array(value, f"RobotParams.{f.name}")))
-            if not ok or number <= 0:
-                raise ValueError(f"RobotParams.{f.name} must be a finite positive number, got {value!r}")
-            object.__setattr__(self, f.name, number)
+            object.__setattr__(self, f.name, check_real("RobotParams", f.name, getattr(self, f.name), positive=True))
 
     @property
     def m(self) -> float:

@@ -17,7 +17,7 @@ import scipy.sparse as sp
 from .dynamics import PLANTS, check_plant
 from .graph import as_csr, laplacian, neighbour_table, pinned_laplacian, validate_graph
 from .leader import LeaderProfile
-from .numbers import is_real_scalar, real_array
+from .numbers import check_array, check_choice, check_real
 from .params import RobotParams
 
 __all__ = ["Obstacle", "Bounds", "Scenario", "Edges", "OFFSET_FRAMES", "MAX_STEPS"]
@@ -27,32 +27,10 @@ MAX_STEPS: float = 1e9
 """Most control steps an episode may have (``duration / dt``)."""
 
 
-def _finite_number(owner: str, name: str, value: Any, *, positive: bool = False,
-                   non_negative: bool = False) -> float:
-    if not is_real_scalar(value):
-        raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
-    try:
-        value = float(value)
-    except OverflowError:
-        raise ValueError(f"{owner}.{name} is beyond float range: {value!r}") from None
-    if not math.isfinite(value):
-        raise ValueError(f"{owner}.{name} must be finite, got {value}")
-    if positive and value <= 0:
-        raise ValueError(f"{owner}.{name} must be positive, got {value}")
-    if non_negative and value < 0:
-        raise ValueError(f"{owner}.{name} must be non-negative, got {value}")
-    return value
-
-
 def _table(name: str, value: Any, shape: tuple[int | None, ...]) -> tuple:
     """Validate an array-like of the given shape (None = any length) and return nested tuples."""
-    arr = real_array(value, f"Scenario.{name}")
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
-        want = "×".join("n" if s is None else str(s) for s in shape)
-        robots = f" (one row per robot; initial_poses lists {shape[0]})" if name != "initial_poses" else ""
-        raise ValueError(f"Scenario.{name} must have shape {want}{robots}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"Scenario.{name} contains NaN or inf")
+    hint = f" (one row per robot; initial_poses lists {shape[0]})" if name != "initial_poses" else ""
+    arr = check_array("Scenario", name, value, shape, hint=hint)
     return tuple(map(tuple, arr.tolist())) if arr.ndim == 2 else tuple(arr.tolist())
 
 
@@ -86,8 +64,8 @@ class Obstacle:
 
     def __post_init__(self) -> None:
         for name in ("x", "y"):
-            object.__setattr__(self, name, _finite_number("obstacle", name, getattr(self, name)))
-        object.__setattr__(self, "radius", _finite_number("obstacle", "radius", self.radius, non_negative=True))
+            object.__setattr__(self, name, check_real("obstacle", name, getattr(self, name)))
+        object.__setattr__(self, "radius", check_real("obstacle", "radius", self.radius, non_negative=True))
 
 
 @dataclass(frozen=True)
@@ -101,7 +79,7 @@ class Bounds:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            object.__setattr__(self, f.name, _finite_number("bounds", f.name, getattr(self, f.name), positive=True))
+            object.__setattr__(self, f.name, check_real("bounds", f.name, getattr(self, f.name), positive=True))
 
     def action_high(self, plant: str) -> np.ndarray:
         """Upper action bound (2,) for the plant; the lower bound is its negative."""
@@ -194,9 +172,9 @@ class Scenario:
             if not isinstance(obs, Obstacle):
                 raise ValueError(f"Scenario.obstacles[{k}] must be an Obstacle, got {obs!r}")
         set_(self, "obstacles", obstacles)
-        set_(self, "robot_radius", _finite_number("Scenario", "robot_radius", self.robot_radius, non_negative=True))
-        set_(self, "dt", _finite_number("Scenario", "dt", self.dt, positive=True))
-        set_(self, "duration", _finite_number("Scenario", "duration", self.duration, positive=True))
+        set_(self, "robot_radius", check_real("Scenario", "robot_radius", self.robot_radius, non_negative=True))
+        set_(self, "dt", check_real("Scenario", "dt", self.dt, positive=True))
+        set_(self, "duration", check_real("Scenario", "duration", self.duration, positive=True))
         if self.duration < self.dt:
             raise ValueError(f"Scenario.duration ({self.duration}) must be at least one step dt ({self.dt})")
         ratio = self.duration / self.dt
@@ -205,10 +183,8 @@ class Scenario:
                              f"at most {MAX_STEPS:g}")
         if abs(ratio - round(ratio)) > 1e-6 * ratio:
             raise ValueError(f"Scenario.duration ({self.duration}) must be a whole number of steps dt ({self.dt})")
-        if self.plant not in PLANTS:
-            raise ValueError(f"Scenario.plant must be one of {PLANTS}, got {self.plant!r}")
-        if self.offsets_frame not in OFFSET_FRAMES:
-            raise ValueError(f"Scenario.offsets_frame must be one of {OFFSET_FRAMES}, got {self.offsets_frame!r}")
+        check_choice("Scenario", "plant", self.plant, PLANTS)
+        check_choice("Scenario", "offsets_frame", self.offsets_frame, OFFSET_FRAMES)
         self.check_clear_of_obstacles(self.positions0)
 
     # ---------------------------------------------------------------- derived values

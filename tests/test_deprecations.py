@@ -9,24 +9,13 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from test_scenario_io import MINIMAL  # a two-robot scenario file without a [leader] table
 
 import formation_env
 from formation_env import FormationEnv, LeaderProfile
 from formation_env.dynamics import BatchIntegrator, check_backend, continuous_dynamics, discrete_step, kinematic_rates
 from formation_env.leader import leader_trajectory
 from formation_env.scenario_io import load_scenario, scenario_from_toml, scenario_to_toml
-
-MINIMAL = """name = "mini"
-[graph]
-adjacency = [[0, 1], [1, 0]]
-leader_gains = [1, 0]
-[[robots]]
-start = [0.0, 0.0, 0.0]
-offset = [-1.0, 0.0]
-[[robots]]
-start = [0.0, 1.0, 0.0]
-offset = [-1.0, 1.0]
-"""
 
 
 def _former(match: str):
@@ -111,7 +100,7 @@ def test_leader_profile_offset_is_lookahead():
     with pytest.raises(TypeError, match="both offset= .* and lookahead="):
         LeaderProfile(offset=0.2, lookahead=0.2)
     assert [f.name for f in dataclasses.fields(LeaderProfile)][-1] == "lookahead"
-    with pytest.raises(ValueError, match="leader.lookahead must be non-negative"):
+    with pytest.raises(ValueError, match=r"leader\.lookahead must be a non-negative finite number, got -1\.0"):
         LeaderProfile(lookahead=-1.0)
 
 

@@ -34,13 +34,13 @@ def test_config_validation():
         NMPCConfig.build("kinematic", bogus=1)
     with pytest.raises(TypeError, match="unknown"):
         ConsensusNMPC("case3", nonsense=True)
-    with pytest.raises(ValueError, match="profile"):
+    with pytest.raises(ValueError, match=r"NMPCConfig\.profile must be one of .*, got 'faithful'"):
         NMPCConfig(profile="faithful")
-    with pytest.raises(ValueError, match="solver"):
+    with pytest.raises(ValueError, match=r"SolverConfig\.backend must be one of .*, got 'osqp'"):
         SolverConfig("osqp")
     with pytest.raises(ValueError, match="k = 0 only"):
         NMPCConfig(profile="seed", cbf="horizon")
-    with pytest.raises(ValueError, match="gamma_hat"):
+    with pytest.raises(ValueError, match=r"FormationWeights\.gamma_hat must be a finite number in \[0, 1\), got 1\.0"):
         FormationWeights(gamma_hat=1.0)
     assert NMPCConfig.build("kinematic", profile="seed").uses_stale_speed_term("kinematic")
     assert not NMPCConfig.build("dynamic", profile="seed").uses_stale_speed_term("dynamic")

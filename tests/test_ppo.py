@@ -190,13 +190,13 @@ def test_config_derives_values_and_is_frozen():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"timesteps": 0}, "timesteps must be a positive integer"),
-    ({"timesteps": -5}, "timesteps must be a positive integer"),
-    ({"n_envs": 0}, "n_envs must be a positive integer"),
-    ({"seed": -1}, "seed must be a non-negative integer"),
-    ({"gamma": 1.5}, "gamma must be a finite number"),
-    ({"learning_rate": 0.0}, "learning_rate must be a finite number > 0"),
-    ({"start_noise": float("nan")}, "start_noise must be a finite number"),
+    ({"timesteps": 0}, r"PPOConfig\.timesteps must be an integer >= 1, got 0"),
+    ({"timesteps": -5}, r"timesteps must be an integer >= 1, got -5"),
+    ({"n_envs": 0}, r"n_envs must be an integer >= 1, got 0"),
+    ({"seed": -1}, r"seed must be an integer >= 0, got -1"),
+    ({"gamma": 1.5}, r"gamma must be a finite number in \[0, 1\], got 1\.5"),
+    ({"learning_rate": 0.0}, r"learning_rate must be a positive finite number, got 0\.0"),
+    ({"start_noise": float("nan")}, r"start_noise must be a non-negative finite number, got nan"),
     ({"net_arch": ()}, "net_arch must be a non-empty"),
     ({"n_steps": 1, "n_envs": 1, "n_minibatches": 4}, "minibatch size"),
     ({"scenario": "nope"}, "unknown scenario 'nope'"),
@@ -209,10 +209,10 @@ def test_config_rejects_bad_values(kwargs, message):
 # ---------------------------------------------------------------------------------------------- CLI
 @pytest.mark.parametrize("args, message", [
     (["--scenario", "no-such-case"], "unknown scenario 'no-such-case'"),
-    (["--scenario", "case3", "--timesteps", "0"], "timesteps must be a positive integer, got 0"),
-    (["--scenario", "case3", "--timesteps", "-100"], "timesteps must be a positive integer"),
-    (["--scenario", "case3", "--envs", "0"], "n_envs must be a positive integer"),
-    (["--scenario", "case3", "--eval-episodes", "0"], "eval_episodes must be a positive integer"),
+    (["--scenario", "case3", "--timesteps", "0"], "timesteps must be an integer >= 1, got 0"),
+    (["--scenario", "case3", "--timesteps", "-100"], "timesteps must be an integer >= 1, got -100"),
+    (["--scenario", "case3", "--envs", "0"], "n_envs must be an integer >= 1, got 0"),
+    (["--scenario", "case3", "--eval-episodes", "0"], "eval_episodes must be an integer >= 1, got 0"),
 ])
 def test_bad_input_is_one_error_line_and_status_2(args, message, capsys, tmp_path):
     assert train_main(["ppo", *args, "--out", str(tmp_path / "x")]) == 2

@@ -62,14 +62,18 @@ def test_unreachable_robot_is_named():
     (dict(adjacency=[[0, -1, 0], [1, 0, 0], [0, 1, 0]]), "non-negative"),
     (dict(adjacency=[[1, 0, 0], [1, 0, 0], [0, 1, 0]]), "zero diagonal"),
     (dict(adjacency=[[0, 0, 0], [np.nan, 0, 0], [0, 1, 0]]), "NaN"),
-    (dict(leader_gains=[1, 0]), "leader_gains must have shape 3"),
+    (dict(leader_gains=[1, 0]), r"Scenario\.leader_gains must be a finite real array of shape 3 "
+     r".*, got \[1, 0\] \(shape \(2,\)\)"),
     (dict(leader_gains=[-1, 0, 1]), "non-negative"),
-    (dict(offsets=[[0, 0], [0, 1]]), "offsets must have shape 3×2"),
-    (dict(initial_poses=[[0, 0], [1, 0], [2, 0]]), r"initial_poses must have shape n×3"),
-    (dict(initial_poses=[[0, 0, 0], [1, np.nan, 0], [2, 0, 0]]), "initial_poses contains NaN"),
-    (dict(dt=-0.1), "dt must be positive"),
+    (dict(offsets=[[0, 0], [0, 1]]), r"offsets must be a finite real array of shape 3×2 "
+     r".*, got \[\[0, 0\], \[0, 1\]\]"),
+    (dict(initial_poses=[[0, 0], [1, 0], [2, 0]]), r"initial_poses must be a finite real array of shape n×3, "
+     r"got \[\[0, 0\], .* \(shape \(3, 2\)\)"),
+    (dict(initial_poses=[[0, 0, 0], [1, np.nan, 0], [2, 0, 0]]), r"initial_poses must be a finite real array "
+     r"of shape n×3, got \[\[0, 0, 0\], \[1, nan, 0\].* \(NaN or inf\)"),
+    (dict(dt=-0.1), r"Scenario\.dt must be a positive finite number, got -0\.1"),
     (dict(duration=0.01, dt=0.1), "at least one step"),
-    (dict(robot_radius=-0.1), "robot_radius must be non-negative"),
+    (dict(robot_radius=-0.1), r"robot_radius must be a non-negative finite number, got -0\.1"),
     (dict(plant="hover"), "plant must be one of"),
     (dict(offsets_frame="body"), "offsets_frame"),
     (dict(obstacles=(Obstacle(1.05, 0.0, 0.1),)), r"robot_1 starts at \(1, 0\), inside the safe radius"),

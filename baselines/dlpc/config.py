@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Any
+
+from formation_env.numbers import check_choice, check_int, check_range, check_real
 
 __all__ = ["DLPCConfig"]
 
@@ -106,30 +107,20 @@ class DLPCConfig:
     discounts: tuple[float, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        owner = "DLPCConfig"
         for name in ("horizon", "max_failures", "seed"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "seed" else 1):
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        for name in ("gamma", "q", "r", "alpha_a", "alpha_c", "init_scale", "error_bound", "force_radius",
-                     "force_margin", "alpha_x", "alpha_cx", "barrier_mu", "barrier_margin", "barrier_range",
-                     "barrier_quad_margin", "input_mu", "input_relax", "accel_max"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite non-negative number, got {v!r}")
-        if not 0 < self.gamma <= 1:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
-        if self.r <= 0:
-            raise ValueError(f"r must be positive, got {self.r!r}")
-        if not 0 < self.monitor_cap < 1:
-            raise ValueError(f"monitor_cap must be in (0, 1), got {self.monitor_cap!r}")
-        if not 0 < self.input_relax < 1:
-            raise ValueError(f"input_relax must be in (0, 1), got {self.input_relax!r}")
-        if self.barrier_quad_margin <= 0:
-            raise ValueError(f"barrier_quad_margin must be positive, got {self.barrier_quad_margin!r}")
-        if self.init not in INITS:
-            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        if self.jacobians not in JACOBIANS:
-            raise ValueError(f"jacobians must be one of {JACOBIANS}, got {self.jacobians!r}")
+            object.__setattr__(self, name, check_int(owner, name, getattr(self, name), 0 if name == "seed" else 1))
+        for name in ("q", "alpha_a", "alpha_c", "init_scale", "error_bound", "force_radius", "force_margin",
+                     "alpha_x", "alpha_cx", "barrier_mu", "barrier_margin", "barrier_range", "input_mu", "accel_max"):
+            object.__setattr__(self, name, check_real(owner, name, getattr(self, name), non_negative=True))
+        for name in ("r", "barrier_quad_margin"):
+            object.__setattr__(self, name, check_real(owner, name, getattr(self, name), positive=True))
+        object.__setattr__(self, "gamma", check_range(owner, "gamma", self.gamma, 0.0, 1.0, low_open=True))
+        for name in ("monitor_cap", "input_relax"):
+            object.__setattr__(self, name, check_range(owner, name, getattr(self, name), 0.0, 1.0,
+                                                       low_open=True, high_open=True))
+        check_choice(owner, "init", self.init, INITS)
+        check_choice(owner, "jacobians", self.jacobians, JACOBIANS)
         if len(self.force_init) != 4:
             raise ValueError("force_init must hold 4 numbers (W_x row-major)")
         object.__setattr__(self, "force_init", tuple(float(v) for v in self.force_init))
