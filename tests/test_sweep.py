@@ -56,6 +56,7 @@ def _rows(folder):
     return latest(read_results(folder)).to_pylist()
 
 
+@pytest.mark.slow
 def test_smoke_sweep_writes_every_documented_column_resumes_and_reports(ray_local, tmp_path):
     spec = _spec('[[controllers]]\nname = "nmpc"\n[[controllers]]\nname = "dlpc"\n'
                  '[[controllers]]\nlabel = "nmpc-horizon"\nname = "nmpc"\noptions = { cbf = "horizon" }\n')
@@ -128,6 +129,7 @@ options = {{ seconds = 0.5 }}
     assert 3 <= rows["slow"]["wall_s"] < 6
 
 
+@pytest.mark.slow
 def test_a_run_hung_inside_a_step_is_killed_after_its_limit(ray_local, tmp_path):
     spec = _spec('[[controllers]]\nname = "py:sweep_faults:hangs"\n[[controllers]]\nname = "py:sweep_faults:zero"\n',
                  time_limit=5.0, grid=_GRID.replace("n = [2, 3]", "n = 2"))
@@ -241,6 +243,7 @@ def test_documented_columns_match_the_schema():
     assert documented == [name for name, _, _ in COLUMNS]
 
 
+@pytest.mark.slow
 def test_cli_sweep_run_and_report(ray_local, tmp_path, capsys):
     spec = tmp_path / "s.toml"
     spec.write_text('name = "cli"\ntime_limit = 60\n' + _GRID.replace("n = [2, 3]", "n = 2") +
