@@ -30,7 +30,7 @@ from .reproduce import PUBLISHED, PUBLISHED_DLPC_CASE3
 
 __all__ = ["CONTROLLERS", "PUBLISHED_TABLE8", "NonFiniteAction", "RunResult", "RunTimeout", "closed_loop",
            "make_controller", "run_controller", "compare", "write_outputs", "write_run", "parse_controllers",
-           "table_lines", "verdict_lines", "default_controllers"]
+           "table_lines", "markdown_table", "verdict_lines", "default_controllers"]
 
 logger = logging.getLogger(__name__)
 
@@ -192,9 +192,12 @@ def table_lines(doc: dict[str, Any]) -> list[str]:
     for name, iae in published.items():
         rows.append([f"{name} (published)"] + [f"{iae[a]['x']:.3f}" for a in agents]
                     + [f"{iae[a]['y']:.3f}" for a in agents] + [""] * 7)
-    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    out += ["| " + " | ".join(r) + " |" for r in rows]
-    return out
+    return markdown_table(head, rows)
+
+
+def markdown_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    """A Markdown table's lines: the header, the rule, one line per row of cells."""
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
 
 
 def verdict_lines(doc: dict[str, Any]) -> list[str]:

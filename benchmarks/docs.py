@@ -37,6 +37,8 @@ from typing import Any
 from controllers.config import SOLVER_ALIASES
 from wmr_infra.files import atomic_write_json, atomic_write_text
 
+from .compare import PUBLISHED_TABLE8, markdown_table
+
 __all__ = [
     "BLOCKS",
     "INDEPENDENT_REFERENCE",
@@ -330,25 +332,12 @@ def _cells(iae: Mapping[str, Mapping[str, float]], digits: int) -> str:
     return " · ".join(f"{_f(v['x'], digits)}, {_f(v['y'], digits)}" for v in iae.values())
 
 
-def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
-
-
 def _published(case: str) -> dict[str, dict[str, float]]:
     from .reproduce import PUBLISHED
 
     return {a: {"x": x, "y": y} for a, (x, y) in PUBLISHED[case].items()}
 
 
-def _published_table8() -> Mapping[str, Any]:
-    """Table 8 from the code; its NMPC row must be the case-3 row of :data:`benchmarks.reproduce.PUBLISHED`."""
-    from .compare import PUBLISHED_TABLE8
-
-    table8 = {k: {a: dict(v) for a, v in rows.items()} for k, rows in PUBLISHED_TABLE8.items()}
-    if table8["nmpc"] != _published("3"):
-        raise DocsError("benchmarks/compare.py PUBLISHED_TABLE8['nmpc'] differs from benchmarks/reproduce.py "
-                        "PUBLISHED['3']: Table 8 is written twice and the copies disagree")
-    return table8
 
 
 def _max_dev(iae: Mapping[str, Mapping[str, float]], pub: Mapping[str, Mapping[str, float]]) -> float:
@@ -371,9 +360,9 @@ def _readme_results(d: Mapping[str, Any]) -> list[str]:
                      f"{_max_dev(rec['iae'], pub):.4f}"])
     out = ["The dissertation's tables (IAE per axis, x and y; `formation-bench reproduce`, the `seed` profile "
            "with IPOPT):", "",
-           *_table(["case", "published, robot_0", "reproduced, robot_0", "largest deviation, every cell"], rows), ""]
+           *markdown_table(["case", "published, robot_0", "reproduced, robot_0", "largest deviation, every cell"],
+                           rows), ""]
     c = d["compare-case3"]["controllers"]
-    table8 = _published_table8()
     rows = []
     for name, what in (("nmpc", "consensus NMPC, `corrected` + sqp"), ("nmpc-seed", "consensus NMPC, `seed` + IPOPT"),
                        ("dlpc", "DLPC, defaults"), ("dlpc-pretrained", "DLPC, shipped checkpoint")):
@@ -381,10 +370,10 @@ def _readme_results(d: Mapping[str, Any]) -> list[str]:
         rows.append([f"`{name}` ({what})", _cells(rec["iae"], 4), _f(rec["mean_consensus_error"], 3),
                      f"{rec['compute_us_per_robot_step']['median']:.0f}", str(rec["collisions"])])
     for name in ("nmpc", "dlpc"):
-        rows.append([f"published {name.upper()} (Table 8)", _cells(table8[name], 3), "", "", ""])
+        rows.append([f"published {name.upper()} (Table 8)", _cells(PUBLISHED_TABLE8[name], 3), "", "", ""])
     out += ["Case study 3, NMPC against DLPC (`formation-bench compare --scenario case3`):", "",
-            *_table(["controller", "IAE x, y per robot", "mean e [m]", "µs per robot-step (median)", "collisions"],
-                    rows)]
+            *markdown_table(["controller", "IAE x, y per robot", "mean e [m]", "µs per robot-step (median)",
+                             "collisions"], rows)]
     return out
 
 
@@ -394,15 +383,15 @@ def _benchmarks_reproduce(d: Mapping[str, Any]) -> list[str]:
     for case, rec in seed.items():
         k = _digits(case)
         rows.append([case, _cells(_published(case), k - 1), _cells(rec["iae"], k), _cells(corr[case]["iae"], k)])
-    out = _table(["case", "published (robot_0 x, y · robot_1 · robot_2)", "`seed` + IPOPT", "`corrected` + sqp"],
-                 rows)
+    out = markdown_table(["case", "published (robot_0 x, y · robot_1 · robot_2)", "`seed` + IPOPT",
+                          "`corrected` + sqp"], rows)
     rows = []
     for case, rec in seed.items():
         rows.append([case, f"{rec['d_safe']:.2f}", f"{rec['min_obstacle_distance']:.4f}",
                      f"{corr[case]['min_obstacle_distance']:.4f}",
                      f"{rec['solver_failures']} / {corr[case]['solver_failures']}"])
     out += ["", "Closest approach of a robot's point C to the obstacle centre and failed solves:", "",
-            *_table(["case", "d_safe [m]", "`seed` closest [m]", "`corrected` closest [m]",
+            *markdown_table(["case", "d_safe [m]", "`seed` closest [m]", "`corrected` closest [m]",
                      "failed solves (`seed` / `corrected`)"], rows)]
     return out
 
@@ -415,7 +404,7 @@ def _nmpc_timing(d: Mapping[str, Any]) -> list[str]:
             [f"{c['cases'][k]['median']:.2f} / {c['cases'][k]['p95']:.2f}" for k in cases] for c in configs]
     out = ["Control time per robot-step, ms (median / p95; formation and tracking layers, "
            "`formation-bench reproduce --timing`):", "",
-           *_table(["profile", "solver", "prediction"] + [f"case {k}" for k in cases], rows), "",
+           *markdown_table(["profile", "solver", "prediction"] + [f"case {k}" for k in cases], rows), "",
            "Speed-up of `corrected` + sqp over `seed` + IPOPT (CVODES): " +
            ", ".join(f"case {k} {t['speedup'][k]:.1f}×" for k in cases) +
            "; over `seed` + IPOPT with RK4: " + ", ".join(f"case {k} {t['speedup_vs_rk4'][k]:.1f}×" for k in cases) +
@@ -429,8 +418,7 @@ def _nmpc_timing(d: Mapping[str, Any]) -> list[str]:
 
 def _dlpc_case3(d: Mapping[str, Any]) -> list[str]:
     c = d["compare-case3"]["controllers"]
-    table8 = _published_table8()
-    rows = [["published DLPC (Table 8)", *(f"{v['x']:.3f}, {v['y']:.3f}" for v in table8["dlpc"].values()),
+    rows = [["published DLPC (Table 8)", *(f"{v['x']:.3f}, {v['y']:.3f}" for v in PUBLISHED_TABLE8["dlpc"].values()),
              "", "", "", ""]]
     what = {"dlpc-pretrained": "the shipped checkpoint, learning online",
             "dlpc": "defaults: Riccati start, no coupling blocks, online",
@@ -442,9 +430,9 @@ def _dlpc_case3(d: Mapping[str, Any]) -> list[str]:
                      f"{rec['mean_consensus_error']:.3f}", f"{rec['min_obstacle_distance']:.3f}",
                      str(rec["collisions"]), str(rec["failures"])])
     agents = list(next(iter(c.values()))["iae"])
-    out = _table(["controller", *agents, "mean e [m]", f"closest approach [m] (d_safe {c['dlpc']['d_safe']:g})",
+    out = markdown_table(["controller", *agents, "mean e [m]", f"closest approach [m] (d_safe {c['dlpc']['d_safe']:g})",
                   "collisions", "failed sweeps"], rows)
-    pre, pub = c["dlpc-pretrained"]["iae"], table8["dlpc"]
+    pre, pub = c["dlpc-pretrained"]["iae"], PUBLISHED_TABLE8["dlpc"]
     ratio = {ax: max(pre[a][ax] / pub[a][ax] for a in pub) for ax in ("x", "y")}
     hits = c["dlpc-pretrained"]["collisions"]
     out += ["", f"- Against Table 8, the shipped checkpoint (learning online) has at most {ratio['x']:.2f}× the "
@@ -494,7 +482,7 @@ def _dlpc_scale(d: Mapping[str, Any]) -> list[str]:
     threads = d["scale-dlpc"].get("threads", "?")
     return [f"µs per robot per control step (median / p95) and peak RSS, ring graphs, kinematic plant "
             f"(DLPC: {backend} backend; {threads} thread{'' if threads == 1 else 's'}):", "",
-            *_table(["robots", "NMPC µs", "NMPC MB", "DLPC µs", "DLPC MB"], rows)]
+            *markdown_table(["robots", "NMPC µs", "NMPC MB", "DLPC µs", "DLPC MB"], rows)]
 
 
 def _ppo_case3(d: Mapping[str, Any]) -> list[str]:
@@ -513,7 +501,7 @@ def _ppo_case3(d: Mapping[str, Any]) -> list[str]:
     span = f"seeds {seeds[0]}–{seeds[-1]}" if seeds else "the evaluation seeds"
     return [f"`formation-train ppo --scenario {cfg.get('scenario_name', 'case3')}` (defaults, seed {cfg.get('seed')}):",
             "",
-            *_table([f"policy ({len(seeds)} episodes, {span}, noisy starts)", "mean consensus error (Eq. 38)",
+            *markdown_table([f"policy ({len(seeds)} episodes, {span}, noisy starts)", "mean consensus error (Eq. 38)",
                      "IAE total (tables)", "collisions", "closest clearance", "return per robot"], rows), "",
             f"The best model's error is {100 * share:.1f} % of the zero-action policy's (the acceptance asks for at "
             f"most 50 %); the run took {p['wall_time_s']:.0f} s."]
@@ -534,7 +522,7 @@ def _fidelity_robot(d: Mapping[str, Any]) -> list[str]:
              f"[[{m[0, 0]:.7f}, {m[0, 1]:.7f}], [{m[1, 0]:.7f}, {m[1, 1]:.7f}]] kg·m²"],
             ["c̄ = 2mbD(r/2b)² (C̄Φ = c̄·S_wᵀΦ)", f"{p.c_bar:.5f} kg·m²"]]
     return ["Table 1 (`formation_env.params.RobotParams`) and what follows from it:", "",
-            *_table(["quantity", "value"], rows)]
+            *markdown_table(["quantity", "value"], rows)]
 
 
 def _fidelity_reference(d: Mapping[str, Any]) -> list[str]:
@@ -549,10 +537,10 @@ def _fidelity_reference(d: Mapping[str, Any]) -> list[str]:
                                                                    ref["seed"][case].items()}, k)])
     rows.append(["3", "independent reimplementation, case-3 bug fixed",
                  _cells({a: {"x": x, "y": y} for a, (x, y) in ref["case3_bug_fixed"].items()}, 4)])
-    dlpc = _published_table8()["dlpc"]
+    dlpc = PUBLISHED_TABLE8["dlpc"]
     rows.append(["3", "published DLPC (Table 8)", _cells(dlpc, 3)])
     near = ", ".join(f"{v:.4f} m with the {c} leader" for c, v in ref["closest_approach"].items())
-    return [*_table(["case", "source", "IAE x, y per robot (robot_0 · robot_1 · robot_2)"], rows), "",
+    return [*markdown_table(["case", "source", "IAE x, y per robot (robot_0 · robot_1 · robot_2)"], rows), "",
             f"The same reimplementation's closest approach of robot_0 to the obstacle centre: {near} (d_safe 0.30): "
             "the barrier is active there, with the torques at their bound."]
 

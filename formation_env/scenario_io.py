@@ -72,6 +72,7 @@ obstacle) raise `ValueError` with the file name in the message.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import re
@@ -383,7 +384,7 @@ def _inline_number_arrays(text: str) -> str:
 
 def _label_robots(text: str) -> str:
     """``[[robots]]  # robot_i``: the i-th robot table names its agent."""
-    count = iter(range(1 << 62))
+    count = itertools.count()
     return re.sub(r"^\[\[robots\]\]$", lambda _: f"[[robots]]  # robot_{next(count)}", text, flags=re.M)
 
 

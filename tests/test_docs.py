@@ -91,23 +91,23 @@ def test_malformed_data_file_is_named(tmp_path, text, message):
         gen.check_docs(root)
 
 
-def test_wrong_benchmark_configuration_is_named(tmp_path):
-    root = _checkout(tmp_path)
-    path = root / gen.DATA / "reproduce-seed.json"
-    doc = json.loads(path.read_text())
-    doc["solver"] = "fast"
-    path.write_text(json.dumps(doc))
-    with pytest.raises(gen.DocsError, match=r"reproduce-seed\.json: expected a reproduction with profile seed"):
-        gen.check_docs(root)
+def _set(doc: dict, keys: tuple, value) -> None:
+    for k in keys[:-1]:
+        doc = doc[k]
+    doc[keys[-1]] = value
 
 
-def test_a_non_finite_figure_is_refused(tmp_path):
+@pytest.mark.parametrize("name, keys, value, message", [
+    ("reproduce-seed", ("solver",), "fast", "expected a reproduction with profile seed"),  # the SQP run
+    ("compare-case3", ("controllers", "nmpc", "iae", "robot_0", "x"), None, ".*must be a finite number"),
+])
+def test_a_doctored_data_file_is_refused_naming_it(tmp_path, name, keys, value, message):
     root = _checkout(tmp_path)
-    path = root / gen.DATA / "compare-case3.json"
+    path = root / gen.DATA / f"{name}.json"
     doc = json.loads(path.read_text())
-    doc["controllers"]["nmpc"]["iae"]["robot_0"]["x"] = None
+    _set(doc, keys, value)
     path.write_text(json.dumps(doc))
-    with pytest.raises(gen.DocsError, match=r"compare-case3\.json: .*must be a finite number"):
+    with pytest.raises(gen.DocsError, match=rf"{name}\.json: {message}"):
         gen.check_docs(root)
 
 
