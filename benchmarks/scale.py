@@ -29,7 +29,8 @@ corrected profile, SQP solver (every robot builds its solvers once, before the t
 @dataclass(frozen=True)
 class ScaleConfig:
     """Settings: controller, team sizes, graph, timed and warm-up steps, threads, seed, DLPC's
-    backend (``"auto"``: the compiled sweep; ``"torch"``: the torch learner; see
+    backend (``"native"``: the compiled sweep; ``"torch"``: the torch learner; the former ``"auto"``
+    and ``"compiled"``: ``"native"``, with a ``DeprecationWarning``; see
     :class:`~baselines.dlpc.DLPCController`) and whether the torch learner's Jacobians come from
     torch.func (``autodiff``, torch backend only) or from their closed form.
 
@@ -46,7 +47,7 @@ class ScaleConfig:
     threads: int | None = None
     seed: int = 0
     autodiff: bool = False
-    backend: str = "auto"
+    backend: str = "native"
     contention: bool = False
 
     def __post_init__(self) -> None:
@@ -56,8 +57,10 @@ class ScaleConfig:
             raise ValueError(f"graph must be 'ring' or 'random', got {self.graph!r}")
         if self.steps < 1 or self.warmup < 0 or (self.threads is not None and self.threads < 1):
             raise ValueError("steps and threads must be positive, warmup non-negative")
-        if self.backend not in ("auto", "torch", "compiled"):
-            raise ValueError(f"backend must be 'auto', 'torch' or 'compiled', got {self.backend!r}")
+        from baselines.dlpc.learner import check_backend
+
+        # (stacklevel 3: __post_init__, the dataclass's __init__, its caller)
+        object.__setattr__(self, "backend", check_backend(self.backend, owner="ScaleConfig", stacklevel=3))
         from wmr_infra.native import resolve_threads
 
         object.__setattr__(self, "threads", resolve_threads(self.threads))

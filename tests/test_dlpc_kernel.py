@@ -10,6 +10,7 @@ import formation_env as fe
 from baselines.dlpc import DLPCConfig, DLPCController
 from baselines.dlpc import learner as learner_module
 from baselines.dlpc.kernel import MAX_COMPILED_SLOTS
+from benchmarks.scale import ScaleConfig
 from formation_env.generator import generate_scenario
 
 
@@ -23,10 +24,12 @@ def _one_torch_thread():
 
 
 def _lockstep(sc, config, steps, plant=None, threads=None):
-    """Run a torch and a compiled controller on the same observations (the torch one drives)."""
+    """Run a torch and a compiled controller on the same observations (the torch one drives); the
+    compiled one is held under the key ``"compiled"``."""
     pols = {b: DLPCController(sc, config=config, plant=plant, backend=b, threads=threads)
-            for b in ("torch", "compiled")}
-    assert pols["torch"].team.backend == "torch" and pols["compiled"].team.backend == "compiled"
+            for b in ("torch", "native")}
+    pols["compiled"] = pols.pop("native")
+    assert pols["torch"].team.backend == "torch" and pols["compiled"].team.backend == "native"
     env = fe.parallel_env(scenario=sc, plant=plant)
     obs, _ = env.reset(seed=0)
     worst = 0.0
@@ -92,35 +95,58 @@ def test_compiled_sweep_matches_torch_through_failures_and_reinitialisations():
 
 
 def test_compiled_policy_without_learning_matches_torch():
-    pols = {b: DLPCController("case3", online=False, backend=b) for b in ("torch", "compiled")}
+    pols = {b: DLPCController("case3", online=False, backend=b) for b in ("torch", "native")}
     env = fe.parallel_env(scenario="case3")
     obs, _ = env.reset(seed=0)
     for _ in range(5):
         acts = {b: p.act(obs) for b, p in pols.items()}
         for a in obs:
-            assert np.allclose(acts["torch"][a], acts["compiled"][a], atol=1e-12)
-        obs, *_ = env.step(acts["compiled"])
+            assert np.allclose(acts["torch"][a], acts["native"][a], atol=1e-12)
+        obs, *_ = env.step(acts["native"])
 
 
-def test_backend_choice_and_errors(monkeypatch):
-    assert DLPCController("case3").team.backend == "compiled"  # the default where it applies
-    assert DLPCController("case3", config=DLPCConfig(autodiff=True)).team.backend == "torch"
+def test_backend_choice_and_fallbacks(monkeypatch, caplog):
+    assert learner_module.BACKENDS == ("native", "torch")
+    assert DLPCController("case3").team.backend == "native"  # the default where it applies
+    assert DLPCController("case3", backend="torch").team.backend == "torch"
+    with caplog.at_level("INFO", logger=learner_module.__name__):
+        assert DLPCController("case3", config=DLPCConfig(autodiff=True)).team.backend == "torch"
+    assert "autodiff=True" in caplog.text  # why the torch learner runs
     assert DLPCController("case3", config=DLPCConfig(jacobians="approx")).team.backend == "torch"
-    with pytest.raises(ValueError, match="autodiff=False"):
-        DLPCController("case3", config=DLPCConfig(autodiff=True), backend="compiled")
-    with pytest.raises(ValueError, match="backend must be one of"):
+    with pytest.raises(ValueError, match="backend must be one of 'native', 'torch'"):
         DLPCController("case3", backend="gpu")
     big = generate_scenario(MAX_COMPILED_SLOTS + 3, graph="complete", plant="kinematic", seed=0, duration=1.0)
     assert DLPCController(big).team.backend == "torch"
-    # no compiler: "auto" falls back to torch (and still acts), "compiled" raises
+    # no compiler: "native" falls back to torch at the first call, and still acts
     monkeypatch.setattr(learner_module, "sweep_kernel", lambda *args: None)
     env = fe.parallel_env(scenario="case3")
     obs, _ = env.reset(seed=0)
-    auto = DLPCController("case3")
-    act = auto.act(obs)
-    assert auto.team.backend == "torch" and all(np.isfinite(v).all() for v in act.values())
-    with pytest.raises(RuntimeError, match="could not be compiled"):
-        DLPCController("case3", backend="compiled").act(obs)
+    policy = DLPCController("case3")
+    assert policy.team.backend == "native"
+    act = policy.act(obs)
+    assert policy.team.backend == "torch" and all(np.isfinite(v).all() for v in act.values())
+
+
+@pytest.mark.parametrize("former", ["auto", "compiled"])
+def test_former_backend_values_warn_and_run_the_native_sweep(former):
+    env = fe.parallel_env(scenario="case3")
+    obs, _ = env.reset(seed=0)
+    with pytest.warns(DeprecationWarning, match=f"backend='{former}' is deprecated; use backend='native'") as rec:
+        old = DLPCController("case3", backend=former)
+    assert len(rec) == 1 and rec[0].filename == __file__  # pointed at the caller
+    new = DLPCController("case3")
+    assert old.team.backend == new.team.backend == "native"
+    acts_old, acts_new = old.act(obs), new.act(obs)
+    for a in obs:
+        np.testing.assert_array_equal(acts_old[a], acts_new[a])
+    with pytest.warns(DeprecationWarning, match=f"backend='{former}' is deprecated") as rec:
+        team = learner_module.TeamLearner(DLPCConfig(), np.zeros((1, 1), dtype=int), np.zeros((1, 1)),
+                                          np.zeros((1, 1)), np.ones(1), 0.1, 0.1, 0.1, np.array([10.0, 6.0]),
+                                          np.eye(4)[None], backend=former)
+    assert rec[0].filename == __file__ and team.backend == "native"
+    with pytest.warns(DeprecationWarning, match=f"backend='{former}' is deprecated") as rec:
+        assert ScaleConfig(backend=former).backend == "native"
+    assert rec[0].filename == __file__
 
 
 def test_compiled_sweep_on_two_threads_matches_torch(monkeypatch):
@@ -135,3 +161,36 @@ def test_compiled_sweep_on_two_threads_matches_torch(monkeypatch):
     _assert_same(pols, worst)
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert DLPCController(sc).team._threads() == 1  # one thread unless asked
+
+
+def test_shared_maths_gives_the_same_values_in_sx_and_torch():
+    # the per-robot maths of baselines.dlpc.maths, evaluated once on SX symbols (one robot, as the
+    # kernel does) and once on tensors [n] (as the learner does), at the same random points
+    import casadi as ca
+
+    from baselines.dlpc import maths
+    from baselines.dlpc.terms import CASADI, TORCH
+
+    p = {k: getattr(DLPCConfig(), k) for k in maths.OBSTACLE_PARAMS}
+
+    def pieces(v, ops):
+        x, u, e, en, thn, g, w, dx, dy, rad = v[0:4], v[4:6], v[6:10], v[10:14], v[14], v[15], v[16], *v[17:20]
+        A, B, J = maths.error_space_blocks(x, u, e, en, thn, g, w, 0.1, 0.11, ops)
+        f, val, grad = maths.obstacle_slot(dx, dy, rad, 1.0, p, ops)
+        ub, ug = maths.input_barrier(u, (10.0, 6.0), 1e-3, 0.9, ops)
+        out = [*A[0], *A[1], *B[0], *B[1], *J[0], *J[1], maths.norm_bound(A, True, ops),
+               maths.norm_bound(J, False, ops), *maths.local_error(x, e[:2], en, g, w, u, ops),
+               *maths.model_step(x, u, 0.1, 0.11, ops), *maths.top_tv(A, e, True), *maths.tail_rows_tv(B, e, w, 0.1),
+               *maths.einv_top(thn, e, g, w, ops)[0], *f, val, *grad, ub, *ug]
+        return [o if not isinstance(o, (int, float)) else o + 0 * v[0] for o in out]
+
+    sym = ca.SX.sym("v", 20)
+    f_sx = ca.Function("pieces", [sym], [ca.vertcat(*pieces(ca.vertsplit(sym), CASADI))])
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-2.0, 2.0, size=(64, 20))
+    pts[:, 15:17] = rng.uniform(0.5, 3.0, size=(64, 2))  # g, w > 0
+    pts[:, 19] = rng.uniform(0.1, 1.0, size=64)          # safe radius
+    pts[:, 4:6] *= np.array([6.0, 3.5])                  # inputs inside and beyond the barrier's quadratic part
+    via_torch = torch.stack(pieces(list(torch.from_numpy(pts).unbind(1)), TORCH), 1).numpy()
+    via_sx = np.array([np.asarray(f_sx(row)).ravel() for row in pts])
+    np.testing.assert_allclose(via_torch, via_sx, rtol=1e-12, atol=1e-12)

@@ -87,7 +87,7 @@ def test_scale_benchmark_writes_json(tmp_path, capsys):
         assert us["median"] > 0 and us["p95"] >= us["median"]
         assert r["peak_rss_mb"] > 0
     assert "µs/robot/step" in capsys.readouterr().out
-    assert doc["backend"] == "compiled" and doc["threads"] >= 1
+    assert doc["backend"] == "native" and doc["threads"] >= 1
     # the torch learner on the same teams: same closed loop (same mean error), its backend recorded
     assert bench_main(["scale", "--controller", "dlpc", "--robots", "4,8", "--steps", "2", "--quiet",
                        "--backend", "torch", "--threads", "1", "--out", str(tmp_path / "torch")]) == 0

@@ -1,5 +1,6 @@
 """DLPC: distributed learning-based predictive control (Zhang et al., T-RO 2025), batched in PyTorch
-(``learner``) and as a compiled sweep of the same maths (``kernel``, the default where it applies).
+(``learner``) and as a compiled sweep of the same maths (``kernel``, ``backend="native"``, the default
+where it applies); both call the per-robot maths written once in ``maths`` and ``terms``.
 
 See ``docs/dlpc.md``. Public API: :class:`DLPCController`, :class:`DLPCConfig`,
 :func:`save_checkpoint`, :func:`load_checkpoint`, :func:`train`, :data:`PRETRAINED_CASE3`.

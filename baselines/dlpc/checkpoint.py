@@ -24,11 +24,7 @@ __all__ = ["FORMAT_VERSION", "MAGIC", "save_checkpoint", "load_checkpoint", "WEI
 FORMAT_VERSION = 2
 """2: obstacle barrier relative to each obstacle's safe radius (``barrier_margin``), Riccati initial weights."""
 MAGIC = b"DLPC-CHECKPOINT\n"
-WEIGHT_NAMES = ("Wa", "ba", "Wc", "bc", "Wx", "Wcx")
-
-
-def _shapes(nz: int) -> dict[str, tuple[int, ...]]:
-    return {"Wa": (2, nz), "ba": (2,), "Wc": (nz, nz), "bc": (nz,), "Wx": (2, 2), "Wcx": (2, 2)}
+WEIGHT_NAMES = tuple(DLPCConfig.weight_shapes(0))
 
 
 def save_checkpoint(path: str | Path, weights: dict[str, torch.Tensor], *, config: DLPCConfig,
@@ -109,7 +105,7 @@ def _validate(doc: Any, where: str) -> None:
     weights = doc["weights"]
     if not isinstance(weights, dict) or set(weights) != set(WEIGHT_NAMES):
         raise ValueError(f"DLPC checkpoint {where}: weights must be exactly {list(WEIGHT_NAMES)}")
-    for name, shape in _shapes(nz).items():
+    for name, shape in DLPCConfig.weight_shapes(K).items():
         t = weights[name]
         if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape or t.dtype != torch.float64:
             got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__

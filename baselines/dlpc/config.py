@@ -72,7 +72,7 @@ class DLPCConfig:
     seed : seed of the weight initialisation
 
     Derived: ``features`` is not known here (it depends on the neighbour slots K:
-    ``4 (K + 1)``); see :meth:`feature_size`.
+    ``4 (K + 1)``); see :meth:`feature_size` and :meth:`weight_shapes`.
     """
 
     horizon: int = 10
@@ -131,6 +131,14 @@ class DLPCConfig:
         """Size of z_i (and of the features σ(z_i)) with K padded neighbour slots."""
         return 4 * (max_neighbours + 1)
 
+    @staticmethod
+    def weight_shapes(max_neighbours: int) -> dict[str, tuple[int, ...]]:
+        """The shapes of one robot's weights with K padded neighbour slots (nz = :meth:`feature_size`): the
+        actor's ``Wa`` (2, nz) and ``ba`` (2,), the critic's ``Wc`` (nz, nz) and ``bc`` (nz,), and the
+        force-field terms ``Wx`` of the actor and ``Wcx`` of the critic (2, 2), in this order."""
+        nz = DLPCConfig.feature_size(max_neighbours)
+        return {"Wa": (2, nz), "ba": (2,), "Wc": (nz, nz), "bc": (nz,), "Wx": (2, 2), "Wcx": (2, 2)}
+
     def to_dict(self) -> dict[str, Any]:
         """The init fields as plain values (JSON-able)."""
         return {f.name: (list(getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
@@ -149,3 +157,4 @@ class DLPCConfig:
 
     def with_(self, **changes: Any) -> "DLPCConfig":
         return dataclasses.replace(self, **changes)
+

@@ -22,22 +22,27 @@ import numpy as np
 import torch
 
 from formation_env.dynamics import inverse_dynamics, wheel_speeds
-from formation_env.layout import OBS_NEARBY, OBS_OBSTACLE, ObsLayout
+from formation_env.layout import LEADER, NEARBY, NEIGHBOUR, OBSTACLE, OWN, ObsLayout
+from formation_env.numbers import check_int
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 
 from .checkpoint import load_checkpoint
 from .config import DLPCConfig
-from .learner import DTYPE, StepMonitor, TeamLearner, riccati_solution, riccati_weights
+from .learner import DTYPE, StepMonitor, TeamLearner, check_backend, riccati_solution, riccati_weights
 
 __all__ = ["DLPCController"]
 
-# Columns inside the blocks of :class:`~formation_env.layout.ObsLayout` (the env's table of fields)
-_POS, _COS, _SIN, _V, _OMEGA, _OFFSET = slice(0, 2), 2, 3, 4, 5, slice(6, 8)  # own block
-_L_REL, _L_COS, _L_SIN, _L_VX, _L_VY, _L_OMEGA = slice(2, 4), 4, 5, 6, 7, 8   # leader block: p_L − p_i, θ_L, ṗ_L, θ̇_L
-_N_OFFSET = np.array([6, 7])                                                  # neighbour slot: Δ_j − Δ_i
-_O_REL, _O_SAFE = slice(1, 3), slice(3, 4)                                    # obstacle slot: c_k − p_i, d_safe
-_R_MASK, _R_REL = 0, slice(1, 3)                                              # nearby-robot slot: mask, p_j − p_i
+# Columns inside the blocks of :class:`~formation_env.layout.ObsLayout` read here
+_POS, _OFFSET = OWN["position"], OWN["offset"]
+_COS, _SIN = OWN["heading"].start, OWN["heading"].start + 1
+_V, _OMEGA = OWN["velocity"].start, OWN["velocity"].start + 1
+_L_REL = LEADER["relative_position"]
+_L_COS, _L_SIN = LEADER["heading"].start, LEADER["heading"].start + 1
+_L_VX, _L_VY, _L_OMEGA = range(LEADER["velocity"].start, LEADER["velocity"].stop)  # ṗ_L, θ̇_L
+_N_OFFSET = np.arange(NEIGHBOUR["relative_offset"].start, NEIGHBOUR["relative_offset"].stop)  # Δ_j − Δ_i
+_O_MASK, _O_REL, _O_SAFE = OBSTACLE.index("mask"), OBSTACLE["relative_position"], OBSTACLE["safe_radius"]
+_R_MASK, _R_REL = NEARBY.index("mask"), NEARBY["relative_position"]
 
 
 class DLPCController:
@@ -60,10 +65,12 @@ class DLPCController:
         obstacles, in extra slots), so that DLPC avoids other robots in the spirit of its obstacle
         barrier; a robot counts only while it is closer than ``robot_range`` [m] beyond that radius
     max_restarts : sweep restarts per control step after a failure (the failure rule)
-    backend : ``"auto"`` (default): the compiled sweep of :mod:`~baselines.dlpc.kernel` (the same
-        maths as the torch code, one native call per control step) where the options allow it
-        (closed-form Jacobians, at most 8 neighbour slots) and a C compiler is found, else the torch
-        learner; ``"torch"``: always the torch learner; ``"compiled"``: the compiled sweep or an error
+    backend : ``"native"`` (default): the compiled sweep of :mod:`~baselines.dlpc.kernel` (the same
+        maths as the torch code, CasADi-generated C compiled once, one native call per control step)
+        where the options allow it (closed-form Jacobians, at most 8 neighbour slots) and a C compiler
+        is found, else the torch learner (logged); ``"torch"``: always the torch learner. The former
+        values ``"auto"`` and ``"compiled"`` mean ``"native"`` (``DeprecationWarning``);
+        ``policy.team.backend`` says which one runs
     threads : threads of the compiled sweep for teams of 256 robots or more, capped at the process's
         cores; None: :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``, else 1). The
         torch learner uses torch's own thread setting
@@ -72,8 +79,9 @@ class DLPCController:
     def __init__(self, scenario: Scenario | str | Path, weights: None | str | Path | dict = None,
                  online: bool = True, plant: str | None = None, config: DLPCConfig | None = None,
                  max_neighbours: int | None = None, obstacle_slots: int = 2, nearby_slots: int = 4,
-                 max_restarts: int = 3, backend: str = "auto", robot_barrier: bool = True,
+                 max_restarts: int = 3, backend: str = "native", robot_barrier: bool = True,
                  robot_margin: float = 0.05, robot_range: float = 0.5, threads: int | None = None) -> None:
+        backend = check_backend(backend, owner="DLPCController")
         self.scenario = sc = resolve_scenario(scenario)
         self._agents = tuple(sc.agents)  # (the scenario builds the list on every call)
         self.plant = plant or sc.plant
@@ -83,7 +91,7 @@ class DLPCController:
         self.max_restarts = int(max_restarts)
         nbr_obs, a_obs = sc.neighbours(max_neighbours)
         self.k_obs = nbr_obs.shape[1]
-        self.m_obs = int(obstacle_slots)
+        self.m_obs = check_int("DLPCController", "obstacle_slots", obstacle_slots, 0)
         self.layout = ObsLayout(self.k_obs, self.m_obs, nearby_slots)
         self._robot_barrier = bool(robot_barrier) and self.layout.nearby > 0
         self._robot_distance = 2.0 * sc.robot_radius + float(robot_margin)
@@ -148,8 +156,8 @@ class DLPCController:
         self.riccati_gains = K
         if init is None and cfg.init == "riccati":
             init = riccati_weights(cfg, P, K, mask)
-        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-            raise ValueError(f"threads must be None or a positive integer, got {threads!r}")
+        if threads is not None:
+            check_int("DLPCController", "threads", threads, 1)
         self.team = TeamLearner(cfg, nbr, mask, aw, self.b, dt, p.D, sc.leader.lookahead, umax, P, init, backend,
                                 threads=threads)
         self._init = {k: v.clone() for k, v in self.team.initial.items()}
@@ -190,7 +198,7 @@ class DLPCController:
         finite = np.isfinite(obs).all(1)
         if not finite.all():
             raise ValueError(f"observation of {self._agents[int(np.argmin(finite))]} contains NaN or inf")
-        n, m = obs.shape[0], layout.obstacles
+        n = obs.shape[0]
         own, lb = obs[:, layout.own], obs[:, layout.leader]
         pos = own[:, _POS]
         th = np.arctan2(own[:, _SIN], own[:, _COS])
@@ -198,11 +206,11 @@ class DLPCController:
         d = np.zeros((n, 2 * self.k_model))
         if self.k_obs:  # Δ_i − Δ_j of each model slot, read from the neighbour slots
             d[:, :2 * self.k_obs] = obs[self._slot_rows, self._slot_cols] * self._slot_sign
-        ob = obs[:, layout.obstacle_start:layout.nearby_start].reshape(n, m, OBS_OBSTACLE)
+        ob = layout.slots(obs, "obstacle")
         obstacles = np.concatenate([pos[:, None, :] + ob[..., _O_REL], ob[..., _O_SAFE]], axis=-1)
-        omask = ob[..., 0]
+        omask = ob[..., _O_MASK]
         if self._robot_barrier:  # robots sensed nearby: barrier slots of radius 2·robot_radius + margin
-            near = obs[:, layout.nearby_block].reshape(n, layout.nearby, OBS_NEARBY)
+            near = layout.slots(obs, "nearby")
             rel = near[..., _R_REL]
             robots = np.empty((n, layout.nearby, 3))
             robots[..., :2] = pos[:, None, :] + rel

@@ -5,7 +5,9 @@ memory between its many small batched operations (large teams). Here each robot'
 predicted step is written once as CasADi SX expressions, in phases separated by the neighbour
 exchange, and CasADi's generated C of those phases runs inside a small C driver that loops over
 the robots (OpenMP threads for large teams) and does the gathers and scatters along the graph. One
-control step of the whole team is one native call.
+control step of the whole team is one native call. The per-robot pieces (model step, error,
+error-space blocks, norm bounds, obstacle and input terms) are those of :mod:`~baselines.dlpc.maths`,
+which the torch learner calls as well.
 
 Per predicted step (robot i; the torch code's ``_predict_step``):
 
@@ -38,8 +40,9 @@ from formation_env._deprecation import renamed_keywords
 from wmr_infra.casadi_lock import serialised
 from wmr_infra.native import compile_library, load_c_function
 
-from . import terms
+from . import maths
 from .config import DLPCConfig
+from .terms import CASADI
 
 __all__ = ["SweepKernel", "BoundSweep", "sweep_kernel", "MAX_COMPILED_SLOTS", "PARAM_NAMES"]
 
@@ -81,85 +84,9 @@ class _Layout:
         return array[:, o:o + self.size[name]]
 
 
-# ------------------------------------------------------------------------------- per-robot maths (SX)
+# ------------------------------------------------------------------------------- per-robot helpers (SX)
 def _mat(v: list, rows: int, cols: int) -> list[list]:
     return [v[r * cols:(r + 1) * cols] for r in range(rows)]
-
-
-def _model(x, u, dt, off):
-    v1 = x[3] + dt * u[0]
-    c, s = ca.cos(x[2]), ca.sin(x[2])
-    return [x[0] + dt * (v1 * c - off * u[1] * s), x[1] + dt * (v1 * s + off * u[1] * c), x[2] + dt * u[1], v1]
-
-
-def _error(xi, xn, li, a, b, w, d, delta):
-    """e_i from the own state, the K neighbour states (lists of 4) and the leader estimate."""
-    pos = []
-    for k in range(2):
-        acc = 0
-        for s in range(len(xn)):
-            acc = acc + a[s] * (xn[s][k] - xi[k] + d[s][k])
-        pos.append(acc + b * (li[k] + delta[k] - xi[k]))
-    c, s = ca.cos(xi[2]), ca.sin(xi[2])
-    dth = li[2] - xi[2]
-    return [c * pos[0] + s * pos[1], -s * pos[0] + c * pos[1], w * ca.atan2(ca.sin(dth), ca.cos(dth)),
-            w * (li[3] - xi[3])]
-
-
-def _einv_top(th, e, g, w):
-    c, s = ca.cos(th), ca.sin(th)
-    gw = g * w
-    return [[-c / g, s / g, -(c * e[1] + s * e[0]) / gw, 0],
-            [-s / g, -c / g, (c * e[0] - s * e[1]) / gw, 0]]
-
-
-def _blocks(x, u, e, en, thn, g, w, dt, off):
-    """Position rows of A [2][4], B [2][2] and J [2][4] (``error_space_blocks``)."""
-    c, s = ca.cos(x[2]), ca.sin(x[2])
-    cn, sn = ca.cos(thn), ca.sin(thn)
-    v1 = x[3] + dt * u[0]
-    om = u[1]
-    J = [list(r) for r in _einv_top(x[2], e, g, w)]
-    a0 = dt * (-v1 * s - off * om * c)
-    a1 = dt * (v1 * c - off * om * s)
-    J[0][2] = J[0][2] - a0 / w
-    J[1][2] = J[1][2] - a1 / w
-    J[0][3] = -dt * c / w
-    J[1][3] = -dt * s / w
-    p00, p01, p10, p11 = -g * cn, -g * sn, g * sn, -g * cn
-    h0, h1 = en[1], -en[0]
-    A = [[p00 * J[0][k] + p01 * J[1][k] for k in range(4)], [p10 * J[0][k] + p11 * J[1][k] for k in range(4)]]
-    A[0][2] = A[0][2] - h0 / w
-    A[1][2] = A[1][2] - h1 / w
-    t2 = dt * dt
-    B = [[t2 * (p00 * c + p01 * s), dt * off * (-p00 * s + p01 * c) + dt * h0],
-         [t2 * (p10 * c + p11 * s), dt * off * (-p10 * s + p11 * c) + dt * h1]]
-    return A, B, J
-
-
-def _norm_bound(top, identity_tail):
-    a = [[ca.fabs(v) for v in r] for r in top]
-    col = [a[0][k] + a[1][k] for k in range(4)]
-    rows = [a[r][0] + a[r][1] + a[r][2] + a[r][3] for r in range(2)]
-    row = ca.fmax(rows[0], rows[1])
-    c01 = ca.fmax(col[0], col[1])
-    c23 = ca.fmax(col[2], col[3])
-    if identity_tail:
-        c23 = c23 + 1.0
-        row = ca.fmax(row, 1.0)
-    return ca.sqrt(ca.fmax(c01, c23) * row)
-
-
-def _top_tv(top, lam, identity_tail):
-    out = [top[0][k] * lam[0] + top[1][k] * lam[1] for k in range(4)]
-    if identity_tail:
-        out[2] = out[2] + lam[2]
-        out[3] = out[3] + lam[3]
-    return out
-
-
-def _t2v(a, v):
-    return [a[0][k] * v[0] + a[1][k] * v[1] for k in range(len(a[0]))]
 
 
 def _matvec(m, v):
@@ -179,35 +106,30 @@ def _dot(u, v):
     return acc
 
 
+def _error(xi, xn, li, a, b, w, d, delta):
+    """e_i (:func:`~baselines.dlpc.maths.local_error`) from the own state, the K neighbour states
+    (lists of 4) and the leader estimate: the neighbour sum unrolled over the slots."""
+    consensus = []
+    for k in range(2):
+        acc = 0
+        for s in range(len(xn)):
+            acc = acc + a[s] * (xn[s][k] - xi[k] + d[s][k])
+        consensus.append(acc)
+    return maths.local_error(xi, consensus, li, b, w, delta, CASADI)
+
+
 def _obstacles(p, x, obs, omask, safe):
-    """Force field (body frame) [2], stage barrier value and its position gradient [2]."""
+    """Force field (body frame) [2], stage barrier value and its position gradient [2]: the M slots of
+    :func:`~baselines.dlpc.maths.obstacle_slot`, unrolled."""
     if not safe:
         return [0, 0], 0, [0, 0]
-    mu, rng = p["barrier_mu"], p["barrier_range"]
-    gw = [0, 0]
-    value, grad = 0, [0, 0]
+    gw, value, grad = [0, 0], 0, [0, 0]
     for k, (cx, cy, rad) in enumerate(obs):
-        dc = [x[0] - cx, x[1] - cy]
-        d = ca.fmax(ca.sqrt(dc[0] * dc[0] + dc[1] * dc[1]), 1e-9)
-        g = terms.force_gain(d, p["force_radius"], p["force_margin"], terms.CASADI)
-        active = omask[k] * (d < p["barrier_range"])
-        gw = [gw[0] + dc[0] * (g * active), gw[1] + dc[1] * (g * active)]
-        val, der = terms.stage_barrier(d, rad + p["barrier_margin"], p["barrier_quad_margin"], mu, rng, terms.CASADI)
-        value = value + val * active
-        grad = [grad[0] + (der * active / d) * dc[0], grad[1] + (der * active / d) * dc[1]]
-    gw = [-gw[0], -gw[1]]
-    c, s = ca.cos(x[2]), ca.sin(x[2])
-    return [c * gw[0] + s * gw[1], -s * gw[0] + c * gw[1]], value, grad
-
-
-def _input_barrier(p, u):
-    umax = (p["umax_a"], p["umax_w"])
-    val_sum, grads = 0, []
-    for k in range(2):
-        val, der = terms.input_barrier(u[k] / umax[k], p["input_relax"], terms.CASADI)
-        val_sum = val_sum + val
-        grads.append(p["input_mu"] * der / umax[k])
-    return p["input_mu"] * val_sum, grads
+        f, val, gr = maths.obstacle_slot(x[0] - cx, x[1] - cy, rad, omask[k], p, CASADI)
+        gw = [gw[0] + f[0], gw[1] + f[1]]
+        value = value + val
+        grad = [grad[0] + gr[0], grad[1] + gr[1]]
+    return maths.body_frame(ca.cos(x[2]), ca.sin(x[2]), [-gw[0], -gw[1]]), value, grad
 
 
 # ------------------------------------------------------------------------------- the C driver
@@ -356,9 +278,9 @@ class SweepKernel:
 
     @staticmethod
     def weight_layout(K: int) -> _Layout:
-        """Packed weights of one robot: Wa [2,nz], ba [2], Wc [nz,nz], bc [nz], Wx [2,2], Wcx [2,2], row-major."""
-        nz = DLPCConfig.feature_size(K)
-        return _Layout([("Wa", 2 * nz), ("ba", 2), ("Wc", nz * nz), ("bc", nz), ("Wx", 4), ("Wcx", 4)])
+        """Packed weights of one robot: those of :meth:`~baselines.dlpc.config.DLPCConfig.weight_shapes`, in its
+        order, each row-major."""
+        return _Layout([(name, math.prod(shape)) for name, shape in DLPCConfig.weight_shapes(K).items()])
 
     # ---- SX phases
     def _phases(self) -> dict[str, ca.Function]:
@@ -455,26 +377,26 @@ class SweepKernel:
         # A: actor, input barrier, model steps
         row = list(st0)
         u = actor(S(row, "sig"), S(row, "ff"))
-        ubv, ubg = _input_barrier(p, u)
+        ubv, ubg = maths.input_barrier(u, (p["umax_a"], p["umax_w"]), p["input_mu"], p["input_relax"], CASADI)
         SL.set(row, "u", u)
         SL.set(row, "ubv", [ubv])
         SL.set(row, "ubg", ubg)
-        SL.set(row, "Xn", _model(S(row, "X"), u, dt, off))
-        SL.set(row, "Ln", _model(S(row, "L"), UL, dt, p["leader_lookahead"]))
+        SL.set(row, "Xn", maths.model_step(S(row, "X"), u, dt, off, CASADI))
+        SL.set(row, "Ln", maths.model_step(S(row, "L"), UL, dt, p["leader_lookahead"], CASADI))
         out["A"] = fn("A", row)
         # B1: next error, blocks, safe terms at the next point, failure test
         row = list(st0)
         X, Xn, e, u = S(row, "X"), S(row, "Xn"), S(row, "e"), S(row, "u")
         en = _error(Xn, neighbours(4), S(row, "Ln"), a, b, w, d, delta)
-        A, B, J = _blocks(X, u, e, en, Xn[2], g, w, dt, off)
+        A, B, J = maths.error_space_blocks(X, u, e, en, Xn[2], g, w, dt, off, CASADI)
         SL.set(row, "en", en)
         SL.set(row, "sen", [ca.tanh(v / 2) for v in en])
         SL.set(row, "Atop", A[0] + A[1])
         SL.set(row, "Btop", B[0] + B[1])
         SL.set(row, "J", J[0] + J[1])
-        SL.set(row, "normA", [_norm_bound(A, True)])
-        SL.set(row, "normJ", [_norm_bound(J, False)])
-        Et = _einv_top(X[2], e, g, w)
+        SL.set(row, "normA", [maths.norm_bound(A, True, CASADI)])
+        SL.set(row, "normJ", [maths.norm_bound(J, False, CASADI)])
+        Et = maths.einv_top(X[2], e, g, w, CASADI)
         SL.set(row, "Etop", Et[0] + Et[1])
         ffn, bvaln, bgradn = _obstacles(p, Xn, obs, omask, self.safe)
         SL.set(row, "ffn", ffn)
@@ -500,7 +422,7 @@ class SweepKernel:
         lam_c = critic(sign, S(row, "ffn"))
         own = [2 * v for v in _matvec(Pm, en)]
         if self.safe:
-            own = [x + y for x, y in zip(own, _t2v(_einv_top(Xn[2], en, g, w), S(row, "bgradn")))]
+            own = [x + y for x, y in zip(own, maths.t2v(maths.einv_top(Xn[2], en, g, w, CASADI), S(row, "bgradn")))]
         last = tp[1]
         term = own + [0] * (nz - 4)
         SL.set(row, "lam", [ca.if_else(last, x, y) for x, y in zip(term, lam_c)])
@@ -512,27 +434,26 @@ class SweepKernel:
         A, Bt = _mat(S(row, "Atop"), 2, 4), _mat(S(row, "Btop"), 2, 2)
         z, sig, sign, ff, ffn = S(row, "z"), S(row, "sig"), S(row, "sign"), S(row, "ff"), S(row, "ffn")
         Xn = S(row, "Xn")
-        tail = [-dt * w * lam_e[3], -dt * w * lam_e[2]]
-        btl = [Bt[0][k] * lam_e[0] + Bt[1][k] * lam_e[1] + tail[k] for k in range(2)]
+        btl = maths.tail_rows_tv(Bt, lam_e, w, dt)
         ubg = S(row, "ubg")
         delta_a = [2 * r * u[k] + ubg[k] + gam * btl[k] for k in range(2)]
-        ft = _top_tv(A, lam[0:4], True)
+        ft = maths.top_tv(A, lam[0:4], True)
         cn, sn = ca.cos(Xn[2]), ca.sin(Xn[2])
-        m0c, m1c = cn * lam[0] - sn * lam[1], sn * lam[0] + cn * lam[1]
+        m0c, m1c = maths.world_frame(cn, sn, lam)
         nbound = []
         for s in range(K):
             ex = exp[s]
             An = _mat([v * mask[s] for v in sent(ex, "Atop", 8)], 2, 4)
-            fk = _top_tv(An, lam[4 * (s + 1):4 * (s + 2)], True)
+            fk = maths.top_tv(An, lam[4 * (s + 1):4 * (s + 2)], True)
             if self.coupling:
                 Jn = _mat(sent(ex, "J", 8), 2, 4)
                 m0, m1 = a[s] * m0c, a[s] * m1c
-                fk = [fk[k] + Jn[0][k] * m0 + Jn[1][k] * m1 for k in range(4)]
+                fk = [x + y for x, y in zip(fk, maths.t2v(Jn, (m0, m1)))]
             ft += fk
             nbound.append(ca.fmax(a[s] * sent(ex, "normJ", 1)[0], sent(ex, "normA", 1)[0] * mask[s]))
         target = [2 * q * zz + gam * f for zz, f in zip(z, ft)]
         if self.safe:
-            corr = _t2v(_mat(S(row, "Etop"), 2, 4), S(row, "bgrad"))
+            corr = maths.t2v(_mat(S(row, "Etop"), 2, 4), S(row, "bgrad"))
             target[:4] = [x + y for x, y in zip(target[:4], corr)]
         eps = [x - y for x, y in zip(S(row, "lam_hat"), target)]
         s2, sn2, cross = _dot(sig, sig), _dot(sign, sign), _dot(sig, sign)

@@ -4,7 +4,8 @@ All tensors are float64 and shaped ``[robots, …]``; neighbours are reached by 
 (``x[nbr]``: robot i reads what its in-neighbours broadcast) and scatters (``index_add_``: the
 costates of e_i held by i's out-neighbours flow back to i). There is no Python loop over robots:
 one predicted step of the whole team is a fixed handful of batched operations, so the work grows
-linearly with the team.
+linearly with the team. The per-robot maths is :mod:`~baselines.dlpc.maths` (shared with the
+compiled sweep of :mod:`~baselines.dlpc.kernel`), called on components of shape [n].
 
 Per robot (the description's notation): state x = (p_x, p_y, θ, v) of point C, input u = (a, ω),
 explicit Euler with step ``dt`` and point C ``lookahead`` (D) metres ahead of the axle (0 gives the
@@ -32,6 +33,7 @@ the Jacobians once at the measured state and holds them over the horizon.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -39,26 +41,43 @@ import numpy as np
 import torch
 from torch.func import jacrev, vmap
 
-from formation_env._deprecation import RenamedAttribute, renamed_keywords
+from formation_env._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
 from formation_env.dynamics import PARALLEL_MIN_BATCH
+from formation_env.numbers import check_choice
 from wmr_infra.native import resolve_threads
 
-from . import terms
+from . import maths, terms
 from .config import DLPCConfig
 from .kernel import MAX_COMPILED_SLOTS, BoundSweep, SweepKernel, sweep_kernel
 
 __all__ = ["model_step", "local_error", "model_jacobians", "error_jacobians", "local_error_batch", "error_space_blocks",
            "top_tv", "tail_rows_tv", "top_norm_bound", "TeamLearner", "StepMonitor",
-           "riccati_solution", "riccati_weights", "linearised_error_model"]
+           "riccati_solution", "riccati_weights", "linearised_error_model", "BACKENDS", "check_backend"]
 
 DTYPE = torch.float64
 PARALLEL_MIN_ROBOTS = PARALLEL_MIN_BATCH
 """Smallest team whose compiled sweep runs on torch's intra-op thread count (1 thread below; the
 simulator's threshold)."""
-BACKENDS = ("auto", "torch", "compiled")
-"""``"auto"``: the compiled sweep (:mod:`~baselines.dlpc.kernel`) where the options allow it and a C
-compiler is found, else torch; ``"torch"``: always the torch code; ``"compiled"``: the compiled sweep
-or an error."""
+BACKENDS = ("native", "torch")
+"""``"native"``: the compiled sweep (:mod:`~baselines.dlpc.kernel`, CasADi-generated C compiled once) where
+the options allow it (``autodiff=False``, ``jacobians="exact"``, at most :data:`MAX_COMPILED_SLOTS`
+neighbour slots) and a C compiler is found, else the torch learner (logged); ``"torch"``: always the
+torch learner. Both compute the same numbers (tested to round-off)."""
+FORMER_BACKENDS = {"auto": "native", "compiled": "native"}
+"""Former values of ``backend`` and their new names (accepted with a ``DeprecationWarning``)."""
+
+logger = logging.getLogger(__name__)
+
+
+def check_backend(backend: str, *, owner: str | None = None, stacklevel: int = 2) -> str:
+    """``backend`` if it is one of :data:`BACKENDS`, else ``ValueError``; a former value
+    (:data:`FORMER_BACKENDS`) warns (``DeprecationWarning``, ``stacklevel`` as for
+    :func:`~formation_env._deprecation.warn_renamed`) and gives its new name."""
+    if isinstance(backend, str) and backend in FORMER_BACKENDS:
+        new = FORMER_BACKENDS[backend]
+        warn_renamed(f"backend={backend!r}", f"backend={new!r}", stacklevel=stacklevel + 1)
+        return new
+    return check_choice(owner, "backend", backend, BACKENDS)
 
 
 # ------------------------------------------------------------------------------- per-robot maths
@@ -66,25 +85,43 @@ _FORMER_KEYWORDS = {"tau": "dt", "offset": "lookahead"}
 """The former keywords of the model functions below (still accepted, with a ``DeprecationWarning``)."""
 
 
+def _parts(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The components of ``x`` along its last axis (the entries of :mod:`~baselines.dlpc.maths`)."""
+    return x.unbind(-1)
+
+
+def _block_rows(m: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
+    """The entries of blocks ``m`` [..., r, c] as r rows of c components [...]."""
+    return [r.unbind(-1) for r in m.unbind(-2)]
+
+
+def _stack(parts) -> torch.Tensor:
+    """A vector [..., c] from its components [...] (the inverse of :func:`_parts`)."""
+    return torch.stack(tuple(parts), -1)
+
+
+def _block(rows) -> torch.Tensor:
+    """Blocks [..., r, c] from r rows of c components [...] (a plain number: that entry for every robot)."""
+    like = next(v for r in rows for v in r if isinstance(v, torch.Tensor))
+    flat = [v if isinstance(v, torch.Tensor) else torch.full_like(like, v) for r in rows for v in r]
+    return torch.stack(flat, -1).unflatten(-1, (len(rows), len(rows[0])))
+
+
 @renamed_keywords(**_FORMER_KEYWORDS)
 def model_step(x: torch.Tensor, u: torch.Tensor, dt: float, lookahead: float) -> torch.Tensor:
     """One Euler step of ``dt`` [s] of the unicycle with a speed state, point C ``lookahead`` [m]
-    ahead of the axle (one robot: x (4,), u (2,))."""
-    v1 = x[3] + dt * u[0]
-    c, s = torch.cos(x[2]), torch.sin(x[2])
-    return torch.stack([x[0] + dt * (v1 * c - lookahead * u[1] * s), x[1] + dt * (v1 * s + lookahead * u[1] * c),
-                        x[2] + dt * u[1], v1])
+    ahead of the axle (:func:`~baselines.dlpc.maths.model_step`): one robot, x (4,), u (2,), or a batch,
+    x [n,4], u [n,2]."""
+    return _stack(maths.model_step(_parts(x), _parts(u), dt, lookahead, terms.TORCH))
 
 
 def local_error(xi: torch.Tensor, xn: torch.Tensor, xl: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
                 w: torch.Tensor, d: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    """e_i (4,) of one robot from its state, its K neighbours' states (K, 4) and its leader estimate (4,)."""
-    pi = xi[:2]
-    pos = (a[:, None] * (xn[:, :2] - pi + d)).sum(0) + b * (xl[:2] + delta - pi)
-    c, s = torch.cos(xi[2]), torch.sin(xi[2])
-    dth = xl[2] - xi[2]
-    return torch.stack([c * pos[0] + s * pos[1], -s * pos[0] + c * pos[1],
-                        w * torch.atan2(torch.sin(dth), torch.cos(dth)), w * (xl[3] - xi[3])])
+    """e_i (4,) of one robot from its state (4,), its K neighbours' states (K, 4) and its leader estimate (4,)
+    (:func:`~baselines.dlpc.maths.local_error`); batched: [n,4] from xi [n,4], xn [n,K,4], xl [n,4],
+    a [n,K], b and w [n], d [n,K,2], delta [n,2]."""
+    consensus = (a[..., None] * (xn[..., :2] - xi[..., None, :2] + d)).sum(-2)
+    return _stack(maths.local_error(_parts(xi), _parts(consensus), _parts(xl), b, w, _parts(delta), terms.TORCH))
 
 
 def _with_value(f):
@@ -109,51 +146,25 @@ def error_jacobians(xi, xn, xl, a, b, w, d, delta):
 
 
 def _einv_top(th: torch.Tensor, e: torch.Tensor, g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Rows 0–1 of (∂e_i/∂x_i)⁻¹ [n,2,4] in closed form (the position rows; see :func:`error_space_blocks`)."""
-    c, s = torch.cos(th), torch.sin(th)
-    gw = g * w
-    z = torch.zeros_like(c)
-    return torch.stack([torch.stack([-c / g, s / g, -(c * e[:, 1] + s * e[:, 0]) / gw, z], 1),
-                        torch.stack([-s / g, -c / g, (c * e[:, 0] - s * e[:, 1]) / gw, z], 1)], 1)
+    """Rows 0–1 of (∂e_i/∂x_i)⁻¹ [n,2,4] in closed form (:func:`~baselines.dlpc.maths.einv_top`)."""
+    return _block(maths.einv_top(th, _parts(e), g, w, terms.TORCH))
 
 
 @renamed_keywords(**_FORMER_KEYWORDS)
 def error_space_blocks(X: torch.Tensor, u: torch.Tensor, e: torch.Tensor, en: torch.Tensor, thn: torch.Tensor,
                        g: torch.Tensor, w: torch.Tensor, dt: float, lookahead: float):
-    """Rows 0–1 of A_i [n,2,4], of B_i [n,2,2] and of ∂x_i⁺/∂x_i·(∂e_i/∂x_i)⁻¹ [n,2,4], in closed form.
+    """Rows 0–1 of A_i [n,2,4], of B_i [n,2,2] and of ∂x_i⁺/∂x_i·(∂e_i/∂x_i)⁻¹ [n,2,4], in closed form
+    (:func:`~baselines.dlpc.maths.error_space_blocks`).
 
     The same values as the chain rule through :func:`model_jacobians` and :func:`error_jacobians`
-    (tested), without a matrix inverse or a product: with ∂e/∂x = [[−gR(θ), h, 0], [0, −w, 0],
-    [0, 0, −w]], h = (e_y, −e_x), its inverse is [[−R(θ)ᵀ/g, −R(θ)ᵀh/(gw), 0], [0, −1/w, 0],
-    [0, 0, −1/w]]; the heading and speed rows of A are always (0, 0, 1, 0), (0, 0, 0, 1), those of
-    B (0, −w·dt), (−w·dt, 0) (see :func:`tail_rows_tv`), so only the position rows are returned.
-    ``X`` [n,4] and ``e`` [n,4] at the current point, ``en``, ``thn`` (θ⁺) at the next;
-    ``g`` = Σ_j a_ij + b_i, ``w`` the heading/speed weight.
+    (tested), without a matrix inverse or a product; the heading and speed rows of A and B are
+    constant (see :func:`top_tv`, :func:`tail_rows_tv`), so only the position rows are returned.
+    ``X`` [n,4], ``u`` [n,2] and ``e`` [n,4] at the current point, ``en`` [n,4], ``thn`` (θ⁺) [n] at
+    the next; ``g`` = Σ_j a_ij + b_i, ``w`` the heading/speed weight [n]; ``dt`` [s], ``lookahead`` [m].
     """
-    c, s = torch.cos(X[:, 2]), torch.sin(X[:, 2])
-    cn, sn = torch.cos(thn), torch.sin(thn)
-    v1 = X[:, 3] + dt * u[:, 0]
-    om = u[:, 1]
-    E = _einv_top(X[:, 2], e, g, w)
-    # ∂x⁺/∂x = I + terms in the θ and v columns of the position rows
-    a0 = dt * (-v1 * s - lookahead * om * c)
-    a1 = dt * (v1 * c - lookahead * om * s)
-    J = E.clone()
-    J[:, 0, 2] -= a0 / w
-    J[:, 1, 2] -= a1 / w
-    J[:, 0, 3] = -dt * c / w
-    J[:, 1, 3] = -dt * s / w
-    # rows 0–1 of ∂e⁺/∂x⁺: −g R(θ⁺) on the position, h⁺ = (e_y⁺, −e_x⁺) on θ
-    p00, p01, p10, p11 = -g * cn, -g * sn, g * sn, -g * cn
-    h0, h1 = en[:, 1], -en[:, 0]
-    A = torch.stack([p00[:, None] * J[:, 0] + p01[:, None] * J[:, 1],
-                     p10[:, None] * J[:, 0] + p11[:, None] * J[:, 1]], 1)
-    A[:, 0, 2] -= h0 / w
-    A[:, 1, 2] -= h1 / w
-    t2 = dt * dt
-    B = torch.stack([torch.stack([t2 * (p00 * c + p01 * s), dt * lookahead * (-p00 * s + p01 * c) + dt * h0], 1),
-                     torch.stack([t2 * (p10 * c + p11 * s), dt * lookahead * (-p10 * s + p11 * c) + dt * h1], 1)], 1)
-    return A, B, J
+    A, B, J = maths.error_space_blocks(_parts(X), _parts(u), _parts(e), _parts(en), thn, g, w, dt, lookahead,
+                                       terms.TORCH)
+    return _block(A), _block(B), _block(J)
 
 
 def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -186,14 +197,6 @@ def _mv_stacked(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     if a.device.type == "cpu" and not a.requires_grad and a.is_contiguous() and v.is_contiguous():
         return torch.from_numpy(np.matmul(a.numpy(), v.numpy()[..., None])[..., 0])
     return _mv(a, v)
-
-
-def _model_batch(x: torch.Tensor, u: torch.Tensor, dt: float, lookahead: float) -> torch.Tensor:
-    v1 = x[:, 3] + dt * u[:, 0]
-    c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
-    return torch.stack([x[:, 0] + dt * (v1 * c - lookahead * u[:, 1] * s),
-                        x[:, 1] + dt * (v1 * s + lookahead * u[:, 1] * c),
-                        x[:, 2] + dt * u[:, 1], v1], dim=1)
 
 
 @renamed_keywords(**_FORMER_KEYWORDS)
@@ -249,39 +252,30 @@ def riccati_weights(cfg: DLPCConfig, P: np.ndarray, K: np.ndarray, mask: np.ndar
     (λ ≈ 2P_i e_i), critic neighbour blocks 4q·I on real slots (their stage costate 2q e_j), biases 0.
     """
     n, k = mask.shape
-    nz = DLPCConfig.feature_size(k)
-    Wa = torch.zeros(n, 2, nz, dtype=DTYPE)
-    Wc = torch.zeros(n, nz, nz, dtype=DTYPE)
-    Wa[:, :, :4] = torch.as_tensor(-2.0 * K, dtype=DTYPE)
-    Wc[:, :4, :4] = torch.as_tensor(4.0 * P, dtype=DTYPE)
+    W = {name: torch.zeros(n, *shape, dtype=DTYPE) for name, shape in DLPCConfig.weight_shapes(k).items()}
+    W["Wa"][:, :, :4] = torch.as_tensor(-2.0 * K, dtype=DTYPE)
+    W["Wc"][:, :4, :4] = torch.as_tensor(4.0 * P, dtype=DTYPE)
     eye = 4.0 * cfg.q * torch.eye(4, dtype=DTYPE)
     for s in range(k):
         block = slice(4 * (s + 1), 4 * (s + 2))
-        Wc[:, block, block] = torch.as_tensor(mask[:, s], dtype=DTYPE)[:, None, None] * eye
-    return {"Wa": Wa, "ba": torch.zeros(n, 2, dtype=DTYPE), "Wc": Wc, "bc": torch.zeros(n, nz, dtype=DTYPE),
-            "Wx": torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2).expand(n, 2, 2).clone(),
-            "Wcx": torch.zeros(n, 2, 2, dtype=DTYPE)}
+        W["Wc"][:, block, block] = torch.as_tensor(mask[:, s], dtype=DTYPE)[:, None, None] * eye
+    W["Wx"][:] = torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2)
+    return W
 
 
 # ------------------------------------------------------------------------------- safe terms
 def _obstacle_terms(cfg: DLPCConfig, x: torch.Tensor, obstacles: torch.Tensor, omask: torch.Tensor):
-    """Force field in the body frame [n,2], stage barrier value [n] and its position gradient [n,2].
+    """Force field in the body frame [n,2], stage barrier value [n] and its position gradient [n,2]
+    (:func:`~baselines.dlpc.maths.obstacle_slot`, summed over the slots).
 
     ``obstacles`` [n,M,3]: centre (x, y) [m] and safe radius d_safe,k [m] of each slot; ``omask`` [n,M].
     """
-    dc = x[:, None, :2] - obstacles[..., :2]          # [n,M,2], pointing away from the obstacle
-    d = torch.linalg.vector_norm(dc, dim=-1).clamp_min(1e-9)
-    g = terms.force_gain(d, cfg.force_radius, cfg.force_margin, terms.TORCH)
-    active = omask * (d < cfg.barrier_range)
-    grad_world = -_slot_sum(dc * (g * active)[..., None])         # ∇B_x, signed directions
-    c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
-    ff = torch.stack([c * grad_world[:, 0] + s * grad_world[:, 1], -s * grad_world[:, 0] + c * grad_world[:, 1]], 1)
-    # stage barrier μ(−log(d − o) + log range), quadratic below barrier_quad, 0 beyond range
-    val, der = terms.stage_barrier(d, obstacles[..., 2] + cfg.barrier_margin, cfg.barrier_quad_margin,
-                                   cfg.barrier_mu, cfg.barrier_range, terms.TORCH)
-    value = _slot_sum(val * active)
-    grad = _slot_sum((der * active / d)[..., None] * dc)
-    return ff, value, grad
+    p = {k: getattr(cfg, k) for k in maths.OBSTACLE_PARAMS}
+    f, val, grad = maths.obstacle_slot(x[:, None, 0] - obstacles[..., 0], x[:, None, 1] - obstacles[..., 1],
+                                       obstacles[..., 2], omask, p, terms.TORCH)
+    fx, fy, value, gx, gy = _parts(_slot_sum(_stack([*f, val, *grad])))  # one sum over the slots [n,M,5]
+    ff = _stack(maths.body_frame(torch.cos(x[:, 2]), torch.sin(x[:, 2]), (-fx, -fy)))
+    return ff, value, _stack((gx, gy))
 
 
 def _slot_sum(x: torch.Tensor) -> torch.Tensor:
@@ -295,40 +289,29 @@ def _slot_sum(x: torch.Tensor) -> torch.Tensor:
 
 
 def _input_barrier(cfg: DLPCConfig, u: torch.Tensor, umax: torch.Tensor):
-    """Recentred log barrier −log(1 − s²) per component (s = u/u_max), quadratic beyond input_relax."""
-    val, der = terms.input_barrier(u / umax, cfg.input_relax, terms.TORCH)
-    return cfg.input_mu * val.sum(1), cfg.input_mu * der / umax
+    """Input barrier [n] and its gradient [n,2] (:func:`~baselines.dlpc.maths.input_barrier`); u [n,2], umax [2]."""
+    val, grad = maths.input_barrier(_parts(u), _parts(umax), cfg.input_mu, cfg.input_relax, terms.TORCH)
+    return val, _stack(grad)
 
 
 def top_tv(top: torch.Tensor, lam: torch.Tensor, identity_tail: bool) -> torch.Tensor:
     """Mᵀλ [..., 4] for M with position rows ``top`` [..., 2, 4] and heading/speed rows (0, 0, 1, 0),
-    (0, 0, 0, 1) (``identity_tail``, the A blocks) or zero (the coupling blocks C); λ [..., 4]."""
-    out = top[..., 0, :] * lam[..., 0, None] + top[..., 1, :] * lam[..., 1, None]
-    if identity_tail:
-        out[..., 2:] += lam[..., 2:]
-    return out
+    (0, 0, 0, 1) (``identity_tail``, the A blocks) or zero (the coupling blocks C); λ [..., 4]
+    (:func:`~baselines.dlpc.maths.top_tv`)."""
+    return _stack(maths.top_tv(_block_rows(top), _parts(lam), identity_tail))
 
 
 @renamed_keywords(tau="dt")
 def tail_rows_tv(b_top: torch.Tensor, lam: torch.Tensor, w: torch.Tensor, dt: float) -> torch.Tensor:
-    """Bᵀλ [n,2] for B with position rows ``b_top`` [n,2,2] and heading/speed rows (0, −w·dt), (−w·dt, 0)."""
-    tail = torch.stack([lam[:, 3], lam[:, 2]], 1) * (-dt * w)[:, None]
-    return b_top[:, 0] * lam[:, 0, None] + b_top[:, 1] * lam[:, 1, None] + tail
+    """Bᵀλ [n,2] for B with position rows ``b_top`` [n,2,2] and heading/speed rows (0, −w·dt), (−w·dt, 0)
+    (:func:`~baselines.dlpc.maths.tail_rows_tv`); λ [n,4], w [n], dt [s]."""
+    return _stack(maths.tail_rows_tv(_block_rows(b_top), _parts(lam), w, dt))
 
 
 def top_norm_bound(top: torch.Tensor, identity_tail: bool) -> torch.Tensor:
-    """√(‖M‖₁‖M‖∞) ≥ ‖M‖₂ per block (cheap spectral-norm bound) for M as in :func:`top_tv`."""
-    a = top.abs()
-    col = a[..., 0, :] + a[..., 1, :]
-    rows = a[..., 0] + a[..., 1] + a[..., 2] + a[..., 3]
-    row = torch.maximum(rows[..., 0], rows[..., 1])
-    c01 = torch.maximum(col[..., 0], col[..., 1])
-    if identity_tail:
-        c23 = torch.maximum(col[..., 2], col[..., 3]) + 1.0
-        row = row.clamp_min(1.0)
-    else:
-        c23 = torch.maximum(col[..., 2], col[..., 3])
-    return torch.sqrt(torch.maximum(c01, c23) * row)
+    """√(‖M‖₁‖M‖∞) ≥ ‖M‖₂ per block [...] (cheap spectral-norm bound) for M as in :func:`top_tv`
+    (:func:`~baselines.dlpc.maths.norm_bound`)."""
+    return maths.norm_bound(_block_rows(top), identity_tail, terms.TORCH)
 
 
 @dataclass
@@ -350,6 +333,49 @@ class StepMonitor:
     clamped: int = 0
 
 
+@dataclass
+class SweepState:
+    """The torch sweep at one predicted point t, every robot at once (n robots, nz = 4(K + 1) features).
+
+    ``states``, ``leaders`` [n,4]: the predicted x_i(t) = (p_x, p_y, θ, v) and leader estimates;
+    ``errors`` [n,4]: e_i(t); ``error_jacobians`` [n,4,4]: ∂e_i/∂x_i (``autodiff`` only, else None);
+    ``z``, ``sigma`` [n,nz]: the features z_i(t) and σ(z_i) = tanh(z_i/2); ``force`` [n,2]: the
+    body-frame force field; ``barrier`` [n], ``barrier_grad`` [n,2]: the stage barrier and its position
+    gradient; ``lam_hat`` [n,nz]: the critic's λ̂_i(t) (None after the last step); ``cost`` [n]: the
+    discounted cost so far; ``failed`` [n] bool: a predicted error left ±``error_bound``; ``monitors`` [5]:
+    the maxima so far of raw Γ_a, raw Γ_c, Γ_a, Γ_c and the count of rate-shrunk updates; ``frozen``: with
+    ``jacobians="approx"`` the blocks of the measured state (:meth:`TeamLearner._blocks`), held, else None.
+    """
+
+    states: torch.Tensor
+    leaders: torch.Tensor
+    errors: torch.Tensor
+    error_jacobians: torch.Tensor | None
+    z: torch.Tensor
+    sigma: torch.Tensor
+    force: torch.Tensor
+    barrier: torch.Tensor
+    barrier_grad: torch.Tensor
+    lam_hat: torch.Tensor | None
+    cost: torch.Tensor
+    failed: torch.Tensor
+    monitors: torch.Tensor
+    frozen: tuple | None = None
+
+
+@dataclass(frozen=True)
+class SweepInputs:
+    """What a control step's sweep holds fixed over the horizon: the leader's input estimates ``UL``
+    [n,2], the offsets d_ij = Δ_i − Δ_j per slot ``d`` [n,K,2] and Δ_i ``delta`` [n,2] [m], the obstacle
+    slots ``obstacles`` [n,M,3] (centre [m], safe radius [m]) and their mask ``omask`` [n,M]."""
+
+    UL: torch.Tensor
+    d: torch.Tensor
+    delta: torch.Tensor
+    obstacles: torch.Tensor
+    omask: torch.Tensor
+
+
 # ------------------------------------------------------------------------------- the team
 class TeamLearner:
     """Actor-critic weights of every robot and the batched receding-horizon sweep.
@@ -365,28 +391,31 @@ class TeamLearner:
     P : [n, 4, 4] terminal weights
     init : initial weights: shared (tensors without the robot axis) or per robot ([n, …]); None:
         :meth:`random_weights` (seeded)
-    backend : see :data:`BACKENDS`; :attr:`backend` says which one runs (``"compiled"`` falls back to
-        ``"torch"`` at the first call if ``"auto"`` and the C code cannot be built)
+    backend : ``"native"`` (default) or ``"torch"``, see :data:`BACKENDS` (former values ``"auto"``,
+        ``"compiled"``: ``"native"``, with a ``DeprecationWarning``); :attr:`backend` says which one runs
+        (``"native"`` becomes ``"torch"`` where the options rule the compiled sweep out, or at the first
+        call if the C code cannot be built)
+    threads : threads of the compiled sweep for teams of :data:`PARALLEL_MIN_ROBOTS` robots or more (None:
+        :func:`wmr_infra.native.default_threads`)
     """
 
     @renamed_keywords(**_FORMER_KEYWORDS, leader_offset="leader_lookahead")
     def __init__(self, cfg: DLPCConfig, nbr: np.ndarray, mask: np.ndarray, a: np.ndarray, b: np.ndarray,
                  dt: float, lookahead: float, leader_lookahead: float, umax: np.ndarray, P: np.ndarray,
-                 init: dict[str, torch.Tensor] | None = None, backend: str = "auto",
+                 init: dict[str, torch.Tensor] | None = None, backend: str = "native",
                  threads: int | None = None) -> None:
         self.threads = threads
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        backend = check_backend(backend, owner="TeamLearner", stacklevel=3)  # (1: here, 2: renamed_keywords)
         compilable = not cfg.autodiff and cfg.jacobians == "exact" and nbr.shape[1] <= MAX_COMPILED_SLOTS
-        if backend == "compiled" and not compilable:
-            raise ValueError("backend='compiled' needs autodiff=False, jacobians='exact' and at most "
-                             f"{MAX_COMPILED_SLOTS} neighbour slots (got autodiff={cfg.autodiff}, "
-                             f"jacobians={cfg.jacobians!r}, {nbr.shape[1]} slots)")
-        self.backend = "compiled" if backend != "torch" and compilable else "torch"
-        self._strict = backend == "compiled"
+        if backend == "native" and not compilable:
+            logger.info("DLPC: the torch learner runs: the compiled sweep needs autodiff=False, jacobians='exact' "
+                        "and at most %d neighbour slots (got autodiff=%s, jacobians=%r, %d slots)",
+                        MAX_COMPILED_SLOTS, cfg.autodiff, cfg.jacobians, nbr.shape[1])
+        self.backend = "native" if backend == "native" and compilable else "torch"
         self.cfg = cfg
         self.n, self.K = nbr.shape
         self.nz = DLPCConfig.feature_size(self.K)
+        self._shapes = DLPCConfig.weight_shapes(self.K)
         self.nbr = torch.as_tensor(nbr, dtype=torch.long)
         self.mask = torch.as_tensor(mask, dtype=DTYPE)
         self.a = torch.as_tensor(a, dtype=DTYPE) * self.mask
@@ -400,14 +429,14 @@ class TeamLearner:
         self.initial = init if init is not None else self.random_weights(cfg, self.K)
         self.failures = torch.zeros(self.n, dtype=torch.long)
         self.steps = 0
-        self._packed: np.ndarray | None = None  # the compiled backend's weights [n, WN]; self.W views it
+        self._packed: np.ndarray | None = None  # the compiled sweep's weights [n, WN]; self.W views it
         self._bound: BoundSweep | None = None
-        if self.backend == "compiled":
+        if self.backend == "native":
             layout = SweepKernel.weight_layout(self.K)
             self._packed = np.zeros((self.n, layout.total))
             flat = torch.from_numpy(self._packed)
             self.W = {k: flat[:, layout.offset[k]:layout.offset[k] + layout.size[k]].view(self.n, *shape)
-                      for k, shape in self._weight_shapes().items()}
+                      for k, shape in self._shapes.items()}
         self.load_shared(self.initial)
         # scatter targets of the costate blocks: slot (k, s) of robot k holds a costate of e_{nbr[k,s]}
         self._scatter_index = self.nbr.reshape(-1)
@@ -421,22 +450,19 @@ class TeamLearner:
     # ---- weights
     @staticmethod
     def random_weights(cfg: DLPCConfig, K: int) -> dict[str, torch.Tensor]:
-        nz = DLPCConfig.feature_size(K)
+        """Shared weights for K neighbour slots: actor and critic U(−init_scale, init_scale) (seeded by
+        ``cfg.seed``), W_x = ``cfg.force_init``, W_cx = 0."""
+        shapes = DLPCConfig.weight_shapes(K)
         g = torch.Generator().manual_seed(cfg.seed)
-
-        def u(*shape: int) -> torch.Tensor:  # uniform on ±init_scale
-            return (torch.rand(*shape, generator=g, dtype=DTYPE) * 2 - 1) * cfg.init_scale
-
-        return {"Wa": u(2, nz), "ba": u(2), "Wc": u(nz, nz), "bc": u(nz),
-                "Wx": torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2), "Wcx": torch.zeros(2, 2, dtype=DTYPE)}
-
-    def _weight_shapes(self) -> dict[str, tuple[int, ...]]:
-        nz = self.nz
-        return {"Wa": (2, nz), "ba": (2,), "Wc": (nz, nz), "bc": (nz,), "Wx": (2, 2), "Wcx": (2, 2)}
+        weights = {k: (torch.rand(*shapes[k], generator=g, dtype=DTYPE) * 2 - 1) * cfg.init_scale
+                   for k in ("Wa", "ba", "Wc", "bc")}  # (drawn in this order)
+        weights["Wx"] = torch.tensor(cfg.force_init, dtype=DTYPE).reshape(shapes["Wx"])
+        weights["Wcx"] = torch.zeros(shapes["Wcx"], dtype=DTYPE)
+        return weights
 
     def load_shared(self, weights: dict[str, torch.Tensor]) -> None:
         """Give every robot a copy of the shared weights (or its own row of per-robot weights [n, …])."""
-        shapes = self._weight_shapes()
+        shapes = self._shapes
         if set(weights) != set(shapes):
             raise ValueError(f"weights must hold {sorted(shapes)}, got {sorted(weights)}")
         for k, v in weights.items():
@@ -450,7 +476,7 @@ class TeamLearner:
 
     def _rows(self, name: str, v: torch.Tensor) -> torch.Tensor:
         v = v.to(DTYPE)
-        if v.dim() == len(self._weight_shapes()[name]) + 1:  # per robot [n, …]
+        if v.dim() == len(self._shapes[name]) + 1:  # per robot [n, …]
             return v
         return v.expand(self.n, *v.shape)
 
@@ -546,9 +572,9 @@ class TeamLearner:
         ∂x⁺/∂x·(∂e/∂x)⁻¹ [n] (C_ij = a_ij R(θ_i⁺)J_j), rows 0–1 of (∂e/∂x)⁻¹ now [n,2,4] and at the
         next point (a callable), and ∂e⁺/∂x⁺ (torch.func only; None otherwise)."""
         cfg, dt, D = self.cfg, self.dt, self.lookahead
-        Ln = _model_batch(L, UL, dt, self.leader_lookahead)
+        Ln = model_step(L, UL, dt, self.leader_lookahead)
         if frozen is not None:  # jacobians="approx": the blocks of the measured state, held
-            Xn = _model_batch(X, u, dt, D)
+            Xn = model_step(X, u, dt, D)
             en = local_error_batch(Xn, Xn[self.nbr], Ln, self.a, self.b, self.w, d, delta)
             return (Xn, Ln, en, *frozen)
         if cfg.autodiff:
@@ -560,16 +586,15 @@ class TeamLearner:
             return (Xn, Ln, en, _mm(Jsn, JxE)[:, :2], _mm(Jsn, ju)[:, :2],
                     lambda lam: top_tv(C, lam[:, None, :], False), top_norm_bound(JxE[:, :2], False), Einv[:, :2],
                     lambda: torch.linalg.inv(Jsn)[:, :2, :], Jsn)
-        Xn = _model_batch(X, u, dt, D)
+        Xn = model_step(X, u, dt, D)
         en = local_error_batch(Xn, Xn[self.nbr], Ln, self.a, self.b, self.w, d, delta)
         A, B, J = error_space_blocks(X, u, e, en, Xn[:, 2], self.g, self.w, dt, D)
         cn, sn = torch.cos(Xn[:, 2]), torch.sin(Xn[:, 2])
         Jn = J[self.nbr]                                                  # [n,K,2,4]
 
         def coupling_tv(lam):  # C_ijᵀλ = a_ij J_jᵀ R(θ_i⁺)ᵀλ_pos, never forming C [n,K,4]
-            m0 = self.a * (cn * lam[:, 0] - sn * lam[:, 1])[:, None]
-            m1 = self.a * (sn * lam[:, 0] + cn * lam[:, 1])[:, None]
-            return Jn[:, :, 0] * m0[..., None] + Jn[:, :, 1] * m1[..., None]
+            m = maths.world_frame(cn, sn, (lam[:, 0], lam[:, 1]))
+            return _stack(maths.t2v(_block_rows(Jn), [self.a * v[:, None] for v in m]))
 
         C = coupling_tv
         Etop = _einv_top(X[:, 2], e, self.g, self.w)
@@ -589,20 +614,18 @@ class TeamLearner:
         z2 = torch.zeros(self.n, 2, dtype=DTYPE)
         return z2, torch.zeros(self.n, dtype=DTYPE), z2
 
-    # ---- the compiled backend
+    # ---- the native backend (the compiled sweep)
     def _kernel(self, M: int) -> BoundSweep | None:
         """The compiled sweep bound to this team for M obstacle slots, or None (torch) if not in use or
         not buildable."""
-        if self.backend != "compiled":
+        if self.backend != "native":
             return None
         bound = self._bound
         if bound is not None and bound.kernel.M == M:
             return bound
         cfg = self.cfg
         kern = sweep_kernel(self.K, int(M), cfg.safe, cfg.coupling, cfg.enforce_monitors)
-        if kern is None:
-            if self._strict:
-                raise RuntimeError("backend='compiled': the DLPC sweep could not be compiled (see the log)")
+        if kern is None:  # (logged by sweep_kernel)
             self.backend = "torch"
             return None
         statics = {"a": self.a, "mask": self.mask, "b": self.b, "w": self.w, "g": self.g, "P": self.P}
@@ -631,46 +654,42 @@ class TeamLearner:
             return self._compiled_sweep(kern, X0, L0, UL, d, delta, obstacles, omask)
         X0, L0, UL, d, delta, obstacles, omask = _tensors(X0, L0, UL, d, delta, obstacles, omask)
         cfg, N = self.cfg, self.cfg.horizon
-        X, L = X0, L0
-        e, Js, _ = self._errors(X, L, d, delta) if cfg.autodiff else (
-            local_error_batch(X, X[self.nbr], L, self.a, self.b, self.w, d, delta), None, None)
-        ff, bval, bgrad = self._obstacles(X, obstacles, omask)
-        failed = torch.zeros(self.n, dtype=torch.bool)
-        cost = torch.zeros(self.n, dtype=DTYPE)
-        frozen = None
+        e, Js, _ = self._errors(X0, L0, d, delta) if cfg.autodiff else (
+            local_error_batch(X0, X0[self.nbr], L0, self.a, self.b, self.w, d, delta), None, None)
+        ff, bval, bgrad = self._obstacles(X0, obstacles, omask)
         z = self._z(e)
         sig = torch.tanh(z / 2)
-        lam_hat = self._critic(sig, ff)
-        mon = torch.zeros(5, dtype=DTYPE)  # raw Γ_a, raw Γ_c, Γ_a, Γ_c maxima, clamped updates
-        step = self._predict_step
+        state = SweepState(states=X0, leaders=L0, errors=e, error_jacobians=Js, z=z, sigma=sig, force=ff,
+                           barrier=bval, barrier_grad=bgrad, lam_hat=self._critic(sig, ff),
+                           cost=torch.zeros(self.n, dtype=DTYPE), failed=torch.zeros(self.n, dtype=torch.bool),
+                           monitors=torch.zeros(5, dtype=DTYPE))
+        inputs = SweepInputs(UL, d, delta, obstacles, omask)
         for t in range(N):
-            disc = torch.tensor(cfg.discounts[t], dtype=DTYPE)
-            (X, L, e, Js, z, sig, ff, bval, bgrad, lam_hat, cost, failed, mon_t, blocks) = step(
-                t == N - 1, disc, X, L, UL, e, Js, z, sig, ff, bval, bgrad, lam_hat, cost, failed,
-                d, delta, obstacles, omask, frozen)
-            if cfg.jacobians == "approx" and frozen is None:
-                frozen = blocks
-            mon = torch.cat([torch.maximum(mon[:4], mon_t[:4]), mon[4:] + mon_t[4:]])
-        cost += cfg.discounts[N] * (e * _mv(self.P, e)).sum(1)
-        m = mon.tolist()
+            state = self._predict_step(state, inputs, torch.tensor(cfg.discounts[t], dtype=DTYPE), last=t == N - 1)
+        e = state.errors
+        cost = state.cost + cfg.discounts[N] * (e * _mv(self.P, e)).sum(1)
+        m = state.monitors.tolist()
         self._last_raw = (m[0], m[1], int(m[4]))
-        return m[2], m[3], float(cost.mean()), failed.numpy(), None
+        return m[2], m[3], float(cost.mean()), state.failed.numpy(), None
 
-    def _predict_step(self, last, disc, X, L, UL, e, Js, z, sig, ff, bval, bgrad, lam_hat, cost, failed,
-                      d, delta, obstacles, omask, frozen):
-        """One predicted step of the sweep for the whole team: the model step, the exchange, one actor
-        and one critic update per robot (in place on ``self.W``). Tensors only in and out (so that it
-        can be compiled); ``mon`` = [raw Γ_a, raw Γ_c, Γ_a, Γ_c] maxima and the clamped-update count."""
+    def _predict_step(self, state: SweepState, inputs: SweepInputs, discount: torch.Tensor, last: bool) -> SweepState:
+        """One predicted step of the sweep for the whole team from ``state`` (at point t, with the discount
+        γ^t): the model step, the exchange, one actor and one critic update per robot (in place on
+        ``self.W``); returns the state at t + 1 (``lam_hat`` None after the ``last`` step)."""
         cfg, n, K, W = self.cfg, self.n, self.K, self.W
+        X, e, z, sig, ff = state.states, state.errors, state.z, state.sigma, state.force
         slot_mask = None if self._all_slots_real else self.mask[..., None, None]
         g = cfg.gamma
         u = self._actor(sig, ff)
         ub_val, ub_grad = _input_barrier(cfg, u, self.umax)
-        Xn, Ln, en, A, B, C, normJ, Etop, Etop_next, Jsn = self._blocks(X, u, L, UL, e, Js, d, delta, frozen)
-        blocks = (A, B, C, normJ, Etop, lambda: Etop, Jsn)
-        failed = failed | (en.abs() > cfg.error_bound).any(1)
+        Xn, Ln, en, A, B, C, normJ, Etop, Etop_next, Jsn = self._blocks(
+            X, u, state.leaders, inputs.UL, e, state.error_jacobians, inputs.d, inputs.delta, state.frozen)
+        frozen = state.frozen
+        if cfg.jacobians == "approx" and frozen is None:
+            frozen = (A, B, C, normJ, Etop, lambda: Etop, Jsn)
+        failed = state.failed | (en.abs() > cfg.error_bound).any(1)
         An = A[self.nbr] if slot_mask is None else A[self.nbr] * slot_mask
-        ffn, bvaln, bgradn = self._obstacles(Xn, obstacles, omask)
+        ffn, bvaln, bgradn = self._obstacles(Xn, inputs.obstacles, inputs.omask)
         zn = self._z(en)
         sign = torch.tanh(zn / 2)
         if last:
@@ -695,8 +714,8 @@ class TeamLearner:
             ftlk = ftlk + C(lam[:, 0])
         target = 2 * cfg.q * z + g * torch.cat([ftl0, ftlk.reshape(n, -1)], 1)
         if cfg.safe:
-            target[:, :4] += _t2v(Etop, bgrad)
-        eps = lam_hat - target
+            target[:, :4] += _t2v(Etop, state.barrier_grad)
+        eps = state.lam_hat - target
         # monitors (before the updates, with the features they use)
         s2, sn2, cross = (sig * sig).sum(1), (sign * sign).sum(1), (sig * sign).sum(1)
         Fn = normA = top_norm_bound(A, True)
@@ -716,7 +735,8 @@ class TeamLearner:
         else:
             clamped = torch.zeros((), dtype=DTYPE)
             la, lc = cfg.alpha_a, cfg.alpha_c
-        mon = torch.stack([raw[0], raw[1], gamma_a.max(), gamma_c.max(), clamped])
+        mon, mon_t = state.monitors, torch.stack([raw[0], raw[1], gamma_a.max(), gamma_c.max(), clamped])
+        mon = torch.cat([torch.maximum(mon[:4], mon_t[:4]), mon[4:] + mon_t[4:]])
         # one actor and one critic update
         step_a = la * delta_a
         W["Wa"] -= step_a[..., None] * sig[:, None, :]
@@ -731,8 +751,10 @@ class TeamLearner:
             W["Wcx"] -= cfg.alpha_cx * eps[:, :2, None] * ff[:, None, :]
             if lam_hat_next is not None:
                 lam_hat_next[:, :2] -= cfg.alpha_cx * eps[:, :2] * (ff * ffn).sum(1, keepdim=True)
-        cost = cost + disc * (cfg.q * (z * z).sum(1) + cfg.r * (u * u).sum(1) + ub_val + bval)
-        return (Xn, Ln, en, Jsn, zn, sign, ffn, bvaln, bgradn, lam_hat_next, cost, failed, mon, blocks)
+        cost = state.cost + discount * (cfg.q * (z * z).sum(1) + cfg.r * (u * u).sum(1) + ub_val + state.barrier)
+        return SweepState(states=Xn, leaders=Ln, errors=en, error_jacobians=Jsn, z=zn, sigma=sign, force=ffn,
+                          barrier=bvaln, barrier_grad=bgradn, lam_hat=lam_hat_next, cost=cost, failed=failed,
+                          monitors=mon, frozen=frozen)
 
 
 def _tensors(*arrays):
@@ -740,11 +762,7 @@ def _tensors(*arrays):
     return tuple(torch.as_tensor(a, dtype=DTYPE) for a in arrays)
 
 
-def local_error_batch(X, Xn, L, a, b, w, d, delta):
-    """Batched e [n,4] without Jacobians."""
-    pi = X[:, :2]
-    pos = (a[..., None] * (Xn[..., :2] - pi[:, None] + d)).sum(1) + b[:, None] * (L[:, :2] + delta - pi)
-    c, s = torch.cos(X[:, 2]), torch.sin(X[:, 2])
-    dth = L[:, 2] - X[:, 2]
-    return torch.stack([c * pos[:, 0] + s * pos[:, 1], -s * pos[:, 0] + c * pos[:, 1],
-                        w * torch.atan2(torch.sin(dth), torch.cos(dth)), w * (L[:, 3] - X[:, 3])], 1)
+def local_error_batch(X: torch.Tensor, Xn: torch.Tensor, L: torch.Tensor, a: torch.Tensor, b: torch.Tensor,
+                      w: torch.Tensor, d: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Batched e [n,4] without Jacobians (:func:`local_error` of every robot at once)."""
+    return local_error(X, Xn, L, a, b, w, d, delta)

@@ -1,7 +1,8 @@
 """The elementwise safe terms of DLPC, written once for torch tensors and for CasADi SX.
 
 Both the torch learner and the compiled sweep call these with their own operations (:data:`TORCH`
-or :data:`CASADI`), so the barrier shapes are defined in one place.
+or :data:`CASADI`), so the barrier shapes are defined in one place; :mod:`~baselines.dlpc.maths`
+writes the rest of the per-robot maths over the same operations.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ __all__ = ["Ops", "TORCH", "CASADI", "force_gain", "stage_barrier", "input_barri
 
 
 class Ops(NamedTuple):
-    """The few elementwise operations the terms need."""
+    """The few elementwise operations that DLPC's maths needs (here and in :mod:`~baselines.dlpc.maths`)."""
 
     where: Callable[[Any, Any, Any], Any]
     sign: Callable[[Any], Any]
@@ -24,10 +25,18 @@ class Ops(NamedTuple):
     log: Callable[[Any], Any]
     log1p: Callable[[Any], Any]
     floor: Callable[[Any, float], Any]  # max(x, lower bound)
+    cos: Callable[[Any], Any]
+    sin: Callable[[Any], Any]
+    atan2: Callable[[Any, Any], Any]
+    sqrt: Callable[[Any], Any]
+    maximum: Callable[[Any, Any], Any]  # elementwise max of two values of the same kind
 
 
-TORCH = Ops(torch.where, torch.sign, torch.abs, torch.log, torch.log1p, torch.clamp_min)
-CASADI = Ops(ca.if_else, ca.sign, ca.fabs, ca.log, ca.log1p, ca.fmax)
+TORCH = Ops(where=torch.where, sign=torch.sign, abs=torch.abs, log=torch.log, log1p=torch.log1p,
+            floor=torch.clamp_min, cos=torch.cos, sin=torch.sin, atan2=torch.atan2, sqrt=torch.sqrt,
+            maximum=torch.maximum)
+CASADI = Ops(where=ca.if_else, sign=ca.sign, abs=ca.fabs, log=ca.log, log1p=ca.log1p, floor=ca.fmax, cos=ca.cos,
+             sin=ca.sin, atan2=ca.atan2, sqrt=ca.sqrt, maximum=ca.fmax)
 
 
 def force_gain(d, rs, margin, ops: Ops):
