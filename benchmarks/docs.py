@@ -712,8 +712,8 @@ def observation_table_problems(text: str, where: str, layouts: Sequence[Any] | N
     several layouts (K, M, R slots) and must tile the observation in the layout's order: own rows
     over ``layout.own``, then the leader block, the K neighbour, M obstacle and R nearby-robot slots
     on the layout's slices; the values listed for the leader block and for one slot must number the
-    block's or slot's width."""
-    from formation_env.layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, ObsLayout
+    block's or slot's width; the own rows must be the fields of :data:`~formation_env.layout.OWN`."""
+    from formation_env.layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OWN, ObsLayout
 
     try:
         rows = _observation_rows(text, where)
@@ -730,6 +730,11 @@ def observation_table_problems(text: str, where: str, layouts: Sequence[Any] | N
         count = _field_count(content)
         if kind in widths and count != widths[kind]:
             problems.append(f"{where}: row {sl!r} ({kind}) lists {count} values, the layout's width is {widths[kind]}")
+    own_rows = [sl for (sl, _), kind in zip(rows, kinds) if kind == "own"]
+    own_fields = [f"{OWN[f.name].start}:{OWN[f.name].stop}" for f in OWN.fields]
+    if own_rows != own_fields:
+        problems.append(f"{where}: the own rows are {own_rows}, the fields of layout.OWN "
+                        f"({', '.join(f.name for f in OWN.fields)}) lie at {own_fields}")
     order = ["own", "leader", "neighbours", "obstacles", "nearby"]
     blocks = [k for i, k in enumerate(kinds) if i == 0 or kinds[i - 1] != k]
     if blocks != order:

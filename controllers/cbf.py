@@ -12,6 +12,7 @@ import casadi as ca
 import numpy as np
 
 from formation_env._deprecation import renamed_keywords
+from formation_env.layout import NEARBY
 
 __all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "pair_slots",
            "slot_condition", "set_nearby", "sinc", "PAIR_SLOT", "EMPTY_SLOT", "BRAKING_DECELERATION"]
@@ -119,11 +120,12 @@ def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray
     stopping displacements ``ṗ‖ṗ‖/(2a)`` for where braking stops them)."""
     slots = np.asarray(slots, dtype=float)
     own = np.broadcast_to(np.asarray(velocity, dtype=float), (len(slots), 2))
-    other = own + slots[:, 3:5]
-    rel = slots[:, 1:3]
+    other = own + slots[:, NEARBY["relative_velocity"]]
+    rel = slots[:, NEARBY["relative_position"]]
     n = -rel / np.maximum(np.linalg.norm(rel, axis=1, keepdims=True), 1e-9)
     out = np.empty((len(slots), PAIR_SLOT))
-    out[:, :3] = slots[:, :3]
+    out[:, 0] = slots[:, NEARBY.index("mask")]
+    out[:, 1:3] = rel
     out[:, 3:5] = dt * _common(own, other, n)
     out[:, 5:7] = _common(_stop(own), _stop(other), n)
     return out

@@ -28,7 +28,7 @@ import numpy as np
 
 from formation_env._deprecation import renamed_keywords
 from formation_env.dynamics import check_backend, native_backend, wheel_speeds
-from formation_env.layout import OBS_NEARBY, OBS_OWN, ObsLayout
+from formation_env.layout import OBS_NEARBY, OWN, ObsLayout
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 from wmr_infra.casadi_lock import serialised
@@ -45,9 +45,16 @@ __all__ = ["ConsensusNMPC", "RobotController", "StepRecord"]
 
 logger = logging.getLogger(__name__)
 
-# observation layout (formation_env.env): own block and leader block
-_POS, _CS, _OFFSET = slice(0, 2), slice(2, 4), slice(6, 8)
-_LEADER_MASK, _LEADER_REL, _LEADER_VEL = OBS_OWN, slice(OBS_OWN + 2, OBS_OWN + 4), slice(OBS_OWN + 6, OBS_OWN + 8)
+# columns of the observation (formation_env.layout) read here: the own block and the leader block
+# lie at the same place in every layout
+_POS, _OFFSET = OWN["position"], OWN["offset"]
+_X, _Y = _POS.start, _POS.start + 1
+_COS, _SIN = OWN["heading"].start, OWN["heading"].start + 1
+_V, _OMEGA = OWN["velocity"].start, OWN["velocity"].start + 1
+_LEADER_MASK = ObsLayout(0).field("leader", "mask").start
+_LEADER_REL = ObsLayout(0).field("leader", "relative_position")
+_LEADER_VEL = slice(ObsLayout(0).field("leader", "velocity").start, ObsLayout(0).field("leader", "velocity").stop - 1)
+"""ẋ_L, ẏ_L of the leader's broadcast velocity (ẋ_L, ẏ_L, θ̇_L)."""
 
 
 @dataclass(frozen=True)
@@ -131,7 +138,6 @@ class RobotController:
     def __init__(self, index: int, scenario: Scenario, config: NMPCConfig, plant: str, backend: str = "native",
                  record: bool = False, layout: ObsLayout | None = None) -> None:
         backend = check_backend(backend, stacklevel=3)
-        native = backend == "native"
         self.index = index
         self.config = config
         self.dt = scenario.dt
@@ -148,7 +154,7 @@ class RobotController:
         self._virtual_bound = scenario.bounds.action_high("kinematic") if plant == "kinematic" else None
         self._near = layout.nearby_block if layout is not None and layout.nearby else None
         self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
-                                          name=f"formation_{index}", native=native, plant=plant,
+                                          name=f"formation_{index}", backend=backend, plant=plant,
                                           nearby=layout.nearby if self._near is not None else 0,
                                           robot_radius=scenario.robot_radius, unicycle_bounds=self._virtual_bound,
                                           lookahead=VIRTUAL_LOOKAHEAD)
@@ -156,7 +162,7 @@ class RobotController:
         self.plant = plant
         self.params = scenario.robot
         self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
-                                        name=f"tracking_{index}", native=native,
+                                        name=f"tracking_{index}", backend=backend,
                                         nearby=layout.nearby if self._near is not None else 0,
                                         robot_radius=scenario.robot_radius) if plant == "dynamic" else None
         self._initial_broadcast = np.array(scenario.initial_broadcast_velocities[index], dtype=float)
@@ -178,11 +184,11 @@ class RobotController:
     def message(self, obs: np.ndarray, step: int) -> Message:
         """This step's message: own position and offset (from the observation), previous broadcast."""
         if not self._started:  # the virtual follower starts at the robot's pose (fidelity §2)
-            c, s = float(obs[2]), float(obs[3])
-            self.virtual.reset(np.array([obs[0], obs[1], math.atan2(s, c)], dtype=float))
+            c, s = float(obs[_COS]), float(obs[_SIN])
+            self.virtual.reset(np.array([obs[_X], obs[_Y], math.atan2(s, c)], dtype=float))
             self._started = True
         o, b = obs.tolist(), self.broadcast.tolist()
-        return Message(self.index, step, (o[0], o[1]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]),
+        return Message(self.index, step, (o[_X], o[_Y]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]),
                        self.leader_estimate)
 
     def _nearby(self, obs: np.ndarray, o: list[float]) -> np.ndarray | None:
@@ -190,7 +196,7 @@ class RobotController:
         from the observation (``o``: the same as Python floats)."""
         if self._near is None:
             return None
-        c, s, v, w = o[2], o[3], o[4], o[5]  # own point-C velocity from heading, v and ω
+        c, s, v, w = o[_COS], o[_SIN], o[_V], o[_OMEGA]  # own point-C velocity from heading, v and ω
         d = self.params.D
         return pair_slots(obs[self._near].reshape(-1, OBS_NEARBY), (v * c - d * w * s, v * s + d * w * c), self.dt)
 
@@ -204,7 +210,7 @@ class RobotController:
         gain = 0.0
         if self.leader_gain > 0 and o[_LEADER_MASK] > 0:
             rel = o[_LEADER_REL]
-            leader_pos = (o[0] + rel[0], o[1] + rel[1])
+            leader_pos = (o[_X] + rel[0], o[_Y] + rel[1])
             leader_vel = o[_LEADER_VEL]
             gain = self.leader_gain
         if self._relay_gain > 0:
@@ -233,8 +239,8 @@ class RobotController:
         if self.tracking is not None:
             # reference acceleration: a_k = 0.8·(ẏ_d,k − ẏ_d,k−1)/dt + 0.2·a_{k−1} (fidelity §2)
             self._acceleration = 0.8 * (velocity - self.broadcast) / self.dt + 0.2 * self._acceleration
-            phi = wheel_speeds(o[4], o[5], self.params)  # from the observed (v, ω)
-            x = np.array([position[0], position[1], math.atan2(o[3], o[2]), phi[0], phi[1]])
+            phi = wheel_speeds(o[_V], o[_OMEGA], self.params)  # from the observed (v, ω)
+            x = np.array([position[0], position[1], math.atan2(o[_SIN], o[_COS]), phi[0], phi[1]])
             tsol = self.tracking.solve(x, self.virtual.state[:2], velocity, self._acceleration, data.nearby)
             u = tsol.torque
             results.append(("tracking", tsol))
@@ -307,7 +313,7 @@ class ConsensusNMPC:
         if self.plant not in ("dynamic", "kinematic"):
             raise ValueError(f"plant must be 'dynamic' or 'kinematic', got {self.plant!r}")
         self.config = NMPCConfig.build(self.plant, profile=profile, solver=solver, **options)
-        if self.config.profile == "seed" and self.config.solver.backend == "sqp":
+        if self.config.profile == "seed" and self.config.solver.method == "sqp":
             logger.warning("profile 'seed' with the 'sqp' solver is not faithful to the published code (its "
                            "non-smooth norm and free last node defeat SQP; in case 3 robot_0 deadlocks at the "
                            "obstacle); use solver='ipopt' to reproduce the tables")

@@ -83,7 +83,19 @@ from .dynamics import (
     native_backend,
     state_dim,
 )
-from .layout import OBS_LEADER, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBS_OWN, ObsLayout
+from .layout import (
+    LEADER,
+    NEARBY,
+    NEIGHBOUR,
+    OBS_LEADER,
+    OBS_NEARBY,
+    OBS_NEIGHBOUR,
+    OBS_OBSTACLE,
+    OBS_OWN,
+    OBSTACLE,
+    OWN,
+    ObsLayout,
+)
 from .leader import broadcast_velocity, leader_trajectory
 from .metrics import add_leader_term, body_frame_abs, disagreement, obstacle_offsets, robot_contacts
 from .numbers import REAL_KINDS, check_choice, check_int, check_real, real_array
@@ -92,6 +104,13 @@ from .scenario import Scenario
 
 if TYPE_CHECKING:
     from .render import RenderFrame
+
+_OWN_FIELDS, _LEADER_FIELDS, _OBSTACLE_FIELDS = (tuple(f.name for f in b.fields) for b in (OWN, LEADER, OBSTACLE))
+"""Field names of each block in column order: observations are joined in this order."""
+_NB_MASK, _NB_WEIGHT = NEIGHBOUR.index("mask"), NEIGHBOUR.index("weight")
+_NB_RELATIVE = NEIGHBOUR.span("relative_position", "relative_offset")
+"""A neighbour slot's p_j − p_i, ṗ_j − ṗ_i, Δ_j − Δ_i (6 columns, in this order)."""
+_NEAR_MASK, _NEAR_RELATIVE = NEARBY.index("mask"), NEARBY.span("relative_position", "relative_velocity")
 
 __all__ = ["AgentInfo", "EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
            "OBS_NEIGHBOUR", "OBS_OBSTACLE", "OBS_NEARBY", "ObsLayout"]
@@ -157,18 +176,14 @@ class EnvConfig:
         for name in ("control_weight", "collision_penalty", "start_noise", "heading_noise"):
             check_real("EnvConfig", name, getattr(self, name), non_negative=True)
         check_real("EnvConfig", "sensing_radius", self.sensing_radius, positive=True)
-        for name in ("obstacle_slots", "nearby_slots", "trail_length", "render_width", "render_height"):
+        for name in ("obstacle_slots", "nearby_slots", "trail_length"):
             check_int("EnvConfig", name, getattr(self, name), 0)
-        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
-                                         or self.threads < 1):
-            raise ValueError(f"threads must be None or a positive integer, got {self.threads!r}")
-        if self.render_width < 16 or self.render_height < 16:
-            raise ValueError(f"render_width and render_height must be at least 16 px, got "
-                             f"{self.render_width}×{self.render_height}")
-        if self.max_neighbours is not None and (isinstance(self.max_neighbours, bool)
-                                                or not isinstance(self.max_neighbours, int)
-                                                or self.max_neighbours < 0):
-            raise ValueError(f"max_neighbours must be None or a non-negative integer, got {self.max_neighbours!r}")
+        if self.threads is not None:
+            check_int("EnvConfig", "threads", self.threads, 1)
+        for name in ("render_width", "render_height"):  # pixels
+            check_int("EnvConfig", name, getattr(self, name), 16)
+        if self.max_neighbours is not None:
+            check_int("EnvConfig", "max_neighbours", self.max_neighbours, 0)
         check_choice("EnvConfig", "backend", self.backend, BACKENDS)
 
     @property
@@ -270,13 +285,13 @@ class FormationEnv(ParallelEnv):
         self._n_slots = self._nbr_index.shape[1]
         nbr_mask = (self._nbr_weight > 0).astype(float)
         self._nbr_mask3 = nbr_mask[:, :, None]
-        self._nbr_static = np.stack([nbr_mask, self._nbr_weight], axis=2)
+        self._nbr_mask = nbr_mask
         self._lap = sc.graph_operator()
         self._metric_is_control = sc.metric_adjacency == sc.adjacency
         self._metric_lap = self._lap if self._metric_is_control else sc.graph_operator(metric=True)
         self._b = sc.b
         self._pinned_col = (self._b > 0).astype(float)[:, None]
-        self._leader_static = np.column_stack([self._pinned_col[:, 0], self._b])
+        self._b_col = self._b[:, None]
         self._rows = np.arange(self.n)[:, None]
         self._d = sc.robot.D
         # [v, ω] = [φ̇_r, φ̇_l] @ W, rows taken from the model's own map (Eq. 29–30)
@@ -302,7 +317,7 @@ class FormationEnv(ParallelEnv):
 
         self.layout = ObsLayout(self._nbr_index.shape[1], self.config.obstacle_slots, self.config.nearby_slots)
         self.obs_dim = self.layout.size
-        low, high = self._observation_bounds(self.layout)
+        low, high = self.layout.bounds()
         obs_space = spaces.Box(low, high, dtype=np.float32)
         act_space = spaces.Box(-u_high.astype(np.float32), u_high.astype(np.float32), dtype=np.float32)
         # clip to the float32 bounds of the space, so an action exactly at the bound is not "saturated"
@@ -338,18 +353,6 @@ class FormationEnv(ParallelEnv):
             return self._agent_index[agent]
         except (KeyError, TypeError):
             raise ValueError(f"unknown agent {agent!r}; agents are robot_0 … robot_{self.n - 1}") from None
-
-    @staticmethod
-    def _observation_bounds(layout: ObsLayout) -> tuple[np.ndarray, np.ndarray]:
-        inf = np.inf
-        own = [(-inf, inf)] * 2 + [(-1, 1)] * 2 + [(-inf, inf)] * 6
-        leader = [(0, 1), (0, inf), (-inf, inf), (-inf, inf), (-1, 1), (-1, 1)] + [(-inf, inf)] * 3
-        nbr = [(0, 1), (0, inf)] + [(-inf, inf)] * 6
-        obs = [(0, 1), (-inf, inf), (-inf, inf), (0, inf)]
-        near = [(0, 1)] + [(-inf, inf)] * 4
-        rows = own + leader + nbr * layout.neighbours + obs * layout.obstacles + near * layout.nearby
-        low, high = np.array(rows, dtype=np.float64).T
-        return low.astype(np.float32), high.astype(np.float32)
 
     # ------------------------------------------------------------------ leader
     def _extend_leader(self, steps: int) -> None:
@@ -589,28 +592,39 @@ class FormationEnv(ParallelEnv):
                            clearance_all=clearance_all, obstacle_delta=delta)
 
     def _observations(self) -> dict[str, np.ndarray]:
-        c = self._cache
+        # every block is its fields' values joined in the layout's field order
+        c, lay, n = self._cache, self.layout, self.n
         pos, cs, vel, offsets = c["pos"], c["cs"], c["vel"], c["offsets"]
         lp = c["lead_pose"]
+        pinned = self._pinned_col
         lead_shared = np.array([math.cos(lp[2]), math.sin(lp[2]), *self._leader_vel[self._k]])
-        parts = [pos, cs, vel, offsets, c["consensus"], self._leader_static,
-                 self._pinned_col * (lp[:2] - pos), self._pinned_col * lead_shared]
-        if self._n_slots or self.layout.nearby:
+        values = {"position": pos, "heading": cs, "velocity": vel, "offset": offsets, "error": c["consensus"]}
+        parts = [values[f] for f in _OWN_FIELDS]
+        shared = pinned * lead_shared
+        values = {"mask": pinned, "gain": self._b_col, "relative_position": pinned * (lp[:2] - pos),
+                  "heading": shared[:, :2], "velocity": shared[:, 2:]}
+        parts += [values[f] for f in _LEADER_FIELDS]
+        if self._n_slots or lay.nearby:
             xd, yd, _ = kinematic_rates(cs[:, 0], cs[:, 1], vel[:, 0], vel[:, 1], self._d)  # velocity of C
-            own = np.empty((self.n, 6))
+            # the neighbour slots' relative fields, in their column order: position, velocity, offset
+            own = np.empty((n, 6))
             own[:, :2], own[:, 2], own[:, 3], own[:, 4:] = pos, xd, yd, offsets
         if self._n_slots:
-            rel = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
-            parts.append(np.concatenate([self._nbr_static, rel], axis=2).reshape(self.n, -1))
-        if self._obstacle_slots_used:
+            block = np.empty((n, self._n_slots, OBS_NEIGHBOUR))
+            block[..., _NB_MASK] = self._nbr_mask
+            block[..., _NB_WEIGHT] = self._nbr_weight
+            block[..., _NB_RELATIVE] = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
+            parts.append(block.reshape(n, -1))
+        used = self._obstacle_slots_used
+        if used:
             near = self._single_obstacle if self._obstacles.shape[0] == 1 else \
-                np.argsort(c["clearance_all"], axis=1)[:, :self._obstacle_slots_used]
-            block = np.concatenate([self._obstacle_mask, c["obstacle_delta"][self._rows, near],
-                                    self._safe[near][:, :, None]], axis=2)
-            parts.append(block.reshape(self.n, -1))
+                np.argsort(c["clearance_all"], axis=1)[:, :used]
+            values = {"mask": self._obstacle_mask, "relative_position": c["obstacle_delta"][self._rows, near],
+                      "safe_radius": self._safe[near][:, :, None]}
+            parts.append(np.concatenate([values[f] for f in _OBSTACLE_FIELDS], axis=2).reshape(n, -1))
         if self._obstacle_padding is not None:
             parts.append(self._obstacle_padding)
-        if self.layout.nearby:
+        if lay.nearby:
             parts.append(self._nearby_block(own[:, :4]))
         obs = np.concatenate(parts, axis=1, dtype=np.float32)
         return dict(zip(self.agents, obs))
@@ -634,8 +648,8 @@ class FormationEnv(ParallelEnv):
             dist, idx = cKDTree(pos).query(pos, k=k + 1)
             dist, idx = dist[:, 1:].reshape(n, k), idx[:, 1:].reshape(n, k)  # without the robot itself
         seen = dist <= self.config.sensing_radius
-        block[:, :k, 0] = seen
-        block[:, :k, 1:] = np.where(seen[:, :, None], pv[idx] - pv[:, None, :], 0.0)
+        block[:, :k, _NEAR_MASK] = seen
+        block[:, :k, _NEAR_RELATIVE] = np.where(seen[:, :, None], pv[idx] - pv[:, None, :], 0.0)
         return block.reshape(n, -1)
 
     def _infos(self, saturated: np.ndarray, out_of_range: bool = False) -> dict[str, dict]:

@@ -198,6 +198,7 @@ def test_env_module_docstring_table_is_checked_too():
      r"obstacles\) lists 3 values, the layout's width is 4"),
     ("broadcast velocity [ẋ_L, ẏ_L, θ̇_L]", "broadcast velocity [ẋ_L, ẏ_L]",
      r"lists 8 values, the layout's width is 9"),
+    ("| 2:4 |", "| 2:3 |", r"own rows are .*'2:3'.* lie at \['0:2', '2:4'"),
 ])
 def test_a_doctored_observation_table_is_rejected(old, new, message):
     text = (ROOT / "docs" / "env.md").read_text(encoding="utf-8")
