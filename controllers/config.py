@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from formation_env._deprecation import warn_renamed
+from formation_env._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
 from formation_env.numbers import check_choice, check_int, check_range, check_real
 
 __all__ = [
@@ -218,15 +218,17 @@ class TrackingWeights:
         return care_terminal_weight(a, b, np.array(self.Q_c), np.array(self.R_c))
 
 
+@renamed_keywords(backend="method")
 @dataclass(frozen=True)
 class SolverConfig:
     """Numerical back-end of every per-robot NLP.
 
     Attributes
     ----------
-    backend : ``"ipopt"`` (interior point, the faithful choice) or ``"sqp"`` (CasADi ``sqpmethod``
+    method : ``"ipopt"`` (interior point, the faithful choice) or ``"sqp"`` (CasADi ``sqpmethod``
         with the ``qrqp`` QP solver, warm-started with primal and dual values); the former name
-        ``"fast"`` is accepted for ``"sqp"``, with a ``DeprecationWarning``
+        ``"fast"`` is accepted for ``"sqp"``, and the former keyword and attribute ``backend`` for
+        ``method``, with a ``DeprecationWarning`` (``backend`` now means compiled-or-not everywhere)
     hessian : Hessian of the ``sqp`` back-end's QPs: ``"gauss-newton"`` (default; 2JᵀJ of the cost
         written as a sum of squares, constraint curvature left out: every QP is convex),
         ``"exact-regularised"`` (exact Hessian of the Lagrangian + 1e-8·I, no convexification), or
@@ -238,28 +240,30 @@ class SolverConfig:
         meant for experiments and tests (e.g. forcing failures)
     """
 
-    backend: str = "sqp"
+    method: str = "sqp"
     hessian: str = "gauss-newton"
     options: Any = None
     rescue: bool = True
 
+    backend = RenamedAttribute("method")
+
     def __post_init__(self) -> None:
-        object.__setattr__(self, "backend", resolve_solver(self.backend, stacklevel=3))
-        check_choice("SolverConfig", "backend", self.backend, SOLVERS)
+        object.__setattr__(self, "method", resolve_solver(self.method, stacklevel=4))
+        check_choice("SolverConfig", "method", self.method, SOLVERS)
         check_choice("SolverConfig", "hessian", self.hessian, HESSIANS)
         opts = dict(self.options or {})
         object.__setattr__(self, "options", tuple(sorted(opts.items())))
         if not isinstance(self.rescue, bool):
-            raise ValueError(f"rescue must be a bool, got {self.rescue!r}")
+            raise ValueError(f"SolverConfig.rescue must be a bool, got {self.rescue!r}")
 
-    def nlpsol_options(self, profile: str, backend: str | None = None) -> tuple[str, dict[str, Any]]:
+    def nlpsol_options(self, profile: str, method: str | None = None) -> tuple[str, dict[str, Any]]:
         """``(plugin, options)`` for ``casadi.nlpsol``: silent; IPOPT never raises on a failed solve,
         ``sqpmethod`` does (``error_on_fail``, caught by :mod:`controllers.solve`).
 
-        ``backend`` overrides :attr:`backend` (the rescue solver is IPOPT without the extra options).
+        ``method`` overrides :attr:`method` (the rescue solver is IPOPT without the extra options).
         """
-        rescue = backend is not None and backend != self.backend
-        if (backend or self.backend) == "ipopt":
+        rescue = method is not None and method != self.method
+        if (method or self.method) == "ipopt":
             opts: dict[str, Any] = {f"ipopt.{k}": v for k, v in SEED_IPOPT_OPTIONS.items()}
             opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
                          "error_on_fail": False, "calc_lam_p": False, "show_eval_warnings": False})
@@ -392,9 +396,9 @@ class NMPCConfig:
         for name in ("speed_box", "norm_epsilon", "seed_guess"):
             object.__setattr__(self, name, check_real("NMPCConfig", name, getattr(self, name), positive=True))
         if self.stale_speed_term is not None and not isinstance(self.stale_speed_term, bool):
-            raise ValueError(f"stale_speed_term must be None or a bool, got {self.stale_speed_term!r}")
-        if self.prediction is not None and self.prediction not in PREDICTIONS:
-            raise ValueError(f"prediction must be None or one of {PREDICTIONS}, got {self.prediction!r}")
+            raise ValueError(f"NMPCConfig.stale_speed_term must be None or a bool, got {self.stale_speed_term!r}")
+        if self.prediction is not None:
+            check_choice("NMPCConfig", "prediction", self.prediction, PREDICTIONS)
         check_choice("NMPCConfig", "weight_scaling", self.weight_scaling, WEIGHT_SCALINGS)
         for name in ("robot_margin", "passing_speed", "backup_horizon"):
             object.__setattr__(self, name, check_real("NMPCConfig", name, getattr(self, name), non_negative=True))

@@ -29,6 +29,7 @@ import casadi as ca
 import numpy as np
 
 from formation_env._deprecation import RenamedAttribute, renamed_keywords
+from formation_env.dynamics import check_backend, native_backend
 from wmr_infra.casadi_lock import serialised
 
 from .cbf import PAIR_SLOT, arc_positions, dtcbf_chain, dtcbf_path, set_nearby, slot_condition
@@ -185,8 +186,10 @@ class FormationProblem(CheckedSolves):
     dt : control step [s]
     stale_speed_term : v⁰ in every speed term (seed case-3 bug)
     name : solver name (for logs)
-    native : evaluate the ``sqp`` back-end's SQP as compiled C (:mod:`controllers.compiled`; the
-        algorithm of CasADi's ``sqpmethod`` object, which is used when no C compiler works)
+    backend : ``"native"``: evaluate the ``sqp`` method's SQP as compiled C (:mod:`controllers.compiled`;
+        the algorithm of CasADi's ``sqpmethod`` object, which is used when no C compiler works);
+        ``"casadi"``: CasADi's ``sqpmethod`` object (the former ``native`` flag still works, with a
+        ``DeprecationWarning``)
     plant : the plant controlled (``"kinematic"``: the exact arc of the step and the unicycle's bounds)
     nearby : nearby-robot slots read (``corrected``: the inter-robot barrier)
     robot_radius : the robots' radius [m]
@@ -195,14 +198,14 @@ class FormationProblem(CheckedSolves):
         attribute ``offset``, with a ``DeprecationWarning``)
     """
 
-    @renamed_keywords(offset="lookahead")
+    @renamed_keywords(offset="lookahead", native=("backend", native_backend))
     @serialised
     def __init__(self, config: NMPCConfig, obstacles: np.ndarray, dt: float, stale_speed_term: bool,
-                 name: str = "formation", native: bool = True, plant: str = "dynamic", nearby: int = 0,
+                 name: str = "formation", backend: str = "native", plant: str = "dynamic", nearby: int = 0,
                  robot_radius: float = 0.0, unicycle_bounds: tuple[float, float] | None = None,
                  lookahead: float = VIRTUAL_LOOKAHEAD) -> None:
         self.config = config
-        self.native = bool(native)
+        self.backend = check_backend(backend, stacklevel=4)
         self.dt = float(dt)
         self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
         self.stale = bool(stale_speed_term) and config.profile == "seed"
@@ -228,10 +231,10 @@ class FormationProblem(CheckedSolves):
         # the NLP is a function of these alone: robots with the same key share its functions and solvers
         key = (self.config, self.obstacles.shape[0], self.dt, self.stale, self.exact_arc, self.unicycle_bounds,
                self.lookahead, self.R, self.pair_distance)
-        built = shared(("formation", self.native, *key), lambda: self._functions(name, key))
+        built = shared(("formation", self.backend, *key), lambda: self._functions(name, key))
         (self.solver, self.rescue_solver, compiled, self._g_fun, self._norm_args, lbg, ubg, self._block,
          error_on_fail) = built
-        self.backend = self.config.solver.backend
+        self.method = self.config.solver.method
         self.compiled = compiled is not None
         self.n_g = len(lbg)
         self._lbg = np.array(lbg)
@@ -348,12 +351,12 @@ class FormationProblem(CheckedSolves):
                                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         solver = ca.nlpsol(name, plugin, nlp, opts)
         rescue = None
-        if cfg.solver.backend == "sqp" and cfg.solver.rescue:
+        if cfg.solver.method == "sqp" and cfg.solver.rescue:
             rescue_plugin, rescue_opts = cfg.solver.nlpsol_options(cfg.profile, "ipopt")
             rescue = ca.nlpsol(f"{name}_rescue", rescue_plugin, nlp, rescue_opts)
         g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
         compiled = None
-        if self.native and plugin == "sqpmethod":
+        if self.backend == "native" and plugin == "sqpmethod":
             compiled = compile_sqp(lambda: (nlp, opts), ("formation", *key))
         norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
         return solver, rescue, compiled, g_fun, norm_args, lbg, ubg, block, bool(opts.get("error_on_fail"))
@@ -412,7 +415,7 @@ class FormationProblem(CheckedSolves):
             # derivative 0/0; start those nodes from a tiny non-zero guess instead.
             args = np.asarray(self._norm_args(guess.ravel(), p)).T  # (M, 2)
             guess[np.linalg.norm(args, axis=1) < 1e-12] += self.config.seed_guess
-        if self.backend == "sqp" or not self.seed:
+        if self.method == "sqp" or not self.seed:
             att = self._solve_checked(self._in["x0"], p, self._lam_x, self._lam_g)
         else:
             att = self._solve_checked(self._in["x0"], p)

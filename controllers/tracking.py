@@ -24,13 +24,16 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
+from formation_env._deprecation import renamed_keywords
 from formation_env.dynamics import (
     body_velocity,
+    check_backend,
     continuous_dynamics,
     discrete_step,
     discrete_step_mx,
     inverse_dynamics,
     kinematic_rates,
+    native_backend,
 )
 from formation_env.params import RobotParams
 from wmr_infra.casadi_lock import serialised
@@ -208,15 +211,17 @@ class TrackingProblem(CheckedSolves):
     dt : control step [s]
     torque_bound : |τ| bound [N·m]
     name : solver name
-    native : evaluate the ``sqp`` back-end's SQP as compiled C (:mod:`controllers.compiled`) when
-        the prediction is RK4 (CVODES cannot be generated)
+    backend : ``"native"``: evaluate the ``sqp`` method's SQP as compiled C (:mod:`controllers.compiled`)
+        when the prediction is RK4 (CVODES cannot be generated); ``"casadi"``: CasADi's ``sqpmethod``
+        object (the former ``native`` flag still works, with a ``DeprecationWarning``)
     condensed : solve the condensed NLP in (ξ⁰, γ) (see above); None: for the ``sqp`` back-end only
         (IPOPT solves the NLP as published)
     """
 
+    @renamed_keywords(native=("backend", native_backend))
     @serialised
     def __init__(self, config: NMPCConfig, params: RobotParams, obstacles: np.ndarray, dt: float, torque_bound: float,
-                 name: str = "tracking", native: bool = True, condensed: bool | None = None, nearby: int = 0,
+                 name: str = "tracking", backend: str = "native", condensed: bool | None = None, nearby: int = 0,
                  robot_radius: float = 0.0) -> None:
         self.config, self.p, self.dt = config, params, float(dt)
         self.torque_bound = float(torque_bound)
@@ -233,12 +238,14 @@ class TrackingProblem(CheckedSolves):
         self._p_hb = slice(_P_OBS + 3 * m_obs, _P_OBS + 3 * m_obs + n_hb)
         self._p_near = slice(self._p_hb.stop, self._p_hb.stop + PAIR_SLOT * self.R)
         self.prediction = config.tracking_prediction
-        self.condensed = config.solver.backend == "sqp" if condensed is None else bool(condensed)
+        self.backend = check_backend(backend, stacklevel=4)
+        native = self.backend == "native"
+        self.condensed = config.solver.method == "sqp" if condensed is None else bool(condensed)
         # decision vector: [vec(Ξ), γ] (2N + 1), or [ξ⁰, γ] (3) condensed
         self.n_z = 3 if self.condensed else 2 * N + 1
         if self.condensed:
             self._reduced_hessian, self._plan_gain = _condensation(config.tracking, self.dt)
-        self.backend = config.solver.backend
+        self.method = config.solver.method
         # the NLP is a function of these alone: robots with the same key share its functions and solvers
         key = (config, params, m_obs, self.dt, self.torque_bound, self.condensed, self.R, self.pair_distance)
         self.solver, self.rescue_solver, compiled, self._g_fun, lbg, ubg, error_on_fail = shared(
@@ -284,7 +291,7 @@ class TrackingProblem(CheckedSolves):
             opts["hess_lag"] = hess
         solver = ca.nlpsol(name, plugin, nlp, opts)
         rescue = None
-        if self.backend == "sqp" and config.solver.rescue:
+        if self.method == "sqp" and config.solver.rescue:
             rp, ro = config.solver.nlpsol_options(config.profile, "ipopt")
             rescue = ca.nlpsol(f"{name}_rescue", rp, nlp, ro)
         compiled = None
@@ -388,7 +395,7 @@ class TrackingProblem(CheckedSolves):
             self._hb[:] = self._hb_out
         if self.R:
             set_nearby(self._near, nearby)
-        if self.backend == "sqp" or not self.seed:
+        if self.method == "sqp" or not self.seed:
             att = self._solve_checked(self._guess, par, self._lam_x, self._lam_g)
         else:
             att = self._solve_checked(self._guess, par)

@@ -17,6 +17,7 @@ import numpy as np
 
 from formation_env._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
 from formation_env.dynamics import BatchIntegrator, check_backend, kinematic_rates, native_backend
+from formation_env.numbers import check_real
 from formation_env.params import RobotParams
 
 __all__ = ["VIRTUAL_LOOKAHEAD", "VirtualUnicycle"]
@@ -48,10 +49,8 @@ class VirtualUnicycle:
 
     @renamed_keywords(offset="lookahead", native=("backend", native_backend))
     def __init__(self, dt: float, lookahead: float = VIRTUAL_LOOKAHEAD, backend: str = "native") -> None:
-        if not lookahead > 0:
-            raise ValueError(f"the virtual unicycle's lookahead must be positive, got {lookahead!r}")
-        self.dt = float(dt)
-        self.lookahead = float(lookahead)
+        self.dt = check_real("VirtualUnicycle", "dt", dt, positive=True)
+        self.lookahead = check_real("VirtualUnicycle", "lookahead", lookahead, positive=True)
         self._integrator = BatchIntegrator("kinematic", RobotParams(), self.dt, lookahead=self.lookahead,
                                            backend=check_backend(backend, stacklevel=3), threads=1)
         self._x = np.zeros((1, 3))  # the state, stepped in place

@@ -17,7 +17,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order
 from scipy.sparse.csgraph import laplacian as _csgraph_laplacian
 
-from .numbers import REAL_KINDS, real_array
+from .numbers import REAL_KINDS, check_int, real_array
 
 __all__ = [
     "as_csr",
@@ -130,7 +130,7 @@ def neighbour_table(adjacency: Any, max_neighbours: int | None = None) -> tuple[
     n = a.shape[0]
     deg = np.diff(a.indptr)
     kmax = int(deg.max(initial=0))
-    k = kmax if max_neighbours is None else int(max_neighbours)
+    k = kmax if max_neighbours is None else check_int(None, "max_neighbours", max_neighbours, 0)
     if kmax > k:
         worst = int(np.argmax(deg))
         raise ValueError(f"max_neighbours={k} is smaller than the in-degree {deg[worst]} of robot_{worst}")

@@ -29,13 +29,46 @@ def _here(record) -> None:
 
 
 # ------------------------------------------------------------------------------ solver "fast" → "sqp"
+def test_solver_backend_is_method():
+    """``SolverConfig.backend`` (the NLP method) is now ``method``: ``backend`` means compiled-or-not."""
+    from controllers import SolverConfig
+
+    with _former(r"SolverConfig\(backend=...\) is deprecated; use method=...") as rec:
+        old = SolverConfig(backend="ipopt")
+    _here(rec)
+    assert old == SolverConfig(method="ipopt")
+    with _former(r"SolverConfig\.backend is deprecated; use SolverConfig\.method"):
+        assert old.backend == "ipopt"
+    with pytest.raises(TypeError, match="both backend="):
+        SolverConfig(backend="ipopt", method="sqp")
+
+
+def test_problem_native_flag_is_backend():
+    """The per-robot problems take ``backend="native" | "casadi"`` like the env; ``native=`` warns."""
+    from controllers import NMPCConfig
+    from controllers.formation import FormationProblem
+    from controllers.tracking import TrackingProblem
+    from formation_env.params import RobotParams
+
+    cfg = NMPCConfig.build("dynamic", profile="corrected")
+    with _former(r"FormationProblem\(native=...\) is deprecated; use backend=...") as rec:
+        old = FormationProblem(cfg, np.zeros((0, 3)), 0.1, False, native=False)
+    _here(rec)
+    assert old.backend == "casadi" and not old.compiled and old.method == "sqp"
+    with _former(r"TrackingProblem\(native=...\)"):
+        old = TrackingProblem(cfg, RobotParams(), np.zeros((0, 3)), 0.1, 1.0, native=False)
+    assert old.backend == "casadi" and not old.compiled
+    with pytest.raises(ValueError, match="backend must be one of"):
+        FormationProblem(cfg, np.zeros((0, 3)), 0.1, False, backend="fortran")
+
+
 def test_solver_fast_is_sqp_in_the_config():
     from controllers import NMPCConfig, SolverConfig
 
     with _former(r"solver 'fast' is deprecated; use solver 'sqp'") as rec:
         old = SolverConfig("fast")
     _here(rec)
-    assert old == SolverConfig("sqp") and old.backend == "sqp"
+    assert old == SolverConfig("sqp") and old.method == "sqp"
     with _former("solver 'fast'") as rec:
         built = NMPCConfig.build("kinematic", solver="fast")
     _here(rec)

@@ -48,7 +48,7 @@ def test_compiled_sqp_gives_the_iterates_of_sqpmethod(scenario, max_cycles, opti
     seen, used = _closed_loop_data(scenario, 0, max_cycles, **options)
     assert used.compiled
     obstacles = used.obstacles
-    pair = [FormationProblem(used.config, obstacles, used.dt, used.stale, native=native) for native in (True, False)]
+    pair = [FormationProblem(used.config, obstacles, used.dt, used.stale, backend=b) for b in ("native", "casadi")]
     assert [p.compiled for p in pair] == [True, False]
     assert len(seen) >= 40
     rescued_apart = 0
@@ -79,8 +79,8 @@ def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod(record_tracking_in
     case 1.2, it gives the object's torques and outcomes."""
     sc, used, seen = record_tracking_inputs("case1.2", 150)
     assert used.compiled
-    pair = [TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, native=native)
-            for native in (True, False)]
+    pair = [TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, backend=b)
+            for b in ("native", "casadi")]
     assert [p.compiled for p in pair] == [True, False]
     stalled = 0
     for args in seen:

@@ -36,7 +36,7 @@ def test_config_validation():
         ConsensusNMPC("case3", nonsense=True)
     with pytest.raises(ValueError, match=r"NMPCConfig\.profile must be one of .*, got 'faithful'"):
         NMPCConfig(profile="faithful")
-    with pytest.raises(ValueError, match=r"SolverConfig\.backend must be one of .*, got 'osqp'"):
+    with pytest.raises(ValueError, match=r"SolverConfig\.method must be one of .*, got 'osqp'"):
         SolverConfig("osqp")
     with pytest.raises(ValueError, match="k = 0 only"):
         NMPCConfig(profile="seed", cbf="horizon")
