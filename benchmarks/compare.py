@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from formation_env import Scenario, parallel_env, resolve_scenario
+from formation_env.numbers import check_int, check_real
 from formation_env.plots import plot_comparison, plot_error_comparison, plot_errors, plot_trajectories, write_animation
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode, table_errors
 from wmr_infra.files import atomic_write_text
@@ -120,6 +121,10 @@ def closed_loop(name: str, scenario: Scenario, plant: str, seed: int | None, *, 
     non-finite action raises :class:`NonFiniteAction`. The metrics are taken on ``scenario``'s graph,
     also when the env runs another one (``nmpc-noconsensus``).
     """
+    if seed is not None:
+        check_int("closed_loop", "seed", seed, 0)
+    if time_limit is not None:
+        time_limit = check_real("closed_loop", "time_limit", time_limit, positive=True)
     deadline = None if time_limit is None else time.perf_counter() + time_limit
     env = parallel_env(scenario=env_scenario(name, scenario), plant=plant, max_cycles=max_cycles,
                        render_mode="rgb_array" if gif else None, **dict(env_options or {}))

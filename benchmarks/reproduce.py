@@ -17,6 +17,7 @@ from typing import Any
 
 from controllers.config import SOLVER_ALIASES, resolve_solver
 from formation_env import make_scenario, parallel_env
+from formation_env.numbers import check_choice
 from formation_env.plots import plot_errors, plot_trajectories
 from formation_env.rollout import episode_metrics, run_episode, table_errors
 
@@ -70,18 +71,18 @@ class ReproduceConfig:
     prediction_resolved: str = field(init=False)
 
     def __post_init__(self) -> None:
-        if self.profile not in ("seed", "corrected"):
-            raise ValueError(f"profile must be 'seed' or 'corrected', got {self.profile!r}")
+        owner = "ReproduceConfig"
+        check_choice(owner, "profile", self.profile, ("seed", "corrected"))
         object.__setattr__(self, "solver", resolve_solver(self.solver, stacklevel=3))
-        if self.solver not in (None, "ipopt", "sqp"):
-            raise ValueError(f"solver must be 'ipopt' or 'sqp', got {self.solver!r}")
+        if self.solver is not None:
+            check_choice(owner, "solver", self.solver, ("ipopt", "sqp"))
         unknown = [c for c in self.cases if c not in CASES]
         if unknown or not self.cases:
             raise ValueError(f"unknown case(s) {unknown or list(self.cases)}; choose from {', '.join(CASES)}")
         default = "ipopt" if self.profile == "seed" else "sqp"
         object.__setattr__(self, "solver_resolved", self.solver or default)
-        if self.prediction not in (None, "rk4", "cvodes"):
-            raise ValueError(f"prediction must be 'rk4' or 'cvodes', got {self.prediction!r}")
+        if self.prediction is not None:
+            check_choice(owner, "prediction", self.prediction, ("rk4", "cvodes"))
         object.__setattr__(self, "prediction_resolved",
                            self.prediction or ("cvodes" if self.profile == "seed" else "rk4"))
 

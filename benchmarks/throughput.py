@@ -8,9 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from formation_env.dynamics import PARALLEL_MIN_BATCH
+from formation_env.dynamics import PARALLEL_MIN_BATCH, PLANTS
 from formation_env.env import FormationEnv
 from formation_env.generator import generate_scenario
+from formation_env.numbers import check_choice, check_int, check_real
 from wmr_infra.native import resolve_threads
 
 from .contention import SETTINGS, busy_core
@@ -43,6 +44,22 @@ class ThroughputConfig:
     seed: int = 0
     threads: int | None = None
     contention: bool = False
+
+    def __post_init__(self) -> None:
+        owner = "ThroughputConfig"
+        try:
+            robots = tuple(self.robots)
+        except TypeError:
+            robots = ()
+        if not robots:
+            raise ValueError(f"{owner}.robots must be a non-empty sequence of team sizes, got {self.robots!r}")
+        object.__setattr__(self, "robots", tuple(check_int(owner, f"robots[{i}]", n, 1) for i, n in enumerate(robots)))
+        check_choice(owner, "plant", self.plant, PLANTS)
+        object.__setattr__(self, "min_seconds", check_real(owner, "min_seconds", self.min_seconds, positive=True))
+        object.__setattr__(self, "min_steps", check_int(owner, "min_steps", self.min_steps, 1))
+        object.__setattr__(self, "seed", check_int(owner, "seed", self.seed, 0))
+        if self.threads is not None:
+            object.__setattr__(self, "threads", check_int(owner, "threads", self.threads, 1))
 
 
 def _one_size(n: int, cfg: ThroughputConfig, threads: int | None = None) -> dict:

@@ -1,30 +1,53 @@
 """Former names that still work: one warning format, a keyword-renaming decorator, a CLI value converter.
 
-Every former name warns with :class:`DeprecationWarning` (``"OLD is deprecated; use NEW"``), pointed at
-the code that used it.
+Every former name warns with :class:`RenamedWarning`, a :class:`DeprecationWarning` (``"OLD is
+deprecated; use NEW"``), pointed at the code that used it. Python shows a ``DeprecationWarning`` only
+when it is pointed at ``__main__``; the command-line tools call :func:`show_renamed_warnings` so that
+their users see these ones.
 """
 
 from __future__ import annotations
 
 import functools
 import logging
+import sys
 import warnings
 from collections.abc import Callable, Mapping
 from types import MappingProxyType
 from typing import Any, TypeVar
 
-__all__ = ["warn_renamed", "renamed_keywords", "renamed_choice", "RenamedAttribute"]
+__all__ = ["RenamedWarning", "warn_renamed", "show_renamed_warnings", "renamed_keywords", "renamed_choice",
+           "RenamedAttribute"]
 
 _T = TypeVar("_T")
 
+RENAMED_MESSAGE = r".+ is deprecated; use .+"
+"""Regular expression of the message of every :func:`warn_renamed` warning."""
+
+
+class RenamedWarning(DeprecationWarning):
+    """A former name of the project was used (``"OLD is deprecated; use NEW"``); only
+    :func:`warn_renamed` issues it, so a filter on it leaves other libraries' warnings alone."""
+
 
 def warn_renamed(old: str, new: str, *, stacklevel: int = 2) -> None:
-    """Warn (``DeprecationWarning``) that ``old`` is now called ``new``.
+    """Warn (:class:`RenamedWarning`, a ``DeprecationWarning``) that ``old`` is now called ``new``.
 
     ``stacklevel`` counts from the caller of this function, as :func:`warnings.warn` counts from its
     own caller: 1 names the caller, 2 (default) the caller's caller.
     """
-    warnings.warn(f"{old} is deprecated; use {new}", DeprecationWarning, stacklevel=stacklevel + 1)
+    warnings.warn(f"{old} is deprecated; use {new}", RenamedWarning, stacklevel=stacklevel + 1)
+
+
+def show_renamed_warnings() -> None:
+    """Show the project's former-name warnings (once per place of use, on stderr) whatever module they
+    are pointed at; other ``DeprecationWarning`` s keep Python's default (hidden outside ``__main__``).
+
+    For a program's entry point. Does nothing when the interpreter was given warning options
+    (``-W`` or ``PYTHONWARNINGS``): those decide. Calling it again adds no second filter.
+    """
+    if not sys.warnoptions:
+        warnings.filterwarnings("default", message=RENAMED_MESSAGE, category=RenamedWarning)
 
 
 class RenamedAttribute:

@@ -19,7 +19,7 @@ import scipy.sparse as sp
 
 from .dynamics import PLANTS
 from .leader import LeaderProfile, leader_trajectory
-from .numbers import check_choice, check_int, check_real
+from .numbers import check_choice, check_int, check_range, check_real
 from .scenario import Obstacle, Scenario
 
 __all__ = ["SHAPES", "GRAPHS", "LEADERS", "check_generator_args", "generate_scenario", "formation_offsets",
@@ -92,8 +92,8 @@ def communication_graph(n: int, graph: str = "ring",
     elif graph == "complete":
         rows, cols = np.nonzero(~np.eye(n, dtype=bool))
     else:
-        if rng is None:
-            raise ValueError("graph='random' needs a numpy Generator rng")
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"communication_graph.rng must be a numpy Generator for graph='random', got {rng!r}")
         order = rng.permutation(n)
         # Attach the k-th node of a random order to a uniformly chosen earlier one: a random tree.
         parent = order[(rng.random(n - 1) * np.arange(1, n)).astype(np.intp)]
@@ -168,22 +168,20 @@ def check_generator_args(**kwargs: Any) -> dict[str, Any]:
     check_choice(owner, "graph", a["graph"], GRAPHS)
     check_choice(owner, "leader", a["leader"], LEADERS)
     check_choice(owner, "plant", a["plant"], PLANTS)
-    check_int(owner, "seed", a["seed"], 0)
+    out["seed"] = check_int(owner, "seed", a["seed"], 0)
     for key in ("dt", "duration", "spacing", "obstacle_radius"):
         out[key] = check_real(owner, key, a[key], positive=True)
     for key in ("speed", "robot_radius", "start_noise"):
         out[key] = check_real(owner, key, a[key], non_negative=True)
-    if a["clear_by"] is not None:
-        out["clear_by"] = check_real(owner, "clear_by", a["clear_by"], positive=True)
-        if out["clear_by"] > 1.0:
-            raise ValueError(f"clear_by must be None or a fraction in (0, 1] of the episode, got {a['clear_by']!r}")
+    if a["clear_by"] is not None:  # a fraction of the episode
+        out["clear_by"] = check_range(owner, "clear_by", a["clear_by"], 0.0, 1.0, low_open=True)
     if out["duration"] < out["dt"]:
-        raise ValueError(f"duration ({out['duration']}) must be at least one step dt ({out['dt']})")
+        raise ValueError(f"{owner}.duration must be at least one step dt = {out['dt']}, got {a['duration']!r}")
     # Two starts move by at most 2·√2·start_noise towards each other; keep their discs apart.
     limit = (out["spacing"] - 2.0 * out["robot_radius"]) / (2.0 * math.sqrt(2.0))
     if out["n"] > 1 and out["start_noise"] >= limit:
-        raise ValueError(f"start_noise must be below (spacing - 2*robot_radius) / (2*sqrt(2)) = {limit:.4g} m "
-                         f"so that robots cannot start overlapping, got {out['start_noise']}")
+        raise ValueError(f"{owner}.start_noise must be below (spacing - 2*robot_radius) / (2*sqrt(2)) = {limit:.4g} m "
+                         f"so that robots cannot start overlapping, got {a['start_noise']!r}")
     return out
 
 

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ._deprecation import RenamedAttribute, renamed_keywords
 from .dynamics import BatchIntegrator, check_backend, kinematic_rates, native_backend
-from .numbers import check_real, real_array
+from .numbers import check_array, check_int, check_real
 from .params import RobotParams
 
 __all__ = ["LeaderProfile", "leader_trajectory", "broadcast_velocity"]
@@ -42,15 +41,11 @@ class LeaderProfile:
     lookahead: float = 0.11
 
     def __post_init__(self) -> None:
-        start = tuple(real_array(self.start, "leader.start").ravel().tolist())
-        if len(start) != 3:
-            raise ValueError(f"leader.start must be (x, y, theta), got {self.start!r}")
-        object.__setattr__(self, "start", start)
+        start = check_array("leader", "start", self.start, (3,), hint=" (x, y, theta)")
+        object.__setattr__(self, "start", tuple(start.tolist()))
         for name in ("speed", "omega", "amplitude", "frequency", "lookahead"):
             object.__setattr__(self, name, check_real("leader", name, getattr(self, name),
                                                       non_negative=name == "lookahead"))
-        if not all(math.isfinite(v) for v in start):
-            raise ValueError(f"leader.start contains NaN or inf: {start}")
 
     offset = RenamedAttribute("lookahead")
 
@@ -77,11 +72,18 @@ def leader_trajectory(profile: LeaderProfile, dt: float, steps: int, backend: st
     works, with a ``DeprecationWarning``). To continue a trajectory, pass the step index
     ``first_step`` and the pose ``start`` reached there.
     """
+    owner = "leader_trajectory"
+    if not isinstance(profile, LeaderProfile):
+        raise ValueError(f"{owner}.profile must be a LeaderProfile, got {type(profile).__name__}")
+    dt = check_real(owner, "dt", dt, positive=True)
+    steps = check_int(owner, "steps", steps, 0)
+    first_step = check_int(owner, "first_step", first_step, 0)
+    first = profile.start if start is None else check_array(owner, "start", start, (3,), hint=" (x, y, theta)")
     integ = BatchIntegrator("kinematic", RobotParams(), dt, lookahead=profile.lookahead,
                             backend=check_backend(backend, stacklevel=3))
     commands = profile.command((first_step + np.arange(steps)) * dt)
     poses = np.empty((steps + 1, 3))
-    poses[0] = profile.start if start is None else start
+    poses[0] = first
     for k in range(steps):
         poses[k + 1] = integ.step(poses[k : k + 1], commands[k : k + 1])[0]
     return poses, commands

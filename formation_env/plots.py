@@ -20,6 +20,7 @@ from matplotlib.patches import Circle
 
 from wmr_infra.files import atomic_path
 
+from .numbers import check_int, check_real, real_array
 from .render import Renderer, RenderFrame, robot_colors
 from .scenario import Scenario
 
@@ -38,8 +39,11 @@ _MAX_LEGEND_ROBOTS = 10
 
 
 def new_figure(width: float, height: float, dpi: int = 120) -> Figure:
-    """A figure of ``width`` × ``height`` inches on its own Agg canvas (no pyplot state)."""
-    fig = Figure(figsize=(width, height), dpi=dpi)
+    """A figure of ``width`` × ``height`` inches (positive) at ``dpi`` (an integer >= 1) on its own Agg
+    canvas (no pyplot state)."""
+    owner = "new_figure"
+    fig = Figure(figsize=(check_real(owner, "width", width, positive=True),
+                          check_real(owner, "height", height, positive=True)), dpi=check_int(owner, "dpi", dpi, 1))
     FigureCanvasAgg(fig)
     return fig
 
@@ -53,20 +57,26 @@ def save_figure(fig: Figure, path: PathLike | None) -> None:
     logger.debug("wrote %s", path)
 
 
-def _positions(name: str, value: np.ndarray, n: int | None = None) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim != 3 or arr.shape[2] != 2 or (n is not None and arr.shape[1] != n):
-        want = "(T, n, 2)" if n is None else f"(T, {n}, 2)"
-        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise ValueError(f"{name} is empty")
+def _positions(owner: str, name: str, value: np.ndarray) -> np.ndarray:
+    """(T, n, 2) real values, T >= 1 (NaN and inf are left out of the drawing)."""
+    arr = real_array(value, f"{owner}.{name}")
+    if arr.ndim != 3 or arr.shape[2] != 2 or arr.shape[0] == 0:
+        raise ValueError(f"{owner}.{name} must be a real array of shape T×n×2 (T >= 1 samples, n robots), "
+                         f"got shape {arr.shape}")
     return arr
 
 
-def _leader(value: np.ndarray) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+def _times(owner: str, name: str, value: np.ndarray) -> np.ndarray:
+    """(T,) real times."""
+    return real_array(value, f"{owner}.{name}").reshape(-1)
+
+
+def _leader(owner: str, value: np.ndarray) -> np.ndarray:
+    """(T, 2) leader positions of (T, 2) positions or (T, 3) poses."""
+    arr = real_array(value, f"{owner}.leader_positions")
     if arr.ndim != 2 or arr.shape[1] not in (2, 3):
-        raise ValueError(f"leader_positions must have shape (T, 2), got {arr.shape}")
+        raise ValueError(f"{owner}.leader_positions must be a real array of shape T×2 (or T×3 poses), "
+                         f"got shape {arr.shape}")
     return arr[:, :2]
 
 
@@ -144,8 +154,8 @@ def plot_trajectories(positions: np.ndarray, leader_positions: np.ndarray, scena
     The figure: paths (solid, one colour per robot), starts (○), ends (■), leader (dashed black,
     start ●, end ★), obstacles with dashed safe circles, the formation at the last time (thin polygon).
     """
-    pos = _positions("positions", positions)
-    leader = _leader(leader_positions)
+    pos = _positions("plot_trajectories", "positions", positions)
+    leader = _leader("plot_trajectories", leader_positions)
     n = pos.shape[1]
     names = _robot_labels(labels, n)
     colors = robot_colors(n)
@@ -193,10 +203,10 @@ def plot_errors(times: np.ndarray, errors: np.ndarray, *, labels: Sequence[str] 
     -------
     The figure: two stacked axes, ``|e_x|`` above ``|e_y|``, one line per robot.
     """
-    t = np.asarray(times, dtype=float).reshape(-1)
-    err = _positions("errors", errors)
+    t = _times("plot_errors", "times", times)
+    err = _positions("plot_errors", "errors", errors)
     if err.shape[0] != t.shape[0]:
-        raise ValueError(f"times has {t.shape[0]} samples, errors has {err.shape[0]}")
+        raise ValueError(f"plot_errors: times has {t.shape[0]} samples, errors has {err.shape[0]}")
     n = err.shape[1]
     names = _robot_labels(labels, n)
     colors = robot_colors(n)
@@ -238,12 +248,12 @@ def plot_comparison(runs: Mapping[str, np.ndarray], leader_positions: np.ndarray
     """
     if not runs:
         raise ValueError("runs is empty")
-    arrays = {name: _positions(f"runs[{name!r}]", p) for name, p in runs.items()}
+    arrays = {name: _positions("plot_comparison", f"runs[{name!r}]", p) for name, p in runs.items()}
     n = next(iter(arrays.values())).shape[1]
     for name, p in arrays.items():
         if p.shape[1] != n:
             raise ValueError(f"runs[{name!r}] has {p.shape[1]} robots, expected {n}")
-    leader = _leader(leader_positions)
+    leader = _leader("plot_comparison", leader_positions)
 
     fig = _xy_figure([*arrays.values(), leader], scenario)
     ax = fig.add_subplot()
@@ -296,8 +306,9 @@ def plot_error_comparison(times: np.ndarray | Mapping[str, np.ndarray], runs: Ma
     fig = new_figure(max(4.0, 3.2 * k), 5.0)
     axes = np.asarray(fig.subplots(2, k, sharex="col", sharey="row", squeeze=False))
     for c, (name, e) in enumerate(runs.items()):
-        err = _positions(f"runs[{name!r}]", e)
-        t = np.asarray(times[name] if isinstance(times, Mapping) else times, dtype=float).reshape(-1)
+        err = _positions("plot_error_comparison", f"runs[{name!r}]", e)
+        t = _times("plot_error_comparison", f"times[{name!r}]" if isinstance(times, Mapping) else "times",
+                   times[name] if isinstance(times, Mapping) else times)
         if t.shape[0] != err.shape[0]:
             raise ValueError(f"runs[{name!r}] has {err.shape[0]} samples, times has {t.shape[0]}")
         n = err.shape[1]
@@ -329,8 +340,8 @@ def write_animation(frames: Sequence[RenderFrame], scenario: Scenario, path: Pat
     frames : the frames, in order (at least one)
     scenario : the scenario the frames belong to
     path : output file (GIF whatever its suffix)
-    fps : frames per second (GIF delays are whole milliseconds)
-    width, height : frame size [px]
+    fps : frames per second, a positive number (GIF delays are whole milliseconds)
+    width, height : frame size [px], integers >= 16
 
     Returns
     -------
@@ -338,11 +349,15 @@ def write_animation(frames: Sequence[RenderFrame], scenario: Scenario, path: Pat
     """
     from matplotlib.animation import PillowWriter
 
+    owner = "write_animation"
     frames = list(frames)
     if not frames:
-        raise ValueError("write_animation needs at least one frame")
-    if fps <= 0:
-        raise ValueError(f"fps must be positive, got {fps}")
+        raise ValueError(f"{owner}.frames must hold at least one frame, got none")
+    bad = next((k for k, f in enumerate(frames) if not isinstance(f, RenderFrame)), None)
+    if bad is not None:
+        raise ValueError(f"{owner}.frames[{bad}] must be a RenderFrame, got {type(frames[bad]).__name__}")
+    fps = check_real(owner, "fps", fps, positive=True)
+    width, height = check_int(owner, "width", width, 16), check_int(owner, "height", height, 16)
     renderer = Renderer(scenario, width=width, height=height)
     dpi = 100
     fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)

@@ -22,6 +22,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 from matplotlib.ticker import MaxNLocator
 
+from .numbers import check_array, check_int, check_real, real_array
 from .scenario import Scenario
 
 __all__ = ["RenderFrame", "Renderer", "formation_slots", "robot_colors"]
@@ -63,11 +64,9 @@ def formation_slots(scenario: Scenario, leader_pose: np.ndarray) -> np.ndarray:
     return pose[:2] + scenario.offsets_at(float(pose[2]))
 
 
-def _as_array(name: str, value: Any, shape: tuple[int | None, ...], dtype: type = float) -> np.ndarray:
-    arr = np.asarray(value, dtype=dtype)
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
-        raise ValueError(f"RenderFrame.{name} must have shape {shape}, got {arr.shape}")
-    return arr
+def _as_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
+    """A real array of ``shape`` (None: any length); NaN and inf are drawn as missing points."""
+    return check_array("RenderFrame", name, value, shape, finite=False)
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,7 +96,7 @@ class RenderFrame:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "time", float(self.time))
+        set_(self, "time", check_real("RenderFrame", "time", self.time))
         pos = _as_array("positions", self.positions, (None, 2))
         n = pos.shape[0]
         set_(self, "positions", pos)
@@ -107,12 +106,15 @@ class RenderFrame:
         if self.trails is not None:
             set_(self, "trails", _as_array("trails", self.trails, (None, n, 2)))
         if self.leader_trail is not None:
-            trail = np.asarray(self.leader_trail, dtype=float)
+            trail = real_array(self.leader_trail, "RenderFrame.leader_trail")
             if trail.ndim == 2 and trail.shape[1] == 3:  # leader poses: keep x, y
                 trail = trail[:, :2]
             set_(self, "leader_trail", _as_array("leader_trail", trail, (None, 2)))
-        collided = np.zeros(n, dtype=bool) if self.collided is None else self.collided
-        set_(self, "collided", _as_array("collided", collided, (n,), dtype=bool))
+        collided = np.zeros(n, dtype=bool) if self.collided is None else np.asarray(self.collided)
+        if collided.shape != (n,) or collided.dtype.kind not in "biu":
+            raise ValueError(f"RenderFrame.collided must be {n} bools (one per robot), got {collided.dtype} "
+                             f"of shape {collided.shape}")
+        set_(self, "collided", collided.astype(bool))
 
     @property
     def n(self) -> int:
@@ -154,8 +156,8 @@ class Renderer:
     Parameters
     ----------
     scenario : the scenario (obstacles, graph, robot radius, name)
-    width, height : image size [px]
-    dpi : resolution of the figure (font sizes scale with it)
+    width, height : image size [px], integers >= 16
+    dpi : resolution of the figure (font sizes scale with it), an integer >= 1
 
     Notes
     -----
@@ -164,14 +166,12 @@ class Renderer:
     """
 
     def __init__(self, scenario: Scenario, *, width: int = 640, height: int = 640, dpi: int = 100) -> None:
-        if int(width) < 16 or int(height) < 16:
-            raise ValueError(f"Renderer size must be at least 16×16 px, got {width}×{height}")
-        if dpi <= 0:
-            raise ValueError(f"Renderer dpi must be positive, got {dpi}")
+        if not isinstance(scenario, Scenario):
+            raise ValueError(f"Renderer.scenario must be a Scenario, got {type(scenario).__name__}")
         self.scenario = scenario
-        self.width = int(width)
-        self.height = int(height)
-        self.dpi = int(dpi)
+        self.width = check_int("Renderer", "width", width, 16)
+        self.height = check_int("Renderer", "height", height, 16)
+        self.dpi = check_int("Renderer", "dpi", dpi, 1)
         self._n = scenario.n
         self._colors = robot_colors(self._n)
         self._obstacles = scenario.obstacle_array

@@ -252,9 +252,9 @@ def test_generated_scenarios_round_trip_through_toml() -> None:
         (dict(n=3, obstacle_radius=0.0), r"obstacle_radius must be a positive finite number, got 0\.0"),
         (dict(n=3, start_noise=-0.1), r"start_noise must be a non-negative finite number, got -0\.1"),
         (dict(n=3, start_noise=0.4), r"start_noise must be below"),
-        (dict(n=3, clear_by=0.0), r"clear_by must be a positive finite number, got 0\.0"),
-        (dict(n=3, clear_by=1.5), r"clear_by must be None or a fraction in \(0, 1\]"),
-        (dict(n=3, clear_by="late"), r"clear_by must be a positive finite number, got 'late'"),
+        (dict(n=3, clear_by=0.0), r"generate_scenario\.clear_by must be a finite number in \(0, 1\], got 0\.0"),
+        (dict(n=3, clear_by=1.5), r"clear_by must be a finite number in \(0, 1\], got 1\.5"),
+        (dict(n=3, clear_by="late"), r"clear_by must be a finite number in \(0, 1\], got 'late'"),
     ],
 )
 def test_bad_arguments(kwargs: dict, pattern: str) -> None:

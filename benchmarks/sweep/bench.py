@@ -19,6 +19,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from formation_env.numbers import check_int
+
 from ..compare import closed_loop
 from .engine import _cores, ray_session, run_tasks
 from .runner import THREAD_ENV, code_version, single_threaded
@@ -68,14 +70,13 @@ def measure_engine(spec: SweepSpec, workers: Sequence[int] = (1, 2), repeats: in
     ``repeats`` rounds, so that a drift of the machine's speed touches them alike; each figure is the
     median of its passes. The engine runs on one local Ray instance with ``max(workers)`` CPUs.
     """
+    repeats = check_int("measure_engine", "repeats", repeats, 1)
+    if isinstance(workers, (str, bytes)) or not isinstance(workers, Sequence) or not workers:
+        raise ValueError(f"measure_engine.workers must be a non-empty sequence of worker counts, got {workers!r}")
+    counts = sorted({check_int("measure_engine", f"workers[{i}]", k, 1) for i, k in enumerate(workers)})
     tasks = [t for t in spec.runs(code_version()) if t.scenario.scenario is not None]
     if not tasks:
         raise ValueError(f"{spec.source}: the spec has no runnable run")
-    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
-        raise ValueError(f"repeats must be a positive integer, got {repeats!r}")
-    counts = sorted(set(workers))
-    if not counts or counts[0] < 1:
-        raise ValueError(f"workers must be positive integers, got {list(workers)}")
     passes: dict[str, list[float]] = {"bare": [], **{str(k): [] for k in counts}}
     with _bare_process() as bare, ray_session(counts[-1]) as session, tempfile.TemporaryDirectory() as tmp:
         if session.workers < counts[-1]:

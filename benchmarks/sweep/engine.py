@@ -29,6 +29,7 @@ from typing import Any
 
 import pyarrow as pa
 
+from formation_env.numbers import check_int, check_real
 from wmr_infra.files import atomic_write_json, atomic_write_text
 
 from .report import build_report
@@ -94,8 +95,8 @@ def ray_session(workers: int | None = None, address: str | None = None) -> Itera
     """
     import ray
 
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if workers is not None:
+        workers = check_int("ray_session", "workers", workers, 1)
     started = False
     if not ray.is_initialized():
         opts: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
@@ -270,8 +271,9 @@ def run_sweep(spec: SweepSpec, folder: str | Path | None = None, *, workers: int
     report : build ``report.md`` and the figures at the end
     flush_rows : rows per Parquet chunk (a chunk is also written every 15 s)
     """
-    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+    retries = check_int("run_sweep", "retries", retries, 0)
+    kill_grace = check_real("run_sweep", "kill_grace", kill_grace, non_negative=True)
+    flush_rows = check_int("run_sweep", "flush_rows", flush_rows, 1)
     t0 = time.perf_counter()
     folder = Path(folder) if folder is not None else default_folder(spec)
     tasks = spec.runs(code_version())

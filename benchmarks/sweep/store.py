@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from formation_env.generator import check_generator_args
+from formation_env.numbers import check_int, check_real
 from formation_env.scenario_io import scenario_to_toml
 from wmr_infra.files import atomic_path
 
@@ -128,8 +129,8 @@ class ResultWriter:
 
     def __init__(self, folder: Path, flush_rows: int = 16, flush_seconds: float = 15.0) -> None:
         self.folder = Path(folder) / "results"
-        self.flush_rows = flush_rows
-        self.flush_seconds = flush_seconds
+        self.flush_rows = check_int("ResultWriter", "flush_rows", flush_rows, 1)
+        self.flush_seconds = check_real("ResultWriter", "flush_seconds", flush_seconds, non_negative=True)
         self.rows: list[dict[str, Any]] = []
         self.chunks: list[Path] = []
         self._last = time.monotonic()
