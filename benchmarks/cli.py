@@ -3,7 +3,8 @@
 Sub-commands: ``compare`` (controllers side by side on one scenario), ``run`` (one closed-loop run),
 ``reproduce`` (the dissertation's tables with the consensus NMPC), ``scale`` (a controller's time per
 robot and memory at growing team sizes), ``throughput`` (environment speed) and ``sweep`` (scenario
-families on Ray: ``sweep --spec FILE``, ``sweep report DIR``, ``sweep bench``) and ``docs`` (the measured
+families on Ray: ``sweep --spec FILE``, ``sweep report DIR``, ``sweep bench``), ``family-throughput``
+(DLPC family training with 1 and 2 workers) and ``docs`` (the measured
 figures of README.md and docs/*.md, regenerated from the benchmarks' JSON). With no sub-command
 (options alone included) it runs ``compare``, by default on case3 (NMPC against DLPC, Table 8 beside ours).
 """
@@ -12,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,25 +23,17 @@ from wmr_infra.native import passive_openmp_waits
 __all__ = ["main"]
 
 
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list of integers, got {text!r}") from None
-    if not values or any(v < 1 for v in values):
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
-    return values
-
-
 def _parser() -> argparse.ArgumentParser:
+    from formation_env.cli_args import int_arg, int_list_arg, real_arg
+
     parser = argparse.ArgumentParser(prog="formation-bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command")
     tp = sub.add_parser("throughput", help="env steps/s with random actions at several team sizes")
-    tp.add_argument("--robots", type=_int_list, default=(3, 100, 1000), help="team sizes (default 3,100,1000)")
+    tp.add_argument("--robots", type=int_list_arg(1), default=(3, 100, 1000), help="team sizes (default 3,100,1000)")
     tp.add_argument("--plant", choices=("dynamic", "kinematic"), default="dynamic")
-    tp.add_argument("--seconds", type=_positive_float, default=2.0, help="timed seconds per size (default 2)")
-    tp.add_argument("--seed", type=_int_at_least(0), default=0)
-    tp.add_argument("--threads", type=_int_at_least(1), default=None,
+    tp.add_argument("--seconds", type=real_arg(positive=True), default=2.0, help="timed seconds per size (default 2)")
+    tp.add_argument("--seed", type=int_arg(0), default=0)
+    tp.add_argument("--threads", type=int_arg(1), default=None,
                     help="the env's threads for >= 256 robots (default: OMP_NUM_THREADS, else 1)")
     tp.add_argument("--contention", action="store_true",
                     help="measure on 1 thread, with --threads, and with --threads while one core is kept busy")
@@ -54,8 +46,8 @@ def _parser() -> argparse.ArgumentParser:
     cp.add_argument("--controllers", default=None,
                     help="comma-separated: nmpc, nmpc-seed, nmpc-noconsensus, dlpc, dlpc-pretrained, dlpc-frozen, "
                          "ppo:PATH (default nmpc,nmpc-seed,dlpc, and dlpc-pretrained on case3)")
-    cp.add_argument("--seed", type=_int_at_least(0), default=0)
-    cp.add_argument("--max-cycles", type=_int_at_least(1), default=None, help="shorten the episode (steps)")
+    cp.add_argument("--seed", type=int_arg(0), default=0)
+    cp.add_argument("--max-cycles", type=int_arg(1), default=None, help="shorten the episode (steps)")
     cp.add_argument("--out", type=Path, default=Path("out/compare"))
     cp.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -63,8 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument("--scenario", default="case3")
     rn.add_argument("--plant", choices=("dynamic", "kinematic"), default=None)
     rn.add_argument("--controller", default="nmpc")
-    rn.add_argument("--seed", type=_int_at_least(0), default=0)
-    rn.add_argument("--max-cycles", type=_int_at_least(1), default=None, help="shorten the episode (steps)")
+    rn.add_argument("--seed", type=int_arg(0), default=0)
+    rn.add_argument("--max-cycles", type=int_arg(1), default=None, help="shorten the episode (steps)")
     rn.add_argument("--gif", action="store_true", help="also write run.gif")
     rn.add_argument("--out", type=Path, default=Path("out/run"))
     rn.add_argument("--quiet", action="store_true")
@@ -87,19 +79,22 @@ def _parser() -> argparse.ArgumentParser:
     sc = sub.add_parser("scale", help="µs per robot per control step and peak RSS of a controller")
     sc.add_argument("--controller", default="dlpc",
                     help="dlpc, nmpc, or both as nmpc,dlpc (default dlpc)")
-    sc.add_argument("--robots", type=_int_list, default=(100, 1000, 10000),
+    sc.add_argument("--robots", type=int_list_arg(1), default=(100, 1000, 10000),
                     help="team sizes (default 100,1000,10000)")
-    sc.add_argument("--nmpc-robots", type=_int_list, default=None,
+    sc.add_argument("--nmpc-robots", type=int_list_arg(1), default=None,
                     help="team sizes for nmpc when both controllers run (default: --robots); NMPC builds "
                          "solvers per robot, so 10,000 robots take very long")
     sc.add_argument("--graph", choices=("ring", "random"), default="ring")
-    sc.add_argument("--steps", type=_int_at_least(1), default=20, help="timed control steps per size (default 20)")
-    sc.add_argument("--threads", type=_int_at_least(1), default=None,
+    sc.add_argument("--steps", type=int_arg(1), default=20, help="timed control steps per size (default 20)")
+    sc.add_argument("--threads", type=int_arg(1), default=None,
                     help="threads (torch's, and DLPC's compiled sweep for >= 256 robots); default: OMP_NUM_THREADS, "
                          "else 1")
-    sc.add_argument("--backend", choices=("auto", "torch", "compiled"), default="auto",
-                    help="DLPC: the compiled sweep (auto, default) or the torch learner")
-    sc.add_argument("--seed", type=_int_at_least(0), default=0)
+    sc.add_argument("--backend", choices=("native", "torch"), default="native",
+                    type=renamed_choice("--backend", {"auto": "native", "compiled": "native"},
+                                        logging.getLogger(__name__)),
+                    help="DLPC: the compiled sweep (native, default; falls back to torch without a C compiler) or "
+                         "the torch learner (auto, compiled: former names of native)")
+    sc.add_argument("--seed", type=int_arg(0), default=0)
     sc.add_argument("--autodiff", action="store_true",
                     help="DLPC Jacobians by torch.func instead of the closed form (torch learner; same values, slower)")
     sc.add_argument("--contention", action="store_true",
@@ -112,11 +107,11 @@ def _parser() -> argparse.ArgumentParser:
     swr = sw_sub.add_parser("run", help="run a sweep spec (the default: `formation-bench sweep --spec FILE`)")
     swr.add_argument("--spec", type=Path, required=True, help="sweep spec (TOML; format in docs/sweeps.md)")
     swr.add_argument("--out", type=Path, default=None, help="sweep folder (default out/sweeps/<spec name>)")
-    swr.add_argument("--workers", type=_int_at_least(1), default=None,
+    swr.add_argument("--workers", type=int_arg(1), default=None,
                      help="runs in parallel (default: all cores, or the cluster's CPUs)")
     swr.add_argument("--address", default=None, help="HOST:PORT of a Ray cluster (`ray start --head`); "
                                                      "default: a local Ray instance")
-    swr.add_argument("--retries", type=_int_at_least(0), default=2,
+    swr.add_argument("--retries", type=int_arg(0), default=2,
                      help="retries of a run whose worker process died (default 2)")
     swr.add_argument("--no-resume", action="store_true", help="run every run again, even those already recorded")
     swr.add_argument("--retry-failed", action="store_true", help="run again the recorded runs that did not end ok")
@@ -131,11 +126,21 @@ def _parser() -> argparse.ArgumentParser:
     swb = sw_sub.add_parser("bench", help="runs per minute of the engine with 1 and 2 workers, and its overhead "
                                           "over bare closed-loop runs")
     swb.add_argument("--spec", type=Path, default=Path("sweeps/smoke.toml"), help="default sweeps/smoke.toml")
-    swb.add_argument("--workers", type=_int_list, default=(1, 2), help="worker counts to time (default 1,2)")
-    swb.add_argument("--repeats", type=_int_at_least(1), default=3,
+    swb.add_argument("--workers", type=int_list_arg(1), default=(1, 2), help="worker counts to time (default 1,2)")
+    swb.add_argument("--repeats", type=int_arg(1), default=3,
                      help="timed passes of each configuration, the best reported (default 3)")
     swb.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     swb.add_argument("--quiet", action="store_true", help="no progress bars")
+    ft = sub.add_parser("family-throughput", help="training episodes per minute of DLPC family training with 1 "
+                                                  "and 2 workers (the same episodes)")
+    ft.add_argument("--spec", type=Path, default=Path("sweeps/learned-family.toml"),
+                    help="a family spec (default sweeps/learned-family.toml)")
+    ft.add_argument("--workers", type=int_list_arg(1), default=(1, 2), help="worker counts (default 1,2)")
+    ft.add_argument("--rounds", type=int_arg(1), default=2, help="timed training rounds per count (default 2)")
+    ft.add_argument("--episodes-per-round", type=int_arg(1), default=None, dest="episodes_per_round",
+                    help="episodes per round (default: the spec's)")
+    ft.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
+    ft.add_argument("--quiet", action="store_true", help="no progress bars")
     dc = sub.add_parser("docs", help="regenerate the measured figures of README.md and docs/*.md from the "
                                      "benchmarks' JSON (docs/data), or check them")
     dc_mode = dc.add_mutually_exclusive_group()
@@ -164,30 +169,6 @@ def _docs(args: argparse.Namespace) -> int:
     if not written:
         print("docs: every generated block is up to date")
     return 0
-
-
-def _positive_float(text: str) -> float:
-    """An argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
-
-
-def _int_at_least(minimum: int):
-    """An argparse type: an integer >= ``minimum``."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = None
-        if value is None or value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
-        return value
-    return parse
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -364,9 +345,28 @@ def _throughput(args: argparse.Namespace) -> int:
     return 0
 
 
+def _family_throughput(args: argparse.Namespace) -> int:
+    from .family import measure_family_throughput
+
+    doc = measure_family_throughput(args.spec, args.workers, rounds=args.rounds,
+                                    episodes_per_round=args.episodes_per_round, out=args.out,
+                                    progress=not args.quiet)
+    print(f"DLPC family training on {doc['spec']}: {doc['rounds']} round(s) of {doc['episodes_per_round']} episodes")
+    for r in doc["results"]:
+        print(f"  {r['workers']} worker(s): {r['episodes_per_minute']:.1f} training episodes per minute "
+              f"({r['episodes']} episodes in {r['train_wall_s']:.1f} s)")
+    print(f"  speed-up {doc['results'][-1]['workers']} against {doc['results'][0]['workers']} worker(s): "
+          f"{doc['speedup']:.2f}×")
+    print(f"wrote {atomic_write_json(args.out / 'family-throughput.json', doc)}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``formation-bench``; returns the exit status."""
     passive_openmp_waits()  # before anything loads OpenMP (torch)
+    from formation_env._deprecation import show_renamed_warnings
+
+    show_renamed_warnings()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
@@ -377,7 +377,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "scale":
             return _scale(args)
-        handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run, "sweep": _sweep, "docs": _docs}
+        handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run, "sweep": _sweep, "docs": _docs,
+                    "family-throughput": _family_throughput}
         return handlers.get(args.command, _throughput)(args)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"formation-bench: error: {exc}", file=sys.stderr)

@@ -1,11 +1,14 @@
 """Controllers by name, with option overrides: the one factory behind ``compare``, ``run`` and ``sweep``.
 
 Names: ``nmpc`` (corrected profile, SQP solver), ``nmpc-seed`` (seed profile, IPOPT),
+``zero`` (every robot's action is zero: the reference a learned policy must beat),
 ``nmpc-noconsensus`` (``nmpc`` on the scenario without a graph: A = 0 and every b_i = 1, for the env
 and the controller alike, the tables' metric graph kept), ``dlpc`` (Riccati initial weights, learning
 online), ``dlpc-pretrained`` (learning online from the shipped case-3 weights), ``dlpc-frozen`` (the
 shipped weights, frozen), ``dlpc:PATH`` (learning online from a checkpoint), ``ppo:PATH`` (a trained
 PPO model) and ``py:MODULE:ATTR`` (any factory ``f(scenario, plant, env, **options) -> policy``).
+PATH may also be a folder written by ``formation-train``: its ``checkpoint.dlpc`` (DLPC), its
+``best_model.zip`` or, for a family, ``<plant>/best_model.zip`` (PPO).
 
 Options override a controller's defaults: for the NMPCs the keyword arguments of
 :class:`~controllers.ConsensusNMPC` (fields of :class:`~controllers.config.NMPCConfig`, ``profile``,
@@ -29,10 +32,11 @@ import scipy.sparse as sp
 
 from formation_env import FormationEnv, Scenario
 
-__all__ = ["CONTROLLERS", "PREFIXES", "check_controller", "controller_kind", "env_scenario", "make_controller",
-           "no_consensus", "solver_counters"]
+__all__ = ["CONTROLLERS", "PREFIXES", "check_controller", "controller_kind", "dlpc_checkpoint", "env_scenario",
+           "make_controller", "no_consensus", "solver_counters", "zero_policy"]
 
-CONTROLLERS: tuple[str, ...] = ("nmpc", "nmpc-seed", "nmpc-noconsensus", "dlpc", "dlpc-pretrained", "dlpc-frozen")
+CONTROLLERS: tuple[str, ...] = ("nmpc", "nmpc-seed", "nmpc-noconsensus", "dlpc", "dlpc-pretrained", "dlpc-frozen",
+                                 "zero")
 """Registered controller names (see the module docstring)."""
 PREFIXES: tuple[str, ...] = ("dlpc:", "ppo:", "py:")
 """Name prefixes that take a path (``dlpc:``, ``ppo:``) or an import path (``py:``)."""
@@ -52,6 +56,8 @@ def controller_kind(name: str) -> str:
         raise ValueError(f"controller name must be a string, got {name!r}")
     if name in _NMPC:
         return "nmpc"
+    if name == "zero":
+        return "zero"
     if name.startswith("dlpc"):
         if name in CONTROLLERS or (name.startswith("dlpc:") and len(name) > 5):
             return "dlpc"
@@ -130,9 +136,14 @@ def check_controller(name: str, options: Mapping[str, Any] | None = None) -> Non
             kwargs, cfg = _split_dlpc(options)
             if "online" in kwargs and not isinstance(kwargs["online"], bool):
                 raise ValueError(f"online must be true or false, got {kwargs['online']!r}")
-            if "backend" in kwargs and kwargs["backend"] not in ("auto", "torch", "compiled"):
-                raise ValueError(f"backend must be 'auto', 'torch' or 'compiled', got {kwargs['backend']!r}")
+            if "backend" in kwargs:
+                from baselines.dlpc.learner import check_backend
+
+                check_backend(kwargs["backend"])
             DLPCConfig().with_(**cfg)
+        elif kind == "zero":
+            if options:
+                raise ValueError(f"the zero controller takes no options, got {sorted(options)}")
         elif kind == "ppo":
             unknown = sorted(set(options) - set(_PPO_KWARGS))
             if unknown:
@@ -157,27 +168,33 @@ def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv
         from controllers import ConsensusNMPC
 
         profile, solver, rest = _split_nmpc(name, options)
-        policy = ConsensusNMPC(env_scenario(name, scenario), profile=profile, solver=solver, plant=plant, **rest)
+        policy = ConsensusNMPC(env_scenario(name, scenario), profile=profile, solver=solver, plant=plant,
+                               **_layout_of(env), **rest)
         return policy, {"profile": profile, "solver": solver, "consensus": name != "nmpc-noconsensus", **rest}
     if kind == "dlpc":
         from baselines.dlpc import PRETRAINED_CASE3, DLPCController
 
         kwargs, cfg = _split_dlpc(options)
         if name.startswith("dlpc:"):
-            kwargs.setdefault("weights", name[5:])
+            kwargs.setdefault("weights", dlpc_checkpoint(name[5:]))
         elif name != "dlpc":
             kwargs.setdefault("weights", PRETRAINED_CASE3)
             kwargs.setdefault("online", name == "dlpc-pretrained")
+        if "weights" in kwargs:
+            kwargs["weights"] = dlpc_checkpoint(kwargs["weights"])
         if "weights" in kwargs and not Path(kwargs["weights"]).is_file():
             raise ValueError(f"controller {name!r}: no DLPC checkpoint at {kwargs['weights']}")
-        policy = DLPCController(scenario, plant=plant, **kwargs)
+        layout = _layout_of(env)
+        policy = DLPCController(scenario, plant=plant, **layout, **kwargs)
         if cfg:  # hyperparameters over the checkpoint's (or the defaults): rebuild with that config
-            policy = DLPCController(scenario, plant=plant, config=policy.config.with_(**cfg), **kwargs)
+            policy = DLPCController(scenario, plant=plant, config=policy.config.with_(**cfg), **layout, **kwargs)
         weights = kwargs.get("weights")
         label = f"initial ({policy.config.init})" if weights is None else \
             ("pretrained case3" if Path(weights) == Path(PRETRAINED_CASE3) else str(weights))
         return policy, {"weights": label, "online": policy.online, **cfg,
                         **{k: v for k, v in kwargs.items() if k not in ("weights", "online")}}
+    if kind == "zero":
+        return zero_policy, {}
     if kind == "ppo":
         from baselines.ppo import PPOPolicy
 
@@ -190,6 +207,29 @@ def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv
         raise ValueError(f"controller {name!r}: the factory returned {type(policy).__name__}, not a policy "
                          "(callable or with act(observations))")
     return policy, {"factory": name[3:], **options}
+
+
+def _layout_of(env: FormationEnv) -> dict[str, int]:
+    """The env's observation slots, as the model-based controllers take them."""
+    lay = env.layout
+    return {"max_neighbours": lay.neighbours, "obstacle_slots": lay.obstacles, "nearby_slots": lay.nearby}
+
+
+def zero_policy(observations: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Every robot's action is zero (standing still on the kinematic plant, no torque on the dynamic one)."""
+    return {a: np.zeros(2, dtype=np.float32) for a in observations}
+
+
+def dlpc_checkpoint(path: str | Path) -> Path:
+    """The checkpoint file that ``dlpc:PATH`` names: PATH itself, or a training folder's ``checkpoint.dlpc``."""
+    from baselines.dlpc.family import CHECKPOINT
+
+    p = Path(path)
+    if p.is_dir():
+        if not (p / CHECKPOINT).is_file():
+            raise ValueError(f"DLPC training folder {p} has no {CHECKPOINT}")
+        return p / CHECKPOINT
+    return p
 
 
 def solver_counters(policy: Any) -> dict[str, int]:

@@ -25,7 +25,7 @@ from wmr_infra.files import atomic_write_text
 
 from .store import PENETRATION_TOLERANCE
 
-__all__ = ["FINAL_ERROR_TARGET", "build_report", "win_rate", "controller_summary", "pairwise", "ranking"]
+__all__ = ["FINAL_ERROR_TARGET", "build_report", "win_rate", "controller_summary", "pairwise", "ranking", "rows_of"]
 
 FINAL_ERROR_TARGET = 0.05
 """Final mean consensus error [m] under which a run counts as converged in the report."""
@@ -52,6 +52,11 @@ class _Rows:
 
     def labels(self) -> list[str]:
         return list(dict.fromkeys(self.cols["controller"].tolist()))
+
+
+def rows_of(table: pa.Table) -> _Rows:
+    """A results table's columns as arrays, the input of :func:`pairwise` and :func:`controller_summary`."""
+    return _Rows(table)
 
 
 def win_rate(a: np.ndarray, b: np.ndarray, seed: int = _BOOTSTRAP_SEED) -> dict[str, float]:
@@ -173,7 +178,8 @@ def _plot_safety(rows: _Rows, labels: list[str], path: Path) -> None:
     ax2.set(xlabel="min distance between robots − 2·robot radius [m]", title="Inter-robot clearance")
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # (a family without obstacles draws no clearance curve)
+            ax.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, path)
 

@@ -8,11 +8,10 @@ episode seed), each keyed by a content hash.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import itertools
 import json
-import math
-import numbers
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
@@ -21,18 +20,23 @@ from typing import Any
 
 from formation_env import EnvConfig, Scenario, make_scenario, scenario_names
 from formation_env.generator import check_generator_args, generate_scenario
+from formation_env.numbers import check_choice, check_int, check_real
 from formation_env.scenario_io import load_scenario, scenario_to_toml
 
 from ..policies import check_controller
 
-__all__ = ["GRID_KEYS", "ControllerEntry", "ScenarioSource", "RunTask", "SweepSpec", "load_spec", "spec_from_toml",
-           "digest"]
+__all__ = ["GRID_KEYS", "TRAINING_KEYS", "SPLITS", "TrainingSplit", "ControllerEntry", "ScenarioSource", "RunTask",
+           "SweepSpec", "load_spec", "spec_from_toml", "digest"]
 
 GRID_KEYS: tuple[str, ...] = ("n", "shape", "graph", "obstacles", "leader", "plant", "speed", "duration", "seed",
                               "dt", "spacing", "robot_radius", "obstacle_radius", "start_noise", "clear_by")
 """Keys of a ``[[grid]]`` table: the keyword arguments of :func:`formation_env.generator.generate_scenario`."""
 _TOP_KEYS = ("name", "description", "seeds", "time_limit", "max_cycles", "env", "grid", "cases", "files",
-             "controllers", "report")
+             "controllers", "report", "training")
+TRAINING_KEYS: tuple[str, ...] = ("train_seeds", "test_seeds", "max_neighbours", "obstacle_slots", "seed", "dlpc",
+                                  "ppo")
+"""Keys of a family spec's ``[training]`` table (``dlpc`` and ``ppo``: the learners' own settings)."""
+SPLITS: tuple[str, ...] = ("train", "test")
 _CONTROLLER_KEYS = ("label", "name", "options")
 _REPORT_KEYS = ("pairs",)
 _ENV_KEYS = tuple(f.name for f in fields(EnvConfig))
@@ -152,6 +156,39 @@ class RunTask:
 
 
 @dataclass(frozen=True)
+class TrainingSplit:
+    """The ``[training]`` table of a family spec: the generator seeds of each split and the settings.
+
+    Attributes
+    ----------
+    train_seeds : generator seeds of the training split
+    test_seeds : generator seeds of the test split (disjoint from the training seeds)
+    max_neighbours : neighbour slots K of the learned policy (every team's in-degree must be ≤ K)
+    obstacle_slots : obstacle slots M of the observations (training and the test sweep alike)
+    seed : seed of the learners' draws
+    dlpc : the DLPC learner's settings (fields of :class:`baselines.dlpc.family.FamilyConfig`), frozen
+    ppo : the PPO learner's settings (fields of :class:`baselines.ppo.PPOConfig`), frozen
+    """
+
+    train_seeds: tuple[int, ...]
+    test_seeds: tuple[int, ...]
+    max_neighbours: int = 4
+    obstacle_slots: int = 2
+    seed: int = 0
+    dlpc: tuple = ()
+    ppo: tuple = ()
+
+    def learner(self, name: str) -> dict[str, Any]:
+        """The settings of learner ``name`` (``"dlpc"`` or ``"ppo"``) as a dict."""
+        return {k: _thaw(v) for k, v in getattr(self, name)}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"train_seeds": list(self.train_seeds), "test_seeds": list(self.test_seeds),
+                "max_neighbours": self.max_neighbours, "obstacle_slots": self.obstacle_slots, "seed": self.seed,
+                "dlpc": self.learner("dlpc"), "ppo": self.learner("ppo")}
+
+
+@dataclass(frozen=True)
 class SweepSpec:
     """A validated sweep spec (see ``docs/sweeps.md``).
 
@@ -170,6 +207,8 @@ class SweepSpec:
     pairs : controller-label pairs compared in the report (default: every pair)
     source : where the spec came from (file name)
     text : the spec's TOML text
+    training : the ``[training]`` table of a family spec (None for a plain sweep): its grids give
+        no ``seed``, each split's generator seeds do, and a sweep of it runs the test split
     """
 
     name: str
@@ -185,15 +224,24 @@ class SweepSpec:
     pairs: tuple[tuple[str, str], ...]
     source: str = "<string>"
     text: str = ""
+    training: TrainingSplit | None = None
 
     @property
     def labels(self) -> list[str]:
         return [c.label for c in self.controllers]
 
-    def scenarios(self) -> list[ScenarioSource]:
-        """Every scenario of the spec: the grids' cartesian products, then the cases, then the files."""
+    def scenarios(self, split: str = "test") -> list[ScenarioSource]:
+        """Every scenario of the spec: the grids' cartesian products, then the cases, then the files.
+
+        A family spec's grids take the generator seeds of ``split`` (``"train"`` or ``"test"``); a
+        plain sweep has one set of scenarios, whatever ``split`` says.
+        """
+        check_choice("SweepSpec.scenarios", "split", split, SPLITS)
         out: list[ScenarioSource] = []
         for grid in self.grids:
+            if self.training is not None:
+                seeds = self.training.train_seeds if split == "train" else self.training.test_seeds
+                grid = (*grid, ("seed", seeds))
             keys = [k for k, _ in grid]
             for values in itertools.product(*(v for _, v in grid)):
                 params = dict(zip(keys, values))
@@ -254,14 +302,17 @@ class _Reader:
         return tuple(self.string(v, f"{where}[{i}]") for i, v in enumerate(value))
 
     def integer(self, value: Any, where: str, minimum: int) -> int:
-        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            raise self.fail(where, f"must be an integer >= {minimum}, got {value!r}")
-        return value
+        try:
+            return check_int(None, where, value, minimum)
+        except ValueError as exc:
+            raise ValueError(f"{self.src}: {exc}") from None
 
     def number(self, value: Any, where: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) or value <= 0:
-            raise self.fail(where, f"must be a positive finite number, got {value!r}")
-        return float(value)
+        """A positive finite number."""
+        try:
+            return check_real(None, where, value, positive=True)
+        except ValueError as exc:
+            raise ValueError(f"{self.src}: {exc}") from None
 
 
 def _grid(r: _Reader, table: Any, where: str) -> tuple[tuple[str, tuple], ...]:
@@ -373,9 +424,74 @@ def spec_from_toml(text: str, source: str = "<string>", base: Path | None = None
             pairs.append((p[0], p[1]))
     else:
         pairs = list(itertools.combinations(labels, 2))
+    training = None
+    if "training" in data:
+        training = _training(r, data["training"], env)
+        env = {**env, "obstacle_slots": training.obstacle_slots}  # the learned policy's observation slots
+        if cases or files:
+            raise r.fail("the top level", "a family spec ([training]) takes its scenarios from [[grid]] tables only "
+                         "(the splits are generator seeds); move cases and files to a plain sweep")
+        for i, grid in enumerate(grids):
+            if any(k == "seed" for k, _ in grid):
+                raise r.fail(f"grid[{i}].seed", "a family spec's grids give no seed: [training] train_seeds and "
+                             "test_seeds do")
     return SweepSpec(name=name, description=str(data.get("description", "")), seeds=seeds, time_limit=time_limit,
                      max_cycles=max_cycles, env=tuple(sorted(env.items())), grids=grids, cases=cases, files=files,
-                     controllers=controllers, pairs=tuple(pairs), source=source, text=text)
+                     controllers=controllers, pairs=tuple(pairs), source=source, text=text, training=training)
+
+
+def _training(r: _Reader, table: Any, env: Mapping[str, Any]) -> TrainingSplit:
+    """The ``[training]`` table, validated (the learners' settings by their own configurations)."""
+    table = r.table(table, "[training]")
+    r.keys(table, TRAINING_KEYS, "[training]")
+    splits = {}
+    for key in ("train_seeds", "test_seeds"):
+        if key not in table:
+            raise r.fail(f"training.{key}", "is required (the generator seeds of the split)")
+        raw = table[key]
+        if not isinstance(raw, list) or not raw:
+            raise r.fail(f"training.{key}", f"must be a non-empty list of integers, got {raw!r}")
+        splits[key] = tuple(r.integer(v, f"training.{key}[{i}]", 0) for i, v in enumerate(raw))
+    common = sorted(set(splits["train_seeds"]) & set(splits["test_seeds"]))
+    if common:
+        raise r.fail("training", f"the training and test splits share the generator seed(s) {common}")
+    for key in ("max_neighbours", "obstacle_slots"):
+        if key in env:
+            raise r.fail(f"env.{key}", f"is set by [training] {key} in a family spec")
+    k = r.integer(table.get("max_neighbours", 4), "training.max_neighbours", 1)
+    m = r.integer(table.get("obstacle_slots", 2), "training.obstacle_slots", 0)
+    seed = r.integer(table.get("seed", 0), "training.seed", 0)
+    learners = {}
+    for name in ("dlpc", "ppo"):
+        settings = dict(r.table(table.get(name, {}), f"[training.{name}]"))
+        try:
+            _check_learner(name, settings, k, m, seed)
+        except (TypeError, ValueError) as exc:
+            raise r.fail(f"[training.{name}]", str(exc)) from None
+        learners[name] = _freeze(settings)
+    return TrainingSplit(splits["train_seeds"], splits["test_seeds"], k, m, seed, learners["dlpc"], learners["ppo"])
+
+
+def _check_learner(name: str, settings: dict[str, Any], k: int, m: int, seed: int) -> None:
+    """Build the learner's configuration from ``settings`` (raises on unknown keys or bad values)."""
+    own = ("max_neighbours", "obstacle_slots", "seed", "workers", "address", "env")
+    given = sorted(set(settings) & set(own))
+    if given:
+        raise ValueError(f"{', '.join(given)} belong to [training] or the command line, not to [training.{name}]")
+    if name == "dlpc":
+        from baselines.dlpc.family import FamilyConfig
+
+        fields_ = {f.name for f in dataclasses.fields(FamilyConfig) if f.init} - set(own)
+        unknown = sorted(set(settings) - fields_)
+        if unknown:
+            raise ValueError(f"unknown key(s) {unknown}; known: {sorted(fields_)}")
+        FamilyConfig(max_neighbours=k, obstacle_slots=m, seed=seed, **settings)
+    elif settings:
+        from baselines.ppo import FAMILY_KEYS
+
+        unknown = sorted(set(settings) - set(FAMILY_KEYS))
+        if unknown:
+            raise ValueError(f"unknown key(s) {unknown}; known: {sorted(FAMILY_KEYS)}")
 
 
 def load_spec(path: str | Path) -> SweepSpec:

@@ -1,0 +1,395 @@
+"""DLPC trained on a scenario family: rounds of parallel episodes from shared weights, combined by averaging.
+
+One set of weights with K neighbour slots serves every team whose in-degree is at most K (the
+controller pads and masks the empty slots). Training runs in rounds. In round r, E episodes run in
+parallel (:func:`wmr_infra.pool.worker_pool`, on Ray with more than one worker), each on a
+scenario drawn from the training split and each learning online, as deployed, from the same shared
+weights W_r. Each episode returns its team's mean weights W_r,e (weights sharing). The next shared
+weights are their mean, W_r+1 = mean_e W_r,e = W_r + mean_e (W_r,e − W_r): the per-episode updates
+are averaged, as in federated averaging. With E = 1 this is the serial loop of
+:func:`baselines.dlpc.train.train`. Round 0 starts every robot from its own Riccati weights (the
+online learner's default start), so W_1 is already a shared, learned set.
+
+After every round W_r+1 is evaluated, learning online from it as deployed, on V validation
+scenarios held out of the training split (they choose the checkpoint) and on T scenarios of the test
+split (only the learning curve: the test split never chooses anything). The folder ``out`` holds
+``checkpoint.dlpc`` (the best weights by the validation scenarios' mean final consensus error, among
+rounds without a collision there if any), ``last.dlpc`` (W after the last round),
+``training.json`` (the configuration, the splits, every round's figures, throughput) and
+``learning_curve.png``, each written atomically after every round. ``resume=True`` continues from
+them; every draw is seeded by (seed, round), so a resumed run draws what an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from formation_env.numbers import check_int, check_real
+from formation_env.scenario import Scenario
+from wmr_infra.files import atomic_path, atomic_write_json
+from wmr_infra.pool import worker_pool
+
+from .config import DLPCConfig
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["FamilyConfig", "FamilyResult", "EpisodeJob", "run_episode_job", "train_family", "in_degree",
+           "plot_family_curve", "CHECKPOINT", "LAST", "RECORD", "CURVE"]
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT, LAST, RECORD, CURVE = "checkpoint.dlpc", "last.dlpc", "training.json", "learning_curve.png"
+"""The files of a training folder."""
+
+
+@dataclass(frozen=True)
+class FamilyConfig:
+    """One family training run of DLPC.
+
+    Attributes
+    ----------
+    max_neighbours : neighbour slots K of the weights (every team's in-degree must be ≤ K)
+    obstacle_slots : obstacle slots M of the observations
+    rounds : training rounds
+    episodes_per_round : E, episodes run in parallel from the same weights in a round
+    validation : V, training-split scenarios held out to choose the checkpoint
+    test_curve : T, test-split scenarios evaluated after every round (learning curve only)
+    seed : seed of every draw (episodes, start noise, held-out scenarios)
+    start_noise : half-width [m] of the uniform noise on the training episodes' start positions
+    heading_noise : half-width [rad] of the noise on their start headings
+    workers : parallel workers (1: in this process; more: Ray)
+    address : a Ray cluster's address (None: a local Ray when workers > 1)
+    env : :class:`~formation_env.EnvConfig` options of every episode (e.g. ``nearby_slots``), as
+        ``(key, value)`` pairs
+
+    Derived: ``episodes`` (rounds · E).
+    """
+
+    max_neighbours: int = 4
+    obstacle_slots: int = 2
+    rounds: int = 10
+    episodes_per_round: int = 8
+    validation: int = 8
+    test_curve: int = 8
+    seed: int = 0
+    start_noise: float = 0.25
+    heading_noise: float = 0.3
+    workers: int = 1
+    address: str | None = None
+    env: tuple = ()
+    episodes: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        owner = "FamilyConfig"
+        for name, low in (("max_neighbours", 1), ("obstacle_slots", 0), ("rounds", 1), ("episodes_per_round", 1),
+                          ("validation", 1), ("test_curve", 0), ("seed", 0), ("workers", 1)):
+            object.__setattr__(self, name, check_int(owner, name, getattr(self, name), low))
+        for name in ("start_noise", "heading_noise"):
+            object.__setattr__(self, name, check_real(owner, name, getattr(self, name), non_negative=True))
+        env = dict(self.env)
+        for key in ("max_neighbours", "obstacle_slots", "start_noise", "heading_noise"):
+            if key in env:
+                raise ValueError(f"FamilyConfig.env must not set {key!r}: it is the training run's own field")
+        object.__setattr__(self, "env", tuple(sorted(env.items())))
+        object.__setattr__(self, "episodes", self.rounds * self.episodes_per_round)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) if f.name != "env" else dict(self.env)
+                for f in dataclasses.fields(self) if f.init}
+
+
+@dataclass(frozen=True)
+class FamilyResult:
+    """Where the files went and the figures of the best round."""
+
+    folder: Path
+    checkpoint: Path
+    rounds: int
+    best_round: int
+    best_validation_error: float
+    riccati_validation_error: float
+    episodes_per_minute: float
+    record: dict[str, Any]
+
+
+def in_degree(scenario: Scenario) -> int:
+    """Largest in-degree of the scenario's control graph."""
+    return int(scenario.neighbours()[0].shape[1])
+
+
+# ------------------------------------------------------------------------------------- one episode
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode of DLPC learning online on a scenario, from shared weights (None: Riccati per robot).
+
+    ``weights``: name → float64 array of the shared weights, or None. ``noise``: (start, heading)
+    half-widths of the start-pose noise. ``env``: extra EnvConfig options.
+    """
+
+    scenario: Scenario
+    weights: dict[str, np.ndarray] | None
+    config: dict[str, Any]
+    max_neighbours: int
+    obstacle_slots: int
+    seed: int
+    noise: tuple[float, float] = (0.0, 0.0)
+    env: tuple = ()
+
+
+def run_episode_job(job: EpisodeJob) -> dict[str, Any]:
+    """Run ``job``; returns the episode's figures and the team's mean weights after it (``weights``).
+
+    The figures: ``mean_consensus_error``, ``final_consensus_error`` [m], ``collisions``,
+    ``min_obstacle_clearance`` [m], ``steps``, ``wall_s``, ``reinitialisations``.
+    """
+    import torch
+
+    import formation_env
+    from formation_env.rollout import episode_metrics, run_episode
+
+    from .controller import DLPCController
+
+    t0 = time.perf_counter()
+    sc = job.scenario
+    env = formation_env.parallel_env(scenario=sc, max_neighbours=job.max_neighbours,
+                                     obstacle_slots=job.obstacle_slots, start_noise=job.noise[0],
+                                     heading_noise=job.noise[1], **dict(job.env))
+    try:
+        weights = None if job.weights is None else {k: torch.as_tensor(v) for k, v in job.weights.items()}
+        policy = DLPCController(sc, weights=weights, config=DLPCConfig.from_dict(job.config),
+                                max_neighbours=job.max_neighbours, obstacle_slots=job.obstacle_slots,
+                                nearby_slots=env.config.nearby_slots)
+        m = episode_metrics(run_episode(env, policy, seed=job.seed))
+        stats = policy.statistics()
+        learned = {k: v.numpy().copy() for k, v in policy.shared_weights().items()}
+    finally:
+        env.close()
+    return {"weights": learned, "mean_consensus_error": m["mean_consensus_error"],
+            "final_consensus_error": m["final_consensus_error"], "collisions": int(m["collisions"]),
+            "min_obstacle_clearance": float(m["min_obstacle_clearance"]), "steps": int(m["steps"]),
+            "reinitialisations": int(stats.get("reinitialisations", 0)), "wall_s": time.perf_counter() - t0}
+
+
+# ------------------------------------------------------------------------------------- training
+def _mean_weights(results: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
+    names = results[0]["weights"].keys()
+    return {k: np.mean([r["weights"][k] for r in results], axis=0) for k in names}
+
+
+def _summary(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Means of the figures of a set of episodes (weights left out)."""
+    if not results:
+        return {}
+    final = np.array([r["final_consensus_error"] for r in results])
+    return {"mean_consensus_error": float(np.mean([r["mean_consensus_error"] for r in results])),
+            "final_consensus_error": float(np.mean(final)) if np.isfinite(final).all() else math.inf,
+            "collisions": int(sum(r["collisions"] for r in results)),
+            "min_obstacle_clearance": float(min(r["min_obstacle_clearance"] for r in results)),
+            "reinitialisations": int(sum(r["reinitialisations"] for r in results)),
+            "per_scenario_final": final.tolist()}
+
+
+def _rank(summary: dict[str, Any]) -> tuple[bool, float]:
+    e = summary["final_consensus_error"]
+    return (summary["collisions"] > 0, e if math.isfinite(e) else math.inf)
+
+
+def _label(sc: Scenario) -> str:
+    return f"{sc.name}/{sc.plant}"
+
+
+def _check_team(sc: Scenario, k: int, split: str) -> None:
+    degree = in_degree(sc)
+    if degree > k:
+        raise ValueError(f"{split} scenario {sc.name!r} has in-degree {degree}, more than the weights' "
+                         f"{k} neighbour slots (max_neighbours); raise max_neighbours or drop the team")
+
+
+def _save(folder: Path, name: str, weights: dict[str, np.ndarray], dlpc: DLPCConfig, cfg: FamilyConfig,
+          family: str, record: dict[str, Any]) -> Path:
+    import torch
+
+    from .checkpoint import save_checkpoint
+
+    rounds = record["rounds"]
+    return save_checkpoint(folder / name, {k: torch.as_tensor(v) for k, v in weights.items()}, config=dlpc,
+                           max_neighbours=cfg.max_neighbours, scenario_family=family,
+                           training_steps=int(sum(r["train"]["steps"] for r in rounds)),
+                           episodes=len(rounds) * cfg.episodes_per_round,
+                           extra={"family": record["family"], "split": record["split"],
+                                  "training": cfg.to_dict(), "round": len(rounds),
+                                  "best_round": record.get("best_round")})
+
+
+def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: FamilyConfig, out: str | Path, *,
+                 dlpc: DLPCConfig | None = None, family: dict[str, Any] | None = None, resume: bool = False,
+                 progress: bool = True) -> FamilyResult:
+    """Train shared DLPC weights on the ``train`` scenarios (see the module docstring).
+
+    ``test``: the test split (the learning curve only). ``family``: what the splits came from (the
+    spec's name, text and split seeds), stored in the record and the checkpoints' metadata.
+    Raises ``ValueError`` for a team whose in-degree exceeds ``cfg.max_neighbours``, too few
+    training scenarios for the held-out validation set, or a resume that does not match.
+    """
+    from tqdm.auto import tqdm
+
+    from .checkpoint import load_checkpoint
+
+    dlpc = dlpc or DLPCConfig()
+    folder = Path(out)
+    train, test = list(train), list(test)
+    if len(train) <= cfg.validation:
+        raise ValueError(f"the training split has {len(train)} scenarios; it needs more than the "
+                         f"{cfg.validation} held out for validation")
+    for sc in train:
+        _check_team(sc, cfg.max_neighbours, "training")
+    for sc in test:
+        _check_team(sc, cfg.max_neighbours, "test")
+    rng = np.random.default_rng(cfg.seed)
+    order = rng.permutation(len(train))
+    validation = [train[i] for i in order[:cfg.validation]]
+    pool = [train[i] for i in order[cfg.validation:]]
+    curve = [test[i] for i in np.sort(rng.permutation(len(test))[:cfg.test_curve])] if test else []
+    family = dict(family or {})
+    family_name = str(family.get("name", "family"))
+    split = {"train": [_label(sc) for sc in pool], "validation": [_label(sc) for sc in validation],
+             "test_curve": [_label(sc) for sc in curve], "test_size": len(test)}
+    record: dict[str, Any]
+    if resume:
+        record = _load_record(folder, cfg, dlpc, split)
+        weights = {k: v.numpy() for k, v in load_checkpoint(folder / LAST)["weights"].items()}
+        best = {k: v.numpy() for k, v in load_checkpoint(folder / CHECKPOINT)["weights"].items()}
+    else:
+        record = {"family": family, "split": split, "config": cfg.to_dict(), "dlpc": dlpc.to_dict(),
+                  "rounds": [], "best_round": None}
+        weights = best = None
+    env = cfg.env
+    evaluation = [*validation, *curve]
+
+    def eval_jobs(w: dict[str, np.ndarray] | None) -> list[EpisodeJob]:
+        return [EpisodeJob(sc, w, dlpc.to_dict(), cfg.max_neighbours, cfg.obstacle_slots, 0, env=env)
+                for sc in evaluation]
+
+    def split_eval(results: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
+        return _summary(results[:len(validation)]), _summary(results[len(validation):])
+
+    with worker_pool(cfg.workers, cfg.address) as run, \
+            tqdm(total=cfg.rounds, initial=len(record["rounds"]), desc=f"dlpc {family_name}", unit="round",
+                 disable=not progress) as bar:
+        if "riccati" not in record:
+            val, tst = split_eval(run(run_episode_job, eval_jobs(None)))
+            record["riccati"] = {"validation": val, "test_curve": tst}
+        for r in range(len(record["rounds"]), cfg.rounds):
+            draws = np.random.default_rng([cfg.seed, r]).integers(len(pool), size=cfg.episodes_per_round)
+            jobs = [EpisodeJob(pool[int(i)], weights, dlpc.to_dict(), cfg.max_neighbours, cfg.obstacle_slots,
+                               seed=cfg.seed * 100_003 + r * cfg.episodes_per_round + e,
+                               noise=(cfg.start_noise, cfg.heading_noise), env=env)
+                    for e, i in enumerate(draws)]
+            t0 = time.perf_counter()
+            results = run(run_episode_job, jobs)
+            train_wall = time.perf_counter() - t0
+            weights = _mean_weights(results)
+            val, tst = split_eval(run(run_episode_job, eval_jobs(weights)))
+            summary = _summary(results)
+            summary["steps"] = int(sum(x["steps"] for x in results))
+            summary["scenarios"] = [_label(pool[int(i)]) for i in draws]
+            entry = {"round": r + 1, "train": summary, "validation": val, "test_curve": tst,
+                     "train_wall_s": train_wall, "episodes_per_minute": 60.0 * len(jobs) / max(train_wall, 1e-9)}
+            record["rounds"].append(entry)
+            best_round = record["best_round"]
+            if best_round is None or _rank(val) < _rank(record["rounds"][best_round - 1]["validation"]):
+                record["best_round"], best = r + 1, weights
+            _save(folder, LAST, weights, dlpc, cfg, family_name, record)
+            _save(folder, CHECKPOINT, best, dlpc, cfg, family_name, record)
+            record["throughput"] = _throughput(record)
+            atomic_write_json(folder / RECORD, record)
+            plot_family_curve(record, folder / CURVE)
+            bar.set_postfix(val=f"{val['final_consensus_error']:.3f}",
+                            ric=f"{record['riccati']['validation']['final_consensus_error']:.3f}",
+                            ep_min=f"{entry['episodes_per_minute']:.0f}")
+            bar.update()
+    b = record["rounds"][record["best_round"] - 1]
+    return FamilyResult(folder, folder / CHECKPOINT, len(record["rounds"]), record["best_round"],
+                        b["validation"]["final_consensus_error"],
+                        record["riccati"]["validation"]["final_consensus_error"],
+                        record["throughput"]["episodes_per_minute"], record)
+
+
+def _throughput(record: dict[str, Any]) -> dict[str, Any]:
+    rounds = record["rounds"]
+    wall = sum(r["train_wall_s"] for r in rounds)
+    episodes = record["config"]["episodes_per_round"] * len(rounds)
+    return {"workers": record["config"]["workers"], "episodes": episodes, "train_wall_s": wall,
+            "episodes_per_minute": 60.0 * episodes / max(wall, 1e-9)}
+
+
+def _load_record(folder: Path, cfg: FamilyConfig, dlpc: DLPCConfig, split: dict[str, Any]) -> dict[str, Any]:
+    import json
+
+    path = folder / RECORD
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"cannot resume: {path} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"cannot resume: {path} is not valid JSON ({exc})") from None
+    same = {k: v for k, v in cfg.to_dict().items() if k not in ("rounds", "workers", "address")}
+    saved = {k: v for k, v in record.get("config", {}).items() if k not in ("rounds", "workers", "address")}
+    if saved != same:
+        diff = sorted(k for k in same if saved.get(k) != same[k])
+        raise ValueError(f"cannot resume {folder}: it was trained with other settings ({', '.join(diff)})")
+    if record.get("split") != split:
+        raise ValueError(f"cannot resume {folder}: its training and test splits differ from this family's")
+    if record.get("dlpc") != dlpc.to_dict():
+        raise ValueError(f"cannot resume {folder}: it was trained with other DLPC hyperparameters")
+    if not record.get("rounds"):
+        raise ValueError(f"cannot resume {folder}: it has no finished round")
+    record["config"] = cfg.to_dict()
+    return record
+
+
+# ------------------------------------------------------------------------------------- the figure
+def plot_family_curve(record: dict[str, Any], path: str | Path | None = None) -> Figure:
+    """Mean final consensus error per round: training episodes, validation and test-curve scenarios,
+    with the Riccati start dashed and the chosen round marked. Writes a PNG atomically when ``path``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    rounds = record["rounds"]
+    x = np.array([r["round"] for r in rounds])
+    fig = Figure(figsize=(7.0, 4.0), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    styles = (("train", "training episodes", "#1f77b4"), ("validation", "validation (chooses)", "#2ca02c"),
+              ("test_curve", "test split", "#d62728"))
+    for key, label, color in styles:
+        y = np.array([r[key].get("final_consensus_error", np.nan) for r in rounds], dtype=float)
+        if np.isfinite(y).any():
+            ax.plot(x, y, marker="o", markersize=3, linewidth=1.2, color=color, label=label)
+        base = record.get("riccati", {}).get(key, {}).get("final_consensus_error")
+        if base is not None and math.isfinite(base):
+            ax.axhline(base, color=color, linestyle="--", linewidth=0.9, alpha=0.7)
+    best = record.get("best_round")
+    if best:
+        y = rounds[best - 1]["validation"]["final_consensus_error"]
+        ax.plot([best], [y], marker="*", markersize=12, color="#ff7f0e", linestyle="none",
+                label=f"chosen: round {best}")
+    ax.set_xlabel("round")
+    ax.set_ylabel("mean final consensus error [m]")
+    ax.set_title("DLPC on a family (dashed: each set's Riccati start)", fontsize="medium")
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    if path is not None:
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, format="png")
+    return fig

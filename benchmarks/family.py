@@ -1,0 +1,158 @@
+"""Learned controllers on a family spec: train on its training split, then sweep its test split.
+
+A family spec is a sweep spec (``docs/sweeps.md``) with a ``[training]`` table: the generator seeds
+of a training and a test split, the neighbour slots K and obstacle slots M of the learned policy,
+and each learner's settings (``[training.dlpc]``, ``[training.ppo]``). :func:`train_on_family`
+trains the learner on the training split (:func:`baselines.dlpc.family.train_family` or
+:func:`baselines.ppo_family.train_ppo_family`), then runs the spec's controllers and the learned
+ones on the test split with the sweep engine, whose report compares them run by run (win rates with
+confidence intervals). The learned controllers: ``dlpc-learned`` (learning online from the trained
+weights), ``dlpc-learned-frozen`` (the trained actor, frozen); ``ppo-learned``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from formation_env.numbers import check_choice, check_int
+
+from .sweep.spec import ControllerEntry, SweepSpec, load_spec
+
+__all__ = ["LEARNERS", "FamilyRun", "train_on_family", "learned_controllers", "evaluation_spec", "training_splits",
+           "measure_family_throughput"]
+
+logger = logging.getLogger(__name__)
+
+LEARNERS: tuple[str, ...] = ("dlpc", "ppo")
+
+
+@dataclass(frozen=True)
+class FamilyRun:
+    """What :func:`train_on_family` did: the training folder, the learner's result, the test sweep."""
+
+    folder: Path
+    learner: str
+    training: Any
+    sweep: Any | None
+
+
+def training_splits(spec: SweepSpec) -> tuple[list, list]:
+    """The training and test scenarios of a family spec (scenarios the generator refused are left out,
+    with a warning)."""
+    if spec.training is None:
+        raise ValueError(f"{spec.source}: not a family spec (no [training] table); see docs/sweeps.md")
+    out = []
+    for split in ("train", "test"):
+        sources = spec.scenarios(split)
+        refused = [s for s in sources if s.scenario is None]
+        if refused:
+            logger.warning("%s: %d %s-split scenario(s) the generator refused are left out (first: %s)",
+                           spec.source, len(refused), split, refused[0].error)
+        out.append([s.scenario for s in sources if s.scenario is not None])
+    if not out[0] or not out[1]:
+        raise ValueError(f"{spec.source}: the {'training' if not out[0] else 'test'} split has no scenario")
+    return out[0], out[1]
+
+
+def learned_controllers(learner: str, folder: Path) -> list[ControllerEntry]:
+    """The controllers a trained folder gives to the test sweep."""
+    if learner == "dlpc":
+        return [ControllerEntry("dlpc-learned", f"dlpc:{folder}"),
+                ControllerEntry("dlpc-learned-frozen", f"dlpc:{folder}", (("online", False),))]
+    return [ControllerEntry("ppo-learned", f"ppo:{folder}")]
+
+
+def evaluation_spec(spec: SweepSpec, learner: str, folder: Path) -> SweepSpec:
+    """The test sweep: the spec's controllers and the learned ones; pairs: every learned controller
+    against every other controller."""
+    learned = learned_controllers(learner, folder)
+    taken = set(spec.labels)
+    clash = [c.label for c in learned if c.label in taken]
+    if clash:
+        raise ValueError(f"{spec.source}: controller label(s) {clash} are the learned controllers' own; rename them")
+    controllers = (*spec.controllers, *learned)
+    pairs = [(a.label, b.label) for i, a in enumerate(learned) for b in (*learned[i + 1:], *spec.controllers)]
+    return dataclasses.replace(spec, name=f"{spec.name}-{learner}-test", controllers=controllers, pairs=tuple(pairs))
+
+
+def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | None = None, workers: int = 1,
+                    address: str | None = None, resume: bool = False, evaluate: bool = True,
+                    progress: bool = True) -> FamilyRun:
+    """Train ``learner`` (``"dlpc"`` or ``"ppo"``) on the family spec at ``spec_path``, then sweep the test split.
+
+    ``out``: the training folder (default ``out/train/<spec name>-<learner>``); the test sweep goes
+    to its ``test/`` subfolder (``report.md`` there). ``workers`` / ``address``: Ray, for training and
+    for the test sweep alike.
+    """
+    check_choice(None, "learner", learner, LEARNERS)
+    spec = load_spec(spec_path)
+    train, test = training_splits(spec)
+    tr = spec.training
+    folder = Path(out) if out is not None else Path("out") / "train" / f"{spec.name}-{learner}"
+    env = {k: v for k, v in spec.env if k != "obstacle_slots"}
+    family = {"name": spec.name, "source": spec.source, "text": spec.text, "training": tr.to_dict()}
+    settings = tr.learner(learner)
+    if learner == "dlpc":
+        from baselines.dlpc.family import FamilyConfig, train_family
+
+        cfg = FamilyConfig(max_neighbours=tr.max_neighbours, obstacle_slots=tr.obstacle_slots, seed=tr.seed,
+                           workers=workers, address=address, env=tuple(env.items()), **settings)
+        result = train_family(train, test, cfg, folder, family=family, resume=resume, progress=progress)
+    else:
+        from baselines.ppo_family import train_ppo_family
+
+        result = train_ppo_family(train, test, settings, folder, max_neighbours=tr.max_neighbours,
+                                  obstacle_slots=tr.obstacle_slots, seed=tr.seed, workers=workers, address=address,
+                                  env_options=env, resume=resume, progress=progress)
+    sweep = None
+    if evaluate:
+        from .sweep.engine import run_sweep
+
+        sweep = run_sweep(evaluation_spec(spec, learner, folder), folder / "test", workers=workers, address=address,
+                          resume=False, progress=progress)
+    return FamilyRun(folder, learner, result, sweep)
+
+
+def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1, 2), *, rounds: int = 2,
+                              episodes_per_round: int | None = None, out: str | Path = "out",
+                              progress: bool = True) -> dict[str, Any]:
+    """Training episodes per minute of DLPC family training with each worker count, on the same draws.
+
+    Each count trains ``rounds`` rounds of the spec's DLPC settings afresh (``episodes_per_round``
+    overriding the spec's) in a temporary folder under ``out``; only the training episodes are timed
+    (not the evaluations). Returns ``{"spec", "rounds", "episodes_per_round", "results": [{"workers",
+    "episodes", "train_wall_s", "episodes_per_minute"}], "speedup"}`` (the last count against the
+    first).
+    """
+    import tempfile
+
+    from baselines.dlpc.family import FamilyConfig, train_family
+
+    spec = load_spec(spec_path)
+    train, test = training_splits(spec)
+    tr = spec.training
+    settings = {**tr.learner("dlpc"), "rounds": check_int(None, "rounds", rounds, 1), "test_curve": 0}
+    if episodes_per_round is not None:
+        settings["episodes_per_round"] = check_int(None, "episodes_per_round", episodes_per_round, 1)
+    settings["validation"] = 1
+    env = tuple((k, v) for k, v in spec.env if k != "obstacle_slots")
+    results = []
+    Path(out).mkdir(parents=True, exist_ok=True)
+    for k in workers:
+        cfg = FamilyConfig(max_neighbours=tr.max_neighbours, obstacle_slots=tr.obstacle_slots, seed=tr.seed,
+                           workers=check_int(None, "workers", k, 1), env=env, **settings)
+        with tempfile.TemporaryDirectory(dir=out, prefix=".family-throughput-") as tmp:
+            rec = train_family(train, test, cfg, tmp, family={"name": spec.name}, progress=progress).record
+        tp = rec["throughput"]
+        results.append({"workers": k, "episodes": tp["episodes"], "train_wall_s": tp["train_wall_s"],
+                        "episodes_per_minute": tp["episodes_per_minute"]})
+    first, last = results[0]["episodes_per_minute"], results[-1]["episodes_per_minute"]
+    return {"spec": spec.name, "learner": "dlpc", "rounds": settings["rounds"],
+            "episodes_per_round": settings.get("episodes_per_round"), "results": results,
+            "speedup": last / first if first else math.nan}

@@ -1,0 +1,220 @@
+"""Learned controllers on families: the family spec, DLPC family training (rounds, resume, Ray), checkpoints
+with K slots on smaller and larger teams, and the learned controllers by path."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from baselines.dlpc import DLPCController, load_checkpoint
+from baselines.dlpc.family import CHECKPOINT, CURVE, LAST, RECORD, FamilyConfig, in_degree, train_family
+from benchmarks.family import evaluation_spec, training_splits
+from benchmarks.policies import check_controller, make_controller
+from benchmarks.sweep.spec import load_spec, spec_from_toml
+from formation_env import FormationEnv, make_scenario
+from formation_env.generator import generate_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+FAMILY = """
+name = "tiny-family"
+seeds = [0]
+
+[training]
+train_seeds = [11, 12]
+test_seeds = [41]
+max_neighbours = 3
+obstacle_slots = 2
+
+[training.dlpc]
+rounds = 2
+episodes_per_round = 2
+validation = 1
+test_curve = 1
+
+[[grid]]
+n = [3, 4]
+graph = ["ring", "random"]
+plant = ["kinematic", "dynamic"]
+duration = 2.0
+
+[[controllers]]
+name = "zero"
+"""
+
+
+def _tiny(seeds, n=(3, 4)):
+    return [generate_scenario(k, graph=g, plant=p, seed=s, duration=2.0)
+            for s in seeds for k in n for g in ("ring", "random") for p in ("kinematic", "dynamic")]
+
+
+# ------------------------------------------------------------------------------------------ the spec
+def test_family_spec_splits_by_generator_seed():
+    spec = spec_from_toml(FAMILY, "tiny.toml")
+    train, test = training_splits(spec)
+    assert len(train) == 2 * len(test) == 16
+    assert {sc.name.rsplit("seed", 1)[1] for sc in train} == {"11", "12"}
+    assert {sc.name.rsplit("seed", 1)[1] for sc in test} == {"41"}
+    assert dict(spec.env)["obstacle_slots"] == 2  # the test sweep sees what the policy was trained on
+    assert spec.training.learner("dlpc") == {"rounds": 2, "episodes_per_round": 2, "validation": 1, "test_curve": 1}
+    assert len(spec.runs("v")) == len(test)  # a sweep of a family spec runs its test split
+    ev = evaluation_spec(spec, "dlpc", Path("out/x"))
+    assert ev.labels == ["zero", "dlpc-learned", "dlpc-learned-frozen"]
+    assert ("dlpc-learned", "zero") in ev.pairs and ("dlpc-learned", "dlpc-learned-frozen") in ev.pairs
+
+
+@pytest.mark.parametrize("change, where", [
+    (("test_seeds = [41]", "test_seeds = [12]"), "share the generator seed(s) [12]"),
+    (("duration = 2.0", "duration = 2.0\nseed = 3"), "grid[0].seed"),
+    (('name = "zero"', 'name = "zero"\n\n[env]\nmax_neighbours = 2'), "env.max_neighbours"),
+    (("rounds = 2", "rounds = 2\nepochs = 3"), "unknown key(s) ['epochs']"),
+    (("rounds = 2", "rounds = 0"), "FamilyConfig.rounds must be an integer >= 1, got 0"),
+    (("rounds = 2", "rounds = 2\nworkers = 2"), "workers belong to [training] or the command line"),
+    (("train_seeds = [11, 12]\n", ""), "training.train_seeds: is required"),
+    (("seeds = [0]", 'seeds = [0]\ncases = ["case3"]'), "[[grid]] tables only"),
+    (("max_neighbours = 3", "max_neighbours = 3\nlearner = 1"), "unknown key 'learner' in [training]"),
+])
+def test_family_spec_errors_name_the_key(change, where):
+    text = FAMILY.replace(*change)
+    assert text != FAMILY
+    with pytest.raises(ValueError) as info:
+        spec_from_toml(text, "bad.toml")
+    assert str(info.value).startswith("bad.toml: ") and where in str(info.value), str(info.value)
+
+
+def test_shipped_family_spec_covers_the_acceptance_family():
+    spec = load_spec(ROOT / "sweeps" / "learned-family.toml")
+    train, test = training_splits(spec)
+    k = spec.training.max_neighbours
+    assert k >= 4 and spec.training.obstacle_slots == 2
+    for split in (train, test):
+        assert {sc.n for sc in split} == {3, 5, 10, 20} and {sc.plant for sc in split} == {"kinematic", "dynamic"}
+        assert {len(sc.obstacles) for sc in split} == {0, 1, 2}
+        assert max(map(in_degree, split)) <= k
+    assert not set(spec.training.train_seeds) & set(spec.training.test_seeds)
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+def test_a_k_slot_checkpoint_serves_smaller_teams_and_refuses_larger(tmp_path):
+    from baselines.dlpc import save_checkpoint
+    from baselines.dlpc.config import DLPCConfig
+    from baselines.dlpc.learner import TeamLearner
+
+    cfg = DLPCConfig()
+    path = save_checkpoint(tmp_path / "k3.dlpc", TeamLearner.random_weights(cfg, 3), config=cfg, max_neighbours=3,
+                           scenario_family="test", training_steps=0)
+    small = generate_scenario(5, graph="ring", seed=1)  # in-degree 2 < 3
+    assert in_degree(small) == 2
+    env = FormationEnv(small)
+    policy = DLPCController(small, weights=path)
+    assert policy.k_model == 3 and policy.k_obs == 2
+    obs, _ = env.reset(seed=0)
+    act = policy.act(obs)
+    assert all(np.isfinite(a).all() for a in act.values())
+    big = generate_scenario(10, graph="complete", seed=1)
+    with pytest.raises(ValueError, match="has 3 neighbour slots but the scenario needs 9"):
+        DLPCController(big, weights=path)
+
+
+# ------------------------------------------------------------------------------------------ training
+def _check_folder(folder: Path, rounds: int, k: int) -> dict:
+    record = json.loads((folder / RECORD).read_text())
+    assert len(record["rounds"]) == rounds and (folder / CURVE).stat().st_size > 1000
+    for name in (CHECKPOINT, LAST):
+        doc = load_checkpoint(folder / name)
+        assert doc["max_neighbours"] == k and doc["extra"]["round"] == rounds
+        assert doc["extra"]["split"] == record["split"] and doc["extra"]["family"]["name"] == "tiny"
+    best = record["rounds"][record["best_round"] - 1]["validation"]["final_consensus_error"]
+    assert best == min(r["validation"]["final_consensus_error"] for r in record["rounds"]
+                       if r["validation"]["collisions"] == 0 or all(x["validation"]["collisions"]
+                                                                   for x in record["rounds"]))
+    assert all(math.isfinite(r["train"]["mean_consensus_error"]) for r in record["rounds"])
+    assert record["throughput"]["episodes"] == rounds * record["config"]["episodes_per_round"]
+    return record
+
+
+def test_family_training_trains_checkpoints_and_resumes(tmp_path):
+    train, test = _tiny([11, 12]), _tiny([41], n=(3,))
+    cfg = FamilyConfig(max_neighbours=3, rounds=1, episodes_per_round=2, validation=1, test_curve=1)
+    first = train_family(train, test, cfg, tmp_path, family={"name": "tiny"}, progress=False)
+    rec1 = _check_folder(tmp_path, 1, 3)
+    assert first.best_round == 1 and math.isfinite(first.riccati_validation_error)
+    w1 = load_checkpoint(tmp_path / LAST)["weights"]
+    more = FamilyConfig(max_neighbours=3, rounds=2, episodes_per_round=2, validation=1, test_curve=1)
+    train_family(train, test, more, tmp_path, family={"name": "tiny"}, resume=True, progress=False)
+    rec2 = _check_folder(tmp_path, 2, 3)
+    assert rec2["rounds"][0] == rec1["rounds"][0] and rec2["riccati"] == rec1["riccati"]
+    assert not np.allclose(load_checkpoint(tmp_path / LAST)["weights"]["Wa"].numpy(), w1["Wa"].numpy())
+    # an uninterrupted run draws the same episodes: the resumed round is the one it would have run
+    whole = train_family(train, test, more, tmp_path / "whole", family={"name": "tiny"}, progress=False)
+    assert whole.record["rounds"][1]["train"]["scenarios"] == rec2["rounds"][1]["train"]["scenarios"]
+    np.testing.assert_allclose(load_checkpoint(tmp_path / "whole" / LAST)["weights"]["Wc"].numpy(),
+                               load_checkpoint(tmp_path / LAST)["weights"]["Wc"].numpy(), rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="other settings \\(episodes_per_round\\)"):
+        train_family(train, test, FamilyConfig(max_neighbours=3, rounds=3, episodes_per_round=3, validation=1,
+                                               test_curve=1), tmp_path, family={"name": "tiny"}, resume=True,
+                     progress=False)
+
+
+def test_family_training_refuses_teams_beyond_its_slots(tmp_path):
+    train = _tiny([11]) + [generate_scenario(6, graph="complete", seed=3, duration=2.0)]
+    with pytest.raises(ValueError, match="in-degree 5, more than the weights' 3 neighbour slots"):
+        train_family(train, _tiny([41]), FamilyConfig(max_neighbours=3, validation=1), tmp_path, progress=False)
+    with pytest.raises(ValueError, match="more than the 4 held out"):
+        train_family(_tiny([11], n=(3,)), [], FamilyConfig(max_neighbours=3, validation=4), tmp_path,
+                     progress=False)
+
+
+@pytest.mark.slow
+def test_family_training_on_two_ray_workers_then_the_test_sweep(tmp_path):
+    """The whole command: train on local Ray (2 workers), resume, sweep the test split with dlpc:DIR."""
+    from baselines.cli import main
+
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(FAMILY.replace('name = "tiny-family"', 'name = "tiny"'))
+    out = tmp_path / "run"
+    assert main(["dlpc", "--family", str(spec), "--workers", "2", "--out", str(out), "--no-eval", "--quiet"]) == 0
+    _check_folder(out, 2, 3)
+    spec.write_text(spec.read_text().replace("rounds = 2", "rounds = 3"))
+    assert main(["dlpc", "--family", str(spec), "--workers", "2", "--resume", str(out), "--quiet"]) == 0
+    record = _check_folder(out, 3, 3)
+    assert record["throughput"]["workers"] == 2
+    from benchmarks.sweep.store import latest, read_results
+
+    rows = latest(read_results(out / "test")).to_pylist()
+    assert {r["controller"] for r in rows} == {"zero", "dlpc-learned", "dlpc-learned-frozen"}
+    assert all(r["status"] == "ok" for r in rows) and len(rows) == 3 * 8
+    assert (out / "test" / "report.md").is_file()
+
+
+# ------------------------------------------------------------------------------------------ by path
+def test_learned_controllers_by_path_and_folder(tmp_path):
+    from baselines.dlpc import PRETRAINED_CASE3
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / CHECKPOINT).write_bytes(Path(PRETRAINED_CASE3).read_bytes())
+    env = FormationEnv("case3")
+    for name in (f"dlpc:{PRETRAINED_CASE3}", f"dlpc:{folder}"):
+        check_controller(name)
+        policy, params = make_controller(name, env.scenario, "dynamic", env)
+        assert policy.checkpoint is not None and policy.k_model == 1
+    with pytest.raises(ValueError, match="has no checkpoint.dlpc"):
+        make_controller(f"dlpc:{tmp_path}", env.scenario, "dynamic", env)
+    zero, params = make_controller("zero", env.scenario, "dynamic", env)
+    obs, _ = env.reset(seed=0)
+    assert params == {} and all(not a.any() for a in zero(obs).values())
+    with pytest.raises(ValueError, match="takes no options"):
+        check_controller("zero", {"gain": 1})
+
+
+def test_compare_runs_a_learned_folder(tmp_path):
+    from baselines.dlpc import PRETRAINED_CASE3
+    from benchmarks.compare import closed_loop
+
+    (tmp_path / CHECKPOINT).write_bytes(Path(PRETRAINED_CASE3).read_bytes())
+    sc = make_scenario("case3")
+    result = closed_loop(f"dlpc:{tmp_path}", sc, sc.plant, 0, max_cycles=10, env_options={"obstacle_slots": 3})
+    assert result.record["parameters"]["weights"].endswith(CHECKPOINT) and result.metrics["steps"] == 10
