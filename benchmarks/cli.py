@@ -117,7 +117,8 @@ def _parser() -> argparse.ArgumentParser:
     swr.add_argument("--retry-failed", action="store_true", help="run again the recorded runs that did not end ok")
     swr.add_argument("--quiet", action="store_true", help="no progress bar")
     swp = sw_sub.add_parser("report", help="rebuild report.md and the figures from a sweep folder's Parquet")
-    swp.add_argument("folder", type=Path, help="sweep folder (or one Parquet file)")
+    swp.add_argument("folder", type=Path, nargs="+",
+                     help="sweep folder (or one Parquet file); several: one document, a section per sweep")
     swp.add_argument("--pairs", default=None,
                      help="comma-separated label pairs A:B to compare (default: the spec's, else every pair)")
     swp.add_argument("--out", type=Path, default=None, help="where to write the report (default: the folder)")
@@ -197,36 +198,51 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _sweep_report(args: argparse.Namespace) -> int:
-    from .sweep import build_report, load_spec, read_results
-    from .sweep.store import latest
+    from .sweep import build_report
+    from .sweep.report import build_reports
 
-    folder = args.folder
     if not args.name or "/" in args.name or args.name.startswith("."):
         raise ValueError(f"--name must be a plain file name, got {args.name!r}")
+    if args.pairs is not None and len(args.folder) > 1:
+        raise ValueError("--pairs applies to one sweep folder; give the folders one at a time")
+    parts = [_report_part(folder, args.pairs) for folder in args.folder]
+    first = args.folder[0]
+    out = args.out or (first if first.is_dir() else first.parent)
+    if len(parts) == 1:
+        table, pairs, title, description = parts[0]
+        path = build_report(table, out, pairs=pairs, title=title, description=description, name=args.name)
+    else:
+        path = build_reports(parts, out, name=args.name)
+    print(f"wrote {path}")
+    return 0
+
+
+def _report_part(folder: Path, pairs_arg: str | None) -> tuple:
+    """``(table, pairs, title, description)`` of one sweep folder (or Parquet file) for its report."""
+    from .sweep import load_spec, read_results
+    from .sweep.store import latest
+
     table = latest(read_results(folder))
     if len(table) == 0:
         raise ValueError(f"{folder}: no sweep results (expected results/part-*.parquet or a Parquet file)")
     spec_file = folder / "spec.toml" if folder.is_dir() else None
     spec = load_spec(spec_file) if spec_file is not None and spec_file.is_file() else None
-    if args.pairs is not None:
+    if pairs_arg is not None:
         pairs = []
-        for item in args.pairs.split(","):
+        for item in pairs_arg.split(","):
             a, sep, b = item.strip().partition(":")
             if not sep or not a or not b:
                 raise ValueError(f"--pairs: expected LABEL:LABEL items, got {item!r}")
             pairs.append((a, b))
     else:
         pairs = list(spec.pairs) if spec is not None else None
-    out = args.out or (folder if folder.is_dir() else folder.parent)
     if spec is not None:  # the rows of the spec's runs with the current code (as the sweep's own report)
         from .sweep import spec_rows
 
         current = spec_rows(spec, folder)
         table = current if len(current) else table
-    path = build_report(table, out, pairs=pairs, title=spec.name if spec else folder.name,
-                        description=spec.description if spec else "", name=args.name)
-    print(f"wrote {path}")
-    return 0
+    title = spec.name if spec else (folder.name if folder.is_dir() else folder.stem)
+    return table, pairs, title, spec.description if spec else ""
 
 
 def _scale(args: argparse.Namespace) -> int:

@@ -201,6 +201,34 @@ def _trim_ppo(doc: dict) -> dict:
     return out
 
 
+def _check_family(doc: Any, where: str) -> None:
+    _need(doc, ("family", "split", "config", "rounds", "best_round", "riccati", "throughput"), where)
+    if not isinstance(doc["rounds"], list) or not doc["rounds"] or not doc["best_round"]:
+        raise _fail(where, "the training record has no finished round")
+    for r in (*doc["rounds"], doc["riccati"]):
+        for key in ("validation", "test_curve"):
+            _need(r.get(key, {}), ("final_consensus_error", "collisions"), where, f"{key} figures")
+
+
+def _trim_family(doc: dict) -> dict:
+    """The training record without the per-scenario lists and the spec's text."""
+    def summary(x: dict) -> dict:
+        return {k: v for k, v in x.items() if k not in ("per_scenario_final", "scenarios")}
+
+    out = {k: v for k, v in doc.items() if k not in ("split", "family", "rounds", "riccati")}
+    out["family"] = {k: v for k, v in doc["family"].items() if k not in ("text", "source")}  # (source: a path)
+    out["split"] = {k: len(v) if isinstance(v, list) else v for k, v in doc["split"].items()}
+    out["riccati"] = {k: summary(v) for k, v in doc["riccati"].items()}
+    out["rounds"] = [{k: summary(v) if isinstance(v, dict) else v for k, v in r.items()} for r in doc["rounds"]]
+    return out
+
+
+def _check_family_throughput(doc: Any, where: str) -> None:
+    _need(doc, ("spec", "rounds", "episodes_per_round", "results", "speedup"), where)
+    for r in doc["results"]:
+        _need(r, ("workers", "episodes", "train_wall_s", "episodes_per_minute"), where, "result")
+
+
 def _check_training(doc: Any, where: str) -> None:
     _need(doc, ("checkpoint", "scenario_family", "episodes", "seed", "best_episode", "evaluations"), where)
     evs = doc["evaluations"]
@@ -262,6 +290,11 @@ SOURCES: tuple[Source, ...] = (
            "--out {out}/scale", _check_scale("dlpc")),
     Source("ppo-case3", "ppo/evaluations.json", "formation-train ppo --scenario case3 --out {out}/ppo", _check_ppo,
            trim=_trim_ppo),
+    Source("dlpc-family", "train/learned-family-dlpc/training.json",
+           "formation-train dlpc --family sweeps/learned-family.toml --workers 2 --out {out}/train/learned-family-dlpc",
+           _check_family, trim=_trim_family),
+    Source("family-throughput", "family-throughput.json", "formation-bench family-throughput --out {out}",
+           _check_family_throughput),
     Source("dlpc-training", "baselines/dlpc/pretrained/case3.dlpc",
            "formation-train dlpc --scenario case3 --episodes 100 --seed 0 --out baselines/dlpc/pretrained/case3.dlpc",
            _check_training, checkpoint=True),
@@ -463,6 +496,29 @@ def _dlpc_training(d: Mapping[str, Any]) -> list[str]:
             "(no collision, no clearance violation)."]
 
 
+def _dlpc_family(d: Mapping[str, Any]) -> list[str]:
+    t, tp = d["dlpc-family"], d["family-throughput"]
+    cfg, split = t["config"], t["split"]
+    best = t["rounds"][t["best_round"] - 1]
+    ric = t["riccati"]
+    speed = {r["workers"]: r["episodes_per_minute"] for r in tp["results"]}
+    lines = [f"The shipped `baselines/dlpc/pretrained/family.dlpc` is the checkpoint of `formation-train dlpc "
+             f"--family sweeps/{t['family']['name']}.toml --workers {cfg['workers']}`: "
+             f"K = {cfg['max_neighbours']} neighbour slots, {len(t['rounds'])} rounds of "
+             f"{cfg['episodes_per_round']} episodes on {split['train']} training teams, chosen on "
+             f"{split['validation']} held-out ones (round {t['best_round']}).", "",
+             "| mean final consensus error [m] | Riccati start | chosen round | last round |", "|---|---|---|---|"]
+    last = t["rounds"][-1]
+    for key, label in (("validation", f"validation ({split['validation']} training-split teams)"),
+                       ("test_curve", f"test curve ({split['test_curve']} test-split teams)")):
+        cells = [f"{x[key]['final_consensus_error']:.4f}" for x in (ric, best, last)]
+        lines.append(f"| {label} | {' | '.join(cells)} |")
+    lines += ["", f"Family training ran {speed.get(2, math.nan):.0f} training episodes per minute on 2 workers and "
+              f"{speed.get(1, math.nan):.0f} on 1: {tp['speedup']:.2f}× (`formation-bench family-throughput`, "
+              f"{tp['rounds']} rounds of {tp['episodes_per_round']} episodes)."]
+    return lines
+
+
 def _dlpc_scale(d: Mapping[str, Any]) -> list[str]:
     by = {}
     for name in ("scale-nmpc", "scale-dlpc"):
@@ -560,6 +616,7 @@ BLOCKS: Mapping[str, Block] = MappingProxyType({b.name: b for b in (
     Block("nmpc-timing", ("timing",), _nmpc_timing),
     Block("dlpc-case3", ("compare-case3",), _dlpc_case3),
     Block("dlpc-training", ("dlpc-training",), _dlpc_training),
+    Block("dlpc-family", ("dlpc-family", "family-throughput"), _dlpc_family),
     Block("dlpc-scale", ("scale-nmpc", "scale-dlpc"), _dlpc_scale),
     Block("ppo-case3", ("ppo-case3",), _ppo_case3),
     Block("fidelity-robot", (), _fidelity_robot),

@@ -15,10 +15,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import tomli_w
 
 from formation_env.numbers import check_choice, check_int
 
@@ -68,9 +71,15 @@ def learned_controllers(learner: str, folder: Path) -> list[ControllerEntry]:
     return [ControllerEntry("ppo-learned", f"ppo:{folder}")]
 
 
+def _toml(value: Any) -> str:
+    """A TOML value (a string, number, bool or list of them) as text."""
+    return tomli_w.dumps({"v": value}).split("=", 1)[1].strip()
+
+
 def evaluation_spec(spec: SweepSpec, learner: str, folder: Path) -> SweepSpec:
     """The test sweep: the spec's controllers and the learned ones; pairs: every learned controller
-    against every other controller."""
+    against every other controller (a family spec's own ``[report] pairs`` replace them). Its text
+    (kept as the sweep folder's ``spec.toml``) is the family spec's with the learned controllers."""
     learned = learned_controllers(learner, folder)
     taken = set(spec.labels)
     clash = [c.label for c in learned if c.label in taken]
@@ -78,7 +87,19 @@ def evaluation_spec(spec: SweepSpec, learner: str, folder: Path) -> SweepSpec:
         raise ValueError(f"{spec.source}: controller label(s) {clash} are the learned controllers' own; rename them")
     controllers = (*spec.controllers, *learned)
     pairs = [(a.label, b.label) for i, a in enumerate(learned) for b in (*learned[i + 1:], *spec.controllers)]
-    return dataclasses.replace(spec, name=f"{spec.name}-{learner}-test", controllers=controllers, pairs=tuple(pairs))
+    # the text the sweep folder keeps (spec.toml): the family spec with the learned controllers and pairs
+    lines = ["", "# added by formation-train: the learned controllers"]
+    for c in learned:
+        lines += ["[[controllers]]", f"label = {_toml(c.label)}", f"name = {_toml(c.name)}"]
+        if c.options:
+            lines.append("options = { " + ", ".join(f"{k} = {_toml(v)}" for k, v in c.options_dict.items()) + " }")
+    if "report" not in tomllib.loads(spec.text):
+        lines += ["[report]", f"pairs = {_toml([list(p) for p in pairs])}"]
+    else:
+        pairs = list(spec.pairs)
+    text = spec.text.rstrip() + "\n" + "\n".join(lines) + "\n"
+    return dataclasses.replace(spec, name=f"{spec.name}-{learner}-test", controllers=controllers, pairs=tuple(pairs),
+                               text=text)
 
 
 def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | None = None, workers: int = 1,
@@ -96,7 +117,7 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
     tr = spec.training
     folder = Path(out) if out is not None else Path("out") / "train" / f"{spec.name}-{learner}"
     env = {k: v for k, v in spec.env if k != "obstacle_slots"}
-    family = {"name": spec.name, "source": spec.source, "text": spec.text, "training": tr.to_dict()}
+    family = {"name": spec.name, "source": Path(spec.source).name, "text": spec.text, "training": tr.to_dict()}
     settings = tr.learner(learner)
     if learner == "dlpc":
         from baselines.dlpc.family import FamilyConfig, train_family

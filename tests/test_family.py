@@ -63,6 +63,8 @@ def test_family_spec_splits_by_generator_seed():
     ev = evaluation_spec(spec, "dlpc", Path("out/x"))
     assert ev.labels == ["zero", "dlpc-learned", "dlpc-learned-frozen"]
     assert ("dlpc-learned", "zero") in ev.pairs and ("dlpc-learned", "dlpc-learned-frozen") in ev.pairs
+    kept = spec_from_toml(ev.text, "spec.toml")  # what the test sweep's folder keeps reads back as the same sweep
+    assert kept.labels == ev.labels and kept.pairs == ev.pairs and kept.controllers == ev.controllers
 
 
 @pytest.mark.parametrize("change, where", [

@@ -227,6 +227,16 @@ def test_report_builds_from_a_parquet_file(tmp_path):
         assert (tmp_path / "rep" / name).stat().st_size > 5000
     with pytest.raises(ValueError, match="no results"):
         build_report(SCHEMA.empty_table(), tmp_path)
+    # two sweeps in one document: a section each, the second's figures under their own prefix
+    other = tmp_path / "other.parquet"
+    pq.write_table(pa.Table.from_pylist([dict(r, controller="c" if r["controller"] == "a" else "d") for r in rows],
+                                        schema=SCHEMA), other)
+    assert bench_main(["sweep", "report", str(path), str(other), "--out", str(tmp_path / "both"),
+                       "--name", "results"]) == 0
+    both = (tmp_path / "both" / "results.md").read_text()
+    assert both.startswith("# Results\n") and both.count("\n## Sweep `") == 2 and "\n### Safety and status" in both
+    assert "![pairs](results_pairs.png)" in both and "![pairs](results_other_pairs.png)" in both
+    assert "| c | 40 | 39 | 1 | 0 |" in both and (tmp_path / "both" / "results_other_safety.png").is_file()
 
 
 def test_win_rate_and_its_interval():

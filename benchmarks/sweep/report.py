@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,8 @@ from wmr_infra.files import atomic_write_text
 
 from .store import PENETRATION_TOLERANCE
 
-__all__ = ["FINAL_ERROR_TARGET", "build_report", "win_rate", "controller_summary", "pairwise", "ranking", "rows_of"]
+__all__ = ["FINAL_ERROR_TARGET", "build_report", "build_reports", "win_rate", "controller_summary", "pairwise",
+           "ranking", "rows_of"]
 
 FINAL_ERROR_TARGET = 0.05
 """Final mean consensus error [m] under which a run counts as converged in the report."""
@@ -333,7 +335,27 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
     without runs are left out.
     """
     folder = Path(folder)
-    prefix = "" if name == "report" else f"{name}_"
+    lines = _report_lines(table, folder, "" if name == "report" else f"{name}_", pairs, title, description)
+    return atomic_write_text(folder / f"{name}.md", "\n".join(lines))
+
+
+def build_reports(parts: Sequence[tuple[pa.Table, Sequence[tuple[str, str]] | None, str, str]],
+                  folder: str | Path, name: str = "report", title: str = "Results") -> Path:
+    """One document ``<name>.md`` of several sweeps' reports, each a section under ``# title``;
+    ``parts``: ``(table, pairs, sweep title, description)`` per sweep. The figures of sweep k are
+    prefixed ``<name>_`` (the first) or ``<name>_<sweep title>_``."""
+    folder = Path(folder)
+    lines = [f"# {title}", ""]
+    for k, (table, pairs, sweep, description) in enumerate(parts):
+        prefix = f"{name}_" if k == 0 else f"{name}_{re.sub(r'[^A-Za-z0-9_-]+', '-', sweep)}_"
+        lines += [("#" + line) if line.startswith("#") else line
+                  for line in _report_lines(table, folder, prefix, pairs, sweep, description)]
+    return atomic_write_text(folder / f"{name}.md", "\n".join(lines))
+
+
+def _report_lines(table: pa.Table, folder: Path, prefix: str, pairs: Sequence[tuple[str, str]] | None,
+                  title: str, description: str) -> list[str]:
+    """The report's Markdown lines; its figures are written into ``folder`` as ``<prefix><kind>.png``."""
     fig = {k: f"{prefix}{k}.png" for k in ("safety", "accuracy", "compute", "pairs")}
     rows = _Rows(table)
     if rows.n_rows == 0:
@@ -407,4 +429,4 @@ def build_report(table: pa.Table, folder: str | Path, pairs: Sequence[tuple[str,
     _plot_safety(rows, labels, folder / fig["safety"])
     _plot_accuracy(rows, labels, folder / fig["accuracy"])
     _plot_compute(rows, labels, folder / fig["compute"])
-    return atomic_write_text(folder / f"{name}.md", "\n".join(lines))
+    return lines
