@@ -4,7 +4,9 @@ Names: ``nmpc`` (corrected profile, SQP solver), ``nmpc-seed`` (seed profile, IP
 ``zero`` (every robot's action is zero: the reference a learned policy must beat),
 ``nmpc-noconsensus`` (``nmpc`` on the scenario without a graph: A = 0 and every b_i = 1, for the env
 and the controller alike, the tables' metric graph kept), ``dlpc`` (Riccati initial weights, learning
-online), ``dlpc-pretrained`` (learning online from the shipped case-3 weights), ``dlpc-frozen`` (the
+online), ``dlpc-family`` (learning online from the shipped general weights, trained on a family of
+teams with in-degree up to 8), ``dlpc-family-frozen`` (those weights, frozen), ``dlpc-pretrained``
+(learning online from the shipped case-3 weights), ``dlpc-frozen`` (the
 shipped weights, frozen), ``dlpc:PATH`` (learning online from a checkpoint), ``ppo:PATH`` (a trained
 PPO model) and ``py:MODULE:ATTR`` (any factory ``f(scenario, plant, env, **options) -> policy``).
 PATH may also be a folder written by ``formation-train``: its ``checkpoint.dlpc`` (DLPC), its
@@ -36,7 +38,7 @@ __all__ = ["CONTROLLERS", "PREFIXES", "check_controller", "controller_kind", "dl
            "make_controller", "no_consensus", "solver_counters", "zero_policy"]
 
 CONTROLLERS: tuple[str, ...] = ("nmpc", "nmpc-seed", "nmpc-noconsensus", "dlpc", "dlpc-pretrained", "dlpc-frozen",
-                                 "zero")
+                                 "dlpc-family", "dlpc-family-frozen", "zero")
 """Registered controller names (see the module docstring)."""
 PREFIXES: tuple[str, ...] = ("dlpc:", "ppo:", "py:")
 """Name prefixes that take a path (``dlpc:``, ``ppo:``) or an import path (``py:``)."""
@@ -172,14 +174,14 @@ def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv
                                **_layout_of(env), **rest)
         return policy, {"profile": profile, "solver": solver, "consensus": name != "nmpc-noconsensus", **rest}
     if kind == "dlpc":
-        from baselines.dlpc import PRETRAINED_CASE3, DLPCController
+        from baselines.dlpc import PRETRAINED_CASE3, PRETRAINED_FAMILY, DLPCController
 
         kwargs, cfg = _split_dlpc(options)
         if name.startswith("dlpc:"):
             kwargs.setdefault("weights", dlpc_checkpoint(name[5:]))
         elif name != "dlpc":
-            kwargs.setdefault("weights", PRETRAINED_CASE3)
-            kwargs.setdefault("online", name == "dlpc-pretrained")
+            kwargs.setdefault("weights", PRETRAINED_FAMILY if name.startswith("dlpc-family") else PRETRAINED_CASE3)
+            kwargs.setdefault("online", name in ("dlpc-pretrained", "dlpc-family"))
         if "weights" in kwargs:
             kwargs["weights"] = dlpc_checkpoint(kwargs["weights"])
         if "weights" in kwargs and not Path(kwargs["weights"]).is_file():
@@ -190,7 +192,8 @@ def make_controller(name: str, scenario: Scenario, plant: str, env: FormationEnv
             policy = DLPCController(scenario, plant=plant, config=policy.config.with_(**cfg), **layout, **kwargs)
         weights = kwargs.get("weights")
         label = f"initial ({policy.config.init})" if weights is None else \
-            ("pretrained case3" if Path(weights) == Path(PRETRAINED_CASE3) else str(weights))
+            {Path(PRETRAINED_CASE3): "pretrained case3", Path(PRETRAINED_FAMILY): "pretrained family"}.get(
+                Path(weights), str(weights))
         return policy, {"weights": label, "online": policy.online, **cfg,
                         **{k: v for k, v in kwargs.items() if k not in ("weights", "online")}}
     if kind == "zero":

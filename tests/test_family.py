@@ -220,3 +220,26 @@ def test_compare_runs_a_learned_folder(tmp_path):
     sc = make_scenario("case3")
     result = closed_loop(f"dlpc:{tmp_path}", sc, sc.plant, 0, max_cycles=10, env_options={"obstacle_slots": 3})
     assert result.record["parameters"]["weights"].endswith(CHECKPOINT) and result.metrics["steps"] == 10
+
+
+def test_the_shipped_general_checkpoint_serves_the_family():
+    import json
+
+    from baselines.dlpc import PRETRAINED_FAMILY
+
+    doc = load_checkpoint(PRETRAINED_FAMILY)
+    assert doc["max_neighbours"] >= 4 and doc["extra"]["family"]["name"] == "learned-family"
+    text = json.dumps(doc["extra"], default=str)
+    assert "/tmp" not in text and "/home" not in text and "/work" not in text  # no machine paths in metadata
+    spec = spec_from_toml(doc["extra"]["family"]["text"], "from the checkpoint")
+    assert spec.training.train_seeds == load_spec(ROOT / "sweeps" / "learned-family.toml").training.train_seeds
+    team = generate_scenario(20, graph="random", seed=401, plant="kinematic", duration=1.0)
+    env = FormationEnv(team)
+    for name in ("dlpc-family", "dlpc-family-frozen"):
+        policy, params = make_controller(name, team, team.plant, env)
+        assert params["weights"] == "pretrained family" and policy.online == (name == "dlpc-family")
+        obs, _ = env.reset(seed=0)
+        assert all(np.isfinite(a).all() for a in policy.act(obs).values())
+    dense = generate_scenario(12, graph="complete", seed=1, duration=1.0)
+    with pytest.raises(ValueError, match="neighbour slots but the scenario needs 11"):
+        make_controller("dlpc-family", dense, dense.plant, FormationEnv(dense))

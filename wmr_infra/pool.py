@@ -16,7 +16,7 @@ import os
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
-__all__ = ["THREAD_ENV", "single_threaded", "worker_pool", "available_workers"]
+__all__ = ["THREAD_ENV", "single_threaded", "worker_pool", "ray_running", "available_workers"]
 
 logger = logging.getLogger(__name__)
 
@@ -71,6 +71,28 @@ def worker_pool(workers: int = 1, address: str | None = None) -> Iterator[Mapper
         return
     import ray
 
+    with ray_running(workers, address):
+        remote = ray.remote(num_cpus=1, max_retries=2)(_call_single_threaded)
+
+        def on_ray(fn: Callable[[_J], _R], jobs: Sequence[_J]) -> list[_R]:
+            fn_ref = ray.put(fn)
+            return ray.get([remote.remote(fn_ref, j) for j in jobs])
+
+        yield on_ray
+
+
+@contextlib.contextmanager
+def ray_running(cpus: int | None = None, address: str | None = None,
+                resources: dict[str, float] | None = None) -> Iterator[bool]:
+    """Ray for the block: a running Ray (``ray.is_initialized()``) is used as it is and left running;
+    otherwise the cluster at ``address``, or a local instance with ``cpus`` CPUs (default: the cores
+    this process may use) and custom ``resources``, is started with single-threaded workers
+    (:data:`THREAD_ENV`) and shut down at the end. Yields whether it started Ray.
+
+    Raises ``RuntimeError`` naming the address when the cluster cannot be reached.
+    """
+    import ray
+
     started = False
     if not ray.is_initialized():
         opts: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
@@ -79,18 +101,12 @@ def worker_pool(workers: int = 1, address: str | None = None) -> Iterator[Mapper
             if address:
                 ray.init(address=address, **opts)
             else:
-                ray.init(num_cpus=workers, **opts)
+                ray.init(num_cpus=cpus or available_workers(), resources=resources, **opts)
         except ConnectionError as exc:
             raise RuntimeError(f"cannot reach the Ray cluster at {address!r}: {exc}") from exc
         started = True
-    remote = ray.remote(num_cpus=1, max_retries=2)(_call_single_threaded)
-
-    def on_ray(fn: Callable[[_J], _R], jobs: Sequence[_J]) -> list[_R]:
-        fn_ref = ray.put(fn)
-        return ray.get([remote.remote(fn_ref, j) for j in jobs])
-
     try:
-        yield on_ray
+        yield started
     finally:
         if started:
             ray.shutdown()

@@ -3,7 +3,8 @@
 where it applies); both call the per-robot maths written once in ``maths`` and ``terms``.
 
 See ``docs/dlpc.md``. Public API: :class:`DLPCController`, :class:`DLPCConfig`,
-:func:`save_checkpoint`, :func:`load_checkpoint`, :func:`train`, :data:`PRETRAINED_CASE3`.
+:func:`save_checkpoint`, :func:`load_checkpoint`, :func:`train`, :data:`PRETRAINED_CASE3`,
+:data:`PRETRAINED_FAMILY`.
 """
 
 from pathlib import Path
@@ -14,9 +15,12 @@ from .controller import DLPCController
 
 PRETRAINED_CASE3 = Path(__file__).with_name("pretrained") / "case3.dlpc"
 """Checkpoint trained on case3 with ``formation-train dlpc --scenario case3`` (see docs/dlpc.md)."""
+PRETRAINED_FAMILY = Path(__file__).with_name("pretrained") / "family.dlpc"
+"""General checkpoint (K = 8 neighbour slots, both plants) trained on the training split of
+``sweeps/learned-family.toml`` with ``formation-train dlpc --family`` (see docs/dlpc.md)."""
 
 __all__ = ["DLPCController", "DLPCConfig", "save_checkpoint", "load_checkpoint", "FORMAT_VERSION",
-           "PRETRAINED_CASE3", "train"]
+           "PRETRAINED_CASE3", "PRETRAINED_FAMILY", "train"]
 
 
 def train(*args, **kwargs):

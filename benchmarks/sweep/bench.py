@@ -20,10 +20,11 @@ from pathlib import Path
 from typing import Any
 
 from formation_env.numbers import check_int
+from wmr_infra.pool import THREAD_ENV, available_workers, single_threaded
 
 from ..compare import closed_loop
-from .engine import _cores, ray_session, run_tasks
-from .runner import THREAD_ENV, code_version, single_threaded
+from .engine import ray_session, run_tasks
+from .runner import code_version
 from .spec import RunTask, SweepSpec
 from .store import ResultWriter
 
@@ -96,8 +97,9 @@ def measure_engine(spec: SweepSpec, workers: Sequence[int] = (1, 2), repeats: in
                 passes[str(k)].append(engine_pass(k, f"{k}-{rep}"))
     median = {name: statistics.median(v) for name, v in passes.items()}
     per_minute = {name: 60.0 * len(tasks) / m for name, m in median.items()}
-    doc: dict[str, Any] = {"spec": spec.name, "runs": len(tasks), "cores": _cores(), "code_version": code_version(),
-                           "repeats": repeats, "passes_s": passes, "wall_s": median, "runs_per_minute": per_minute}
+    doc: dict[str, Any] = {"spec": spec.name, "runs": len(tasks), "cores": available_workers(),
+                           "code_version": code_version(), "repeats": repeats, "passes_s": passes, "wall_s": median,
+                           "runs_per_minute": per_minute}
     if 1 in counts:
         doc["overhead_vs_bare"] = median["1"] / median["bare"] - 1.0
         doc["speedup_vs_1_worker"] = {str(k): median["1"] / median[str(k)] for k in counts}

@@ -3,7 +3,7 @@
 With no address, :func:`ray_session` starts a local Ray instance with ``workers`` CPUs (default:
 the cores this process may use); with ``address`` it joins a running cluster (``ray start --head``
 on the head node, ``ray start --address HOST:PORT`` on the others). Each task asks for one CPU and
-runs single-threaded (:data:`~benchmarks.sweep.runner.THREAD_ENV`, torch at one thread), and the
+runs single-threaded (:data:`wmr_infra.pool.THREAD_ENV`, torch at one thread), and the
 driver keeps at most ``workers`` tasks running (and as many queued), so K workers never
 oversubscribe K cores.
 
@@ -19,7 +19,6 @@ import contextlib
 import datetime as _dt
 import logging
 import math
-import os
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -31,9 +30,10 @@ import pyarrow as pa
 
 from formation_env.numbers import check_int, check_real
 from wmr_infra.files import atomic_write_json, atomic_write_text
+from wmr_infra.pool import ray_running
 
 from .report import build_report
-from .runner import THREAD_ENV, code_version, execute, single_threaded
+from .runner import code_version, execute, single_threaded
 from .spec import RunTask, SweepSpec
 from .store import ResultWriter, empty_row, latest, read_results
 
@@ -78,13 +78,6 @@ def default_folder(spec: SweepSpec) -> Path:
     return Path("out") / "sweeps" / spec.name
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 @contextlib.contextmanager
 def ray_session(workers: int | None = None, address: str | None = None) -> Iterator[RaySession]:
     """Ray for a sweep; yields a :class:`RaySession`.
@@ -97,29 +90,16 @@ def ray_session(workers: int | None = None, address: str | None = None) -> Itera
 
     if workers is not None:
         workers = check_int("ray_session", "workers", workers, 1)
-    started = False
-    if not ray.is_initialized():
-        opts: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
-                                    runtime_env={"env_vars": dict(THREAD_ENV)})
+    with ray_running(workers, address, resources={SLOTS: 1.0}):
+        board = None
         try:
-            if address:
-                ray.init(address=address, **opts)
-            else:
-                ray.init(num_cpus=workers or _cores(), resources={SLOTS: 1.0}, **opts)
-        except ConnectionError as exc:
-            raise RuntimeError(f"cannot reach the Ray cluster at {address!r}: {exc}") from exc
-        started = True
-    board = None
-    try:
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-        board = ray.remote(num_cpus=0)(_start_board()).remote()
-        slots = ray.cluster_resources().get(SLOTS, 0.0) >= 1.0
-        yield RaySession(min(workers, cpus) if workers else cpus, board, slots)
-    finally:
-        if board is not None:
-            ray.kill(board)
-        if started:
-            ray.shutdown()
+            cpus = int(ray.cluster_resources().get("CPU", 1))
+            board = ray.remote(num_cpus=0)(_start_board()).remote()
+            slots = ray.cluster_resources().get(SLOTS, 0.0) >= 1.0
+            yield RaySession(min(workers, cpus) if workers else cpus, board, slots)
+        finally:
+            if board is not None:
+                ray.kill(board)
 
 
 def _start_board() -> type:

@@ -20,14 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from wmr_infra.pool import THREAD_ENV, single_threaded
+
 from ..compare import NonFiniteAction, RunTimeout, closed_loop
 from .spec import RunTask
 from .store import PENETRATION_TOLERANCE, empty_row
 
 __all__ = ["THREAD_ENV", "code_version", "execute", "single_threaded"]
 
-THREAD_ENV: dict[str, str] = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-"""Environment of every worker: BLAS and OpenMP at one thread, so K workers use K cores."""
 _PACKAGES = ("formation_env", "controllers", "baselines", "benchmarks", "wmr_infra")
 
 
@@ -47,15 +47,6 @@ def code_version() -> str:
                 h.update(path.relative_to(root).as_posix().encode())
                 h.update(path.read_bytes())
     return f"{version}+{h.hexdigest()[:12]}"
-
-
-def single_threaded() -> None:
-    """Put this process's thread pools at one thread (torch, and BLAS / OpenMP for what starts later)."""
-    for key, value in THREAD_ENV.items():
-        os.environ.setdefault(key, value)
-    import torch
-
-    torch.set_num_threads(1)
 
 
 def _metrics_columns(result: Any) -> dict[str, Any]:
