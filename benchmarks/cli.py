@@ -137,7 +137,8 @@ def _parser() -> argparse.ArgumentParser:
     ft.add_argument("--spec", type=Path, default=Path("sweeps/learned-family.toml"),
                     help="a family spec (default sweeps/learned-family.toml)")
     ft.add_argument("--workers", type=int_list_arg(1), default=(1, 2), help="worker counts (default 1,2)")
-    ft.add_argument("--rounds", type=int_arg(1), default=2, help="timed training rounds per count (default 2)")
+    ft.add_argument("--rounds", type=int_arg(1), default=4, help="timed training rounds per count, after one warm-up "
+                                                               "round (default 4)")
     ft.add_argument("--episodes-per-round", type=int_arg(1), default=None, dest="episodes_per_round",
                     help="episodes per round (default: the spec's)")
     ft.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")

@@ -140,16 +140,16 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
     return FamilyRun(folder, learner, result, sweep)
 
 
-def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1, 2), *, rounds: int = 2,
+def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1, 2), *, rounds: int = 4,
                               episodes_per_round: int | None = None, out: str | Path = "out",
                               progress: bool = True) -> dict[str, Any]:
     """Training episodes per minute of DLPC family training with each worker count, on the same draws.
 
-    Each count trains ``rounds`` rounds of the spec's DLPC settings afresh (``episodes_per_round``
-    overriding the spec's) in a temporary folder under ``out``; only the training episodes are timed
-    (not the evaluations). Returns ``{"spec", "rounds", "episodes_per_round", "results": [{"workers",
-    "episodes", "train_wall_s", "episodes_per_minute"}], "speedup"}`` (the last count against the
-    first).
+    Each count trains one warm-up round and then ``rounds`` timed rounds of the spec's DLPC settings
+    afresh (``episodes_per_round`` overriding the spec's) in a temporary folder under ``out``; only
+    the timed rounds' training episodes count (not the evaluations, not the workers' start-up).
+    Returns ``{"spec", "rounds", "episodes_per_round", "results": [{"workers", "episodes",
+    "train_wall_s", "episodes_per_minute"}], "speedup"}`` (the last count against the first).
     """
     import tempfile
 
@@ -158,7 +158,8 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     spec = load_spec(spec_path)
     train, test = training_splits(spec)
     tr = spec.training
-    settings = {**tr.learner("dlpc"), "rounds": check_int(None, "rounds", rounds, 1), "test_curve": 0}
+    rounds = check_int(None, "rounds", rounds, 1)
+    settings = {**tr.learner("dlpc"), "rounds": rounds + 1, "test_curve": 0}
     if episodes_per_round is not None:
         settings["episodes_per_round"] = check_int(None, "episodes_per_round", episodes_per_round, 1)
     settings["validation"] = 1
@@ -170,10 +171,12 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
                            workers=check_int(None, "workers", k, 1), env=env, **settings)
         with tempfile.TemporaryDirectory(dir=out, prefix=".family-throughput-") as tmp:
             rec = train_family(train, test, cfg, tmp, family={"name": spec.name}, progress=progress).record
-        tp = rec["throughput"]
-        results.append({"workers": k, "episodes": tp["episodes"], "train_wall_s": tp["train_wall_s"],
-                        "episodes_per_minute": tp["episodes_per_minute"]})
+        timed = rec["rounds"][1:]
+        wall = sum(r["train_wall_s"] for r in timed)
+        episodes = rounds * cfg.episodes_per_round
+        results.append({"workers": k, "episodes": episodes, "train_wall_s": wall,
+                        "episodes_per_minute": 60.0 * episodes / max(wall, 1e-9)})
     first, last = results[0]["episodes_per_minute"], results[-1]["episodes_per_minute"]
-    return {"spec": spec.name, "learner": "dlpc", "rounds": settings["rounds"],
-            "episodes_per_round": settings.get("episodes_per_round"), "results": results,
+    return {"spec": spec.name, "learner": "dlpc", "rounds": rounds,
+            "episodes_per_round": cfg.episodes_per_round, "results": results,
             "speedup": last / first if first else math.nan}

@@ -181,6 +181,20 @@ def run_episode_job(job: EpisodeJob) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------- training
+def _longest_first(run: Any, jobs: Sequence[EpisodeJob]) -> list[dict[str, Any]]:
+    """``run`` the episodes, the longest submitted first (robot-steps, the dynamic plant's heavier), so
+    that workers finish a round together; the results come back in the jobs' order."""
+    def cost(job: EpisodeJob) -> float:
+        return job.scenario.n * job.scenario.steps * (1.5 if job.scenario.plant == "dynamic" else 1.0)
+
+    order = sorted(range(len(jobs)), key=lambda i: -cost(jobs[i]))
+    done = run(run_episode_job, [jobs[i] for i in order])
+    results: list[dict[str, Any]] = [{}] * len(jobs)
+    for i, r in zip(order, done):
+        results[i] = r
+    return results
+
+
 def _mean_weights(results: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
     names = results[0]["weights"].keys()
     return {k: np.mean([r["weights"][k] for r in results], axis=0) for k in names}
@@ -287,7 +301,7 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
             tqdm(total=cfg.rounds, initial=len(record["rounds"]), desc=f"dlpc {family_name}", unit="round",
                  disable=not progress) as bar:
         if "riccati" not in record:
-            val, tst = split_eval(run(run_episode_job, eval_jobs(None)))
+            val, tst = split_eval(_longest_first(run, eval_jobs(None)))
             record["riccati"] = {"validation": val, "test_curve": tst}
         for r in range(len(record["rounds"]), cfg.rounds):
             draws = np.random.default_rng([cfg.seed, r]).integers(len(pool), size=cfg.episodes_per_round)
@@ -296,10 +310,10 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
                                noise=(cfg.start_noise, cfg.heading_noise), env=env)
                     for e, i in enumerate(draws)]
             t0 = time.perf_counter()
-            results = run(run_episode_job, jobs)
+            results = _longest_first(run, jobs)
             train_wall = time.perf_counter() - t0
             weights = _mean_weights(results)
-            val, tst = split_eval(run(run_episode_job, eval_jobs(weights)))
+            val, tst = split_eval(_longest_first(run, eval_jobs(weights)))
             summary = _summary(results)
             summary["steps"] = int(sum(x["steps"] for x in results))
             summary["scenarios"] = [_label(pool[int(i)]) for i in draws]
