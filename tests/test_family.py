@@ -243,3 +243,17 @@ def test_the_shipped_general_checkpoint_serves_the_family():
     dense = generate_scenario(12, graph="complete", seed=1, duration=1.0)
     with pytest.raises(ValueError, match="neighbour slots but the scenario needs 11"):
         make_controller("dlpc-family", dense, dense.plant, FormationEnv(dense))
+
+
+def test_family_throughput_times_the_same_rounds(tmp_path):
+    from benchmarks.cli import main as bench_main
+
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(FAMILY)
+    assert bench_main(["family-throughput", "--spec", str(spec), "--workers", "1", "--rounds", "1",
+                       "--episodes-per-round", "2", "--out", str(tmp_path), "--quiet"]) == 0
+    doc = json.loads((tmp_path / "family-throughput.json").read_text())
+    assert doc["rounds"] == 1 and doc["episodes_per_round"] == 2 and doc["speedup"] == 1.0
+    (r,) = doc["results"]
+    assert r["workers"] == 1 and r["episodes"] == 2 and r["episodes_per_minute"] == pytest.approx(120 / r["train_wall_s"])
+    assert not list(tmp_path.glob(".family-throughput-*"))  # the training folders are temporary
