@@ -175,9 +175,9 @@ def _family(args: argparse.Namespace) -> int:
                           resume=args.resume is not None, evaluate=not args.no_eval, progress=not args.quiet)
     record = run.training.record
     tp = record.get("throughput", {})
-    print(f"{args.trainer.upper()} on family {record['family'].get('name')}: wrote {run.folder}; "
+    print(f"{args.trainer.upper()} on family {args.family.stem}: wrote {run.folder}; "
           f"{tp.get('episodes_per_minute', float('nan')):.1f} training episodes per minute with "
-          f"{tp.get('workers', args.workers)} worker(s)")
+          f"{args.workers} worker(s)")
     if args.trainer == "dlpc":
         t = run.training
         print(f"  chosen round {t.best_round} of {t.rounds}: validation mean final consensus error "

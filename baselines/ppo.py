@@ -19,6 +19,11 @@ Outputs (under ``out``): ``best_model.zip`` (lowest evaluation mean consensus er
 collision-free evaluations; while none is collision-free, the lowest overall), ``last_model.zip``,
 ``evaluations.json`` (configuration, zero-action reference, every evaluation, the best one) and
 ``learning_curve.png``. Every file is written atomically.
+
+Training on a scenario family (one policy per plant, rollouts on Ray workers) is
+:func:`baselines.ppo_family.train_ppo_family`; its settings are :class:`PPOFamilyConfig` (the keys
+:data:`FAMILY_KEYS` of a family spec's ``[training.ppo]`` table), and :meth:`PPOPolicy.load` reads
+its folder too.
 """
 
 from __future__ import annotations
@@ -26,12 +31,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from formation_env.dynamics import PLANTS
 from formation_env.env import FormationEnv
 from formation_env.numbers import check_int, check_range, check_real
 from formation_env.registry import resolve_scenario
@@ -42,8 +49,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.vec_env import VecEnv
 
-__all__ = ["PPOConfig", "PPOPolicy", "TrainResult", "evaluate", "make_env", "make_vec_env",
-           "plot_learning_curve", "train", "zero_action_policy"]
+__all__ = ["FAMILY_KEYS", "LanePlan", "PPOConfig", "PPOFamilyConfig", "PPOPolicy", "TrainResult", "evaluate",
+           "make_env", "make_vec_env", "plot_learning_curve", "train", "zero_action_policy"]
 
 logger = logging.getLogger(__name__)
 
@@ -116,27 +123,17 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         owner = "PPOConfig"
-        for name in ("timesteps", "n_envs", "eval_every", "eval_episodes", "n_steps", "n_minibatches",
-                     "n_epochs", "torch_threads"):
+        for name in ("n_envs", "eval_episodes", "torch_threads"):
             object.__setattr__(self, name, check_int(owner, name, getattr(self, name), 1))
         for name in ("seed", "eval_seed"):
             object.__setattr__(self, name, check_int(owner, name, getattr(self, name), 0))
-        for name in ("start_noise", "heading_noise", "ent_coef", "vf_coef"):
-            object.__setattr__(self, name, check_real(owner, name, getattr(self, name), non_negative=True))
-        for name in ("learning_rate", "clip_range", "max_grad_norm"):
-            object.__setattr__(self, name, check_real(owner, name, getattr(self, name), positive=True))
-        for name in ("gamma", "gae_lambda"):
-            object.__setattr__(self, name, check_range(owner, name, getattr(self, name), 0.0, 1.0))
-        arch = tuple(self.net_arch)
-        if not arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in arch):
-            raise ValueError(f"net_arch must be a non-empty sequence of positive integers, got {self.net_arch!r}")
+        _check_shared_fields(self, owner)
         if not isinstance(self.scenario, (str, Path)) or not str(self.scenario):
             raise ValueError(f"scenario must be a scenario name or a TOML path, got {self.scenario!r}")
         scenario = resolve_scenario(self.scenario)  # ValueError / OSError on a bad name or file
         set_ = object.__setattr__
         set_(self, "scenario", str(self.scenario))
         set_(self, "out", Path(self.out))
-        set_(self, "net_arch", arch)
         set_(self, "scenario_name", scenario.name)
         set_(self, "n_robots", scenario.n)
         set_(self, "n_sub_envs", self.n_envs * scenario.n)
@@ -154,6 +151,149 @@ class PPOConfig:
         out["net_arch"] = list(self.net_arch)
         out["eval_seeds"] = list(self.eval_seeds)
         return out
+
+
+def _check_shared_fields(cfg: Any, owner: str) -> None:
+    """Validate (and convert in place) the fields PPOConfig and PPOFamilyConfig share: the budget,
+    the evaluation interval, the start noise and PPO's hyperparameters."""
+    set_ = object.__setattr__
+    for name in ("timesteps", "eval_every", "n_steps", "n_minibatches", "n_epochs"):
+        set_(cfg, name, check_int(owner, name, getattr(cfg, name), 1))
+    for name in ("start_noise", "heading_noise", "ent_coef", "vf_coef"):
+        set_(cfg, name, check_real(owner, name, getattr(cfg, name), non_negative=True))
+    for name in ("learning_rate", "clip_range", "max_grad_norm"):
+        set_(cfg, name, check_real(owner, name, getattr(cfg, name), positive=True))
+    for name in ("gamma", "gae_lambda"):
+        set_(cfg, name, check_range(owner, name, getattr(cfg, name), 0.0, 1.0))
+    try:
+        arch = () if isinstance(cfg.net_arch, (str, bytes)) else tuple(cfg.net_arch)
+    except TypeError:
+        arch = ()
+    if not arch:
+        raise ValueError(f"{owner}.net_arch must be a non-empty sequence of layer widths, got {cfg.net_arch!r}")
+    set_(cfg, "net_arch", tuple(check_int(owner, f"net_arch[{i}]", w, 1) for i, w in enumerate(arch)))
+
+
+@dataclass(frozen=True)
+class LanePlan:
+    """The lanes of one plant's family training: each lane is one env of a fixed team size.
+
+    Attributes
+    ----------
+    team_sizes : robots of each lane (ascending); every team size of the training scenarios has a lane
+    n_sub_envs : ``sum(team_sizes)``, the width of the vectorised env (one sub-env per robot)
+    rollout_size : ``n_steps · n_sub_envs`` transitions per policy update
+    minibatch_size : ``rollout_size // n_minibatches``
+    """
+
+    team_sizes: tuple[int, ...]
+    n_sub_envs: int
+    rollout_size: int
+    minibatch_size: int
+
+    def lanes_of(self, size: int) -> int:
+        """Lanes of team size ``size``."""
+        return self.team_sizes.count(size)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"team_sizes": list(self.team_sizes), "n_sub_envs": self.n_sub_envs,
+                "rollout_size": self.rollout_size, "minibatch_size": self.minibatch_size}
+
+
+@dataclass(frozen=True)
+class PPOFamilyConfig:
+    """The ``[training.ppo]`` settings of a family training run (:func:`baselines.ppo_family.train_ppo_family`).
+
+    Attributes
+    ----------
+    timesteps : training budget of each plant's policy in robot transitions; a plant's run stops at
+        the first rollout boundary at or past it (a resumed run trains up to it)
+    lanes : envs stepped in parallel per plant, spread over the training scenarios' team sizes in
+        proportion to their scenario counts, at least one lane per team size (so a plant may get more);
+        with Ray, each worker steps ``lanes / workers`` of them per round trip
+    learning_rate, n_steps, n_epochs, gamma, gae_lambda, clip_range, ent_coef, vf_coef, max_grad_norm :
+        PPO's hyperparameters (``n_steps`` per sub-env and rollout)
+    n_minibatches : minibatches per epoch; the minibatch size is derived from the lane plan
+    net_arch : hidden layer sizes of the policy and of the value network (separate networks)
+    eval_every : timesteps between evaluations (taken at the next rollout boundary)
+    validation : V, training scenarios of each plant held out of training to choose the best model
+    test_curve : T, test scenarios of each plant evaluated for the learning curve (never for choosing)
+    start_noise : half-width [m] of the uniform noise on the training episodes' start positions
+    heading_noise : half-width [rad] of the noise on their start headings
+
+    The derived values depend on the family: :meth:`plan` gives the lanes, the rollout and the
+    minibatch size of a plant's training scenarios.
+    """
+
+    timesteps: int = 1_000_000
+    lanes: int = 32
+    learning_rate: float = 3e-4
+    n_steps: int = 128
+    n_minibatches: int = 8
+    n_epochs: int = 10
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+    eval_every: int = 50_000
+    validation: int = 4
+    test_curve: int = 4
+    start_noise: float = 0.25
+    heading_noise: float = 0.5
+
+    def __post_init__(self) -> None:
+        owner = "PPOFamilyConfig"
+        _check_shared_fields(self, owner)
+        object.__setattr__(self, "lanes", check_int(owner, "lanes", self.lanes, 1))
+        object.__setattr__(self, "validation", check_int(owner, "validation", self.validation, 1))
+        object.__setattr__(self, "test_curve", check_int(owner, "test_curve", self.test_curve, 0))
+
+    @classmethod
+    def from_settings(cls, settings: Mapping[str, Any] | None) -> PPOFamilyConfig:
+        """The configuration of a ``[training.ppo]`` table; ``ValueError`` names an unknown key or a bad value."""
+        settings = dict(settings or {})
+        unknown = sorted(set(settings) - set(FAMILY_KEYS))
+        if unknown:
+            raise ValueError(f"unknown PPO family setting(s) {unknown}; known: {sorted(FAMILY_KEYS)}")
+        return cls(**settings)
+
+    def plan(self, counts: Mapping[int, int]) -> LanePlan:
+        """The lanes for training scenarios with ``counts`` (team size → number of scenarios).
+
+        Every team size gets one lane; the other ``lanes − sizes`` lanes go to the sizes in proportion
+        to their counts (largest remainder, ties to the smaller team). Raises ``ValueError`` for no
+        scenario or a minibatch below 2 transitions.
+        """
+        sizes = sorted(int(n) for n, c in counts.items() if c > 0)
+        if not sizes:
+            raise ValueError("no training scenario to plan lanes for")
+        total, extra = sum(counts[n] for n in sizes), max(0, self.lanes - len(sizes))
+        quota = {n: extra * counts[n] / total for n in sizes}
+        lanes = {n: 1 + int(quota[n]) for n in sizes}
+        left = extra - sum(int(q) for q in quota.values())
+        for n in sorted(sizes, key=lambda n: (-(quota[n] - int(quota[n])), n))[:left]:
+            lanes[n] += 1
+        team_sizes = tuple(n for n in sizes for _ in range(lanes[n]))
+        sub_envs = sum(team_sizes)
+        rollout = self.n_steps * sub_envs
+        plan = LanePlan(team_sizes, sub_envs, rollout, rollout // self.n_minibatches)
+        if plan.minibatch_size < 2:
+            raise ValueError(f"minibatch size n_steps·sub-envs // n_minibatches = {plan.minibatch_size} is below 2; "
+                             "raise n_steps or lanes")
+        return plan
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as JSON-ready values."""
+        out = dataclasses.asdict(self)
+        out["net_arch"] = list(self.net_arch)
+        return out
+
+
+FAMILY_KEYS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(PPOFamilyConfig))
+"""Keys of a family spec's ``[training.ppo]`` table: the fields of :class:`PPOFamilyConfig`."""
 
 
 # ------------------------------------------------------------------------------------ environments
@@ -194,17 +334,29 @@ class PPOPolicy:
     @classmethod
     def load(cls, path: str | Path, env: FormationEnv | None = None, deterministic: bool = True) -> PPOPolicy:
         """Load a model saved by :func:`train` (or any SB3 ``PPO.save``); ``path`` may be the training
-        folder, whose ``best_model.zip`` (else ``last_model.zip``) is then loaded.
+        folder, whose ``best_model.zip`` (else ``last_model.zip``) is then loaded, or the folder of a
+        family run (:func:`baselines.ppo_family.train_ppo_family`), whose ``<env.plant>/`` policy is
+        then loaded (``env`` required: it picks the plant).
 
-        Raises ``FileNotFoundError`` for a missing file, ``ValueError`` for a file that is not a
-        readable PPO model and, when ``env`` is given, for observation or action spaces that do not
-        match the env's.
+        Raises ``FileNotFoundError`` for a missing file or a plant the family run did not train,
+        ``ValueError`` for a file that is not a readable PPO model, a family folder without ``env`` and,
+        when ``env`` is given, for observation or action spaces that do not match the env's.
         """
         from stable_baselines3 import PPO
 
         path = Path(path)
         if path.is_dir():  # a training folder (formation-train ppo --out DIR): its best model, else its last
             found = [path / f for f in ("best_model.zip", "last_model.zip") if (path / f).is_file()]
+            trained = [p for p in PLANTS if any((path / p / f).is_file() for f in ("best_model.zip", "last_model.zip"))]
+            if not found and trained:  # a family folder: one policy per plant
+                if env is None:
+                    raise ValueError(f"{path} holds one PPO policy per plant ({', '.join(trained)}); pass env= to "
+                                     "pick the policy of its plant")
+                if env.plant not in trained:
+                    raise FileNotFoundError(f"{path}: no PPO policy for the {env.plant} plant (no "
+                                            f"{env.plant}/best_model.zip); this family run trained "
+                                            f"{', '.join(trained)} only")
+                return cls.load(path / env.plant, env=env, deterministic=deterministic)
             if not found:
                 raise FileNotFoundError(f"{path}: a folder without best_model.zip or last_model.zip")
             path = found[0]

@@ -116,7 +116,7 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
     train, test = training_splits(spec)
     tr = spec.training
     folder = Path(out) if out is not None else Path("out") / "train" / f"{spec.name}-{learner}"
-    env = {k: v for k, v in spec.env if k != "obstacle_slots"}
+    env = {k: v for k, v in spec.env if k not in ("max_neighbours", "obstacle_slots")}
     family = {"name": spec.name, "source": Path(spec.source).name, "text": spec.text, "training": tr.to_dict()}
     settings = tr.learner(learner)
     if learner == "dlpc":
@@ -163,7 +163,7 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     if episodes_per_round is not None:
         settings["episodes_per_round"] = check_int(None, "episodes_per_round", episodes_per_round, 1)
     settings["validation"] = 1
-    env = tuple((k, v) for k, v in spec.env if k != "obstacle_slots")
+    env = tuple((k, v) for k, v in spec.env if k not in ("max_neighbours", "obstacle_slots"))
     results = []
     Path(out).mkdir(parents=True, exist_ok=True)
     for k in workers:

@@ -247,6 +247,11 @@ class Scenario:
 
         return graph_operator(self.metric_A_sparse if metric else self.A_sparse)
 
+    @property
+    def in_degree(self) -> int:
+        """Largest in-degree of the control graph (the neighbour slots a policy needs)."""
+        return int(self.neighbours()[0].shape[1])
+
     def neighbours(self, max_neighbours: int | None = None,
                    metric: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Padded in-neighbour ``(index, weight)`` tables (n, K) of the control (or metric) graph."""

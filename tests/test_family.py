@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from baselines.dlpc import DLPCController, load_checkpoint
-from baselines.dlpc.family import CHECKPOINT, CURVE, LAST, RECORD, FamilyConfig, in_degree, train_family
+from baselines.dlpc.family import CHECKPOINT, CURVE, LAST, RECORD, FamilyConfig, train_family
 from benchmarks.family import evaluation_spec, training_splits
 from benchmarks.policies import check_controller, make_controller
 from benchmarks.sweep.spec import load_spec, spec_from_toml
@@ -57,7 +57,7 @@ def test_family_spec_splits_by_generator_seed():
     assert len(train) == 2 * len(test) == 16
     assert {sc.name.rsplit("seed", 1)[1] for sc in train} == {"11", "12"}
     assert {sc.name.rsplit("seed", 1)[1] for sc in test} == {"41"}
-    assert dict(spec.env)["obstacle_slots"] == 2  # the test sweep sees what the policy was trained on
+    assert dict(spec.env) == {"max_neighbours": 3, "obstacle_slots": 2}  # the test sweep sees the trained slots
     assert spec.training.learner("dlpc") == {"rounds": 2, "episodes_per_round": 2, "validation": 1, "test_curve": 1}
     assert len(spec.runs("v")) == len(test)  # a sweep of a family spec runs its test split
     ev = evaluation_spec(spec, "dlpc", Path("out/x"))
@@ -94,7 +94,7 @@ def test_shipped_family_spec_covers_the_acceptance_family():
     for split in (train, test):
         assert {sc.n for sc in split} == {3, 5, 10, 20} and {sc.plant for sc in split} == {"kinematic", "dynamic"}
         assert {len(sc.obstacles) for sc in split} == {0, 1, 2}
-        assert max(map(in_degree, split)) <= k
+        assert max(sc.in_degree for sc in split) <= k
     assert not set(spec.training.train_seeds) & set(spec.training.test_seeds)
 
 
@@ -108,7 +108,7 @@ def test_a_k_slot_checkpoint_serves_smaller_teams_and_refuses_larger(tmp_path):
     path = save_checkpoint(tmp_path / "k3.dlpc", TeamLearner.random_weights(cfg, 3), config=cfg, max_neighbours=3,
                            scenario_family="test", training_steps=0)
     small = generate_scenario(5, graph="ring", seed=1)  # in-degree 2 < 3
-    assert in_degree(small) == 2
+    assert small.in_degree == 2
     env = FormationEnv(small)
     policy = DLPCController(small, weights=path)
     assert policy.k_model == 3 and policy.k_obs == 2
@@ -255,5 +255,26 @@ def test_family_throughput_times_the_same_rounds(tmp_path):
     doc = json.loads((tmp_path / "family-throughput.json").read_text())
     assert doc["rounds"] == 1 and doc["episodes_per_round"] == 2 and doc["speedup"] == 1.0
     (r,) = doc["results"]
-    assert r["workers"] == 1 and r["episodes"] == 2 and r["episodes_per_minute"] == pytest.approx(120 / r["train_wall_s"])
+    assert r["workers"] == 1 and r["episodes"] == 2
+    assert r["episodes_per_minute"] == pytest.approx(120 / r["train_wall_s"])
     assert not list(tmp_path.glob(".family-throughput-*"))  # the training folders are temporary
+
+
+@pytest.mark.slow
+def test_ppo_family_command_trains_and_sweeps_the_test_split(tmp_path, capsys):
+    """formation-train ppo --family: one policy per plant, then the test sweep with ppo:DIR beside the zero action."""
+    from baselines.cli import main
+    from benchmarks.sweep.store import latest, read_results
+
+    ppo = ('[training.ppo]\ntimesteps = 448\nlanes = 3\nn_steps = 32\nn_minibatches = 2\nn_epochs = 2\n'
+           'eval_every = 200\nvalidation = 1\ntest_curve = 1\n')
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(FAMILY.replace("[[grid]]", ppo + "\n[[grid]]", 1))
+    out = tmp_path / "ppo"
+    assert main(["ppo", "--family", str(spec), "--out", str(out), "--quiet"]) == 0
+    assert "PPO on family tiny" in capsys.readouterr().out
+    for plant in ("kinematic", "dynamic"):
+        assert (out / plant / "best_model.zip").is_file()
+    rows = latest(read_results(out / "test")).to_pylist()
+    assert {r["controller"] for r in rows} == {"zero", "ppo-learned"}
+    assert [r["message"] for r in rows if r["status"] != "ok"] == []

@@ -43,7 +43,7 @@ from .config import DLPCConfig
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["FamilyConfig", "FamilyResult", "EpisodeJob", "run_episode_job", "train_family", "in_degree",
+__all__ = ["FamilyConfig", "FamilyResult", "EpisodeJob", "run_episode_job", "train_family",
            "plot_family_curve", "CHECKPOINT", "LAST", "RECORD", "CURVE"]
 
 logger = logging.getLogger(__name__)
@@ -120,11 +120,6 @@ class FamilyResult:
     riccati_validation_error: float
     episodes_per_minute: float
     record: dict[str, Any]
-
-
-def in_degree(scenario: Scenario) -> int:
-    """Largest in-degree of the scenario's control graph."""
-    return int(scenario.neighbours()[0].shape[1])
 
 
 # ------------------------------------------------------------------------------------- one episode
@@ -223,7 +218,7 @@ def _label(sc: Scenario) -> str:
 
 
 def _check_team(sc: Scenario, k: int, split: str) -> None:
-    degree = in_degree(sc)
+    degree = sc.in_degree
     if degree > k:
         raise ValueError(f"{split} scenario {sc.name!r} has in-degree {degree}, more than the weights' "
                          f"{k} neighbour slots (max_neighbours); raise max_neighbours or drop the team")

@@ -427,7 +427,8 @@ def spec_from_toml(text: str, source: str = "<string>", base: Path | None = None
     training = None
     if "training" in data:
         training = _training(r, data["training"], env)
-        env = {**env, "obstacle_slots": training.obstacle_slots}  # the learned policy's observation slots
+        # the observation slots the learned policies were trained with, for every controller of the test sweep
+        env = {**env, "max_neighbours": training.max_neighbours, "obstacle_slots": training.obstacle_slots}
         if cases or files:
             raise r.fail("the top level", "a family spec ([training]) takes its scenarios from [[grid]] tables only "
                          "(the splits are generator seeds); move cases and files to a plain sweep")
@@ -487,11 +488,9 @@ def _check_learner(name: str, settings: dict[str, Any], k: int, m: int, seed: in
             raise ValueError(f"unknown key(s) {unknown}; known: {sorted(fields_)}")
         FamilyConfig(max_neighbours=k, obstacle_slots=m, seed=seed, **settings)
     elif settings:
-        from baselines.ppo import FAMILY_KEYS
+        from baselines.ppo import PPOFamilyConfig
 
-        unknown = sorted(set(settings) - set(FAMILY_KEYS))
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown}; known: {sorted(FAMILY_KEYS)}")
+        PPOFamilyConfig.from_settings(settings)  # unknown keys and bad values, named
 
 
 def load_spec(path: str | Path) -> SweepSpec:
