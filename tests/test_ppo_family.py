@@ -71,7 +71,7 @@ def test_family_keys_are_the_config_fields_and_the_spec_refuses_others():
     text = ('name = "t"\nseeds = [0]\n[training]\ntrain_seeds = [1, 2]\ntest_seeds = [3]\n[training.ppo]\n'
             'timesteps = 100\n{extra}\n[[grid]]\nn = [2]\nduration = 2.0\n[[controllers]]\nname = "zero"\n')
     assert spec_from_toml(text.format(extra=""), "f.toml").training.learner("ppo") == {"timesteps": 100}
-    with pytest.raises(ValueError, match=r"\[training\.ppo\].*unknown key\(s\) \['n_envs'\]"):
+    with pytest.raises(ValueError, match=r"\[training\.ppo\].*unknown PPO family setting\(s\) \['n_envs'\]"):
         spec_from_toml(text.format(extra="n_envs = 4"), "f.toml")
 
 
