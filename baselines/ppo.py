@@ -49,15 +49,32 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.vec_env import VecEnv
 
-__all__ = ["FAMILY_KEYS", "LanePlan", "PPOConfig", "PPOFamilyConfig", "PPOPolicy", "TrainResult", "evaluate",
-           "make_env", "make_vec_env", "plot_learning_curve", "train", "zero_action_policy"]
+__all__ = ["FAMILY_KEYS", "LanePlan", "PPOConfig", "PPOFamilyConfig", "PPOHyperparameters", "PPOPolicy", "TrainResult",
+           "evaluate", "make_env", "make_vec_env", "plot_learning_curve", "train", "zero_action_policy"]
 
 logger = logging.getLogger(__name__)
 
 
 # ----------------------------------------------------------------------------------- configuration
+@dataclass(frozen=True, kw_only=True)
+class PPOHyperparameters:
+    """PPO's hyperparameters shared by :class:`PPOConfig` and :class:`PPOFamilyConfig` (keyword-only;
+    ``n_steps``, per sub-env and rollout, is each configuration's own)."""
+
+    learning_rate: float = 3e-4
+    n_minibatches: int = 8
+    n_epochs: int = 10
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+
+
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(PPOHyperparameters):
     """Everything that defines a PPO training run; the defaults are the shipped training setup.
 
     Attributes
@@ -101,17 +118,7 @@ class PPOConfig:
     eval_seed: int = 1000
     start_noise: float = 0.25
     heading_noise: float = 0.5
-    learning_rate: float = 3e-4
     n_steps: int = 256
-    n_minibatches: int = 8
-    n_epochs: int = 10
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    net_arch: tuple[int, ...] = (64, 64)
     torch_threads: int = 1
 
     scenario_name: str = field(init=False)
@@ -201,7 +208,7 @@ class LanePlan:
 
 
 @dataclass(frozen=True)
-class PPOFamilyConfig:
+class PPOFamilyConfig(PPOHyperparameters):
     """The ``[training.ppo]`` settings of a family training run (:func:`baselines.ppo_family.train_ppo_family`).
 
     Attributes
@@ -227,17 +234,7 @@ class PPOFamilyConfig:
 
     timesteps: int = 1_000_000
     lanes: int = 32
-    learning_rate: float = 3e-4
     n_steps: int = 128
-    n_minibatches: int = 8
-    n_epochs: int = 10
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    net_arch: tuple[int, ...] = (64, 64)
     eval_every: int = 50_000
     validation: int = 4
     test_curve: int = 4

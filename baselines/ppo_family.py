@@ -70,7 +70,7 @@ from formation_env.env import EnvConfig, FormationEnv
 from formation_env.numbers import check_int
 from formation_env.rollout import episode_metrics, run_episode
 from formation_env.scenario import Scenario
-from wmr_infra.files import atomic_path, atomic_write_json
+from wmr_infra.files import atomic_path, atomic_write_json, read_json
 from wmr_infra.pool import ray_running, single_threaded
 
 from .ppo import LanePlan, PPOFamilyConfig, PPOPolicy, zero_action_policy
@@ -862,13 +862,7 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
 
 def _load_record(folder: Path, head: dict[str, Any]) -> dict[str, Any]:
     """The record to resume, checked against this run's settings and splits."""
-    path = folder / RECORD
-    try:
-        record = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"cannot resume: {path} does not exist") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"cannot resume: {path} is not valid JSON ({exc})") from None
+    record = read_json(folder / RECORD, "cannot resume")
     same = {k: v for k, v in head["config"].items() if k != "timesteps"}
     saved = {k: v for k, v in record.get("config", {}).items() if k != "timesteps"}
     diff = sorted(k for k in same if saved.get(k) != same[k])

@@ -560,7 +560,7 @@ def _ppo_case3(d: Mapping[str, Any]) -> list[str]:
             *markdown_table([f"policy ({len(seeds)} episodes, {span}, noisy starts)", "mean consensus error (Eq. 38)",
                      "IAE total (tables)", "collisions", "closest clearance", "return per robot"], rows), "",
             f"The best model's error is {100 * share:.1f} % of the zero-action policy's (the acceptance asks for at "
-            f"most 50 %); the run took {p['wall_time_s']:.0f} s."]
+            "most 50 %). The run is seeded, so these figures do not depend on how loaded the training machine was."]
 
 
 def _fidelity_robot(d: Mapping[str, Any]) -> list[str]:

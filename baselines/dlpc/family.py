@@ -35,7 +35,7 @@ import numpy as np
 
 from formation_env.numbers import check_int, check_real
 from formation_env.scenario import Scenario
-from wmr_infra.files import atomic_path, atomic_write_json
+from wmr_infra.files import atomic_path, atomic_write_json, read_json
 from wmr_infra.pool import worker_pool
 
 from .config import DLPCConfig
@@ -343,15 +343,7 @@ def _throughput(record: dict[str, Any]) -> dict[str, Any]:
 
 
 def _load_record(folder: Path, cfg: FamilyConfig, dlpc: DLPCConfig, split: dict[str, Any]) -> dict[str, Any]:
-    import json
-
-    path = folder / RECORD
-    try:
-        record = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"cannot resume: {path} does not exist") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"cannot resume: {path} is not valid JSON ({exc})") from None
+    record = read_json(folder / RECORD, "cannot resume")
     same = {k: v for k, v in cfg.to_dict().items() if k not in ("rounds", "workers", "address")}
     saved = {k: v for k, v in record.get("config", {}).items() if k not in ("rounds", "workers", "address")}
     if saved != same:
