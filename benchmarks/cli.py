@@ -4,7 +4,8 @@ Sub-commands: ``compare`` (controllers side by side on one scenario), ``run`` (o
 ``reproduce`` (the dissertation's tables with the consensus NMPC), ``scale`` (a controller's time per
 robot and memory at growing team sizes), ``throughput`` (environment speed) and ``sweep`` (scenario
 families on Ray: ``sweep --spec FILE``, ``sweep report DIR``, ``sweep bench``), ``family-throughput``
-(DLPC family training with 1 and 2 workers) and ``docs`` (the measured
+(DLPC family training with 1 and 2 workers), ``family-combination`` (its parallel rounds against
+the serial loop) and ``docs`` (the measured
 figures of README.md and docs/*.md, regenerated from the benchmarks' JSON). With no sub-command
 (options alone included) it runs ``compare``, by default on case3 (NMPC against DLPC, Table 8 beside ours).
 """
@@ -143,6 +144,14 @@ def _parser() -> argparse.ArgumentParser:
                     help="episodes per round (default: the spec's)")
     ft.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     ft.add_argument("--quiet", action="store_true", help="no progress bars")
+    fc = sub.add_parser("family-combination", help="DLPC family training: parallel rounds (averaged updates) "
+                                                   "against the serial loop on the same number of episodes")
+    fc.add_argument("--spec", type=Path, default=Path("sweeps/learned-family.toml"),
+                    help="a family spec (default sweeps/learned-family.toml)")
+    fc.add_argument("--episodes", type=int_arg(1), default=48, help="training episodes of each (default 48)")
+    fc.add_argument("--workers", type=int_arg(1), default=2, help="workers (default 2)")
+    fc.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
+    fc.add_argument("--quiet", action="store_true", help="no progress bars")
     dc = sub.add_parser("docs", help="regenerate the measured figures of README.md and docs/*.md from the "
                                      "benchmarks' JSON (docs/data), or check them")
     dc_mode = dc.add_mutually_exclusive_group()
@@ -378,6 +387,23 @@ def _family_throughput(args: argparse.Namespace) -> int:
     return 0
 
 
+def _family_combination(args: argparse.Namespace) -> int:
+    from .family import compare_combination
+
+    doc = compare_combination(args.spec, args.episodes, workers=args.workers, out=args.out, progress=not args.quiet)
+    print(f"DLPC family training on {doc['spec']}, {doc['episodes']} training episodes each "
+          f"(parallel: {doc['episodes_per_round']} per round, averaged; serial: one per round)")
+    for key, what in (("validation", "validation (held-out training-split teams)"),
+                      ("test_curve", "test curve (test-split teams)")):
+        cells = ", ".join(f"{label} {doc[label][key]['final_consensus_error']:.4f} m"
+                          for label in ("parallel", "serial"))
+        print(f"  {what}: mean final consensus error {cells} (Riccati start "
+              f"{doc['riccati'][key]['final_consensus_error']:.4f} m); parallel lower on "
+              f"{100 * doc[f'parallel_lower_{key}']:.0f} % of the teams")
+    print(f"wrote {atomic_write_json(args.out / 'family-combination.json', doc)}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``formation-bench``; returns the exit status."""
     passive_openmp_waits()  # before anything loads OpenMP (torch)
@@ -395,7 +421,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "scale":
             return _scale(args)
         handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run, "sweep": _sweep, "docs": _docs,
-                    "family-throughput": _family_throughput}
+                    "family-throughput": _family_throughput, "family-combination": _family_combination}
         return handlers.get(args.command, _throughput)(args)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"formation-bench: error: {exc}", file=sys.stderr)

@@ -205,7 +205,8 @@ def _check_family(doc: Any, where: str) -> None:
     _need(doc, ("family", "split", "config", "rounds", "best_round", "riccati", "throughput"), where)
     if not isinstance(doc["rounds"], list) or not doc["rounds"] or not doc["best_round"]:
         raise _fail(where, "the training record has no finished round")
-    for r in (*doc["rounds"], doc["riccati"]):
+    best = doc["rounds"][doc["best_round"] - 1]
+    for r in (best, doc["rounds"][-1], doc["riccati"]):  # (rounds between evaluations have no figures)
         for key in ("validation", "test_curve"):
             _need(r.get(key, {}), ("final_consensus_error", "collisions"), where, f"{key} figures")
 

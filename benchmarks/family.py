@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import tomli_w
 
 from formation_env.numbers import check_choice, check_int
@@ -28,7 +29,7 @@ from formation_env.numbers import check_choice, check_int
 from .sweep.spec import ControllerEntry, SweepSpec, load_spec
 
 __all__ = ["LEARNERS", "FamilyRun", "train_on_family", "learned_controllers", "evaluation_spec", "training_splits",
-           "measure_family_throughput"]
+           "measure_family_throughput", "compare_combination"]
 
 logger = logging.getLogger(__name__)
 
@@ -180,3 +181,48 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     return {"spec": spec.name, "learner": "dlpc", "rounds": rounds,
             "episodes_per_round": cfg.episodes_per_round, "results": results,
             "speedup": last / first if first else math.nan}
+
+
+def compare_combination(spec_path: str | Path, episodes: int = 48, *, workers: int = 2, out: str | Path = "out",
+                        progress: bool = True) -> dict[str, Any]:
+    """Parallel rounds against the serial loop on the same number of training episodes.
+
+    ``parallel``: the spec's ``episodes_per_round`` E per round, ``episodes // E`` rounds (the
+    per-episode updates averaged); ``serial``: one episode per round, ``episodes`` rounds (each
+    episode starts from the previous one's weights). Both are evaluated once, after their last
+    round, on the same held-out validation and test-curve teams, learning online as deployed.
+    Returns both summaries, the Riccati start's, and the share of those teams where parallel ends
+    with the lower final consensus error.
+    """
+    import tempfile
+
+    from baselines.dlpc.family import FamilyConfig, train_family
+
+    spec = load_spec(spec_path)
+    train, test = training_splits(spec)
+    tr = spec.training
+    settings = tr.learner("dlpc")
+    per_round = settings.get("episodes_per_round", FamilyConfig.episodes_per_round)
+    episodes = check_int(None, "episodes", episodes, per_round)
+    env = tuple((k, v) for k, v in spec.env if k not in ("max_neighbours", "obstacle_slots"))
+    runs: dict[str, Any] = {}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    for label, e in (("parallel", per_round), ("serial", 1)):
+        rounds = episodes // e
+        cfg = FamilyConfig(max_neighbours=tr.max_neighbours, obstacle_slots=tr.obstacle_slots, seed=tr.seed,
+                           workers=workers, env=env, **{**settings, "episodes_per_round": e, "rounds": rounds,
+                                                         "evaluate_every": rounds})
+        with tempfile.TemporaryDirectory(dir=out, prefix=".family-combination-") as tmp:
+            runs[label] = train_family(train, test, cfg, tmp, family={"name": spec.name}, progress=progress).record
+    doc: dict[str, Any] = {"spec": spec.name, "episodes": (episodes // per_round) * per_round,
+                           "episodes_per_round": per_round, "riccati": runs["parallel"]["riccati"]}
+    for label, rec in runs.items():
+        last = rec["rounds"][-1]
+        rounds = len(rec["rounds"])
+        doc[label] = {"rounds": rounds, "episodes": rounds * rec["config"]["episodes_per_round"],
+                      "validation": last["validation"], "test_curve": last["test_curve"]}
+    for key in ("validation", "test_curve"):
+        a = np.array(doc["parallel"][key]["per_scenario_final"])
+        b = np.array(doc["serial"][key]["per_scenario_final"])
+        doc[f"parallel_lower_{key}"] = float(np.mean(a < b)) if a.size else math.nan
+    return doc

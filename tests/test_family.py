@@ -278,3 +278,27 @@ def test_ppo_family_command_trains_and_sweeps_the_test_split(tmp_path, capsys):
     rows = latest(read_results(out / "test")).to_pylist()
     assert {r["controller"] for r in rows} == {"zero", "ppo-learned"}
     assert [r["message"] for r in rows if r["status"] != "ok"] == []
+
+
+def test_parallel_rounds_against_the_serial_loop_on_the_same_episodes(tmp_path):
+    from benchmarks.cli import main as bench_main
+
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(FAMILY)
+    assert bench_main(["family-combination", "--spec", str(spec), "--episodes", "4", "--workers", "1",
+                       "--out", str(tmp_path), "--quiet"]) == 0
+    doc = json.loads((tmp_path / "family-combination.json").read_text())
+    assert doc["parallel"]["episodes"] == doc["serial"]["episodes"] == 4
+    assert (doc["parallel"]["rounds"], doc["serial"]["rounds"]) == (2, 4)
+    for key in ("validation", "test_curve"):
+        assert 0.0 <= doc[f"parallel_lower_{key}"] <= 1.0
+        assert math.isfinite(doc["parallel"][key]["final_consensus_error"])
+
+
+def test_evaluations_every_k_rounds_choose_among_the_evaluated(tmp_path):
+    train, test = _tiny([11, 12]), _tiny([41], n=(3,))
+    cfg = FamilyConfig(max_neighbours=3, rounds=3, episodes_per_round=1, validation=1, test_curve=1,
+                       evaluate_every=2)
+    result = train_family(train, test, cfg, tmp_path, progress=False)
+    evaluated = [bool(r["validation"]) for r in result.record["rounds"]]
+    assert evaluated == [False, True, True] and result.best_round in (2, 3)

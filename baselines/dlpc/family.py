@@ -64,6 +64,8 @@ class FamilyConfig:
     episodes_per_round : E, episodes run in parallel from the same weights in a round
     validation : V, training-split scenarios held out to choose the checkpoint
     test_curve : T, test-split scenarios evaluated after every round (learning curve only)
+    evaluate_every : rounds between evaluations (the last round is always evaluated; the checkpoint
+        is chosen among the evaluated rounds)
     seed : seed of every draw (episodes, start noise, held-out scenarios)
     start_noise : half-width [m] of the uniform noise on the training episodes' start positions
     heading_noise : half-width [rad] of the noise on their start headings
@@ -81,6 +83,7 @@ class FamilyConfig:
     episodes_per_round: int = 8
     validation: int = 8
     test_curve: int = 8
+    evaluate_every: int = 1
     seed: int = 0
     start_noise: float = 0.25
     heading_noise: float = 0.3
@@ -92,7 +95,8 @@ class FamilyConfig:
     def __post_init__(self) -> None:
         owner = "FamilyConfig"
         for name, low in (("max_neighbours", 1), ("obstacle_slots", 0), ("rounds", 1), ("episodes_per_round", 1),
-                          ("validation", 1), ("test_curve", 0), ("seed", 0), ("workers", 1)):
+                          ("validation", 1), ("test_curve", 0), ("evaluate_every", 1), ("seed", 0),
+                          ("workers", 1)):
             object.__setattr__(self, name, check_int(owner, name, getattr(self, name), low))
         for name in ("start_noise", "heading_noise"):
             object.__setattr__(self, name, check_real(owner, name, getattr(self, name), non_negative=True))
@@ -308,7 +312,8 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
             results = _longest_first(run, jobs)
             train_wall = time.perf_counter() - t0
             weights = _mean_weights(results)
-            val, tst = split_eval(_longest_first(run, eval_jobs(weights)))
+            evaluated = (r + 1) % cfg.evaluate_every == 0 or r + 1 == cfg.rounds
+            val, tst = split_eval(_longest_first(run, eval_jobs(weights))) if evaluated else ({}, {})
             summary = _summary(results)
             summary["steps"] = int(sum(x["steps"] for x in results))
             summary["scenarios"] = [_label(pool[int(i)]) for i in draws]
@@ -316,16 +321,20 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
                      "train_wall_s": train_wall, "episodes_per_minute": 60.0 * len(jobs) / max(train_wall, 1e-9)}
             record["rounds"].append(entry)
             best_round = record["best_round"]
-            if best_round is None or _rank(val) < _rank(record["rounds"][best_round - 1]["validation"]):
+            if evaluated and (best_round is None
+                              or _rank(val) < _rank(record["rounds"][best_round - 1]["validation"])):
                 record["best_round"], best = r + 1, weights
+            if best is None:  # (no round evaluated yet: the checkpoint holds the latest weights)
+                best = weights
             _save(folder, LAST, weights, dlpc, cfg, family_name, record)
             _save(folder, CHECKPOINT, best, dlpc, cfg, family_name, record)
             record["throughput"] = _throughput(record)
             atomic_write_json(folder / RECORD, record)
             plot_family_curve(record, folder / CURVE)
-            bar.set_postfix(val=f"{val['final_consensus_error']:.3f}",
-                            ric=f"{record['riccati']['validation']['final_consensus_error']:.3f}",
-                            ep_min=f"{entry['episodes_per_minute']:.0f}")
+            if evaluated:
+                bar.set_postfix(val=f"{val['final_consensus_error']:.3f}",
+                                ric=f"{record['riccati']['validation']['final_consensus_error']:.3f}",
+                                ep_min=f"{entry['episodes_per_minute']:.0f}")
             bar.update()
     b = record["rounds"][record["best_round"] - 1]
     return FamilyResult(folder, folder / CHECKPOINT, len(record["rounds"]), record["best_round"],
@@ -374,9 +383,10 @@ def plot_family_curve(record: dict[str, Any], path: str | Path | None = None) ->
     styles = (("train", "training episodes", "#1f77b4"), ("validation", "validation (chooses)", "#2ca02c"),
               ("test_curve", "test split", "#d62728"))
     for key, label, color in styles:
-        y = np.array([r[key].get("final_consensus_error", np.nan) for r in rounds], dtype=float)
-        if np.isfinite(y).any():
-            ax.plot(x, y, marker="o", markersize=3, linewidth=1.2, color=color, label=label)
+        y = np.array([r[key].get("final_consensus_error", np.nan) for r in rounds], dtype=float)  # NaN: not evaluated
+        seen = np.isfinite(y)
+        if seen.any():
+            ax.plot(x[seen], y[seen], marker="o", markersize=3, linewidth=1.2, color=color, label=label)
         base = record.get("riccati", {}).get(key, {}).get("final_consensus_error")
         if base is not None and math.isfinite(base):
             ax.axhline(base, color=color, linestyle="--", linewidth=0.9, alpha=0.7)
