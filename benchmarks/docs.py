@@ -230,6 +230,14 @@ def _check_family_throughput(doc: Any, where: str) -> None:
         _need(r, ("workers", "episodes", "train_wall_s", "episodes_per_minute"), where, "result")
 
 
+def _check_family_combination(doc: Any, where: str) -> None:
+    _need(doc, ("episodes", "episodes_per_round", "parallel", "serial", "riccati", "parallel_lower_validation",
+                "parallel_lower_test_curve"), where)
+    for label in ("parallel", "serial", "riccati"):
+        for key in ("validation", "test_curve"):
+            _need(doc[label].get(key, {}), ("final_consensus_error",), where, f"{label} {key} figures")
+
+
 def _check_training(doc: Any, where: str) -> None:
     _need(doc, ("checkpoint", "scenario_family", "episodes", "seed", "best_episode", "evaluations"), where)
     evs = doc["evaluations"]
@@ -296,6 +304,8 @@ SOURCES: tuple[Source, ...] = (
            _check_family, trim=_trim_family),
     Source("family-throughput", "family-throughput.json", "formation-bench family-throughput --out {out}",
            _check_family_throughput),
+    Source("family-combination", "family-combination.json", "formation-bench family-combination --out {out}",
+           _check_family_combination),
     Source("dlpc-training", "baselines/dlpc/pretrained/case3.dlpc",
            "formation-train dlpc --scenario case3 --episodes 100 --seed 0 --out baselines/dlpc/pretrained/case3.dlpc",
            _check_training, checkpoint=True),
@@ -498,7 +508,7 @@ def _dlpc_training(d: Mapping[str, Any]) -> list[str]:
 
 
 def _dlpc_family(d: Mapping[str, Any]) -> list[str]:
-    t, tp = d["dlpc-family"], d["family-throughput"]
+    t, tp = d["dlpc-family"], d["family-throughput"]  # (and d["family-combination"], below)
     cfg, split = t["config"], t["split"]
     best = t["rounds"][t["best_round"] - 1]
     ric = t["riccati"]
@@ -514,9 +524,20 @@ def _dlpc_family(d: Mapping[str, Any]) -> list[str]:
                        ("test_curve", f"test curve ({split['test_curve']} test-split teams)")):
         cells = [f"{x[key]['final_consensus_error']:.4f}" for x in (ric, best, last)]
         lines.append(f"| {label} | {' | '.join(cells)} |")
-    lines += ["", f"Family training ran {speed.get(2, math.nan):.0f} training episodes per minute on 2 workers and "
+    c = d["family-combination"]
+    lines += ["", f"Averaging the per-episode updates of a round against the serial loop, on the same "
+              f"{c['episodes']} training episodes (`formation-bench family-combination`): mean final consensus "
+              f"error {c['parallel']['validation']['final_consensus_error']:.4f} m against "
+              f"{c['serial']['validation']['final_consensus_error']:.4f} m on the validation teams (parallel lower on "
+              f"{100 * c['parallel_lower_validation']:.0f} % of them), "
+              f"{c['parallel']['test_curve']['final_consensus_error']:.4f} m against "
+              f"{c['serial']['test_curve']['final_consensus_error']:.4f} m on the test-curve teams "
+              f"({100 * c['parallel_lower_test_curve']:.0f} %); the Riccati start: "
+              f"{c['riccati']['validation']['final_consensus_error']:.4f} m and "
+              f"{c['riccati']['test_curve']['final_consensus_error']:.4f} m.", "",
+              f"Family training ran {speed.get(2, math.nan):.0f} training episodes per minute on 2 workers and "
               f"{speed.get(1, math.nan):.0f} on 1: {tp['speedup']:.2f}× (`formation-bench family-throughput`, "
-              f"{tp['rounds']} rounds of {tp['episodes_per_round']} episodes)."]
+              f"{tp['rounds']} rounds of {tp['episodes_per_round']} episodes after a warm-up round)."]
     return lines
 
 
@@ -617,7 +638,7 @@ BLOCKS: Mapping[str, Block] = MappingProxyType({b.name: b for b in (
     Block("nmpc-timing", ("timing",), _nmpc_timing),
     Block("dlpc-case3", ("compare-case3",), _dlpc_case3),
     Block("dlpc-training", ("dlpc-training",), _dlpc_training),
-    Block("dlpc-family", ("dlpc-family", "family-throughput"), _dlpc_family),
+    Block("dlpc-family", ("dlpc-family", "family-throughput", "family-combination"), _dlpc_family),
     Block("dlpc-scale", ("scale-nmpc", "scale-dlpc"), _dlpc_scale),
     Block("ppo-case3", ("ppo-case3",), _ppo_case3),
     Block("fidelity-robot", (), _fidelity_robot),
