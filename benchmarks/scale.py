@@ -90,8 +90,7 @@ def _one_size(n: int, cfg: ScaleConfig) -> dict:
         from controllers import ConsensusNMPC
 
         policy = ConsensusNMPC(sc, profile="corrected", solver="sqp")
-    own = env.layout.own
-    error_cols = slice(own.stop - 2, own.stop)  # the own block ends with the consensus error e_i (2) [m]
+    error_cols = env.layout.field("own", "error")  # the consensus error e_i (2) [m]
     obs, _ = env.reset(seed=cfg.seed)
     times, errors = [], []
     for k in range(cfg.warmup + cfg.steps):
