@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import re
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -98,8 +99,12 @@ def evaluation_spec(spec: SweepSpec, learner: str, folder: Path) -> SweepSpec:
         lines += ["[report]", f"pairs = {_toml([list(p) for p in pairs])}"]
     else:
         pairs = list(spec.pairs)
+    name = f"{spec.name}-{learner}-test"
     text = spec.text.rstrip() + "\n" + "\n".join(lines) + "\n"
-    return dataclasses.replace(spec, name=f"{spec.name}-{learner}-test", controllers=controllers, pairs=tuple(pairs),
+    renamed = re.sub(r"^name\s*=.*$", f"name = {_toml(name)}", text, count=1, flags=re.MULTILINE)
+    if tomllib.loads(renamed).get("name") == name:  # (the top-level name line, as TOML reads it)
+        text = renamed
+    return dataclasses.replace(spec, name=name, controllers=controllers, pairs=tuple(pairs),
                                text=text)
 
 

@@ -65,6 +65,7 @@ def test_family_spec_splits_by_generator_seed():
     assert ("dlpc-learned", "zero") in ev.pairs and ("dlpc-learned", "dlpc-learned-frozen") in ev.pairs
     kept = spec_from_toml(ev.text, "spec.toml")  # what the test sweep's folder keeps reads back as the same sweep
     assert kept.labels == ev.labels and kept.pairs == ev.pairs and kept.controllers == ev.controllers
+    assert kept.name == ev.name == "tiny-family-dlpc-test"
 
 
 @pytest.mark.parametrize("change, where", [

@@ -346,8 +346,12 @@ def build_reports(parts: Sequence[tuple[pa.Table, Sequence[tuple[str, str]] | No
     prefixed ``<name>_`` (the first) or ``<name>_<sweep title>_``."""
     folder = Path(folder)
     lines = [f"# {title}", ""]
+    used: set[str] = set()
     for k, (table, pairs, sweep, description) in enumerate(parts):
         prefix = f"{name}_" if k == 0 else f"{name}_{re.sub(r'[^A-Za-z0-9_-]+', '-', sweep)}_"
+        if prefix in used:  # two sweeps of one title: their figures apart
+            prefix = f"{prefix}{k + 1}_"
+        used.add(prefix)
         lines += [("#" + line) if line.startswith("#") else line
                   for line in _report_lines(table, folder, prefix, pairs, sweep, description)]
     return atomic_write_text(folder / f"{name}.md", "\n".join(lines))
