@@ -74,6 +74,7 @@ from wmr_infra.files import atomic_path, atomic_write_json, read_json
 from wmr_infra.pool import ray_running, single_threaded
 
 from .ppo import LanePlan, PPOFamilyConfig, PPOPolicy, zero_action_policy
+from .selection import episode_summary, selection_rank
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -667,19 +668,6 @@ def _env_spec(max_neighbours: int, obstacle_slots: int, env_options: Mapping[str
 
 
 # ------------------------------------------------------------------------------------- evaluation
-def _summary(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Means over a set of evaluation episodes (empty: ``{}``)."""
-    if not results:
-        return {}
-    final = np.array([r["final_consensus_error"] for r in results])
-    return {"final_consensus_error": float(final.mean()) if np.isfinite(final).all() else math.inf,
-            "mean_consensus_error": float(np.mean([r["mean_consensus_error"] for r in results])),
-            "collisions": int(sum(r["collisions"] for r in results)),
-            "min_obstacle_clearance": float(min(r["min_obstacle_clearance"] for r in results)),
-            "return": float(np.mean([r["return"] for r in results])),
-            "per_scenario_final": final.tolist()}
-
-
 def _train_summary(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Means over the training episodes ended since the previous evaluation."""
     if not episodes:
@@ -688,11 +676,6 @@ def _train_summary(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "final_consensus_error": float(np.mean([e["final_consensus_error"] for e in episodes])),
             "collision_steps": int(sum(e["collision_steps"] for e in episodes)),
             "truncated": int(sum(e["truncated"] for e in episodes))}
-
-
-def _rank(summary: dict[str, Any]) -> tuple[bool, float]:
-    e = summary["final_consensus_error"]
-    return summary["collisions"] > 0, e if math.isfinite(e) else math.inf
 
 
 # --------------------------------------------------------------------------------------- training
@@ -793,12 +776,13 @@ def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _Pl
             t0 = time.perf_counter()
             t = int(self.model.num_timesteps)
             results = vec.evaluate(self.model.policy, jobs)
-            val, tst = _summary(results[:n_val]), _summary(results[n_val:])
+            val, tst = (episode_summary(results[:n_val], means=("return",)),
+                        episode_summary(results[n_val:], means=("return",)))
             result = {"timesteps": t, "validation": val, "test_curve": tst, "train": _train_summary(vec.pop_episodes())}
             entry["evaluations"].append(result)
             _save_model(self.model, folder / plant / LAST)
             best = entry["best"]
-            improved = best is None or _rank(val) < _rank(best["validation"])
+            improved = best is None or selection_rank(val) < selection_rank(best["validation"])
             if improved:
                 entry["best"] = {"timesteps": t, "validation": val, "test_curve": tst}
                 _save_model(self.model, folder / plant / BEST)
@@ -841,7 +825,8 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
         if "zero_action" not in entry:
             results = vec.evaluate(None, range(len(evaluation)))
             n_val = len(setup.validation)
-            entry["zero_action"] = {"validation": _summary(results[:n_val]), "test_curve": _summary(results[n_val:])}
+            entry["zero_action"] = {"validation": episode_summary(results[:n_val], means=("return",)),
+                                    "test_curve": episode_summary(results[n_val:], means=("return",))}
             write()
         set_random_seed(int(np.random.SeedSequence([seed, PLANTS.index(plant), segment]).generate_state(1)[0]))
         if resuming:

@@ -135,23 +135,17 @@ def _parser() -> argparse.ArgumentParser:
     swb.add_argument("--quiet", action="store_true", help="no progress bars")
     ft = sub.add_parser("family-throughput", help="training episodes per minute of DLPC family training with 1 "
                                                   "and 2 workers (the same episodes)")
-    ft.add_argument("--spec", type=Path, default=Path("sweeps/learned-family.toml"),
-                    help="a family spec (default sweeps/learned-family.toml)")
     ft.add_argument("--workers", type=int_list_arg(1), default=(1, 2), help="worker counts (default 1,2)")
     ft.add_argument("--rounds", type=int_arg(1), default=4, help="timed training rounds per count, after one warm-up "
                                                                "round (default 4)")
     ft.add_argument("--episodes-per-round", type=int_arg(1), default=None, dest="episodes_per_round",
                     help="episodes per round (default: the spec's)")
-    ft.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
-    ft.add_argument("--quiet", action="store_true", help="no progress bars")
+    _family_spec_options(ft)
     fc = sub.add_parser("family-combination", help="DLPC family training: parallel rounds (averaged updates) "
                                                    "against the serial loop on the same number of episodes")
-    fc.add_argument("--spec", type=Path, default=Path("sweeps/learned-family.toml"),
-                    help="a family spec (default sweeps/learned-family.toml)")
     fc.add_argument("--episodes", type=int_arg(1), default=48, help="training episodes of each (default 48)")
     fc.add_argument("--workers", type=int_arg(1), default=2, help="workers (default 2)")
-    fc.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
-    fc.add_argument("--quiet", action="store_true", help="no progress bars")
+    _family_spec_options(fc)
     dc = sub.add_parser("docs", help="regenerate the measured figures of README.md and docs/*.md from the "
                                      "benchmarks' JSON (docs/data), or check them")
     dc_mode = dc.add_mutually_exclusive_group()
@@ -369,6 +363,14 @@ def _throughput(args: argparse.Namespace) -> int:
     path = atomic_write_json(args.out / "throughput.json", results)
     print(f"wrote {path}")
     return 0
+
+
+def _family_spec_options(sub: argparse.ArgumentParser) -> None:
+    """``--spec`` (a family spec), ``--out`` and ``--quiet`` of the family benchmarks."""
+    sub.add_argument("--spec", type=Path, default=Path("sweeps/learned-family.toml"),
+                     help="a family spec (default sweeps/learned-family.toml)")
+    sub.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
+    sub.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def _family_throughput(args: argparse.Namespace) -> int:

@@ -65,6 +65,32 @@ def training_splits(spec: SweepSpec) -> tuple[list, list]:
     return out[0], out[1]
 
 
+def _env_options(spec: SweepSpec) -> dict[str, Any]:
+    """The spec's EnvConfig options without the slots its [training] table sets (the learners set them)."""
+    return {k: v for k, v in spec.env if k not in ("max_neighbours", "obstacle_slots")}
+
+
+def _dlpc_config(spec: SweepSpec, **changes: Any) -> Any:
+    """The :class:`~baselines.dlpc.family.FamilyConfig` of the spec's ``[training]`` tables, with ``changes``."""
+    from baselines.dlpc.family import FamilyConfig
+
+    tr = spec.training
+    return FamilyConfig(max_neighbours=tr.max_neighbours, obstacle_slots=tr.obstacle_slots, seed=tr.seed,
+                        env=tuple(_env_options(spec).items()), **{**tr.learner("dlpc"), **changes})
+
+
+def _train_afresh(spec: SweepSpec, cfg: Any, out: str | Path, progress: bool) -> dict[str, Any]:
+    """Train ``cfg`` on the spec's splits in a temporary folder under ``out``; returns the training record."""
+    import tempfile
+
+    from baselines.dlpc.family import train_family
+
+    train, test = training_splits(spec)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out, prefix=".family-") as tmp:
+        return train_family(train, test, cfg, tmp, family={"name": spec.name}, progress=progress).record
+
+
 def learned_controllers(learner: str, folder: Path) -> list[ControllerEntry]:
     """The controllers a trained folder gives to the test sweep."""
     if learner == "dlpc":
@@ -122,21 +148,19 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
     train, test = training_splits(spec)
     tr = spec.training
     folder = Path(out) if out is not None else Path("out") / "train" / f"{spec.name}-{learner}"
-    env = {k: v for k, v in spec.env if k not in ("max_neighbours", "obstacle_slots")}
     family = {"name": spec.name, "source": Path(spec.source).name, "text": spec.text, "training": tr.to_dict()}
     settings = tr.learner(learner)
     if learner == "dlpc":
-        from baselines.dlpc.family import FamilyConfig, train_family
+        from baselines.dlpc.family import train_family
 
-        cfg = FamilyConfig(max_neighbours=tr.max_neighbours, obstacle_slots=tr.obstacle_slots, seed=tr.seed,
-                           workers=workers, address=address, env=tuple(env.items()), **settings)
+        cfg = _dlpc_config(spec, workers=workers, address=address)
         result = train_family(train, test, cfg, folder, family=family, resume=resume, progress=progress)
     else:
         from baselines.ppo_family import train_ppo_family
 
         result = train_ppo_family(train, test, settings, folder, max_neighbours=tr.max_neighbours,
                                   obstacle_slots=tr.obstacle_slots, seed=tr.seed, workers=workers, address=address,
-                                  env_options=env, resume=resume, progress=progress)
+                                  env_options=_env_options(spec), resume=resume, progress=progress)
     sweep = None
     if evaluate:
         from .sweep.engine import run_sweep
@@ -157,27 +181,15 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     Returns ``{"spec", "rounds", "episodes_per_round", "results": [{"workers", "episodes",
     "train_wall_s", "episodes_per_minute"}], "speedup"}`` (the last count against the first).
     """
-    import tempfile
-
-    from baselines.dlpc.family import FamilyConfig, train_family
-
     spec = load_spec(spec_path)
-    train, test = training_splits(spec)
-    tr = spec.training
     rounds = check_int(None, "rounds", rounds, 1)
-    settings = {**tr.learner("dlpc"), "rounds": rounds + 1, "test_curve": 0}
+    changes: dict[str, Any] = {"rounds": rounds + 1, "validation": 1, "test_curve": 0}
     if episodes_per_round is not None:
-        settings["episodes_per_round"] = check_int(None, "episodes_per_round", episodes_per_round, 1)
-    settings["validation"] = 1
-    env = tuple((k, v) for k, v in spec.env if k not in ("max_neighbours", "obstacle_slots"))
+        changes["episodes_per_round"] = check_int(None, "episodes_per_round", episodes_per_round, 1)
     results = []
-    Path(out).mkdir(parents=True, exist_ok=True)
     for k in workers:
-        cfg = FamilyConfig(max_neighbours=tr.max_neighbours, obstacle_slots=tr.obstacle_slots, seed=tr.seed,
-                           workers=check_int(None, "workers", k, 1), env=env, **settings)
-        with tempfile.TemporaryDirectory(dir=out, prefix=".family-throughput-") as tmp:
-            rec = train_family(train, test, cfg, tmp, family={"name": spec.name}, progress=progress).record
-        timed = rec["rounds"][1:]
+        cfg = _dlpc_config(spec, workers=check_int(None, "workers", k, 1), **changes)
+        timed = _train_afresh(spec, cfg, out, progress)["rounds"][1:]  # after the warm-up round
         wall = sum(r["train_wall_s"] for r in timed)
         episodes = rounds * cfg.episodes_per_round
         results.append({"workers": k, "episodes": episodes, "train_wall_s": wall,
@@ -199,33 +211,18 @@ def compare_combination(spec_path: str | Path, episodes: int = 48, *, workers: i
     Returns both summaries, the Riccati start's, and the share of those teams where parallel ends
     with the lower final consensus error.
     """
-    import tempfile
-
-    from baselines.dlpc.family import FamilyConfig, train_family
-
     spec = load_spec(spec_path)
-    train, test = training_splits(spec)
-    tr = spec.training
-    settings = tr.learner("dlpc")
-    per_round = settings.get("episodes_per_round", FamilyConfig.episodes_per_round)
-    episodes = check_int(None, "episodes", episodes, per_round)
-    env = tuple((k, v) for k, v in spec.env if k not in ("max_neighbours", "obstacle_slots"))
-    runs: dict[str, Any] = {}
-    Path(out).mkdir(parents=True, exist_ok=True)
+    per_round = _dlpc_config(spec).episodes_per_round
+    episodes = check_int(None, "episodes", episodes, per_round) // per_round * per_round  # both train as many
+    doc: dict[str, Any] = {"spec": spec.name, "episodes": episodes, "episodes_per_round": per_round}
     for label, e in (("parallel", per_round), ("serial", 1)):
         rounds = episodes // e
-        cfg = FamilyConfig(max_neighbours=tr.max_neighbours, obstacle_slots=tr.obstacle_slots, seed=tr.seed,
-                           workers=workers, env=env, **{**settings, "episodes_per_round": e, "rounds": rounds,
-                                                         "evaluate_every": rounds})
-        with tempfile.TemporaryDirectory(dir=out, prefix=".family-combination-") as tmp:
-            runs[label] = train_family(train, test, cfg, tmp, family={"name": spec.name}, progress=progress).record
-    doc: dict[str, Any] = {"spec": spec.name, "episodes": (episodes // per_round) * per_round,
-                           "episodes_per_round": per_round, "riccati": runs["parallel"]["riccati"]}
-    for label, rec in runs.items():
+        rec = _train_afresh(spec, _dlpc_config(spec, workers=workers, episodes_per_round=e, rounds=rounds,
+                                               evaluate_every=rounds), out, progress)
         last = rec["rounds"][-1]
-        rounds = len(rec["rounds"])
-        doc[label] = {"rounds": rounds, "episodes": rounds * rec["config"]["episodes_per_round"],
-                      "validation": last["validation"], "test_curve": last["test_curve"]}
+        doc[label] = {"rounds": rounds, "episodes": episodes, "validation": last["validation"],
+                      "test_curve": last["test_curve"]}
+        doc.setdefault("riccati", rec["riccati"])
     for key in ("validation", "test_curve"):
         a = np.array(doc["parallel"][key]["per_scenario_final"])
         b = np.array(doc["serial"][key]["per_scenario_final"])

@@ -258,7 +258,7 @@ def test_family_throughput_times_the_same_rounds(tmp_path):
     (r,) = doc["results"]
     assert r["workers"] == 1 and r["episodes"] == 2
     assert r["episodes_per_minute"] == pytest.approx(120 / r["train_wall_s"])
-    assert not list(tmp_path.glob(".family-throughput-*"))  # the training folders are temporary
+    assert not list(tmp_path.glob(".family-*"))  # the training folders are temporary
 
 
 @pytest.mark.slow

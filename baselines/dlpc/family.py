@@ -38,6 +38,7 @@ from formation_env.scenario import Scenario
 from wmr_infra.files import atomic_path, atomic_write_json, read_json
 from wmr_infra.pool import worker_pool
 
+from ..selection import episode_summary, selection_rank
 from .config import DLPCConfig
 
 if TYPE_CHECKING:
@@ -199,22 +200,8 @@ def _mean_weights(results: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
     return {k: np.mean([r["weights"][k] for r in results], axis=0) for k in names}
 
 
-def _summary(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Means of the figures of a set of episodes (weights left out)."""
-    if not results:
-        return {}
-    final = np.array([r["final_consensus_error"] for r in results])
-    return {"mean_consensus_error": float(np.mean([r["mean_consensus_error"] for r in results])),
-            "final_consensus_error": float(np.mean(final)) if np.isfinite(final).all() else math.inf,
-            "collisions": int(sum(r["collisions"] for r in results)),
-            "min_obstacle_clearance": float(min(r["min_obstacle_clearance"] for r in results)),
-            "reinitialisations": int(sum(r["reinitialisations"] for r in results)),
-            "per_scenario_final": final.tolist()}
-
-
-def _rank(summary: dict[str, Any]) -> tuple[bool, float]:
-    e = summary["final_consensus_error"]
-    return (summary["collisions"] > 0, e if math.isfinite(e) else math.inf)
+_SUMS = ("reinitialisations",)
+"""Episode figures summed in a round's summary besides the common ones."""
 
 
 def _label(sc: Scenario) -> str:
@@ -294,7 +281,8 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
                 for sc in evaluation]
 
     def split_eval(results: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
-        return _summary(results[:len(validation)]), _summary(results[len(validation):])
+        return (episode_summary(results[:len(validation)], sums=_SUMS),
+                episode_summary(results[len(validation):], sums=_SUMS))
 
     with worker_pool(cfg.workers, cfg.address) as run, \
             tqdm(total=cfg.rounds, initial=len(record["rounds"]), desc=f"dlpc {family_name}", unit="round",
@@ -314,7 +302,7 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
             weights = _mean_weights(results)
             evaluated = (r + 1) % cfg.evaluate_every == 0 or r + 1 == cfg.rounds
             val, tst = split_eval(_longest_first(run, eval_jobs(weights))) if evaluated else ({}, {})
-            summary = _summary(results)
+            summary = episode_summary(results, sums=_SUMS)
             summary["steps"] = int(sum(x["steps"] for x in results))
             summary["scenarios"] = [_label(pool[int(i)]) for i in draws]
             entry = {"round": r + 1, "train": summary, "validation": val, "test_curve": tst,
@@ -322,7 +310,7 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
             record["rounds"].append(entry)
             best_round = record["best_round"]
             if evaluated and (best_round is None
-                              or _rank(val) < _rank(record["rounds"][best_round - 1]["validation"])):
+                              or selection_rank(val) < selection_rank(record["rounds"][best_round - 1]["validation"])):
                 record["best_round"], best = r + 1, weights
             if best is None:  # (no round evaluated yet: the checkpoint holds the latest weights)
                 best = weights

@@ -1,0 +1,39 @@
+"""How the family trainers summarise evaluation episodes and choose a checkpoint (DLPC and PPO alike)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = ["episode_summary", "selection_rank"]
+
+
+def episode_summary(results: Sequence[dict[str, Any]], *, sums: Sequence[str] = (),
+                    means: Sequence[str] = ()) -> dict[str, Any]:
+    """Figures of a set of episodes (empty: ``{}``): the means of ``mean_consensus_error`` and
+    ``final_consensus_error`` [m] (inf if a final error is not finite), the summed ``collisions``,
+    the smallest ``min_obstacle_clearance`` [m], ``per_scenario_final`` (the final errors in order),
+    and the sums of ``sums`` and the means of ``means`` (further keys of every episode)."""
+    if not results:
+        return {}
+    final = np.array([r["final_consensus_error"] for r in results])
+    out: dict[str, Any] = {
+        "mean_consensus_error": float(np.mean([r["mean_consensus_error"] for r in results])),
+        "final_consensus_error": float(final.mean()) if np.isfinite(final).all() else math.inf,
+        "collisions": int(sum(r["collisions"] for r in results)),
+        "min_obstacle_clearance": float(min(r["min_obstacle_clearance"] for r in results)),
+    }
+    out.update({k: int(sum(r[k] for r in results)) for k in sums})
+    out.update({k: float(np.mean([r[k] for r in results])) for k in means})
+    out["per_scenario_final"] = final.tolist()
+    return out
+
+
+def selection_rank(summary: dict[str, Any]) -> tuple[bool, float]:
+    """Sort key of an evaluation (lower is better): runs without a collision first, then the lower
+    mean final consensus error."""
+    e = summary["final_consensus_error"]
+    return summary["collisions"] > 0, e if math.isfinite(e) else math.inf
