@@ -15,8 +15,8 @@ def episode_summary(results: Sequence[dict[str, Any]], *, sums: Sequence[str] = 
                     means: Sequence[str] = ()) -> dict[str, Any]:
     """Figures of a set of episodes (empty: ``{}``): the means of ``mean_consensus_error`` and
     ``final_consensus_error`` [m] (inf if a final error is not finite), the summed ``collisions``,
-    the smallest ``min_obstacle_clearance`` [m], ``per_scenario_final`` (the final errors in order),
-    and the sums of ``sums`` and the means of ``means`` (further keys of every episode)."""
+    the smallest ``min_obstacle_clearance`` [m], ``per_scenario_final`` and ``per_scenario_mean`` (the
+    final and the mean consensus errors in order), and the sums of ``sums`` and the means of ``means`` (further keys of every episode)."""
     if not results:
         return {}
     final = np.array([r["final_consensus_error"] for r in results])
@@ -29,6 +29,7 @@ def episode_summary(results: Sequence[dict[str, Any]], *, sums: Sequence[str] = 
     out.update({k: int(sum(r[k] for r in results)) for k in sums})
     out.update({k: float(np.mean([r[k] for r in results])) for k in means})
     out["per_scenario_final"] = final.tolist()
+    out["per_scenario_mean"] = [float(r["mean_consensus_error"]) for r in results]
     return out
 
 

@@ -141,9 +141,11 @@ def _parser() -> argparse.ArgumentParser:
     ft.add_argument("--episodes-per-round", type=int_arg(1), default=None, dest="episodes_per_round",
                     help="episodes per round (default: the spec's)")
     _family_spec_options(ft)
-    fc = sub.add_parser("family-combination", help="DLPC family training: parallel rounds (averaged updates) "
-                                                   "against the serial loop on the same number of episodes")
+    fc = sub.add_parser("family-combination", help="DLPC family training: parallel rounds (updates summed or "
+                                                   "averaged) against the serial loop on the same number of episodes")
     fc.add_argument("--episodes", type=int_arg(1), default=48, help="training episodes of each (default 48)")
+    fc.add_argument("--teams", type=int_arg(1), default=24, help="test-split teams they are compared on, besides "
+                                                                "the held-out validation teams (default 24)")
     fc.add_argument("--workers", type=int_arg(1), default=2, help="workers (default 2)")
     _family_spec_options(fc)
     dc = sub.add_parser("docs", help="regenerate the measured figures of README.md and docs/*.md from the "
@@ -379,10 +381,11 @@ def _family_throughput(args: argparse.Namespace) -> int:
     doc = measure_family_throughput(args.spec, args.workers, rounds=args.rounds,
                                     episodes_per_round=args.episodes_per_round, out=args.out,
                                     progress=not args.quiet)
-    print(f"DLPC family training on {doc['spec']}: {doc['rounds']} round(s) of {doc['episodes_per_round']} episodes")
+    print(f"DLPC family training on {doc['spec']}: {doc['rounds']} round(s) of {doc['episodes_per_round']} episodes, "
+          f"each evaluated on {doc['evaluation_teams']} teams every {doc['evaluate_every']} round(s)")
     for r in doc["results"]:
         print(f"  {r['workers']} worker(s): {r['episodes_per_minute']:.1f} training episodes per minute "
-              f"({r['episodes']} episodes in {r['train_wall_s']:.1f} s)")
+              f"({r['episodes']} episodes and {r['evaluation_episodes']} evaluation episodes in {r['wall_s']:.1f} s)")
     print(f"  speed-up {doc['results'][-1]['workers']} against {doc['results'][0]['workers']} worker(s): "
           f"{doc['speedup']:.2f}×")
     print(f"wrote {atomic_write_json(args.out / 'family-throughput.json', doc)}")
@@ -392,16 +395,22 @@ def _family_throughput(args: argparse.Namespace) -> int:
 def _family_combination(args: argparse.Namespace) -> int:
     from .family import compare_combination
 
-    doc = compare_combination(args.spec, args.episodes, workers=args.workers, out=args.out, progress=not args.quiet)
-    print(f"DLPC family training on {doc['spec']}, {doc['episodes']} training episodes each "
-          f"(parallel: {doc['episodes_per_round']} per round, averaged; serial: one per round)")
+    doc = compare_combination(args.spec, args.episodes, teams=args.teams, workers=args.workers, out=args.out,
+                              progress=not args.quiet)
+    print(f"DLPC family training on {doc['spec']}, {doc['episodes']} training episodes each (sum, mean: "
+          f"{doc['episodes_per_round']} per round, their updates combined by that rule; serial: one per round)")
     for key, what in (("validation", "validation (held-out training-split teams)"),
-                      ("test_curve", "test curve (test-split teams)")):
-        cells = ", ".join(f"{label} {doc[label][key]['final_consensus_error']:.4f} m"
-                          for label in ("parallel", "serial"))
-        print(f"  {what}: mean final consensus error {cells} (Riccati start "
-              f"{doc['riccati'][key]['final_consensus_error']:.4f} m); parallel lower on "
-              f"{100 * doc[f'parallel_lower_{key}']:.0f} % of the teams")
+                      ("test_curve", "test-split teams")):
+        print(f"  {what}, mean final / mean consensus error [m]:")
+        for label in ("riccati", "sum", "mean", "serial"):
+            s = doc[label][key]
+            line = f"    {label:8s} {s['final_consensus_error']:.4f} / {s['mean_consensus_error']:.4f}"
+            if label in doc["against_serial"]:
+                c = doc["against_serial"][label][key]
+                line += "   against serial: " + ", ".join(
+                    f"{m} {100 * c[m]['relative_difference']:+.1f} % [{100 * c[m]['low']:+.1f}, {100 * c[m]['high']:+.1f}]"
+                    for m in ("final", "mean"))
+            print(line)
     print(f"wrote {atomic_write_json(args.out / 'family-combination.json', doc)}")
     return 0
 

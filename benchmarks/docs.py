@@ -225,17 +225,23 @@ def _trim_family(doc: dict) -> dict:
 
 
 def _check_family_throughput(doc: Any, where: str) -> None:
-    _need(doc, ("spec", "rounds", "episodes_per_round", "results", "speedup"), where)
+    _need(doc, ("spec", "rounds", "episodes_per_round", "evaluate_every", "evaluation_teams", "results", "speedup"),
+          where)
     for r in doc["results"]:
-        _need(r, ("workers", "episodes", "train_wall_s", "episodes_per_minute"), where, "result")
+        _need(r, ("workers", "episodes", "evaluation_episodes", "wall_s", "episodes_per_minute"), where, "result")
 
 
 def _check_family_combination(doc: Any, where: str) -> None:
-    _need(doc, ("episodes", "episodes_per_round", "parallel", "serial", "riccati", "parallel_lower_validation",
-                "parallel_lower_test_curve"), where)
-    for label in ("parallel", "serial", "riccati"):
+    _need(doc, ("episodes", "episodes_per_round", "sum", "mean", "serial", "riccati", "against_serial"), where)
+    for label in ("sum", "mean", "serial", "riccati"):
         for key in ("validation", "test_curve"):
-            _need(doc[label].get(key, {}), ("final_consensus_error",), where, f"{label} {key} figures")
+            _need(doc[label].get(key, {}), ("final_consensus_error", "mean_consensus_error"), where,
+                  f"{label} {key} figures")
+    for label in ("sum", "mean"):
+        for key in ("validation", "test_curve"):
+            for metric in ("final", "mean"):
+                _need(doc["against_serial"].get(label, {}).get(key, {}).get(metric, {}),
+                      ("teams", "relative_difference", "low", "high"), where, f"{label} against serial")
 
 
 def _check_training(doc: Any, where: str) -> None:
@@ -525,19 +531,29 @@ def _dlpc_family(d: Mapping[str, Any]) -> list[str]:
         cells = [f"{x[key]['final_consensus_error']:.4f}" for x in (ric, best, last)]
         lines.append(f"| {label} | {' | '.join(cells)} |")
     c = d["family-combination"]
-    lines += ["", f"Averaging the per-episode updates of a round against the serial loop, on the same "
-              f"{c['episodes']} training episodes (`formation-bench family-combination`): mean final consensus "
-              f"error {c['parallel']['validation']['final_consensus_error']:.4f} m against "
-              f"{c['serial']['validation']['final_consensus_error']:.4f} m on the validation teams (parallel lower on "
-              f"{100 * c['parallel_lower_validation']:.0f} % of them), "
-              f"{c['parallel']['test_curve']['final_consensus_error']:.4f} m against "
-              f"{c['serial']['test_curve']['final_consensus_error']:.4f} m on the test-curve teams "
-              f"({100 * c['parallel_lower_test_curve']:.0f} %); the Riccati start: "
-              f"{c['riccati']['validation']['final_consensus_error']:.4f} m and "
-              f"{c['riccati']['test_curve']['final_consensus_error']:.4f} m.", "",
-              f"Family training ran {speed.get(2, math.nan):.0f} training episodes per minute on 2 workers and "
+    lines += ["", f"The combination rules against the serial loop (`formation-bench family-combination`), each "
+              f"on the same {c['episodes']} training episodes ({c['episodes_per_round']} per round, or one), "
+              f"evaluated on {len(c['sum']['validation']['per_scenario_final'])} "
+              f"validation and {len(c['sum']['test_curve']['per_scenario_final'])} test-split teams, learning "
+              "online as deployed; the relative difference from the serial loop is the mean over teams, with a "
+              "95 % bootstrap interval:", "",
+              "| training | validation: final / mean error [m] | test split: final / mean error [m] | "
+              "mean error against serial (validation; test) |", "|---|---|---|---|"]
+
+    def rel(label: str, key: str) -> str:
+        x = c["against_serial"][label][key]["mean"]
+        return f"{100 * x['relative_difference']:+.1f} % [{100 * x['low']:+.1f}, {100 * x['high']:+.1f}]"
+
+    for label, what in (("riccati", "Riccati start (no training)"), ("sum", "rounds, updates summed (default)"),
+                        ("mean", "rounds, updates averaged"), ("serial", "serial loop")):
+        cells = [f"{c[label][k]['final_consensus_error']:.4f} / {c[label][k]['mean_consensus_error']:.4f}"
+                 for k in ("validation", "test_curve")]
+        versus = f"{rel(label, 'validation')}; {rel(label, 'test_curve')}" if label in c["against_serial"] else "—"
+        lines.append(f"| {what} | {' | '.join(cells)} | {versus} |")
+    lines += ["", f"Family training ran {speed.get(2, math.nan):.0f} training episodes per minute on 2 workers and "
               f"{speed.get(1, math.nan):.0f} on 1: {tp['speedup']:.2f}× (`formation-bench family-throughput`, "
-              f"{tp['rounds']} rounds of {tp['episodes_per_round']} episodes after a warm-up round)."]
+              f"{tp['rounds']} rounds of {tp['episodes_per_round']} episodes after a warm-up round, each evaluated "
+              f"on {tp['evaluation_teams']} teams, the evaluations counted in the wall time)."]
     return lines
 
 

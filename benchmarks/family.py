@@ -30,7 +30,7 @@ from formation_env.numbers import check_choice, check_int
 from .sweep.spec import ControllerEntry, SweepSpec, load_spec
 
 __all__ = ["LEARNERS", "FamilyRun", "train_on_family", "learned_controllers", "evaluation_spec", "training_splits",
-           "measure_family_throughput", "compare_combination"]
+           "measure_family_throughput", "compare_combination", "COMBINATIONS"]
 
 logger = logging.getLogger(__name__)
 
@@ -176,55 +176,87 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     """Training episodes per minute of DLPC family training with each worker count, on the same draws.
 
     Each count trains one warm-up round and then ``rounds`` timed rounds of the spec's DLPC settings
-    afresh (``episodes_per_round`` overriding the spec's) in a temporary folder under ``out``; only
-    the timed rounds' training episodes count (not the evaluations, not the workers' start-up).
-    Returns ``{"spec", "rounds", "episodes_per_round", "results": [{"workers", "episodes",
-    "train_wall_s", "episodes_per_minute"}], "speedup"}`` (the last count against the first).
+    (its evaluations included; ``episodes_per_round`` overriding the spec's) afresh in a temporary
+    folder under ``out``. The figure is the timed rounds' training episodes per minute of the
+    training loop's wall time, their evaluations included (they run in the same batches); the
+    workers' start-up and the warm-up round do not count. Returns ``{"spec", "rounds",
+    "episodes_per_round", "evaluation_episodes", "results": [{"workers", "episodes",
+    "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute"}],
+    "speedup"}`` (the last count against the first).
     """
+    from baselines.dlpc.family import training_throughput
+
     spec = load_spec(spec_path)
     rounds = check_int(None, "rounds", rounds, 1)
-    changes: dict[str, Any] = {"rounds": rounds + 1, "validation": 1, "test_curve": 0}
+    changes: dict[str, Any] = {"rounds": rounds + 1}
     if episodes_per_round is not None:
         changes["episodes_per_round"] = check_int(None, "episodes_per_round", episodes_per_round, 1)
     results = []
     for k in workers:
         cfg = _dlpc_config(spec, workers=check_int(None, "workers", k, 1), **changes)
-        timed = _train_afresh(spec, cfg, out, progress)["rounds"][1:]  # after the warm-up round
-        wall = sum(r["train_wall_s"] for r in timed)
-        episodes = rounds * cfg.episodes_per_round
-        results.append({"workers": k, "episodes": episodes, "train_wall_s": wall,
-                        "episodes_per_minute": 60.0 * episodes / max(wall, 1e-9)})
+        record = _train_afresh(spec, cfg, out, progress)
+        timed = training_throughput({**record, "rounds": record["rounds"][1:]})  # after the warm-up round
+        results.append({"workers": k, **{key: timed[key] for key in (
+            "episodes", "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute")}})
     first, last = results[0]["episodes_per_minute"], results[-1]["episodes_per_minute"]
-    return {"spec": spec.name, "learner": "dlpc", "rounds": rounds,
-            "episodes_per_round": cfg.episodes_per_round, "results": results,
-            "speedup": last / first if first else math.nan}
+    return {"spec": spec.name, "learner": "dlpc", "rounds": rounds, "episodes_per_round": cfg.episodes_per_round,
+            "evaluate_every": cfg.evaluate_every, "evaluation_teams": cfg.validation + cfg.test_curve,
+            "results": results, "speedup": last / first if first else math.nan}
 
 
-def compare_combination(spec_path: str | Path, episodes: int = 48, *, workers: int = 2, out: str | Path = "out",
-                        progress: bool = True) -> dict[str, Any]:
-    """Parallel rounds against the serial loop on the same number of training episodes.
+COMBINATIONS: tuple[tuple[str, str, bool], ...] = (("sum", "sum", True), ("mean", "mean", True),
+                                                    ("serial", "sum", False))
+"""The trainings of :func:`compare_combination`: (label, combine rule, parallel rounds of E episodes)."""
 
-    ``parallel``: the spec's ``episodes_per_round`` E per round, ``episodes // E`` rounds (the
-    per-episode updates averaged); ``serial``: one episode per round, ``episodes`` rounds (each
-    episode starts from the previous one's weights). Both are evaluated once, after their last
-    round, on the same held-out validation and test-curve teams, learning online as deployed.
-    Returns both summaries, the Riccati start's, and the share of those teams where parallel ends
-    with the lower final consensus error.
+
+def _paired(a: Sequence[float], b: Sequence[float], seed: int = 0) -> dict[str, float]:
+    """``a`` against ``b`` team by team: the mean relative difference (a − b)/b with its 95 % bootstrap
+    interval, and the share of teams where ``a`` is lower."""
+    from scipy.stats import bootstrap
+
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    rel = (a - b) / np.maximum(np.abs(b), 1e-12)
+    out = {"teams": int(a.size), "relative_difference": float(rel.mean()) if a.size else math.nan,
+           "lower_share": float(np.mean(a < b)) if a.size else math.nan}
+    if a.size >= 2 and np.ptp(rel) > 0:
+        ci = bootstrap((rel,), np.mean, confidence_level=0.95, method="percentile",
+                       rng=np.random.default_rng(seed)).confidence_interval
+        out["low"], out["high"] = float(ci.low), float(ci.high)
+    else:
+        out["low"] = out["high"] = out["relative_difference"]
+    return out
+
+
+def compare_combination(spec_path: str | Path, episodes: int = 48, *, teams: int = 24, workers: int = 2,
+                        out: str | Path = "out", progress: bool = True) -> dict[str, Any]:
+    """The combination rules of parallel rounds against the serial loop, on the same training episodes.
+
+    ``sum`` and ``mean``: the spec's ``episodes_per_round`` E per round, ``episodes // E`` rounds,
+    the round's per-episode updates combined by that rule (:data:`baselines.dlpc.family.COMBINE`);
+    ``serial``: one episode per round, ``episodes`` rounds (each episode starts from the previous
+    one's weights). Each is evaluated once, after its last round, learning online as deployed, on the
+    spec's held-out validation teams and on ``teams`` test-split teams. Returns each training's
+    summaries, the Riccati start's, and, for ``sum`` and ``mean`` against ``serial``, team by team
+    (:func:`_paired`), the mean final and the mean consensus error.
     """
     spec = load_spec(spec_path)
     per_round = _dlpc_config(spec).episodes_per_round
     episodes = check_int(None, "episodes", episodes, per_round) // per_round * per_round  # both train as many
+    teams = check_int(None, "teams", teams, 1)
     doc: dict[str, Any] = {"spec": spec.name, "episodes": episodes, "episodes_per_round": per_round}
-    for label, e in (("parallel", per_round), ("serial", 1)):
+    for label, rule, parallel in COMBINATIONS:
+        e = per_round if parallel else 1
         rounds = episodes // e
         rec = _train_afresh(spec, _dlpc_config(spec, workers=workers, episodes_per_round=e, rounds=rounds,
-                                               evaluate_every=rounds), out, progress)
+                                               evaluate_every=rounds, combine=rule, test_curve=teams), out, progress)
         last = rec["rounds"][-1]
-        doc[label] = {"rounds": rounds, "episodes": episodes, "validation": last["validation"],
+        doc[label] = {"combine": rule, "rounds": rounds, "episodes": episodes, "validation": last["validation"],
                       "test_curve": last["test_curve"]}
         doc.setdefault("riccati", rec["riccati"])
-    for key in ("validation", "test_curve"):
-        a = np.array(doc["parallel"][key]["per_scenario_final"])
-        b = np.array(doc["serial"][key]["per_scenario_final"])
-        doc[f"parallel_lower_{key}"] = float(np.mean(a < b)) if a.size else math.nan
+    doc["against_serial"] = {
+        label: {key: {metric: _paired(doc[label][key][f"per_scenario_{metric}"],
+                                      doc["serial"][key][f"per_scenario_{metric}"])
+                      for metric in ("final", "mean")}
+                for key in ("validation", "test_curve")}
+        for label, _, parallel in COMBINATIONS if parallel}
     return doc

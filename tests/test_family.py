@@ -153,6 +153,10 @@ def test_family_training_trains_checkpoints_and_resumes(tmp_path):
     # an uninterrupted run draws the same episodes: the resumed round is the one it would have run
     whole = train_family(train, test, more, tmp_path / "whole", family={"name": "tiny"}, progress=False)
     assert whole.record["rounds"][1]["train"]["scenarios"] == rec2["rounds"][1]["train"]["scenarios"]
+    # round 1's evaluation ran in round 2's batch there, alone after the last round here: the same figures
+    for key in ("validation", "test_curve"):
+        assert whole.record["rounds"][0][key] == rec1["rounds"][0][key]
+    assert whole.record["rounds"][1]["evaluation_episodes"] == 2 and "evaluation_wall_s" in whole.record["rounds"][1]
     np.testing.assert_allclose(load_checkpoint(tmp_path / "whole" / LAST)["weights"]["Wc"].numpy(),
                                load_checkpoint(tmp_path / LAST)["weights"]["Wc"].numpy(), rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError, match="other settings \\(episodes_per_round\\)"):
@@ -256,8 +260,10 @@ def test_family_throughput_times_the_same_rounds(tmp_path):
     doc = json.loads((tmp_path / "family-throughput.json").read_text())
     assert doc["rounds"] == 1 and doc["episodes_per_round"] == 2 and doc["speedup"] == 1.0
     (r,) = doc["results"]
-    assert r["workers"] == 1 and r["episodes"] == 2
-    assert r["episodes_per_minute"] == pytest.approx(120 / r["train_wall_s"])
+    # the timed round's batch evaluates the warm-up round's weights, and its own run alone after it (2 teams each)
+    assert r["workers"] == 1 and r["episodes"] == 2 and r["evaluation_episodes"] == 4
+    assert r["episodes_per_minute"] == pytest.approx(120 / r["wall_s"])
+    assert r["all_episodes_per_minute"] == pytest.approx(3 * r["episodes_per_minute"])
     assert not list(tmp_path.glob(".family-*"))  # the training folders are temporary
 
 
@@ -289,11 +295,51 @@ def test_parallel_rounds_against_the_serial_loop_on_the_same_episodes(tmp_path):
     assert bench_main(["family-combination", "--spec", str(spec), "--episodes", "4", "--workers", "1",
                        "--out", str(tmp_path), "--quiet"]) == 0
     doc = json.loads((tmp_path / "family-combination.json").read_text())
-    assert doc["parallel"]["episodes"] == doc["serial"]["episodes"] == 4
-    assert (doc["parallel"]["rounds"], doc["serial"]["rounds"]) == (2, 4)
+    assert doc["sum"]["episodes"] == doc["mean"]["episodes"] == doc["serial"]["episodes"] == 4
+    assert (doc["sum"]["rounds"], doc["mean"]["rounds"], doc["serial"]["rounds"]) == (2, 2, 4)
+    assert (doc["sum"]["combine"], doc["mean"]["combine"]) == ("sum", "mean")
     for key in ("validation", "test_curve"):
-        assert 0.0 <= doc[f"parallel_lower_{key}"] <= 1.0
-        assert math.isfinite(doc["parallel"][key]["final_consensus_error"])
+        for label in ("sum", "mean"):
+            for metric in ("final", "mean"):
+                c = doc["against_serial"][label][key][metric]
+                a = np.array(doc[label][key][f"per_scenario_{metric}"])
+                b = np.array(doc["serial"][key][f"per_scenario_{metric}"])
+                assert c["teams"] == a.size and c["relative_difference"] == pytest.approx(np.mean((a - b) / b))
+                assert c["low"] <= c["relative_difference"] <= c["high"]
+        assert math.isfinite(doc["sum"][key]["final_consensus_error"])
+
+
+def test_combine_updates_sums_the_matrices_and_averages_the_biases():
+    from baselines.dlpc.family import combine_updates
+
+    start = {"Wa": np.zeros((2, 3)), "ba": np.ones(2)}
+    ends = [{"Wa": np.full((2, 3), 1.0), "ba": np.full(2, 2.0)}, {"Wa": np.full((2, 3), 3.0), "ba": np.full(2, 4.0)}]
+    out = combine_updates(start, ends, "sum")
+    np.testing.assert_allclose(out["Wa"], 4.0)  # 0 + (1 − 0) + (3 − 0)
+    np.testing.assert_allclose(out["ba"], 3.0)  # the mean of the ends
+    np.testing.assert_allclose(combine_updates(start, ends, "mean")["Wa"], 2.0)
+    np.testing.assert_allclose(combine_updates(None, ends, "sum")["Wa"], 2.0)  # the Riccati start: the mean
+    np.testing.assert_allclose(combine_updates(start, ends[:1], "sum")["Wa"], 1.0)  # E = 1: the serial loop
+    with pytest.raises(ValueError, match="rule must be one of"):  # (the validation helper's wording)
+        combine_updates(start, ends, "median")
+    with pytest.raises(ValueError, match="FamilyConfig.combine"):
+        FamilyConfig(combine="median")
+
+
+def test_an_evaluation_left_pending_is_run_on_resume(tmp_path):
+    """Interrupted after a round was written but before its evaluation ran: the resumed run evaluates it."""
+    train, test = _tiny([11, 12]), _tiny([41], n=(3,))
+    cfg = FamilyConfig(max_neighbours=3, rounds=1, episodes_per_round=1, validation=1, test_curve=1)
+    done = train_family(train, test, cfg, tmp_path, progress=False).record
+    record = json.loads((tmp_path / RECORD).read_text())
+    entry = record["rounds"][0]
+    entry.update(validation={}, test_curve={}, pending=True)
+    del entry["evaluation_wall_s"]
+    record["best_round"] = None
+    (tmp_path / RECORD).write_text(json.dumps(record))
+    again = train_family(train, test, cfg, tmp_path, resume=True, progress=False).record
+    assert again["best_round"] == 1 and "pending" not in again["rounds"][0]
+    assert again["rounds"][0]["validation"] == done["rounds"][0]["validation"]
 
 
 def test_evaluations_every_k_rounds_choose_among_the_evaluated(tmp_path):

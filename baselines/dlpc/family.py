@@ -1,23 +1,38 @@
-"""DLPC trained on a scenario family: rounds of parallel episodes from shared weights, combined by averaging.
+"""DLPC trained on a scenario family: rounds of parallel episodes from shared weights, their updates combined.
 
 One set of weights with K neighbour slots serves every team whose in-degree is at most K (the
 controller pads and masks the empty slots). Training runs in rounds. In round r, E episodes run in
 parallel (:func:`wmr_infra.pool.worker_pool`, on Ray with more than one worker), each on a
 scenario drawn from the training split and each learning online, as deployed, from the same shared
-weights W_r. Each episode returns its team's mean weights W_r,e (weights sharing). The next shared
-weights are their mean, W_r+1 = mean_e W_r,e = W_r + mean_e (W_r,e − W_r): the per-episode updates
-are averaged, as in federated averaging. With E = 1 this is the serial loop of
-:func:`baselines.dlpc.train.train`. Round 0 starts every robot from its own Riccati weights (the
-online learner's default start), so W_1 is already a shared, learned set.
+weights W_r. Each episode returns its team's mean weights W_r,e (weights sharing), i.e. its update
+ΔW_r,e = W_r,e − W_r. How the updates combine (``combine``):
 
-After every round W_r+1 is evaluated, learning online from it as deployed, on V validation
-scenarios held out of the training split (they choose the checkpoint) and on T scenarios of the test
-split (only the learning curve: the test split never chooses anything). The folder ``out`` holds
-``checkpoint.dlpc`` (the best weights by the validation scenarios' mean final consensus error, among
-rounds without a collision there if any), ``last.dlpc`` (W after the last round),
-``training.json`` (the configuration, the splits, every round's figures, throughput) and
-``learning_curve.png``, each written atomically after every round. ``resume=True`` continues from
-them; every draw is seeded by (seed, round), so a resumed run draws what an uninterrupted one would.
+- ``"sum"`` (default): the weight matrices (``Wa``, ``Wc``, ``Wx``, ``Wcx``) move by the sum of the
+  episodes' updates, the biases (``ba``, ``bc``) by their mean. A matrix changes slowly within an
+  episode (its update is proportional to the features σ(z), small once the team has converged) and
+  its updates accumulate over episodes, so their sum is, to first order, what the E episodes run one
+  after another would give (the serial loop), as data-parallel SGD sums its gradients. A bias is
+  updated with the full actor or critic error at every predicted step: within seconds it settles to
+  the episode's own leader motion from any start, so its updates do not accumulate and summing them
+  would overshoot; it takes their mean.
+- ``"mean"``: every weight moves by the mean of the updates, as in federated averaging (W_r+1 =
+  mean_e W_r,e). It learns about E times slower per episode than the serial loop.
+
+With E = 1 both are the serial loop of :func:`baselines.dlpc.train.train`. Round 0 starts every
+robot from its own Riccati weights (the online learner's default start), which are not one shared
+set, so W_1 is the mean of the episodes' weights under either rule.
+
+W_r+1 is evaluated, learning online from it as deployed, on V validation scenarios held out of the
+training split (they choose the checkpoint) and on T scenarios of the test split (only the learning
+curve: the test split never chooses anything), every ``evaluate_every`` rounds. Those episodes start
+from W_r+1, as do round r + 1's training episodes, so both go to the workers as one batch (longest
+first), and no worker waits at the end of a round for the others' last training episode. The
+folder ``out`` holds ``checkpoint.dlpc`` (the best weights by the validation scenarios' mean final
+consensus error, among rounds without a collision there if any), ``last.dlpc`` (W after the last
+round), ``training.json`` (the configuration, the splits, every round's figures, throughput) and
+``learning_curve.png``, each written atomically after every round (a round whose evaluation runs in
+the next batch is marked ``pending`` until then). ``resume=True`` continues from them; every draw
+is seeded by (seed, round), so a resumed run draws what an uninterrupted one would.
 """
 
 from __future__ import annotations
@@ -33,7 +48,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from formation_env.numbers import check_int, check_real
+from formation_env.numbers import check_choice, check_int, check_real
 from formation_env.scenario import Scenario
 from wmr_infra.files import atomic_path, atomic_write_json, read_json
 from wmr_infra.pool import worker_pool
@@ -44,13 +59,18 @@ from .config import DLPCConfig
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["FamilyConfig", "FamilyResult", "EpisodeJob", "run_episode_job", "train_family",
-           "plot_family_curve", "CHECKPOINT", "LAST", "RECORD", "CURVE"]
+__all__ = ["FamilyConfig", "FamilyResult", "EpisodeJob", "run_episode_job", "combine_updates", "train_family",
+           "plot_family_curve", "training_throughput", "CHECKPOINT", "LAST", "RECORD", "CURVE",
+           "COMBINE"]
 
 logger = logging.getLogger(__name__)
 
 CHECKPOINT, LAST, RECORD, CURVE = "checkpoint.dlpc", "last.dlpc", "training.json", "learning_curve.png"
 """The files of a training folder."""
+COMBINE = ("sum", "mean")
+"""The rules that combine a round's per-episode updates (:attr:`FamilyConfig.combine`)."""
+BIASES = ("ba", "bc")
+"""The weights whose updates ``combine="sum"`` averages rather than sums."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +90,8 @@ class FamilyConfig:
     seed : seed of every draw (episodes, start noise, held-out scenarios)
     start_noise : half-width [m] of the uniform noise on the training episodes' start positions
     heading_noise : half-width [rad] of the noise on their start headings
+    combine : how a round's per-episode updates combine, ``"sum"`` (the weight matrices' updates
+        summed, the biases' averaged) or ``"mean"`` (all averaged); see the module docstring
     workers : parallel workers (1: in this process; more: Ray)
     address : a Ray cluster's address (None: a local Ray when workers > 1)
     env : :class:`~formation_env.EnvConfig` options of every episode (e.g. ``nearby_slots``), as
@@ -88,6 +110,7 @@ class FamilyConfig:
     seed: int = 0
     start_noise: float = 0.25
     heading_noise: float = 0.3
+    combine: str = "sum"
     workers: int = 1
     address: str | None = None
     env: tuple = ()
@@ -101,6 +124,7 @@ class FamilyConfig:
             object.__setattr__(self, name, check_int(owner, name, getattr(self, name), low))
         for name in ("start_noise", "heading_noise"):
             object.__setattr__(self, name, check_real(owner, name, getattr(self, name), non_negative=True))
+        check_choice(owner, "combine", self.combine, COMBINE)
         env = dict(self.env)
         for key in ("max_neighbours", "obstacle_slots", "start_noise", "heading_noise"):
             if key in env:
@@ -195,9 +219,22 @@ def _longest_first(run: Any, jobs: Sequence[EpisodeJob]) -> list[dict[str, Any]]
     return results
 
 
-def _mean_weights(results: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
-    names = results[0]["weights"].keys()
-    return {k: np.mean([r["weights"][k] for r in results], axis=0) for k in names}
+def combine_updates(start: dict[str, np.ndarray] | None, ends: Sequence[dict[str, np.ndarray]],
+                    rule: str = "sum") -> dict[str, np.ndarray]:
+    """The next shared weights from a round's ``start`` weights and its episodes' end weights ``ends``.
+
+    ``rule="sum"``: start + Σ_e (end_e − start) for the weight matrices, the mean of ``ends`` for the
+    biases (:data:`BIASES`); ``"mean"``: the mean of ``ends`` for all. ``start=None`` (the Riccati
+    start, one set per robot): the mean of ``ends`` under either rule.
+    """
+    check_choice("combine_updates", "rule", rule, COMBINE)
+    out = {k: np.mean([w[k] for w in ends], axis=0) for k in ends[0]}
+    if start is not None and rule == "sum":
+        e = len(ends)
+        for k in out:
+            if k not in BIASES:
+                out[k] = start[k] + e * (out[k] - start[k])
+    return out
 
 
 _SUMS = ("reinitialisations",)
@@ -284,46 +321,65 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
         return (episode_summary(results[:len(validation)], sums=_SUMS),
                 episode_summary(results[len(validation):], sums=_SUMS))
 
+    def finish(entry: dict[str, Any], w: dict[str, np.ndarray], results: list[dict[str, Any]]) -> None:
+        """Record the evaluation of round ``entry`` (weights ``w``) and keep ``w`` if it is the best yet."""
+        nonlocal best
+        val, tst = split_eval(results)
+        entry["validation"], entry["test_curve"] = val, tst
+        entry.pop("pending", None)
+        chosen = record["best_round"]
+        if chosen is None or selection_rank(val) < selection_rank(record["rounds"][chosen - 1]["validation"]):
+            record["best_round"], best = entry["round"], w
+        bar.set_postfix(val=f"{val['final_consensus_error']:.3f}",
+                        ric=f"{record['riccati']['validation']['final_consensus_error']:.3f}")
+
+    def save() -> None:
+        _save(folder, LAST, weights, dlpc, cfg, family_name, record)
+        chosen = best if record["best_round"] is not None else weights  # (none evaluated yet: the latest)
+        _save(folder, CHECKPOINT, chosen, dlpc, cfg, family_name, record)
+        record["throughput"] = training_throughput(record)
+        atomic_write_json(folder / RECORD, record)
+        plot_family_curve(record, folder / CURVE)
+
     with worker_pool(cfg.workers, cfg.address) as run, \
             tqdm(total=cfg.rounds, initial=len(record["rounds"]), desc=f"dlpc {family_name}", unit="round",
                  disable=not progress) as bar:
-        if "riccati" not in record:
-            val, tst = split_eval(_longest_first(run, eval_jobs(None)))
-            record["riccati"] = {"validation": val, "test_curve": tst}
         for r in range(len(record["rounds"]), cfg.rounds):
             draws = np.random.default_rng([cfg.seed, r]).integers(len(pool), size=cfg.episodes_per_round)
             jobs = [EpisodeJob(pool[int(i)], weights, dlpc.to_dict(), cfg.max_neighbours, cfg.obstacle_slots,
                                seed=cfg.seed * 100_003 + r * cfg.episodes_per_round + e,
                                noise=(cfg.start_noise, cfg.heading_noise), env=env)
                     for e, i in enumerate(draws)]
+            # the evaluation of the weights these episodes start from, in the same batch
+            pending = record["rounds"][-1] if record["rounds"] and record["rounds"][-1].get("pending") else None
+            evaluate = "riccati" not in record or pending is not None
+            extra = eval_jobs(weights) if evaluate else []
             t0 = time.perf_counter()
-            results = _longest_first(run, jobs)
-            train_wall = time.perf_counter() - t0
-            weights = _mean_weights(results)
-            evaluated = (r + 1) % cfg.evaluate_every == 0 or r + 1 == cfg.rounds
-            val, tst = split_eval(_longest_first(run, eval_jobs(weights))) if evaluated else ({}, {})
+            results = _longest_first(run, [*jobs, *extra])
+            wall = time.perf_counter() - t0
+            results, evaluated = results[:len(jobs)], results[len(jobs):]
+            if "riccati" not in record:
+                val, tst = split_eval(evaluated)
+                record["riccati"] = {"validation": val, "test_curve": tst}
+            elif pending is not None:
+                finish(pending, weights, evaluated)
+            weights = combine_updates(weights, [x["weights"] for x in results], cfg.combine)
             summary = episode_summary(results, sums=_SUMS)
             summary["steps"] = int(sum(x["steps"] for x in results))
             summary["scenarios"] = [_label(pool[int(i)]) for i in draws]
-            entry = {"round": r + 1, "train": summary, "validation": val, "test_curve": tst,
-                     "train_wall_s": train_wall, "episodes_per_minute": 60.0 * len(jobs) / max(train_wall, 1e-9)}
+            entry: dict[str, Any] = {"round": r + 1, "train": summary, "validation": {}, "test_curve": {},
+                                     "wall_s": wall, "evaluation_episodes": len(extra)}
+            if (r + 1) % cfg.evaluate_every == 0 or r + 1 == cfg.rounds:
+                entry["pending"] = True  # (evaluated with the next round's episodes, or alone after the last)
             record["rounds"].append(entry)
-            best_round = record["best_round"]
-            if evaluated and (best_round is None
-                              or selection_rank(val) < selection_rank(record["rounds"][best_round - 1]["validation"])):
-                record["best_round"], best = r + 1, weights
-            if best is None:  # (no round evaluated yet: the checkpoint holds the latest weights)
-                best = weights
-            _save(folder, LAST, weights, dlpc, cfg, family_name, record)
-            _save(folder, CHECKPOINT, best, dlpc, cfg, family_name, record)
-            record["throughput"] = _throughput(record)
-            atomic_write_json(folder / RECORD, record)
-            plot_family_curve(record, folder / CURVE)
-            if evaluated:
-                bar.set_postfix(val=f"{val['final_consensus_error']:.3f}",
-                                ric=f"{record['riccati']['validation']['final_consensus_error']:.3f}",
-                                ep_min=f"{entry['episodes_per_minute']:.0f}")
+            save()
             bar.update()
+        last = record["rounds"][-1]
+        if last.get("pending"):
+            t0 = time.perf_counter()
+            finish(last, weights, _longest_first(run, eval_jobs(weights)))
+            last["evaluation_wall_s"] = time.perf_counter() - t0
+            save()
     b = record["rounds"][record["best_round"] - 1]
     return FamilyResult(folder, folder / CHECKPOINT, len(record["rounds"]), record["best_round"],
                         b["validation"]["final_consensus_error"],
@@ -331,12 +387,17 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
                         record["throughput"]["episodes_per_minute"], record)
 
 
-def _throughput(record: dict[str, Any]) -> dict[str, Any]:
+def training_throughput(record: dict[str, Any]) -> dict[str, Any]:
+    """Training episodes per minute of the loop's wall time, the evaluations (run in the same batches) included."""
     rounds = record["rounds"]
-    wall = sum(r["train_wall_s"] for r in rounds)
+    wall = sum(r.get("wall_s", 0.0) + r.get("evaluation_wall_s", 0.0) for r in rounds)
     episodes = record["config"]["episodes_per_round"] * len(rounds)
-    return {"workers": record["config"]["workers"], "episodes": episodes, "train_wall_s": wall,
-            "episodes_per_minute": 60.0 * episodes / max(wall, 1e-9)}
+    evaluations = sum(r.get("evaluation_episodes", 0) for r in rounds) \
+        + sum(len(record["split"]["validation"]) + len(record["split"]["test_curve"])
+              for r in rounds if "evaluation_wall_s" in r)
+    return {"workers": record["config"]["workers"], "episodes": episodes, "evaluation_episodes": evaluations,
+            "wall_s": wall, "episodes_per_minute": 60.0 * episodes / max(wall, 1e-9),
+            "all_episodes_per_minute": 60.0 * (episodes + evaluations) / max(wall, 1e-9)}
 
 
 def _load_record(folder: Path, cfg: FamilyConfig, dlpc: DLPCConfig, split: dict[str, Any]) -> dict[str, Any]:
