@@ -16,7 +16,8 @@ def episode_summary(results: Sequence[dict[str, Any]], *, sums: Sequence[str] = 
     """Figures of a set of episodes (empty: ``{}``): the means of ``mean_consensus_error`` and
     ``final_consensus_error`` [m] (inf if a final error is not finite), the summed ``collisions``,
     the smallest ``min_obstacle_clearance`` [m], ``per_scenario_final`` and ``per_scenario_mean`` (the
-    final and the mean consensus errors in order), and the sums of ``sums`` and the means of ``means`` (further keys of every episode)."""
+    final and the mean consensus errors in order), and the sums of ``sums`` and the means of ``means``
+    (further keys of every episode)."""
     if not results:
         return {}
     final = np.array([r["final_consensus_error"] for r in results])

@@ -408,8 +408,8 @@ def _family_combination(args: argparse.Namespace) -> int:
             if label in doc["against_serial"]:
                 c = doc["against_serial"][label][key]
                 line += "   against serial: " + ", ".join(
-                    f"{m} {100 * c[m]['relative_difference']:+.1f} % [{100 * c[m]['low']:+.1f}, {100 * c[m]['high']:+.1f}]"
-                    for m in ("final", "mean"))
+                    f"{m} {100 * c[m]['relative_difference']:+.1f} % "
+                    f"[{100 * c[m]['low']:+.1f}, {100 * c[m]['high']:+.1f}]" for m in ("final", "mean"))
             print(line)
     print(f"wrote {atomic_write_json(args.out / 'family-combination.json', doc)}")
     return 0
