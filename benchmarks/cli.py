@@ -140,6 +140,8 @@ def _parser() -> argparse.ArgumentParser:
                                                                "round (default 4)")
     ft.add_argument("--episodes-per-round", type=int_arg(1), default=None, dest="episodes_per_round",
                     help="episodes per round (default: the spec's)")
+    ft.add_argument("--repeats", type=int_arg(1), default=2,
+                    help="trainings per count, interleaved, the fastest kept (default 2)")
     _family_spec_options(ft)
     fc = sub.add_parser("family-combination", help="DLPC family training: parallel rounds (updates summed or "
                                                    "averaged) against the serial loop on the same number of episodes")
@@ -379,15 +381,17 @@ def _family_throughput(args: argparse.Namespace) -> int:
     from .family import measure_family_throughput
 
     doc = measure_family_throughput(args.spec, args.workers, rounds=args.rounds,
-                                    episodes_per_round=args.episodes_per_round, out=args.out,
+                                    episodes_per_round=args.episodes_per_round, repeats=args.repeats, out=args.out,
                                     progress=not args.quiet)
     print(f"DLPC family training on {doc['spec']}: {doc['rounds']} round(s) of {doc['episodes_per_round']} episodes, "
           f"each evaluated on {doc['evaluation_teams']} teams every {doc['evaluate_every']} round(s)")
     for r in doc["results"]:
         print(f"  {r['workers']} worker(s): {r['episodes_per_minute']:.1f} training episodes per minute "
               f"({r['episodes']} episodes and {r['evaluation_episodes']} evaluation episodes in {r['wall_s']:.1f} s)")
+    c = doc["ceiling"]
     print(f"  speed-up {doc['results'][-1]['workers']} against {doc['results'][0]['workers']} worker(s): "
-          f"{doc['speedup']:.2f}×")
+          f"{doc['speedup']:.2f}× (fastest of {doc['repeats']} repeats); this machine runs {c['processes']} "
+          f"independent single-threaded processes of these episodes at {c['ceiling']:.2f}× one")
     print(f"wrote {atomic_write_json(args.out / 'family-throughput.json', doc)}")
     return 0
 

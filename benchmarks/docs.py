@@ -225,8 +225,9 @@ def _trim_family(doc: dict) -> dict:
 
 
 def _check_family_throughput(doc: Any, where: str) -> None:
-    _need(doc, ("spec", "rounds", "episodes_per_round", "evaluate_every", "evaluation_teams", "results", "speedup"),
-          where)
+    _need(doc, ("spec", "rounds", "episodes_per_round", "evaluate_every", "evaluation_teams", "repeats", "results",
+                "speedup", "ceiling"), where)
+    _need(doc["ceiling"], ("processes", "ceiling"), where, "ceiling")
     for r in doc["results"]:
         _need(r, ("workers", "episodes", "evaluation_episodes", "wall_s", "episodes_per_minute"), where, "result")
 
@@ -553,7 +554,10 @@ def _dlpc_family(d: Mapping[str, Any]) -> list[str]:
     lines += ["", f"Family training ran {speed.get(2, math.nan):.0f} training episodes per minute on 2 workers and "
               f"{speed.get(1, math.nan):.0f} on 1: {tp['speedup']:.2f}× (`formation-bench family-throughput`, "
               f"{tp['rounds']} rounds of {tp['episodes_per_round']} episodes after a warm-up round, each evaluated "
-              f"on {tp['evaluation_teams']} teams, the evaluations counted in the wall time)."]
+              f"on {tp['evaluation_teams']} teams, the evaluations counted in the wall time; the fastest of "
+              f"{tp['repeats']} repeats). The machine it ran on gives {tp['ceiling']['processes']} independent "
+              f"single-threaded processes of the same episodes {tp['ceiling']['ceiling']:.2f}× the throughput of "
+              "one (no coordination at all: the most any pool of workers could reach there)."]
     return lines
 
 

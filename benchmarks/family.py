@@ -30,7 +30,7 @@ from formation_env.numbers import check_choice, check_int
 from .sweep.spec import ControllerEntry, SweepSpec, load_spec
 
 __all__ = ["LEARNERS", "FamilyRun", "train_on_family", "learned_controllers", "evaluation_spec", "training_splits",
-           "measure_family_throughput", "compare_combination", "COMBINATIONS"]
+           "measure_family_throughput", "parallel_ceiling", "compare_combination", "COMBINATIONS"]
 
 logger = logging.getLogger(__name__)
 
@@ -170,38 +170,87 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
     return FamilyRun(folder, learner, result, sweep)
 
 
+def _timed_jobs(jobs: Sequence[Any], barrier: Any) -> float:
+    """Run ``jobs`` single-threaded after a warm-up job and ``barrier``; returns their wall time [s]."""
+    import time
+
+    from baselines.dlpc.family import run_episode_job
+    from wmr_infra.pool import single_threaded
+
+    single_threaded()
+    run_episode_job(jobs[0])
+    barrier.wait()
+    t0 = time.perf_counter()
+    for job in jobs:
+        run_episode_job(job)
+    return time.perf_counter() - t0
+
+
+def parallel_ceiling(jobs: Sequence[Any], processes: int) -> dict[str, float]:
+    """What the machine gives ``processes`` independent single-threaded processes on this work: each runs
+    the same episode ``jobs`` (:class:`~baselines.dlpc.family.EpisodeJob`), all at once, started
+    together; returns ``{"processes", "one_s", "all_s", "ceiling"}``, ceiling = processes · one / all
+    (``processes`` on perfectly parallel cores; less where they share a core's resources or the host
+    is busy). No coordination, no data exchange: the most any worker pool can reach here."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    def wall(k: int) -> float:
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager, ProcessPoolExecutor(k, mp_context=ctx) as pool:
+            barrier = manager.Barrier(k)
+            return max(pool.map(_timed_jobs, [list(jobs)] * k, [barrier] * k))
+
+    processes = check_int(None, "processes", processes, 1)
+    one, together = wall(1), wall(processes)
+    return {"processes": processes, "one_s": one, "all_s": together, "ceiling": processes * one / together}
+
+
 def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1, 2), *, rounds: int = 4,
-                              episodes_per_round: int | None = None, out: str | Path = "out",
+                              episodes_per_round: int | None = None, repeats: int = 2, out: str | Path = "out",
                               progress: bool = True) -> dict[str, Any]:
     """Training episodes per minute of DLPC family training with each worker count, on the same draws.
 
     Each count trains one warm-up round and then ``rounds`` timed rounds of the spec's DLPC settings
     (its evaluations included; ``episodes_per_round`` overriding the spec's) afresh in a temporary
-    folder under ``out``. The figure is the timed rounds' training episodes per minute of the
-    training loop's wall time, their evaluations included (they run in the same batches); the
-    workers' start-up and the warm-up round do not count. Returns ``{"spec", "rounds",
-    "episodes_per_round", "evaluation_episodes", "results": [{"workers", "episodes",
-    "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute"}],
-    "speedup"}`` (the last count against the first).
+    folder under ``out``, ``repeats`` times with the counts interleaved; each count keeps its fastest
+    repeat (the machines are shared: slower repeats measure the neighbours). The figure is the timed
+    rounds' training episodes per minute of the training loop's wall time, their evaluations
+    included (they run in the same batches); the workers' start-up and the warm-up round do not
+    count. Beside it, the machine's own :func:`parallel_ceiling` for the largest count, on the
+    family's validation episodes. Returns ``{"spec", "rounds", "episodes_per_round",
+    "evaluate_every", "evaluation_teams", "repeats", "results": [{"workers", "episodes",
+    "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute",
+    "repeats_wall_s"}], "speedup", "ceiling"}`` (speed-up: the last count against the first).
     """
-    from baselines.dlpc.family import training_throughput
+    from baselines.dlpc.family import EpisodeJob, training_throughput
 
     spec = load_spec(spec_path)
     rounds = check_int(None, "rounds", rounds, 1)
+    repeats = check_int(None, "repeats", repeats, 1)
     changes: dict[str, Any] = {"rounds": rounds + 1}
     if episodes_per_round is not None:
         changes["episodes_per_round"] = check_int(None, "episodes_per_round", episodes_per_round, 1)
-    results = []
-    for k in workers:
-        cfg = _dlpc_config(spec, workers=check_int(None, "workers", k, 1), **changes)
-        record = _train_afresh(spec, cfg, out, progress)
-        timed = training_throughput({**record, "rounds": record["rounds"][1:]})  # after the warm-up round
-        results.append({"workers": k, **{key: timed[key] for key in (
-            "episodes", "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute")}})
+    best: dict[int, dict[str, Any]] = {}
+    walls: dict[int, list[float]] = {}
+    for _ in range(repeats):
+        for k in workers:
+            cfg = _dlpc_config(spec, workers=check_int(None, "workers", k, 1), **changes)
+            record = _train_afresh(spec, cfg, out, progress)
+            timed = training_throughput({**record, "rounds": record["rounds"][1:]})  # after the warm-up round
+            walls.setdefault(k, []).append(timed["wall_s"])
+            if k not in best or timed["wall_s"] < best[k]["wall_s"]:
+                best[k] = {"workers": k, **{key: timed[key] for key in (
+                    "episodes", "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute")}}
+    results = [{**best[k], "repeats_wall_s": walls[k]} for k in workers]
     first, last = results[0]["episodes_per_minute"], results[-1]["episodes_per_minute"]
+    train, _ = training_splits(spec)
+    jobs = [EpisodeJob(sc, None, {}, cfg.max_neighbours, cfg.obstacle_slots, 0, env=cfg.env)
+            for sc in train[:cfg.validation]]
     return {"spec": spec.name, "learner": "dlpc", "rounds": rounds, "episodes_per_round": cfg.episodes_per_round,
             "evaluate_every": cfg.evaluate_every, "evaluation_teams": cfg.validation + cfg.test_curve,
-            "results": results, "speedup": last / first if first else math.nan}
+            "repeats": repeats, "results": results, "speedup": last / first if first else math.nan,
+            "ceiling": parallel_ceiling(jobs, max(workers))}
 
 
 COMBINATIONS: tuple[tuple[str, str, bool], ...] = (("sum", "sum", True), ("mean", "mean", True),

@@ -256,7 +256,7 @@ def test_family_throughput_times_the_same_rounds(tmp_path):
     spec = tmp_path / "tiny.toml"
     spec.write_text(FAMILY)
     assert bench_main(["family-throughput", "--spec", str(spec), "--workers", "1", "--rounds", "1",
-                       "--episodes-per-round", "2", "--out", str(tmp_path), "--quiet"]) == 0
+                       "--episodes-per-round", "2", "--repeats", "1", "--out", str(tmp_path), "--quiet"]) == 0
     doc = json.loads((tmp_path / "family-throughput.json").read_text())
     assert doc["rounds"] == 1 and doc["episodes_per_round"] == 2 and doc["speedup"] == 1.0
     (r,) = doc["results"]
@@ -264,6 +264,9 @@ def test_family_throughput_times_the_same_rounds(tmp_path):
     assert r["workers"] == 1 and r["episodes"] == 2 and r["evaluation_episodes"] == 4
     assert r["episodes_per_minute"] == pytest.approx(120 / r["wall_s"])
     assert r["all_episodes_per_minute"] == pytest.approx(3 * r["episodes_per_minute"])
+    assert doc["repeats"] == 1 and r["repeats_wall_s"] == [r["wall_s"]]
+    c = doc["ceiling"]  # (one process against itself)
+    assert c["processes"] == 1 and c["one_s"] > 0 and c["ceiling"] == pytest.approx(c["one_s"] / c["all_s"])
     assert not list(tmp_path.glob(".family-*"))  # the training folders are temporary
 
 
@@ -349,3 +352,13 @@ def test_evaluations_every_k_rounds_choose_among_the_evaluated(tmp_path):
     result = train_family(train, test, cfg, tmp_path, progress=False)
     evaluated = [bool(r["validation"]) for r in result.record["rounds"]]
     assert evaluated == [False, True, True] and result.best_round in (2, 3)
+
+
+def test_parallel_ceiling_runs_the_same_episodes_in_each_process():
+    from baselines.dlpc.family import EpisodeJob
+    from benchmarks.family import parallel_ceiling
+
+    jobs = [EpisodeJob(sc, None, {}, 3, 2, 0) for sc in _tiny([11], n=(3,))[:2]]
+    c = parallel_ceiling(jobs, 2)
+    assert c["processes"] == 2 and c["one_s"] > 0 and c["all_s"] > 0
+    assert c["ceiling"] == pytest.approx(2 * c["one_s"] / c["all_s"])
