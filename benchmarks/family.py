@@ -218,7 +218,7 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     rounds' training episodes per minute of the training loop's wall time, their evaluations
     included (they run in the same batches); the workers' start-up and the warm-up round do not
     count. Beside it, the machine's own :func:`parallel_ceiling` for the largest count, on the
-    family's validation episodes. Returns ``{"spec", "rounds", "episodes_per_round",
+    family's validation and test-curve episodes. Returns ``{"spec", "rounds", "episodes_per_round",
     "evaluate_every", "evaluation_teams", "repeats", "results": [{"workers", "episodes",
     "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute",
     "repeats_wall_s"}], "speedup", "ceiling"}`` (speed-up: the last count against the first).
@@ -246,7 +246,7 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     first, last = results[0]["episodes_per_minute"], results[-1]["episodes_per_minute"]
     train, _ = training_splits(spec)
     jobs = [EpisodeJob(sc, None, {}, cfg.max_neighbours, cfg.obstacle_slots, 0, env=cfg.env)
-            for sc in train[:cfg.validation]]
+            for sc in train[:cfg.validation + cfg.test_curve]]
     return {"spec": spec.name, "learner": "dlpc", "rounds": rounds, "episodes_per_round": cfg.episodes_per_round,
             "evaluate_every": cfg.evaluate_every, "evaluation_teams": cfg.validation + cfg.test_curve,
             "repeats": repeats, "results": results, "speedup": last / first if first else math.nan,
