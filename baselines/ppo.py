@@ -315,7 +315,9 @@ class PPOPolicy:
 
     Parameters
     ----------
-    model : a stable-baselines3 ``PPO`` model (see :meth:`load` to read one from a file)
+    model : a stable-baselines3 ``PPO`` model or policy (see :meth:`load` to read one from a file); a
+        :class:`~baselines.ppo_policy.FormationPolicy` (family training) acts in [−1, 1], scaled here
+        by its ``action_high`` to the env's bounds
     deterministic : act with the mean of the Gaussian policy (default) instead of sampling
     """
 
@@ -327,6 +329,9 @@ class PPOPolicy:
         self.deterministic = bool(deterministic)
         self.obs_dim = int(space.shape[0])
         self.action_space = model.action_space
+        # a FormationPolicy (family training) acts in [-1, 1] and carries the env's bounds
+        high = getattr(getattr(model, "policy", model), "action_high", None)
+        self.action_high = None if high is None else np.asarray(high, dtype=np.float32)
 
     @classmethod
     def load(cls, path: str | Path, env: FormationEnv | None = None, deterministic: bool = True) -> PPOPolicy:
@@ -379,11 +384,11 @@ class PPOPolicy:
         agent = env.possible_agents[0]
         self._check_obs_dim(int(env.observation_space(agent).shape[0]), "the environment")
         ours, theirs = self.action_space, env.action_space(agent)
-        same = ours.shape == theirs.shape and np.allclose(ours.low, theirs.low) \
-            and np.allclose(ours.high, theirs.high)
+        low, high = (ours.low, ours.high) if self.action_high is None else (-self.action_high, self.action_high)
+        same = ours.shape == theirs.shape and np.allclose(low, theirs.low) and np.allclose(high, theirs.high)
         if not same:
-            raise ValueError(f"action space mismatch: the PPO model acts in [{ours.low.tolist()}, "
-                             f"{ours.high.tolist()}], the environment in [{theirs.low.tolist()}, "
+            raise ValueError(f"action space mismatch: the PPO model acts in [{low.tolist()}, "
+                             f"{high.tolist()}], the environment in [{theirs.low.tolist()}, "
                              f"{theirs.high.tolist()}] (trained on another plant or bounds?)")
 
     def _check_obs_dim(self, size: int, source: str) -> None:
@@ -406,6 +411,8 @@ class PPOPolicy:
         batch = np.stack(rows)
         actions, _ = self.model.predict(batch, deterministic=self.deterministic)
         actions = np.asarray(actions, dtype=np.float32)
+        if self.action_high is not None:
+            actions = actions * self.action_high
         return {a: actions[i] for i, a in enumerate(agents)}
 
     __call__ = act

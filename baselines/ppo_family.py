@@ -63,7 +63,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnv
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from formation_env.dynamics import PLANTS
 from formation_env.env import EnvConfig, FormationEnv
@@ -80,8 +81,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-__all__ = ["PPOFamilyResult", "EnvSpec", "LaneSpec", "Lane", "LaneGroup", "LaneVecEnv", "start_actors", "stop_actors",
-           "train_ppo_family", "plot_family_curve", "RECORD", "CURVE", "BEST", "LAST"]
+__all__ = ["PPOFamilyResult", "EnvSpec", "LaneSpec", "Lane", "LaneGroup", "LaneVecEnv", "UnitActions", "start_actors",
+           "stop_actors", "train_ppo_family", "plot_family_curve", "RECORD", "CURVE", "BEST", "LAST"]
 
 logger = logging.getLogger(__name__)
 
@@ -89,6 +90,8 @@ RECORD, CURVE, BEST, LAST = "training.json", "learning_curve.png", "best_model.z
 """The files of a family training folder (the models under ``<plant>/``)."""
 _OWN_OPTIONS = ("max_neighbours", "obstacle_slots", "start_noise", "heading_noise")
 """EnvConfig options that the training run sets itself (not allowed in ``env_options``)."""
+POLICY = "FormationPolicy: normalised observations, actions in [-1, 1], normalised rewards"
+"""What the learner is (stored in the record: a folder trained otherwise is not resumed)."""
 
 
 @dataclass(frozen=True)
@@ -558,6 +561,25 @@ class LaneVecEnv(VecEnv):
         return [indices] if isinstance(indices, int) else list(indices)
 
 
+class UnitActions(VecEnvWrapper):
+    """A vectorised env of the formation env as the learner of :class:`~baselines.ppo_policy.FormationPolicy`
+    sees it: actions in [−1, 1]², clipped there and scaled by the env's upper bounds before each step."""
+
+    def __init__(self, venv: VecEnv) -> None:
+        box = venv.action_space
+        self.high = box.high.astype(np.float32)
+        super().__init__(venv, action_space=spaces.Box(-1.0, 1.0, shape=box.shape, dtype=np.float32))
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self.venv.step_async(np.clip(actions, -1.0, 1.0) * self.high)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        return self.venv.step_wait()
+
+    def reset(self) -> np.ndarray:
+        return self.venv.reset()
+
+
 # --------------------------------------------------------------------------------------- the family
 def _unwrap(item: Any, split: str) -> tuple[Scenario, dict[str, Any] | None]:
     """A scenario and its generator parameters (a ScenarioSource-like item with ``scenario`` and
@@ -720,9 +742,12 @@ def _throughput(record: dict[str, Any]) -> dict[str, Any]:
 
 def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _PlantSetup, entry: dict,
                    folder: Path, write: Any, progress: bool):
-    """The SB3 callback of one plant: progress bar, evaluations, checkpoints, timings."""
+    """The SB3 callback of one plant: progress bar, evaluations, checkpoints, timings, and the policy's
+    observation statistics (:func:`baselines.ppo_policy.update_normalizer`) between rollouts."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
+
+    from .ppo_policy import ObservationNormalizer, batch_moments, update_normalizer
 
     jobs = list(range(len(setup.validation) + len(setup.curve)))
     n_val = len(setup.validation)
@@ -740,14 +765,25 @@ def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _Pl
                             "collect_wall_s": 0.0, "eval_wall_s": 0.0, "episodes": 0}
             entry["segments"].append(self.segment)
             entry["finished"] = False
+            # a new policy's statistics start from the first observations (a resumed one keeps its own)
+            fresh = all(float(m.count) == 0 for m in self.model.policy.modules()
+                        if isinstance(m, ObservationNormalizer))
+            self.moments = batch_moments(self.model._last_obs) if fresh else (None, None, 0)
+            update_normalizer(self.model.policy, self.moments)
+            self.moments = (None, None, 0)
 
         def _on_rollout_start(self) -> None:
             if self.model.num_timesteps >= self.next_eval:
                 self.run_evaluation()
+            # the previous rollout's observations enter the statistics only now: after PPO trained on
+            # that rollout, and after the evaluation, so a saved model is the one that was trained
+            update_normalizer(self.model.policy, self.moments)
+            self.moments = (None, None, 0)
             self.rollout_t0 = time.perf_counter()
 
         def _on_rollout_end(self) -> None:
             self.collect_s += time.perf_counter() - self.rollout_t0
+            self.moments = batch_moments(self.model.rollout_buffer.observations)
 
         def _on_step(self) -> bool:
             self.bar.update(min(self.training_env.num_envs, max(0, cfg.timesteps - self.bar.n)))
@@ -807,6 +843,9 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from .ppo_policy import FormationPolicy
 
     plant = setup.plant
     last = folder / plant / LAST
@@ -829,14 +868,19 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
                                     "test_curve": episode_summary(results[n_val:], means=("return",))}
             write()
         set_random_seed(int(np.random.SeedSequence([seed, PLANTS.index(plant), segment]).generate_state(1)[0]))
+        # the learner's view: actions in [-1, 1] (scaled to the bounds) and rewards scaled by a running
+        # estimate of the return's spread (VecNormalize; training only, so not saved)
+        learner_env = VecNormalize(UnitActions(vec), norm_obs=False, norm_reward=True, gamma=cfg.gamma)
         if resuming:
-            model = PPO.load(last, env=vec, device="cpu")
+            model = PPO.load(last, env=learner_env, device="cpu")
         else:
-            model = PPO("MlpPolicy", vec, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
+            model = PPO(FormationPolicy, learner_env, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
                         batch_size=setup.plan.minibatch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
                         gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
                         vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm,
-                        policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu", verbose=0)
+                        policy_kwargs={"net_arch": list(cfg.net_arch),
+                                       "action_high": vec.action_space.high.astype(float).tolist()},
+                        device="cpu", verbose=0)
         callback = _make_callback(plant, cfg, vec, setup, entry, folder, write, progress)
         model.learn(total_timesteps=cfg.timesteps - int(model.num_timesteps), callback=callback,
                     reset_num_timesteps=not resuming)
@@ -901,7 +945,7 @@ def train_ppo_family(train: Sequence[Scenario], test: Sequence[Scenario], settin
     folder = Path(out)
     head = {"config": cfg.to_dict(),
             "run": _jsonable({"max_neighbours": max_neighbours, "obstacle_slots": obstacle_slots, "seed": seed,
-                              "env_options": dict(env_spec.options)}),
+                              "env_options": dict(env_spec.options), "policy": POLICY}),
             "plants": {p: {"split": s.split, "plan": s.plan.to_dict()} for p, s in setups.items()}}
     if resume:
         record = _load_record(folder, head)

@@ -6,18 +6,21 @@ import zipfile
 
 import numpy as np
 import pytest
+import torch
 
 from baselines.ppo import FAMILY_KEYS, PPOFamilyConfig, PPOPolicy
 from baselines.ppo_family import (
     BEST,
     CURVE,
     LAST,
+    POLICY,
     RECORD,
     EnvSpec,
     LaneSpec,
     LaneVecEnv,
     train_ppo_family,
 )
+from baselines.ppo_policy import ObservationNormalizer, batch_moments, update_normalizer
 from formation_env import FormationEnv
 from formation_env.generator import generate_scenario
 from formation_env.rollout import episode_metrics, run_episode
@@ -180,7 +183,7 @@ def test_family_run_writes_one_policy_per_plant_and_its_record(local_run):
     record = json.loads((folder / RECORD).read_text())
     assert record == json.loads(json.dumps(local_run.record))
     assert record["config"] == PPOFamilyConfig(**SETTINGS).to_dict()
-    assert record["run"] == {"max_neighbours": K, "obstacle_slots": M, "seed": 0, "env_options": {}}
+    assert record["run"] == {"max_neighbours": K, "obstacle_slots": M, "seed": 0, "env_options": {}, "policy": POLICY}
     train, test = _family()
     for plant, entry in record["plants"].items():
         split = entry["split"]
@@ -224,6 +227,14 @@ def test_family_folder_loads_the_policy_of_the_envs_plant(local_run):
         assert list(actions) == env.agents and all(space.contains(u) for u in actions.values())
         for a, u in best.act(obs).items():
             np.testing.assert_array_equal(u, actions[a])
+        # the policy acts in [-1, 1], scaled by the env's bounds, and standardises with its training statistics
+        np.testing.assert_allclose(policy.action_high, space.high)
+        assert np.allclose(policy.model.action_space.high, 1.0)
+        norm = policy.model.policy.features_extractor
+        assert isinstance(norm, ObservationNormalizer) and float(norm.count) > 0 and not np.allclose(norm.var, 1.0)
+        other = _env(next(s for s in test if s.plant != plant))
+        with pytest.raises(ValueError, match="action space mismatch"):
+            policy.check_env(other)
         # the best model reproduces its recorded validation figure
         name = record["plants"][plant]["split"]["validation"][0]["name"]  # the generator's names omit the plant
         held = next(s for s in _family()[0] if s.name == name and s.plant == plant)
@@ -323,3 +334,22 @@ def test_lanes_on_two_actors_step_and_evaluate_as_in_this_process():
                 local.close()
         finally:
             stop_actors(actors)
+
+
+def test_the_observation_statistics_merge_batches_exactly():
+    from gymnasium import spaces
+
+    rng = np.random.default_rng(3)
+    norm = ObservationNormalizer(spaces.Box(-np.inf, np.inf, shape=(4,)))
+    batches = [rng.normal(2.0, 3.0, size=(n, 4)) for n in (5, 17, 40)]
+    for b in batches:
+        update_normalizer(norm, batch_moments(b))
+    whole = np.concatenate(batches)
+    np.testing.assert_allclose(norm.mean.numpy(), whole.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.var.numpy(), whole.var(0), rtol=1e-5)
+    assert float(norm.count) == len(whole)
+    x = torch.as_tensor(whole[:3], dtype=torch.float32)
+    expected = (whole[:3] - whole.mean(0)) / np.sqrt(whole.var(0) + 1e-8)
+    np.testing.assert_allclose(norm(x).numpy(), np.clip(expected, -10, 10), rtol=1e-4, atol=1e-5)
+    update_normalizer(norm, (None, None, 0))  # an empty batch changes nothing
+    assert float(norm.count) == len(whole)
