@@ -555,9 +555,10 @@ def _dlpc_family(d: Mapping[str, Any]) -> list[str]:
               f"{speed.get(1, math.nan):.0f} on 1: {tp['speedup']:.2f}× (`formation-bench family-throughput`, "
               f"{tp['rounds']} rounds of {tp['episodes_per_round']} episodes after a warm-up round, each evaluated "
               f"on {tp['evaluation_teams']} teams, the evaluations counted in the wall time; the fastest of "
-              f"{tp['repeats']} repeats). The machine it ran on gives {tp['ceiling']['processes']} independent "
-              f"single-threaded processes of the same episodes {tp['ceiling']['ceiling']:.2f}× the throughput of "
-              "one (no coordination at all: the most any pool of workers could reach there)."]
+              f"{tp['repeats']} repeats). For reference, {tp['ceiling']['processes']} independent single-threaded "
+              f"processes running the same episodes at once reached {tp['ceiling']['ceiling']:.2f}× the throughput "
+              "of one on that machine (no coordination at all; both figures vary with the load of a shared "
+              "machine)."]
     return lines
 
 

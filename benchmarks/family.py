@@ -217,9 +217,9 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     repeat (the machines are shared: slower repeats measure the neighbours). The figure is the timed
     rounds' training episodes per minute of the training loop's wall time, their evaluations
     included (they run in the same batches); the workers' start-up and the warm-up round do not
-    count. Beside it, the machine's own :func:`parallel_ceiling` for the largest count, on the
-    family's validation and test-curve episodes. Returns ``{"spec", "rounds", "episodes_per_round",
-    "evaluate_every", "evaluation_teams", "repeats", "results": [{"workers", "episodes",
+    count. Beside it, the machine's own :func:`parallel_ceiling` for the largest count (the highest
+    of ``repeats``), on the family's validation and test-curve episodes. Returns ``{"spec", "rounds",
+    "episodes_per_round", "evaluate_every", "evaluation_teams", "repeats", "results": [{"workers", "episodes",
     "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute",
     "repeats_wall_s"}], "speedup", "ceiling"}`` (speed-up: the last count against the first).
     """
@@ -250,7 +250,8 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     return {"spec": spec.name, "learner": "dlpc", "rounds": rounds, "episodes_per_round": cfg.episodes_per_round,
             "evaluate_every": cfg.evaluate_every, "evaluation_teams": cfg.validation + cfg.test_curve,
             "repeats": repeats, "results": results, "speedup": last / first if first else math.nan,
-            "ceiling": parallel_ceiling(jobs, max(workers))}
+            "ceiling": max((parallel_ceiling(jobs, max(workers)) for _ in range(repeats)),
+                           key=lambda c: c["ceiling"])}
 
 
 COMBINATIONS: tuple[tuple[str, str, bool], ...] = (("sum", "sum", True), ("mean", "mean", True),
