@@ -740,6 +740,15 @@ def _throughput(record: dict[str, Any]) -> dict[str, Any]:
     return {**rates(every), "plants": plants}
 
 
+def _reward_scale(env: Any, saved: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The running return statistics of the learner's ``VecNormalize`` (mean, var, count), as JSON;
+    with ``saved``, put them back first (a resumed run continues the reward scale its value head saw)."""
+    rms = env.ret_rms
+    if saved:
+        rms.mean, rms.var, rms.count = np.float64(saved["mean"]), np.float64(saved["var"]), float(saved["count"])
+    return {"mean": float(np.asarray(rms.mean)), "var": float(np.asarray(rms.var)), "count": float(rms.count)}
+
+
 def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _PlantSetup, entry: dict,
                    folder: Path, write: Any, progress: bool):
     """The SB3 callback of one plant: progress bar, evaluations, checkpoints, timings, and the policy's
@@ -747,7 +756,7 @@ def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _Pl
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
 
-    from .ppo_policy import ObservationNormalizer, batch_moments, update_normalizer
+    from .ppo_policy import batch_moments, update_normalizer
 
     jobs = list(range(len(setup.validation) + len(setup.curve)))
     n_val = len(setup.validation)
@@ -765,12 +774,7 @@ def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _Pl
                             "collect_wall_s": 0.0, "eval_wall_s": 0.0, "episodes": 0}
             entry["segments"].append(self.segment)
             entry["finished"] = False
-            # a new policy's statistics start from the first observations (a resumed one keeps its own)
-            fresh = all(float(m.count) == 0 for m in self.model.policy.modules()
-                        if isinstance(m, ObservationNormalizer))
-            self.moments = batch_moments(self.model._last_obs) if fresh else (None, None, 0)
-            update_normalizer(self.model.policy, self.moments)
-            self.moments = (None, None, 0)
+            self.moments = (None, None, 0)  # (a new policy's first rollout runs with the identity)
 
         def _on_rollout_start(self) -> None:
             if self.model.num_timesteps >= self.next_eval:
@@ -817,6 +821,7 @@ def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _Pl
             result = {"timesteps": t, "validation": val, "test_curve": tst, "train": _train_summary(vec.pop_episodes())}
             entry["evaluations"].append(result)
             _save_model(self.model, folder / plant / LAST)
+            entry["reward_scale"] = _reward_scale(self.model.get_env())  # (with the last model, for a resume)
             best = entry["best"]
             improved = best is None or selection_rank(val) < selection_rank(best["validation"])
             if improved:
@@ -873,6 +878,7 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
         learner_env = VecNormalize(UnitActions(vec), norm_obs=False, norm_reward=True, gamma=cfg.gamma)
         if resuming:
             model = PPO.load(last, env=learner_env, device="cpu")
+            _reward_scale(learner_env, entry.get("reward_scale"))
         else:
             model = PPO(FormationPolicy, learner_env, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
                         batch_size=setup.plan.minibatch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,

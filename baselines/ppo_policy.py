@@ -13,7 +13,8 @@ Two things a family of teams needs that one case does not, both kept inside the 
 
 :func:`update_normalizer` folds a batch of observations into the statistics (Chan et al.'s
 parallel update). The family trainer calls it between rollouts, never while a rollout is
-collected or trained on, so the policy that collected a rollout is the one PPO's ratio compares with.
+collected or trained on, so the policy that collected a rollout is the one PPO's ratio compares with;
+the first rollout runs with the identity.
 """
 
 from __future__ import annotations
@@ -31,9 +32,13 @@ __all__ = ["ObservationNormalizer", "FormationPolicy", "update_normalizer", "bat
 
 class ObservationNormalizer(BaseFeaturesExtractor):
     """(obs − mean) / √(var + ε), clipped to ±``clip``; ``mean``, ``var`` and ``count`` are buffers of
-    the policy (saved with it, not trained). Starts as the identity (mean 0, variance 1, count 0)."""
+    the policy (saved with it, not trained). Starts as the identity (mean 0, variance 1, count 0).
 
-    def __init__(self, observation_space: spaces.Box, clip: float = 10.0, epsilon: float = 1e-8) -> None:
+    ε = 0.01 keeps the scale of a column that barely varies in training (a mask that is always 1, a
+    speed that is 0 at every start) at most 10: a value it never took in training then reads as a
+    large feature, not as an overflow."""
+
+    def __init__(self, observation_space: spaces.Box, clip: float = 10.0, epsilon: float = 1e-2) -> None:
         size = int(np.prod(observation_space.shape))
         super().__init__(observation_space, features_dim=size)
         self.clip, self.epsilon = float(clip), float(epsilon)
@@ -87,3 +92,6 @@ class FormationPolicy(ActorCriticPolicy):
             raise ValueError(f"FormationPolicy.action_high must be {action_space.shape[0]} positive bounds, "
                              f"got {action_high!r}")
         self.action_high = high
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        return {**super()._get_constructor_parameters(), "action_high": self.action_high.tolist()}

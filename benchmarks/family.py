@@ -191,7 +191,9 @@ def parallel_ceiling(jobs: Sequence[Any], processes: int) -> dict[str, float]:
     the same episode ``jobs`` (:class:`~baselines.dlpc.family.EpisodeJob`), all at once, started
     together; returns ``{"processes", "one_s", "all_s", "ceiling"}``, ceiling = processes · one / all
     (``processes`` on perfectly parallel cores; less where they share a core's resources or the host
-    is busy). No coordination, no data exchange: the most any worker pool can reach here."""
+    is busy). No coordination and no data exchange: what the hardware gives this work at that
+    moment, a reference for a worker pool's speed-up measured beside it (on a shared machine either
+    figure varies with the neighbours' load)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -244,9 +246,10 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
                     "episodes", "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute")}}
     results = [{**best[k], "repeats_wall_s": walls[k]} for k in workers]
     first, last = results[0]["episodes_per_minute"], results[-1]["episodes_per_minute"]
-    train, _ = training_splits(spec)
-    jobs = [EpisodeJob(sc, None, {}, cfg.max_neighbours, cfg.obstacle_slots, 0, env=cfg.env)
-            for sc in train[:cfg.validation + cfg.test_curve]]
+    train, test = training_splits(spec)
+    by_label = {f"{sc.name}/{sc.plant}": sc for sc in [*train, *test]}
+    jobs = [EpisodeJob(by_label[label], None, {}, cfg.max_neighbours, cfg.obstacle_slots, 0, env=cfg.env)
+            for label in [*record["split"]["validation"], *record["split"]["test_curve"]]]
     return {"spec": spec.name, "learner": "dlpc", "rounds": rounds, "episodes_per_round": cfg.episodes_per_round,
             "evaluate_every": cfg.evaluate_every, "evaluation_teams": cfg.validation + cfg.test_curve,
             "repeats": repeats, "results": results, "speedup": last / first if first else math.nan,

@@ -343,6 +343,27 @@ def test_an_evaluation_left_pending_is_run_on_resume(tmp_path):
     again = train_family(train, test, cfg, tmp_path, resume=True, progress=False).record
     assert again["best_round"] == 1 and "pending" not in again["rounds"][0]
     assert again["rounds"][0]["validation"] == done["rounds"][0]["validation"]
+    # the common case: round 1 pending, resumed for more rounds, so its evaluation runs in round 2's batch
+    (tmp_path / RECORD).write_text(json.dumps(record))
+    two = FamilyConfig(max_neighbours=3, rounds=2, episodes_per_round=1, validation=1, test_curve=1)
+    resumed = train_family(train, test, two, tmp_path, resume=True, progress=False).record
+    whole = train_family(train, test, two, tmp_path / "whole", progress=False).record
+    assert resumed["rounds"][1]["evaluation_episodes"] == 2
+    for r in (0, 1):
+        for key in ("validation", "test_curve"):
+            assert resumed["rounds"][r][key] == whole["rounds"][r][key]
+    assert resumed["best_round"] == whole["best_round"]
+
+
+def test_resume_refuses_a_last_checkpoint_ahead_of_the_record(tmp_path):
+    train, test = _tiny([11, 12]), _tiny([41], n=(3,))
+    cfg = FamilyConfig(max_neighbours=3, rounds=2, episodes_per_round=1, validation=1, test_curve=1)
+    train_family(train, test, cfg, tmp_path, progress=False)
+    record = json.loads((tmp_path / RECORD).read_text())
+    record["rounds"] = record["rounds"][:1]  # as if interrupted after last.dlpc of round 2 was written
+    (tmp_path / RECORD).write_text(json.dumps(record))
+    with pytest.raises(ValueError, match="holds round 2 but training.json records 1"):
+        train_family(train, test, cfg, tmp_path, resume=True, progress=False)
 
 
 def test_evaluations_every_k_rounds_choose_among_the_evaluated(tmp_path):

@@ -230,11 +230,14 @@ def test_family_folder_loads_the_policy_of_the_envs_plant(local_run):
         # the policy acts in [-1, 1], scaled by the env's bounds, and standardises with its training statistics
         np.testing.assert_allclose(policy.action_high, space.high)
         assert np.allclose(policy.model.action_space.high, 1.0)
-        norm = policy.model.policy.features_extractor
+        norm = PPOPolicy.load(local_run.folder / plant / LAST).model.policy.features_extractor  # (trained: the last)
         assert isinstance(norm, ObservationNormalizer) and float(norm.count) > 0 and not np.allclose(norm.var, 1.0)
         other = _env(next(s for s in test if s.plant != plant))
         with pytest.raises(ValueError, match="action space mismatch"):
             policy.check_env(other)
+        saved = local_run.folder / f"{plant}-policy.pt"  # the policy alone keeps its bounds too
+        policy.model.policy.save(saved)
+        np.testing.assert_allclose(type(policy.model.policy).load(saved).action_high, space.high)
         # the best model reproduces its recorded validation figure
         name = record["plants"][plant]["split"]["validation"][0]["name"]  # the generator's names omit the plant
         held = next(s for s in _family()[0] if s.name == name and s.plant == plant)
@@ -280,8 +283,11 @@ def test_ray_workers_give_the_same_run_and_resume_continues_it(local_run, tmp_pa
     assert first.throughput["workers"] == [2]
     before = json.loads((out / RECORD).read_text())
 
+    scales = {p: e["reward_scale"] for p, e in before["plants"].items()}
+    assert all(s["count"] > 0 and s["var"] > 0 for s in scales.values())
     more = _train(out, workers=2, settings={**SETTINGS, "timesteps": 896}, resume=True)
     for plant, entry in more.record["plants"].items():
+        assert entry["reward_scale"]["count"] > scales[plant]["count"]  # continued, not restarted
         times = [e["timesteps"] for e in entry["evaluations"]]
         assert times[:3] == [0, 224, 448] and times[-1] >= 896 and times == sorted(set(times))
         assert entry["evaluations"][:3] == before["plants"][plant]["evaluations"]  # kept, then continued
@@ -349,7 +355,7 @@ def test_the_observation_statistics_merge_batches_exactly():
     np.testing.assert_allclose(norm.var.numpy(), whole.var(0), rtol=1e-5)
     assert float(norm.count) == len(whole)
     x = torch.as_tensor(whole[:3], dtype=torch.float32)
-    expected = (whole[:3] - whole.mean(0)) / np.sqrt(whole.var(0) + 1e-8)
+    expected = (whole[:3] - whole.mean(0)) / np.sqrt(whole.var(0) + 1e-2)
     np.testing.assert_allclose(norm(x).numpy(), np.clip(expected, -10, 10), rtol=1e-4, atol=1e-5)
     update_normalizer(norm, (None, None, 0))  # an empty batch changes nothing
     assert float(norm.count) == len(whole)

@@ -9,7 +9,8 @@ weights W_r. Each episode returns its team's mean weights W_r,e (weights sharing
 
 - ``"sum"`` (default): the weight matrices (``Wa``, ``Wc``, ``Wx``, ``Wcx``) move by the sum of the
   episodes' updates, the biases (``ba``, ``bc``) by their mean. A matrix changes slowly within an
-  episode (its update is proportional to the features σ(z), small once the team has converged) and
+  episode (its update is proportional to its input: the features σ(z), small once the team has
+  converged, or the obstacle force of the force-field terms, zero away from obstacles) and
   its updates accumulate over episodes, so their sum is, to first order, what the E episodes run one
   after another would give (the serial loop), as data-parallel SGD sums its gradients. A bias is
   updated with the full actor or critic error at every predicted step: within seconds it settles to
@@ -31,7 +32,9 @@ folder ``out`` holds ``checkpoint.dlpc`` (the best weights by the validation sce
 consensus error, among rounds without a collision there if any), ``last.dlpc`` (W after the last
 round), ``training.json`` (the configuration, the splits, every round's figures, throughput) and
 ``learning_curve.png``, each written atomically after every round (a round whose evaluation runs in
-the next batch is marked ``pending`` until then). ``resume=True`` continues from them; every draw
+the next batch is marked ``pending`` until then; a round's ``wall_s`` and ``evaluation_episodes``
+are those of its batch, which holds the previous round's evaluation, and ``evaluation_wall_s`` that
+of its own evaluation when it ran alone, after the last round). ``resume=True`` continues from them; every draw
 is seeded by (seed, round), so a resumed run draws what an uninterrupted one would.
 """
 
@@ -304,7 +307,12 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
     record: dict[str, Any]
     if resume:
         record = _load_record(folder, cfg, dlpc, split)
-        weights = {k: v.numpy() for k, v in load_checkpoint(folder / LAST)["weights"].items()}
+        last = load_checkpoint(folder / LAST)
+        if last["extra"].get("round") != len(record["rounds"]):
+            raise ValueError(f"cannot resume {folder}: {LAST} holds round {last['extra'].get('round')} but "
+                             f"{RECORD} records {len(record['rounds'])} (interrupted while writing them); "
+                             "retrain, or resume from a copy of the folder whose files agree")
+        weights = {k: v.numpy() for k, v in last["weights"].items()}
         best = {k: v.numpy() for k, v in load_checkpoint(folder / CHECKPOINT)["weights"].items()}
     else:
         record = {"family": family, "split": split, "config": cfg.to_dict(), "dlpc": dlpc.to_dict(),
@@ -390,7 +398,7 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
 def training_throughput(record: dict[str, Any]) -> dict[str, Any]:
     """Training episodes per minute of the loop's wall time, the evaluations (run in the same batches) included."""
     rounds = record["rounds"]
-    wall = sum(r.get("wall_s", 0.0) + r.get("evaluation_wall_s", 0.0) for r in rounds)
+    wall = sum(r.get("wall_s", r.get("train_wall_s", 0.0)) + r.get("evaluation_wall_s", 0.0) for r in rounds)
     episodes = record["config"]["episodes_per_round"] * len(rounds)
     evaluations = sum(r.get("evaluation_episodes", 0) for r in rounds) \
         + sum(len(record["split"]["validation"]) + len(record["split"]["test_curve"])
