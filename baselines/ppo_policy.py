@@ -9,7 +9,9 @@ Two things a family of teams needs that one case does not, both kept inside the 
   masks; the policy sees them on one scale.
 - :class:`FormationPolicy` acts in [−1, 1]² and carries ``action_high``, the env's bounds, by which
   the action is scaled before it reaches the env (the dynamic plant's torques are bounded at a
-  fraction of a newton metre: a unit-variance Gaussian in those units saturates nearly always).
+  fraction of a newton metre: a unit-variance Gaussian in those units saturates nearly always). Its
+  exploration starts at SB3's default, a unit standard deviation, in the env's units, capped at
+  the bound.
 
 :func:`update_normalizer` folds a batch of observations into the statistics (Chan et al.'s
 parallel update). The family trainer calls it between rollouts, never while a rollout is
@@ -92,6 +94,11 @@ class FormationPolicy(ActorCriticPolicy):
             raise ValueError(f"FormationPolicy.action_high must be {action_space.shape[0]} positive bounds, "
                              f"got {action_high!r}")
         self.action_high = high
+        # SB3's default exploration, a unit standard deviation, in the env's units (capped at the bound):
+        # in [-1, 1] a unit deviation would be the whole range, e.g. ±2π rad/s of yaw rate
+        if isinstance(getattr(self, "log_std", None), torch.nn.Parameter):
+            with torch.no_grad():
+                self.log_std.copy_(torch.as_tensor(np.log(np.minimum(1.0, 1.0 / high)), dtype=self.log_std.dtype))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         return {**super()._get_constructor_parameters(), "action_high": self.action_high.tolist()}

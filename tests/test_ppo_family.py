@@ -359,3 +359,17 @@ def test_the_observation_statistics_merge_batches_exactly():
     np.testing.assert_allclose(norm(x).numpy(), np.clip(expected, -10, 10), rtol=1e-4, atol=1e-5)
     update_normalizer(norm, (None, None, 0))  # an empty batch changes nothing
     assert float(norm.count) == len(whole)
+
+
+def test_formation_policy_explores_with_a_unit_deviation_in_the_envs_units():
+    from gymnasium import spaces
+
+    from baselines.ppo_policy import FormationPolicy
+
+    obs = spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
+    act = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+    policy = FormationPolicy(obs, act, lambda _: 3e-4, action_high=[2.0, 0.25])
+    std = torch.exp(policy.log_std).detach().numpy()
+    np.testing.assert_allclose(std, [0.5, 1.0], rtol=1e-6)  # 1 m/s of a 2 m/s bound; the 0.25 bound capped
+    with pytest.raises(ValueError, match="action_high must be 2 positive bounds"):
+        FormationPolicy(obs, act, lambda _: 3e-4, action_high=[2.0, 0.0])
