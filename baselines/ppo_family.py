@@ -756,7 +756,7 @@ def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _Pl
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
 
-    from .ppo_policy import batch_moments, update_normalizer
+    from .ppo_policy import ObservationNormalizer, batch_moments, update_normalizer
 
     jobs = list(range(len(setup.validation) + len(setup.curve)))
     n_val = len(setup.validation)
@@ -774,7 +774,12 @@ def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _Pl
                             "collect_wall_s": 0.0, "eval_wall_s": 0.0, "episodes": 0}
             entry["segments"].append(self.segment)
             entry["finished"] = False
-            self.moments = (None, None, 0)  # (a new policy's first rollout runs with the identity)
+            # a new policy's statistics start from the first observations (a resumed one keeps its own)
+            fresh = all(float(m.count) == 0 for m in self.model.policy.modules()
+                        if isinstance(m, ObservationNormalizer))
+            if fresh:
+                update_normalizer(self.model.policy, batch_moments(self.model._last_obs))
+            self.moments = (None, None, 0)
 
         def _on_rollout_start(self) -> None:
             if self.model.num_timesteps >= self.next_eval:
