@@ -16,7 +16,7 @@ Two things a family of teams needs that one case does not, both kept inside the 
 :func:`update_normalizer` folds a batch of observations into the statistics (Chan et al.'s
 parallel update). The family trainer calls it between rollouts, never while a rollout is
 collected or trained on, so the policy that collected a rollout is the one PPO's ratio compares with;
-the first rollout runs with the identity.
+a new policy starts from the statistics of the first observations (the starts of every sub-env).
 """
 
 from __future__ import annotations
