@@ -30,8 +30,9 @@ any number of workers.
 **Evaluation.** At t = 0, every ``eval_every`` timesteps (at the next rollout boundary) and at the
 end, the deterministic policy runs one episode, from the nominal start poses, on each of ``validation``
 training scenarios held out of the lanes (their mean final consensus error chooses
-``best_model.zip``, among collision-free evaluations if any) and of ``test_curve`` test scenarios (the
-learning curve only, never a choice); the episodes are spread over the workers. The zero-action
+``best_model.zip`` among the trained evaluations, t > 0, the collision-free ones first) and of
+``test_curve`` test scenarios (the learning curve only, never a choice); the episodes are spread
+over the workers. The zero-action
 policy is evaluated once on the same scenarios as the reference.
 
 **Files** under ``out``, each written atomically after every evaluation: ``<plant>/best_model.zip``,
@@ -828,7 +829,10 @@ def _make_callback(plant: str, cfg: PPOFamilyConfig, vec: LaneVecEnv, setup: _Pl
             _save_model(self.model, folder / plant / LAST)
             entry["reward_scale"] = _reward_scale(self.model.get_env())  # (with the last model, for a resume)
             best = entry["best"]
-            improved = best is None or selection_rank(val) < selection_rank(best["validation"])
+            # the untrained policy (t = 0) is the reference, not a candidate: it holds best_model.zip only
+            # until a trained one is evaluated (it would otherwise win as collision-free by barely moving)
+            improved = best is None or best["timesteps"] == 0 < t \
+                or selection_rank(val) < selection_rank(best["validation"])
             if improved:
                 entry["best"] = {"timesteps": t, "validation": val, "test_curve": tst}
                 _save_model(self.model, folder / plant / BEST)

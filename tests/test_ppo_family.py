@@ -202,9 +202,9 @@ def test_family_run_writes_one_policy_per_plant_and_its_record(local_run):
         for e in [*entry["evaluations"], entry["zero_action"]]:
             assert len(e["validation"]["per_scenario_final"]) == 1 and len(e["test_curve"]["per_scenario_final"]) == 2
             assert 0 < e["validation"]["final_consensus_error"] < np.inf
-        ranks = [(e["validation"]["collisions"] > 0, e["validation"]["final_consensus_error"])
-                 for e in entry["evaluations"]]
-        best = entry["evaluations"][ranks.index(min(ranks))]
+        trained = [e for e in entry["evaluations"] if e["timesteps"] > 0]  # (t = 0 is a reference only)
+        ranks = [(e["validation"]["collisions"] > 0, e["validation"]["final_consensus_error"]) for e in trained]
+        best = trained[ranks.index(min(ranks))]
         assert entry["best"]["timesteps"] == best["timesteps"] and entry["best"]["validation"] == best["validation"]
         assert len(entry["segments"]) == 1 and entry["segments"][0]["workers"] == 1
     throughput = local_run.throughput
