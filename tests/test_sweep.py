@@ -225,6 +225,16 @@ def test_report_builds_from_a_parquet_file(tmp_path):
     assert "| dynamic | complete | 20 | 100 % / 100 % | 100 % / 0 % | 100 % (n=20) |" in report
     for name in ("safety.png", "accuracy.png", "compute.png", "pairs.png"):
         assert (tmp_path / "rep" / name).stat().st_size > 5000
+    assert "by plant" not in report  # (one plant)
+    # two plants: a wins on the dynamic runs and loses on the kinematic ones, shown plant by plant
+    mixed = [dict(r, plant="kinematic", final_consensus_error=0.03 - r["final_consensus_error"])
+             if int(r["scenario"][1:]) % 2 else r for r in rows]
+    pq.write_table(pa.Table.from_pylist(mixed, schema=SCHEMA), path)
+    assert bench_main(["sweep", "report", str(path), "--out", str(tmp_path / "mixed")]) == 0
+    text = (tmp_path / "mixed" / "report.md").read_text()
+    assert "### Pairwise comparisons by plant" in text
+    assert re.search(r"\| a \| b \| dynamic \| 19 \| [^|]+ \| 100 % \[100, 100\] \(n=19\) \|", text)
+    assert re.search(r"\| a \| b \| kinematic \| 20 \| [^|]+ \| 0 % \[0, 0\] \(n=20\) \|", text)
     with pytest.raises(ValueError, match="no results"):
         build_report(SCHEMA.empty_table(), tmp_path)
     # two sweeps in one document: a section each, the second's figures under their own prefix

@@ -138,9 +138,13 @@ def _matched(rows: _Rows, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
     return (np.array([index[a][k] for k in common], dtype=int), np.array([index[b][k] for k in common], dtype=int))
 
 
-def pairwise(rows: _Rows, a: str, b: str) -> dict[str, Any]:
-    """Win rates of ``a`` over ``b`` on IAE and on the final consensus error, on matched runs."""
+def pairwise(rows: _Rows, a: str, b: str, plant: str | None = None) -> dict[str, Any]:
+    """Win rates of ``a`` over ``b`` on IAE and on the final consensus error, on matched runs (of
+    ``plant`` only, if given)."""
     ia, ib = _matched(rows, a, b)
+    if plant is not None:
+        keep = rows["plant"][ia] == plant
+        ia, ib = ia[keep], ib[keep]
     iae = _iae_total(rows)
     final = rows["final_consensus_error"]
     with_graph = rows["edges"][ia] > 0
@@ -416,6 +420,16 @@ def _report_lines(table: pa.Table, folder: Path, prefix: str, pairs: Sequence[tu
                          f"{_ci(r['final'])} | {_fmt(r['iae_ratio_median'])} |")
         lines += ["", f"![pairs]({fig['pairs']})", ""]
         _plot_pairs(results, folder / fig["pairs"])
+        plants = sorted(set(rows["plant"].tolist()))
+        if len(plants) > 1:
+            lines += ["### Pairwise comparisons by plant", "", "The same win rates on each plant's runs.", "",
+                      "| first | second | plant | runs | IAE win rate | final-error win rate |",
+                      "|---|---|---|---|---|---|"]
+            for a, b in pairs:
+                for plant in plants:
+                    r = pairwise(rows, a, b, plant)
+                    lines.append(f"| {a} | {b} | {plant} | {r['runs']} | {_ci(r['iae'])} | {_ci(r['final'])} |")
+            lines.append("")
     lines += _team_lines(rows, labels, pairs)
     options = {lab: opt for lab, opt in zip(rows["controller"].tolist(), rows["controller_options"].tolist())}
     lines += ["## Ranking", "", "Best first: fewest unsafe or unfinished runs (penetrations, runs with a robot "
