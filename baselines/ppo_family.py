@@ -32,8 +32,7 @@ end, the deterministic policy runs one episode, from the nominal start poses, on
 training scenarios held out of the lanes (their mean final consensus error chooses
 ``best_model.zip`` among the trained evaluations, t > 0, the collision-free ones first) and of
 ``test_curve`` test scenarios (the learning curve only, never a choice); the episodes are spread
-over the workers. The zero-action
-policy is evaluated once on the same scenarios as the reference.
+over the workers. The zero-action policy is evaluated once on the same scenarios as the reference.
 
 **Files** under ``out``, each written atomically after every evaluation: ``<plant>/best_model.zip``,
 ``<plant>/last_model.zip`` (the model of the latest evaluation), ``training.json`` (the settings, the
@@ -883,7 +882,7 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
             write()
         set_random_seed(int(np.random.SeedSequence([seed, PLANTS.index(plant), segment]).generate_state(1)[0]))
         # the learner's view: actions in [-1, 1] (scaled to the bounds) and rewards scaled by a running
-        # estimate of the return's spread (VecNormalize; training only, so not saved)
+        # estimate of the return's spread (VecNormalize; its statistics kept in the record for a resume)
         learner_env = VecNormalize(UnitActions(vec), norm_obs=False, norm_reward=True, gamma=cfg.gamma)
         if resuming:
             model = PPO.load(last, env=learner_env, device="cpu")

@@ -225,7 +225,7 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     "evaluation_episodes", "wall_s", "episodes_per_minute", "all_episodes_per_minute",
     "repeats_wall_s"}], "speedup", "ceiling"}`` (speed-up: the last count against the first).
     """
-    from baselines.dlpc.family import EpisodeJob, training_throughput
+    from baselines.dlpc.family import EpisodeJob, scenario_label, training_throughput
 
     spec = load_spec(spec_path)
     rounds = check_int(None, "rounds", rounds, 1)
@@ -247,7 +247,7 @@ def measure_family_throughput(spec_path: str | Path, workers: Sequence[int] = (1
     results = [{**best[k], "repeats_wall_s": walls[k]} for k in workers]
     first, last = results[0]["episodes_per_minute"], results[-1]["episodes_per_minute"]
     train, test = training_splits(spec)
-    by_label = {f"{sc.name}/{sc.plant}": sc for sc in [*train, *test]}
+    by_label = {scenario_label(sc): sc for sc in [*train, *test]}
     jobs = [EpisodeJob(by_label[label], None, {}, cfg.max_neighbours, cfg.obstacle_slots, 0, env=cfg.env)
             for label in [*record["split"]["validation"], *record["split"]["test_curve"]]]
     return {"spec": spec.name, "learner": "dlpc", "rounds": rounds, "episodes_per_round": cfg.episodes_per_round,

@@ -34,8 +34,8 @@ round), ``training.json`` (the configuration, the splits, every round's figures,
 ``learning_curve.png``, each written atomically after every round (a round whose evaluation runs in
 the next batch is marked ``pending`` until then; a round's ``wall_s`` and ``evaluation_episodes``
 are those of its batch, which holds the previous round's evaluation, and ``evaluation_wall_s`` that
-of its own evaluation when it ran alone, after the last round). ``resume=True`` continues from them; every draw
-is seeded by (seed, round), so a resumed run draws what an uninterrupted one would.
+of its own evaluation when it ran alone, after the last round). ``resume=True`` continues from
+them; every draw is seeded by (seed, round), so a resumed run draws what an uninterrupted one would.
 """
 
 from __future__ import annotations
@@ -63,8 +63,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 __all__ = ["FamilyConfig", "FamilyResult", "EpisodeJob", "run_episode_job", "combine_updates", "train_family",
-           "plot_family_curve", "training_throughput", "CHECKPOINT", "LAST", "RECORD", "CURVE",
-           "COMBINE"]
+           "plot_family_curve", "training_throughput", "scenario_label", "CHECKPOINT", "LAST", "RECORD",
+           "CURVE", "COMBINE"]
 
 logger = logging.getLogger(__name__)
 
@@ -244,7 +244,8 @@ _SUMS = ("reinitialisations",)
 """Episode figures summed in a round's summary besides the common ones."""
 
 
-def _label(sc: Scenario) -> str:
+def scenario_label(sc: Scenario) -> str:
+    """How the record's splits name a scenario: ``name/plant``."""
     return f"{sc.name}/{sc.plant}"
 
 
@@ -302,8 +303,9 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
     curve = [test[i] for i in np.sort(rng.permutation(len(test))[:cfg.test_curve])] if test else []
     family = dict(family or {})
     family_name = str(family.get("name", "family"))
-    split = {"train": [_label(sc) for sc in pool], "validation": [_label(sc) for sc in validation],
-             "test_curve": [_label(sc) for sc in curve], "test_size": len(test)}
+    split = {"train": [scenario_label(sc) for sc in pool],
+             "validation": [scenario_label(sc) for sc in validation],
+             "test_curve": [scenario_label(sc) for sc in curve], "test_size": len(test)}
     record: dict[str, Any]
     if resume:
         record = _load_record(folder, cfg, dlpc, split)
@@ -374,7 +376,7 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
             weights = combine_updates(weights, [x["weights"] for x in results], cfg.combine)
             summary = episode_summary(results, sums=_SUMS)
             summary["steps"] = int(sum(x["steps"] for x in results))
-            summary["scenarios"] = [_label(pool[int(i)]) for i in draws]
+            summary["scenarios"] = [scenario_label(pool[int(i)]) for i in draws]
             entry: dict[str, Any] = {"round": r + 1, "train": summary, "validation": {}, "test_curve": {},
                                      "wall_s": wall, "evaluation_episodes": len(extra)}
             if (r + 1) % cfg.evaluate_every == 0 or r + 1 == cfg.rounds:
@@ -398,7 +400,7 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
 def training_throughput(record: dict[str, Any]) -> dict[str, Any]:
     """Training episodes per minute of the loop's wall time, the evaluations (run in the same batches) included."""
     rounds = record["rounds"]
-    wall = sum(r.get("wall_s", r.get("train_wall_s", 0.0)) + r.get("evaluation_wall_s", 0.0) for r in rounds)
+    wall = sum(r["wall_s"] + r.get("evaluation_wall_s", 0.0) for r in rounds)
     episodes = record["config"]["episodes_per_round"] * len(rounds)
     evaluations = sum(r.get("evaluation_episodes", 0) for r in rounds) \
         + sum(len(record["split"]["validation"]) + len(record["split"]["test_curve"])
