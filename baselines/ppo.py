@@ -40,6 +40,7 @@ import numpy as np
 
 from formation_env.dynamics import PLANTS
 from formation_env.env import FormationEnv
+from formation_env.layout import ObsLayout
 from formation_env.numbers import check_int, check_range, check_real
 from formation_env.registry import resolve_scenario
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode
@@ -332,6 +333,7 @@ class PPOPolicy:
         # a FormationPolicy (family training) acts in [-1, 1] and carries the env's bounds
         high = getattr(getattr(model, "policy", model), "action_high", None)
         self.action_high = None if high is None else np.asarray(high, dtype=np.float32)
+        self._extra = 0  # trailing columns of the env's observation the model was not trained with
 
     @classmethod
     def load(cls, path: str | Path, env: FormationEnv | None = None, deterministic: bool = True) -> PPOPolicy:
@@ -382,7 +384,15 @@ class PPOPolicy:
     def check_env(self, env: FormationEnv) -> None:
         """Raise ``ValueError`` if ``env``'s observation size or action bounds differ from the model's."""
         agent = env.possible_agents[0]
-        self._check_obs_dim(int(env.observation_space(agent).shape[0]), "the environment")
+        size = int(env.observation_space(agent).shape[0])
+        lay = env.layout
+        base = ObsLayout(lay.neighbours, lay.obstacles, lay.nearby).size
+        if size != self.obs_dim and base == self.obs_dim:  # an imperfect world's extra blocks follow the rest
+            logger.info("the PPO model was trained without the env's message ages / obstacle velocities; it acts "
+                        "on the first %d values of each observation", base)
+            self._extra = size - base
+        else:
+            self._check_obs_dim(size, "the environment")
         ours, theirs = self.action_space, env.action_space(agent)
         low, high = (ours.low, ours.high) if self.action_high is None else (-self.action_high, self.action_high)
         same = ours.shape == theirs.shape and np.allclose(low, theirs.low) and np.allclose(high, theirs.high)
@@ -406,6 +416,8 @@ class PPOPolicy:
         if not agents:
             return {}
         rows = [np.asarray(observations[a], dtype=np.float32).reshape(-1) for a in agents]
+        if self._extra:
+            rows = [row[:row.size - self._extra] if row.size == self.obs_dim + self._extra else row for row in rows]
         for agent, row in zip(agents, rows):
             self._check_obs_dim(row.size, f"the observation of {agent}")
         batch = np.stack(rows)

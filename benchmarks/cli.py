@@ -125,6 +125,15 @@ def _parser() -> argparse.ArgumentParser:
     swp.add_argument("--out", type=Path, default=None, help="where to write the report (default: the folder)")
     swp.add_argument("--name", default="report",
                      help="the report's file name without .md; figures get it as a prefix (default report)")
+    rb = sub.add_parser("robustness", help="robustness curves: IAE, final error, penetrations and collisions "
+                                           "against message loss, delay, sensing noise and disturbance")
+    rb.add_argument("--spec", type=Path, default=Path("sweeps/robustness.toml"),
+                    help="a sweep spec varying the generator's world axes (default sweeps/robustness.toml)")
+    rb.add_argument("--out", type=Path, default=None, help="sweep folder (default out/sweeps/<spec name>)")
+    rb.add_argument("--ppo", default=None, metavar="PATH",
+                    help="a PPO model (or a formation-train folder) run as one more controller, label ppo")
+    rb.add_argument("--workers", type=int_arg(1), default=None, help="runs in parallel (default: all cores)")
+    rb.add_argument("--quiet", action="store_true", help="no progress bar")
     swb = sw_sub.add_parser("bench", help="runs per minute of the engine with 1 and 2 workers, and its overhead "
                                           "over bare closed-loop runs")
     swb.add_argument("--spec", type=Path, default=Path("sweeps/smoke.toml"), help="default sweeps/smoke.toml")
@@ -202,6 +211,30 @@ def _sweep(args: argparse.Namespace) -> int:
           f"({st.get('ok', 0)} ok, {st.get('error', 0)} error, {st.get('timeout', 0)} timeout; "
           f"{result.penetrations} with a penetration) in {result.wall_s:.0f} s")
     print(f"wrote {result.folder / 'results'}" + (f" and {result.report}" if result.report else ""))
+    return 0
+
+
+def _robustness(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from .robustness import AXES, robustness_curves
+    from .sweep import load_spec, run_sweep, spec_rows
+    from .sweep.spec import ControllerEntry
+
+    spec = load_spec(args.spec)
+    if args.ppo is not None:
+        spec = dataclasses.replace(spec, controllers=(*spec.controllers, ControllerEntry("ppo", f"ppo:{args.ppo}")))
+    result = run_sweep(spec, args.out, workers=args.workers, progress=not args.quiet)
+    curves = robustness_curves(spec_rows(spec, result.folder))
+    if not curves:
+        raise ValueError(f"{args.spec}: no run varies a world axis ({', '.join(AXES)}); nothing to draw")
+    for axis, by_label in curves.items():
+        print(f"{AXES[axis]}:")
+        for label, points in by_label.items():
+            cells = ", ".join(f"{p['level']:g}: IAE {p['iae'][0]:.3g}, pen. {100 * p['penetration'][0]:.0f} %"
+                              for p in points)
+            print(f"  {label}: {cells}")
+    print(f"wrote {result.report}")
     return 0
 
 
@@ -436,7 +469,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "scale":
             return _scale(args)
         handlers = {"reproduce": _reproduce, "compare": _compare, "run": _run, "sweep": _sweep, "docs": _docs,
-                    "family-throughput": _family_throughput, "family-combination": _family_combination}
+                    "family-throughput": _family_throughput, "family-combination": _family_combination,
+                    "robustness": _robustness}
         return handlers.get(args.command, _throughput)(args)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"formation-bench: error: {exc}", file=sys.stderr)

@@ -34,7 +34,8 @@ import scipy.sparse as sp
 
 from formation_env import FormationEnv, Scenario
 
-__all__ = ["CONTROLLERS", "PREFIXES", "check_controller", "controller_kind", "dlpc_checkpoint", "env_scenario",
+__all__ = ["CONTROLLERS", "PREFIXES", "unsupported",
+           "check_controller", "controller_kind", "dlpc_checkpoint", "env_scenario",
            "make_controller", "no_consensus", "solver_counters", "zero_policy"]
 
 CONTROLLERS: tuple[str, ...] = ("nmpc", "nmpc-seed", "nmpc-noconsensus", "dlpc", "dlpc-pretrained", "dlpc-frozen",
@@ -70,6 +71,14 @@ def controller_kind(name: str) -> str:
                 raise ValueError(f"controller {name!r}: {prefix[:-1]}: needs a {what}")
             return prefix[:-1]
     raise ValueError(f"unknown controller {name!r}; choose from {_known_names()}")
+
+
+def unsupported(name: str, scenario: Scenario) -> str | None:
+    """Why controller ``name`` cannot run ``scenario`` (None: it can): DLPC's neighbour exchange does not
+    follow a communication model."""
+    if controller_kind(name) == "dlpc" and scenario.comms is not None:
+        return "DLPC's neighbour exchange does not follow a communication model ([comms])"
+    return None
 
 
 def no_consensus(scenario: Scenario) -> Scenario:

@@ -66,14 +66,16 @@ def backup_step(params: RobotParams, dt: float, bound: float) -> ca.Function:
 
 
 @serialised
-def backup_clearance(params: RobotParams, dt: float, bound: float, steps: int, m: int) -> ca.Function:
-    """``h_B(x, obs) -> (m,)``: per obstacle (columns of obs, 3 × m: x, y, d_safe), the smallest
-    clearance of the manoeuvre's positions b¹(x) … b^{steps+1}(x) [m]."""
+def backup_clearance(params: RobotParams, dt: float, bound: float, steps: int, m: int,
+                     moving: bool = False) -> ca.Function:
+    """``h_B(x, obs) -> (m,)``: per obstacle (columns of obs, 3 × m: x, y, d_safe; 5 × m with the
+    velocity ẋ, ẏ of a ``moving`` obstacle, placed where it will be), the smallest clearance of the
+    manoeuvre's positions b¹(x) … b^{steps+1}(x) [m]."""
     b = backup_step(params, dt, bound)
     x = ca.SX.sym("x", 5)
-    obs = ca.SX.sym("obs", 3, m)
+    obs = ca.SX.sym("obs", 5 if moving else 3, m)
     xb, mins = x, [ca.inf] * m
-    for _ in range(steps + 1):
+    for i in range(steps + 1):
         xb = b(xb)
-        mins = [ca.fmin(mins[k], barrier(xb[:2], obs, k)) for k in range(m)]
+        mins = [ca.fmin(mins[k], barrier(xb[:2], obs, k, (i + 1) * dt if moving else 0.0)) for k in range(m)]
     return ca.Function("backup_clearance", [x, ca.vec(obs)], [ca.vertcat(*mins)], ["x", "obs"], ["h_b"])

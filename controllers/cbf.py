@@ -17,29 +17,38 @@ from formation_env.layout import NEARBY
 __all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "pair_slots",
            "slot_condition", "set_nearby", "sinc", "PAIR_SLOT", "EMPTY_SLOT", "BRAKING_DECELERATION"]
 
-def barrier(p: Any, obstacles: Any, j: int) -> Any:
-    """h(p) = ‖p − c_j‖ − d_safe,j for obstacle column j of ``obstacles`` (3 × m: x, y, d_safe)."""
-    return ca.norm_2(p - obstacles[:2, j]) - obstacles[2, j]
+def barrier(p: Any, obstacles: Any, j: int, t: Any = 0.0) -> Any:
+    """h(p) = ‖p − c_j(t)‖ − d_safe,j for obstacle column j of ``obstacles``: 3 × m rows ``x, y, d_safe``
+    (static, c_j(t) = c_j), or 5 × m rows ``x, y, d_safe, ẋ, ẏ`` (moving at constant velocity over the
+    prediction, c_j(t) = c_j + t·ċ_j, ``t`` [s] after the parameters were measured)."""
+    centre = obstacles[:2, j]
+    if obstacles.shape[0] == 5 and not (isinstance(t, (int, float)) and t == 0):
+        centre = centre + t * obstacles[3:5, j]
+    return ca.norm_2(p - centre) - obstacles[2, j]
 
 
-def dtcbf_path(points: list[Any], obstacles: Any, m: int, gamma: Any) -> list[Any]:
+def dtcbf_path(points: list[Any], obstacles: Any, m: int, gamma: Any, times: list[Any] | None = None) -> list[Any]:
     """DTCBF conditions ``h(P_s) − (1 − γ) h(P_{s−1})`` (required ≥ 0) along the points P_0 … P_S,
-    for s = 1 … S and each of the m obstacles, ordered by point, then obstacle."""
-    prev = [barrier(points[0], obstacles, j) for j in range(m)]
+    for s = 1 … S and each of the m obstacles, ordered by point, then obstacle; ``times`` [s] of the
+    points place moving obstacles (5-row ``obstacles``, :func:`barrier`), default all 0."""
+    times = [0.0] * len(points) if times is None else times
+    prev = [barrier(points[0], obstacles, j, times[0]) for j in range(m)]
     out = []
-    for p_s in points[1:]:
+    for p_s, t_s in zip(points[1:], times[1:]):
         for j in range(m):
-            h_s = barrier(p_s, obstacles, j)
+            h_s = barrier(p_s, obstacles, j, t_s)
             out.append(h_s - (1.0 - gamma) * prev[j])
             prev[j] = h_s
     return out
 
 
-def dtcbf_chain(start: Any, end: Any, obstacles: Any, m: int, substeps: int, gamma: Any) -> list[Any]:
+def dtcbf_chain(start: Any, end: Any, obstacles: Any, m: int, substeps: int, gamma: Any, t0: float = 0.0,
+                duration: float = 0.0) -> list[Any]:
     """DTCBF conditions along the straight segment start → end in ``substeps`` equal sub-steps
-    (:func:`dtcbf_path` of P_s = start + (s / substeps)(end − start))."""
+    (:func:`dtcbf_path` of P_s = start + (s / substeps)(end − start), at times t0 + (s / substeps)·duration
+    [s] for moving obstacles)."""
     points = [start] + [start + (s / substeps) * (end - start) for s in range(1, substeps + 1)]
-    return dtcbf_path(points, obstacles, m, gamma)
+    return dtcbf_path(points, obstacles, m, gamma, [t0 + (s / substeps) * duration for s in range(substeps + 1)])
 
 
 def sinc(x: Any) -> Any:

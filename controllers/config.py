@@ -295,6 +295,10 @@ class SolverConfig:
         return plugin, opts
 
 
+ESTIMATORS: tuple[str, ...] = ("none", "ekf")
+"""Own-state estimators of :attr:`NMPCConfig.estimator`."""
+
+
 @dataclass(frozen=True)
 class NMPCConfig:
     """Everything that configures a :class:`controllers.nmpc.ConsensusNMPC`.
@@ -357,6 +361,13 @@ class NMPCConfig:
         hear the leader adds the leader term of Eq. 38 with that estimate and the weight b = 1 (×
         :meth:`pinning_scale`). ``False``: the leader reaches the team only through Eq. 38's averaging.
         None: on for ``corrected`` (tuned on ``sweeps/tune-consensus.toml``), off for ``seed``
+    delay_compensation : with a communication model, move each held message's position (and the
+        leader's) forward by its age times the velocity it carries, so that a delayed or lost message
+        does not become a lag of the formation (a message of age 0, every message of an ideal world,
+        is used as it is)
+    estimator : ``"none"`` (default: the measured own state is used as it is) or ``"ekf"``: each robot
+        filters its measured position, heading and velocity with an extended Kalman filter on its own
+        model (:class:`controllers.estimator.OwnStateEKF`), tuned to the scenario's ``[sensing]`` noise
     """
 
     profile: str = "corrected"
@@ -378,6 +389,8 @@ class NMPCConfig:
     pinning: str | None = None
     obstacle_margin: float | None = None
     leader_relay: bool | None = None
+    delay_compensation: bool = True
+    estimator: str = "none"
 
     def __post_init__(self) -> None:
         check_choice("NMPCConfig", "profile", self.profile, PROFILES)
@@ -427,6 +440,9 @@ class NMPCConfig:
             raise ValueError(f"leader_relay must be a bool, got {self.leader_relay!r}")
         if self.profile == "seed" and self.leader_relay:
             raise ValueError("the seed profile has no leader relay (leader_relay applies to corrected only)")
+        check_choice("NMPCConfig", "estimator", self.estimator, ESTIMATORS)
+        if not isinstance(self.delay_compensation, bool):
+            raise ValueError(f"delay_compensation must be a bool, got {self.delay_compensation!r}")
 
     def pinning_scale(self, in_degree: float) -> float:
         """Factor on b_i for a robot of in-degree Σ_j a_ij (:attr:`pinning`)."""

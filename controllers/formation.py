@@ -196,6 +196,8 @@ class FormationProblem(CheckedSolves):
     unicycle_bounds : bounds of the virtual unicycle's (v, ω) [m/s, rad/s] (kinematic plant)
     lookahead : look-ahead distance D of the virtual unicycle's point C [m] (former keyword and
         attribute ``offset``, with a ``DeprecationWarning``)
+    moving : obstacles move: ``obstacles`` rows are ``[x, y, d_safe, ẋ, ẏ]``, set every step with
+        :meth:`set_obstacles`, and the DTCBF places each at its predicted position over the horizon
     """
 
     @renamed_keywords(offset="lookahead", native=("backend", native_backend))
@@ -203,11 +205,13 @@ class FormationProblem(CheckedSolves):
     def __init__(self, config: NMPCConfig, obstacles: np.ndarray, dt: float, stale_speed_term: bool,
                  name: str = "formation", backend: str = "native", plant: str = "dynamic", nearby: int = 0,
                  robot_radius: float = 0.0, unicycle_bounds: tuple[float, float] | None = None,
-                 lookahead: float = VIRTUAL_LOOKAHEAD) -> None:
+                 lookahead: float = VIRTUAL_LOOKAHEAD, moving: bool = False) -> None:
         self.config = config
         self.backend = check_backend(backend, stacklevel=4)
         self.dt = float(dt)
-        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        self.moving = bool(moving)
+        self._rows = 5 if self.moving else 3
+        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, self._rows)
         self.stale = bool(stale_speed_term) and config.profile == "seed"
         self.M = config.formation.horizon
         self.seed = config.profile == "seed"
@@ -221,7 +225,7 @@ class FormationProblem(CheckedSolves):
         self.lookahead = float(lookahead)
         self.R = int(nearby) if safe else 0
         self.pair_distance = 2.0 * float(robot_radius) + config.robot_margin
-        self._p_theta = _P_OBS + 3 * self.obstacles.shape[0]
+        self._p_theta = _P_OBS + self._rows * self.obstacles.shape[0]
         self._p_near = slice(self._p_theta + 1, self._p_theta + 1 + PAIR_SLOT * self.R)
         self._build(name)
         self.reset()
@@ -230,7 +234,7 @@ class FormationProblem(CheckedSolves):
     def _build(self, name: str) -> None:
         # the NLP is a function of these alone: robots with the same key share its functions and solvers
         key = (self.config, self.obstacles.shape[0], self.dt, self.stale, self.exact_arc, self.unicycle_bounds,
-               self.lookahead, self.R, self.pair_distance)
+               self.lookahead, self.R, self.pair_distance) + (("moving",) if self.moving else ())
         built = shared(("formation", self.backend, *key), lambda: self._functions(name, key))
         (self.solver, self.rescue_solver, compiled, self._g_fun, self._norm_args, lbg, ubg, self._block,
          error_on_fail) = built
@@ -240,7 +244,7 @@ class FormationProblem(CheckedSolves):
         self._lbg = np.array(lbg)
         self._ubg = np.array(ubg)
         self._bind_solvers(error_on_fail, compiled, name, lbg=self._lbg, ubg=self._ubg)
-        self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (3, m) column-major = rows of (m, 3)
+        self._obs_vec = self.obstacles.reshape(-1)  # ca.vec of (rows, m) column-major = rows of (m, rows)
         # the warm start lives in the solver's bound input arrays (views, written in place), so a
         # solve copies nothing in: x0 as (M, 2), the multipliers, and z⁰ of the last step inside p
         inp = self._in
@@ -259,7 +263,7 @@ class FormationProblem(CheckedSolves):
         z = ca.SX.sym("z", 2, M)
         e0, hv, pos, zprev = (ca.SX.sym(n, 2) for n in ("e0", "h", "p", "zprev"))
         g = ca.SX.sym("g")
-        obs = ca.SX.sym("obs", 3, m_obs)
+        obs = ca.SX.sym("obs", self._rows, m_obs)
         theta = ca.SX.sym("theta")
         near = ca.SX.sym("near", PAIR_SLOT, R)
         params = ca.vertcat(e0, hv, g, pos, zprev, ca.vec(obs), theta, ca.vec(near))
@@ -300,9 +304,9 @@ class FormationProblem(CheckedSolves):
             if k < n_cbf_nodes:
                 if k == 0 and self.exact_arc:  # the unicycle's own sub-step positions, not a chord
                     path = arc_positions(pos, theta, vel[0], self.lookahead, dt, ns)
-                    conds = dtcbf_path([pos, *path], obs, m_obs, gam)
+                    conds = dtcbf_path([pos, *path], obs, m_obs, gam, [s * dt / ns for s in range(ns + 1)])
                 else:
-                    conds = dtcbf_chain(start, start + dt * vel[k], obs, m_obs, ns, gam)
+                    conds = dtcbf_chain(start, start + dt * vel[k], obs, m_obs, ns, gam, k * dt, dt)
                 blocks += conds
                 lbg += [0.0] * len(conds)
                 ubg += [ca.inf] * len(conds)
@@ -386,6 +390,13 @@ class FormationProblem(CheckedSolves):
             a.fill(0.0)
         self._last_plan: np.ndarray | None = None
         self._plan_age = 0
+
+    def set_obstacles(self, rows: np.ndarray) -> None:
+        """This step's obstacles (m, 5) ``[x, y, d_safe, ẋ, ẏ]`` (a problem built with ``moving``)."""
+        if not self.moving:
+            raise ValueError("set_obstacles() needs a problem built with moving=True")
+        self._obs_vec[:] = np.asarray(rows, dtype=float).reshape(-1)
+        self._in["p"][_P_OBS:self._p_theta] = self._obs_vec
 
     def parameters(self, data: LocalData, out: np.ndarray | None = None) -> np.ndarray:
         """The NLP parameter vector for ``data`` (with the last step's z⁰ and the obstacles), written

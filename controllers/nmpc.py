@@ -22,13 +22,13 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from formation_env._deprecation import renamed_keywords
 from formation_env.dynamics import check_backend, native_backend, wheel_speeds
-from formation_env.layout import OBS_NEARBY, OWN, ObsLayout
+from formation_env.layout import OBS_NEARBY, OBS_OBSTACLE, OBSTACLE, OWN, ObsLayout
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 from wmr_infra.casadi_lock import serialised
@@ -40,6 +40,9 @@ from .formation import FormationProblem, FormationSolution, consensus_terms, mix
 from .leader import relay_estimate
 from .tracking import TrackingProblem
 from .virtual import VIRTUAL_LOOKAHEAD, VirtualUnicycle
+
+if TYPE_CHECKING:
+    from .estimator import OwnStateEKF
 
 __all__ = ["ConsensusNMPC", "RobotController", "StepRecord"]
 
@@ -55,6 +58,9 @@ _LEADER_MASK = ObsLayout(0).field("leader", "mask").start
 _LEADER_REL = ObsLayout(0).field("leader", "relative_position")
 _LEADER_VEL = slice(ObsLayout(0).field("leader", "velocity").start, ObsLayout(0).field("leader", "velocity").stop - 1)
 """ẋ_L, ẏ_L of the leader's broadcast velocity (ẋ_L, ẏ_L, θ̇_L)."""
+_O_MASK, _O_REL, _O_SAFE = OBSTACLE.index("mask"), OBSTACLE["relative_position"], OBSTACLE.index("safe_radius")
+_FAR = 1e4
+"""Where an empty obstacle slot's stand-in lies [m]: far enough that no barrier constraint notices it."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +123,29 @@ def status_category(status: str) -> str:
     return re.sub(r"\d+", "#", head)[:80]
 
 
+def _own_state_filter(scenario: Scenario, plant: str) -> OwnStateEKF:
+    """The team's own-state EKF tuned to the scenario's sensing noise (a floor of 1e-3 in each unit
+    where a quantity is exact or there is no ``[sensing]`` table: a filter needs a positive variance)."""
+    from .estimator import EKFConfig, OwnStateEKF
+
+    sens = scenario.sensing
+    floor = 1e-3
+
+    def std(name: str) -> float:
+        return max(floor, getattr(sens, name) if sens is not None else 0.0)
+
+    cfg = EKFConfig(position_std=std("position_std"), heading_std=std("heading_std"),
+                    velocity_std=std("velocity_std"), yaw_rate_std=std("yaw_rate_std"))
+    return OwnStateEKF(plant, scenario.robot, scenario.dt, scenario.n, cfg)
+
+
+def _extrapolated(position: tuple[float, float], velocity: Any, lag: float) -> tuple[float, float]:
+    """``position`` moved ``lag`` seconds ahead at ``velocity`` (unchanged when ``lag`` is 0)."""
+    if not lag:
+        return position
+    return position[0] + lag * velocity[0], position[1] + lag * velocity[1]
+
+
 class RobotController:
     """The controller of robot i: formation problem, virtual unicycle, tracking problem (dynamic plant),
     broadcast velocity, statistics.
@@ -148,23 +177,37 @@ class RobotController:
         self.leader_gain = float(scenario.b[index]) * scale
         # the leader relay: robots that do not hear the leader weigh its relayed estimate like b_i = 1
         self._relay_gain = (self.leader_gain or scale) if config.leader_relay else 0.0
-        obstacles = np.column_stack([scenario.obstacle_array[:, :2], scenario.safe_radii + config.obstacle_margin]) \
-            if scenario.obstacles else np.zeros((0, 3))
+        self._moving = scenario.moving_obstacles
+        if self._moving:  # sensed every step: the observation's obstacle slots, with their velocities
+            if layout is None or not layout.obstacle_velocities or not layout.obstacles:
+                raise ValueError("moving obstacles need the observation's obstacle slots and velocities: pass the "
+                                 "env's layout (obstacle_slots > 0)")
+            self._slots = layout.obstacle_block
+            self._slot_velocities = layout.obstacle_velocity_block
+            self._margin = config.obstacle_margin
+            obstacles = np.zeros((layout.obstacles, 5))
+            obstacles[:, :2] = _FAR
+        elif scenario.obstacles:
+            obstacles = np.column_stack([scenario.obstacle_array[:, :2], scenario.safe_radii + config.obstacle_margin])
+        else:
+            obstacles = np.zeros((0, 3))
         # kinematic plant: the robot *is* its virtual unicycle, so the latter obeys the action bounds too
         self._virtual_bound = scenario.bounds.action_high("kinematic") if plant == "kinematic" else None
         self._near = layout.nearby_block if layout is not None and layout.nearby else None
+        self._leader_age = layout.leader_age if layout is not None and layout.ages else None
         self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
                                           name=f"formation_{index}", backend=backend, plant=plant,
                                           nearby=layout.nearby if self._near is not None else 0,
                                           robot_radius=scenario.robot_radius, unicycle_bounds=self._virtual_bound,
-                                          lookahead=VIRTUAL_LOOKAHEAD)
+                                          lookahead=VIRTUAL_LOOKAHEAD, moving=self._moving)
         self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_LOOKAHEAD, backend=backend)
         self.plant = plant
         self.params = scenario.robot
         self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
                                         name=f"tracking_{index}", backend=backend,
                                         nearby=layout.nearby if self._near is not None else 0,
-                                        robot_radius=scenario.robot_radius) if plant == "dynamic" else None
+                                        robot_radius=scenario.robot_radius, moving=self._moving) \
+            if plant == "dynamic" else None
         self._initial_broadcast = np.array(scenario.initial_broadcast_velocities[index], dtype=float)
         self.record = record
         self.reset()
@@ -200,18 +243,34 @@ class RobotController:
         d = self.params.D
         return pair_slots(obs[self._near].reshape(-1, OBS_NEARBY), (v * c - d * w * s, v * s + d * w * c), self.dt)
 
+    def _sense_obstacles(self, obs: np.ndarray, o: list[float]) -> None:
+        """The obstacle rows ``[x, y, d_safe + margin, ẋ, ẏ]`` of the observation's slots, for both
+        layers (an empty slot: a far, still obstacle that no constraint notices)."""
+        slots = obs[self._slots].reshape(-1, OBS_OBSTACLE)
+        rows = np.zeros((slots.shape[0], 5))
+        seen = slots[:, _O_MASK] > 0
+        rows[:, :2] = np.where(seen[:, None], slots[:, _O_REL] + (o[_X], o[_Y]), _FAR)
+        rows[:, 2] = np.where(seen, slots[:, _O_SAFE] + self._margin, 0.0)
+        rows[:, 3:] = obs[self._slot_velocities].reshape(-1, 2) * seen[:, None]
+        self.formation.set_obstacles(rows)
+        if self.tracking is not None:
+            self.tracking.set_obstacles(rows)
+
     def act(self, obs: np.ndarray, inbox: dict[int, Message], step: int) -> np.ndarray:
         """One control step from the own observation and the in-neighbours' messages; returns (v, ω)."""
         t0 = time.perf_counter()
         o = obs.tolist()  # Python floats: cheaper to index than the array
         weights = self.weights
-        neighbours = [(weights[j], m.position, m.offset, m.velocity) for j, m in inbox.items() if j in weights]
+        compensate, dt = self.config.delay_compensation, self.dt
+        neighbours = [(weights[j], _extrapolated(m.position, m.velocity, (step - m.step) * dt * compensate),
+                       m.offset, m.velocity) for j, m in inbox.items() if j in weights]
         leader_pos = leader_vel = None
         gain = 0.0
         if self.leader_gain > 0 and o[_LEADER_MASK] > 0:
             rel = o[_LEADER_REL]
-            leader_pos = (o[_X] + rel[0], o[_Y] + rel[1])
             leader_vel = o[_LEADER_VEL]
+            lag = o[self._leader_age] * compensate if self._leader_age is not None else 0.0
+            leader_pos = _extrapolated((o[_X] + rel[0], o[_Y] + rel[1]), leader_vel, lag)
             gain = self.leader_gain
         if self._relay_gain > 0:
             observed = None if leader_pos is None else (*leader_pos, *leader_vel)
@@ -220,6 +279,8 @@ class RobotController:
             if known is not None and leader_pos is None:
                 x, y, u, v = known[1]
                 leader_pos, leader_vel, gain = (x, y), (u, v), self._relay_gain
+        if self._moving:
+            self._sense_obstacles(obs, o)
         data = mixed_drift(consensus_terms(o[_POS], o[_OFFSET], neighbours, gain, leader_pos, leader_vel),
                            self.broadcast, self.config.velocity_mixing)
         data = data._replace(heading=float(self.virtual.state[2]), nearby=self._nearby(obs, o))
@@ -308,7 +369,9 @@ class ConsensusNMPC:
         solver = resolve_solver(solver, stacklevel=4)
         backend = check_backend(backend, stacklevel=4)
         self.scenario = resolve_scenario(scenario)
-        self.layout = ObsLayout(self.scenario.neighbours(max_neighbours)[0].shape[1], obstacle_slots, nearby_slots)
+        comms = self.scenario.comms
+        self.layout = ObsLayout(self.scenario.neighbours(max_neighbours)[0].shape[1], obstacle_slots, nearby_slots,
+                                ages=comms is not None, obstacle_velocities=self.scenario.moving_obstacles)
         self.plant = plant if plant is not None else self.scenario.plant
         if self.plant not in ("dynamic", "kinematic"):
             raise ValueError(f"plant must be 'dynamic' or 'kinematic', got {self.plant!r}")
@@ -322,10 +385,17 @@ class ConsensusNMPC:
                            "plant the robots will not follow their virtual unicycles exactly",
                            self.scenario.robot.D, VIRTUAL_LOOKAHEAD)
         self.agents = self.scenario.agents
-        self.channel = MessageChannel(self.scenario.A_sparse)
+        self.channel = MessageChannel(self.scenario.A_sparse, memory=1 if comms is None else comms.max_delay + 1)
+        # with a communication model, the columns of each robot's neighbour masks and message ages (its
+        # in-neighbours fill the first slots, in index order)
+        self._deliveries = None if comms is None else [
+            ([self.layout.field("neighbour", "mask", k).start for k in range(len(self.channel.in_neighbours(i)))],
+             [self.layout.neighbour_ages.start + k for k in range(len(self.channel.in_neighbours(i)))])
+            for i in range(self.scenario.n)]
         self.controllers = [RobotController(i, self.scenario, self.config, self.plant, backend=backend, record=record,
                                             layout=self.layout) for i in range(self.scenario.n)]
         self._action_high = self.scenario.bounds.action_high(self.plant)
+        self._ekf = _own_state_filter(self.scenario, self.plant) if self.config.estimator == "ekf" else None
         self.reset()
 
     def reset(self) -> None:
@@ -334,6 +404,7 @@ class ConsensusNMPC:
         for c in self.controllers:
             c.reset()
         self._step = 0
+        self._last_actions: np.ndarray | None = None
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Actions ``{agent: (v, ω)}`` for one step from the observations ``{agent: obs}``.
@@ -354,18 +425,43 @@ class ConsensusNMPC:
             if not np.isfinite(o).all():
                 raise ValueError(f"observation of {a} contains NaN or inf")
         step = self._step
+        if self._ekf is not None:
+            obs = self._estimated(obs)
         for c, o in zip(self.controllers, obs):
             self.channel.post(c.message(o, step))
-        self.channel.exchange()
+        self.channel.exchange(None if self._deliveries is None else self._delivered(obs))
         # the tracking solver meets the torque bounds to its constraint tolerance (~1e-8): clip that round-off
         high = self._action_high
         low = -high
         actions = {a: np.minimum(np.maximum(c.act(o, self.channel.inbox(c.index), step), low), high)
                    for a, c, o in zip(self.agents, self.controllers, obs)}  # ufuncs: np.clip costs ≈ 2× more
         self._step += 1
+        if self._ekf is not None:
+            self._last_actions = np.array(list(actions.values()))
         return actions
 
+    def _estimated(self, obs: list[np.ndarray]) -> list[np.ndarray]:
+        """The observations with the own position, heading and velocity replaced by the filter's
+        estimate; the leader's relative position is shifted so that it still gives the broadcast one."""
+        o = np.array(obs)
+        z = np.column_stack([o[:, _X], o[:, _Y], np.arctan2(o[:, _SIN], o[:, _COS]), o[:, _V], o[:, _OMEGA]])
+        est = self._ekf.reset(z) if self._last_actions is None else self._ekf.update(self._last_actions, z)
+        shift = z[:, :2] - est[:, :2]
+        o[:, _X], o[:, _Y] = est[:, 0], est[:, 1]
+        o[:, _COS], o[:, _SIN] = np.cos(est[:, 2]), np.sin(est[:, 2])
+        o[:, _V:_OMEGA + 1] = self._ekf.velocity
+        pinned = o[:, _LEADER_MASK] > 0
+        o[:, _LEADER_REL] += shift * pinned[:, None]
+        return list(o)
+
     __call__ = act
+
+    def _delivered(self, obs: list[np.ndarray]) -> list[list[int]]:
+        """Per robot, the age [steps] of the message held from each in-neighbour (−1: none), read from
+        the neighbour slots' masks and the message ages of the observations."""
+        dt = self.scenario.dt
+        return [[round(float(o[a]) / dt) if o[m] > 0 else -1 for m, a in zip(masks, ages)]
+                for o, (masks, ages) in zip(obs, self._deliveries)]
 
     # ------------------------------------------------------------------ statistics
     @property

@@ -222,10 +222,12 @@ class TrackingProblem(CheckedSolves):
     @serialised
     def __init__(self, config: NMPCConfig, params: RobotParams, obstacles: np.ndarray, dt: float, torque_bound: float,
                  name: str = "tracking", backend: str = "native", condensed: bool | None = None, nearby: int = 0,
-                 robot_radius: float = 0.0) -> None:
+                 robot_radius: float = 0.0, moving: bool = False) -> None:
         self.config, self.p, self.dt = config, params, float(dt)
         self.torque_bound = float(torque_bound)
-        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        self.moving = bool(moving)
+        self._rows = 5 if self.moving else 3
+        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, self._rows)
         m_obs = self.obstacles.shape[0]
         self.seed = config.profile == "seed"
         self.N = N = config.tracking.horizon
@@ -235,7 +237,8 @@ class TrackingProblem(CheckedSolves):
         self.backup = backup_steps(config.backup_horizon, self.dt) \
             if config.safety and config.backup_horizon > 0 and (m_obs or self.R) else 0
         n_hb = m_obs if self.backup else 0
-        self._p_hb = slice(_P_OBS + 3 * m_obs, _P_OBS + 3 * m_obs + n_hb)
+        n_obs = self._rows * m_obs
+        self._p_hb = slice(_P_OBS + n_obs, _P_OBS + n_obs + n_hb)
         self._p_near = slice(self._p_hb.stop, self._p_hb.stop + PAIR_SLOT * self.R)
         self.prediction = config.tracking_prediction
         self.backend = check_backend(backend, stacklevel=4)
@@ -247,7 +250,8 @@ class TrackingProblem(CheckedSolves):
             self._reduced_hessian, self._plan_gain = _condensation(config.tracking, self.dt)
         self.method = config.solver.method
         # the NLP is a function of these alone: robots with the same key share its functions and solvers
-        key = (config, params, m_obs, self.dt, self.torque_bound, self.condensed, self.R, self.pair_distance)
+        key = (config, params, m_obs, self.dt, self.torque_bound, self.condensed, self.R, self.pair_distance) \
+            + (("moving",) if self.moving else ())
         self.solver, self.rescue_solver, compiled, self._g_fun, lbg, ubg, error_on_fail = shared(
             ("tracking", native, *key), lambda: self._functions(name, native, key))
         self.compiled = compiled is not None
@@ -264,11 +268,11 @@ class TrackingProblem(CheckedSolves):
         self._near = self._in["p"][self._p_near].reshape(self.R, PAIR_SLOT)  # the nearby robots' barriers
         if self.backup and m_obs:
             def build() -> ca.Function:
-                fn = backup_clearance(params, self.dt, self.torque_bound, self.backup, m_obs)
+                fn = backup_clearance(params, self.dt, self.torque_bound, self.backup, m_obs, self.moving)
                 return compiled_function(fn) if native else fn
 
-            clearance = shared(("backup_clearance", native, params, self.dt, self.torque_bound, self.backup, m_obs),
-                               build)
+            clearance = shared(("backup_clearance", native, params, self.dt, self.torque_bound, self.backup, m_obs,
+                                self.moving), build)
             self._hb_x = np.zeros(5)
             self._hb_buffer, self._hb_eval = clearance.buffer()
             self._hb_buffer.set_arg(0, memoryview(self._hb_x))
@@ -314,7 +318,7 @@ class TrackingProblem(CheckedSolves):
         xi = sym.sym("xi", 2, 1 if self.condensed else N)
         gam = sym.sym("gamma")
         x, y_d, v_d, a_d = sym.sym("x", 5), sym.sym("y_d", 2), sym.sym("v_d", 2), sym.sym("a_d", 2)
-        obs = sym.sym("obs", 3, m_obs)
+        obs = sym.sym("obs", self._rows, m_obs)
         hb = sym.sym("h_b", self._p_hb.stop - self._p_hb.start)
         near = sym.sym("near", PAIR_SLOT, self.R)
         par = ca.vertcat(x, y_d, v_d, a_d, ca.vec(obs), hb, ca.vec(near))
@@ -330,7 +334,7 @@ class TrackingProblem(CheckedSolves):
                                          [xi[0, 0], xi[1, 0]], params))
         x_next = predict(x, tau)
         g, lbg, ubg = [tau], [-self.torque_bound] * 2, [self.torque_bound] * 2
-        conds = dtcbf_chain(x[:2], x_next[:2], obs, m_obs, self.config.cbf_substeps, gam)
+        conds = dtcbf_chain(x[:2], x_next[:2], obs, m_obs, self.config.cbf_substeps, gam, 0.0, dt)
         xb = x_next
         if self.backup:  # the braking manoeuvre from x⁺ keeps out of every safe radius (see controllers.backup)
             brake = backup_step(params, dt, self.torque_bound)
@@ -338,7 +342,7 @@ class TrackingProblem(CheckedSolves):
                 if i:
                     xb = brake(xb)
                 if self._p_hb.stop > self._p_hb.start:
-                    conds += [barrier(xb[:2], obs, k) - (1.0 - gam) * hb[k] for k in range(m_obs)]
+                    conds += [barrier(xb[:2], obs, k, (i + 1) * dt) - (1.0 - gam) * hb[k] for k in range(m_obs)]
         for j in range(self.R):  # robot i's half of each pair barrier at x⁺, and (γ = 1) where braking stops it
             conds.append(slot_condition(x[:2], x_next[:2], near[:, j], self.pair_distance, gam))
             if self.backup:
@@ -355,6 +359,13 @@ class TrackingProblem(CheckedSolves):
         hess_fn = ca.Function("tracking_hess", [z, par, lam_f, lam_g], [ca.densify(hess)],
                               ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
         return {"x": z, "p": par, "f": cost, "g": gexpr}, hess_fn, lbg, ubg
+
+    def set_obstacles(self, rows: np.ndarray) -> None:
+        """This step's obstacles (m, 5) ``[x, y, d_safe, ẋ, ẏ]`` (a problem built with ``moving``)."""
+        if not self.moving:
+            raise ValueError("set_obstacles() needs a problem built with moving=True")
+        self._obs_vec[:] = np.asarray(rows, dtype=float).reshape(-1)
+        self._in["p"][_P_OBS:self._p_hb.start] = self._obs_vec
 
     def reset(self) -> None:
         """Forget warm starts (start of an episode): first guess Ξ = 0, γ = 0.5."""

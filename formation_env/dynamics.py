@@ -25,6 +25,16 @@ need more than :data:`MAX_SUBSTEPS` sub-steps in one step has left the model's r
 The simulator evaluates CasADi's generated C code of that step, compiled once with the system C
 compiler and cached (``backend="native"``); without a compiler, or with ``backend="casadi"``, it runs
 CasADi's virtual machine (same numbers, slower).
+
+Motor model (optional, ``dynamic`` plant only)
+----------------------------------------------
+``BatchIntegrator("dynamic", ..., motor=MotorModel(...))`` (:mod:`formation_env.motor`) adds a DC
+motor's linear torque–speed envelope and viscous wheel friction: inside every RK4 stage each wheel's
+``N_g τ`` becomes ``N_g clamp(τ, τ_min(φ̇), τ_max(φ̇)) − b_v φ̇`` at that stage's wheel speed, so a held
+torque no longer spins a wheel up without bound. Its fastest rate is added to :func:`stiffness` (the
+sub-step). Without it (``motor=None``, the default) the expressions and numbers are exactly those of
+Eq. 35. The model-based controllers keep Eq. 35 unless they pass a motor to :func:`discrete_step`
+(or :func:`continuous_dynamics`, :func:`dynamic_rates`) themselves.
 """
 
 from __future__ import annotations
@@ -43,6 +53,7 @@ from wmr_infra.casadi_lock import serialised
 from wmr_infra.native import compile_library, load_c_function, resolve_threads
 
 from ._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
+from .motor import MotorModel
 from .numbers import check_choice
 from .params import RobotParams
 
@@ -54,6 +65,8 @@ __all__ = [
     "MAX_SUBSTEP",
     "state_dim",
     "substeps_for",
+    "check_motor",
+    "MotorModel",
     "dynamic_rates",
     "kinematic_rates",
     "continuous_dynamics",
@@ -115,15 +128,30 @@ def substeps_for(dt: float) -> int:
     return max(1, math.ceil(dt / MAX_SUBSTEP - 1e-9))
 
 
+def check_motor(plant: str, motor: MotorModel | None) -> MotorModel | None:
+    """``motor`` if it is None or a :class:`MotorModel` for the ``dynamic`` plant, else ``ValueError``."""
+    if motor is None:
+        return None
+    if not isinstance(motor, MotorModel):
+        raise ValueError(f"motor must be None or a MotorModel, got {motor!r}")
+    if plant != "dynamic":
+        raise ValueError(f"motor applies to the 'dynamic' plant only (wheel torques), got plant={plant!r}")
+    return motor
+
+
 # --------------------------------------------------------------------------------------------------
 # The rates: the single definition of the dynamics. ``c``, ``s`` are cos θ and sin θ.
 # --------------------------------------------------------------------------------------------------
 def dynamic_rates(c: Any, s: Any, phi_r: Any, phi_l: Any, tau_r: Any, tau_l: Any,
-                  p: RobotParams) -> tuple[Any, Any, Any, Any, Any]:
+                  p: RobotParams, motor: MotorModel | None = None) -> tuple[Any, Any, Any, Any, Any]:
     """Rates ``(ẋ_c, ẏ_c, θ̇, φ̈_r, φ̈_l)`` of the Lagrangian model (Eq. 36).
 
+    ``motor``: the commanded torques become :meth:`MotorModel.applied_torque` at the wheel speeds
+    ``phi_r``, ``phi_l`` (envelope clamp and wheel-shaft friction); None: Eq. 36 as it stands.
     Works element-wise on floats, numpy arrays or CasADi expressions.
     """
+    if motor is not None:
+        tau_r, tau_l = motor.applied_torque(tau_r, phi_r, p.N_g), motor.applied_torque(tau_l, phi_l, p.N_g)
     v, w = body_velocity(phi_r, phi_l, p)
     xd = v * c - p.D * w * s
     yd = v * s + p.D * w * c
@@ -171,11 +199,13 @@ def point_velocity(theta: np.ndarray, v: np.ndarray, w: np.ndarray, lookahead: f
     return np.stack([xd, yd], axis=-1)
 
 
-def _lifted_rates(plant: str, p: RobotParams, lookahead: float) -> Callable[[Sequence, Sequence], list]:
-    """Rates of the lifted state ``[x, y, θ, c, s, (φ_r, φ_l)]`` for RK4 without trig calls."""
+def _lifted_rates(plant: str, p: RobotParams, lookahead: float,
+                  motor: MotorModel | None = None) -> Callable[[Sequence, Sequence], list]:
+    """Rates of the lifted state ``[x, y, θ, c, s, (φ_r, φ_l)]`` for RK4 without trig calls; ``motor``
+    (dynamic plant) is applied at each stage's wheel speeds."""
     if plant == "dynamic":
         def rates(z: Sequence, u: Sequence) -> list:
-            xd, yd, w, ar, al = dynamic_rates(z[3], z[4], z[5], z[6], u[0], u[1], p)
+            xd, yd, w, ar, al = dynamic_rates(z[3], z[4], z[5], z[6], u[0], u[1], p, motor)
             return [xd, yd, w, -z[4] * w, z[3] * w, ar, al]
     else:
         def rates(z: Sequence, u: Sequence) -> list:
@@ -203,24 +233,33 @@ def _abs(z: Any) -> Any:
     return (z * z) ** 0.5  # |z| for floats, numpy arrays and CasADi expressions alike
 
 
-def stiffness(plant: str, x: Sequence, u: Sequence, p: RobotParams) -> Any:
+def motor_rate(motor: MotorModel, p: RobotParams) -> float:
+    """Fastest rate [1/s] that ``motor`` adds to the wheel dynamics: its largest damping slope
+    (:meth:`MotorModel.wheel_damping`) over the smallest eigenvalue of ``M̄``."""
+    return motor.wheel_damping(p.N_g) / float(np.linalg.eigvalsh(p.M_bar).min())
+
+
+def stiffness(plant: str, x: Sequence, u: Sequence, p: RobotParams, motor: MotorModel | None = None) -> Any:
     """Fastest rate of the local dynamics [1/s], which sets the RK4 sub-step.
 
     Dynamic plant: ``|ω| + m D |v| / (J + m D²)`` (yaw rate plus the gyroscopic coupling of the
-    wheel speeds); kinematic plant: ``|ω|`` of the input. Element-wise on numpy or CasADi values.
+    wheel speeds), plus :func:`motor_rate` with a motor model; kinematic plant: ``|ω|`` of the input.
+    Element-wise on numpy or CasADi values.
     """
     if plant == "dynamic":
         v, w = body_velocity(x[3], x[4], p)
-        return _abs(w) + (p.m * p.D / (p.J + p.m * p.D**2)) * _abs(v)
+        lam = _abs(w) + (p.m * p.D / (p.J + p.m * p.D**2)) * _abs(v)
+        return lam if motor is None else lam + motor_rate(motor, p)
     return _abs(u[1])
 
 
-def substeps_for_state(plant: str, x: np.ndarray, u: np.ndarray, p: RobotParams, dt: float) -> np.ndarray:
+def substeps_for_state(plant: str, x: np.ndarray, u: np.ndarray, p: RobotParams, dt: float,
+                       motor: MotorModel | None = None) -> np.ndarray:
     """Sub-steps per robot (n,) for states ``x`` (n, nx) and inputs ``u`` (n, 2): the base count of
     :func:`substeps_for`, multiplied by ``(λ / REFERENCE_RATE)^SUBSTEP_EXPONENT`` once the rate λ
     exceeds the validated envelope (RK4's error over a step grows like h⁴λ⁶ when the speeds, and so
     the distances covered, grow with λ; the exponent 1.75 keeps a margin)."""
-    lam = np.asarray(stiffness(plant, x.T, u.T, p), dtype=float)
+    lam = np.asarray(stiffness(plant, x.T, u.T, p, motor), dtype=float)
     scale = np.maximum(1.0, lam / REFERENCE_RATE) ** SUBSTEP_EXPONENT
     return np.maximum(substeps_for(dt), np.ceil(dt / MAX_SUBSTEP * scale - 1e-9)).astype(np.int64)
 
@@ -228,19 +267,21 @@ def substeps_for_state(plant: str, x: np.ndarray, u: np.ndarray, p: RobotParams,
 @renamed_keywords(offset="lookahead")
 @serialised
 def continuous_dynamics(plant: str, params: RobotParams | None = None,
-                        lookahead: float | None = None) -> ca.Function:
+                        lookahead: float | None = None, motor: MotorModel | None = None) -> ca.Function:
     """CasADi function ``f(x, u) -> ẋ`` of the continuous dynamics (Eq. 36 or Eq. 28).
 
-    ``lookahead`` is the look-ahead distance [m] of the kinematic model (default ``params.D``).
+    ``lookahead`` is the look-ahead distance [m] of the kinematic model (default ``params.D``);
+    ``motor``: the motor model of the dynamic plant (:mod:`formation_env.motor`), default none.
     """
     check_plant(plant)
+    check_motor(plant, motor)
     p = params or RobotParams()
     nx = _STATE_DIM[plant]
     x = ca.SX.sym("x", nx)
     u = ca.SX.sym("u", 2)
     c, s = ca.cos(x[2]), ca.sin(x[2])
     if plant == "dynamic":
-        out = dynamic_rates(c, s, x[3], x[4], u[0], u[1], p)
+        out = dynamic_rates(c, s, x[3], x[4], u[0], u[1], p, motor)
     else:
         out = kinematic_rates(c, s, u[0], u[1], _lookahead_for(p, lookahead))
     return ca.Function(f"{plant}_rates", [x, u], [ca.vertcat(*out)], ["x", "u"], ["xdot"])
@@ -249,17 +290,18 @@ def continuous_dynamics(plant: str, params: RobotParams | None = None,
 @renamed_keywords(offset="lookahead")
 @serialised
 def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: int | None = None,
-                  lookahead: float | None = None) -> ca.Function:
+                  lookahead: float | None = None, motor: MotorModel | None = None) -> ca.Function:
     """CasADi function ``F(x, u) -> x⁺``: RK4 over ``dt`` seconds with ``u`` held (uncompiled SX);
-    ``lookahead`` [m] as in :func:`continuous_dynamics`."""
+    ``lookahead`` [m] and ``motor`` as in :func:`continuous_dynamics`."""
     check_plant(plant)
+    check_motor(plant, motor)
     p = params or RobotParams()
     n = substeps or substeps_for(dt)
     nx = _STATE_DIM[plant]
     x = ca.SX.sym("x", nx)
     u = ca.SX.sym("u", 2)
     z = [x[0], x[1], x[2], ca.cos(x[2]), ca.sin(x[2])] + [x[i] for i in range(3, nx)]
-    z = _rk4(_lifted_rates(plant, p, _lookahead_for(p, lookahead)), z, [u[0], u[1]], dt / n, n)
+    z = _rk4(_lifted_rates(plant, p, _lookahead_for(p, lookahead), motor), z, [u[0], u[1]], dt / n, n)
     out = ca.vertcat(z[0], z[1], z[2], *z[5:])
     return ca.Function(f"{plant}_step", [x, u], [out], ["x", "u"], ["x_next"])
 
@@ -267,14 +309,15 @@ def discrete_step(plant: str, params: RobotParams | None, dt: float, substeps: i
 @renamed_keywords(offset="lookahead")
 @serialised
 def discrete_step_mx(plant: str, params: RobotParams | None, dt: float, substeps: int | None = None,
-                     lookahead: float | None = None) -> ca.Function:
+                     lookahead: float | None = None, motor: MotorModel | None = None) -> ca.Function:
     """:func:`discrete_step` as an MX function that calls one SX RK4 sub-step ``substeps`` times: the
     same arithmetic, but an NLP built on it keeps one sub-step (and its derivatives) in its graph and
     in its generated C code instead of ``substeps`` unrolled copies."""
     check_plant(plant)
+    check_motor(plant, motor)
     p = params or RobotParams()
     n = substeps or substeps_for(dt)
-    lift, substep, unlift, _ = _native_parts(plant, p, _lookahead_for(p, lookahead))
+    lift, substep, unlift, _ = _native_parts(plant, p, _lookahead_for(p, lookahead), motor)
     x = ca.MX.sym("x", _STATE_DIM[plant])
     u = ca.MX.sym("u", 2)
     z = lift(x)
@@ -283,7 +326,7 @@ def discrete_step_mx(plant: str, params: RobotParams | None, dt: float, substeps
     return ca.Function(f"{plant}_step_mx", [x, u], [unlift(z)], ["x", "u"], ["x_next"])
 
 
-def _native_parts(plant: str, p: RobotParams, lookahead: float) -> list[ca.Function]:
+def _native_parts(plant: str, p: RobotParams, lookahead: float, motor: MotorModel | None = None) -> list[ca.Function]:
     """CasADi functions compiled into the simulator: lift, one RK4 sub-step, unlift, stiffness."""
     nx = _STATE_DIM[plant]
     x = ca.SX.sym("x", nx)
@@ -292,12 +335,12 @@ def _native_parts(plant: str, p: RobotParams, lookahead: float) -> list[ca.Funct
     z = ca.SX.sym("z", nz)
     h = ca.SX.sym("h")
     lifted = [x[0], x[1], x[2], ca.cos(x[2]), ca.sin(x[2])] + [x[i] for i in range(3, nx)]
-    one = _rk4(_lifted_rates(plant, p, lookahead), [z[i] for i in range(nz)], [u[0], u[1]], h, 1)
+    one = _rk4(_lifted_rates(plant, p, lookahead, motor), [z[i] for i in range(nz)], [u[0], u[1]], h, 1)
     return [
         ca.Function("fe_lift", [x], [ca.vertcat(*lifted)]),
         ca.Function("fe_substep", [z, u, h], [ca.vertcat(*one)]),
         ca.Function("fe_unlift", [z], [ca.vertcat(z[0], z[1], z[2], *[z[i] for i in range(5, nz)])]),
-        ca.Function("fe_stiffness", [x, u], [stiffness(plant, [x[i] for i in range(nx)], [u[0], u[1]], p)]),
+        ca.Function("fe_stiffness", [x, u], [stiffness(plant, [x[i] for i in range(nx)], [u[0], u[1]], p, motor)]),
     ]
 
 
@@ -345,11 +388,13 @@ class _NativeStep:
     """A step function compiled to a shared library from CasADi's generated C, called through ctypes.
 
     The library is cached on disk under ``$XDG_CACHE_HOME/wmr-formation`` keyed by the hash of its
-    source, so each distinct model is compiled once per machine (≈1 s). Large batches may be split
-    over several threads (OpenMP); the results do not depend on the thread count.
+    source, so each distinct model is compiled once per machine (≈1 s). ``tag`` (the motor model's
+    repr) is written into the source as a comment, so a model's identity is part of that hash even
+    beyond the constants CasADi prints into the code. Large batches may be split over several
+    threads (OpenMP); the results do not depend on the thread count.
     """
 
-    def __init__(self, parts: list[ca.Function], nx: int) -> None:
+    def __init__(self, parts: list[ca.Function], nx: int, tag: str | None = None) -> None:
         gen = ca.CodeGenerator("formation_env_step.c", {"with_header": False, "casadi_real": "double",
                                                         "casadi_int": "long long int"})
         for f in parts:
@@ -358,7 +403,10 @@ class _NativeStep:
             n_iw=max(1, *(f.sz_iw() for f in parts)), n_w=max(1, *(f.sz_w() for f in parts)), nx=nx,
             nz=nx + 2, max_h=repr(MAX_SUBSTEP), ref=repr(REFERENCE_RATE), expo=repr(SUBSTEP_EXPONENT),
             max_sub=MAX_SUBSTEPS)
-        self._fn = load_c_function(compile_library(source, "step"), "formation_env_batch", ctypes.c_int,
+        if tag is not None:
+            source = f"/* model: {tag.replace('*/', '* /')} */\n" + source
+        self.library = compile_library(source, "step")
+        self._fn = load_c_function(self.library, "formation_env_batch", ctypes.c_int,
                                    [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                                     ctypes.c_double, ctypes.c_int])
 
@@ -382,10 +430,12 @@ class _NativeStep:
 
 @functools.lru_cache(maxsize=64)
 @serialised
-def _native_backend(plant: str, params: RobotParams, lookahead: float) -> _NativeStep | None:
+def _native_backend(plant: str, params: RobotParams, lookahead: float,
+                    motor: MotorModel | None = None) -> _NativeStep | None:
     """Memoised compiled simulator for the model, or None (with a warning) if it cannot be built."""
     try:
-        return _NativeStep(_native_parts(plant, params, lookahead), _STATE_DIM[plant])
+        return _NativeStep(_native_parts(plant, params, lookahead, motor), _STATE_DIM[plant],
+                           None if motor is None else repr(motor))
     except (RuntimeError, OSError) as exc:
         logger.warning("could not compile the %s dynamics to native code (%s); using the CasADi VM", plant, exc)
         return None
@@ -393,9 +443,10 @@ def _native_backend(plant: str, params: RobotParams, lookahead: float) -> _Nativ
 
 @functools.lru_cache(maxsize=256)
 @serialised
-def _vm_step(plant: str, params: RobotParams, dt: float, substeps: int, lookahead: float, n: int) -> ca.Function:
+def _vm_step(plant: str, params: RobotParams, dt: float, substeps: int, lookahead: float, n: int,
+             motor: MotorModel | None = None) -> ca.Function:
     """Memoised CasADi-VM step for ``n`` robots with a fixed sub-step count."""
-    f = discrete_step(plant, params, dt, substeps, lookahead)
+    f = discrete_step(plant, params, dt, substeps, lookahead, motor)
     return f.map(n) if n > 1 else f
 
 
@@ -415,14 +466,19 @@ class BatchIntegrator:
     threads : threads for batches of at least :data:`PARALLEL_MIN_BATCH` robots (native backend
         only; 1 below that), capped at the process's cores; None:
         :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``, else 1)
+    motor : :class:`~formation_env.motor.MotorModel` of the ``dynamic`` plant (torque–speed envelope
+        and viscous friction, applied in every RK4 stage), or None (default): Eq. 36 exactly.
+        ``ValueError`` for the kinematic plant
 
     The former keywords ``offset`` (now ``lookahead``) and ``native`` (a bool; now ``backend``) still
     work, with a ``DeprecationWarning``.
     """
 
     def __init__(self, plant: str, params: RobotParams, dt: float,
-                 lookahead: float | None = None, backend: str = "native", threads: int | None = None) -> None:
+                 lookahead: float | None = None, backend: str = "native", threads: int | None = None,
+                 motor: MotorModel | None = None) -> None:
         check_plant(plant)
+        self.motor = check_motor(plant, motor)
         if threads is not None and (not isinstance(threads, int) or threads < 1):
             raise ValueError(f"threads must be None or a positive integer, got {threads!r}")
         self.plant, self.params, self.dt = plant, params, float(dt)
@@ -433,7 +489,8 @@ class BatchIntegrator:
         self._build()
 
     def _build(self) -> None:
-        self._f = _native_backend(self.plant, self.params, self.lookahead) if self.backend == "native" else None
+        self._f = (_native_backend(self.plant, self.params, self.lookahead, self.motor)
+                   if self.backend == "native" else None)
 
     @property
     def is_native(self) -> bool:
@@ -457,13 +514,13 @@ class BatchIntegrator:
         if self._f is not None:
             threads = resolve_threads(self.threads) if x.shape[0] >= PARALLEL_MIN_BATCH else 1
             return self._f(x, u, self.dt, threads)
-        counts = substeps_for_state(self.plant, x, u, self.params, self.dt)
+        counts = substeps_for_state(self.plant, x, u, self.params, self.dt, self.motor)
         if counts.max(initial=0) > MAX_SUBSTEPS:
             raise FloatingPointError(_TOO_FAST)
         out = np.empty_like(x)
         for count in np.unique(counts):
             rows = np.flatnonzero(counts == count)
-            f = _vm_step(self.plant, self.params, self.dt, int(count), self.lookahead, rows.size)
+            f = _vm_step(self.plant, self.params, self.dt, int(count), self.lookahead, rows.size, self.motor)
             res = f(ca.DM(x[rows].T), ca.DM(u[rows].T)).full()
             out[rows] = np.asarray(res).reshape(self.nx, rows.size).T
         return out
@@ -494,5 +551,6 @@ class BatchIntegrator:
             state["lookahead"] = state.pop("offset")
         if "native" in state:
             state["backend"] = native_backend(state.pop("native"))
+        state.setdefault("motor", None)  # pickled before the motor model
         self.__dict__.update(state)
         self._build()

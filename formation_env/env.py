@@ -73,6 +73,8 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from scipy.spatial import cKDTree
 
 from ._deprecation import renamed_keywords, warn_renamed
+from .comms import LinkState
+from .disturbance import DisturbanceProcess
 from .dynamics import (
     BACKENDS,
     BatchIntegrator,
@@ -99,8 +101,10 @@ from .layout import (
 from .leader import broadcast_velocity, leader_trajectory
 from .metrics import add_leader_term, body_frame_abs, disagreement, obstacle_offsets, robot_contacts
 from .numbers import REAL_KINDS, check_choice, check_int, check_real, real_array
+from .obstacles import ObstacleMotion
 from .registry import resolve_scenario
 from .scenario import Scenario
+from .world import WORLD_MODELS, world_model
 
 if TYPE_CHECKING:
     from .render import RenderFrame
@@ -257,12 +261,15 @@ class FormationEnv(ParallelEnv):
     def __init__(self, scenario: str | Path | Scenario = "case3", plant: str | None = None,
                  max_cycles: int | None = None, render_mode: str | None = None, **options: Any) -> None:
         options = _former_options(options, "FormationEnv", stacklevel=3)
+        world = {k: options.pop(k) for k in WORLD_MODELS if k in options}
         known = {f.name for f in fields(EnvConfig)}
         unknown = sorted(set(options) - known)
         if unknown:
-            raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known)}")
+            raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known | set(WORLD_MODELS))}")
         self.config = EnvConfig(**options)
         self.scenario = resolve_scenario(scenario)
+        if world:  # the world's models given as options replace the scenario's
+            self.scenario = self.scenario.with_(**{k: world_model(k, v, f"{k}=") for k, v in world.items()})
         self.plant = check_plant(plant if plant is not None else self.scenario.plant)
         if max_cycles is None:
             max_cycles = self.scenario.steps
@@ -307,15 +314,22 @@ class FormationEnv(ParallelEnv):
         self._single_obstacle = np.zeros((self.n, 1), dtype=np.intp)
         self._offsets0 = sc.offsets_array
         u_high = sc.bounds.action_high(self.plant)
+        motor = sc.motor
+        if motor is not None and self.plant != "dynamic":
+            logger.warning("scenario %r: its [motor] model applies to the dynamic plant only; not used on the %s "
+                           "plant", sc.name, self.plant)
+            motor = None
         self._integrator = BatchIntegrator(self.plant, sc.robot, sc.dt, backend=self.config.backend,
-                                           threads=self.config.threads)
+                                           threads=self.config.threads, motor=motor)
         self._nx = state_dim(self.plant)
         self._leader_poses = np.empty((0, 3))
         self._leader_commands = np.empty((0, 2))
         self._leader_vel = np.empty((0, 3))
         self._extend_leader(min(self.max_cycles, 4096))
 
-        self.layout = ObsLayout(self._nbr_index.shape[1], self.config.obstacle_slots, self.config.nearby_slots)
+        self.layout = ObsLayout(self._nbr_index.shape[1], self.config.obstacle_slots, self.config.nearby_slots,
+                                ages=sc.comms is not None, obstacle_velocities=sc.moving_obstacles)
+        self._setup_world()
         self.obs_dim = self.layout.size
         low, high = self.layout.bounds()
         obs_space = spaces.Box(low, high, dtype=np.float32)
@@ -334,8 +348,117 @@ class FormationEnv(ParallelEnv):
         self._x = np.zeros((self.n, self._nx))
         self._x[:, :3] = sc.poses0
         self._u = np.zeros((self.n, 2))
+        self._applied = self._u
         self._k = 0
         self._cache: dict[str, np.ndarray] = {}
+
+    # ------------------------------------------------------------------ the imperfect world
+    def _setup_world(self) -> None:
+        """The realisations of the scenario's comms, sensing and disturbance models (None when off).
+
+        With comms or sensing, observations are built from messages: every robot posts its measured
+        ``[p, ṗ, Δ]`` (6 values) on each out-link of the graph, the leader its ``[p_L, cos θ_L, sin θ_L,
+        ẋ_L, ẏ_L, θ̇_L]`` on each leader link, and :class:`~formation_env.comms.LinkState` delivers them.
+        """
+        sc, n = self.scenario, self.n
+        self._motion = ObstacleMotion(sc.obstacles, sc.dt) if sc.moving_obstacles else None
+        self._sensing = sc.sensing
+        self._messages = sc.comms is not None or sc.sensing is not None
+        self._disturbance = DisturbanceProcess(sc.disturbance, n, sc.dt) if sc.disturbance is not None else None
+        self._links = self._leader_links = None
+        if not self._messages:
+            return
+        from .comms import CommsModel
+
+        model = sc.comms if sc.comms is not None else CommsModel()
+        a = sc.A_sparse
+        receivers = np.repeat(np.arange(n), np.diff(a.indptr))
+        self._links = LinkState(model, receivers, a.indices, 6, sc.dt)
+        self._link_weight = a.data.astype(float)
+        pinned = np.flatnonzero(self._b > 0)
+        self._leader_links = LinkState(model, pinned, np.zeros(pinned.size, dtype=np.intp), 7, sc.dt,
+                                       always=np.full(pinned.size, not model.leader))
+        self._pinned_rows = pinned
+        # link of each neighbour slot (−1: an empty slot); slots list the in-neighbours in index order
+        deg = np.diff(a.indptr)
+        slots = np.arange(self._n_slots)[None, :]
+        self._slot_link = np.where(slots < deg[:, None], a.indptr[:-1, None] + slots, -1)
+        self._unreachable_steps = 0
+
+    def _reset_world(self) -> None:
+        """Fresh realisations, each on its own generator drawn from the env's (only with a model on)."""
+        if self._motion is not None:
+            self._obstacles = self.scenario.obstacle_array
+        if not self._messages and self._disturbance is None and self._motion is None:
+            return
+        seeds = self.np_random.integers(0, 2**63 - 1, size=5)
+        streams = [np.random.default_rng(int(x)) for x in seeds]
+        if self._messages:
+            self._links.reset(streams[0])
+            self._leader_links.reset(streams[1])
+            self._sensing_rng = streams[2]
+            self._unreachable_steps = 0
+        if self._disturbance is not None:
+            self._disturbance.reset(streams[3])
+        if self._motion is not None:
+            self._motion.reset(streams[4])
+
+    def _measure_and_deliver(self, c: dict[str, Any]) -> None:
+        """Add the measured own state, this step's deliveries and the perceived error to ``c``."""
+        n, sens = self.n, self._sensing
+        pos, vel = c["pos"], c["vel"]
+        theta = self._x[:, 2]
+        if sens is not None:
+            rng = self._sensing_rng
+            pos_m, th_m, vel_m = sens.own(rng, pos, theta, vel)
+            cs_m = np.column_stack([np.cos(th_m), np.sin(th_m)])
+            if c["obstacle_delta"] is not None:
+                c["obstacle_delta"] = sens.relative(rng, c["obstacle_delta"], sens.relative_std)
+            c["nearby_noise"] = rng.standard_normal((n, self.layout.nearby, 4)) \
+                * np.repeat([sens.relative_std, sens.relative_velocity_std], 2)
+        else:
+            pos_m, cs_m, vel_m = pos, c["cs"], vel
+        xd, yd, _ = kinematic_rates(cs_m[:, 0], cs_m[:, 1], vel_m[:, 0], vel_m[:, 1], self._d)
+        own = np.column_stack([pos_m, xd, yd, c["offsets"]])
+        lp, lv = c["lead_pose"], self._leader_vel[self._k]
+        leader = np.array([[lp[0], lp[1], math.cos(lp[2]), math.sin(lp[2]), *lv]])
+        links, lead = self._links, self._leader_links
+        links.step(own, pos, pos)
+        lead.step(leader, lp[None, :2], pos)
+        # Eq. 38 from what each robot knows: Σ_j a_ij (ξ_i − ξ_j) over held messages, + b_i (ξ_i − p_L)
+        xi = pos_m - c["offsets"]
+        w = self._link_weight * links.has
+        term = w[:, None] * (xi[links.receivers] - (links.held[:, :2] - links.held[:, 4:6]))
+        err = np.column_stack([np.bincount(links.receivers, term[:, k], minlength=n) for k in range(2)])
+        rows = self._pinned_rows
+        err[rows] += (self._b[rows] * lead.has)[:, None] * (xi[rows] - lead.held[:, :2])
+        if self.scenario.comms is not None and self.scenario.comms.range is not None:
+            self._unreachable_steps += not self._leader_reaches_all()
+        c.update(m_pos=pos_m, m_cs=cs_m, m_vel=vel_m, m_own=own, m_error=err)
+
+    def _leader_reaches_all(self) -> bool:
+        """Whether every robot has a path from the leader over the links in range now."""
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import breadth_first_order
+
+        links, lead, n = self._links, self._leader_links, self.n
+        up, lup = links.in_range, lead.in_range
+        src = np.concatenate([links.senders[up], np.full(int(lup.sum()), n)])
+        dst = np.concatenate([links.receivers[up], lead.receivers[lup]])
+        graph = csr_matrix((np.ones(src.size), (src, dst)), shape=(n + 1, n + 1))
+        return breadth_first_order(graph, n, directed=True, return_predecessors=False).size == n + 1
+
+    def comms_statistics(self) -> dict[str, Any] | None:
+        """The episode's message counts so far (None without a communication model): ``posted``,
+        ``delivered`` (neither lost nor out of range), ``lost``, ``out_of_range`` (robot and leader links
+        together), ``delivery_ratio`` and ``leader_unreachable_s`` (time [s] with some robot cut off
+        from the leader over the links in range; 0 without ``range``)."""
+        if self.scenario.comms is None:
+            return None
+        counts = {k: self._links.counts[k] + self._leader_links.counts[k] for k in self._links.counts}
+        counts["delivery_ratio"] = counts["delivered"] / counts["posted"] if counts["posted"] else 1.0
+        counts["leader_unreachable_s"] = self._unreachable_steps * self.scenario.dt
+        return counts
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Box:
@@ -413,10 +536,21 @@ class FormationEnv(ParallelEnv):
 
     @property
     def velocities(self) -> np.ndarray:
-        """Body velocities ``[v, ω]`` of every robot, (n, 2)."""
+        """Body velocities ``[v, ω]`` of every robot, (n, 2) (kinematic plant: the applied input, the
+        disturbance included)."""
         if self.plant == "dynamic":
             return self._x[:, 3:] @ self._wheel_to_body
-        return self._u.copy()
+        return np.array(self._applied, dtype=float)
+
+    @property
+    def obstacle_positions(self) -> np.ndarray:
+        """The obstacles' centres now, (m, 2) [m] (they move with moving obstacles)."""
+        return self._obstacles[:, :2].copy()
+
+    @property
+    def obstacle_velocities(self) -> np.ndarray:
+        """The obstacles' velocities now, (m, 2) [m/s] (zero for static ones)."""
+        return np.zeros((len(self._obstacles), 2)) if self._motion is None else self._motion.velocities.copy()
 
     @property
     def offsets(self) -> np.ndarray:
@@ -471,7 +605,9 @@ class FormationEnv(ParallelEnv):
         self._x = np.zeros((self.n, self._nx))
         self._x[:, :3] = self._start_poses() if poses is None else poses
         self._u = np.zeros((self.n, 2))
+        self._applied = self._u
         self._trail.clear()
+        self._reset_world()
         self._compute()
         self._record_trail()
         return self._observations(), self._infos(np.zeros(self.n, dtype=bool))
@@ -500,8 +636,9 @@ class FormationEnv(ParallelEnv):
         u = self._parse_actions(actions)
         clipped = np.minimum(np.maximum(u, -self._u_high), self._u_high)
         saturated = (clipped != u).any(axis=1)
+        applied = clipped if self._disturbance is None else clipped + self._disturbance.at(self._k)
         try:
-            x_next = self._integrator.step(self._x, clipped)
+            x_next = self._integrator.step(self._x, applied)
             diverged = not np.isfinite(x_next).all()
         except FloatingPointError:
             diverged = True
@@ -511,7 +648,11 @@ class FormationEnv(ParallelEnv):
             x_next = self._x
         self._x = x_next
         self._u = clipped
+        self._applied = applied
         self._k += 1
+        if self._motion is not None:
+            self._motion.advance()
+            self._obstacles[:, :2] = self._motion.positions
         self._compute()
         self._record_trail()
 
@@ -570,7 +711,7 @@ class FormationEnv(ParallelEnv):
         cs = np.empty((self.n, 2))  # [cos θ, sin θ]
         np.cos(x[:, 2], out=cs[:, 0])
         np.sin(x[:, 2], out=cs[:, 1])
-        vel = x[:, 3:] @ self._wheel_to_body if self.plant == "dynamic" else self._u
+        vel = x[:, 3:] @ self._wheel_to_body if self.plant == "dynamic" else self._applied
         offsets = self._offsets_at(k)
         lead_pose = self._leader_poses[k]
         xi = pos - offsets
@@ -590,30 +731,40 @@ class FormationEnv(ParallelEnv):
         self._cache = dict(pos=pos, cs=cs, vel=vel, offsets=offsets, lead_pose=lead_pose,
                            consensus=consensus, table=table, collided=collided, clearance=clearance,
                            clearance_all=clearance_all, obstacle_delta=delta)
+        if self._messages:
+            self._measure_and_deliver(self._cache)
 
     def _observations(self) -> dict[str, np.ndarray]:
         # every block is its fields' values joined in the layout's field order
         c, lay, n = self._cache, self.layout, self.n
-        pos, cs, vel, offsets = c["pos"], c["cs"], c["vel"], c["offsets"]
-        lp = c["lead_pose"]
-        pinned = self._pinned_col
-        lead_shared = np.array([math.cos(lp[2]), math.sin(lp[2]), *self._leader_vel[self._k]])
-        values = {"position": pos, "heading": cs, "velocity": vel, "offset": offsets, "error": c["consensus"]}
+        world = self._messages
+        if world:  # measured own state, delivered messages
+            pos, cs, vel, error = c["m_pos"], c["m_cs"], c["m_vel"], c["m_error"]
+        else:
+            pos, cs, vel, error = c["pos"], c["cs"], c["vel"], c["consensus"]
+        offsets = c["offsets"]
+        values = {"position": pos, "heading": cs, "velocity": vel, "offset": offsets, "error": error}
         parts = [values[f] for f in _OWN_FIELDS]
-        shared = pinned * lead_shared
-        values = {"mask": pinned, "gain": self._b_col, "relative_position": pinned * (lp[:2] - pos),
-                  "heading": shared[:, :2], "velocity": shared[:, 2:]}
-        parts += [values[f] for f in _LEADER_FIELDS]
+        parts.append(self._leader_block(pos) if world else self._true_leader_block(pos))
         if self._n_slots or lay.nearby:
-            xd, yd, _ = kinematic_rates(cs[:, 0], cs[:, 1], vel[:, 0], vel[:, 1], self._d)  # velocity of C
-            # the neighbour slots' relative fields, in their column order: position, velocity, offset
-            own = np.empty((n, 6))
-            own[:, :2], own[:, 2], own[:, 3], own[:, 4:] = pos, xd, yd, offsets
+            if world:
+                own = c["m_own"]
+            else:
+                xd, yd, _ = kinematic_rates(cs[:, 0], cs[:, 1], vel[:, 0], vel[:, 1], self._d)  # velocity of C
+                # the neighbour slots' relative fields, in their column order: position, velocity, offset
+                own = np.empty((n, 6))
+                own[:, :2], own[:, 2], own[:, 3], own[:, 4:] = pos, xd, yd, offsets
         if self._n_slots:
             block = np.empty((n, self._n_slots, OBS_NEIGHBOUR))
-            block[..., _NB_MASK] = self._nbr_mask
             block[..., _NB_WEIGHT] = self._nbr_weight
-            block[..., _NB_RELATIVE] = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
+            if world:  # the held message of each slot's link, relative to the own measured state
+                links = self._links
+                mask = self._nbr_mask * links.has[self._slot_link]  # an empty slot's link −1: masked anyway
+                block[..., _NB_MASK] = mask
+                block[..., _NB_RELATIVE] = (links.held[self._slot_link] - own[:, None, :]) * mask[:, :, None]
+            else:
+                block[..., _NB_MASK] = self._nbr_mask
+                block[..., _NB_RELATIVE] = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
             parts.append(block.reshape(n, -1))
         used = self._obstacle_slots_used
         if used:
@@ -624,15 +775,54 @@ class FormationEnv(ParallelEnv):
             parts.append(np.concatenate([values[f] for f in _OBSTACLE_FIELDS], axis=2).reshape(n, -1))
         if self._obstacle_padding is not None:
             parts.append(self._obstacle_padding)
+        if lay.obstacle_velocities:  # appended last, after the message ages
+            speeds = np.zeros((n, lay.obstacles, 2))
+            if used:
+                speeds[:, :used] = self._motion.velocities[near]
         if lay.nearby:
-            parts.append(self._nearby_block(own[:, :4]))
+            true_pv = np.column_stack([c["pos"], *kinematic_rates(c["cs"][:, 0], c["cs"][:, 1], c["vel"][:, 0],
+                                                                  c["vel"][:, 1], self._d)[:2]]) \
+                if world else own[:, :4]
+            parts.append(self._nearby_block(true_pv, c.get("nearby_noise")))
+        if lay.ages:
+            dt = self.scenario.dt
+            ages = np.zeros((n, 1 + self._n_slots))
+            ages[self._pinned_rows, 0] = self._leader_links.age * dt
+            if self._n_slots:
+                ages[:, 1:] = self._links.age[self._slot_link] * dt * (self._slot_link >= 0)
+            parts.append(ages)
+        if lay.obstacle_velocities:
+            parts.append(speeds.reshape(n, -1))
         obs = np.concatenate(parts, axis=1, dtype=np.float32)
         return dict(zip(self.agents, obs))
 
-    def _nearby_block(self, pv: np.ndarray) -> np.ndarray:
+    def _true_leader_block(self, pos: np.ndarray) -> np.ndarray:
+        """The leader block (n, 9) from the leader's current broadcast (an ideal world)."""
+        lp = self._cache["lead_pose"]
+        pinned = self._pinned_col
+        lead_shared = np.array([math.cos(lp[2]), math.sin(lp[2]), *self._leader_vel[self._k]])
+        shared = pinned * lead_shared
+        values = {"mask": pinned, "gain": self._b_col, "relative_position": pinned * (lp[:2] - pos),
+                  "heading": shared[:, :2], "velocity": shared[:, 2:]}
+        return np.concatenate([values[f] for f in _LEADER_FIELDS], axis=1)
+
+    def _leader_block(self, pos: np.ndarray) -> np.ndarray:
+        """The leader block (n, 9) from the leader message each pinned robot holds, relative to its
+        measured position ``pos`` (n, 2)."""
+        lead, rows = self._leader_links, self._pinned_rows
+        has = lead.has.astype(float)
+        held = lead.held * has[:, None]
+        block = np.zeros((self.n, OBS_LEADER))
+        block[:, LEADER.index("gain")] = self._b
+        block[rows, LEADER.index("mask")] = has
+        block[rows, LEADER["relative_position"]] = (held[:, :2] - pos[rows]) * has[:, None]
+        block[rows, LEADER["heading"].start:LEADER["velocity"].stop] = held[:, 2:]
+        return block
+
+    def _nearby_block(self, pv: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
         """Nearby-robot slots (n, 5R) from positions and velocities of point C ``pv`` (n, 4): the R
-        nearest other robots within the sensing radius, nearest first, ``[1, p_j − p_i, ṗ_j − ṗ_i]``;
-        empty slots are zero."""
+        nearest other robots within the sensing radius, nearest first, ``[1, p_j − p_i, ṗ_j − ṗ_i]``
+        (plus ``noise`` (n, R, 4) on the relative values, with a sensing model); empty slots are zero."""
         n, r = self.n, self.layout.nearby
         block = np.zeros((n, r, OBS_NEARBY))
         if n < 2:
@@ -649,17 +839,45 @@ class FormationEnv(ParallelEnv):
             dist, idx = dist[:, 1:].reshape(n, k), idx[:, 1:].reshape(n, k)  # without the robot itself
         seen = dist <= self.config.sensing_radius
         block[:, :k, _NEAR_MASK] = seen
-        block[:, :k, _NEAR_RELATIVE] = np.where(seen[:, :, None], pv[idx] - pv[:, None, :], 0.0)
+        rel = pv[idx] - pv[:, None, :]
+        if noise is not None:
+            rel = rel + noise[:, :k]
+        block[:, :k, _NEAR_RELATIVE] = np.where(seen[:, :, None], rel, 0.0)
         return block.reshape(n, -1)
 
     def _infos(self, saturated: np.ndarray, out_of_range: bool = False) -> dict[str, dict]:
         """Every agent's info, with the same keys at every step and at reset (wrappers such as
         TorchRL's build their specs from reset()'s)."""
         c = self._cache
-        return {a: AgentInfo(table_error=f, obstacle_clearance=cl, collision=co, saturated=sa,
-                             out_of_range=out_of_range)
-                for a, f, cl, co, sa in zip(self.possible_agents, c["table"].tolist(), c["clearance"].tolist(),
-                                            c["collided"].tolist(), saturated.tolist())}
+        infos = {a: AgentInfo(table_error=f, obstacle_clearance=cl, collision=co, saturated=sa,
+                              out_of_range=out_of_range)
+                 for a, f, cl, co, sa in zip(self.possible_agents, c["table"].tolist(), c["clearance"].tolist(),
+                                             c["collided"].tolist(), saturated.tolist())}
+        if self.scenario.comms is not None:
+            for a, messages in zip(self.possible_agents, self._message_infos()):
+                infos[a]["messages"] = messages
+        return infos
+
+    def _message_infos(self) -> list[dict[str, Any]]:
+        """Per robot: its in-links' ``senders``, whether each ``delivered`` a message this step, whether
+        the message posted on it this step was ``dropped`` (lost or out of range), the held message's
+        ``age`` [s] (None: none held), and the same of the leader link (``leader_*``; None when b_i = 0)."""
+        links, lead, dt = self._links, self._leader_links, self.scenario.dt
+        age = [a if h else None for a, h in zip((links.age * dt).tolist(), links.has.tolist())]
+        delivered, dropped, senders = links.delivered.tolist(), links.dropped.tolist(), links.senders.tolist()
+        lead_of = dict(zip(self._pinned_rows.tolist(), range(len(self._pinned_rows))))
+        lead_age = [a if h else None for a, h in zip((lead.age * dt).tolist(), lead.has.tolist())]
+        out = []
+        indptr = self.scenario.A_sparse.indptr
+        for i in range(self.n):
+            span = slice(int(indptr[i]), int(indptr[i + 1]))
+            k = lead_of.get(i)
+            out.append({"senders": senders[span], "delivered": delivered[span], "dropped": dropped[span],
+                        "age": age[span],
+                        "leader_delivered": None if k is None else bool(lead.delivered[k]),
+                        "leader_dropped": None if k is None else bool(lead.dropped[k]),
+                        "leader_age": None if k is None else lead_age[k]})
+        return out
 
     # ------------------------------------------------------------------ rendering
     def _record_trail(self) -> None:
@@ -680,6 +898,7 @@ class FormationEnv(ParallelEnv):
             trails=np.array([t[0] for t in trail]) if trail else None,
             leader_trail=np.array([t[1] for t in trail]) if trail else None,
             collided=self._cache.get("collided", np.zeros(self.n, dtype=bool)).copy(),
+            obstacle_positions=self._obstacles[:, :2].copy() if self._motion is not None else None,
         )
 
     def render(self) -> np.ndarray | None:

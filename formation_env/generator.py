@@ -17,10 +17,13 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from .comms import CommsModel
+from .disturbance import Disturbance
 from .dynamics import PLANTS
 from .leader import LeaderProfile, leader_trajectory
 from .numbers import check_choice, check_int, check_range, check_real
-from .scenario import Obstacle, Scenario
+from .scenario import Bounds, Obstacle, Scenario
+from .sensing import SensingModel
 
 __all__ = ["SHAPES", "GRAPHS", "LEADERS", "check_generator_args", "generate_scenario", "formation_offsets",
            "communication_graph"]
@@ -175,6 +178,10 @@ def check_generator_args(**kwargs: Any) -> dict[str, Any]:
         out[key] = check_real(owner, key, a[key], non_negative=True)
     if a["clear_by"] is not None:  # a fraction of the episode
         out["clear_by"] = check_range(owner, "clear_by", a["clear_by"], 0.0, 1.0, low_open=True)
+    out["loss_rate"] = check_range(owner, "loss_rate", a["loss_rate"], 0.0, 1.0, high_open=True)
+    out["delay"] = check_int(owner, "delay", a["delay"], 0)
+    for key in ("noise", "disturbance"):
+        out[key] = check_real(owner, key, a[key], non_negative=True)
     if out["duration"] < out["dt"]:
         raise ValueError(f"{owner}.duration must be at least one step dt = {out['dt']}, got {a['duration']!r}")
     # Two starts move by at most 2·√2·start_noise towards each other; keep their discs apart.
@@ -202,6 +209,10 @@ def generate_scenario(
     obstacle_radius: float = 0.25,
     start_noise: float = 0.1,
     clear_by: float | None = None,
+    loss_rate: float = 0.0,
+    delay: int = 0,
+    noise: float = 0.0,
+    disturbance: float = 0.0,
     name: str | None = None,
 ) -> Scenario:
     """A random formation scenario, deterministic for a given ``seed``.
@@ -229,6 +240,14 @@ def generate_scenario(
         the leader's path before it, and only where no robot's reference (leader position + Δ_i) comes
         within 0.5 m of their safe discs after it, so the team has the rest of the episode to re-form
         and the final error measures settling, not an avoidance under way
+    loss_rate, delay : a communication model (:mod:`formation_env.comms`) with Bernoulli loss of
+        this probability and a fixed delay [steps]; both 0: none
+    noise : a sensing model (:mod:`formation_env.sensing`) whose every standard deviation is ``noise``
+        in its own unit (m, rad, m/s), the yaw rate's twice that [rad/s]; 0: none
+    disturbance : a random (Ornstein–Uhlenbeck, correlation time 1 s) input disturbance
+        (:mod:`formation_env.disturbance`) of standard deviation ``disturbance`` times the plant's
+        action bound on each channel; 0: none. These four are the robustness sweeps' axes; the
+        robots, graph and obstacles do not depend on them
     name : scenario name (default: built from the arguments)
 
     Returns
@@ -245,7 +264,8 @@ def generate_scenario(
     args = check_generator_args(n=n, shape=shape, graph=graph, obstacles=obstacles, leader=leader, seed=seed,
                                 plant=plant, dt=dt, duration=duration, spacing=spacing, speed=speed,
                                 robot_radius=robot_radius, obstacle_radius=obstacle_radius,
-                                start_noise=start_noise, clear_by=clear_by)
+                                start_noise=start_noise, clear_by=clear_by, loss_rate=loss_rate, delay=delay,
+                                noise=noise, disturbance=disturbance)
     n, k, dt, duration, spacing, speed = (args[a] for a in ("n", "obstacles", "dt", "duration", "spacing", "speed"))
     robot_radius, obstacle_radius, start_noise = args["robot_radius"], args["obstacle_radius"], args["start_noise"]
     if name is None:
@@ -274,7 +294,23 @@ def generate_scenario(
     scenario = Scenario(
         name=name, initial_poses=poses, offsets=offsets, adjacency=adjacency, leader_gains=gains,
         leader=profile, obstacles=tuple(placed), robot_radius=robot_radius, dt=dt, duration=duration,
-        plant=plant,
+        plant=plant, **_world(args, plant),
     )
     logger.debug("generated scenario %r: %d robots, %d obstacles", name, n, k)
     return scenario
+
+
+def _world(args: dict[str, Any], plant: str) -> dict[str, Any]:
+    """The world models of the robustness axes (:func:`generate_scenario`), only those switched on."""
+    out: dict[str, Any] = {}
+    if args["loss_rate"] or args["delay"]:
+        out["comms"] = CommsModel(delay=args["delay"], loss="bernoulli" if args["loss_rate"] else "none",
+                                  loss_rate=args["loss_rate"])
+    if args["noise"]:
+        s = args["noise"]
+        out["sensing"] = SensingModel(position_std=s, heading_std=s, velocity_std=s, yaw_rate_std=2 * s,
+                                      relative_std=s, relative_velocity_std=s)
+    if args["disturbance"]:
+        high = Bounds().action_high(plant) * args["disturbance"]
+        out["disturbance"] = Disturbance(kind="random", value=(float(high[0]), float(high[1])), correlation_time=1.0)
+    return out

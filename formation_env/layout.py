@@ -142,15 +142,24 @@ class ObsLayout:
     neighbours : K, neighbour slots (in-neighbours of the communication graph)
     obstacles : M, obstacle slots (nearest first by clearance)
     nearby : R, nearby-robot slots (any robot within the sensing radius, nearest first)
+    ages : whether the message ages follow (1 + K columns, with a communication model): the age [s]
+        of the leader block's message, then of each neighbour slot's
+    obstacle_velocities : whether the obstacle slots' velocities follow (2M columns, with moving
+        obstacles): ``[ẋ, ẏ]`` [m/s] of each obstacle slot's obstacle, in slot order
     """
 
     neighbours: int
     obstacles: int = 2
     nearby: int = 4
+    ages: bool = False
+    obstacle_velocities: bool = False
 
     def __post_init__(self) -> None:
         for name in ("neighbours", "obstacles", "nearby"):
             object.__setattr__(self, name, check_int("ObsLayout", name, getattr(self, name), 0))
+        for name in ("ages", "obstacle_velocities"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"ObsLayout.{name} must be True or False, got {getattr(self, name)!r}")
 
     @property
     def own(self) -> slice:
@@ -173,9 +182,41 @@ class ObsLayout:
         return self.obstacle_start + OBS_OBSTACLE * self.obstacles
 
     @property
+    def ages_start(self) -> int:
+        return self.nearby_start + OBS_NEARBY * self.nearby
+
+    @property
+    def velocities_start(self) -> int:
+        return self.ages_start + (1 + self.neighbours) * self.ages
+
+    @property
     def size(self) -> int:
         """Length of an observation."""
-        return self.nearby_start + OBS_NEARBY * self.nearby
+        return self.velocities_start + 2 * self.obstacles * self.obstacle_velocities
+
+    @property
+    def obstacle_velocity_block(self) -> slice:
+        """Columns of the M obstacle slots' velocities, ``[ẋ, ẏ]`` each (layouts with
+        ``obstacle_velocities`` only)."""
+        if not self.obstacle_velocities:
+            raise ValueError("this layout has no obstacle velocities (the scenario's obstacles do not move)")
+        return slice(self.velocities_start, self.size)
+
+    @property
+    def leader_age(self) -> int:
+        """Column of the leader message's age [s] (layouts with ``ages`` only)."""
+        self._need_ages()
+        return self.ages_start
+
+    @property
+    def neighbour_ages(self) -> slice:
+        """Columns of the K neighbour slots' message ages [s] (layouts with ``ages`` only)."""
+        self._need_ages()
+        return slice(self.ages_start + 1, self.velocities_start)
+
+    def _need_ages(self) -> None:
+        if not self.ages:
+            raise ValueError("this layout has no message ages (the env has no communication model)")
 
     def neighbour(self, k: int) -> slice:
         """Neighbour slot k."""
@@ -202,7 +243,7 @@ class ObsLayout:
     @property
     def nearby_block(self) -> slice:
         """All R nearby-robot slots."""
-        return slice(self.nearby_start, self.size)
+        return slice(self.nearby_start, self.ages_start)
 
     def field(self, block: str, name: str, slot: int = 0) -> slice:
         """Columns of field ``name`` of ``block`` (``"own"``, ``"leader"``, ``"neighbour"``, ``"obstacle"``,
@@ -227,6 +268,12 @@ class ObsLayout:
             lo, hi = block.bounds()
             low += lo * count
             high += hi * count
+        if self.ages:
+            low += [0.0] * (1 + self.neighbours)
+            high += [_INF] * (1 + self.neighbours)
+        if self.obstacle_velocities:
+            low += [-_INF] * (2 * self.obstacles)
+            high += [_INF] * (2 * self.obstacles)
         return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)
 
     def slots(self, obs: np.ndarray, block: str) -> np.ndarray:

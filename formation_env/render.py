@@ -83,6 +83,8 @@ class RenderFrame:
     trails : (T, n, 2) recent robot positions, oldest first, or None
     leader_trail : (T, 2) recent leader positions, oldest first, or None ((T, 3) poses are accepted)
     collided : (n,) bool, robots drawn in red; all False when None
+    obstacle_positions : (m, 2) the obstacles' centres now [m] (moving obstacles); None: the
+        scenario's
     """
 
     time: float
@@ -93,6 +95,7 @@ class RenderFrame:
     trails: np.ndarray | None = None
     leader_trail: np.ndarray | None = None
     collided: np.ndarray | None = None
+    obstacle_positions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -115,6 +118,8 @@ class RenderFrame:
             raise ValueError(f"RenderFrame.collided must be {n} bools (one per robot), got {collided.dtype} "
                              f"of shape {collided.shape}")
         set_(self, "collided", collided.astype(bool))
+        if self.obstacle_positions is not None:
+            set_(self, "obstacle_positions", _as_array("obstacle_positions", self.obstacle_positions, (None, 2)))
 
     @property
     def n(self) -> int:
@@ -219,10 +224,10 @@ class Renderer:
         art: dict[str, Any] = {}
         if len(self._obstacles):
             obs = self._obstacles
-            ax.add_collection(PatchCollection(
+            art["obstacles"] = ax.add_collection(PatchCollection(
                 [Circle((x, y), r) for x, y, r in obs], facecolor=_OBSTACLE_FACE, edgecolor="0.3",
                 linewidth=lw * 0.6, zorder=1))
-            ax.add_collection(PatchCollection(
+            art["safe_discs"] = ax.add_collection(PatchCollection(
                 [Circle((x, y), r) for (x, y, _), r in zip(obs, self._safe)], facecolor="none",
                 edgecolor=_OBSTACLE_SAFE, linestyle=(0, (4, 3)), linewidth=lw * 0.8, zorder=1))
         art["trails"] = ax.add_collection(LineCollection(
@@ -284,6 +289,14 @@ class Renderer:
         if self._fig is None:
             self._setup()
         art, ax = self._art, self._ax
+        if frame.obstacle_positions is not None and len(self._obstacles):  # moving obstacles: where they are now
+            centres = frame.obstacle_positions
+            if centres.shape != (len(self._obstacles), 2):
+                raise ValueError(f"frame has {len(centres)} obstacle positions, the scenario {len(self._obstacles)} "
+                                 "obstacles")
+            self._obstacles = np.column_stack([centres, self._obstacles[:, 2]])
+            art["obstacles"].set_paths([Circle(tuple(c), r) for c, r in zip(centres, self._obstacles[:, 2])])
+            art["safe_discs"].set_paths([Circle(tuple(c), r) for c, r in zip(centres, self._safe)])
         lo, hi = self._view(frame)
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])

@@ -50,6 +50,10 @@ class EpisodeLog:
     rewards : (T, n) rewards
     collided : (T, n) collision flags after each step
     saturated : (T, n) clipping flags of each step
+    comms : the env's message counts at the end (:meth:`FormationEnv.comms_statistics`); None
+        without a communication model
+    obstacles : (T + 1, m, 2) the obstacles' centres at each sample, with moving obstacles; None: the
+        scenario's, fixed
     """
 
     scenario: Scenario
@@ -62,6 +66,8 @@ class EpisodeLog:
     rewards: np.ndarray
     collided: np.ndarray
     saturated: np.ndarray
+    comms: dict[str, Any] | None = None
+    obstacles: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -93,6 +99,8 @@ def run_episode(env: FormationEnv, policy: Policy | Callable[[dict], dict], seed
     obs, _ = env.reset(seed=seed, options=options)
     agents = list(env.possible_agents)
     poses, leader, offsets = [env.poses], [env.leader_pose], [env.offsets]
+    moving = env.scenario.moving_obstacles
+    centres = [env.obstacle_positions] if moving else None
     actions, rewards, collided, saturated = [], [], [], []
     with tqdm(total=env.max_cycles, desc=env.scenario.name, unit="step", disable=not progress) as bar:
         while env.agents:
@@ -100,6 +108,8 @@ def run_episode(env: FormationEnv, policy: Policy | Callable[[dict], dict], seed
             poses.append(env.poses)
             leader.append(env.leader_pose)
             offsets.append(env.offsets)
+            if moving:
+                centres.append(env.obstacle_positions)
             actions.append(env.last_action)
             rewards.append([rew[a] for a in agents])
             collided.append([infos[a]["collision"] for a in agents])
@@ -109,7 +119,8 @@ def run_episode(env: FormationEnv, policy: Policy | Callable[[dict], dict], seed
     return EpisodeLog(env.scenario, env.plant, t, np.array(poses), np.array(leader), np.array(offsets),
                       np.array(actions).reshape(-1, env.n, 2), np.array(rewards).reshape(-1, env.n),
                       np.array(collided, dtype=bool).reshape(-1, env.n),
-                      np.array(saturated, dtype=bool).reshape(-1, env.n))
+                      np.array(saturated, dtype=bool).reshape(-1, env.n), env.comms_statistics(),
+                      None if centres is None else np.array(centres))
 
 
 def table_errors(log: EpisodeLog) -> np.ndarray:
@@ -138,7 +149,9 @@ def episode_metrics(log: EpisodeLog) -> dict[str, Any]:
     summed over robots), ``robot_collisions`` (onsets of a pair of robots closer than
     2 · robot_radius, counted once per pair), ``final_consensus_error`` (mean ‖e_i‖ of Eq. 38 after
     the last step) [m], ``final_formation_error`` (mean ‖p_i − p_L − Δ_i‖ after the last step) [m],
-    ``saturated_steps`` (robot-steps with a clipped action) and ``steps``.
+    ``saturated_steps`` (robot-steps with a clipped action) and ``steps``; with a communication
+    model also ``delivery_ratio`` (messages neither lost nor out of range, of those posted on every
+    link) and ``leader_unreachable_s`` (time [s] with a robot cut off from the leader by the range).
 
     The samples include the start and the state after the last step (T + 1 samples).
     """
@@ -154,7 +167,10 @@ def episode_metrics(log: EpisodeLog) -> dict[str, Any]:
                final_formation_error=float(np.linalg.norm(pos[-1] - log.offsets[-1] - log.leader[-1, :2],
                                                           axis=-1).mean()))
     if sc.obstacles:
-        dist = obstacle_distances(pos, sc.obstacle_array)  # (T+1, n, m)
+        if log.obstacles is not None:  # moving obstacles: their centres at each sample
+            dist = np.linalg.norm(pos[:, :, None, :] - log.obstacles[:, None, :, :], axis=-1)
+        else:
+            dist = obstacle_distances(pos, sc.obstacle_array)  # (T+1, n, m)
         clearance = dist - sc.safe_radii
         k = int(np.unravel_index(np.argmin(dist), dist.shape)[-1])
         out.update(min_obstacle_distance=float(dist.min()), d_safe=float(sc.safe_radii[k]),
@@ -167,4 +183,7 @@ def episode_metrics(log: EpisodeLog) -> dict[str, Any]:
     pair_onsets = sum(len(now - before) for before, now in zip([set()] + pairs[:-1], pairs))
     out.update(min_inter_robot_distance=min_inter_robot_distance(pos), collisions=onsets(log.collided),
                robot_collisions=pair_onsets, saturated_steps=int(log.saturated.sum()), steps=log.steps)
+    if log.comms is not None:
+        out.update(delivery_ratio=float(log.comms["delivery_ratio"]),
+                   leader_unreachable_s=float(log.comms["leader_unreachable_s"]))
     return out

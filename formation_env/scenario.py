@@ -14,16 +14,21 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from .comms import CommsModel
+from .disturbance import Disturbance
 from .dynamics import PLANTS, check_plant
 from .graph import as_csr, laplacian, neighbour_table, pinned_laplacian, validate_graph
 from .leader import LeaderProfile
 from .numbers import check_array, check_choice, check_real
 from .params import RobotParams
+from .sensing import SensingModel
 
-__all__ = ["Obstacle", "Bounds", "Scenario", "Edges", "OFFSET_FRAMES", "MAX_STEPS"]
+__all__ = ["Obstacle", "Bounds", "Scenario", "Edges", "OFFSET_FRAMES", "MAX_STEPS", "WORLD_FIELDS"]
 
 OFFSET_FRAMES: tuple[str, ...] = ("world", "leader")
 MAX_STEPS: float = 1e9
+WORLD_FIELDS: tuple[str, ...] = ("comms", "sensing", "disturbance", "motor")
+"""The scenario's optional models of an imperfect world (each None, off, by default)."""
 """Most control steps an episode may have (``duration / dt``)."""
 
 
@@ -56,16 +61,48 @@ def _edges_to_csr(edges: tuple[tuple[int, int, float], ...], n: int) -> sp.csr_m
 
 @dataclass(frozen=True)
 class Obstacle:
-    """A circular obstacle: centre ``(x, y)`` [m] and ``radius`` [m]."""
+    """A circular obstacle: centre ``(x, y)`` [m] at t = 0 and ``radius`` [m], static by default.
+
+    At most one motion (:mod:`formation_env.obstacles`): ``velocity`` (2,) [m/s], a constant
+    velocity; ``waypoints`` ((k, 2) [m]) visited in turn at ``speed`` [m/s], from the start through
+    every waypoint and back to the start, over and over; or a bounded random walk of ``walk_std``
+    [m/√s] that stays within ``walk_radius`` [m] of the start (reflected at that circle).
+    """
 
     x: float
     y: float
     radius: float
+    velocity: tuple[float, float] = (0.0, 0.0)
+    waypoints: tuple[tuple[float, float], ...] = ()
+    speed: float = 0.0
+    walk_std: float = 0.0
+    walk_radius: float = 1.0
 
     def __post_init__(self) -> None:
+        set_ = object.__setattr__
         for name in ("x", "y"):
-            object.__setattr__(self, name, check_real("obstacle", name, getattr(self, name)))
-        object.__setattr__(self, "radius", check_real("obstacle", "radius", self.radius, non_negative=True))
+            set_(self, name, check_real("obstacle", name, getattr(self, name)))
+        set_(self, "radius", check_real("obstacle", "radius", self.radius, non_negative=True))
+        v = check_array("obstacle", "velocity", self.velocity, (2,))
+        set_(self, "velocity", (float(v[0]), float(v[1])))
+        w = check_array("obstacle", "waypoints", np.asarray(self.waypoints, dtype=float).reshape(-1, 2)
+                        if len(self.waypoints) else np.zeros((0, 2)), (None, 2))
+        set_(self, "waypoints", tuple(map(tuple, w.tolist())))
+        for name in ("speed", "walk_std"):
+            set_(self, name, check_real("obstacle", name, getattr(self, name), non_negative=True))
+        set_(self, "walk_radius", check_real("obstacle", "walk_radius", self.walk_radius, positive=True))
+        kinds = [k for k, on in (("velocity", any(self.velocity)), ("waypoints", bool(self.waypoints)),
+                                 ("walk_std", self.walk_std > 0)) if on]
+        if len(kinds) > 1:
+            raise ValueError(f"obstacle at ({self.x:g}, {self.y:g}) gives {' and '.join(kinds)}: one motion at most")
+        if self.waypoints and self.speed <= 0:
+            raise ValueError(f"obstacle at ({self.x:g}, {self.y:g}) has waypoints but speed = {self.speed}; "
+                             "give a positive speed [m/s]")
+
+    @property
+    def moving(self) -> bool:
+        """Whether the obstacle moves."""
+        return any(self.velocity) or bool(self.waypoints) or self.walk_std > 0
 
 
 @dataclass(frozen=True)
@@ -117,6 +154,12 @@ class Scenario:
         (used by the consensus controllers); zeros when not given
     metric_adjacency : (n, n) adjacency of the tables' formation metric (fidelity §5); defaults to
         ``adjacency`` (the no-consensus cases keep the consensus graph here)
+    comms : how messages cross the links (:class:`~formation_env.comms.CommsModel`); None: at once,
+        always
+    sensing : measurement noise (:class:`~formation_env.sensing.SensingModel`); None: exact
+    disturbance : an input disturbance (:class:`~formation_env.disturbance.Disturbance`); None: none
+    motor : the wheels' motor model, ``dynamic`` plant (:class:`~formation_env.motor.MotorModel`); None:
+        ideal torque sources
     """
 
     name: str
@@ -135,6 +178,10 @@ class Scenario:
     robot: RobotParams = field(default_factory=RobotParams)
     initial_broadcast_velocities: Any = None
     metric_adjacency: Any = None
+    comms: CommsModel | None = None
+    sensing: SensingModel | None = None
+    disturbance: Disturbance | None = None
+    motor: Any = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -185,9 +232,21 @@ class Scenario:
             raise ValueError(f"Scenario.duration ({self.duration}) must be a whole number of steps dt ({self.dt})")
         check_choice("Scenario", "plant", self.plant, PLANTS)
         check_choice("Scenario", "offsets_frame", self.offsets_frame, OFFSET_FRAMES)
+        from .motor import MotorModel  # the simulator's part; imported here to keep the import graph flat
+
+        for name, cls in (("comms", CommsModel), ("sensing", SensingModel), ("disturbance", Disturbance),
+                          ("motor", MotorModel)):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, cls):
+                raise ValueError(f"Scenario.{name} must be None or a {cls.__name__}, got {value!r}")
         self.check_clear_of_obstacles(self.positions0)
 
     # ---------------------------------------------------------------- derived values
+    @property
+    def ideal_world(self) -> bool:
+        """Whether every model of :data:`WORLD_FIELDS` is off (the dissertation's world)."""
+        return all(getattr(self, name) is None for name in WORLD_FIELDS)
+
     @property
     def n(self) -> int:
         """Number of robots."""
@@ -274,8 +333,13 @@ class Scenario:
 
     @property
     def obstacle_array(self) -> np.ndarray:
-        """Obstacles as rows ``[x, y, radius]``, shape (m, 3)."""
+        """Obstacles as rows ``[x, y, radius]`` (their positions at t = 0), shape (m, 3)."""
         return np.array([[o.x, o.y, o.radius] for o in self.obstacles], dtype=float).reshape(-1, 3)
+
+    @property
+    def moving_obstacles(self) -> bool:
+        """Whether any obstacle moves."""
+        return any(o.moving for o in self.obstacles)
 
     @property
     def safe_radii(self) -> np.ndarray:

@@ -59,8 +59,37 @@ start = [-1.8, -1.2, 0.0]
 offset = [-3.0, -1.5]
 
 [[obstacles]]                 # zero or more circular obstacles (default none)
-center = [3.975, 1.1]         # [m]
+center = [3.975, 1.1]         # [m], at t = 0
 radius = 0.25                 # [m]; a robot keeps radius + robot_radius from the centre
+# at most one motion (default: static; formation_env.obstacles):
+# velocity = [-0.1, 0.0]      # constant velocity [m/s]
+# waypoints = [[5, 1], [5, -1]]  # a closed tour from the centre through these [m] ...
+# speed = 0.2                 # ... at this speed [m/s]
+# walk_std = 0.05             # a random walk [m/√s] ...
+# walk_radius = 0.5           # ... that stays within this distance of the centre [m]
+```
+
+Four optional tables describe an imperfect world; each is off when left out, and its keys are the
+fields of its model (defaults in the model's documentation, unknown keys are errors):
+
+```toml
+[comms]                       # formation_env.comms.CommsModel: how messages cross the links
+delay = 1                     # [steps]; delay_jitter adds 0 … delay_jitter random steps
+loss = "bernoulli"            # "none" | "bernoulli" (loss_rate) | "gilbert_elliott" (burst_enter,
+loss_rate = 0.2               #   burst_exit, loss_good, loss_bad)
+range = 3.0                   # [m] links only within this distance; max_age [s] forgets old messages
+
+[sensing]                     # formation_env.sensing.SensingModel: Gaussian measurement noise
+position_std = 0.01           # [m]; also heading_std, velocity_std, yaw_rate_std, relative_std,
+heading_std = 0.01            #   relative_velocity_std, and biases position_bias (2), heading_bias, ...
+
+[disturbance]                 # formation_env.disturbance.Disturbance: added to the applied input
+kind = "sinusoidal"           # "constant" | "sinusoidal" | "random" (Ornstein–Uhlenbeck)
+value = [0.02, 0.02]          # per input channel, in the plant's input units
+frequency = 0.5               # [rad/s]; random: correlation_time [s]
+
+[motor]                       # formation_env.motor.MotorModel (dynamic plant): friction, torque–speed
+viscous_friction = 0.001      # [N·m·s/rad]; stall_torque [N·m] with no_load_speed [rad/s]
 ```
 
 Numbers may be written as integers or floats. A former key name (`offset` under `[leader]`, now
@@ -92,13 +121,14 @@ from ._deprecation import warn_renamed
 from .leader import LeaderProfile
 from .params import RobotParams
 from .scenario import Bounds, Obstacle, Scenario
+from .world import WORLD_MODELS, world_model, world_table
 
 __all__ = ["load_scenario", "scenario_from_toml", "scenario_to_toml", "save_scenario"]
 
 logger = logging.getLogger(__name__)
 
 _TOP_KEYS = ("name", "dt", "duration", "plant", "robot_radius", "offsets_frame",
-             "leader", "graph", "bounds", "robot", "robots", "obstacles")
+             "leader", "graph", "bounds", "robot", "robots", "obstacles", *WORLD_MODELS)
 _TOP_NUMBERS = ("dt", "duration", "robot_radius")
 _TOP_STRINGS = ("name", "plant", "offsets_frame")
 _LEADER_KEYS = tuple(f.name for f in fields(LeaderProfile))
@@ -108,7 +138,8 @@ _GRAPH_KEYS = ("adjacency", "edges", "leader_gains", "metric_adjacency", "metric
 _BOUNDS_KEYS = tuple(f.name for f in fields(Bounds))
 _ROBOT_PARAM_KEYS = tuple(f.name for f in fields(RobotParams))
 _ROBOTS_KEYS = ("start", "offset", "broadcast_velocity")
-_OBSTACLE_KEYS = ("center", "radius")
+_OBSTACLE_KEYS = ("center", "radius", "velocity", "waypoints", "speed", "walk_std", "walk_radius")
+_OBSTACLE_REQUIRED = ("center", "radius")
 _FILE_KEYS = {"initial_broadcast_velocities": "robots[].broadcast_velocity", "initial_poses": "robots[].start",
               "offsets": "robots[].offset", "metric_adjacency": "graph.metric_adjacency",
               "adjacency": "graph.adjacency", "leader_gains": "graph.leader_gains"}
@@ -301,14 +332,28 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str, stacklevel: int) -> S
     obstacles = []
     for k, table in enumerate(_array_of_tables(src, data.get("obstacles", []), "obstacles")):
         _check_keys(src, table, _OBSTACLE_KEYS, f"[[obstacles]] entry {k}")
-        _missing(src, [f"obstacles[{k}].{key}" for key in _OBSTACLE_KEYS if key not in table])
+        _missing(src, [f"obstacles[{k}].{key}" for key in _OBSTACLE_REQUIRED if key not in table])
         x, y = _vector(src, table["center"], f"obstacles[{k}].center", 2)
+        motion: dict[str, Any] = {}
+        if "velocity" in table:
+            motion["velocity"] = tuple(_vector(src, table["velocity"], f"obstacles[{k}].velocity", 2))
+        if "waypoints" in table:
+            motion["waypoints"] = tuple(tuple(w) for w in _matrix(src, table["waypoints"], f"obstacles[{k}].waypoints"))
+        for key in ("speed", "walk_std", "walk_radius"):
+            if key in table:
+                motion[key] = _number(src, table[key], f"obstacles[{k}].{key}")
         radius = _number(src, table["radius"], f"obstacles[{k}].radius")
         try:
-            obstacles.append(_build(Obstacle, src, dict(x=x, y=y, radius=radius)))
+            obstacles.append(_build(Obstacle, src, dict(x=x, y=y, radius=radius, **motion)))
         except ValueError as exc:  # name the file's entry
             raise ValueError(str(exc).replace("obstacle.", f"obstacles[{k}].")) from None
     kwargs["obstacles"] = tuple(obstacles)
+    for key in WORLD_MODELS:
+        if key in data:
+            try:
+                kwargs[key] = world_model(key, _table(src, data[key], key))
+            except ValueError as exc:
+                raise ValueError(f"{src}: {exc}") from None
 
     try:
         return _build(Scenario, src, kwargs)
@@ -398,6 +443,20 @@ def _graph_entry(dense: str, sparse: str, edges: Sequence[tuple[int, int, float]
     return {dense: matrix.tolist()}
 
 
+def _obstacle_entry(o: Obstacle) -> dict[str, Any]:
+    """An ``[[obstacles]]`` table: centre and radius, and the motion's keys where they differ from a
+    static obstacle's."""
+    entry: dict[str, Any] = {"center": [float(o.x), float(o.y)], "radius": float(o.radius)}
+    if any(o.velocity):
+        entry["velocity"] = _floats(o.velocity)
+    if o.waypoints:
+        entry["waypoints"] = [_floats(w) for w in o.waypoints]
+    for key, default in (("speed", 0.0), ("walk_std", 0.0), ("walk_radius", 1.0)):
+        if getattr(o, key) != default:
+            entry[key] = float(getattr(o, key))
+    return entry
+
+
 def scenario_to_toml(scenario: Scenario) -> str:
     """Serialise a scenario as a TOML document that :func:`scenario_from_toml` reads back equal.
 
@@ -432,7 +491,10 @@ def scenario_to_toml(scenario: Scenario) -> str:
         "robots": robots,
     }
     if s.obstacles:
-        doc["obstacles"] = [{"center": [float(o.x), float(o.y)], "radius": float(o.radius)} for o in s.obstacles]
+        doc["obstacles"] = [_obstacle_entry(o) for o in s.obstacles]
+    for key in WORLD_MODELS:
+        if getattr(s, key) is not None:
+            doc[key] = world_table(getattr(s, key))
     header = (f"# Formation scenario: {s.n} robot{'s' * (s.n != 1)}, {len(s.obstacles)} "
               f"obstacle{'s' * (len(s.obstacles) != 1)} (written by formation_env.scenario_io)\n")
     return header + _label_robots(_inline_number_arrays(tomli_w.dumps(doc)))

@@ -83,6 +83,10 @@ class DLPCController:
                  robot_margin: float = 0.05, robot_range: float = 0.5, threads: int | None = None) -> None:
         backend = check_backend(backend, owner="DLPCController")
         self.scenario = sc = resolve_scenario(scenario)
+        if sc.comms is not None:
+            raise ValueError(f"scenario {sc.name!r} has a communication model ([comms]); DLPC's neighbour exchange "
+                             "(index gathers inside its team learner) does not follow it yet, so its results would "
+                             "assume a perfect network: run DLPC without [comms]")
         self._agents = tuple(sc.agents)  # (the scenario builds the list on every call)
         self.plant = plant or sc.plant
         if self.plant not in ("kinematic", "dynamic"):
@@ -92,7 +96,7 @@ class DLPCController:
         nbr_obs, a_obs = sc.neighbours(max_neighbours)
         self.k_obs = nbr_obs.shape[1]
         self.m_obs = check_int("DLPCController", "obstacle_slots", obstacle_slots, 0)
-        self.layout = ObsLayout(self.k_obs, self.m_obs, nearby_slots)
+        self.layout = ObsLayout(self.k_obs, self.m_obs, nearby_slots, obstacle_velocities=sc.moving_obstacles)
         self._robot_barrier = bool(robot_barrier) and self.layout.nearby > 0
         self._robot_distance = 2.0 * sc.robot_radius + float(robot_margin)
         self._robot_range = float(robot_range)
@@ -207,7 +211,10 @@ class DLPCController:
         if self.k_obs:  # Δ_i − Δ_j of each model slot, read from the neighbour slots
             d[:, :2 * self.k_obs] = obs[self._slot_rows, self._slot_cols] * self._slot_sign
         ob = layout.slots(obs, "obstacle")
-        obstacles = np.concatenate([pos[:, None, :] + ob[..., _O_REL], ob[..., _O_SAFE]], axis=-1)
+        centres = pos[:, None, :] + ob[..., _O_REL]
+        if layout.obstacle_velocities:  # moving obstacles: the barrier acts where they will be after the step
+            centres = centres + self.scenario.dt * obs[:, layout.obstacle_velocity_block].reshape(n, -1, 2)
+        obstacles = np.concatenate([centres, ob[..., _O_SAFE]], axis=-1)
         omask = ob[..., _O_MASK]
         if self._robot_barrier:  # robots sensed nearby: barrier slots of radius 2·robot_radius + margin
             near = layout.slots(obs, "nearby")

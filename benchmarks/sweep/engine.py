@@ -257,6 +257,8 @@ def run_sweep(spec: SweepSpec, folder: str | Path | None = None, *, workers: int
     t0 = time.perf_counter()
     folder = Path(folder) if folder is not None else default_folder(spec)
     tasks = spec.runs(code_version())
+    for (label, why), count in spec.unsupported().items():
+        logger.warning("%s: %s is not run on %d scenario(s): %s", spec.name, label, count, why)
     done: set[str] = set()
     if resume:
         recorded = latest(read_results(folder))

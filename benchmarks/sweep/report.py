@@ -24,6 +24,7 @@ from scipy.stats import bootstrap
 from formation_env.plots import CONTROLLER_COLORS, new_figure, save_figure
 from wmr_infra.files import atomic_write_text
 
+from ..robustness import plot_robustness, robustness_curves, robustness_lines
 from .store import PENETRATION_TOLERANCE
 
 __all__ = ["FINAL_ERROR_TARGET", "build_report", "build_reports", "win_rate", "controller_summary", "pairwise",
@@ -364,7 +365,7 @@ def build_reports(parts: Sequence[tuple[pa.Table, Sequence[tuple[str, str]] | No
 def _report_lines(table: pa.Table, folder: Path, prefix: str, pairs: Sequence[tuple[str, str]] | None,
                   title: str, description: str) -> list[str]:
     """The report's Markdown lines; its figures are written into ``folder`` as ``<prefix><kind>.png``."""
-    fig = {k: f"{prefix}{k}.png" for k in ("safety", "accuracy", "compute", "pairs")}
+    fig = {k: f"{prefix}{k}.png" for k in ("safety", "accuracy", "compute", "pairs", "robustness")}
     rows = _Rows(table)
     if rows.n_rows == 0:
         raise ValueError(f"{folder}: no results to report on")
@@ -443,6 +444,10 @@ def _report_lines(table: pa.Table, folder: Path, prefix: str, pairs: Sequence[tu
         lines.append(f"| {rank} | {lab} | {bad} | {_fmt(100 * sm['converged_share'], '.0f')} % | "
                      f"{_fmt(sm['iae_per_robot_median'])} | `{options.get(lab) or '{}'}` |")
     lines += [""]
+    curves = robustness_curves(table)
+    if curves:  # the sweep varies an imperfection of the world
+        lines += robustness_lines(curves, fig["robustness"])
+        plot_robustness(curves, folder / fig["robustness"])
     lines += _worst_lines(rows) + _error_lines(rows)
     _plot_safety(rows, labels, folder / fig["safety"])
     _plot_accuracy(rows, labels, folder / fig["accuracy"])

@@ -23,13 +23,14 @@ from formation_env.generator import check_generator_args, generate_scenario
 from formation_env.numbers import check_choice, check_int, check_real
 from formation_env.scenario_io import load_scenario, scenario_to_toml
 
-from ..policies import check_controller
+from ..policies import check_controller, unsupported
 
 __all__ = ["GRID_KEYS", "TRAINING_KEYS", "SPLITS", "TrainingSplit", "ControllerEntry", "ScenarioSource", "RunTask",
            "SweepSpec", "load_spec", "spec_from_toml", "digest"]
 
 GRID_KEYS: tuple[str, ...] = ("n", "shape", "graph", "obstacles", "leader", "plant", "speed", "duration", "seed",
-                              "dt", "spacing", "robot_radius", "obstacle_radius", "start_noise", "clear_by")
+                              "dt", "spacing", "robot_radius", "obstacle_radius", "start_noise", "clear_by",
+                              "loss_rate", "delay", "noise", "disturbance")
 """Keys of a ``[[grid]]`` table: the keyword arguments of :func:`formation_env.generator.generate_scenario`."""
 _TOP_KEYS = ("name", "description", "seeds", "time_limit", "max_cycles", "env", "grid", "cases", "files",
              "controllers", "report", "training")
@@ -255,11 +256,14 @@ class SweepSpec:
         return out
 
     def runs(self, code_version: str) -> list[RunTask]:
-        """Every run of the spec (scenarios × controllers × seeds), in that order."""
+        """Every run of the spec (scenarios × controllers × seeds), in that order, but those of a
+        controller on a scenario it cannot run (:meth:`unsupported`)."""
         tasks = []
         for src in self.scenarios():
             skey = src.key
             for c in self.controllers:
+                if src.scenario is not None and unsupported(c.name, src.scenario):
+                    continue
                 for seed in self.seeds:
                     key = digest({"scenario": skey, "label": c.label, "controller": c.name,
                                   "options": c.options_dict, "seed": seed, "env": dict(self.env),
@@ -267,6 +271,16 @@ class SweepSpec:
                     tasks.append(RunTask(key, src, c, seed, self.time_limit, self.max_cycles, self.env,
                                          code_version))
         return tasks
+
+    def unsupported(self) -> dict[tuple[str, str], int]:
+        """``{(controller label, reason): scenarios}`` of the combinations :meth:`runs` leaves out."""
+        out: dict[tuple[str, str], int] = {}
+        for src in self.scenarios():
+            for c in self.controllers:
+                why = None if src.scenario is None else unsupported(c.name, src.scenario)
+                if why:
+                    out[(c.label, why)] = out.get((c.label, why), 0) + 1
+        return out
 
 
 # ------------------------------------------------------------------------------------------ parsing

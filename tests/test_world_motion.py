@@ -1,0 +1,227 @@
+"""The imperfect world, continued: moving obstacles, the motor model in the env, the generator's world
+axes, and the robustness curves built on them."""
+
+import math
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from pettingzoo.test import parallel_api_test
+
+import formation_env
+from baselines.dlpc.controller import DLPCController
+from benchmarks.policies import unsupported
+from benchmarks.robustness import axis_levels, robustness_curves, robustness_lines
+from benchmarks.sweep import spec_from_toml
+from controllers.nmpc import ConsensusNMPC
+from formation_env import Obstacle, make_scenario
+from formation_env.generator import generate_scenario
+from formation_env.motor import MotorModel
+from formation_env.obstacles import ObstacleMotion, waypoint_state
+from formation_env.rollout import episode_metrics, run_episode
+from formation_env.scenario_io import scenario_from_toml, scenario_to_toml
+
+
+def _with_obstacle(case, **motion):
+    sc = make_scenario(case)
+    o = sc.obstacles[0]
+    return sc.with_(obstacles=(Obstacle(o.x, o.y, o.radius, **motion),) + sc.obstacles[1:])
+
+
+# ----------------------------------------------------------------------------------- obstacle paths
+def test_constant_velocity_obstacles_follow_their_line():
+    sc = _with_obstacle("case3", velocity=(-0.2, 0.1))
+    env = formation_env.parallel_env(scenario=sc)
+    env.reset(seed=0)
+    start = sc.obstacle_array[0, :2]
+    for k in range(1, 15):
+        env.step({a: np.zeros(2) for a in env.agents})
+        np.testing.assert_allclose(env.obstacle_positions[0], start + k * sc.dt * np.array([-0.2, 0.1]), atol=1e-12)
+    np.testing.assert_allclose(env.obstacle_velocities[0], [-0.2, 0.1])
+
+
+def test_waypoint_tours_visit_every_waypoint_at_their_speed():
+    o = Obstacle(0.0, 0.0, 0.1, waypoints=((1.0, 0.0), (1.0, 2.0)), speed=0.5)
+    tour = 1.0 + 2.0 + math.sqrt(5.0)
+    for t, want in ((0.0, (0, 0)), (2.0, (1, 0)), (4.0, (1, 1)), (6.0, (1, 2)), (tour / 0.5, (0, 0)),
+                    (tour / 0.5 + 2.0, (1, 0))):
+        np.testing.assert_allclose(waypoint_state(o, t)[0], want, atol=1e-12)
+    np.testing.assert_allclose(waypoint_state(o, 3.0)[1], [0.0, 0.5])
+    assert np.linalg.norm(waypoint_state(o, 7.0)[1]) == pytest.approx(0.5)
+
+
+def test_random_walks_stay_in_their_disc_and_repeat_with_the_seed():
+    obstacles = tuple(Obstacle(float(k), 0.0, 0.1, walk_std=0.3, walk_radius=0.4) for k in range(5))
+    motion = ObstacleMotion(obstacles, 0.1)
+    paths = []
+    for seed in (1, 1, 2):
+        motion.reset(np.random.default_rng(seed))
+        path = []
+        for _ in range(500):
+            motion.advance()
+            path.append(motion.positions.copy())
+        paths.append(np.array(path))
+    offsets = paths[0] - np.arange(5.0)[None, :, None] * np.array([1.0, 0.0])
+    assert np.hypot(offsets[..., 0], offsets[..., 1]).max() <= 0.4 + 1e-12
+    assert offsets.std() > 0.1  # it does move
+    assert np.array_equal(paths[0], paths[1]) and not np.array_equal(paths[0], paths[2])
+
+
+def test_obstacle_motions_are_validated():
+    with pytest.raises(ValueError, match="one motion at most"):
+        Obstacle(0, 0, 0.1, velocity=(1, 0), walk_std=0.1)
+    with pytest.raises(ValueError, match="give a positive speed"):
+        Obstacle(0, 0, 0.1, waypoints=((1, 1),))
+    with pytest.raises(ValueError, match="obstacle.walk_radius must be a positive"):
+        Obstacle(0, 0, 0.1, walk_std=0.1, walk_radius=0.0)
+
+
+def test_moving_obstacles_round_trip_through_toml():
+    sc = make_scenario("case1.2")
+    o = sc.obstacles[0]
+    sc = sc.with_(obstacles=(Obstacle(o.x, o.y, o.radius, waypoints=((5.0, 1.0), (5.0, -1.0)), speed=0.2),
+                             Obstacle(8.0, 3.0, 0.2, walk_std=0.05, walk_radius=0.5),
+                             Obstacle(9.0, -3.0, 0.2, velocity=(-0.1, 0.0))))
+    assert scenario_from_toml(scenario_to_toml(sc)) == sc
+    with pytest.raises(ValueError, match=r"unknown key 'spin' in \[\[obstacles\]\] entry 1"):
+        scenario_from_toml(scenario_to_toml(sc).replace("walk_std = 0.05", "walk_std = 0.05\nspin = 1"))
+
+
+def test_observations_carry_the_obstacle_velocities_and_metrics_the_moving_distance():
+    sc = _with_obstacle("case1.2", velocity=(-0.1, 0.0))
+    env = formation_env.parallel_env(scenario=sc)
+    lay = env.layout
+    assert lay.obstacle_velocities and lay.size == formation_env.parallel_env(scenario="case1.2").layout.size + 4
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(obs["robot_0"][lay.obstacle_velocity_block], [-0.1, 0.0, 0.0, 0.0], atol=1e-7)
+    log = run_episode(env, lambda o: {a: np.zeros(2) for a in o}, seed=0)
+    assert log.obstacles.shape == (log.steps + 1, 1, 2)
+    dist = np.linalg.norm(log.poses[:, :, None, :2] - log.obstacles[:, None], axis=-1).min()
+    assert episode_metrics(log)["min_obstacle_distance"] == pytest.approx(dist)
+    frame = env.render_frame()
+    np.testing.assert_allclose(frame.obstacle_positions, env.obstacle_positions)
+    parallel_api_test(formation_env.parallel_env(scenario=sc, max_cycles=50), num_cycles=100)
+
+
+@pytest.mark.parametrize("case", ["case3", "case1.2"])
+def test_nmpc_keeps_out_of_a_moving_obstacle(case):
+    sc = _with_obstacle(case, velocity=(0.0, -0.05) if case == "case3" else (-0.05, 0.0))
+    env = formation_env.parallel_env(scenario=sc)
+    policy = ConsensusNMPC(sc)
+    m = episode_metrics(run_episode(env, policy, seed=0))
+    assert m["min_obstacle_clearance"] >= 0 and m["collisions"] == 0
+
+
+def test_the_nmpc_predicts_the_obstacle_motion():
+    """With the obstacle's velocity hidden (zeroed in the observation) the same NMPC comes closer to it."""
+    sc = _with_obstacle("case3", velocity=(-0.4, 0.0))
+    clearance = {}
+    for hide in (False, True):
+        env = formation_env.parallel_env(scenario=sc)
+        policy = ConsensusNMPC(sc)
+        block = env.layout.obstacle_velocity_block
+
+        def act(obs, policy=policy, hide=hide):
+            if hide:
+                obs = {a: np.concatenate([o[:block.start], np.zeros(block.stop - block.start, np.float32)])
+                       for a, o in obs.items()}
+            return policy.act(obs)
+        policy.reset()
+        clearance[hide] = episode_metrics(run_episode(env, act, seed=0))["min_obstacle_clearance"]
+    assert clearance[False] >= 0 and clearance[True] < clearance[False]
+
+
+def test_dlpc_places_moving_obstacles_where_they_will_be():
+    sc = _with_obstacle("case3", velocity=(-0.5, 0.0))
+    env = formation_env.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    dlpc = DLPCController(sc)
+    parsed = dlpc._parse(obs)
+    centres = parsed[6][:, 0, :2]
+    np.testing.assert_allclose(centres, np.broadcast_to(env.obstacle_positions[0] + sc.dt * np.array([-0.5, 0.0]),
+                                                        centres.shape), atol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------- motor
+def test_the_env_simulates_the_scenarios_motor():
+    motor = MotorModel(viscous_friction=0.002, stall_torque=0.3, no_load_speed=20.0)
+    env = formation_env.parallel_env(scenario="case1.2", motor=motor)
+    free = formation_env.parallel_env(scenario="case1.2")
+    for e in (env, free):
+        e.reset(seed=0)
+        for _ in range(200):
+            e.step({a: np.full(2, 0.25) for a in e.agents})
+    assert np.abs(env.plant_state[:, 3:]).max() <= motor.speed_bound
+    assert np.abs(free.plant_state[:, 3:]).max() > 2 * motor.speed_bound
+    assert scenario_from_toml(scenario_to_toml(env.scenario)).motor == motor
+
+
+def test_a_motor_on_the_kinematic_plant_is_reported_and_left_out(caplog):
+    env = formation_env.parallel_env(scenario="case1.2", plant="kinematic", motor=dict(viscous_friction=0.01))
+    assert "applies to the dynamic plant only" in caplog.text
+    env.reset(seed=0)
+    env.step({a: np.ones(2) for a in env.agents})
+
+
+# ------------------------------------------------------------------------------ axes and curves
+def test_generator_world_axes_leave_the_team_alone():
+    base = generate_scenario(6, obstacles=2, seed=7, clear_by=0.7, plant="kinematic")
+    world = generate_scenario(6, obstacles=2, seed=7, clear_by=0.7, plant="kinematic", loss_rate=0.3, delay=2,
+                              noise=0.01, disturbance=0.1)
+    assert world.with_(comms=None, sensing=None, disturbance=None) == base
+    levels = axis_levels(scenario_to_toml(world))
+    assert levels == pytest.approx({"loss_rate": 0.3, "delay": 2.0, "noise": 0.01, "disturbance": 0.1})
+    assert axis_levels(scenario_to_toml(base)) == dict.fromkeys(levels, 0.0)
+    with pytest.raises(ValueError, match="generate_scenario.loss_rate"):
+        generate_scenario(3, loss_rate=1.0)
+
+
+def test_sweeps_leave_dlpc_out_of_worlds_with_a_communication_model():
+    spec = spec_from_toml("""
+name = "t"
+seeds = [0]
+[[controllers]]
+name = "nmpc"
+[[controllers]]
+name = "dlpc"
+[[grid]]
+n = 3
+loss_rate = [0.0, 0.2]
+""")
+    runs = spec.runs("v")
+    assert [(r.controller.label, r.scenario.scenario.comms is None) for r in runs] == \
+        [("nmpc", True), ("dlpc", True), ("nmpc", False)]
+    assert list(spec.unsupported().values()) == [1]
+    assert unsupported("dlpc", runs[2].scenario.scenario) and unsupported("nmpc", runs[2].scenario.scenario) is None
+    with pytest.raises(ValueError, match="communication model"):
+        DLPCController(runs[2].scenario.scenario)
+
+
+def _table(rows):
+    keys = ["scenario_key", "scenario_toml", "status", "n", "iae_x_sum", "iae_y_sum", "final_consensus_error",
+            "penetration", "obstacle_collisions", "robot_collisions", "controller"]
+    return pa.table({k: [r[k] for r in rows] for k in keys})
+
+
+def test_robustness_curves_put_each_run_on_its_axis():
+    tomls = {lv: scenario_to_toml(generate_scenario(3, seed=1, loss_rate=lv)) for lv in (0.0, 0.2, 0.4)}
+    noisy = scenario_to_toml(generate_scenario(3, seed=1, noise=0.01))
+    rows = []
+    for lv, toml in [*tomls.items(), (None, noisy)]:
+        for k in range(4):
+            rows.append(dict(scenario_key=str(lv), scenario_toml=toml, status="ok", n=3,
+                             iae_x_sum=3.0 * (1 + (lv or 0)), iae_y_sum=0.0, final_consensus_error=0.01 * (1 + k),
+                             penetration=(lv == 0.4 and k == 0),
+                             obstacle_collisions=0, robot_collisions=0, controller="nmpc"))
+    rows.append(dict(rows[-1], status="error"))
+    curves = robustness_curves(_table(rows))
+    assert set(curves) == {"loss_rate", "noise"}
+    loss = curves["loss_rate"]["nmpc"]
+    assert [p["level"] for p in loss] == [0.0, 0.2, 0.4] and [p["runs"] for p in loss] == [4, 4, 4]
+    assert [p["iae"][0] for p in loss] == pytest.approx([1.0, 1.2, 1.4])
+    assert loss[2]["penetration"][0] == 0.25 and 0 < loss[2]["penetration"][1] < 0.25 < loss[2]["penetration"][2]
+    noise = curves["noise"]["nmpc"]
+    assert [p["level"] for p in noise] == [0.0, 0.01] and noise[1]["errors"] == 1
+    assert noise[1]["final"][0] == pytest.approx(0.025)
+    text = "\n".join(robustness_lines(curves, "fig.png"))
+    assert "![robustness](fig.png)" in text and "| nmpc | 0.4 | 4 | 0 |" in text
