@@ -383,6 +383,9 @@ class PPOPolicy:
 
     def check_env(self, env: FormationEnv) -> None:
         """Raise ``ValueError`` if ``env``'s observation size or action bounds differ from the model's."""
+        if env.scenario.heterogeneous:
+            raise ValueError(f"scenario {env.scenario.name!r} has robots of different parameters or bounds; a PPO "
+                             "policy acts for identical robots")
         agent = env.possible_agents[0]
         size = int(env.observation_space(agent).shape[0])
         lay = env.layout

@@ -1,8 +1,8 @@
 """Robustness curves: accuracy and safety of each controller against the size of one imperfection.
 
 A robustness sweep is a sweep (:mod:`benchmarks.sweep`) whose grids vary the generator's world axes
-(:func:`formation_env.generator.generate_scenario`'s ``loss_rate``, ``delay``, ``noise`` and
-``disturbance``), one at a time, on the same teams. Each run's level on every axis is read back from
+(:func:`formation_env.generator.generate_scenario`'s ``loss_rate``, ``delay``, ``noise``,
+``disturbance`` and ``obstacle_speed``), one at a time, on the same teams. Each run's level on every axis is read back from
 its scenario; a run belongs to the curve of the one axis it varies, and the runs with every axis at
 0 (the ideal world) start every curve. Per axis, level and controller the curves give the mean IAE
 per robot and the median final error (95 % bootstrap intervals), and the share of runs with a
@@ -34,6 +34,7 @@ AXES: Mapping[str, str] = MappingProxyType({
     "delay": "message delay [steps]",
     "noise": "sensing noise σ [m, rad, m/s]",
     "disturbance": "input disturbance σ / action bound",
+    "obstacle_speed": "obstacle speed [m/s]",
 })
 """The world axes of the generator and their plot labels."""
 _BOOTSTRAP_SEED = 0
@@ -51,7 +52,8 @@ def axis_levels(toml: str | None) -> dict[str, float]:
     return {"loss_rate": comms.loss_rate if comms is not None and comms.loss == "bernoulli" else 0.0,
             "delay": float(comms.delay) if comms is not None else 0.0,
             "noise": sens.position_std if sens is not None else 0.0,
-            "disturbance": float(dist.value[0] / high[0]) if dist is not None else 0.0}
+            "disturbance": float(dist.value[0] / high[0]) if dist is not None else 0.0,
+            "obstacle_speed": max((o.speed for o in sc.obstacles if o.waypoints), default=0.0)}
 
 
 def _mean_ci(values: np.ndarray, statistic: Any) -> tuple[float, float, float]:

@@ -123,9 +123,10 @@ def status_category(status: str) -> str:
     return re.sub(r"\d+", "#", head)[:80]
 
 
-def _own_state_filter(scenario: Scenario, plant: str) -> OwnStateEKF:
-    """The team's own-state EKF tuned to the scenario's sensing noise (a floor of 1e-3 in each unit
-    where a quantity is exact or there is no ``[sensing]`` table: a filter needs a positive variance)."""
+def _own_state_filter(scenario: Scenario, plant: str) -> list[tuple[np.ndarray, OwnStateEKF]]:
+    """The team's own-state EKFs, ``(rows, filter)`` per kind of robot, tuned to the scenario's sensing
+    noise (a floor of 1e-3 in each unit where a quantity is exact or there is no ``[sensing]`` table:
+    a filter needs a positive variance)."""
     from .estimator import EKFConfig, OwnStateEKF
 
     sens = scenario.sensing
@@ -136,7 +137,10 @@ def _own_state_filter(scenario: Scenario, plant: str) -> OwnStateEKF:
 
     cfg = EKFConfig(position_std=std("position_std"), heading_std=std("heading_std"),
                     velocity_std=std("velocity_std"), yaw_rate_std=std("yaw_rate_std"))
-    return OwnStateEKF(plant, scenario.robot, scenario.dt, scenario.n, cfg)
+    kinds: dict[Any, list[int]] = {}
+    for i in range(scenario.n):
+        kinds.setdefault(scenario.params_of(i), []).append(i)
+    return [(np.array(rows), OwnStateEKF(plant, p, scenario.dt, len(rows), cfg)) for p, rows in kinds.items()]
 
 
 def _extrapolated(position: tuple[float, float], velocity: Any, lag: float) -> tuple[float, float]:
@@ -192,7 +196,8 @@ class RobotController:
         else:
             obstacles = np.zeros((0, 3))
         # kinematic plant: the robot *is* its virtual unicycle, so the latter obeys the action bounds too
-        self._virtual_bound = scenario.bounds.action_high("kinematic") if plant == "kinematic" else None
+        bounds = scenario.bounds_of(index)
+        self._virtual_bound = bounds.action_high("kinematic") if plant == "kinematic" else None
         self._near = layout.nearby_block if layout is not None and layout.nearby else None
         self._leader_age = layout.leader_age if layout is not None and layout.ages else None
         self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
@@ -202,8 +207,8 @@ class RobotController:
                                           lookahead=VIRTUAL_LOOKAHEAD, moving=self._moving)
         self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_LOOKAHEAD, backend=backend)
         self.plant = plant
-        self.params = scenario.robot
-        self.tracking = TrackingProblem(config, scenario.robot, obstacles, scenario.dt, scenario.bounds.torque,
+        self.params = scenario.params_of(index)
+        self.tracking = TrackingProblem(config, self.params, obstacles, scenario.dt, bounds.torque,
                                         name=f"tracking_{index}", backend=backend,
                                         nearby=layout.nearby if self._near is not None else 0,
                                         robot_radius=scenario.robot_radius, moving=self._moving) \
@@ -380,10 +385,11 @@ class ConsensusNMPC:
             logger.warning("profile 'seed' with the 'sqp' solver is not faithful to the published code (its "
                            "non-smooth norm and free last node defeat SQP; in case 3 robot_0 deadlocks at the "
                            "obstacle); use solver='ipopt' to reproduce the tables")
-        if self.plant == "kinematic" and abs(self.scenario.robot.D - VIRTUAL_LOOKAHEAD) > 1e-12:
-            logger.warning("the robots' look-ahead D = %g differs from the virtual unicycle's %g: on the kinematic "
+        looks = {self.scenario.params_of(i).D for i in range(self.scenario.n)}
+        if self.plant == "kinematic" and any(abs(d - VIRTUAL_LOOKAHEAD) > 1e-12 for d in looks):
+            logger.warning("the robots' look-ahead D = %s differs from the virtual unicycle's %g: on the kinematic "
                            "plant the robots will not follow their virtual unicycles exactly",
-                           self.scenario.robot.D, VIRTUAL_LOOKAHEAD)
+                           ", ".join(f"{d:g}" for d in sorted(looks)), VIRTUAL_LOOKAHEAD)
         self.agents = self.scenario.agents
         self.channel = MessageChannel(self.scenario.A_sparse, memory=1 if comms is None else comms.max_delay + 1)
         # with a communication model, the columns of each robot's neighbour masks and message ages (its
@@ -394,7 +400,7 @@ class ConsensusNMPC:
             for i in range(self.scenario.n)]
         self.controllers = [RobotController(i, self.scenario, self.config, self.plant, backend=backend, record=record,
                                             layout=self.layout) for i in range(self.scenario.n)]
-        self._action_high = self.scenario.bounds.action_high(self.plant)
+        self._action_high = self.scenario.action_high(self.plant)  # (n, 2)
         self._ekf = _own_state_filter(self.scenario, self.plant) if self.config.estimator == "ekf" else None
         self.reset()
 
@@ -432,9 +438,8 @@ class ConsensusNMPC:
         self.channel.exchange(None if self._deliveries is None else self._delivered(obs))
         # the tracking solver meets the torque bounds to its constraint tolerance (~1e-8): clip that round-off
         high = self._action_high
-        low = -high
-        actions = {a: np.minimum(np.maximum(c.act(o, self.channel.inbox(c.index), step), low), high)
-                   for a, c, o in zip(self.agents, self.controllers, obs)}  # ufuncs: np.clip costs ≈ 2× more
+        actions = {a: np.minimum(np.maximum(c.act(o, self.channel.inbox(c.index), step), -h), h)
+                   for a, c, o, h in zip(self.agents, self.controllers, obs, high)}  # ufuncs: np.clip costs ≈ 2× more
         self._step += 1
         if self._ekf is not None:
             self._last_actions = np.array(list(actions.values()))
@@ -445,11 +450,14 @@ class ConsensusNMPC:
         estimate; the leader's relative position is shifted so that it still gives the broadcast one."""
         o = np.array(obs)
         z = np.column_stack([o[:, _X], o[:, _Y], np.arctan2(o[:, _SIN], o[:, _COS]), o[:, _V], o[:, _OMEGA]])
-        est = self._ekf.reset(z) if self._last_actions is None else self._ekf.update(self._last_actions, z)
+        est, vel = np.empty((len(obs), 3)), np.empty((len(obs), 2))
+        for rows, ekf in self._ekf:
+            x = ekf.reset(z[rows]) if self._last_actions is None else ekf.update(self._last_actions[rows], z[rows])
+            est[rows], vel[rows] = x[:, :3], ekf.velocity
         shift = z[:, :2] - est[:, :2]
         o[:, _X], o[:, _Y] = est[:, 0], est[:, 1]
         o[:, _COS], o[:, _SIN] = np.cos(est[:, 2]), np.sin(est[:, 2])
-        o[:, _V:_OMEGA + 1] = self._ekf.velocity
+        o[:, _V:_OMEGA + 1] = vel
         pinned = o[:, _LEADER_MASK] > 0
         o[:, _LEADER_REL] += shift * pinned[:, None]
         return list(o)

@@ -9,23 +9,31 @@ Quick use::
         {a: env.action_space(a).sample() for a in env.agents})
 """
 
+from .comms import CommsModel
+from .disturbance import Disturbance
 from .dynamics import PLANTS, BatchIntegrator, continuous_dynamics, discrete_step
 from .env import EnvConfig, FormationEnv, env, parallel_env, raw_env
 from .leader import LeaderProfile
+from .motor import MotorModel
 from .params import RobotParams
 from .registry import make_scenario, resolve_scenario, scenario_names
 from .scenario import Bounds, Obstacle, Scenario
+from .sensing import SensingModel
 
 __all__ = [
     "PLANTS",
     "BatchIntegrator",
     "Bounds",
+    "CommsModel",
+    "Disturbance",
     "EnvConfig",
     "FormationEnv",
     "LeaderProfile",
+    "MotorModel",
     "Obstacle",
     "RobotParams",
     "Scenario",
+    "SensingModel",
     "continuous_dynamics",
     "discrete_step",
     "env",

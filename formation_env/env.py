@@ -53,6 +53,16 @@ obstacles), `collision`, `saturated`, `out_of_range` (True on the step where a r
 model's range, speeds far beyond any real robot's, which terminates the episode). Every step's infos
 and reset()'s have these same keys. The consensus error `e_i` of Eq. 38 is in the observation
 (slice 8:10). No wall-clock values.
+
+## An imperfect world (all off by default; `docs/world.md`)
+
+The scenario's `comms`, `sensing`, `disturbance` and `motor` models (or options of the same names,
+which replace them) and moving obstacles change what the robots see and how they move: the
+neighbour and leader blocks hold the last *delivered* messages, relative to the robot's *measured*
+own state, and `e_i` is computed from them; `1 + K` message ages [s] (with `comms`) and the obstacle
+slots' velocities `[ẋ, ẏ]` (2M, with moving obstacles) follow the table's blocks, in that order;
+`infos[a]["messages"]` reports each in-link's deliveries. The reward keeps the true error. Every draw
+comes from the env's generator, one stream per model.
 """  # noqa: E501 (a Markdown document: its table rows are longer than a code line)
 
 from __future__ import annotations
@@ -300,9 +310,14 @@ class FormationEnv(ParallelEnv):
         self._pinned_col = (self._b > 0).astype(float)[:, None]
         self._b_col = self._b[:, None]
         self._rows = np.arange(self.n)[:, None]
-        self._d = sc.robot.D
-        # [v, ω] = [φ̇_r, φ̇_l] @ W, rows taken from the model's own map (Eq. 29–30)
-        self._wheel_to_body = np.array([body_velocity(1.0, 0.0, sc.robot), body_velocity(0.0, 1.0, sc.robot)])
+        # [v, ω] = [φ̇_r, φ̇_l] @ W, rows taken from the model's own map (Eq. 29–30); a team of different
+        # robots has one W and one look-ahead D per robot
+        params = [sc.params_of(i) for i in range(self.n)]
+        wheel_to_body = np.array([[body_velocity(1.0, 0.0, p), body_velocity(0.0, 1.0, p)] for p in params])
+        if sc.robot_params is None:
+            self._d, self._wheel_to_body = sc.robot.D, wheel_to_body[0]
+        else:
+            self._d, self._wheel_to_body = np.array([p.D for p in params]), wheel_to_body
         self._obstacles = sc.obstacle_array
         self._safe = sc.safe_radii
         self._no_clearance = np.full(self.n, np.inf)
@@ -313,14 +328,18 @@ class FormationEnv(ParallelEnv):
         self._obstacle_padding = np.zeros((self.n, OBS_OBSTACLE * unused)) if unused else None
         self._single_obstacle = np.zeros((self.n, 1), dtype=np.intp)
         self._offsets0 = sc.offsets_array
-        u_high = sc.bounds.action_high(self.plant)
         motor = sc.motor
         if motor is not None and self.plant != "dynamic":
             logger.warning("scenario %r: its [motor] model applies to the dynamic plant only; not used on the %s "
                            "plant", sc.name, self.plant)
             motor = None
-        self._integrator = BatchIntegrator(self.plant, sc.robot, sc.dt, backend=self.config.backend,
-                                           threads=self.config.threads, motor=motor)
+        # one integrator per kind of robot: (rows, integrator)
+        kinds: dict[Any, list[int]] = {}
+        for i, p in enumerate(params):
+            kinds.setdefault(p, []).append(i)
+        self._integrators = [(np.array(rows), BatchIntegrator(self.plant, p, sc.dt, backend=self.config.backend,
+                                                              threads=self.config.threads, motor=motor))
+                             for p, rows in kinds.items()]
         self._nx = state_dim(self.plant)
         self._leader_poses = np.empty((0, 3))
         self._leader_commands = np.empty((0, 2))
@@ -333,12 +352,17 @@ class FormationEnv(ParallelEnv):
         self.obs_dim = self.layout.size
         low, high = self.layout.bounds()
         obs_space = spaces.Box(low, high, dtype=np.float32)
-        act_space = spaces.Box(-u_high.astype(np.float32), u_high.astype(np.float32), dtype=np.float32)
+        act_spaces: dict[tuple, spaces.Box] = {}  # one space object per distinct bound
+        for i, a in enumerate(self.possible_agents):
+            high = sc.bounds_of(i).action_high(self.plant).astype(np.float32)
+            act_spaces.setdefault(tuple(high.tolist()), spaces.Box(-high, high, dtype=np.float32))
+        self.action_spaces = {a: act_spaces[tuple(sc.bounds_of(i).action_high(self.plant).astype(np.float32).tolist())]
+                              for i, a in enumerate(self.possible_agents)}
         # clip to the float32 bounds of the space, so an action exactly at the bound is not "saturated"
-        self._u_high = act_space.high.astype(np.float64)
+        self._u_high = next(iter(act_spaces.values())).high.astype(np.float64) if len(act_spaces) == 1 else \
+            np.array([self.action_spaces[a].high for a in self.possible_agents], dtype=np.float64)
         self._effort_weight = self.config.control_weight / np.square(self._u_high)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
-        self.action_spaces = {a: act_space for a in self.possible_agents}
         state_len = self.n * self._nx + 7
         self.state_space = spaces.Box(-np.inf, np.inf, shape=(state_len,), dtype=np.float32)
 
@@ -539,7 +563,7 @@ class FormationEnv(ParallelEnv):
         """Body velocities ``[v, ω]`` of every robot, (n, 2) (kinematic plant: the applied input, the
         disturbance included)."""
         if self.plant == "dynamic":
-            return self._x[:, 3:] @ self._wheel_to_body
+            return self._body_velocity(self._x)
         return np.array(self._applied, dtype=float)
 
     @property
@@ -638,7 +662,7 @@ class FormationEnv(ParallelEnv):
         saturated = (clipped != u).any(axis=1)
         applied = clipped if self._disturbance is None else clipped + self._disturbance.at(self._k)
         try:
-            x_next = self._integrator.step(self._x, applied)
+            x_next = self._integrate(self._x, applied)
             diverged = not np.isfinite(x_next).all()
         except FloatingPointError:
             diverged = True
@@ -660,7 +684,9 @@ class FormationEnv(ParallelEnv):
         collided = c["collided"]
         e = c["consensus"]
         # −(‖e‖² + w_u ‖u/u_max‖²) − penalty · collided
-        reward = -(np.square(e).sum(axis=1) + np.square(clipped) @ self._effort_weight) \
+        effort = np.square(clipped) @ self._effort_weight if self._effort_weight.ndim == 1 else \
+            (np.square(clipped) * self._effort_weight).sum(axis=1)
+        reward = -(np.square(e).sum(axis=1) + effort) \
             - self.config.collision_penalty * collided
         terminate = diverged or bool(self.config.terminate_on_collision and collided.any())
         truncate = self._k >= self.max_cycles
@@ -673,6 +699,21 @@ class FormationEnv(ParallelEnv):
         if terminate or truncate:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
+
+    def _integrate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The plant states (n, nx) one step on, each kind of robot by its own integrator."""
+        if len(self._integrators) == 1:
+            return self._integrators[0][1].step(x, u)
+        out = np.empty_like(x)
+        for rows, integrator in self._integrators:
+            out[rows] = integrator.step(x[rows], u[rows])
+        return out
+
+    def _body_velocity(self, x: np.ndarray) -> np.ndarray:
+        """``[v, ω]`` (n, 2) of the wheel speeds of dynamic-plant states ``x`` (n, 5)."""
+        if self._wheel_to_body.ndim == 2:
+            return x[:, 3:] @ self._wheel_to_body
+        return np.einsum("ni,nij->nj", x[:, 3:], self._wheel_to_body)
 
     def _parse_actions(self, actions: dict[str, Any]) -> np.ndarray:
         if not isinstance(actions, dict):
@@ -711,7 +752,7 @@ class FormationEnv(ParallelEnv):
         cs = np.empty((self.n, 2))  # [cos θ, sin θ]
         np.cos(x[:, 2], out=cs[:, 0])
         np.sin(x[:, 2], out=cs[:, 1])
-        vel = x[:, 3:] @ self._wheel_to_body if self.plant == "dynamic" else self._applied
+        vel = self._body_velocity(x) if self.plant == "dynamic" else self._applied
         offsets = self._offsets_at(k)
         lead_pose = self._leader_poses[k]
         xi = pos - offsets

@@ -180,7 +180,7 @@ def check_generator_args(**kwargs: Any) -> dict[str, Any]:
         out["clear_by"] = check_range(owner, "clear_by", a["clear_by"], 0.0, 1.0, low_open=True)
     out["loss_rate"] = check_range(owner, "loss_rate", a["loss_rate"], 0.0, 1.0, high_open=True)
     out["delay"] = check_int(owner, "delay", a["delay"], 0)
-    for key in ("noise", "disturbance"):
+    for key in ("noise", "disturbance", "obstacle_speed"):
         out[key] = check_real(owner, key, a[key], non_negative=True)
     if out["duration"] < out["dt"]:
         raise ValueError(f"{owner}.duration must be at least one step dt = {out['dt']}, got {a['duration']!r}")
@@ -213,6 +213,7 @@ def generate_scenario(
     delay: int = 0,
     noise: float = 0.0,
     disturbance: float = 0.0,
+    obstacle_speed: float = 0.0,
     name: str | None = None,
 ) -> Scenario:
     """A random formation scenario, deterministic for a given ``seed``.
@@ -246,8 +247,11 @@ def generate_scenario(
         in its own unit (m, rad, m/s), the yaw rate's twice that [rad/s]; 0: none
     disturbance : a random (Ornstein–Uhlenbeck, correlation time 1 s) input disturbance
         (:mod:`formation_env.disturbance`) of standard deviation ``disturbance`` times the plant's
-        action bound on each channel; 0: none. These four are the robustness sweeps' axes; the
-        robots, graph and obstacles do not depend on them
+        action bound on each channel; 0: none
+    obstacle_speed : [m/s]; each obstacle then shuttles at this speed across its place, between two
+        points ``OBSTACLE_SWING`` m either side of it along a random direction (its own generator,
+        seeded by ``seed``); 0: static. These five are the robustness sweeps' axes; the robots, graph
+        and obstacle places do not depend on them
     name : scenario name (default: built from the arguments)
 
     Returns
@@ -265,7 +269,7 @@ def generate_scenario(
                                 plant=plant, dt=dt, duration=duration, spacing=spacing, speed=speed,
                                 robot_radius=robot_radius, obstacle_radius=obstacle_radius,
                                 start_noise=start_noise, clear_by=clear_by, loss_rate=loss_rate, delay=delay,
-                                noise=noise, disturbance=disturbance)
+                                noise=noise, disturbance=disturbance, obstacle_speed=obstacle_speed)
     n, k, dt, duration, spacing, speed = (args[a] for a in ("n", "obstacles", "dt", "duration", "spacing", "speed"))
     robot_radius, obstacle_radius, start_noise = args["robot_radius"], args["obstacle_radius"], args["start_noise"]
     if name is None:
@@ -290,6 +294,8 @@ def generate_scenario(
         starts = np.vstack([poses[:, :2], path[:1, :2]])
         placed = _place_obstacles(k, path, starts, obstacle_radius, obstacle_radius + robot_radius, rng,
                                   offsets, args["clear_by"])
+        if args["obstacle_speed"]:
+            placed = _shuttling(placed, args["obstacle_speed"], seed)
 
     scenario = Scenario(
         name=name, initial_poses=poses, offsets=offsets, adjacency=adjacency, leader_gains=gains,
@@ -298,6 +304,22 @@ def generate_scenario(
     )
     logger.debug("generated scenario %r: %d robots, %d obstacles", name, n, k)
     return scenario
+
+
+OBSTACLE_SWING: float = 1.0
+"""Half the span [m] of an obstacle's shuttle (``obstacle_speed``)."""
+
+
+def _shuttling(obstacles: list[Obstacle], speed: float, seed: int) -> list[Obstacle]:
+    """The obstacles shuttling at ``speed`` between ±OBSTACLE_SWING along random directions."""
+    rng = np.random.default_rng([seed, 1])  # a stream apart from the team's, so that nothing else changes
+    out = []
+    for o in obstacles:
+        angle = rng.uniform(0.0, math.pi)
+        d = OBSTACLE_SWING * np.array([math.cos(angle), math.sin(angle)])
+        ends = ((o.x + d[0], o.y + d[1]), (o.x - d[0], o.y - d[1]))
+        out.append(Obstacle(o.x, o.y, o.radius, waypoints=tuple(tuple(map(float, e)) for e in ends), speed=speed))
+    return out
 
 
 def _world(args: dict[str, Any], plant: str) -> dict[str, Any]:

@@ -19,6 +19,7 @@ from .disturbance import Disturbance
 from .dynamics import PLANTS, check_plant
 from .graph import as_csr, laplacian, neighbour_table, pinned_laplacian, validate_graph
 from .leader import LeaderProfile
+from .motor import MotorModel
 from .numbers import check_array, check_choice, check_real
 from .params import RobotParams
 from .sensing import SensingModel
@@ -160,6 +161,9 @@ class Scenario:
     disturbance : an input disturbance (:class:`~formation_env.disturbance.Disturbance`); None: none
     motor : the wheels' motor model, ``dynamic`` plant (:class:`~formation_env.motor.MotorModel`); None:
         ideal torque sources
+    robot_params : (n,) :class:`RobotParams`, one per robot, for a team of different robots; None:
+        every robot is ``robot`` (a tuple whose entries all equal ``robot`` is stored as None)
+    robot_bounds : (n,) :class:`Bounds`, one per robot; None: every robot has ``bounds`` (likewise)
     """
 
     name: str
@@ -181,7 +185,9 @@ class Scenario:
     comms: CommsModel | None = None
     sensing: SensingModel | None = None
     disturbance: Disturbance | None = None
-    motor: Any = None
+    motor: MotorModel | None = None
+    robot_params: tuple[RobotParams, ...] | None = None
+    robot_bounds: tuple[Bounds, ...] | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -232,16 +238,44 @@ class Scenario:
             raise ValueError(f"Scenario.duration ({self.duration}) must be a whole number of steps dt ({self.dt})")
         check_choice("Scenario", "plant", self.plant, PLANTS)
         check_choice("Scenario", "offsets_frame", self.offsets_frame, OFFSET_FRAMES)
-        from .motor import MotorModel  # the simulator's part; imported here to keep the import graph flat
-
         for name, cls in (("comms", CommsModel), ("sensing", SensingModel), ("disturbance", Disturbance),
                           ("motor", MotorModel)):
             value = getattr(self, name)
             if value is not None and not isinstance(value, cls):
                 raise ValueError(f"Scenario.{name} must be None or a {cls.__name__}, got {value!r}")
+        for name, cls, team in (("robot_params", RobotParams, self.robot), ("robot_bounds", Bounds, self.bounds)):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, (str, bytes, cls)) or not hasattr(value, "__iter__"):
+                raise ValueError(f"Scenario.{name} must be None or a sequence of {n} {cls.__name__}, got {value!r}")
+            value = tuple(value)
+            if len(value) != n:
+                raise ValueError(f"Scenario.{name} must list one {cls.__name__} per robot ({n}), got {len(value)}")
+            for i, v in enumerate(value):
+                if not isinstance(v, cls):
+                    raise ValueError(f"Scenario.{name}[{i}] must be a {cls.__name__}, got {v!r}")
+            set_(self, name, None if all(v == team for v in value) else value)
         self.check_clear_of_obstacles(self.positions0)
 
     # ---------------------------------------------------------------- derived values
+    def params_of(self, i: int) -> RobotParams:
+        """Physical parameters of robot i."""
+        return self.robot if self.robot_params is None else self.robot_params[i]
+
+    def bounds_of(self, i: int) -> Bounds:
+        """Input bounds of robot i."""
+        return self.bounds if self.robot_bounds is None else self.robot_bounds[i]
+
+    @property
+    def heterogeneous(self) -> bool:
+        """Whether the robots differ in parameters or bounds."""
+        return self.robot_params is not None or self.robot_bounds is not None
+
+    def action_high(self, plant: str) -> np.ndarray:
+        """Upper action bounds of every robot, (n, 2) (the lower bounds are their negatives)."""
+        return np.array([self.bounds_of(i).action_high(plant) for i in range(self.n)])
+
     @property
     def ideal_world(self) -> bool:
         """Whether every model of :data:`WORLD_FIELDS` is off (the dissertation's world)."""

@@ -49,6 +49,8 @@ N_g = 1.0                     # gear ratio [-]
 start = [0.0, 0.7, 0.0]       # initial x, y [m], theta [rad] of point C
 offset = [-1.5, 0.0]          # formation offset Delta_i from the leader [m]
 broadcast_velocity = [0.0, 0.0]  # optional velocity broadcast before the first step [m/s]
+# robot = { m_p = 5.0 }       # optional: this robot's parameters that differ from [robot]
+# bounds = { torque = 0.3 }   # optional: this robot's bounds that differ from [bounds]
 
 [[robots]]                    # robot_1
 start = [-2.5, 2.0, 0.0]
@@ -137,7 +139,7 @@ _LEADER_FORMER_KEYS = {"offset": "lookahead"}
 _GRAPH_KEYS = ("adjacency", "edges", "leader_gains", "metric_adjacency", "metric_edges")
 _BOUNDS_KEYS = tuple(f.name for f in fields(Bounds))
 _ROBOT_PARAM_KEYS = tuple(f.name for f in fields(RobotParams))
-_ROBOTS_KEYS = ("start", "offset", "broadcast_velocity")
+_ROBOTS_KEYS = ("start", "offset", "broadcast_velocity", "robot", "bounds")
 _OBSTACLE_KEYS = ("center", "radius", "velocity", "waypoints", "speed", "walk_std", "walk_radius")
 _OBSTACLE_REQUIRED = ("center", "radius")
 _FILE_KEYS = {"initial_broadcast_velocities": "robots[].broadcast_velocity", "initial_poses": "robots[].start",
@@ -312,10 +314,24 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str, stacklevel: int) -> S
     if not robots:
         raise ValueError(f"{src}: robots must list at least one robot ([[robots]] table)")
     poses, offsets, velocities = [], [], []
+    own: dict[str, list[Any]] = {"robot": [], "bounds": []}  # each robot's parameters and bounds
     any_velocity = False
     for i, table in enumerate(robots):
         where = f"[[robots]] entry {i} (robot_{i})"
         _check_keys(src, table, _ROBOTS_KEYS, where)
+        for key, cls, known in (("robot", RobotParams, _ROBOT_PARAM_KEYS), ("bounds", Bounds, _BOUNDS_KEYS)):
+            team = kwargs.get(key, cls())
+            if key not in table:
+                own[key].append(team)
+                continue
+            sub = _table(src, table[key], f"robots[{i}].{key}")
+            _check_keys(src, sub, known, f"robots[{i}].{key}")
+            values = {f.name: getattr(team, f.name) for f in fields(cls)}
+            values.update({k: _number(src, v, f"robots[{i}].{key}.{k}") for k, v in sub.items()})
+            try:
+                own[key].append(_build(cls, src, values))
+            except ValueError as exc:
+                raise ValueError(str(exc).replace(f"{cls.__name__}.", f"robots[{i}].{key}.")) from None
         _missing(src, [f"robots[{i}].{k}" for k in ("start", "offset") if k not in table])
         poses.append(_vector(src, table["start"], f"robots[{i}].start", 3))
         offsets.append(_vector(src, table["offset"], f"robots[{i}].offset", 2))
@@ -326,6 +342,7 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str, stacklevel: int) -> S
             velocities.append([0.0, 0.0])
     kwargs["initial_poses"] = poses
     kwargs["offsets"] = offsets
+    kwargs["robot_params"], kwargs["robot_bounds"] = tuple(own["robot"]), tuple(own["bounds"])
     if any_velocity:
         kwargs["initial_broadcast_velocities"] = velocities
 
@@ -476,10 +493,15 @@ def scenario_to_toml(scenario: Scenario) -> str:
     if s.metric_adjacency != s.adjacency:
         graph.update(_graph_entry("metric_adjacency", "metric_edges", s.metric_adjacency, s.n))
     robots = []
-    for pose, offset, velocity in zip(s.initial_poses, s.offsets, s.initial_broadcast_velocities):
-        robot: dict[str, list[float]] = {"start": _floats(pose), "offset": _floats(offset)}
+    for i, (pose, offset, velocity) in enumerate(zip(s.initial_poses, s.offsets, s.initial_broadcast_velocities)):
+        robot: dict[str, Any] = {"start": _floats(pose), "offset": _floats(offset)}
         if any(v != 0.0 for v in velocity):
             robot["broadcast_velocity"] = _floats(velocity)
+        for key, mine, team in (("robot", s.params_of(i), s.robot), ("bounds", s.bounds_of(i), s.bounds)):
+            differ = {f.name: float(getattr(mine, f.name)) for f in fields(mine)
+                      if getattr(mine, f.name) != getattr(team, f.name)}
+            if differ:
+                robot[key] = differ
         robots.append(robot)
     doc: dict[str, Any] = {
         "name": s.name, "dt": float(s.dt), "duration": float(s.duration), "plant": s.plant,

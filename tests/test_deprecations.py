@@ -292,7 +292,7 @@ def test_env_native_is_backend():
         old = FormationEnv(sc, native=False)
     _here(rec)
     assert old.config == new.config and old.config.backend == "casadi"
-    assert not old._integrator.is_native
+    assert not any(integrator.is_native for _, integrator in old._integrators)
     with _former(r"parallel_env\(native=...\) is deprecated; use backend='casadi'") as rec:
         assert formation_env.parallel_env(scenario=sc, native=False).config == new.config
     _here(rec)

@@ -170,7 +170,15 @@ def test_generator_world_axes_leave_the_team_alone():
                               noise=0.01, disturbance=0.1)
     assert world.with_(comms=None, sensing=None, disturbance=None) == base
     levels = axis_levels(scenario_to_toml(world))
-    assert levels == pytest.approx({"loss_rate": 0.3, "delay": 2.0, "noise": 0.01, "disturbance": 0.1})
+    assert levels == pytest.approx({"loss_rate": 0.3, "delay": 2.0, "noise": 0.01, "disturbance": 0.1,
+                                    "obstacle_speed": 0.0})
+    moving = generate_scenario(6, obstacles=2, seed=7, clear_by=0.7, plant="kinematic", obstacle_speed=0.2)
+    assert [(o.x, o.y, o.radius) for o in moving.obstacles] == [(o.x, o.y, o.radius) for o in base.obstacles]
+    assert moving.initial_poses == base.initial_poses and moving.moving_obstacles
+    for o in moving.obstacles:  # a shuttle 1 m either side of its place, through it
+        a, b = np.array(o.waypoints)
+        assert np.linalg.norm(a - b) == pytest.approx(2.0) and np.allclose((a + b) / 2, [o.x, o.y])
+    assert axis_levels(scenario_to_toml(moving))["obstacle_speed"] == 0.2
     assert axis_levels(scenario_to_toml(base)) == dict.fromkeys(levels, 0.0)
     with pytest.raises(ValueError, match="generate_scenario.loss_rate"):
         generate_scenario(3, loss_rate=1.0)
@@ -225,3 +233,92 @@ def test_robustness_curves_put_each_run_on_its_axis():
     assert noise[1]["final"][0] == pytest.approx(0.025)
     text = "\n".join(robustness_lines(curves, "fig.png"))
     assert "![robustness](fig.png)" in text and "| nmpc | 0.4 | 4 | 0 |" in text
+
+
+# ------------------------------------------------------------------------------ mixed robots
+def _mixed():
+    from formation_env import Bounds, RobotParams
+
+    sc = make_scenario("case1.2")
+    return sc.with_(robot_params=(RobotParams(), RobotParams(m_p=6.0, r=0.06, b=0.14), RobotParams(D=0.08)),
+                    robot_bounds=(Bounds(), Bounds(torque=0.35), Bounds()))
+
+
+def test_each_robot_of_a_mixed_team_integrates_its_own_parameters():
+    from formation_env.dynamics import BatchIntegrator
+
+    sc = _mixed()
+    env = formation_env.parallel_env(scenario=sc)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        before = env.plant_state
+        actions = {a: rng.uniform(-0.3, 0.3, 2) for a in env.agents}
+        env.step(actions)
+        for i, a in enumerate(env.possible_agents):
+            high = sc.bounds_of(i).torque
+            u = np.clip(actions[a], -np.float32(high), np.float32(high))[None, :]
+            alone = BatchIntegrator("dynamic", sc.params_of(i), sc.dt).step(before[i:i + 1], u)
+            np.testing.assert_allclose(env.plant_state[i], alone[0], rtol=1e-12, atol=1e-12)
+    assert env.action_space("robot_1").high[0] == np.float32(0.35) and env.action_space("robot_0").high[0] == 0.25
+    assert env.action_space("robot_0") is env.action_space("robot_2")
+
+
+def test_mixed_teams_round_trip_and_refuse_the_learned_controllers():
+    from formation_env import RobotParams
+
+    sc = _mixed()
+    text = scenario_to_toml(sc)
+    assert "[robots.robot]\nm_p = 6.0\nb = 0.14\nr = 0.06\n\n[robots.bounds]\ntorque = 0.35" in text
+    assert text.count("[robots.robot]") == 2  # robot_0 is the team's robot: nothing written
+    assert scenario_from_toml(text) == sc
+    same = make_scenario("case1.2").with_(robot_params=(RobotParams(),) * 3)
+    assert same.robot_params is None and not same.heterogeneous
+    with pytest.raises(ValueError, match="one RobotParams per robot"):
+        make_scenario("case1.2").with_(robot_params=(RobotParams(),))
+    with pytest.raises(ValueError, match="robots of different parameters"):
+        DLPCController(sc)
+    assert unsupported("dlpc", sc) and unsupported("ppo:x", sc) and unsupported("nmpc", sc) is None
+
+
+def test_the_nmpc_drives_a_mixed_team():
+    sc = _mixed()
+    env = formation_env.parallel_env(scenario=sc)
+    policy = ConsensusNMPC(sc)
+    assert policy.controllers[1].params == sc.params_of(1) and policy.controllers[1].tracking.torque_bound == 0.35
+    m = episode_metrics(run_episode(env, policy, seed=0))
+    assert m["min_obstacle_clearance"] >= 0 and m["collisions"] == 0 and m["final_consensus_error"] < 0.05
+
+
+def test_every_feature_at_once_passes_the_checks_and_repeats():
+    from pettingzoo.test import api_test, parallel_seed_test
+
+    sc = _mixed()
+    o = sc.obstacles[0]
+    sc = sc.with_(obstacles=(Obstacle(o.x, o.y, o.radius, walk_std=0.1, walk_radius=0.3),
+                             Obstacle(8.0, 3.0, 0.2, waypoints=((8.0, -3.0),), speed=0.3)))
+    world = dict(comms=dict(loss="gilbert_elliott", burst_enter=0.1, burst_exit=0.5, delay=1, delay_jitter=1,
+                            range=5.0),
+                 sensing=dict(position_std=0.01, heading_std=0.01, relative_std=0.01),
+                 disturbance=dict(kind="sinusoidal", value=[0.01, 0.01], frequency=0.5),
+                 motor=dict(viscous_friction=0.001, stall_torque=0.4, no_load_speed=30.0))
+
+    def make(**kw):
+        return formation_env.parallel_env(scenario=sc, **world, **kw)
+
+    parallel_api_test(make(max_cycles=100), num_cycles=200)
+    api_test(formation_env.env(scenario=sc, max_cycles=60, **world), num_cycles=100)
+    parallel_seed_test(lambda: make(max_cycles=60))
+
+    def episode(seed):
+        env = make()
+        obs, _ = env.reset(seed=seed)
+        rng = np.random.default_rng(0)
+        out = [np.array([obs[a] for a in env.possible_agents])]
+        while env.agents:
+            obs, *_ = env.step({a: rng.uniform(-0.2, 0.2, 2) for a in env.agents})
+            out.append(np.array([obs[a] for a in env.possible_agents]))
+        return np.array(out), env.obstacle_positions
+
+    (a, pa_), (b, pb), (c, _) = episode(5), episode(5), episode(6)
+    assert np.array_equal(a, b) and np.array_equal(pa_, pb) and not np.array_equal(a, c)

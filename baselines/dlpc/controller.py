@@ -87,6 +87,9 @@ class DLPCController:
             raise ValueError(f"scenario {sc.name!r} has a communication model ([comms]); DLPC's neighbour exchange "
                              "(index gathers inside its team learner) does not follow it yet, so its results would "
                              "assume a perfect network: run DLPC without [comms]")
+        if sc.heterogeneous:
+            raise ValueError(f"scenario {sc.name!r} has robots of different parameters or bounds; DLPC's team learner "
+                             "takes one set for the whole team")
         self._agents = tuple(sc.agents)  # (the scenario builds the list on every call)
         self.plant = plant or sc.plant
         if self.plant not in ("kinematic", "dynamic"):
