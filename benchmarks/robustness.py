@@ -4,9 +4,10 @@ A robustness sweep is a sweep (:mod:`benchmarks.sweep`) whose grids vary the gen
 (:func:`formation_env.generator.generate_scenario`'s ``loss_rate``, ``delay``, ``noise``,
 ``disturbance`` and ``obstacle_speed``), one at a time, on the same teams. Each run's level on
 every axis is read back from its scenario; a run belongs to the curve of the one axis it varies, and
-the runs with every axis at 0 (the ideal world) start every curve. Per axis, level and controller the curves give the mean IAE
-per robot and the median final error (95 % bootstrap intervals), and the share of runs with a
-penetration of a safe radius and of runs with any collision (95 % Wilson intervals).
+the runs with every axis at 0 (the ideal world) start every curve. Per axis, level and controller
+the curves give the mean IAE per robot and the median final error (95 % bootstrap intervals), and
+the share of runs with a penetration of a safe radius and of runs with any collision (95 % Wilson
+intervals).
 
 ``formation-bench robustness`` runs ``sweeps/robustness.toml`` (with a PPO model as one more
 controller if given) and writes the sweep's report, these curves included.
