@@ -82,6 +82,13 @@ class CommsModel:
         if self.loss != "bernoulli" and self.loss_rate:
             raise ValueError(f"comms.loss_rate = {self.loss_rate} is used only with loss = 'bernoulli', "
                              f"not {self.loss!r}")
+        if self.loss != "gilbert_elliott":
+            default = CommsModel.__dataclass_fields__
+            unused = [k for k in ("burst_enter", "burst_exit", "loss_good", "loss_bad")
+                      if getattr(self, k) != default[k].default]
+            if unused:
+                raise ValueError(f"comms.{unused[0]} = {getattr(self, unused[0])} is used only with "
+                                 f"loss = 'gilbert_elliott', not {self.loss!r}")
 
     @property
     def max_delay(self) -> int:
@@ -127,6 +134,9 @@ class LinkState:
         self.always = np.zeros(self.L, dtype=bool) if always is None else np.asarray(always, dtype=bool)
         self._window = model.max_delay + 1
         self._max_age = None if model.max_age is None else int(np.floor(model.max_age / self.dt + 1e-9))
+        if self._max_age is not None and self._max_age < model.delay:
+            raise ValueError(f"comms.max_age = {model.max_age:g} s is shorter than the delay of {model.delay} steps "
+                             f"({model.delay * self.dt:g} s): every message would be forgotten as it arrives")
         self.reset(np.random.default_rng(0))
 
     def reset(self, rng: np.random.Generator) -> None:
@@ -199,6 +209,7 @@ class LinkState:
             self.has &= ~stale
             self.posted[stale] = -1
             self.age[stale] = 0
+            self.delivered &= self.has  # a message older than max_age on arrival (jitter) is not kept
         self.dropped = ~sent
         c = self.counts
         c["posted"] += L

@@ -406,8 +406,13 @@ class FormationEnv(ParallelEnv):
         # link of each neighbour slot (−1: an empty slot); slots list the in-neighbours in index order
         deg = np.diff(a.indptr)
         slots = np.arange(self._n_slots)[None, :]
-        self._slot_link = np.where(slots < deg[:, None], a.indptr[:-1, None] + slots, -1)
+        # link of each neighbour slot; an empty slot reads the extra row that _by_slot appends
+        self._slot_link = np.where(slots < deg[:, None], a.indptr[:-1, None] + slots, a.nnz)
         self._unreachable_steps = 0
+
+    def _by_slot(self, values: np.ndarray) -> np.ndarray:
+        """Per-link ``values`` (L, …) laid out by neighbour slot (n, K, …); empty slots get zeros."""
+        return np.concatenate([values, np.zeros((1, *values.shape[1:]), dtype=values.dtype)])[self._slot_link]
 
     def _reset_world(self) -> None:
         """Fresh realisations, each on its own generator drawn from the env's (only with a model on)."""
@@ -453,11 +458,12 @@ class FormationEnv(ParallelEnv):
         xi = pos_m - c["offsets"]
         w = self._link_weight * links.has
         term = w[:, None] * (xi[links.receivers] - (links.held[:, :2] - links.held[:, 4:6]))
-        err = np.column_stack([np.bincount(links.receivers, term[:, k], minlength=n) for k in range(2)])
+        err = np.zeros((n, 2))
+        np.add.at(err, links.receivers, term)
         rows = self._pinned_rows
         err[rows] += (self._b[rows] * lead.has)[:, None] * (xi[rows] - lead.held[:, :2])
-        if self.scenario.comms is not None and self.scenario.comms.range is not None:
-            self._unreachable_steps += not self._leader_reaches_all()
+        if self._k > 0 and self.scenario.comms is not None and self.scenario.comms.range is not None:
+            self._unreachable_steps += not self._leader_reaches_all()  # once per step taken
         c.update(m_pos=pos_m, m_cs=cs_m, m_vel=vel_m, m_own=own, m_error=err)
 
     def _leader_reaches_all(self) -> bool:
@@ -800,9 +806,9 @@ class FormationEnv(ParallelEnv):
             block[..., _NB_WEIGHT] = self._nbr_weight
             if world:  # the held message of each slot's link, relative to the own measured state
                 links = self._links
-                mask = self._nbr_mask * links.has[self._slot_link]  # an empty slot's link −1: masked anyway
+                mask = self._nbr_mask * self._by_slot(links.has)
                 block[..., _NB_MASK] = mask
-                block[..., _NB_RELATIVE] = (links.held[self._slot_link] - own[:, None, :]) * mask[:, :, None]
+                block[..., _NB_RELATIVE] = (self._by_slot(links.held) - own[:, None, :]) * mask[:, :, None]
             else:
                 block[..., _NB_MASK] = self._nbr_mask
                 block[..., _NB_RELATIVE] = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
@@ -830,7 +836,7 @@ class FormationEnv(ParallelEnv):
             ages = np.zeros((n, 1 + self._n_slots))
             ages[self._pinned_rows, 0] = self._leader_links.age * dt
             if self._n_slots:
-                ages[:, 1:] = self._links.age[self._slot_link] * dt * (self._slot_link >= 0)
+                ages[:, 1:] = self._by_slot(self._links.age) * dt
             parts.append(ages)
         if lay.obstacle_velocities:
             parts.append(speeds.reshape(n, -1))

@@ -250,8 +250,9 @@ def generate_scenario(
         action bound on each channel; 0: none
     obstacle_speed : [m/s]; each obstacle then shuttles at this speed across its place, between two
         points ``OBSTACLE_SWING`` m either side of it along a random direction (its own generator,
-        seeded by ``seed``); 0: static. These five are the robustness sweeps' axes; the robots, graph
-        and obstacle places do not depend on them
+        seeded by ``seed``); 0: static (moving, they may come back near the references after
+        ``clear_by``). These five are the robustness sweeps' axes; the robots, graph and obstacle
+        places do not depend on them
     name : scenario name (default: built from the arguments)
 
     Returns

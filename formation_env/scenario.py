@@ -28,9 +28,9 @@ __all__ = ["Obstacle", "Bounds", "Scenario", "Edges", "OFFSET_FRAMES", "MAX_STEP
 
 OFFSET_FRAMES: tuple[str, ...] = ("world", "leader")
 MAX_STEPS: float = 1e9
+"""Most control steps an episode may have (``duration / dt``)."""
 WORLD_FIELDS: tuple[str, ...] = ("comms", "sensing", "disturbance", "motor")
 """The scenario's optional models of an imperfect world (each None, off, by default)."""
-"""Most control steps an episode may have (``duration / dt``)."""
 
 
 def _table(name: str, value: Any, shape: tuple[int | None, ...]) -> tuple:
@@ -86,8 +86,8 @@ class Obstacle:
         set_(self, "radius", check_real("obstacle", "radius", self.radius, non_negative=True))
         v = check_array("obstacle", "velocity", self.velocity, (2,))
         set_(self, "velocity", (float(v[0]), float(v[1])))
-        w = check_array("obstacle", "waypoints", np.asarray(self.waypoints, dtype=float).reshape(-1, 2)
-                        if len(self.waypoints) else np.zeros((0, 2)), (None, 2))
+        w = check_array("obstacle", "waypoints", self.waypoints, (None, 2)) if len(self.waypoints) \
+            else np.zeros((0, 2))
         set_(self, "waypoints", tuple(map(tuple, w.tolist())))
         for name in ("speed", "walk_std"):
             set_(self, name, check_real("obstacle", name, getattr(self, name), non_negative=True))

@@ -331,7 +331,8 @@ def _scenario_from_dict(data: Mapping[str, Any], src: str, stacklevel: int) -> S
             try:
                 own[key].append(_build(cls, src, values))
             except ValueError as exc:
-                raise ValueError(str(exc).replace(f"{cls.__name__}.", f"robots[{i}].{key}.")) from None
+                message = str(exc).replace(f"{cls.__name__}.", f"robots[{i}].{key}.")
+                raise ValueError(re.sub(rf"(?<![\w.\[]){key}\.", f"robots[{i}].{key}.", message)) from None
         _missing(src, [f"robots[{i}].{k}" for k in ("start", "offset") if k not in table])
         poses.append(_vector(src, table["start"], f"robots[{i}].start", 3))
         offsets.append(_vector(src, table["offset"], f"robots[{i}].offset", 2))

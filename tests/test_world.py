@@ -116,7 +116,8 @@ def test_max_age_forgets_old_messages():
     (dict(loss_rate=0.2), "loss_rate = 0.2 is used only with loss = 'bernoulli'"),
     (dict(delay=-1), "comms.delay must be an integer >= 0"),
     (dict(range=0.0), "comms.range must be a positive"),
-    (dict(burst_exit=0.0), "comms.burst_exit"),
+    (dict(burst_exit=0.0, loss="gilbert_elliott"), "comms.burst_exit"),
+    (dict(burst_enter=0.1), "comms.burst_enter = 0.1 is used only with loss = 'gilbert_elliott'"),
     (dict(dealy=1), "unknown key 'dealy' in"),
 ])
 def test_bad_comms_tables_are_refused_by_name(table, message):
@@ -191,7 +192,7 @@ def test_a_team_out_of_range_is_cut_off_from_the_leader():
     env = formation_env.parallel_env(scenario=sc, comms=dict(range=0.5))
     log = run_episode(env, lambda o: {a: np.zeros(2) for a in o}, seed=0)
     m = episode_metrics(log)
-    assert m["leader_unreachable_s"] == pytest.approx(log.steps * sc.dt + sc.dt)  # every sample, t = 0 included
+    assert m["leader_unreachable_s"] == pytest.approx(log.steps * sc.dt)  # every step
     wide = episode_metrics(run_episode(formation_env.parallel_env(scenario=sc, comms=dict(range=100.0)),
                                        lambda o: {a: np.zeros(2) for a in o}, seed=0))
     assert wide["leader_unreachable_s"] == 0.0 and wide["delivery_ratio"] == 1.0
@@ -388,3 +389,20 @@ def test_the_ekf_estimator_beats_the_raw_measurement_in_closed_loop():
     assert final["ekf"]["final_consensus_error"] < 0.5 * final["none"]["final_consensus_error"]
     with pytest.raises(ValueError, match="NMPCConfig.estimator must be one of"):
         ConsensusNMPC(sc, estimator="kalman")
+
+
+def test_a_max_age_shorter_than_the_delay_is_refused():
+    with pytest.raises(ValueError, match="comms.max_age = 0.1 s is shorter than the delay of 3 steps"):
+        formation_env.parallel_env(scenario="case3", comms=dict(delay=3, max_age=0.1))
+
+
+def test_teams_without_links_run_in_an_imperfect_world():
+    from benchmarks.policies import no_consensus
+
+    sc = no_consensus(make_scenario("case3"))
+    for world in (dict(comms=dict(delay=1)), dict(sensing=dict(position_std=0.01))):
+        env = formation_env.parallel_env(scenario=sc, max_neighbours=2, **world)
+        obs, _ = env.reset(seed=0)
+        obs, *_ = env.step({a: np.zeros(2) for a in env.agents})
+        lay = env.layout
+        assert all(o[lay.neighbour_block].sum() == 0 for o in obs.values())

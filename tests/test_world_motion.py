@@ -72,6 +72,8 @@ def test_obstacle_motions_are_validated():
         Obstacle(0, 0, 0.1, velocity=(1, 0), walk_std=0.1)
     with pytest.raises(ValueError, match="give a positive speed"):
         Obstacle(0, 0, 0.1, waypoints=((1, 1),))
+    with pytest.raises(ValueError, match="obstacle.waypoints must be a finite real array of shape n×2"):
+        Obstacle(0, 0, 0.1, waypoints=((1, 2, 3), (4, 5, 6)), speed=1.0)
     with pytest.raises(ValueError, match="obstacle.walk_radius must be a positive"):
         Obstacle(0, 0, 0.1, walk_std=0.1, walk_radius=0.0)
 
@@ -274,6 +276,9 @@ def test_mixed_teams_round_trip_and_refuse_the_learned_controllers():
     assert scenario_from_toml(text) == sc
     same = make_scenario("case1.2").with_(robot_params=(RobotParams(),) * 3)
     assert same.robot_params is None and not same.heterogeneous
+    bad = text.replace("[robots.bounds]\ntorque = 0.35", "[robots.bounds]\ntorque = -1")
+    with pytest.raises(ValueError, match=r"robots\[1\]\.bounds\.torque must be a positive"):
+        scenario_from_toml(bad)
     with pytest.raises(ValueError, match="one RobotParams per robot"):
         make_scenario("case1.2").with_(robot_params=(RobotParams(),))
     with pytest.raises(ValueError, match="robots of different parameters"):
