@@ -174,7 +174,9 @@ def robustness_lines(curves: Mapping[str, Mapping[str, Sequence[Mapping[str, Any
              "Each axis varies one imperfection of the world on the same teams (the runs of the ideal world, "
              "every axis at 0, start every curve). Mean IAE per robot and median final error with 95 % "
              "bootstrap intervals; shares of runs with a penetration (closer than d_safe − 1 mm to an obstacle) "
-             "and with any collision, with 95 % Wilson intervals.", "", f"![robustness]({figure})", ""]
+             "and with any collision, with 95 % Wilson intervals. Made by `formation-bench robustness --spec SPEC` "
+             "(the shipped specs: `sweeps/robustness.toml`, `sweeps/robustness-obstacles.toml`).", "",
+             f"![robustness]({figure})", ""]
     for axis, by_label in curves.items():
         lines += [f"### {AXES[axis]}", "",
                   "| controller | level | runs | errors | IAE per robot [m·s] | final error [m] | penetrations | "
