@@ -74,12 +74,9 @@ def controller_kind(name: str) -> str:
 
 
 def unsupported(name: str, scenario: Scenario) -> str | None:
-    """Why controller ``name`` cannot run ``scenario`` (None: it can): DLPC's neighbour exchange does not
-    follow a communication model, and neither DLPC's team learner nor a PPO policy takes robots of
-    different parameters or bounds."""
+    """Why controller ``name`` cannot run ``scenario`` (None: it can): neither DLPC's team learner nor a
+    PPO policy takes robots of different parameters or bounds."""
     kind = controller_kind(name)
-    if kind == "dlpc" and scenario.comms is not None:
-        return "DLPC's neighbour exchange does not follow a communication model ([comms])"
     if kind in ("dlpc", "ppo") and scenario.heterogeneous:
         return f"{kind.upper()} takes a team of identical robots (one set of parameters and bounds)"
     return None

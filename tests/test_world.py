@@ -406,3 +406,32 @@ def test_teams_without_links_run_in_an_imperfect_world():
         obs, *_ = env.step({a: np.zeros(2) for a in env.agents})
         lay = env.layout
         assert all(o[lay.neighbour_block].sum() == 0 for o in obs.values())
+
+
+def test_dlpc_exchanges_only_what_the_env_delivers_this_step():
+    from baselines.dlpc.controller import DLPCController
+
+    ideal, perfect = (make_scenario("case1.2").with_(comms=c) for c in (None, CommsModel()))
+    poses = []
+    for sc in (ideal, perfect):  # a model that delivers everything at once changes nothing, bit for bit
+        poses.append(run_episode(formation_env.parallel_env(scenario=sc), DLPCController(sc), seed=0).poses)
+    assert np.array_equal(poses[0], poses[1])
+    sc = make_scenario("case1.2").with_(comms=CommsModel(loss="bernoulli", loss_rate=0.4))
+    env = formation_env.parallel_env(scenario=sc)
+    policies = {b: DLPCController(sc, backend=b) for b in ("native", "torch")}
+    obs, _ = env.reset(seed=0)
+    dropped = 0
+    for _ in range(30):
+        actions = {b: p.act(obs) for b, p in policies.items()}
+        team = policies["native"].team
+        for i in range(env.n):  # the learner's links this step: the slots whose message arrived now
+            o = obs[f"robot_{i}"]
+            order = policies["native"]._slot_mask_cols[i]
+            fresh = (o[order] > 0) & (o[policies["native"]._slot_age_cols[i]] == 0)
+            graph = team._graph[0].numpy()[i, :len(fresh)]
+            np.testing.assert_array_equal(team.mask.numpy()[i, :len(fresh)], fresh * graph)
+            dropped += int((graph > fresh).sum())
+        for a in env.agents:
+            np.testing.assert_allclose(actions["native"][a], actions["torch"][a], atol=1e-9)
+        obs, *_ = env.step(actions["native"])
+    assert dropped > 10  # links did go down, and the learner followed

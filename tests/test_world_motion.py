@@ -186,7 +186,7 @@ def test_generator_world_axes_leave_the_team_alone():
         generate_scenario(3, loss_rate=1.0)
 
 
-def test_sweeps_leave_dlpc_out_of_worlds_with_a_communication_model():
+def test_sweeps_leave_the_learned_controllers_out_of_mixed_teams():
     spec = spec_from_toml("""
 name = "t"
 seeds = [0]
@@ -200,11 +200,10 @@ loss_rate = [0.0, 0.2]
 """)
     runs = spec.runs("v")
     assert [(r.controller.label, r.scenario.scenario.comms is None) for r in runs] == \
-        [("nmpc", True), ("dlpc", True), ("nmpc", False)]
-    assert list(spec.unsupported().values()) == [1]
-    assert unsupported("dlpc", runs[2].scenario.scenario) and unsupported("nmpc", runs[2].scenario.scenario) is None
-    with pytest.raises(ValueError, match="communication model"):
-        DLPCController(runs[2].scenario.scenario)
+        [("nmpc", True), ("dlpc", True), ("nmpc", False), ("dlpc", False)]
+    assert spec.unsupported() == {}
+    mixed = _mixed()
+    assert unsupported("dlpc", mixed) and unsupported("nmpc", mixed) is None
 
 
 def _table(rows):

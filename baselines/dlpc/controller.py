@@ -4,7 +4,11 @@ What each robot uses: its own observation (position, heading, own (v, ω), offse
 block when b_i > 0, the obstacle slots), its row of A and b_i, and what its in-neighbours broadcast:
 their measured and predicted states and errors and, back from its out-neighbours, the costates of
 its error (all inside :class:`~baselines.dlpc.learner.TeamLearner`, by index gathers / scatters
-along A). Robots with b_i = 0 learn the leader's heading, speed and yaw rate by a one-hop relay:
+along A). With a communication model these exchanges follow the env's deliveries: a control step's
+sweep uses an in-neighbour only if that step's message from it arrived (message age 0 in the
+observation; the sweep's predictions and costates are exchanged within the step), and a pinned robot
+uses the leader term only while it holds a leader message, moved on by the message's age
+(:meth:`TeamLearner.set_links`). Robots with b_i = 0 learn the leader's heading, speed and yaw rate by a one-hop relay:
 every control step each takes the mean of its in-neighbours' previous estimates (circular mean for
 the heading); pinned robots read theirs from the leader block.
 
@@ -37,7 +41,7 @@ __all__ = ["DLPCController"]
 _POS, _OFFSET = OWN["position"], OWN["offset"]
 _COS, _SIN = OWN["heading"].start, OWN["heading"].start + 1
 _V, _OMEGA = OWN["velocity"].start, OWN["velocity"].start + 1
-_L_REL = LEADER["relative_position"]
+_L_REL, _L_MASK = LEADER["relative_position"], LEADER.index("mask")
 _L_COS, _L_SIN = LEADER["heading"].start, LEADER["heading"].start + 1
 _L_VX, _L_VY, _L_OMEGA = range(LEADER["velocity"].start, LEADER["velocity"].stop)  # ṗ_L, θ̇_L
 _N_OFFSET = np.arange(NEIGHBOUR["relative_offset"].start, NEIGHBOUR["relative_offset"].stop)  # Δ_j − Δ_i
@@ -83,10 +87,6 @@ class DLPCController:
                  robot_margin: float = 0.05, robot_range: float = 0.5, threads: int | None = None) -> None:
         backend = check_backend(backend, owner="DLPCController")
         self.scenario = sc = resolve_scenario(scenario)
-        if sc.comms is not None:
-            raise ValueError(f"scenario {sc.name!r} has a communication model ([comms]); DLPC's neighbour exchange "
-                             "(index gathers inside its team learner) does not follow it yet, so its results would "
-                             "assume a perfect network: run DLPC without [comms]")
         if sc.heterogeneous:
             raise ValueError(f"scenario {sc.name!r} has robots of different parameters or bounds; DLPC's team learner "
                              "takes one set for the whole team")
@@ -99,7 +99,8 @@ class DLPCController:
         nbr_obs, a_obs = sc.neighbours(max_neighbours)
         self.k_obs = nbr_obs.shape[1]
         self.m_obs = check_int("DLPCController", "obstacle_slots", obstacle_slots, 0)
-        self.layout = ObsLayout(self.k_obs, self.m_obs, nearby_slots, obstacle_velocities=sc.moving_obstacles)
+        self.layout = ObsLayout(self.k_obs, self.m_obs, nearby_slots, ages=sc.comms is not None,
+                                obstacle_velocities=sc.moving_obstacles)
         self._robot_barrier = bool(robot_barrier) and self.layout.nearby > 0
         self._robot_distance = 2.0 * sc.robot_radius + float(robot_margin)
         self._robot_range = float(robot_range)
@@ -142,6 +143,10 @@ class DLPCController:
         self._slot_cols = cols.reshape(n, -1)
         self._slot_rows = np.arange(n)[:, None]  # with _slot_cols: fancy indexing, cheaper than take_along_axis
         self._slot_sign = -np.repeat(valid[rows, order].astype(float), 2, axis=1)
+        # with a communication model: the observation columns of each model slot's mask and message age
+        self._slot_mask_cols = (slot_start[order] + NEIGHBOUR.index("mask")) if self.k_obs else None
+        self._slot_age_cols = (self.layout.neighbour_ages.start + order) if sc.comms is not None and self.k_obs \
+            else None
         self._pinned = sc.b > 0
         self._relay_nbr, self._relay_mask = nbr, mask
         self.b = sc.b
@@ -179,6 +184,7 @@ class DLPCController:
             self.team.failures.zero_()
         self._speed: np.ndarray | None = None
         self._leader_est: np.ndarray | None = None
+        self._links: tuple[np.ndarray, np.ndarray] | None = None  # this step's links (a communication model)
         self.monitors: list[StepMonitor] = []
 
     def set_initial_weights(self, weights: dict[str, torch.Tensor]) -> None:
@@ -238,12 +244,20 @@ class DLPCController:
         est[:, 1] = lb[:, _L_VX] * np.cos(th_l) + lb[:, _L_VY] * np.sin(th_l)
         est[:, 2] = lb[:, _L_OMEGA]
         pinned = self._pinned
+        relay_mask = self._relay_mask
+        if self._slot_age_cols is not None:  # a communication model: only this step's messages take part
+            rows = self._slot_rows
+            fresh = np.zeros((n, self.k_model))
+            fresh[:, :self.k_obs] = (obs[rows, self._slot_mask_cols] > 0) & (obs[rows, self._slot_age_cols] == 0)
+            pinned = pinned & (lb[:, _L_MASK] > 0)  # the leader's message held (its age is compensated below)
+            relay_mask = relay_mask * fresh
+            self._links = (fresh, pinned.astype(float))
         if not pinned.all():
             relay = np.empty((n, 3))
             if self._leader_est is None:
                 relay[:, 0], relay[:, 1], relay[:, 2] = th, v, 0.0
             else:
-                prev, nbr, mk = self._leader_est, self._relay_nbr, self._relay_mask
+                prev, nbr, mk = self._leader_est, self._relay_nbr, relay_mask
                 cnt = np.maximum(mk.sum(1), 1)
                 relay[:, 0] = np.arctan2((np.sin(prev[nbr, 0]) * mk).sum(1), (np.cos(prev[nbr, 0]) * mk).sum(1))
                 relay[:, 1] = (prev[nbr, 1] * mk).sum(1) / cnt
@@ -253,7 +267,10 @@ class DLPCController:
             est = np.where(pinned[:, None], est, relay)
         self._leader_est = est
         L = np.empty((n, 4))
-        L[:, :2] = np.where(pinned[:, None], pos + lb[:, _L_REL], pos)
+        seen = pos + lb[:, _L_REL]
+        if self._slot_age_cols is not None:  # the leader's message moved on by its age
+            seen = seen + obs[:, self.layout.leader_age, None] * lb[:, [_L_VX, _L_VY]]
+        L[:, :2] = np.where(pinned[:, None], seen, pos)
         L[:, 2:] = est[:, :2]
         UL = np.zeros((n, 2))
         UL[:, 1] = est[:, 2]
@@ -271,6 +288,8 @@ class DLPCController:
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Actions of every robot (float64 (2,) each): (v, ω) on ``kinematic``, (τ_r, τ_l) on ``dynamic``."""
         _, X, L, UL, d, delta, obstacles, omask, v, om = self._parse(observations)
+        if self._links is not None:
+            self.team.set_links(*self._links)
         u, mon = self.team.control_step(X, L, UL, d, delta, obstacles, omask, learn=self.online,
                                         max_restarts=self.max_restarts)
         if mon is not None:

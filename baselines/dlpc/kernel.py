@@ -571,6 +571,12 @@ class BoundSweep:
         self.mon, self.failed = SL.view(self.st, "mon"), SL.view(self.st, "failed")[:, 0]
         self.cost, self.u0 = SL.view(self.st, "cost")[:, 0], SL.view(self.st, "u0")
 
+    def set_statics(self, **values: np.ndarray) -> None:
+        """Replace constants of the team (``a``, ``mask``, ``b``, ``g``: this step's links)."""
+        n, CL = self.n, self.kernel.const_fields
+        for name, value in values.items():
+            CL.view(self.cst, name)[:] = np.asarray(value, dtype=np.float64).reshape(n, -1)
+
     def load(self, X, L, UL, d, delta, obstacles, omask) -> None:
         """The measured state X [n,4], leader estimate L [n,4] and this step's inputs (UL [n,2], or
         None to keep the last; d [n,K,2]; delta [n,2]; obstacles [n,M,3]; omask [n,M])."""

@@ -423,6 +423,7 @@ class TeamLearner:
         self.w = torch.where(self.b > 0, self.b, torch.ones_like(self.b))
         self.g = self.a.sum(1) + self.b
         self._all_slots_real = bool(self.mask.all())
+        self._graph = (self.mask, self.a, self.b, self.g)  # the links of the graph, all up
         self.dt, self.lookahead, self.leader_lookahead = float(dt), float(lookahead), float(leader_lookahead)
         self.umax = torch.as_tensor(umax, dtype=DTYPE)
         self.P = torch.as_tensor(P, dtype=DTYPE)
@@ -615,6 +616,21 @@ class TeamLearner:
         return z2, torch.zeros(self.n, dtype=DTYPE), z2
 
     # ---- the native backend (the compiled sweep)
+    def set_links(self, slots: np.ndarray, leader: np.ndarray) -> None:
+        """This control step's links (a communication model): ``slots`` [n,K] 1 where the in-neighbour's
+        message of this step arrived, ``leader`` [n] 1 where the leader's did. A link that is down drops
+        out of the error, the features and the coupling for the step; a robot left with no link keeps its
+        degree g (its error is then zero). The terminal weights P stay those of the graph."""
+        mask0, a0, b0, g0 = self._graph
+        self.mask = mask0 * torch.as_tensor(np.asarray(slots, dtype=np.float64))
+        self.a = a0 * self.mask
+        self.b = b0 * torch.as_tensor(np.asarray(leader, dtype=np.float64))
+        g = self.a.sum(1) + self.b
+        self.g = torch.where(g > 0, g, g0)
+        self._all_slots_real = bool(self.mask.all())
+        if self._bound is not None:
+            self._bound.set_statics(a=self.a.numpy(), mask=self.mask.numpy(), b=self.b.numpy(), g=self.g.numpy())
+
     def _kernel(self, M: int) -> BoundSweep | None:
         """The compiled sweep bound to this team for M obstacle slots, or None (torch) if not in use or
         not buildable."""
