@@ -197,7 +197,11 @@ class FormationProblem(CheckedSolves):
     lookahead : look-ahead distance D of the virtual unicycle's point C [m] (former keyword and
         attribute ``offset``, with a ``DeprecationWarning``)
     moving : obstacles move: ``obstacles`` rows are ``[x, y, d_safe, ẋ, ẏ]``, set every step with
-        :meth:`set_obstacles`, and the DTCBF places each at its predicted position over the horizon
+        :meth:`set_obstacles`, and the DTCBF places each at its predicted position over the horizon.
+        On the ``dynamic`` plant the first node's velocity reference then also keeps a non-negative
+        component along the virtual unicycle's heading: a reference that backs away from an
+        approaching obstacle would drive the offset point in reverse, where its heading dynamics are
+        unstable and the virtual follower (and the robot after it) swings round
     """
 
     @renamed_keywords(offset="lookahead", native=("backend", native_backend))
@@ -224,6 +228,7 @@ class FormationProblem(CheckedSolves):
             else None
         self.lookahead = float(lookahead)
         self.R = int(nearby) if safe else 0
+        self.forward_only = self.moving and plant == "dynamic"
         self.pair_distance = 2.0 * float(robot_radius) + config.robot_margin
         self._p_theta = _P_OBS + self._rows * self.obstacles.shape[0]
         self._p_near = slice(self._p_theta + 1, self._p_theta + 1 + PAIR_SLOT * self.R)
@@ -234,7 +239,7 @@ class FormationProblem(CheckedSolves):
     def _build(self, name: str) -> None:
         # the NLP is a function of these alone: robots with the same key share its functions and solvers
         key = (self.config, self.obstacles.shape[0], self.dt, self.stale, self.exact_arc, self.unicycle_bounds,
-               self.lookahead, self.R, self.pair_distance) + (("moving",) if self.moving else ())
+               self.lookahead, self.R, self.pair_distance) + (("moving", self.forward_only) if self.moving else ())
         built = shared(("formation", self.backend, *key), lambda: self._functions(name, key))
         (self.solver, self.rescue_solver, compiled, self._g_fun, self._norm_args, lbg, ubg, self._block,
          error_on_fail) = built
@@ -319,6 +324,10 @@ class FormationProblem(CheckedSolves):
         end = arc_positions(pos, theta, vel[0], self.lookahead, dt, 1)[-1] if self.exact_arc else pos + dt * vel[0]
         for j in range(R):  # inter-robot barrier, split between the two robots (each keeps its half)
             blocks.append(slot_condition(pos, end, near[:, j], self.pair_distance, gam))
+            lbg.append(0.0)
+            ubg.append(ca.inf)
+        if self.forward_only:  # no reverse reference (see the class docstring)
+            blocks.append(ca.cos(theta) * vel[0][0] + ca.sin(theta) * vel[0][1])
             lbg.append(0.0)
             ubg.append(ca.inf)
         if self.unicycle_bounds is not None:  # the commands (v, ω) of Ṗ̃⁰ within the robot's bounds
