@@ -326,3 +326,17 @@ def test_every_feature_at_once_passes_the_checks_and_repeats():
 
     (a, pa_), (b, pb), (c, _) = episode(5), episode(5), episode(6)
     assert np.array_equal(a, b) and np.array_equal(pa_, pb) and not np.array_equal(a, c)
+
+
+def test_a_torque_level_team_passes_an_obstacle_that_comes_at_it():
+    """The reference never reverses (the offset point's heading dynamics are unstable backwards): the
+    team swerves round an obstacle moving against it and re-forms; without that rule it swung round."""
+    sc = _with_obstacle("case1.2", velocity=(-0.05, 0.0))
+    env = formation_env.parallel_env(scenario=sc)
+    policy = ConsensusNMPC(sc, record=True)
+    log = run_episode(env, policy, seed=0)
+    m = episode_metrics(log)
+    assert m["min_obstacle_clearance"] >= 0 and m["final_consensus_error"] < 0.05
+    assert all(c.formation.forward_only for c in policy.controllers)  # the rule is on for this scenario
+    assert not ConsensusNMPC("case1.2").controllers[0].formation.forward_only  # and off for static obstacles
+    assert np.abs(np.diff(log.poses[:, :, 2], axis=0)).max() < 1.0  # no robot spins round in one step
