@@ -365,6 +365,12 @@ class NMPCConfig:
         leader's) forward by its age times the velocity it carries, so that a delayed or lost message
         does not become a lag of the formation (a message of age 0, every message of an ideal world,
         is used as it is)
+    virtual_resync : restart each robot's virtual unicycle from its observed (or estimated) pose at
+        every step; None: on in a world with a disturbance, sensing noise or a motor model, off
+        otherwise. There the robot no longer follows its virtual unicycle exactly: left to itself the
+        virtual unicycle runs open-loop, its heading drifts from the robot's (the kinematic plant's
+        commands then no longer move the robot as planned) and the tracking layer chases a reference
+        that has run away (dynamic plant)
     estimator : ``"none"`` (default: the measured own state is used as it is) or ``"ekf"``: each robot
         filters its measured position, heading and velocity with an extended Kalman filter on its own
         model (:class:`controllers.estimator.OwnStateEKF`), tuned to the scenario's ``[sensing]`` noise
@@ -391,6 +397,7 @@ class NMPCConfig:
     leader_relay: bool | None = None
     delay_compensation: bool = True
     estimator: str = "none"
+    virtual_resync: bool | None = None
 
     def __post_init__(self) -> None:
         check_choice("NMPCConfig", "profile", self.profile, PROFILES)
@@ -441,6 +448,8 @@ class NMPCConfig:
         if self.profile == "seed" and self.leader_relay:
             raise ValueError("the seed profile has no leader relay (leader_relay applies to corrected only)")
         check_choice("NMPCConfig", "estimator", self.estimator, ESTIMATORS)
+        if self.virtual_resync is not None and not isinstance(self.virtual_resync, bool):
+            raise ValueError(f"virtual_resync must be None or a bool, got {self.virtual_resync!r}")
         if not isinstance(self.delay_compensation, bool):
             raise ValueError(f"delay_compensation must be a bool, got {self.delay_compensation!r}")
 

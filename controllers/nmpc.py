@@ -200,6 +200,10 @@ class RobotController:
         self._virtual_bound = bounds.action_high("kinematic") if plant == "kinematic" else None
         self._near = layout.nearby_block if layout is not None and layout.nearby else None
         self._leader_age = layout.leader_age if layout is not None and layout.ages else None
+        resync = config.virtual_resync
+        if resync is None:
+            resync = any(getattr(scenario, m) is not None for m in ("disturbance", "sensing", "motor"))
+        self._resync = resync
         self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
                                           name=f"formation_{index}", backend=backend, plant=plant,
                                           nearby=layout.nearby if self._near is not None else 0,
@@ -231,7 +235,7 @@ class RobotController:
 
     def message(self, obs: np.ndarray, step: int) -> Message:
         """This step's message: own position and offset (from the observation), previous broadcast."""
-        if not self._started:  # the virtual follower starts at the robot's pose (fidelity §2)
+        if not self._started or self._resync:  # the virtual follower starts at the robot's pose (fidelity §2)
             c, s = float(obs[_COS]), float(obs[_SIN])
             self.virtual.reset(np.array([obs[_X], obs[_Y], math.atan2(s, c)], dtype=float))
             self._started = True
@@ -249,14 +253,17 @@ class RobotController:
         return pair_slots(obs[self._near].reshape(-1, OBS_NEARBY), (v * c - d * w * s, v * s + d * w * c), self.dt)
 
     def _sense_obstacles(self, obs: np.ndarray, o: list[float]) -> None:
-        """The obstacle rows ``[x, y, d_safe + margin, ẋ, ẏ]`` of the observation's slots, for both
-        layers (an empty slot: a far, still obstacle that no constraint notices)."""
+        """The obstacle rows ``[x, y, d_safe + margin + |ċ|·dt, ẋ, ẏ]`` of the observation's slots, for
+        both layers (an empty slot: a far, still obstacle that no constraint notices). The predictions
+        hold an obstacle's velocity; the distance it covers in one step is added to its safe radius,
+        for a change of its velocity within the step (a tour that turns round)."""
         slots = obs[self._slots].reshape(-1, OBS_OBSTACLE)
         rows = np.zeros((slots.shape[0], 5))
         seen = slots[:, _O_MASK] > 0
         rows[:, :2] = np.where(seen[:, None], slots[:, _O_REL] + (o[_X], o[_Y]), _FAR)
-        rows[:, 2] = np.where(seen, slots[:, _O_SAFE] + self._margin, 0.0)
         rows[:, 3:] = obs[self._slot_velocities].reshape(-1, 2) * seen[:, None]
+        speed = np.hypot(rows[:, 3], rows[:, 4])
+        rows[:, 2] = np.where(seen, slots[:, _O_SAFE] + self._margin + speed * self.dt, 0.0)
         self.formation.set_obstacles(rows)
         if self.tracking is not None:
             self.tracking.set_obstacles(rows)

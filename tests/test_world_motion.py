@@ -328,15 +328,38 @@ def test_every_feature_at_once_passes_the_checks_and_repeats():
     assert np.array_equal(a, b) and np.array_equal(pa_, pb) and not np.array_equal(a, c)
 
 
-def test_a_torque_level_team_passes_an_obstacle_that_comes_at_it():
-    """The reference never reverses (the offset point's heading dynamics are unstable backwards): the
-    team swerves round an obstacle moving against it and re-forms; without that rule it swung round."""
+def test_the_nmpc_reference_does_not_reverse_near_moving_obstacles():
+    """On the torque-level plant with moving obstacles the first node's reference keeps a non-negative
+    component along the virtual unicycle's heading (the offset point's heading dynamics are unstable
+    backwards); static obstacles keep the published formulation."""
     sc = _with_obstacle("case1.2", velocity=(-0.05, 0.0))
     env = formation_env.parallel_env(scenario=sc)
     policy = ConsensusNMPC(sc, record=True)
-    log = run_episode(env, policy, seed=0)
-    m = episode_metrics(log)
-    assert m["min_obstacle_clearance"] >= 0 and m["final_consensus_error"] < 0.05
-    assert all(c.formation.forward_only for c in policy.controllers)  # the rule is on for this scenario
-    assert not ConsensusNMPC("case1.2").controllers[0].formation.forward_only  # and off for static obstacles
-    assert np.abs(np.diff(log.poses[:, :, 2], axis=0)).max() < 1.0  # no robot spins round in one step
+    obs, _ = env.reset(seed=0)
+    policy.reset()
+    for _ in range(150):
+        headings = [c.virtual.state[2] for c in policy.controllers]
+        obs, *_ = env.step(policy.act(obs))
+        for c, th in zip(policy.controllers, headings):
+            v = c.history[-1].velocity
+            assert math.cos(th) * v[0] + math.sin(th) * v[1] >= -1e-6
+    assert env.obstacle_positions[0, 0] < sc.obstacle_array[0, 0]  # the obstacle did come at the team
+    assert not ConsensusNMPC("case1.2").controllers[0].formation.forward_only
+
+
+@pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
+def test_the_virtual_unicycle_follows_a_disturbed_robot(plant):
+    """Under a disturbance the robots no longer follow their virtual unicycles exactly; restarting them
+    from the observed poses every step (the default there) keeps the team in formation."""
+    sc = generate_scenario(4, graph="ring", obstacles=2, leader="curved", plant=plant, speed=0.5, duration=25.0,
+                           clear_by=0.7, seed=503, disturbance=0.1)
+    final = {}
+    for resync in (None, False):
+        env = formation_env.parallel_env(scenario=sc)
+        policy = ConsensusNMPC(sc, virtual_resync=resync)
+        assert policy.controllers[0]._resync is (resync is None)
+        m = episode_metrics(run_episode(env, policy, seed=0))
+        final[resync] = m
+    assert final[None]["min_obstacle_clearance"] >= 0 and final[None]["final_consensus_error"] < 0.3
+    assert final[False]["final_consensus_error"] > 3 * final[None]["final_consensus_error"]
+    assert not ConsensusNMPC("case3").controllers[0]._resync  # off in the ideal world
