@@ -260,7 +260,8 @@ def write_run(record: dict[str, Any], log: EpisodeLog, out: Path, name: str) -> 
     doc = {"scenario": log.scenario.name, "plant": log.plant, "dt": log.scenario.dt, "steps": log.steps,
            "controller": name, **record}
     title = f"{log.scenario.name}: {name}"
-    plot_trajectories(log.poses[..., :2], log.leader[:, :2], log.scenario, title=title, path=out / "trajectories.png")
+    plot_trajectories(log.poses[..., :2], log.leader[:, :2], log.scenario, title=title, path=out / "trajectories.png",
+                      obstacle_positions=log.obstacles)
     plot_errors(log.times[:-1], table_errors(log), title=title, path=out / "errors.png")
     return [atomic_write_json(out / "run.json", doc), out / "trajectories.png", out / "errors.png"]
 

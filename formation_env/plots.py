@@ -89,8 +89,16 @@ def _robot_labels(labels: Sequence[str] | None, n: int) -> list[str]:
     return labels
 
 
-def _draw_obstacles(ax: Axes, scenario: Scenario, *, label: bool = True) -> None:
-    for k, ((x, y, r), safe) in enumerate(zip(scenario.obstacle_array, scenario.safe_radii)):
+def _draw_obstacles(ax: Axes, scenario: Scenario, *, label: bool = True, centres: np.ndarray | None = None) -> None:
+    """The obstacles and their safe circles; moving obstacles (``centres`` (T, m, 2)): their paths
+    (dotted) and the obstacles where they end."""
+    obstacles = scenario.obstacle_array
+    if centres is not None:
+        for k in range(centres.shape[1]):
+            ax.plot(centres[:, k, 0], centres[:, k, 1], color="0.4", linestyle=":", linewidth=1.0, zorder=1,
+                    label="obstacle path" if label and k == 0 else None)
+        obstacles = np.column_stack([centres[-1], obstacles[:, 2]])
+    for k, ((x, y, r), safe) in enumerate(zip(obstacles, scenario.safe_radii)):
         ax.add_patch(Circle((x, y), r, facecolor="0.6", edgecolor="0.3", linewidth=0.8, zorder=1,
                             label="obstacle" if label and k == 0 else None))
         ax.add_patch(Circle((x, y), safe, facecolor="none", edgecolor="0.3", linestyle="--",
@@ -137,7 +145,7 @@ def _finish_xy(ax: Axes, title: str | None) -> None:
 
 def plot_trajectories(positions: np.ndarray, leader_positions: np.ndarray, scenario: Scenario, *,
                       labels: Sequence[str] | None = None, title: str | None = None,
-                      path: PathLike | None = None) -> Figure:
+                      path: PathLike | None = None, obstacle_positions: np.ndarray | None = None) -> Figure:
     """Robot and leader paths in the plane, with obstacles and the final formation.
 
     Parameters
@@ -148,11 +156,14 @@ def plot_trajectories(positions: np.ndarray, leader_positions: np.ndarray, scena
     labels : n legend names; ``robot 0 … robot n−1`` by default
     title : axes title
     path : if given, the figure is saved there as PNG (atomically)
+    obstacle_positions : (T, m, 2) the obstacles' centres at each sample (moving obstacles, as
+        :class:`~formation_env.rollout.EpisodeLog` records them); None: the scenario's, fixed
 
     Returns
     -------
     The figure: paths (solid, one colour per robot), starts (○), ends (■), leader (dashed black,
-    start ●, end ★), obstacles with dashed safe circles, the formation at the last time (thin polygon).
+    start ●, end ★), obstacles with dashed safe circles (moving ones where they end, their paths
+    dotted), the formation at the last time (thin polygon).
     """
     pos = _positions("plot_trajectories", "positions", positions)
     leader = _leader("plot_trajectories", leader_positions)
@@ -161,9 +172,15 @@ def plot_trajectories(positions: np.ndarray, leader_positions: np.ndarray, scena
     colors = robot_colors(n)
     few = n <= _MAX_LEGEND_ROBOTS
 
-    fig = _xy_figure([pos, leader], scenario)
+    centres = None
+    if obstacle_positions is not None:
+        centres = real_array(obstacle_positions, "plot_trajectories: obstacle_positions")
+        if centres.ndim != 3 or centres.shape[1:] != (len(scenario.obstacles), 2):
+            raise ValueError(f"plot_trajectories: obstacle_positions must be (T, {len(scenario.obstacles)}, 2), "
+                             f"got {centres.shape}")
+    fig = _xy_figure([pos, leader] + ([centres] if centres is not None else []), scenario)
     ax = fig.add_subplot()
-    _draw_obstacles(ax, scenario)
+    _draw_obstacles(ax, scenario, centres=centres)
     for i in range(n):
         ax.plot(pos[:, i, 0], pos[:, i, 1], color=colors[i], linewidth=1.4, zorder=2,
                 label=names[i] if few else ("robots" if i == 0 else None))

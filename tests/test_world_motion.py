@@ -363,3 +363,20 @@ def test_the_virtual_unicycle_follows_a_disturbed_robot(plant):
     assert final[None]["min_obstacle_clearance"] >= 0 and final[None]["final_consensus_error"] < 0.3
     assert final[False]["final_consensus_error"] > 3 * final[None]["final_consensus_error"]
     assert not ConsensusNMPC("case3").controllers[0]._resync  # off in the ideal world
+
+
+def test_trajectory_plots_draw_moving_obstacles_where_they_went(tmp_path):
+    from formation_env.plots import plot_trajectories
+
+    sc = _with_obstacle("case3", velocity=(-0.3, 0.0))
+    log = run_episode(formation_env.parallel_env(scenario=sc), lambda o: {a: np.zeros(2) for a in o}, seed=0)
+    fig = plot_trajectories(log.poses[..., :2], log.leader[:, :2], sc, obstacle_positions=log.obstacles,
+                            path=tmp_path / "t.png")
+    ax = fig.axes[0]
+    path = [line for line in ax.lines if line.get_label() == "obstacle path"][0]
+    np.testing.assert_allclose(path.get_xydata(), log.obstacles[:, 0])
+    centres = [p.center for p in ax.patches]
+    assert np.allclose(centres[0], log.obstacles[-1, 0])  # the obstacle drawn where it ended
+    assert (tmp_path / "t.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="obstacle_positions must be"):
+        plot_trajectories(log.poses[..., :2], log.leader[:, :2], sc, obstacle_positions=log.obstacles[:, :, :1])
