@@ -137,10 +137,7 @@ def _own_state_filter(scenario: Scenario, plant: str) -> list[tuple[np.ndarray, 
 
     cfg = EKFConfig(position_std=std("position_std"), heading_std=std("heading_std"),
                     velocity_std=std("velocity_std"), yaw_rate_std=std("yaw_rate_std"))
-    kinds: dict[Any, list[int]] = {}
-    for i in range(scenario.n):
-        kinds.setdefault(scenario.params_of(i), []).append(i)
-    return [(np.array(rows), OwnStateEKF(plant, p, scenario.dt, len(rows), cfg)) for p, rows in kinds.items()]
+    return [(rows, OwnStateEKF(plant, p, scenario.dt, len(rows), cfg)) for p, rows in scenario.robot_kinds()]
 
 
 def _extrapolated(position: tuple[float, float], velocity: Any, lag: float) -> tuple[float, float]:

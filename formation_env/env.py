@@ -83,7 +83,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from scipy.spatial import cKDTree
 
 from ._deprecation import renamed_keywords, warn_renamed
-from .comms import LinkState
+from .comms import CommsModel, LinkState
 from .disturbance import DisturbanceProcess
 from .dynamics import (
     BACKENDS,
@@ -334,12 +334,9 @@ class FormationEnv(ParallelEnv):
                            "plant", sc.name, self.plant)
             motor = None
         # one integrator per kind of robot: (rows, integrator)
-        kinds: dict[Any, list[int]] = {}
-        for i, p in enumerate(params):
-            kinds.setdefault(p, []).append(i)
-        self._integrators = [(np.array(rows), BatchIntegrator(self.plant, p, sc.dt, backend=self.config.backend,
-                                                              threads=self.config.threads, motor=motor))
-                             for p, rows in kinds.items()]
+        self._integrators = [(rows, BatchIntegrator(self.plant, p, sc.dt, backend=self.config.backend,
+                                                    threads=self.config.threads, motor=motor))
+                             for p, rows in sc.robot_kinds()]
         self._nx = state_dim(self.plant)
         self._leader_poses = np.empty((0, 3))
         self._leader_commands = np.empty((0, 2))
@@ -353,11 +350,10 @@ class FormationEnv(ParallelEnv):
         low, high = self.layout.bounds()
         obs_space = spaces.Box(low, high, dtype=np.float32)
         act_spaces: dict[tuple, spaces.Box] = {}  # one space object per distinct bound
-        for i, a in enumerate(self.possible_agents):
-            high = sc.bounds_of(i).action_high(self.plant).astype(np.float32)
-            act_spaces.setdefault(tuple(high.tolist()), spaces.Box(-high, high, dtype=np.float32))
-        self.action_spaces = {a: act_spaces[tuple(sc.bounds_of(i).action_high(self.plant).astype(np.float32).tolist())]
-                              for i, a in enumerate(self.possible_agents)}
+        self.action_spaces = {}
+        for a, high in zip(self.possible_agents, sc.action_high(self.plant).astype(np.float32)):
+            key = tuple(high.tolist())
+            self.action_spaces[a] = act_spaces.setdefault(key, spaces.Box(-high, high, dtype=np.float32))
         # clip to the float32 bounds of the space, so an action exactly at the bound is not "saturated"
         self._u_high = next(iter(act_spaces.values())).high.astype(np.float64) if len(act_spaces) == 1 else \
             np.array([self.action_spaces[a].high for a in self.possible_agents], dtype=np.float64)
@@ -392,8 +388,6 @@ class FormationEnv(ParallelEnv):
         self._links = self._leader_links = None
         if not self._messages:
             return
-        from .comms import CommsModel
-
         model = sc.comms if sc.comms is not None else CommsModel()
         a = sc.A_sparse
         receivers = np.repeat(np.arange(n), np.diff(a.indptr))
@@ -403,10 +397,11 @@ class FormationEnv(ParallelEnv):
         self._leader_links = LinkState(model, pinned, np.zeros(pinned.size, dtype=np.intp), 7, sc.dt,
                                        always=np.full(pinned.size, not model.leader))
         self._pinned_rows = pinned
-        # link of each neighbour slot (−1: an empty slot); slots list the in-neighbours in index order
+        self._link_indptr = a.indptr.tolist()  # robot i's in-links: indptr[i] … indptr[i + 1] − 1
         deg = np.diff(a.indptr)
         slots = np.arange(self._n_slots)[None, :]
-        # link of each neighbour slot; an empty slot reads the extra row that _by_slot appends
+        # link of each neighbour slot (slots list the in-neighbours in index order); an empty slot
+        # reads the extra row that _by_slot appends
         self._slot_link = np.where(slots < deg[:, None], a.indptr[:-1, None] + slots, a.nnz)
         self._unreachable_steps = 0
 
@@ -449,11 +444,10 @@ class FormationEnv(ParallelEnv):
             pos_m, cs_m, vel_m = pos, c["cs"], vel
         xd, yd, _ = kinematic_rates(cs_m[:, 0], cs_m[:, 1], vel_m[:, 0], vel_m[:, 1], self._d)
         own = np.column_stack([pos_m, xd, yd, c["offsets"]])
-        lp, lv = c["lead_pose"], self._leader_vel[self._k]
-        leader = np.array([[lp[0], lp[1], math.cos(lp[2]), math.sin(lp[2]), *lv]])
+        lp = c["lead_pose"]
         links, lead = self._links, self._leader_links
         links.step(own, pos, pos)
-        lead.step(leader, lp[None, :2], pos)
+        lead.step(self._leader_message()[None, :], lp[None, :2], pos)
         # Eq. 38 from what each robot knows: Σ_j a_ij (ξ_i − ξ_j) over held messages, + b_i (ξ_i − p_L)
         xi = pos_m - c["offsets"]
         w = self._link_weight * links.has
@@ -792,7 +786,13 @@ class FormationEnv(ParallelEnv):
         offsets = c["offsets"]
         values = {"position": pos, "heading": cs, "velocity": vel, "offset": offsets, "error": error}
         parts = [values[f] for f in _OWN_FIELDS]
-        parts.append(self._leader_block(pos) if world else self._true_leader_block(pos))
+        if world:  # the leader message each pinned robot holds
+            lead, rows = self._leader_links, self._pinned_rows
+            held, has = np.zeros((n, lead.width)), np.zeros((n, 1))
+            held[rows], has[rows, 0] = lead.held, lead.has
+        else:  # the leader's broadcast now, to the pinned robots
+            held, has = self._leader_message(), self._pinned_col
+        parts.append(self._leader_block(pos, held, has))
         if self._n_slots or lay.nearby:
             if world:
                 own = c["m_own"]
@@ -843,28 +843,19 @@ class FormationEnv(ParallelEnv):
         obs = np.concatenate(parts, axis=1, dtype=np.float32)
         return dict(zip(self.agents, obs))
 
-    def _true_leader_block(self, pos: np.ndarray) -> np.ndarray:
-        """The leader block (n, 9) from the leader's current broadcast (an ideal world)."""
+    def _leader_message(self) -> np.ndarray:
+        """What the leader broadcasts now (7,): ``[p_L, cos θ_L, sin θ_L, ẋ_L, ẏ_L, θ̇_L]``."""
         lp = self._cache["lead_pose"]
-        pinned = self._pinned_col
-        lead_shared = np.array([math.cos(lp[2]), math.sin(lp[2]), *self._leader_vel[self._k]])
-        shared = pinned * lead_shared
-        values = {"mask": pinned, "gain": self._b_col, "relative_position": pinned * (lp[:2] - pos),
+        return np.array([lp[0], lp[1], math.cos(lp[2]), math.sin(lp[2]), *self._leader_vel[self._k]])
+
+    def _leader_block(self, pos: np.ndarray, held: np.ndarray, has: np.ndarray) -> np.ndarray:
+        """The leader block (n, 9): the leader message ``held`` ((n, 7) or (7,) for all,
+        ``[p_L, cos θ_L, sin θ_L, ẋ_L, ẏ_L, θ̇_L]``) relative to the own position ``pos`` (n, 2), where
+        ``has`` (n, 1) is 1 (the robot holds it), zeros elsewhere."""
+        shared = has * held[..., 2:]
+        values = {"mask": has, "gain": self._b_col, "relative_position": has * (held[..., :2] - pos),
                   "heading": shared[:, :2], "velocity": shared[:, 2:]}
         return np.concatenate([values[f] for f in _LEADER_FIELDS], axis=1)
-
-    def _leader_block(self, pos: np.ndarray) -> np.ndarray:
-        """The leader block (n, 9) from the leader message each pinned robot holds, relative to its
-        measured position ``pos`` (n, 2)."""
-        lead, rows = self._leader_links, self._pinned_rows
-        has = lead.has.astype(float)
-        held = lead.held * has[:, None]
-        block = np.zeros((self.n, OBS_LEADER))
-        block[:, LEADER.index("gain")] = self._b
-        block[rows, LEADER.index("mask")] = has
-        block[rows, LEADER["relative_position"]] = (held[:, :2] - pos[rows]) * has[:, None]
-        block[rows, LEADER["heading"].start:LEADER["velocity"].stop] = held[:, 2:]
-        return block
 
     def _nearby_block(self, pv: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
         """Nearby-robot slots (n, 5R) from positions and velocities of point C ``pv`` (n, 4): the R
@@ -915,9 +906,9 @@ class FormationEnv(ParallelEnv):
         lead_of = dict(zip(self._pinned_rows.tolist(), range(len(self._pinned_rows))))
         lead_age = [a if h else None for a, h in zip((lead.age * dt).tolist(), lead.has.tolist())]
         out = []
-        indptr = self.scenario.A_sparse.indptr
+        indptr = self._link_indptr
         for i in range(self.n):
-            span = slice(int(indptr[i]), int(indptr[i + 1]))
+            span = slice(indptr[i], indptr[i + 1])
             k = lead_of.get(i)
             out.append({"senders": senders[span], "delivered": delivered[span], "dropped": dropped[span],
                         "age": age[span],

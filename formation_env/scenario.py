@@ -267,6 +267,14 @@ class Scenario:
         """Input bounds of robot i."""
         return self.bounds if self.robot_bounds is None else self.robot_bounds[i]
 
+    def robot_kinds(self) -> list[tuple[RobotParams, np.ndarray]]:
+        """The distinct robot parameters and the indices (k,) of the robots that have them, in order of
+        first appearance (one kind for a team of identical robots)."""
+        kinds: dict[RobotParams, list[int]] = {}
+        for i in range(self.n):
+            kinds.setdefault(self.params_of(i), []).append(i)
+        return [(p, np.array(rows)) for p, rows in kinds.items()]
+
     @property
     def heterogeneous(self) -> bool:
         """Whether the robots differ in parameters or bounds."""
