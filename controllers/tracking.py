@@ -55,6 +55,10 @@ iteration; the ones that fail (``Search_Direction_Becomes_Too_Small`` where the 
 are active: the QP Hessian leaves out the constraints' curvature) took up to 22 iterations, ≈ 35 ms,
 before the IPOPT rescue. With the cap they reach the rescue after ≤ 10 (same closed loop)."""
 
+_DET_FLOOR = 1e-3
+"""Smallest |det T| of the input-output map, as a share of its value r·(r/2b)·D at e = 0: where
+the reference lies on the axle's line (e_x = −D) T is singular and ν would be infinite."""
+
 _J2 = np.array([[0.0, -1.0], [1.0, 0.0]])
 _J2.setflags(write=False)  # a constant: the rotation by +90°
 
@@ -126,7 +130,12 @@ def io_torque_expr(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], 
     r1 = -w * w * e1 + 2.0 * w * ed0 - a1 + w * v + xi[1]
     t00, t01 = -(half_r - k * e1), -(half_r + k * e1)
     t10, t11 = -(D * k + k * e0), (D * k + k * e0)
-    det = t00 * t11 - t01 * t10
+    det = t00 * t11 - t01 * t10  # = −r·(r/2b)·(D + e_x): 0 where y_d lies on the axle's line
+    floor = _DET_FLOOR * p.r * k * D  # keeps ν finite there (the torque bounds then reject such ξ)
+    if symbolic:
+        det = ca.if_else(ca.fabs(det) < floor, ca.if_else(det < 0, -floor, floor), det)
+    elif abs(det) < floor:
+        det = -floor if det < 0 else floor
     n0, n1 = (t11 * r0 - t01 * r1) / det, (-t10 * r0 + t00 * r1) / det
     return inverse_dynamics(phr, phl, n0, n1, p)
 

@@ -63,6 +63,30 @@ def test_scalar_expression_matches_numpy_and_casadi():
         np.testing.assert_allclose(np.asarray(sym(x, y_d, v_d, a_d, xi)).ravel(), ref, rtol=1e-10, atol=1e-12)
 
 
+def test_torque_map_stays_finite_where_the_reference_is_on_the_axle_line():
+    import casadi as ca
+
+    from controllers.tracking import io_torque_expr
+
+    p = RobotParams()
+    x = np.array([0.0, 0.0, 0.0, 4.0, 2.0])  # heading 0: the error below is exact, and det T = 0 exactly
+    for lateral in (0.0, 0.4):  # y_d with body-frame error e = (−D, lateral)
+        y_d = np.array([-p.D, lateral])
+        args = (x, y_d, np.array([0.2, 0.1]), np.zeros(2), np.array([0.5, -0.3]), p)
+        e = tracking_state(x, y_d, args[2], p)[:2]
+        np.testing.assert_allclose(e, [-p.D, lateral], atol=1e-12)
+        tau = np.array(io_torque_expr(*args))
+        assert np.isfinite(tau).all()
+        xs, ys = ca.SX.sym("x", 5), ca.SX.sym("y", 2)
+        sym = ca.Function("tau", [xs, ys], [ca.vertcat(*io_torque_expr(
+            [xs[i] for i in range(5)], [ys[0], ys[1]], *[list(a) for a in args[2:5]], p))])
+        np.testing.assert_allclose(np.asarray(sym(x, y_d)).ravel(), tau, rtol=1e-12)
+    # away from the line the guard changes nothing
+    y_d = x[:2] + np.array([0.1, 0.05])
+    ref = io_linearising_torque(x, tracking_state(x, y_d, np.zeros(2), p), np.zeros(2), np.ones(2), p)
+    np.testing.assert_allclose(io_torque_expr(x, y_d, np.zeros(2), np.zeros(2), np.ones(2), p), ref, rtol=1e-10)
+
+
 def test_cvodes_and_rk4_one_step_predictions_agree():
     """The tracking NLP's one-step plant map: CVODES (fidelity §1) against the simulator's RK4."""
     from controllers.tracking import one_step_prediction
