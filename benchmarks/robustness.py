@@ -2,12 +2,12 @@
 
 A robustness sweep is a sweep (:mod:`benchmarks.sweep`) whose grids vary the generator's world axes
 (:func:`formation_env.generator.generate_scenario`'s ``loss_rate``, ``delay``, ``noise``,
-``disturbance`` and ``obstacle_speed``), one at a time, on the same teams. Each run's level on
-every axis is read back from its scenario; a run belongs to the curve of the one axis it varies, and
-the runs with every axis at 0 (the ideal world) start every curve. Per axis, level and controller
-the curves give the mean IAE per robot and the median final error (95 % bootstrap intervals), and
-the share of runs with a penetration of a safe radius and of runs with any collision (95 % Wilson
-intervals).
+``disturbance``, ``obstacle_speed``, ``mismatch`` and ``friction``), one at a time, on the same
+teams. Each run's level on every axis is read back from its scenario; a run belongs to the curve of
+the one axis it varies, and the runs with every axis at 0 (the ideal world) start every curve. Per
+axis, level and controller the curves give the mean IAE per robot and the median final error (95 %
+bootstrap intervals), and the share of runs with a penetration of a safe radius and of runs with any
+collision (95 % Wilson intervals).
 
 ``formation-bench robustness`` runs ``sweeps/robustness.toml`` (with a PPO model as one more
 controller if given) and writes the sweep's report, these curves included.
@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow as pa
 from scipy.stats import bootstrap
 
+from formation_env.generator import MASS_FIELDS
 from formation_env.plots import CONTROLLER_COLORS, new_figure, save_figure
 from formation_env.scenario_io import scenario_from_toml
 
@@ -36,6 +37,8 @@ AXES: Mapping[str, str] = MappingProxyType({
     "noise": "sensing noise σ [m, rad, m/s]",
     "disturbance": "input disturbance σ / action bound",
     "obstacle_speed": "obstacle speed [m/s]",
+    "mismatch": "robot mismatch (masses and bounds ± share)",
+    "friction": "wheel friction b_v [N·m·s/rad]",
 })
 """The world axes of the generator and their plot labels."""
 _BOOTSTRAP_SEED = 0
@@ -54,7 +57,19 @@ def axis_levels(toml: str | None) -> dict[str, float]:
             "delay": float(comms.delay) if comms is not None else 0.0,
             "noise": sens.position_std if sens is not None else 0.0,
             "disturbance": float(dist.value[0] / high[0]) if dist is not None else 0.0,
-            "obstacle_speed": max((o.speed for o in sc.obstacles if o.waypoints), default=0.0)}
+            "obstacle_speed": max((o.speed for o in sc.obstacles if o.waypoints), default=0.0),
+            "mismatch": _mismatch(sc),
+            "friction": sc.motor.viscous_friction if sc.motor is not None else 0.0}
+
+
+def _mismatch(sc: Any) -> float:
+    """The largest relative departure of a robot's masses or bounds from the team's nominal ones."""
+    if not sc.heterogeneous:
+        return 0.0
+    share = [abs(getattr(sc.params_of(i), f) / getattr(sc.robot, f) - 1.0) for i in range(sc.n) for f in MASS_FIELDS]
+    share += [abs(getattr(sc.bounds_of(i), f) / getattr(sc.bounds, f) - 1.0) for i in range(sc.n)
+              for f in ("torque", "speed", "yaw_rate")]
+    return round(max(share), 9)
 
 
 def _mean_ci(values: np.ndarray, statistic: Any) -> tuple[float, float, float]:
@@ -175,7 +190,8 @@ def robustness_lines(curves: Mapping[str, Mapping[str, Sequence[Mapping[str, Any
              "every axis at 0, start every curve). Mean IAE per robot and median final error with 95 % "
              "bootstrap intervals; shares of runs with a penetration (closer than d_safe − 1 mm to an obstacle) "
              "and with any collision, with 95 % Wilson intervals. Made by `formation-bench robustness --spec SPEC` "
-             "(the shipped specs: `sweeps/robustness.toml`, `sweeps/robustness-obstacles.toml`).", "",
+             "(the shipped specs: `sweeps/robustness.toml`, `sweeps/robustness-obstacles.toml`, "
+             "`sweeps/robustness-robots.toml`).", "",
              f"![robustness]({figure})", ""]
     for axis, by_label in curves.items():
         lines += [f"### {AXES[axis]}", "",

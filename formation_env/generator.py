@@ -9,6 +9,7 @@ cheap; ``graph="complete"`` is dense by nature (n² edges) and only sensible for
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import logging
 import math
@@ -21,12 +22,14 @@ from .comms import CommsModel
 from .disturbance import Disturbance
 from .dynamics import PLANTS
 from .leader import LeaderProfile, leader_trajectory
+from .motor import MotorModel
 from .numbers import check_choice, check_int, check_range, check_real
+from .params import RobotParams
 from .scenario import Bounds, Obstacle, Scenario
 from .sensing import SensingModel
 
-__all__ = ["SHAPES", "GRAPHS", "LEADERS", "check_generator_args", "generate_scenario", "formation_offsets",
-           "communication_graph"]
+__all__ = ["SHAPES", "GRAPHS", "LEADERS", "MASS_FIELDS", "check_generator_args", "generate_scenario",
+           "formation_offsets", "communication_graph"]
 
 logger = logging.getLogger(__name__)
 
@@ -180,8 +183,9 @@ def check_generator_args(**kwargs: Any) -> dict[str, Any]:
         out["clear_by"] = check_range(owner, "clear_by", a["clear_by"], 0.0, 1.0, low_open=True)
     out["loss_rate"] = check_range(owner, "loss_rate", a["loss_rate"], 0.0, 1.0, high_open=True)
     out["delay"] = check_int(owner, "delay", a["delay"], 0)
-    for key in ("noise", "disturbance", "obstacle_speed"):
+    for key in ("noise", "disturbance", "obstacle_speed", "friction"):
         out[key] = check_real(owner, key, a[key], non_negative=True)
+    out["mismatch"] = check_range(owner, "mismatch", a["mismatch"], 0.0, 1.0, high_open=True)
     if out["duration"] < out["dt"]:
         raise ValueError(f"{owner}.duration must be at least one step dt = {out['dt']}, got {a['duration']!r}")
     # Two starts move by at most 2·√2·start_noise towards each other; keep their discs apart.
@@ -214,6 +218,8 @@ def generate_scenario(
     noise: float = 0.0,
     disturbance: float = 0.0,
     obstacle_speed: float = 0.0,
+    mismatch: float = 0.0,
+    friction: float = 0.0,
     name: str | None = None,
 ) -> Scenario:
     """A random formation scenario, deterministic for a given ``seed``.
@@ -251,8 +257,17 @@ def generate_scenario(
     obstacle_speed : [m/s]; each obstacle then shuttles at this speed across its place, between two
         points ``OBSTACLE_SWING`` m either side of it along a random direction (its own generator,
         seeded by ``seed``); 0: static (moving, they may come back near the references after
-        ``clear_by``). These five are the robustness sweeps' axes; the robots, graph and obstacle
-        places do not depend on them
+        ``clear_by``)
+    mismatch : in [0, 1): a team of different robots. Robot i's masses and inertias (``m_p``, ``m_w``,
+        ``J_zp``, ``J_zw``) are the paper robot's times a factor, and its action bounds (torque, speed,
+        yaw rate) the default bounds times another; each set of factors is spread evenly over
+        [1 − mismatch, 1 + mismatch] across the team and shuffled (its own generator, seeded by
+        ``seed``), so the heaviest and the lightest robot, the strongest and the weakest, differ
+        from the nominal one by exactly ``mismatch``. 0: every robot the same
+    friction : viscous friction b_v [N·m·s/rad] of every wheel (a :class:`~formation_env.motor.MotorModel`,
+        ``dynamic`` plant only; the controllers' models do not have it); 0: none. These seven
+        (``loss_rate`` … ``friction``) are the robustness sweeps' axes; the robots' starts, slots and
+        graph and the obstacle places do not depend on them
     name : scenario name (default: built from the arguments)
 
     Returns
@@ -270,7 +285,8 @@ def generate_scenario(
                                 plant=plant, dt=dt, duration=duration, spacing=spacing, speed=speed,
                                 robot_radius=robot_radius, obstacle_radius=obstacle_radius,
                                 start_noise=start_noise, clear_by=clear_by, loss_rate=loss_rate, delay=delay,
-                                noise=noise, disturbance=disturbance, obstacle_speed=obstacle_speed)
+                                noise=noise, disturbance=disturbance, obstacle_speed=obstacle_speed,
+                                mismatch=mismatch, friction=friction)
     n, k, dt, duration, spacing, speed = (args[a] for a in ("n", "obstacles", "dt", "duration", "spacing", "speed"))
     robot_radius, obstacle_radius, start_noise = args["robot_radius"], args["obstacle_radius"], args["start_noise"]
     if name is None:
@@ -301,7 +317,7 @@ def generate_scenario(
     scenario = Scenario(
         name=name, initial_poses=poses, offsets=offsets, adjacency=adjacency, leader_gains=gains,
         leader=profile, obstacles=tuple(placed), robot_radius=robot_radius, dt=dt, duration=duration,
-        plant=plant, **_world(args, plant),
+        plant=plant, **_world(args, plant), **_robots(n, args["mismatch"], seed),
     )
     logger.debug("generated scenario %r: %d robots, %d obstacles", name, n, k)
     return scenario
@@ -336,4 +352,25 @@ def _world(args: dict[str, Any], plant: str) -> dict[str, Any]:
     if args["disturbance"]:
         high = Bounds().action_high(plant) * args["disturbance"]
         out["disturbance"] = Disturbance(kind="random", value=(float(high[0]), float(high[1])), correlation_time=1.0)
+    if args["friction"] and plant == "dynamic":
+        out["motor"] = MotorModel(viscous_friction=args["friction"])
     return out
+
+
+def _robots(n: int, mismatch: float, seed: int) -> dict[str, Any]:
+    """Per-robot parameters and bounds of a team of different robots (``mismatch``, see
+    :func:`generate_scenario`); nothing when ``mismatch`` is 0."""
+    if not mismatch:
+        return {}
+    rng = np.random.default_rng([seed, 2])  # a stream apart from the team's and the obstacles'
+    spread = np.linspace(1.0 - mismatch, 1.0 + mismatch, n) if n > 1 else np.array([1.0 + mismatch])
+    mass, strength = rng.permutation(spread), rng.permutation(spread)
+    base, bounds = RobotParams(), Bounds()
+    params = tuple(dataclasses.replace(base, **{f: getattr(base, f) * float(m) for f in MASS_FIELDS}) for m in mass)
+    limits = tuple(Bounds(torque=bounds.torque * float(g), speed=bounds.speed * float(g),
+                          yaw_rate=bounds.yaw_rate * float(g)) for g in strength)
+    return {"robot_params": params, "robot_bounds": limits}
+
+
+MASS_FIELDS: tuple[str, ...] = ("m_p", "m_w", "J_zp", "J_zw")
+"""The :class:`~formation_env.params.RobotParams` fields that ``mismatch`` scales."""

@@ -173,7 +173,7 @@ def test_generator_world_axes_leave_the_team_alone():
     assert world.with_(comms=None, sensing=None, disturbance=None) == base
     levels = axis_levels(scenario_to_toml(world))
     assert levels == pytest.approx({"loss_rate": 0.3, "delay": 2.0, "noise": 0.01, "disturbance": 0.1,
-                                    "obstacle_speed": 0.0})
+                                    "obstacle_speed": 0.0, "mismatch": 0.0, "friction": 0.0})
     moving = generate_scenario(6, obstacles=2, seed=7, clear_by=0.7, plant="kinematic", obstacle_speed=0.2)
     assert [(o.x, o.y, o.radius) for o in moving.obstacles] == [(o.x, o.y, o.radius) for o in base.obstacles]
     assert moving.initial_poses == base.initial_poses and moving.moving_obstacles
@@ -184,6 +184,40 @@ def test_generator_world_axes_leave_the_team_alone():
     assert axis_levels(scenario_to_toml(base)) == dict.fromkeys(levels, 0.0)
     with pytest.raises(ValueError, match="generate_scenario.loss_rate"):
         generate_scenario(3, loss_rate=1.0)
+
+
+@pytest.mark.parametrize("n", [1, 5])
+def test_generator_robot_axes_make_mixed_teams_and_friction(n):
+    from formation_env.generator import MASS_FIELDS
+    from formation_env.params import RobotParams
+    from formation_env.scenario import Bounds
+
+    base = generate_scenario(n, obstacles=1, seed=11, clear_by=0.7)
+    mixed = generate_scenario(n, obstacles=1, seed=11, clear_by=0.7, mismatch=0.3)
+    assert mixed.heterogeneous and not base.heterogeneous
+    assert mixed.with_(robot_params=None, robot_bounds=None) == base
+    nominal, bounds = RobotParams(), Bounds()
+    for field in MASS_FIELDS:  # each robot's masses by one factor, the factors spread over ±0.3
+        ratios = np.array([getattr(mixed.params_of(i), field) / getattr(nominal, field) for i in range(n)])
+        np.testing.assert_allclose(ratios, [mixed.params_of(i).m_p / nominal.m_p for i in range(n)])
+        assert np.abs(ratios - 1).max() == pytest.approx(0.3)
+    for i in range(n):  # geometry untouched; torque, speed and yaw-rate bounds by one factor
+        p, b = mixed.params_of(i), mixed.bounds_of(i)
+        assert (p.b, p.D, p.r, p.N_g) == (nominal.b, nominal.D, nominal.r, nominal.N_g)
+        factor = b.torque / bounds.torque
+        assert b.speed / bounds.speed == pytest.approx(factor) and b.yaw_rate / bounds.yaw_rate == pytest.approx(factor)
+    strengths = sorted(mixed.bounds_of(i).torque / bounds.torque for i in range(n))
+    np.testing.assert_allclose(strengths, np.linspace(0.7, 1.3, n) if n > 1 else [1.3])
+    assert axis_levels(scenario_to_toml(mixed))["mismatch"] == pytest.approx(0.3)
+    rubbing = generate_scenario(n, obstacles=1, seed=11, clear_by=0.7, friction=0.01)
+    assert rubbing.motor.viscous_friction == 0.01 and rubbing.with_(motor=None) == base
+    assert axis_levels(scenario_to_toml(rubbing)) == pytest.approx(
+        {**dict.fromkeys(axis_levels(None)), **axis_levels(scenario_to_toml(base)), "friction": 0.01})
+    assert generate_scenario(n, seed=11, friction=0.01, plant="kinematic").motor is None  # torque-level only
+    with pytest.raises(ValueError, match="generate_scenario.mismatch"):
+        generate_scenario(3, mismatch=1.0)
+    with pytest.raises(ValueError, match="generate_scenario.friction"):
+        generate_scenario(3, friction=-0.1)
 
 
 def test_sweeps_leave_the_learned_controllers_out_of_mixed_teams():

@@ -30,7 +30,8 @@ __all__ = ["GRID_KEYS", "TRAINING_KEYS", "SPLITS", "TrainingSplit", "ControllerE
 
 GRID_KEYS: tuple[str, ...] = ("n", "shape", "graph", "obstacles", "leader", "plant", "speed", "duration", "seed",
                               "dt", "spacing", "robot_radius", "obstacle_radius", "start_noise", "clear_by",
-                              "loss_rate", "delay", "noise", "disturbance", "obstacle_speed")
+                              "loss_rate", "delay", "noise", "disturbance", "obstacle_speed", "mismatch",
+                              "friction")
 """Keys of a ``[[grid]]`` table: the keyword arguments of :func:`formation_env.generator.generate_scenario`."""
 _TOP_KEYS = ("name", "description", "seeds", "time_limit", "max_cycles", "env", "grid", "cases", "files",
              "controllers", "report", "training")
