@@ -240,7 +240,8 @@ def write_outputs(doc: dict[str, Any], logs: dict[str, EpisodeLog], out: Path) -
     sc = next(iter(logs.values())).scenario
     leader = next(iter(logs.values())).leader[:, :2]
     plot_comparison({k: v.poses[..., :2] for k, v in logs.items()}, leader, sc,
-                    title=f"{doc['scenario']} ({doc['plant']})", path=out / "trajectories.png")
+                    title=f"{doc['scenario']} ({doc['plant']})", path=out / "trajectories.png",
+                    obstacle_positions=next(iter(logs.values())).obstacles)
     plot_error_comparison({k: v.times[:-1] for k, v in logs.items()}, {k: table_errors(v) for k, v in logs.items()},
                           path=out / "errors.png")
     written += [out / "trajectories.png", out / "errors.png"]

@@ -143,6 +143,16 @@ def _finish_xy(ax: Axes, title: str | None) -> None:
         ax.set_title(title)
 
 
+def _centres(owner: str, obstacle_positions: np.ndarray | None, scenario: Scenario) -> np.ndarray | None:
+    """The obstacles' centres (T, m, 2) checked against the scenario (None stays None)."""
+    if obstacle_positions is None:
+        return None
+    centres = real_array(obstacle_positions, f"{owner}: obstacle_positions")
+    if centres.ndim != 3 or centres.shape[1:] != (len(scenario.obstacles), 2):
+        raise ValueError(f"{owner}: obstacle_positions must be (T, {len(scenario.obstacles)}, 2), got {centres.shape}")
+    return centres
+
+
 def plot_trajectories(positions: np.ndarray, leader_positions: np.ndarray, scenario: Scenario, *,
                       labels: Sequence[str] | None = None, title: str | None = None,
                       path: PathLike | None = None, obstacle_positions: np.ndarray | None = None) -> Figure:
@@ -172,12 +182,7 @@ def plot_trajectories(positions: np.ndarray, leader_positions: np.ndarray, scena
     colors = robot_colors(n)
     few = n <= _MAX_LEGEND_ROBOTS
 
-    centres = None
-    if obstacle_positions is not None:
-        centres = real_array(obstacle_positions, "plot_trajectories: obstacle_positions")
-        if centres.ndim != 3 or centres.shape[1:] != (len(scenario.obstacles), 2):
-            raise ValueError(f"plot_trajectories: obstacle_positions must be (T, {len(scenario.obstacles)}, 2), "
-                             f"got {centres.shape}")
+    centres = _centres("plot_trajectories", obstacle_positions, scenario)
     fig = _xy_figure([pos, leader] + ([centres] if centres is not None else []), scenario)
     ax = fig.add_subplot()
     _draw_obstacles(ax, scenario, centres=centres)
@@ -248,7 +253,8 @@ def plot_errors(times: np.ndarray, errors: np.ndarray, *, labels: Sequence[str] 
 
 
 def plot_comparison(runs: Mapping[str, np.ndarray], leader_positions: np.ndarray, scenario: Scenario, *,
-                    title: str | None = None, path: PathLike | None = None) -> Figure:
+                    title: str | None = None, path: PathLike | None = None,
+                    obstacle_positions: np.ndarray | None = None) -> Figure:
     """Trajectories of several controllers on one axes.
 
     Parameters
@@ -258,10 +264,13 @@ def plot_comparison(runs: Mapping[str, np.ndarray], leader_positions: np.ndarray
     scenario : supplies the obstacles and their safe radii
     title : axes title
     path : if given, the figure is saved there as PNG (atomically)
+    obstacle_positions : (T, m, 2) the obstacles' centres at each sample (moving obstacles: their
+        paths do not depend on the robots, so one run's record serves all); None: the scenario's, fixed
 
     Returns
     -------
-    The figure: one colour per controller, one line style per robot, the leader dashed black.
+    The figure: one colour per controller, one line style per robot, the leader dashed black,
+    moving obstacles where they end with their paths dotted.
     """
     if not runs:
         raise ValueError("runs is empty")
@@ -271,10 +280,10 @@ def plot_comparison(runs: Mapping[str, np.ndarray], leader_positions: np.ndarray
         if p.shape[1] != n:
             raise ValueError(f"runs[{name!r}] has {p.shape[1]} robots, expected {n}")
     leader = _leader("plot_comparison", leader_positions)
-
-    fig = _xy_figure([*arrays.values(), leader], scenario)
+    centres = _centres("plot_comparison", obstacle_positions, scenario)
+    fig = _xy_figure([*arrays.values(), leader] + ([centres] if centres is not None else []), scenario)
     ax = fig.add_subplot()
-    _draw_obstacles(ax, scenario)
+    _draw_obstacles(ax, scenario, centres=centres)
     handles: list = []
     texts: list[str] = []
     for c, (name, p) in enumerate(arrays.items()):

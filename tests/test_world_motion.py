@@ -399,18 +399,26 @@ def test_the_virtual_unicycle_follows_a_disturbed_robot(plant):
     assert not ConsensusNMPC("case3").controllers[0]._resync  # off in the ideal world
 
 
-def test_trajectory_plots_draw_moving_obstacles_where_they_went(tmp_path):
-    from formation_env.plots import plot_trajectories
+@pytest.mark.parametrize("kind", ["trajectories", "comparison"])
+def test_trajectory_plots_draw_moving_obstacles_where_they_went(tmp_path, kind):
+    from formation_env.plots import plot_comparison, plot_trajectories
 
     sc = _with_obstacle("case3", velocity=(-0.3, 0.0))
     log = run_episode(formation_env.parallel_env(scenario=sc), lambda o: {a: np.zeros(2) for a in o}, seed=0)
-    fig = plot_trajectories(log.poses[..., :2], log.leader[:, :2], sc, obstacle_positions=log.obstacles,
-                            path=tmp_path / "t.png")
-    ax = fig.axes[0]
+
+    def plot(centres, path=None):
+        if kind == "trajectories":
+            return plot_trajectories(log.poses[..., :2], log.leader[:, :2], sc, obstacle_positions=centres, path=path)
+        return plot_comparison({"a": log.poses[..., :2], "b": log.poses[::2, :, :2]}, log.leader[:, :2], sc,
+                               obstacle_positions=centres, path=path)
+
+    ax = plot(log.obstacles, tmp_path / "t.png").axes[0]
     path = [line for line in ax.lines if line.get_label() == "obstacle path"][0]
     np.testing.assert_allclose(path.get_xydata(), log.obstacles[:, 0])
     centres = [p.center for p in ax.patches]
     assert np.allclose(centres[0], log.obstacles[-1, 0])  # the obstacle drawn where it ended
     assert (tmp_path / "t.png").stat().st_size > 1000
+    still = [p.center for p in plot(None).axes[0].patches]
+    assert np.allclose(still[0], sc.obstacle_array[0, :2])  # without the record: where it started
     with pytest.raises(ValueError, match="obstacle_positions must be"):
-        plot_trajectories(log.poses[..., :2], log.leader[:, :2], sc, obstacle_positions=log.obstacles[:, :, :1])
+        plot(log.obstacles[:, :, :1])
