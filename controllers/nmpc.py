@@ -100,6 +100,7 @@ class _LayerResult(NamedTuple):
 class _Stats:
     times: list[float] = field(default_factory=list)
     solves: int = 0
+    waits: int = 0
     failures: int = 0
     rescues: int = 0
     layer_failures: dict[str, int] = field(default_factory=lambda: {"formation": 0, "virtual": 0, "tracking": 0})
@@ -107,6 +108,10 @@ class _Stats:
     statuses: dict[str, int] = field(default_factory=dict)
     recent: deque = field(default_factory=lambda: deque(maxlen=RECENT_MESSAGES))
 
+
+NO_INFORMATION = "no information"
+"""The formation layer's status at a step where a robot has heard nothing yet (no neighbour message
+and no leader term: under a delay, the first steps): it holds still and solves nothing."""
 
 RECENT_MESSAGES = 8
 """Full messages of the latest failed or rescued solves kept per robot (``statistics()["robots"][a]["recent"]``)."""
@@ -294,8 +299,9 @@ class RobotController:
                            self.broadcast, self.config.velocity_mixing)
         data = data._replace(heading=float(self.virtual.state[2]), nearby=self._nearby(obs, o))
         position = data.position
-        if data.g <= 0:  # nothing received: hold still
-            sol = FormationSolution(np.zeros((self.formation.M, 2)), np.zeros(2), False, "no information", "brake")
+        waiting = data.g <= 0
+        if waiting:  # nothing received: hold still (a decision, not a failed solve)
+            sol = FormationSolution(np.zeros((self.formation.M, 2)), np.zeros(2), True, NO_INFORMATION, None)
         else:
             sol = self.formation.solve(data)
         velocity = sol.velocity
@@ -319,7 +325,8 @@ class RobotController:
         st = self.stats
         st.times.append(elapsed)
         statuses = st.statuses
-        st.solves += 1 + (self.tracking is not None)  # formation, and tracking on the dynamic plant
+        st.solves += (not waiting) + (self.tracking is not None)  # formation, and tracking on the dynamic plant
+        st.waits += waiting
         for layer, res in results:
             category = status_category(res.status)
             key = category if layer == "formation" else f"{layer}: {category}"
@@ -490,8 +497,9 @@ class ConsensusNMPC:
     def statistics(self) -> dict[str, Any]:
         """Per-robot control-time statistics (ms) and failure counts since the last reset.
 
-        Returns ``{"solve_ms": {"median", "p95", "max"}, "solves", "failures", "rescues", "fallbacks",
-        "robots": {agent: {...}}}`` (``solves``: layer solves, formation and tracking; ``rescues``:
+        Returns ``{"solve_ms": {"median", "p95", "max"}, "solves", "waits", "failures", "rescues",
+        "fallbacks", "robots": {agent: {...}}}`` (``solves``: layer solves, formation and tracking;
+        ``waits``: robot-steps held still with nothing heard yet (:data:`NO_INFORMATION`); ``rescues``:
         SQP solves that failed and IPOPT then solved); per robot also ``statuses`` (solves counted
         by :func:`status_category`) and ``recent`` (``(step, layer, full status)`` of the last
         :data:`RECENT_MESSAGES` failed or rescued solves);
@@ -507,7 +515,7 @@ class ConsensusNMPC:
         robots = {}
         for a, c in zip(self.agents, self.controllers):
             robots[a] = {"solve_ms": summary(np.array(c.stats.times)), "solves": c.stats.solves,
-                         "failures": c.stats.failures,
+                         "waits": c.stats.waits, "failures": c.stats.failures,
                          "layer_failures": dict(c.stats.layer_failures), "rescues": c.stats.rescues,
                          "fallbacks": dict(c.stats.fallbacks), "statuses": dict(c.stats.statuses),
                          "recent": list(c.stats.recent)}
@@ -517,5 +525,5 @@ class ConsensusNMPC:
             for k, v in c.stats.fallbacks.items():
                 fallbacks[k] = fallbacks.get(k, 0) + v
         return {"solve_ms": summary(all_t), "solves": sum(c.stats.solves for c in self.controllers),
-                "failures": self.failures,
+                "waits": sum(c.stats.waits for c in self.controllers), "failures": self.failures,
                 "rescues": sum(c.stats.rescues for c in self.controllers), "fallbacks": fallbacks, "robots": robots}

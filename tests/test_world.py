@@ -371,12 +371,16 @@ def test_nmpc_stays_safe_with_twenty_percent_loss():
 
 def test_delay_compensation_removes_the_lag_of_a_delayed_team():
     sc = make_scenario("case3").with_(comms=CommsModel(delay=2))
-    errors = {}
+    errors, stats = {}, {}
     for on in (True, False):
         env = formation_env.parallel_env(scenario=sc)
-        errors[on] = episode_metrics(run_episode(env, ConsensusNMPC(sc, delay_compensation=on),
-                                                 seed=0))["final_consensus_error"]
+        policy = ConsensusNMPC(sc, delay_compensation=on)
+        errors[on] = episode_metrics(run_episode(env, policy, seed=0))["final_consensus_error"]
+        stats[on] = policy.statistics()
     assert errors[True] < 0.01 < errors[False]
+    # until the first messages arrive the robots hold still: waits, not failed solves
+    assert stats[True]["waits"] == 2 * sc.n and stats[True]["failures"] == 0
+    assert stats[True]["solves"] == env.max_cycles * sc.n - stats[True]["waits"]
 
 
 def test_the_ekf_estimator_beats_the_raw_measurement_in_closed_loop():
