@@ -38,10 +38,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from formation_env.dynamics import PLANTS
+from formation_env.dynamics import PLANTS, setpoint_torques
 from formation_env.env import FormationEnv
 from formation_env.layout import ObsLayout
-from formation_env.numbers import check_int, check_range, check_real
+from formation_env.numbers import check_choice, check_int, check_range, check_real
 from formation_env.registry import resolve_scenario
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode
 from wmr_infra.files import atomic_path, atomic_write_json
@@ -50,10 +50,15 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.vec_env import VecEnv
 
-__all__ = ["FAMILY_KEYS", "LanePlan", "PPOConfig", "PPOFamilyConfig", "PPOHyperparameters", "PPOPolicy", "TrainResult",
-           "evaluate", "make_env", "make_vec_env", "plot_learning_curve", "train", "zero_action_policy"]
+__all__ = ["FAMILY_KEYS", "INTERFACES", "LanePlan", "PPOConfig", "PPOFamilyConfig", "PPOHyperparameters", "PPOPolicy",
+           "TrainResult", "evaluate", "make_env", "make_vec_env", "plot_learning_curve", "train", "zero_action_policy"]
 
 logger = logging.getLogger(__name__)
+
+INTERFACES: tuple[str, ...] = ("direct", "velocity")
+"""What a policy's actions are: the env's own actions (``"direct"``), or body-velocity set-points
+``(v_d, ω_d)`` [m/s, rad/s] of a torque-level robot that the fixed inner loop
+:func:`formation_env.dynamics.setpoint_torques` turns into wheel torques (``"velocity"``)."""
 
 
 # ----------------------------------------------------------------------------------- configuration
@@ -228,6 +233,12 @@ class PPOFamilyConfig(PPOHyperparameters):
     test_curve : T, test scenarios of each plant evaluated for the learning curve (never for choosing)
     start_noise : half-width [m] of the uniform noise on the training episodes' start positions
     heading_noise : half-width [rad] of the noise on their start headings
+    interface : what the torque-level (dynamic-plant) policy outputs. ``"velocity"`` (default): body
+        velocity set-points ``(v_d, ω_d)`` within the kinematic bounds, which the fixed one-step
+        inverse-dynamics map :func:`formation_env.dynamics.setpoint_torques` (the inner loop DLPC
+        uses too) turns into wheel torques, so the policy learns the same task as on the kinematic
+        plant; ``"direct"``: the wheel torques themselves. The kinematic plant's actions are
+        velocities either way (see :data:`INTERFACES`)
 
     The derived values depend on the family: :meth:`plan` gives the lanes, the rollout and the
     minibatch size of a plant's training scenarios.
@@ -241,10 +252,12 @@ class PPOFamilyConfig(PPOHyperparameters):
     test_curve: int = 4
     start_noise: float = 0.25
     heading_noise: float = 0.5
+    interface: str = "velocity"
 
     def __post_init__(self) -> None:
         owner = "PPOFamilyConfig"
         _check_shared_fields(self, owner)
+        check_choice(owner, "interface", self.interface, INTERFACES)
         object.__setattr__(self, "lanes", check_int(owner, "lanes", self.lanes, 1))
         object.__setattr__(self, "validation", check_int(owner, "validation", self.validation, 1))
         object.__setattr__(self, "test_curve", check_int(owner, "test_curve", self.test_curve, 0))
@@ -318,7 +331,9 @@ class PPOPolicy:
     ----------
     model : a stable-baselines3 ``PPO`` model or policy (see :meth:`load` to read one from a file); a
         :class:`~baselines.ppo_policy.FormationPolicy` (family training) acts in [−1, 1], scaled here
-        by its ``action_high`` to the env's bounds
+        by its ``action_high`` to the env's bounds, or with its ``interface = "velocity"`` to body
+        velocity set-points that :func:`formation_env.dynamics.setpoint_torques` turns into the
+        torque-level plant's wheel torques (:meth:`check_env` gives it the robot's model)
     deterministic : act with the mean of the Gaussian policy (default) instead of sampling
     """
 
@@ -331,8 +346,11 @@ class PPOPolicy:
         self.obs_dim = int(space.shape[0])
         self.action_space = model.action_space
         # a FormationPolicy (family training) acts in [-1, 1] and carries the env's bounds
-        high = getattr(getattr(model, "policy", model), "action_high", None)
+        net = getattr(model, "policy", model)
+        high = getattr(net, "action_high", None)
         self.action_high = None if high is None else np.asarray(high, dtype=np.float32)
+        self.interface = getattr(net, "interface", "direct")
+        self._inner: tuple[Any, float, float, slice] | None = None  # robot, dt, torque bound, velocity columns
         self._extra = 0  # trailing columns of the env's observation the model was not trained with
 
     @classmethod
@@ -398,11 +416,20 @@ class PPOPolicy:
             self._check_obs_dim(size, "the environment")
         ours, theirs = self.action_space, env.action_space(agent)
         low, high = (ours.low, ours.high) if self.action_high is None else (-self.action_high, self.action_high)
-        same = ours.shape == theirs.shape and np.allclose(low, theirs.low) and np.allclose(high, theirs.high)
+        their_low, their_high, what = theirs.low, theirs.high, "the environment"
+        if self.interface == "velocity":  # set-points within the kinematic bounds, torques by the inner loop
+            if env.plant != "dynamic":
+                raise ValueError("the PPO model acts through the velocity interface of the torque-level plant; the "
+                                 f"environment's plant is {env.plant!r}")
+            sc = env.scenario
+            self._inner = (sc.robot, sc.dt, float(sc.bounds.torque), lay.field("own", "velocity"))
+            their_high = sc.bounds.action_high("kinematic")
+            their_low, what = -their_high, "the environment's velocity set-points"
+        same = ours.shape == their_low.shape and np.allclose(low, their_low) and np.allclose(high, their_high)
         if not same:
             raise ValueError(f"action space mismatch: the PPO model acts in [{low.tolist()}, "
-                             f"{high.tolist()}], the environment in [{theirs.low.tolist()}, "
-                             f"{theirs.high.tolist()}] (trained on another plant or bounds?)")
+                             f"{high.tolist()}], {what} in [{their_low.tolist()}, "
+                             f"{their_high.tolist()}] (trained on another plant or bounds?)")
 
     def _check_obs_dim(self, size: int, source: str) -> None:
         if size != self.obs_dim:
@@ -428,6 +455,14 @@ class PPOPolicy:
         actions = np.asarray(actions, dtype=np.float32)
         if self.action_high is not None:
             actions = actions * self.action_high
+        if self.interface == "velocity":
+            if self._inner is None:
+                raise ValueError("a PPO model of the velocity interface needs the env's robot model: load it with "
+                                 "PPOPolicy.load(path, env=env) or call check_env(env) first")
+            robot, dt, bound, vel = self._inner
+            now = batch[:, vel].astype(np.float64)
+            actions = setpoint_torques(now[:, 0], now[:, 1], actions[:, 0].astype(np.float64),
+                                       actions[:, 1].astype(np.float64), robot, dt, bound).astype(np.float32)
         return {a: actions[i] for i, a in enumerate(agents)}
 
     __call__ = act

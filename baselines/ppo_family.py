@@ -66,7 +66,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from formation_env.dynamics import PLANTS
+from formation_env.dynamics import PLANTS, setpoint_torques
 from formation_env.env import EnvConfig, FormationEnv
 from formation_env.numbers import check_int
 from formation_env.rollout import episode_metrics, run_episode
@@ -119,12 +119,15 @@ class PPOFamilyResult:
 class EnvSpec:
     """How every env of a run is built: the fixed observation layout and the extra EnvConfig options.
 
-    ``options``: sorted ``(key, value)`` pairs of :class:`~formation_env.EnvConfig` fields.
+    ``options``: sorted ``(key, value)`` pairs of :class:`~formation_env.EnvConfig` fields;
+    ``interface``: what the learner's actions are (:data:`~baselines.ppo.INTERFACES`): with
+    ``"velocity"`` the lanes turn body-velocity set-points into the torque-level plant's torques.
     """
 
     max_neighbours: int
     obstacle_slots: int
     options: tuple = ()
+    interface: str = "direct"
 
     def make(self, scenario: Scenario, noise: tuple[float, float] = (0.0, 0.0)) -> FormationEnv:
         """An env of ``scenario`` with start noise ``noise`` = (positions [m], headings [rad])."""
@@ -164,8 +167,10 @@ class Lane:
         obs, _ = env.reset(seed=int(self._rng.integers(2**31 - 1)))
         self.env, self._agents = env, env.possible_agents
         self._error = env.layout.field("own", "error")
+        self._velocity = env.layout.field("own", "velocity")
         self._return, self._steps, self._collisions = 0.0, 0, 0
-        return np.stack(list(obs.values()))
+        self._obs = np.stack(list(obs.values()))
+        return self._obs
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, Any] | None]:
         """Step with ``actions`` (n, 2); returns observations (n, obs_dim), rewards (n,) and, at an
@@ -173,8 +178,12 @@ class Lane:
         observations then being the next episode's first ones."""
         env = self.env
         agents = self._agents
+        if self._env_spec.interface == "velocity":  # set-points → wheel torques, from the measured (v, ω)
+            sc, now = env.scenario, self._obs[:, self._velocity].astype(np.float64)
+            actions = setpoint_torques(now[:, 0], now[:, 1], actions[:, 0].astype(np.float64),
+                                       actions[:, 1].astype(np.float64), sc.robot, sc.dt, sc.bounds.torque)
         obs, rewards, terminations, _, infos = env.step(dict(zip(agents, actions)))
-        o = np.stack(list(obs.values()))
+        o = self._obs = np.stack(list(obs.values()))
         r = np.fromiter(rewards.values(), dtype=np.float32, count=self.n)
         self._return += float(r.mean())
         self._steps += 1
@@ -196,7 +205,10 @@ def _episode(env_spec: EnvSpec, scenario: Scenario, policy: Any) -> dict[str, An
     """One evaluation episode from the nominal start (seed 0) with ``policy`` (None: zero action)."""
     env = env_spec.make(scenario)
     try:
-        act = zero_action_policy if policy is None else PPOPolicy(policy, deterministic=True)
+        act = zero_action_policy
+        if policy is not None:
+            act = PPOPolicy(policy, deterministic=True)
+            act.check_env(env)  # the velocity interface takes the robot's model from the env
         log = run_episode(env, act, seed=0)
     finally:
         env.close()
@@ -420,6 +432,9 @@ class LaneVecEnv(VecEnv):
         probe = env.make(lanes[0].scenarios[0])
         agent = probe.possible_agents[0]
         observation_space, action_space = probe.observation_space(agent), probe.action_space(agent)
+        if env.interface == "velocity":  # the learner acts in body-velocity set-points
+            high = probe.scenario.bounds.action_high("kinematic").astype(np.float32)
+            action_space = spaces.Box(-high, high, dtype=np.float32)
         probe.close()
         starts = np.cumsum([0, *(lane.n for lane in lanes)])
         groups = _balance([lane.n for lane in lanes], min(1 + len(actors or ()), len(lanes)))
@@ -872,6 +887,8 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
     evaluation = (*setup.validation, *setup.curve)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    interface = cfg.interface if plant == "dynamic" else "direct"
+    env_spec = dataclasses.replace(env_spec, interface=interface)
     vec = LaneVecEnv(setup.lanes(seed, segment), env_spec, (cfg.start_noise, cfg.heading_noise), evaluation, actors)
     try:
         if "zero_action" not in entry:
@@ -892,7 +909,7 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
                         batch_size=setup.plan.minibatch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
                         gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
                         vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm,
-                        policy_kwargs={"net_arch": list(cfg.net_arch),
+                        policy_kwargs={"net_arch": list(cfg.net_arch), "interface": interface,
                                        "action_high": vec.action_space.high.astype(float).tolist()},
                         device="cpu", verbose=0)
         callback = _make_callback(plant, cfg, vec, setup, entry, folder, write, progress)

@@ -7,11 +7,13 @@ Two things a family of teams needs that one case does not, both kept inside the 
   column by running statistics (mean and variance over every robot transition seen in training,
   clipped to ±``clip``). The raw columns span metres of position, radians per second and unit-less
   masks; the policy sees them on one scale.
-- :class:`FormationPolicy` acts in [−1, 1]² and carries ``action_high``, the env's bounds, by which
-  the action is scaled before it reaches the env (the dynamic plant's torques are bounded at a
-  fraction of a newton metre: a unit-variance Gaussian in those units saturates nearly always). Its
-  exploration starts at SB3's default, a unit standard deviation, in the env's units, capped at
-  the bound.
+- :class:`FormationPolicy` acts in [−1, 1]² and carries ``action_high``, the bounds by which the
+  action is scaled before it reaches the env (the dynamic plant's torques are bounded at a fraction
+  of a newton metre: a unit-variance Gaussian in those units saturates nearly always), and its
+  ``interface``: ``"direct"`` (the env's own actions) or ``"velocity"`` (torque-level plant: body
+  velocity set-points within the kinematic bounds, turned into wheel torques by the fixed inner loop
+  :func:`formation_env.dynamics.setpoint_torques`). Its exploration starts at SB3's default, a unit
+  standard deviation, in the action's units, capped at the bound.
 
 :func:`update_normalizer` folds a batch of observations into the statistics (Chan et al.'s
 parallel update). The family trainer calls it between rollouts, never while a rollout is
@@ -28,6 +30,8 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+from .ppo import INTERFACES
 
 __all__ = ["ObservationNormalizer", "FormationPolicy", "update_normalizer", "batch_moments"]
 
@@ -82,11 +86,15 @@ def update_normalizer(policy: torch.nn.Module, moments: tuple[np.ndarray, np.nda
 
 class FormationPolicy(ActorCriticPolicy):
     """SB3's MLP actor-critic with :class:`ObservationNormalizer` and actions in [−1, 1]² scaled by
-    ``action_high`` (the env's upper bounds, (2,)) to the env's units; ``action_high`` is a
-    constructor argument, so SB3 saves it with the model (``policy_kwargs``)."""
+    ``action_high`` (the upper bounds, (2,), of what the actions are: the env's, or the velocity
+    set-points' with ``interface="velocity"``, see :data:`baselines.ppo.INTERFACES`); both are constructor
+    arguments, so SB3 saves them with the model (``policy_kwargs``)."""
 
     def __init__(self, observation_space: spaces.Space, action_space: spaces.Box, lr_schedule: Any, *,
-                 action_high: list[float], **kwargs: Any) -> None:
+                 action_high: list[float], interface: str = "direct", **kwargs: Any) -> None:
+        if interface not in INTERFACES:
+            raise ValueError(f"FormationPolicy.interface must be one of {INTERFACES}, got {interface!r}")
+        self.interface = interface
         kwargs.setdefault("features_extractor_class", ObservationNormalizer)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
         high = np.asarray(action_high, dtype=np.float64)
@@ -101,4 +109,5 @@ class FormationPolicy(ActorCriticPolicy):
                 self.log_std.copy_(torch.as_tensor(np.log(np.minimum(1.0, 1.0 / high)), dtype=self.log_std.dtype))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
-        return {**super()._get_constructor_parameters(), "action_high": self.action_high.tolist()}
+        return {**super()._get_constructor_parameters(), "action_high": self.action_high.tolist(),
+                "interface": self.interface}

@@ -75,6 +75,7 @@ __all__ = [
     "body_velocity",
     "point_velocity",
     "inverse_dynamics",
+    "setpoint_torques",
     "wheel_speeds",
 ]
 
@@ -174,6 +175,19 @@ def inverse_dynamics(phi_r: Any, phi_l: Any, acc_r: Any, acc_l: Any, p: RobotPar
     mb = p.M_bar
     c_r, c_l = _coriolis(phi_r, phi_l, p)
     return (mb[0, 0] * acc_r + mb[0, 1] * acc_l + c_r) / p.N_g, (mb[1, 0] * acc_r + mb[1, 1] * acc_l + c_l) / p.N_g
+
+
+def setpoint_torques(v: np.ndarray, w: np.ndarray, v_d: np.ndarray, w_d: np.ndarray, p: RobotParams, dt: float,
+                     bound: float) -> np.ndarray:
+    """Wheel torques (n, 2) [N·m] that take body velocities ``(v, ω)`` [m/s, rad/s] (n,) to the set-points
+    ``(v_d, ω_d)`` (n,) in one step of ``dt`` [s]: ``τ = (M̄Φ̈ + C̄Φ)/N_g`` with the wheel accelerations
+    Φ̈ = (Φ(v_d, ω_d) − Φ(v, ω))/dt held over the step, clipped to ±``bound``. A velocity interface to
+    the torque-level plant: exact for the step's start, so the plant follows a reachable set-point
+    closely and a far one at the torque bound."""
+    phi_r, phi_l = wheel_speeds(v, w, p)
+    phi_dr, phi_dl = wheel_speeds(v_d, w_d, p)
+    tau = np.stack(inverse_dynamics(phi_r, phi_l, (phi_dr - phi_r) / dt, (phi_dl - phi_l) / dt, p), axis=-1)
+    return np.clip(tau, -bound, bound)
 
 
 def wheel_speeds(v: Any, w: Any, p: RobotParams) -> tuple[Any, Any]:

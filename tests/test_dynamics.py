@@ -13,7 +13,9 @@ from formation_env.dynamics import (
     continuous_dynamics,
     discrete_step,
     dynamic_rates,
+    body_velocity,
     kinematic_rates,
+    setpoint_torques,
     substeps_for,
     substeps_for_state,
 )
@@ -169,6 +171,23 @@ def test_zero_torque_from_rest_stays_at_rest():
     for _ in range(100):
         x = integ.step(x, np.zeros((2, 2)))
     np.testing.assert_array_equal(x, x0)
+
+
+def test_setpoint_torques_take_the_robot_to_its_velocity_set_point_in_a_step():
+    integ = BatchIntegrator("dynamic", P, 0.1)
+    rng = np.random.default_rng(3)
+    v, w = rng.uniform(-0.5, 0.5, 6), rng.uniform(-1.0, 1.0, 6)
+    v_d, w_d = v + rng.uniform(-0.05, 0.05, 6), w + rng.uniform(-0.2, 0.2, 6)  # reachable within the bound
+    x = np.zeros((6, 5))
+    x[:, 2] = rng.uniform(-np.pi, np.pi, 6)
+    x[:, 3], x[:, 4] = (v + P.b * w) / P.r, (v - P.b * w) / P.r
+    tau = setpoint_torques(v, w, v_d, w_d, P, 0.1, 0.25)
+    assert np.abs(tau).max() < 0.25
+    v1, w1 = body_velocity(*integ.step(x, tau)[:, 3:].T, P)
+    np.testing.assert_allclose(v1, v_d, atol=2e-3)  # exact at the step's start; the Coriolis term drifts
+    np.testing.assert_allclose(w1, w_d, atol=2e-2)
+    far = setpoint_torques(v, w, v + 5.0, w, P, 0.1, 0.25)  # out of reach: both wheels at the bound
+    np.testing.assert_allclose(far, 0.25)
 
 
 def test_free_motion_conserves_kinetic_energy():

@@ -22,6 +22,7 @@ from baselines.ppo_family import (
 )
 from baselines.ppo_policy import ObservationNormalizer, batch_moments, update_normalizer
 from formation_env import FormationEnv
+from formation_env.dynamics import setpoint_torques
 from formation_env.generator import generate_scenario
 from formation_env.rollout import episode_metrics, run_episode
 
@@ -89,6 +90,7 @@ def test_family_keys_are_the_config_fields_and_the_spec_refuses_others():
     ({"test_curve": -1}, r"test_curve must be an integer >= 0, got -1"),
     ({"start_noise": float("nan")}, r"start_noise must be a non-negative finite number, got nan"),
     ({"n_envs": 4}, r"unknown PPO family setting\(s\) \['n_envs'\]"),
+    ({"interface": "torque"}, r"PPOFamilyConfig\.interface must be one of 'direct', 'velocity', got 'torque'"),
     ({"validation": 3}, r"has 3 dynamic-plant scenario\(s\); it needs more than the 3 held out for validation"),
 ])
 def test_bad_settings_are_refused_naming_the_field(settings, message, tmp_path):
@@ -220,24 +222,40 @@ def test_family_folder_loads_the_policy_of_the_envs_plant(local_run):
         sc = next(s for s in test if s.plant == plant)
         env = _env(sc)
         policy = PPOPolicy.load(local_run.folder, env=env)
-        best = PPOPolicy.load(local_run.folder / plant / BEST)
+        best = PPOPolicy.load(local_run.folder / plant / BEST, env=env)
         obs, _ = env.reset(seed=0)
         actions = policy.act(obs)
         space = env.action_space("robot_0")
         assert list(actions) == env.agents and all(space.contains(u) for u in actions.values())
         for a, u in best.act(obs).items():
             np.testing.assert_array_equal(u, actions[a])
-        # the policy acts in [-1, 1], scaled by the env's bounds, and standardises with its training statistics
-        np.testing.assert_allclose(policy.action_high, space.high)
+        # the policy acts in [-1, 1], scaled by its bounds, and standardises with its training statistics;
+        # on the torque-level plant (the default interface) it gives velocity set-points
+        high = sc.bounds.action_high("kinematic") if plant == "dynamic" else space.high
+        assert policy.interface == ("velocity" if plant == "dynamic" else "direct")
+        np.testing.assert_allclose(policy.action_high, high)
         assert np.allclose(policy.model.action_space.high, 1.0)
+        if plant == "dynamic":  # the torques are the inner loop's for the policy's set-points
+            batch = np.stack([obs[a] for a in env.agents])
+            points, _ = policy.model.predict(batch, deterministic=True)
+            points = points.astype(np.float32) * policy.action_high
+            vel = env.layout.field("own", "velocity")
+            expected = setpoint_torques(batch[:, vel][:, 0].astype(float), batch[:, vel][:, 1].astype(float),
+                                        points[:, 0].astype(float), points[:, 1].astype(float), sc.robot, sc.dt,
+                                        sc.bounds.torque)
+            np.testing.assert_allclose(np.stack([actions[a] for a in env.agents]), expected, rtol=1e-6, atol=1e-7)
+            with pytest.raises(ValueError, match="needs the env's robot model"):
+                PPOPolicy.load(local_run.folder / plant / BEST).act(obs)
         norm = PPOPolicy.load(local_run.folder / plant / LAST).model.policy.features_extractor  # (trained: the last)
         assert isinstance(norm, ObservationNormalizer) and float(norm.count) > 0 and not np.allclose(norm.var, 1.0)
         other = _env(next(s for s in test if s.plant != plant))
-        with pytest.raises(ValueError, match="action space mismatch"):
+        with pytest.raises(ValueError, match="action space mismatch" if plant == "kinematic" else "velocity interface"):
             policy.check_env(other)
-        saved = local_run.folder / f"{plant}-policy.pt"  # the policy alone keeps its bounds too
+        saved = local_run.folder / f"{plant}-policy.pt"  # the policy alone keeps its bounds and interface too
         policy.model.policy.save(saved)
-        np.testing.assert_allclose(type(policy.model.policy).load(saved).action_high, space.high)
+        alone = type(policy.model.policy).load(saved)
+        np.testing.assert_allclose(alone.action_high, high)
+        assert alone.interface == policy.interface
         # the best model reproduces its recorded validation figure
         name = record["plants"][plant]["split"]["validation"][0]["name"]  # the generator's names omit the plant
         held = next(s for s in _family()[0] if s.name == name and s.plant == plant)

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from formation_env.dynamics import inverse_dynamics, wheel_speeds
+from formation_env.dynamics import setpoint_torques
 from formation_env.layout import LEADER, NEARBY, NEIGHBOUR, OBSTACLE, OWN, ObsLayout
 from formation_env.numbers import check_int
 from formation_env.registry import resolve_scenario
@@ -308,11 +308,7 @@ class DLPCController:
 
     def wheel_torques(self, v: np.ndarray, om: np.ndarray, v_d: np.ndarray, om_d: np.ndarray) -> np.ndarray:
         """τ = (M̄Φ̇_d + C̄Φ)/N_g for the wheel speeds reaching (v_d, ω_d) in one step, clipped [n,2]."""
-        p, dt = self.scenario.robot, self.scenario.dt
-        phi_r, phi_l = wheel_speeds(v, om, p)
-        phi_dr, phi_dl = wheel_speeds(v_d, om_d, p)
-        tau = np.stack(inverse_dynamics(phi_r, phi_l, (phi_dr - phi_r) / dt, (phi_dl - phi_l) / dt, p), axis=1)
-        return np.clip(tau, -self._bounds.torque, self._bounds.torque)
+        return setpoint_torques(v, om, v_d, om_d, self.scenario.robot, self.scenario.dt, self._bounds.torque)
 
     __call__ = act
 
