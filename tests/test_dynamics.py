@@ -10,10 +10,10 @@ from scipy.integrate import solve_ivp
 from formation_env.dynamics import (
     MAX_SUBSTEPS,
     BatchIntegrator,
+    body_velocity,
     continuous_dynamics,
     discrete_step,
     dynamic_rates,
-    body_velocity,
     kinematic_rates,
     setpoint_torques,
     substeps_for,
