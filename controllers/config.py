@@ -366,11 +366,12 @@ class NMPCConfig:
         does not become a lag of the formation (a message of age 0, every message of an ideal world,
         is used as it is)
     virtual_resync : restart each robot's virtual unicycle from its observed (or estimated) pose at
-        every step; None: on in a world with a disturbance, sensing noise or a motor model, off
-        otherwise. There the robot no longer follows its virtual unicycle exactly: left to itself the
-        virtual unicycle runs open-loop, its heading drifts from the robot's (the kinematic plant's
-        commands then no longer move the robot as planned) and the tracking layer chases a reference
-        that has run away (dynamic plant)
+        every step; None: on in a world with a disturbance, sensing noise, a motor model or moving
+        obstacles, off otherwise. There the robot no longer follows its virtual unicycle exactly (an
+        obstacle that comes at it forces it off its plan): left to itself the virtual unicycle runs
+        open-loop, its heading drifts from the robot's (the kinematic plant's commands then no longer
+        move the robot as planned) and the tracking layer chases a reference that has run away
+        (dynamic plant), at full torque, in reverse, spinning round
     estimator : ``"none"`` (default: the measured own state is used as it is) or ``"ekf"``: each robot
         filters its measured position, heading and velocity with an extended Kalman filter on its own
         model (:class:`controllers.estimator.OwnStateEKF`), tuned to the scenario's ``[sensing]`` noise

@@ -204,7 +204,8 @@ class RobotController:
         self._leader_age = layout.leader_age if layout is not None and layout.ages else None
         resync = config.virtual_resync
         if resync is None:
-            resync = any(getattr(scenario, m) is not None for m in ("disturbance", "sensing", "motor"))
+            resync = scenario.moving_obstacles or any(getattr(scenario, m) is not None
+                                                      for m in ("disturbance", "sensing", "motor"))
         self._resync = resync
         self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
                                           name=f"formation_{index}", backend=backend, plant=plant,

@@ -26,6 +26,7 @@ import numpy as np
 
 from formation_env._deprecation import renamed_keywords
 from formation_env.dynamics import (
+    BatchIntegrator,
     body_velocity,
     check_backend,
     continuous_dynamics,
@@ -58,6 +59,11 @@ before the IPOPT rescue. With the cap they reach the rescue after ≤ 10 (same c
 _DET_FLOOR = 1e-3
 """Smallest |det T| of the input-output map, as a share of its value r·(r/2b)·D at e = 0: where
 the reference lies on the axle's line (e_x = −D) T is singular and ν would be infinite."""
+
+EVASIVE_LEVELS: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)
+"""Wheel torques of the evasive fallback's candidates, as shares of the bound (every pair of them)."""
+EVASIVE_GAIN: float = 0.01
+"""Clearance [m] by which an evasive candidate must beat braking to be chosen instead."""
 
 _J2 = np.array([[0.0, -1.0], [1.0, 0.0]])
 _J2.setflags(write=False)  # a constant: the rotation by +90°
@@ -289,6 +295,7 @@ class TrackingProblem(CheckedSolves):
             self._hb_out = np.zeros(m_obs)
             self._hb_buffer.set_res(0, memoryview(self._hb_out))
         self._guess, self._lam_x, self._lam_g = self._in["x0"], self._in["lam_x0"], self._in["lam_g0"]
+        self._evade: tuple[BatchIntegrator, np.ndarray] | None = None  # built at the first evasive fallback
         self.reset()
 
     def _functions(self, name: str, native: bool, key: tuple) -> tuple:
@@ -460,8 +467,39 @@ class TrackingProblem(CheckedSolves):
                 pass
         self._last, self._age = None, 0
         self._cold_start()
-        return TrackingSolution(braking_torque(x, self.p, self.dt, self.torque_bound), np.zeros((self.N, 2)), 0.5,
-                                False, status, "brake")
+        brake = braking_torque(x, self.p, self.dt, self.torque_bound)
+        if self.moving:  # braking to rest is no refuge from an obstacle that comes at the robot
+            torque = self._evasive(x, brake)
+            if torque is not None:
+                return TrackingSolution(torque, np.zeros((self.N, 2)), 0.5, False, status, "evade")
+        return TrackingSolution(brake, np.zeros((self.N, 2)), 0.5, False, status, "brake")
+
+    def _evasive(self, x: np.ndarray, brake: np.ndarray) -> np.ndarray | None:
+        """The held torque pair, of :data:`EVASIVE_LEVELS` times the bound on each wheel, whose motion
+        over the backup manoeuvre's steps keeps the largest clearance from the moving obstacles (each
+        where its velocity takes it), where braking (``brake``, π_b closed loop) would enter a safe radius
+        and the candidate keeps :data:`EVASIVE_GAIN` more clearance; None: brake."""
+        if self._evade is None:
+            levels = np.array(EVASIVE_LEVELS) * self.torque_bound
+            grid = np.array(np.meshgrid(levels, levels, indexing="ij")).reshape(2, -1).T
+            self._evade = (BatchIntegrator("dynamic", self.p, self.dt, threads=1), grid)
+        integrator, grid = self._evade
+        obs = self.obstacles if self._obs_vec.size == 0 else self._obs_vec.reshape(-1, 5)
+        seen = obs[:, 2] > 0
+        if not seen.any():
+            return None
+        centre, radius, velocity = obs[seen, :2], obs[seen, 2], obs[seen, 3:5]
+        states = np.repeat(np.asarray(x, dtype=float)[None], len(grid) + 1, axis=0)
+        worst = np.full(len(states), np.inf)
+        for step in range(1, max(self.backup, 1) + 2):
+            torques = np.vstack([grid, braking_torque(states[-1], self.p, self.dt, self.torque_bound)[None]])
+            states = integrator.step(states, torques)
+            gap = np.linalg.norm(states[:, None, :2] - (centre + step * self.dt * velocity)[None], axis=2) - radius
+            worst = np.minimum(worst, gap.min(axis=1))
+        best = int(np.argmax(worst[:-1]))
+        if worst[-1] >= 0 or worst[best] <= worst[-1] + EVASIVE_GAIN:
+            return None  # braking keeps clear, or nothing does better
+        return grid[best].copy()
 
 
 def _tracking_state_terms(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], p: RobotParams,

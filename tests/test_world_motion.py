@@ -13,6 +13,7 @@ from baselines.dlpc.controller import DLPCController
 from benchmarks.policies import unsupported
 from benchmarks.robustness import axis_levels, robustness_curves, robustness_lines
 from benchmarks.sweep import spec_from_toml
+from controllers.backup import braking_torque
 from controllers.nmpc import ConsensusNMPC
 from formation_env import Obstacle, make_scenario
 from formation_env.generator import generate_scenario
@@ -381,6 +382,39 @@ def test_the_nmpc_reference_does_not_reverse_near_moving_obstacles():
     assert not ConsensusNMPC("case1.2").controllers[0].formation.forward_only
 
 
+@pytest.mark.parametrize("coming", [True, False])
+def test_a_robot_whose_solve_fails_evades_an_obstacle_that_comes_at_it(coming):
+    """Braking to rest is no refuge from an obstacle that comes at the robot: the tracking layer's
+    fallback then drives out of its way; from one that moves away it still brakes."""
+    from controllers import NMPCConfig
+    from controllers.tracking import TrackingProblem
+    from formation_env.dynamics import BatchIntegrator
+    from formation_env.params import RobotParams
+
+    p = RobotParams()
+    tp = TrackingProblem(NMPCConfig.build("dynamic"), p, np.zeros((1, 5)), 0.1, 0.25, moving=True)
+    tp.set_obstacles(np.array([[0.0, -0.5, 0.3, 0.0, 0.4 if coming else -0.4]]))  # below, moving up (or away)
+    x = np.array([0.0, 0.0, 0.0, 2.0, 2.0])  # heading +x at 0.1 m/s
+    sol = tp._fallback(x, tp._in["p"], "test")
+    assert sol.fallback == ("evade" if coming else "brake") and not sol.success
+    integ = BatchIntegrator("dynamic", p, 0.1)
+
+    def clearance(torque_of):  # the closest approach over the next second, the torque rule held
+        state, worst = x[None].copy(), np.inf
+        for k in range(1, 11):
+            state = integ.step(state, torque_of(state[0])[None])
+            centre = np.array([0.0, -0.5 + k * 0.1 * (0.4 if coming else -0.4)])
+            worst = min(worst, float(np.linalg.norm(state[0, :2] - centre)) - 0.3)
+        return worst
+
+    brake = clearance(lambda s: braking_torque(s, p, 0.1, 0.25))
+    if coming:
+        assert brake < 0 < clearance(lambda s: sol.torque)
+    else:
+        assert brake > 0
+        np.testing.assert_allclose(sol.torque, braking_torque(x, p, 0.1, 0.25))
+
+
 @pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
 def test_the_virtual_unicycle_follows_a_disturbed_robot(plant):
     """Under a disturbance the robots no longer follow their virtual unicycles exactly; restarting them
@@ -397,6 +431,7 @@ def test_the_virtual_unicycle_follows_a_disturbed_robot(plant):
     assert final[None]["min_obstacle_clearance"] >= 0 and final[None]["final_consensus_error"] < 0.3
     assert final[False]["final_consensus_error"] > 3 * final[None]["final_consensus_error"]
     assert not ConsensusNMPC("case3").controllers[0]._resync  # off in the ideal world
+    assert ConsensusNMPC(_with_obstacle("case3", velocity=(-0.1, 0.0))).controllers[0]._resync  # on: moving obstacles
 
 
 @pytest.mark.parametrize("kind", ["trajectories", "comparison"])
