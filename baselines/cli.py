@@ -1,6 +1,6 @@
 """``formation-train``: training of the learned controllers.
 
-Sub-commands: ``ppo`` (a PPO policy shared by every robot, through SuperSuit and stable-baselines3)
+Sub-commands: ``ppo`` (a PPO policy shared by every robot, through stable-baselines3 on the vector env)
 and ``dlpc`` (the DLPC online learner run over randomised episodes with shared weights). Bad input
 (an unknown scenario, a malformed scenario file, a non-positive budget, …) ends with one
 ``formation-train: error: …`` line and status 2; numeric options are checked as they are parsed

@@ -1,19 +1,20 @@
-"""PPO with one policy shared by every robot, through SuperSuit and stable-baselines3.
+"""PPO with one policy shared by every robot, through stable-baselines3 on the batched vector env.
 
 The file reads top to bottom: the configuration, the environments, the policy wrapper used at
 evaluation and benchmark time, evaluation, the training callback (progress bar, periodic evaluation,
 best-model checkpoint), the learning-curve figure, and :func:`train`.
 
-Parameter sharing: SuperSuit's ``pettingzoo_env_to_vec_env_v1`` turns each robot of the parallel env
-into one sub-environment, and ``concat_vec_envs_v1`` stacks ``n_envs`` copies of that, so one PPO
-policy acts for every robot of every copy. stable-baselines3 counts one *timestep* per robot
-transition (``n_envs · n_robots`` per env step).
+Parameter sharing: :class:`baselines.sb3_vec.SharedPolicyVecEnv` steps ``n_envs`` copies of the
+scenario as one batch (:func:`formation_env.vector_env`) and makes every robot of every copy one
+sub-environment, so one PPO policy acts for all of them. stable-baselines3 counts one *timestep* per
+robot transition (``n_envs · n_robots`` per env step); a truncated episode (``max_cycles``) is
+bootstrapped (``TimeLimit.truncated``), a terminated one is not.
 
-Seeding (see ``shared/docs/ecosystem-notes.md``): ``set_random_seed(seed)`` seeds Python, numpy and
-torch before the policy is built, and ``vec.venv.reset(seed=seed)`` seeds the copies (copy i gets
-``seed + i``); ``PPO(seed=...)`` is never used (it fails on the concatenated env). Evaluation runs in
-its own env on a fixed seed set with the deterministic policy, so it draws from no training RNG: two
-runs with the same configuration give the same numbers.
+Seeding: ``set_random_seed(seed)`` seeds Python, numpy and torch before the policy is built, and
+``vec.seed(seed)`` seeds the copies at the first reset (copy i gets ``seed + i``); ``PPO(seed=...)``
+is not used, so the policy draws from the generators seeded here. Evaluation runs in its own env on
+a fixed seed set with the deterministic policy, so it draws from no training RNG: two runs with the
+same configuration give the same numbers.
 
 Outputs (under ``out``): ``best_model.zip`` (lowest evaluation mean consensus error among
 collision-free evaluations; while none is collision-free, the lowest overall), ``last_model.zip``,
@@ -314,12 +315,12 @@ def make_env(cfg: PPOConfig) -> FormationEnv:
 
 
 def make_vec_env(cfg: PPOConfig) -> VecEnv:
-    """The seeded, vectorised training env: every robot of ``n_envs`` copies is one sub-env."""
-    import supersuit as ss
+    """The seeded, vectorised training env: every robot of ``n_envs`` copies (one batch) is one sub-env."""
+    from .sb3_vec import SharedPolicyVecEnv
 
-    vec = ss.pettingzoo_env_to_vec_env_v1(make_env(cfg))
-    vec = ss.concat_vec_envs_v1(vec, cfg.n_envs, num_cpus=0, base_class="stable_baselines3")
-    vec.venv.reset(seed=cfg.seed)  # copy i gets seed + i; later resets continue each copy's RNG
+    vec = SharedPolicyVecEnv(cfg.scenario, cfg.n_envs, start_noise=cfg.start_noise, heading_noise=cfg.heading_noise,
+                             threads=1)
+    vec.seed(cfg.seed)  # copy i gets seed + i at the first reset; later resets continue each copy's RNG
     return vec
 
 
@@ -607,7 +608,6 @@ class TrainResult:
 def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
     """Train a shared PPO policy as configured by ``cfg`` and write the outputs under ``cfg.out``."""
     import stable_baselines3
-    import supersuit
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
@@ -617,8 +617,7 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
     eval_env = make_env(cfg)
     record: dict[str, Any] = {
         "config": cfg.to_dict(),
-        "versions": {"stable_baselines3": stable_baselines3.__version__, "supersuit": supersuit.__version__,
-                     "torch": torch.__version__},
+        "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__},
         "zero_action": evaluate(zero_action_policy, eval_env, cfg.eval_seeds),
         "evaluations": [],
         "best": None,
@@ -632,7 +631,7 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
     torch.set_num_threads(cfg.torch_threads)
     vec = None
     try:
-        set_random_seed(cfg.seed)  # Python, numpy and torch; never PPO(seed=...) on this env
+        set_random_seed(cfg.seed)  # Python, numpy and torch
         vec = make_vec_env(cfg)
         model = PPO("MlpPolicy", vec, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
                     batch_size=cfg.minibatch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,

@@ -2,10 +2,10 @@
 
 Sub-commands: ``compare`` (controllers side by side on one scenario), ``run`` (one closed-loop run),
 ``reproduce`` (the dissertation's tables with the consensus NMPC), ``scale`` (a controller's time per
-robot and memory at growing team sizes), ``throughput`` (environment speed) and ``sweep`` (scenario
-families on Ray: ``sweep --spec FILE``, ``sweep report DIR``, ``sweep bench``), ``family-throughput``
-(DLPC family training with 1 and 2 workers), ``family-combination`` (its parallel rounds against
-the serial loop) and ``docs`` (the measured
+robot and memory at growing team sizes), ``throughput`` (environment speed; ``--vector`` adds the
+vector env's) and ``sweep`` (scenario families on Ray: ``sweep --spec FILE``, ``sweep report DIR``,
+``sweep bench``), ``family-throughput`` (DLPC family training with 1 and 2 workers),
+``family-combination`` (its parallel rounds against the serial loop) and ``docs`` (the measured
 figures of README.md and docs/*.md, regenerated from the benchmarks' JSON). With no sub-command
 (options alone included) it runs ``compare``, by default on case3 (NMPC against DLPC, Table 8 beside ours).
 """
@@ -38,6 +38,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="the env's threads for >= 256 robots (default: OMP_NUM_THREADS, else 1)")
     tp.add_argument("--contention", action="store_true",
                     help="measure on 1 thread, with --threads, and with --threads while one core is kept busy")
+    tp.add_argument("--vector", action="store_true",
+                    help="also the vector env's robot-steps/s (1 thread, auto-reset included) at --copies copies of "
+                         "case 1.2 and case 3, beside the single env's on the same scenarios")
+    tp.add_argument("--copies", type=int_arg(1), default=1024, help="copies of the vector env (default 1024)")
     tp.add_argument("--out", type=Path, default=Path("out"), help="output directory (default ./out)")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -386,7 +390,7 @@ def _contention_lines(records: list[dict], key: str, higher_is_better: bool) -> 
 
 
 def _throughput(args: argparse.Namespace) -> int:
-    from .throughput import ThroughputConfig, measure_throughput
+    from .throughput import ThroughputConfig, VectorThroughputConfig, measure_throughput, measure_vector_throughput
 
     cfg = ThroughputConfig(robots=args.robots, plant=args.plant, min_seconds=args.seconds, seed=args.seed,
                            threads=args.threads, contention=args.contention)
@@ -397,6 +401,16 @@ def _throughput(args: argparse.Namespace) -> int:
               f"{r['steps_per_s']:>14,.0f} {r['robot_steps_per_s']:>15,.0f}")
     for line in _contention_lines(results, "steps_per_s", higher_is_better=True):
         print(line)
+    if args.vector:
+        vector = measure_vector_throughput(VectorThroughputConfig(copies=args.copies, min_seconds=args.seconds,
+                                                                  seed=args.seed), progress=not args.quiet)
+        print(f"\n{'scenario':>10} {'plant':>10} {'robots':>7} {'copies':>7} {'single robot-steps/s':>21} "
+              f"{'vector robot-steps/s':>21} {'speed-up':>9}")
+        for single, batch in zip(vector[::2], vector[1::2]):
+            print(f"{batch['scenario']:>10} {batch['plant']:>10} {batch['robots']:>7} {batch['copies']:>7} "
+                  f"{single['robot_steps_per_s']:>21,.0f} {batch['robot_steps_per_s']:>21,.0f} "
+                  f"{batch['robot_steps_per_s'] / single['robot_steps_per_s']:>8.1f}×")
+        results = results + vector
     path = atomic_write_json(args.out / "throughput.json", results)
     print(f"wrote {path}")
     return 0

@@ -7,6 +7,10 @@ Quick use::
     obs, infos = env.reset(seed=0)
     obs, rewards, terminations, truncations, infos = env.step(
         {a: env.action_space(a).sample() for a in env.agents})
+
+    venv = formation_env.vector_env("case3", num_envs=1024)   # 1024 copies as one batch
+    obs, infos = venv.reset(seed=0)                            # obs: (1024, n, obs_dim)
+    obs, rewards, terminations, truncations, infos = venv.step(venv.action_space.sample())
 """
 
 from .comms import CommsModel
@@ -19,6 +23,7 @@ from .params import RobotParams
 from .registry import make_scenario, resolve_scenario, scenario_names
 from .scenario import Bounds, Obstacle, Scenario
 from .sensing import SensingModel
+from .vector import FormationVectorEnv, vector_env
 
 __all__ = [
     "PLANTS",
@@ -28,6 +33,7 @@ __all__ = [
     "Disturbance",
     "EnvConfig",
     "FormationEnv",
+    "FormationVectorEnv",
     "LeaderProfile",
     "MotorModel",
     "Obstacle",
@@ -42,4 +48,5 @@ __all__ = [
     "raw_env",
     "resolve_scenario",
     "scenario_names",
+    "vector_env",
 ]

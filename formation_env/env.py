@@ -63,12 +63,17 @@ own state, and `e_i` is computed from them; `1 + K` message ages [s] (with `comm
 slots' velocities `[ẋ, ẏ]` (2M, with moving obstacles) follow the table's blocks, in that order;
 `infos[a]["messages"]` reports each in-link's deliveries. The reward keeps the true error. Every draw
 comes from the env's generator, one stream per model.
+
+## Many copies (`docs/vector.md`)
+
+Observations, rewards and infos are computed by `formation_env.team.TeamKernel` over a leading batch
+axis: this env is its one-copy case, and `formation_env.vector_env(scenario, num_envs=E)` steps E
+copies as one batch with, bit for bit, the numbers of E envs reset with seeds `s … s + E − 1`.
 """  # noqa: E501 (a Markdown document: its table rows are longer than a code line)
 
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -80,60 +85,43 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
-from scipy.spatial import cKDTree
 
 from ._deprecation import renamed_keywords, warn_renamed
 from .comms import CommsModel, LinkState
 from .disturbance import DisturbanceProcess
 from .dynamics import (
     BACKENDS,
-    BatchIntegrator,
-    body_velocity,
+    PARALLEL_MIN_BATCH,
     check_backend,
     check_plant,
-    kinematic_rates,
     native_backend,
-    state_dim,
 )
 from .layout import (
-    LEADER,
-    NEARBY,
-    NEIGHBOUR,
     OBS_LEADER,
     OBS_NEARBY,
     OBS_NEIGHBOUR,
     OBS_OBSTACLE,
     OBS_OWN,
-    OBSTACLE,
-    OWN,
     ObsLayout,
 )
-from .leader import broadcast_velocity, leader_trajectory
-from .metrics import add_leader_term, body_frame_abs, disagreement, obstacle_offsets, robot_contacts
 from .numbers import REAL_KINDS, check_choice, check_int, check_real, real_array
 from .obstacles import ObstacleMotion
 from .registry import resolve_scenario
 from .scenario import Scenario
+from .team import LeaderTrack, TeamKernel, start_poses
 from .world import WORLD_MODELS, world_model
 
 if TYPE_CHECKING:
     from .render import RenderFrame
 
-_OWN_FIELDS, _LEADER_FIELDS, _OBSTACLE_FIELDS = (tuple(f.name for f in b.fields) for b in (OWN, LEADER, OBSTACLE))
-"""Field names of each block in column order: observations are joined in this order."""
-_NB_MASK, _NB_WEIGHT = NEIGHBOUR.index("mask"), NEIGHBOUR.index("weight")
-_NB_RELATIVE = NEIGHBOUR.span("relative_position", "relative_offset")
-"""A neighbour slot's p_j − p_i, ṗ_j − ṗ_i, Δ_j − Δ_i (6 columns, in this order)."""
-_NEAR_MASK, _NEAR_RELATIVE = NEARBY.index("mask"), NEARBY.span("relative_position", "relative_velocity")
-
 __all__ = ["AgentInfo", "EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
-           "OBS_NEIGHBOUR", "OBS_OBSTACLE", "OBS_NEARBY", "ObsLayout"]
+           "OBS_NEIGHBOUR", "OBS_OBSTACLE", "OBS_NEARBY", "ObsLayout", "check_initial_poses", "resolve_options"]
 
 logger = logging.getLogger(__name__)
 
-
-_START_ATTEMPTS = 100
-
+_REAL_KINDS = frozenset(REAL_KINDS)
+_INFO_KEYS = ("table_error", "obstacle_clearance", "collision", "saturated", "out_of_range")
+"""The keys of every agent's info (with ``messages`` added under a communication model)."""
 
 def _real_action(agent: str, value: Any) -> np.ndarray:
     """``value`` as a float64 (2,) action, or ``ValueError`` naming ``agent`` (:mod:`formation_env.numbers`)."""
@@ -222,6 +210,29 @@ def _former_options(options: dict[str, Any], owner: str, stacklevel: int) -> dic
     return options
 
 
+def resolve_options(options: dict[str, Any], owner: str, stacklevel: int) -> tuple[EnvConfig, dict[str, Any]]:
+    """The :class:`EnvConfig` and the world models' values (``comms``, ``sensing``, ``disturbance``,
+    ``motor``: tables or models, for :func:`~formation_env.world.world_model`) of an env's keyword
+    ``options``; an unknown name raises ``TypeError`` naming it and every known one."""
+    options = _former_options(options, owner, stacklevel=stacklevel)
+    world = {k: options.pop(k) for k in WORLD_MODELS if k in options}
+    known = {f.name for f in fields(EnvConfig)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known | set(WORLD_MODELS))}")
+    return EnvConfig(**options), world
+
+
+def check_initial_poses(scenario: Scenario, poses: Any) -> np.ndarray:
+    """``poses`` as finite float64 start poses (n, 3) ``[x_c, y_c, θ]`` clear of the scenario's obstacles,
+    else ``ValueError`` naming ``options['initial_poses']``."""
+    poses = real_array(poses, "options['initial_poses']")
+    if poses.shape != (scenario.n, 3) or not np.isfinite(poses).all():
+        raise ValueError(f"options['initial_poses'] must be a finite ({scenario.n}, 3) array, got shape {poses.shape}")
+    scenario.check_clear_of_obstacles(poses[:, :2])
+    return poses
+
+
 class AgentInfo(dict):
     """One agent's ``infos`` entry: a plain ``dict`` whose former key ``"formation_error"`` still reads
     ``"table_error"`` (``info["formation_error"]`` and ``info.get("formation_error")``, with a
@@ -270,13 +281,7 @@ class FormationEnv(ParallelEnv):
 
     def __init__(self, scenario: str | Path | Scenario = "case3", plant: str | None = None,
                  max_cycles: int | None = None, render_mode: str | None = None, **options: Any) -> None:
-        options = _former_options(options, "FormationEnv", stacklevel=3)
-        world = {k: options.pop(k) for k in WORLD_MODELS if k in options}
-        known = {f.name for f in fields(EnvConfig)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known | set(WORLD_MODELS))}")
-        self.config = EnvConfig(**options)
+        self.config, world = resolve_options(options, "FormationEnv", stacklevel=4)
         self.scenario = resolve_scenario(scenario)
         if world:  # the world's models given as options replace the scenario's
             self.scenario = self.scenario.with_(**{k: world_model(k, v, f"{k}=") for k, v in world.items()})
@@ -297,54 +302,17 @@ class FormationEnv(ParallelEnv):
         self.possible_agents = sc.agents
         self.agents: list[str] = []
         self._agent_index = {a: i for i, a in enumerate(self.possible_agents)}
-        # Precomputed, read-only helpers of the per-step computation.
-        self._nbr_index, self._nbr_weight = sc.neighbours(self.config.max_neighbours)
-        self._n_slots = self._nbr_index.shape[1]
-        nbr_mask = (self._nbr_weight > 0).astype(float)
-        self._nbr_mask3 = nbr_mask[:, :, None]
-        self._nbr_mask = nbr_mask
-        self._lap = sc.graph_operator()
-        self._metric_is_control = sc.metric_adjacency == sc.adjacency
-        self._metric_lap = self._lap if self._metric_is_control else sc.graph_operator(metric=True)
-        self._b = sc.b
-        self._pinned_col = (self._b > 0).astype(float)[:, None]
-        self._b_col = self._b[:, None]
-        self._rows = np.arange(self.n)[:, None]
-        # [v, ω] = [φ̇_r, φ̇_l] @ W, rows taken from the model's own map (Eq. 29–30); a team of different
-        # robots has one W and one look-ahead D per robot
-        params = [sc.params_of(i) for i in range(self.n)]
-        wheel_to_body = np.array([[body_velocity(1.0, 0.0, p), body_velocity(0.0, 1.0, p)] for p in params])
-        if sc.robot_params is None:
-            self._d, self._wheel_to_body = sc.robot.D, wheel_to_body[0]
-        else:
-            self._d, self._wheel_to_body = np.array([p.D for p in params]), wheel_to_body
+        # the per-step computations and their read-only tables, shared with the vector env
+        self._kernel = kernel = TeamKernel(sc, self.plant, self.config)
+        self._n_slots = kernel.n_slots
+        self._b = kernel.b
         self._obstacles = sc.obstacle_array
-        self._safe = sc.safe_radii
-        self._no_clearance = np.full(self.n, np.inf)
-        m_slots = self.config.obstacle_slots
-        self._obstacle_slots_used = min(m_slots, len(self._obstacles))
-        self._obstacle_mask = np.ones((self.n, self._obstacle_slots_used, 1))
-        unused = m_slots - self._obstacle_slots_used
-        self._obstacle_padding = np.zeros((self.n, OBS_OBSTACLE * unused)) if unused else None
-        self._single_obstacle = np.zeros((self.n, 1), dtype=np.intp)
         self._offsets0 = sc.offsets_array
-        motor = sc.motor
-        if motor is not None and self.plant != "dynamic":
-            logger.warning("scenario %r: its [motor] model applies to the dynamic plant only; not used on the %s "
-                           "plant", sc.name, self.plant)
-            motor = None
-        # one integrator per kind of robot: (rows, integrator)
-        self._integrators = [(rows, BatchIntegrator(self.plant, p, sc.dt, backend=self.config.backend,
-                                                    threads=self.config.threads, motor=motor))
-                             for p, rows in sc.robot_kinds()]
-        self._nx = state_dim(self.plant)
-        self._leader_poses = np.empty((0, 3))
-        self._leader_commands = np.empty((0, 2))
-        self._leader_vel = np.empty((0, 3))
-        self._extend_leader(min(self.max_cycles, 4096))
+        self._nx = kernel.nx
+        self._integrators = kernel.integrators  # (rows, BatchIntegrator) per kind of robot
+        self._leader = LeaderTrack(sc, self.config.backend, min(self.max_cycles, 4096))
 
-        self.layout = ObsLayout(self._nbr_index.shape[1], self.config.obstacle_slots, self.config.nearby_slots,
-                                ages=sc.comms is not None, obstacle_velocities=sc.moving_obstacles)
+        self.layout = kernel.layout
         self._setup_world()
         self.obs_dim = self.layout.size
         low, high = self.layout.bounds()
@@ -355,9 +323,9 @@ class FormationEnv(ParallelEnv):
             key = tuple(high.tolist())
             self.action_spaces[a] = act_spaces.setdefault(key, spaces.Box(-high, high, dtype=np.float32))
         # clip to the float32 bounds of the space, so an action exactly at the bound is not "saturated"
-        self._u_high = next(iter(act_spaces.values())).high.astype(np.float64) if len(act_spaces) == 1 else \
+        u_high = next(iter(act_spaces.values())).high.astype(np.float64) if len(act_spaces) == 1 else \
             np.array([self.action_spaces[a].high for a in self.possible_agents], dtype=np.float64)
-        self._effort_weight = self.config.control_weight / np.square(self._u_high)
+        kernel.set_action_bounds(u_high, self.config.control_weight)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         state_len = self.n * self._nx + 7
         self.state_space = spaces.Box(-np.inf, np.inf, shape=(state_len,), dtype=np.float32)
@@ -365,12 +333,24 @@ class FormationEnv(ParallelEnv):
         self.np_random, self._np_random_seed = seeding.np_random(None)
         self._renderer = None
         self._trail: deque = deque(maxlen=max(1, self.config.trail_length))
+        # the plant state lives in the integrator's input buffer, stepped in place (see _bind)
         self._x = np.zeros((self.n, self._nx))
         self._x[:, :3] = sc.poses0
         self._u = np.zeros((self.n, 2))
         self._applied = self._u
         self._k = 0
-        self._cache: dict[str, np.ndarray] = {}
+        self._cache: dict[str, Any] = {}
+        self._bind()
+
+    def _bind(self) -> None:
+        """One compiled call that steps :attr:`_x` under ``_u_in`` into ``_x_out`` (a team of one kind of
+        robot below :data:`~formation_env.dynamics.PARALLEL_MIN_BATCH`, which runs on one thread; else
+        None, and the kernel's integrators step it)."""
+        integrators = self._kernel.integrators
+        self._u_in = np.zeros((self.n, 2))
+        self._x_out = np.zeros_like(self._x)
+        self._step_plant = integrators[0][1].bind(self._x, self._u_in, self._x_out) \
+            if len(integrators) == 1 and self.n < PARALLEL_MIN_BATCH else None
 
     # ------------------------------------------------------------------ the imperfect world
     def _setup_world(self) -> None:
@@ -428,28 +408,28 @@ class FormationEnv(ParallelEnv):
             self._motion.reset(streams[4])
 
     def _measure_and_deliver(self, c: dict[str, Any]) -> None:
-        """Add the measured own state, this step's deliveries and the perceived error to ``c``."""
+        """Add the measured own state, this step's deliveries and the perceived error to ``c`` (one copy:
+        the frame's arrays have a leading axis of 1; the measured ones are added without it)."""
         n, sens = self.n, self._sensing
-        pos, vel = c["pos"], c["vel"]
+        pos, vel, offsets = c["pos"][0], c["vel"][0], c["offsets"]
         theta = self._x[:, 2]
         if sens is not None:
             rng = self._sensing_rng
             pos_m, th_m, vel_m = sens.own(rng, pos, theta, vel)
-            cs_m = np.column_stack([np.cos(th_m), np.sin(th_m)])
+            cos_m, sin_m = np.cos(th_m), np.sin(th_m)
             if c["obstacle_delta"] is not None:
-                c["obstacle_delta"] = sens.relative(rng, c["obstacle_delta"], sens.relative_std)
-            c["nearby_noise"] = rng.standard_normal((n, self.layout.nearby, 4)) \
-                * np.repeat([sens.relative_std, sens.relative_velocity_std], 2)
+                c["obstacle_delta"] = sens.relative(rng, c["obstacle_delta"][0], sens.relative_std)[None]
+            c["nearby_noise"] = (rng.standard_normal((n, self.layout.nearby, 4))
+                                 * np.repeat([sens.relative_std, sens.relative_velocity_std], 2))[None]
         else:
-            pos_m, cs_m, vel_m = pos, c["cs"], vel
-        xd, yd, _ = kinematic_rates(cs_m[:, 0], cs_m[:, 1], vel_m[:, 0], vel_m[:, 1], self._d)
-        own = np.column_stack([pos_m, xd, yd, c["offsets"]])
-        lp = c["lead_pose"]
+            pos_m, cos_m, sin_m, vel_m = pos, c["cos"][0], c["sin"][0], vel
+        own = self._kernel.own_rows(pos_m, cos_m, sin_m, vel_m, offsets)
+        lp = c["lead_pose"][0]
         links, lead = self._links, self._leader_links
         links.step(own, pos, pos)
-        lead.step(self._leader_message()[None, :], lp[None, :2], pos)
+        lead.step(self._leader.messages[self._k][None, :], lp[None, :2], pos)
         # Eq. 38 from what each robot knows: Σ_j a_ij (ξ_i − ξ_j) over held messages, + b_i (ξ_i − p_L)
-        xi = pos_m - c["offsets"]
+        xi = pos_m - offsets
         w = self._link_weight * links.has
         term = w[:, None] * (xi[links.receivers] - (links.held[:, :2] - links.held[:, 4:6]))
         err = np.zeros((n, 2))
@@ -458,7 +438,7 @@ class FormationEnv(ParallelEnv):
         err[rows] += (self._b[rows] * lead.has)[:, None] * (xi[rows] - lead.held[:, :2])
         if self._k > 0 and self.scenario.comms is not None and self.scenario.comms.range is not None:
             self._unreachable_steps += not self._leader_reaches_all()  # once per step taken
-        c.update(m_pos=pos_m, m_cs=cs_m, m_vel=vel_m, m_own=own, m_error=err)
+        c.update(m_pos=pos_m, m_cos=cos_m, m_sin=sin_m, m_vel=vel_m, m_own=own, m_error=err)
 
     def _leader_reaches_all(self) -> bool:
         """Whether every robot has a path from the leader over the links in range now."""
@@ -501,37 +481,19 @@ class FormationEnv(ParallelEnv):
         except (KeyError, TypeError):
             raise ValueError(f"unknown agent {agent!r}; agents are robot_0 … robot_{self.n - 1}") from None
 
-    # ------------------------------------------------------------------ leader
-    def _extend_leader(self, steps: int) -> None:
-        """Make the leader's trajectory available for sample indices 0 … steps."""
-        have = len(self._leader_poses)
-        if steps < have:
-            return
-        sc = self.scenario
-        if have == 0:
-            poses, commands = leader_trajectory(sc.leader, sc.dt, steps, backend=self.config.backend)
-        else:  # continue from the last known pose, doubling the horizon
-            more = max(steps + 1 - have, have)
-            tail, new_cmds = leader_trajectory(sc.leader, sc.dt, more, backend=self.config.backend,
-                                               first_step=have - 1, start=self._leader_poses[-1])
-            poses = np.vstack([self._leader_poses, tail[1:]])
-            commands = np.vstack([self._leader_commands, new_cmds])
-        self._leader_poses = poses
-        self._leader_commands = commands
-        self._leader_vel = broadcast_velocity(poses, commands, sc.leader)
 
+    # ------------------------------------------------------------------ leader
     @property
     def leader_pose(self) -> np.ndarray:
         """The leader's current pose ``[x, y, θ]`` (3,)."""
-        self._extend_leader(self._k)
-        return self._leader_poses[self._k].copy()
+        self._leader.extend(self._k)
+        return self._leader.poses[self._k].copy()
 
     @property
     def leader_velocity(self) -> np.ndarray:
         """The leader's current broadcast velocity ``[ẋ, ẏ, θ̇]`` (3,) (fidelity §2)."""
-        self._extend_leader(self._k)
-        return self._leader_vel[self._k].copy()
-
+        self._leader.extend(self._k)
+        return self._leader.velocities[self._k].copy()
     # ------------------------------------------------------------------ public state
     @property
     def time(self) -> float:
@@ -563,7 +525,7 @@ class FormationEnv(ParallelEnv):
         """Body velocities ``[v, ω]`` of every robot, (n, 2) (kinematic plant: the applied input, the
         disturbance included)."""
         if self.plant == "dynamic":
-            return self._body_velocity(self._x)
+            return self._kernel.body_velocity(self._x)
         return np.array(self._applied, dtype=float)
 
     @property
@@ -576,10 +538,11 @@ class FormationEnv(ParallelEnv):
         """The obstacles' velocities now, (m, 2) [m/s] (zero for static ones)."""
         return np.zeros((len(self._obstacles), 2)) if self._motion is None else self._motion.velocities.copy()
 
+
     @property
     def offsets(self) -> np.ndarray:
         """Current formation offsets Δ_i(t), (n, 2) (rotated with the leader if ``offsets_frame='leader'``)."""
-        return self._offsets_at(self._k)
+        return self._offsets_at(self._k).copy()
 
     @property
     def desired_positions(self) -> np.ndarray:
@@ -587,15 +550,17 @@ class FormationEnv(ParallelEnv):
         return self.leader_pose[:2] + self.offsets
 
     def _offsets_at(self, k: int) -> np.ndarray:
-        if self.scenario.offsets_frame == "world":
+        """The offsets (n, 2) at step k (the scenario's own array, or a row of the leader track: read only)."""
+        if self._leader.offsets is None:
             return self._offsets0
-        self._extend_leader(k)
-        return self.scenario.offsets_at(self._leader_poses[k, 2])
+        self._leader.extend(k)
+        return self._leader.offsets[k]
 
     def state(self) -> np.ndarray:
         """Global state (float32): plant states (n·nx), leader pose (3), leader broadcast velocity (3), time."""
-        self._extend_leader(self._k)
-        return np.concatenate([self._x.ravel(), self._leader_poses[self._k], self._leader_vel[self._k],
+        track = self._leader
+        track.extend(self._k)
+        return np.concatenate([self._x.ravel(), track.poses[self._k], track.velocities[self._k],
                                [self.time]]).astype(np.float32)
 
     # ------------------------------------------------------------------ episode
@@ -615,19 +580,17 @@ class FormationEnv(ParallelEnv):
             logger.warning("reset(): ignoring unknown option(s) %s; known: ['initial_poses']",
                            sorted(map(str, options)))
         if poses is not None:
-            poses = real_array(poses, "options['initial_poses']")
-            if poses.shape != (self.n, 3) or not np.isfinite(poses).all():
-                raise ValueError(f"options['initial_poses'] must be a finite ({self.n}, 3) array, "
-                                 f"got shape {poses.shape}")
-            self.scenario.check_clear_of_obstacles(poses[:, :2])
+            poses = check_initial_poses(self.scenario, poses)
         if seed is not None:
             self.np_random, self._np_random_seed = seeding.np_random(seed)
             for i, space in enumerate({id(s): s for s in self.action_spaces.values()}.values()):
                 space.seed(seed + i)  # so that action_space(a).sample() repeats after reset(seed)
+        cfg = self.config
         self.agents = list(self.possible_agents)
         self._k = 0
-        self._x = np.zeros((self.n, self._nx))
-        self._x[:, :3] = self._start_poses() if poses is None else poses
+        self._x[...] = 0.0  # in place: the bound integrator reads this buffer
+        self._x[:, :3] = start_poses(self.scenario, cfg.start_noise, cfg.heading_noise, self.np_random) \
+            if poses is None else poses
         self._u = np.zeros((self.n, 2))
         self._applied = self._u
         self._trail.clear()
@@ -636,41 +599,15 @@ class FormationEnv(ParallelEnv):
         self._record_trail()
         return self._observations(), self._infos(np.zeros(self.n, dtype=bool))
 
-    def _start_poses(self) -> np.ndarray:
-        sc, cfg = self.scenario, self.config
-        poses = sc.poses0
-        if cfg.start_noise == 0 and cfg.heading_noise == 0:
-            return poses
-        for _ in range(_START_ATTEMPTS):
-            noisy = poses.copy()
-            noisy[:, :2] += self.np_random.uniform(-cfg.start_noise, cfg.start_noise, (self.n, 2))
-            noisy[:, 2] += self.np_random.uniform(-cfg.heading_noise, cfg.heading_noise, self.n)
-            try:
-                sc.check_clear_of_obstacles(noisy[:, :2])
-            except ValueError:
-                continue
-            return noisy
-        raise ValueError(f"could not draw start poses clear of the obstacles in {_START_ATTEMPTS} attempts; "
-                         f"reduce start_noise={cfg.start_noise}")
-
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Apply every robot's action for one step of ``dt``; returns the five PettingZoo dicts."""
         if not self.agents:
             raise RuntimeError("the episode is over (or reset() was never called); call reset()")
         u = self._parse_actions(actions)
-        clipped = np.minimum(np.maximum(u, -self._u_high), self._u_high)
-        saturated = (clipped != u).any(axis=1)
+        kernel = self._kernel
+        clipped, saturated = kernel.clip(u)
         applied = clipped if self._disturbance is None else clipped + self._disturbance.at(self._k)
-        try:
-            x_next = self._integrate(self._x, applied)
-            diverged = not np.isfinite(x_next).all()
-        except FloatingPointError:
-            diverged = True
-        if diverged:  # a robot left the model's range (e.g. unbounded wheel speeds): end the episode
-            logger.warning("step %d: the simulation left the model's range (fastest wheel speed %.3g rad/s); "
-                           "ending the episode", self._k, float(np.abs(self._x[:, 3:]).max(initial=0.0)))
-            x_next = self._x
-        self._x = x_next
+        diverged = not self._advance(applied)
         self._u = clipped
         self._applied = applied
         self._k += 1
@@ -681,14 +618,8 @@ class FormationEnv(ParallelEnv):
         self._record_trail()
 
         c = self._cache
-        collided = c["collided"]
-        e = c["consensus"]
-        # −(‖e‖² + w_u ‖u/u_max‖²) − penalty · collided
-        effort = np.square(clipped) @ self._effort_weight if self._effort_weight.ndim == 1 else \
-            (np.square(clipped) * self._effort_weight).sum(axis=1)
-        reward = -(np.square(e).sum(axis=1) + effort) \
-            - self.config.collision_penalty * collided
-        terminate = diverged or bool(self.config.terminate_on_collision and collided.any())
+        reward = kernel.reward(c, clipped[None])[0]
+        terminate = diverged or bool(self.config.terminate_on_collision and c["collided"].any())
         truncate = self._k >= self.max_cycles
         agents = self.agents
         observations = self._observations()
@@ -700,26 +631,31 @@ class FormationEnv(ParallelEnv):
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
-    def _integrate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The plant states (n, nx) one step on, each kind of robot by its own integrator."""
-        if len(self._integrators) == 1:
-            return self._integrators[0][1].step(x, u)
-        out = np.empty_like(x)
-        for rows, integrator in self._integrators:
-            out[rows] = integrator.step(x[rows], u[rows])
-        return out
-
-    def _body_velocity(self, x: np.ndarray) -> np.ndarray:
-        """``[v, ω]`` (n, 2) of the wheel speeds of dynamic-plant states ``x`` (n, 5)."""
-        if self._wheel_to_body.ndim == 2:
-            return x[:, 3:] @ self._wheel_to_body
-        return np.einsum("ni,nij->nj", x[:, 3:], self._wheel_to_body)
+    def _advance(self, applied: np.ndarray) -> bool:
+        """Step the plant state (n, nx) in place under the held inputs ``applied`` (n, 2); False, and the
+        state kept, when a robot left the model's range (e.g. unbounded wheel speeds)."""
+        try:
+            if self._step_plant is not None:
+                self._u_in[...] = applied
+                self._step_plant()
+                x_next = self._x_out
+            else:
+                x_next = self._kernel.integrate(self._x[None], applied[None])[0]
+            ok = bool(np.isfinite(x_next).all())
+        except FloatingPointError:
+            ok = False
+        if ok:
+            self._x[...] = x_next
+        else:
+            logger.warning("step %d: the simulation left the model's range (fastest wheel speed %.3g rad/s); "
+                           "ending the episode", self._k, float(np.abs(self._x[:, 3:]).max(initial=0.0)))
+        return ok
 
     def _parse_actions(self, actions: dict[str, Any]) -> np.ndarray:
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict keyed by agent, got {type(actions).__name__}")
         agents = self.agents
-        if list(actions) != agents:
+        if len(actions) != len(agents) or list(actions) != agents:
             unknown = [a for a in actions if a not in self._agent_index or a not in agents]
             if unknown:
                 raise ValueError(f"actions for unknown agent(s) {unknown[:5]}; live agents are "
@@ -730,7 +666,11 @@ class FormationEnv(ParallelEnv):
             actions = {a: actions[a] for a in agents}
         values = list(actions.values())
         u = None
-        if all(type(v) is np.ndarray and v.dtype.kind in REAL_KINDS for v in values):  # the common case
+        try:  # the common case: real numpy arrays of shape (2,)
+            fast = {v.dtype.kind for v in values} <= _REAL_KINDS
+        except AttributeError:
+            fast = False
+        if fast:
             try:
                 u = np.array(values, dtype=np.float64)
             except ValueError:
@@ -744,144 +684,40 @@ class FormationEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ observation
     def _compute(self) -> None:
-        """Quantities shared by observations, rewards and infos at the current state."""
+        """Quantities shared by observations, rewards and infos at the current state (the kernel's frame
+        of this one copy; see :meth:`formation_env.team.TeamKernel.frame`)."""
         k = self._k
-        self._extend_leader(k)
-        x = self._x
-        pos = x[:, :2]
-        cs = np.empty((self.n, 2))  # [cos θ, sin θ]
-        np.cos(x[:, 2], out=cs[:, 0])
-        np.sin(x[:, 2], out=cs[:, 1])
-        vel = self._body_velocity(x) if self.plant == "dynamic" else self._applied
-        offsets = self._offsets_at(k)
-        lead_pose = self._leader_poses[k]
-        xi = pos - offsets
-        dis = disagreement(xi, self._lap)
-        consensus = add_leader_term(dis, xi, lead_pose[:2], self._b)
-        table = body_frame_abs(dis if self._metric_is_control else disagreement(xi, self._metric_lap),
-                               cs[:, 0], cs[:, 1])
-        collided = robot_contacts(pos, self.scenario.robot_radius)
-        if self._obstacles.size:
-            delta = obstacle_offsets(pos, self._obstacles)
-            clearance_all = np.sqrt(np.square(delta).sum(axis=2)) - self._safe
-            clearance = clearance_all.min(axis=1)
-            collided |= clearance < 0
-        else:
-            delta = clearance_all = None
-            clearance = self._no_clearance
-        self._cache = dict(pos=pos, cs=cs, vel=vel, offsets=offsets, lead_pose=lead_pose,
-                           consensus=consensus, table=table, collided=collided, clearance=clearance,
-                           clearance_all=clearance_all, obstacle_delta=delta)
+        track = self._leader
+        track.extend(k)
+        self._cache = self._kernel.frame(self._x[None], self._applied[None], self._offsets_at(k), track.poses[k][None],
+                                         None if self._motion is None else self._obstacles)
         if self._messages:
             self._measure_and_deliver(self._cache)
 
     def _observations(self) -> dict[str, np.ndarray]:
-        # every block is its fields' values joined in the layout's field order
-        c, lay, n = self._cache, self.layout, self.n
-        world = self._messages
-        if world:  # measured own state, delivered messages
-            pos, cs, vel, error = c["m_pos"], c["m_cs"], c["m_vel"], c["m_error"]
-        else:
-            pos, cs, vel, error = c["pos"], c["cs"], c["vel"], c["consensus"]
-        offsets = c["offsets"]
-        values = {"position": pos, "heading": cs, "velocity": vel, "offset": offsets, "error": error}
-        parts = [values[f] for f in _OWN_FIELDS]
-        if world:  # the leader message each pinned robot holds
-            lead, rows = self._leader_links, self._pinned_rows
-            held, has = np.zeros((n, lead.width)), np.zeros((n, 1))
-            held[rows], has[rows, 0] = lead.held, lead.has
-        else:  # the leader's broadcast now, to the pinned robots
-            held, has = self._leader_message(), self._pinned_col
-        parts.append(self._leader_block(pos, held, has))
-        if self._n_slots or lay.nearby:
-            if world:
-                own = c["m_own"]
-            else:
-                xd, yd, _ = kinematic_rates(cs[:, 0], cs[:, 1], vel[:, 0], vel[:, 1], self._d)  # velocity of C
-                # the neighbour slots' relative fields, in their column order: position, velocity, offset
-                own = np.empty((n, 6))
-                own[:, :2], own[:, 2], own[:, 3], own[:, 4:] = pos, xd, yd, offsets
-        if self._n_slots:
-            block = np.empty((n, self._n_slots, OBS_NEIGHBOUR))
-            block[..., _NB_WEIGHT] = self._nbr_weight
-            if world:  # the held message of each slot's link, relative to the own measured state
-                links = self._links
-                mask = self._nbr_mask * self._by_slot(links.has)
-                block[..., _NB_MASK] = mask
-                block[..., _NB_RELATIVE] = (self._by_slot(links.held) - own[:, None, :]) * mask[:, :, None]
-            else:
-                block[..., _NB_MASK] = self._nbr_mask
-                block[..., _NB_RELATIVE] = (own[self._nbr_index] - own[:, None, :]) * self._nbr_mask3
-            parts.append(block.reshape(n, -1))
-        used = self._obstacle_slots_used
-        if used:
-            near = self._single_obstacle if self._obstacles.shape[0] == 1 else \
-                np.argsort(c["clearance_all"], axis=1)[:, :used]
-            values = {"mask": self._obstacle_mask, "relative_position": c["obstacle_delta"][self._rows, near],
-                      "safe_radius": self._safe[near][:, :, None]}
-            parts.append(np.concatenate([values[f] for f in _OBSTACLE_FIELDS], axis=2).reshape(n, -1))
-        if self._obstacle_padding is not None:
-            parts.append(self._obstacle_padding)
-        if lay.obstacle_velocities:  # appended last, after the message ages
-            speeds = np.zeros((n, lay.obstacles, 2))
-            if used:
-                speeds[:, :used] = self._motion.velocities[near]
-        if lay.nearby:
-            true_pv = np.column_stack([c["pos"], *kinematic_rates(c["cs"][:, 0], c["cs"][:, 1], c["vel"][:, 0],
-                                                                  c["vel"][:, 1], self._d)[:2]]) \
-                if world else own[:, :4]
-            parts.append(self._nearby_block(true_pv, c.get("nearby_noise")))
+        c, kernel, lay = self._cache, self._kernel, self.layout
+        speeds = None if self._motion is None else self._motion.velocities
+        if not self._messages:  # the leader's broadcast now, to the pinned robots
+            obs = kernel.observe(c, self._leader.messages[self._k][None], obstacle_velocities=speeds)
+            return dict(zip(self.agents, obs[0]))
+        # measured own state; the leader message each pinned robot holds; the neighbour slots' messages
+        n, dt = self.n, self.scenario.dt
+        lead, rows, links = self._leader_links, self._pinned_rows, self._links
+        held, has = np.zeros((n, lead.width)), np.zeros((n, 1))
+        held[rows], has[rows, 0] = lead.held, lead.has
+        slot_mask = kernel.nbr_mask * self._by_slot(links.has)
+        ages = None
         if lay.ages:
-            dt = self.scenario.dt
             ages = np.zeros((n, 1 + self._n_slots))
-            ages[self._pinned_rows, 0] = self._leader_links.age * dt
+            ages[rows, 0] = lead.age * dt
             if self._n_slots:
-                ages[:, 1:] = self._by_slot(self._links.age) * dt
-            parts.append(ages)
-        if lay.obstacle_velocities:
-            parts.append(speeds.reshape(n, -1))
-        obs = np.concatenate(parts, axis=1, dtype=np.float32)
-        return dict(zip(self.agents, obs))
-
-    def _leader_message(self) -> np.ndarray:
-        """What the leader broadcasts now (7,): ``[p_L, cos θ_L, sin θ_L, ẋ_L, ẏ_L, θ̇_L]``."""
-        lp = self._cache["lead_pose"]
-        return np.array([lp[0], lp[1], math.cos(lp[2]), math.sin(lp[2]), *self._leader_vel[self._k]])
-
-    def _leader_block(self, pos: np.ndarray, held: np.ndarray, has: np.ndarray) -> np.ndarray:
-        """The leader block (n, 9): the leader message ``held`` ((n, 7) or (7,) for all,
-        ``[p_L, cos θ_L, sin θ_L, ẋ_L, ẏ_L, θ̇_L]``) relative to the own position ``pos`` (n, 2), where
-        ``has`` (n, 1) is 1 (the robot holds it), zeros elsewhere."""
-        shared = has * held[..., 2:]
-        values = {"mask": has, "gain": self._b_col, "relative_position": has * (held[..., :2] - pos),
-                  "heading": shared[:, :2], "velocity": shared[:, 2:]}
-        return np.concatenate([values[f] for f in _LEADER_FIELDS], axis=1)
-
-    def _nearby_block(self, pv: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
-        """Nearby-robot slots (n, 5R) from positions and velocities of point C ``pv`` (n, 4): the R
-        nearest other robots within the sensing radius, nearest first, ``[1, p_j − p_i, ṗ_j − ṗ_i]``
-        (plus ``noise`` (n, R, 4) on the relative values, with a sensing model); empty slots are zero."""
-        n, r = self.n, self.layout.nearby
-        block = np.zeros((n, r, OBS_NEARBY))
-        if n < 2:
-            return block.reshape(n, -1)
-        k = min(r, n - 1)
-        pos = pv[:, :2]
-        if n <= 64:
-            d2 = np.square(pos[:, None, :] - pos[None, :, :]).sum(axis=2)
-            np.fill_diagonal(d2, np.inf)
-            idx = np.argsort(d2, axis=1, kind="stable")[:, :k]
-            dist = np.sqrt(np.take_along_axis(d2, idx, axis=1))
-        else:
-            dist, idx = cKDTree(pos).query(pos, k=k + 1)
-            dist, idx = dist[:, 1:].reshape(n, k), idx[:, 1:].reshape(n, k)  # without the robot itself
-        seen = dist <= self.config.sensing_radius
-        block[:, :k, _NEAR_MASK] = seen
-        rel = pv[idx] - pv[:, None, :]
-        if noise is not None:
-            rel = rel + noise[:, :k]
-        block[:, :k, _NEAR_RELATIVE] = np.where(seen[:, :, None], rel, 0.0)
-        return block.reshape(n, -1)
+                ages[:, 1:] = self._by_slot(links.age) * dt
+            ages = ages[None]
+        own = tuple(c[key][None] for key in ("m_pos", "m_cos", "m_sin", "m_vel", "m_error", "m_own"))
+        obs = kernel.observe(c, held[None], has[None], own=own,
+                             links=(slot_mask[None], self._by_slot(links.held)[None]),
+                             nearby_noise=c.get("nearby_noise"), ages=ages, obstacle_velocities=speeds)
+        return dict(zip(self.agents, obs[0]))
 
     def _infos(self, saturated: np.ndarray, out_of_range: bool = False) -> dict[str, dict]:
         """Every agent's info, with the same keys at every step and at reset (wrappers such as
@@ -889,8 +725,8 @@ class FormationEnv(ParallelEnv):
         c = self._cache
         infos = {a: AgentInfo(table_error=f, obstacle_clearance=cl, collision=co, saturated=sa,
                               out_of_range=out_of_range)
-                 for a, f, cl, co, sa in zip(self.possible_agents, c["table"].tolist(), c["clearance"].tolist(),
-                                             c["collided"].tolist(), saturated.tolist())}
+                 for a, f, cl, co, sa in zip(self.possible_agents, c["table"][0].tolist(), c["clearance"][0].tolist(),
+                                             c["collided"][0].tolist(), saturated.tolist())}
         if self.scenario.comms is not None:
             for a, messages in zip(self.possible_agents, self._message_infos()):
                 infos[a]["messages"] = messages
@@ -920,7 +756,7 @@ class FormationEnv(ParallelEnv):
     # ------------------------------------------------------------------ rendering
     def _record_trail(self) -> None:
         if self.render_mode is not None:
-            self._trail.append((self._x[:, :2].copy(), self._leader_poses[self._k, :2].copy()))
+            self._trail.append((self._x[:, :2].copy(), self._leader.poses[self._k, :2].copy()))
 
     def render_frame(self) -> "RenderFrame":
         """The current scene as a :class:`formation_env.render.RenderFrame`."""
@@ -935,7 +771,7 @@ class FormationEnv(ParallelEnv):
             slots=self.desired_positions,
             trails=np.array([t[0] for t in trail]) if trail else None,
             leader_trail=np.array([t[1] for t in trail]) if trail else None,
-            collided=self._cache.get("collided", np.zeros(self.n, dtype=bool)).copy(),
+            collided=self._cache["collided"][0].copy() if self._cache else np.zeros(self.n, dtype=bool),
             obstacle_positions=self._obstacles[:, :2].copy() if self._motion is not None else None,
         )
 
@@ -965,10 +801,12 @@ class FormationEnv(ParallelEnv):
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_renderer"] = None
+        del state["_step_plant"]  # a compiled call bound to this object's buffers
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self._bind()
 
 
 raw_env = FormationEnv
@@ -983,3 +821,4 @@ def parallel_env(**kwargs: Any) -> FormationEnv:
 def env(**kwargs: Any) -> AECEnv:
     """The AEC form of the environment (``parallel_to_aec`` with the order-enforcing wrapper)."""
     return parallel_to_aec(FormationEnv(**_former_options(kwargs, "env", stacklevel=3)))
+

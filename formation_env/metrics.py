@@ -72,11 +72,15 @@ def add_leader_term(dis: np.ndarray, xi: np.ndarray, leader_position: np.ndarray
     return dis + leader_gains[:, None] * (xi - np.asarray(leader_position)[..., None, :])
 
 
+_FLIP = np.array([1.0, -1.0])
+_FLIP.flags.writeable = False
+
+
 def body_frame_abs(d: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
-    """``|R(θ)ᵀ d|`` per component for world vectors d ``(..., n, 2)`` and headings given by cos, sin ``(..., n)``."""
-    out = np.empty_like(d)
-    out[..., 0] = cos * d[..., 0] + sin * d[..., 1]
-    out[..., 1] = cos * d[..., 1] - sin * d[..., 0]
+    """``|R(θ)ᵀ d|`` per component for world vectors d ``(..., n, 2)`` and headings given by cos, sin ``(..., n)``:
+    ``[|cos·d_x + sin·d_y|, |cos·d_y − sin·d_x|]`` (the second as ``cos·d_y + sin·(−d_x)``, the same number)."""
+    out = cos[..., None] * d
+    out += sin[..., None] * (d[..., ::-1] * _FLIP)
     return np.abs(out, out=out)
 
 

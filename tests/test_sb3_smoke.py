@@ -1,20 +1,18 @@
-"""The environment trains with mainstream tooling: SuperSuit vectorisation + stable-baselines3 PPO."""
+"""The environment trains with mainstream tooling: stable-baselines3 PPO on the batched vector env, one
+policy shared by every robot (``baselines.sb3_vec.SharedPolicyVecEnv``)."""
 
 import numpy as np
 import pytest
-import supersuit as ss
 from stable_baselines3 import PPO
 from stable_baselines3.common.utils import set_random_seed
 
-import formation_env
+from baselines.sb3_vec import SharedPolicyVecEnv
 
 
 def _vec_env(copies=2, seed=0):
-    par = formation_env.parallel_env(scenario="case3", start_noise=0.05, heading_noise=0.05)
-    vec = ss.pettingzoo_env_to_vec_env_v1(par)
-    vec = ss.concat_vec_envs_v1(vec, copies, num_cpus=0, base_class="stable_baselines3")
+    vec = SharedPolicyVecEnv("case3", copies, start_noise=0.05, heading_noise=0.05)
     set_random_seed(seed)
-    vec.venv.reset(seed=seed)
+    vec.seed(seed)
     return vec
 
 
@@ -34,8 +32,7 @@ def test_ppo_smoke_run_on_case3():
 
 
 def test_copies_play_different_seeded_episodes():
-    vec = _vec_env(copies=2, seed=3)
-    obs = vec.reset()
+    obs = _vec_env(copies=2, seed=3).reset()
     assert not np.allclose(obs[0], obs[2])  # copy 0 robot_0 vs copy 1 robot_0
     again = _vec_env(copies=2, seed=3).reset()
     np.testing.assert_array_equal(obs, again)
