@@ -271,8 +271,11 @@ class RobotController:
         if self.tracking is not None:
             self.tracking.set_obstacles(rows)
 
-    def act(self, obs: np.ndarray, inbox: dict[int, Message], step: int) -> np.ndarray:
-        """One control step from the own observation and the in-neighbours' messages; returns (v, ω)."""
+    def act(self, obs: np.ndarray, inbox: dict[int, Message], step: int,
+            nearby: np.ndarray | None = None) -> np.ndarray:
+        """One control step from the own observation and the in-neighbours' messages; returns (v, ω).
+        ``nearby``: the nearby robots' barrier parameters if the caller computed them for the whole
+        team (:meth:`ConsensusNMPC.act`), else they are computed here from ``obs``."""
         t0 = time.perf_counter()
         o = obs.tolist()  # Python floats: cheaper to index than the array
         weights = self.weights
@@ -298,7 +301,9 @@ class RobotController:
             self._sense_obstacles(obs, o)
         data = mixed_drift(consensus_terms(o[_POS], o[_OFFSET], neighbours, gain, leader_pos, leader_vel),
                            self.broadcast, self.config.velocity_mixing)
-        data = data._replace(heading=float(self.virtual.state[2]), nearby=self._nearby(obs, o))
+        if nearby is None:
+            nearby = self._nearby(obs, o)
+        data = data._replace(heading=float(self.virtual.state[2]), nearby=nearby)
         position = data.position
         waiting = data.g <= 0
         if waiting:  # nothing received: hold still (a decision, not a failed solve)
@@ -413,6 +418,7 @@ class ConsensusNMPC:
         self.controllers = [RobotController(i, self.scenario, self.config, self.plant, backend=backend, record=record,
                                             layout=self.layout) for i in range(self.scenario.n)]
         self._action_high = self.scenario.action_high(self.plant)  # (n, 2)
+        self._lookaheads = np.array([c.params.D for c in self.controllers])  # point C of each robot [m]
         self._ekf = _own_state_filter(self.scenario, self.plant) if self.config.estimator == "ekf" else None
         self.reset()
 
@@ -450,12 +456,29 @@ class ConsensusNMPC:
         self.channel.exchange(None if self._deliveries is None else self._delivered(obs))
         # the tracking solver meets the torque bounds to its constraint tolerance (~1e-8): clip that round-off
         high = self._action_high
-        actions = {a: np.minimum(np.maximum(c.act(o, self.channel.inbox(c.index), step), -h), h)
-                   for a, c, o, h in zip(self.agents, self.controllers, obs, high)}  # ufuncs: np.clip costs ≈ 2× more
+        near = self._team_nearby(obs)
+        actions = {a: np.minimum(np.maximum(c.act(o, self.channel.inbox(c.index), step, nr), -h), h)
+                   for a, c, o, h, nr in zip(self.agents, self.controllers, obs, high, near)}  # ufuncs: np.clip ≈ 2×
         self._step += 1
         if self._ekf is not None:
             self._last_actions = np.array(list(actions.values()))
         return actions
+
+    def _team_nearby(self, obs: list[np.ndarray]) -> np.ndarray | list[None]:
+        """Every robot's nearby-robot barrier parameters (n, R, :data:`~controllers.cbf.PAIR_SLOT`) in one
+        batched call (the same numbers as each robot's own :meth:`RobotController._nearby`); a list of
+        None without nearby-robot slots."""
+        cols = self.controllers[0]._near if self.controllers else None
+        if cols is None:
+            return [None] * len(self.controllers)
+        o = np.array(obs)
+        c, s, v, w = o[:, _COS], o[:, _SIN], o[:, _V], o[:, _OMEGA]
+        d = self._lookaheads
+        velocity = np.column_stack([v * c - d * w * s, v * s + d * w * c])  # point C's, from heading, v and ω
+        slots = o[:, cols].reshape(-1, OBS_NEARBY)
+        per_robot = slots.shape[0] // len(obs)
+        rows = pair_slots(slots, np.repeat(velocity, per_robot, axis=0), self.scenario.dt)
+        return rows.reshape(len(obs), per_robot, -1)
 
     def _estimated(self, obs: list[np.ndarray]) -> list[np.ndarray]:
         """The observations with the own position, heading and velocity replaced by the filter's

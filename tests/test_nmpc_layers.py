@@ -202,3 +202,22 @@ def test_statistics_count_statuses_by_category_and_keep_the_latest_messages():
         assert len(robot["recent"]) <= RECENT_MESSAGES
     recent = [m for r in stats["robots"].values() for m in r["recent"]]
     assert recent and all(layer == "formation" and "ipopt" in text for _, layer, text in recent)
+
+
+@pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
+def test_the_teams_nearby_robot_barriers_are_each_robots_own(plant):
+    """ConsensusNMPC computes every robot's nearby-robot barrier parameters in one batched call: the
+    same numbers, bit for bit, as each robot's own computation from its observation."""
+    from formation_env.generator import generate_scenario
+
+    sc = generate_scenario(6, graph="random", leader="curved", plant=plant, speed=0.5, seed=5, start_noise=0.2)
+    env = formation_env.parallel_env(scenario=sc, nearby_slots=3, sensing_radius=3.0)
+    policy = ConsensusNMPC(sc, plant=plant, nearby_slots=3)
+    obs, _ = env.reset(seed=1)
+    for _ in range(5):
+        rows = [np.asarray(obs[a], dtype=float) for a in env.agents]
+        team = policy._team_nearby(rows)
+        assert team.shape == (6, 3, 7) and (team[..., 0] > 0).any()
+        for c, o, got in zip(policy.controllers, rows, team):
+            np.testing.assert_array_equal(got, c._nearby(o, o.tolist()))
+        obs, *_ = env.step(policy.act(obs))
