@@ -237,11 +237,11 @@ def write_outputs(doc: dict[str, Any], logs: dict[str, EpisodeLog], out: Path) -
                          rec["compute_us_per_robot_step"]["p95"], rec["min_obstacle_distance"], rec["d_safe"],
                          rec["min_inter_robot_distance"], rec["collisions"], rec["failures"]])
     written.append(atomic_write_text(out / "compare.csv", buf.getvalue()))
-    sc = next(iter(logs.values())).scenario
-    leader = next(iter(logs.values())).leader[:, :2]
-    plot_comparison({k: v.poses[..., :2] for k, v in logs.items()}, leader, sc,
+    longest = max(logs.values(), key=lambda log: len(log.times))  # a run may have ended early
+    sc = longest.scenario
+    plot_comparison({k: v.poses[..., :2] for k, v in logs.items()}, longest.leader[:, :2], sc,
                     title=f"{doc['scenario']} ({doc['plant']})", path=out / "trajectories.png",
-                    obstacle_positions=next(iter(logs.values())).obstacles)
+                    obstacle_positions=longest.obstacles)
     plot_error_comparison({k: v.times[:-1] for k, v in logs.items()}, {k: table_errors(v) for k, v in logs.items()},
                           path=out / "errors.png")
     written += [out / "trajectories.png", out / "errors.png"]

@@ -468,38 +468,57 @@ class TrackingProblem(CheckedSolves):
         self._last, self._age = None, 0
         self._cold_start()
         brake = braking_torque(x, self.p, self.dt, self.torque_bound)
-        if self.moving:  # braking to rest is no refuge from an obstacle that comes at the robot
-            torque = self._evasive(x, brake)
+        if self.moving and self.config.safety:  # braking to rest is no refuge from an obstacle that comes at it
+            torque = self._evasive(x)
             if torque is not None:
                 return TrackingSolution(torque, np.zeros((self.N, 2)), 0.5, False, status, "evade")
         return TrackingSolution(brake, np.zeros((self.N, 2)), 0.5, False, status, "brake")
 
-    def _evasive(self, x: np.ndarray, brake: np.ndarray) -> np.ndarray | None:
-        """The held torque pair, of :data:`EVASIVE_LEVELS` times the bound on each wheel, whose motion
-        over the backup manoeuvre's steps keeps the largest clearance from the moving obstacles (each
-        where its velocity takes it), where braking (``brake``, π_b closed loop) would enter a safe radius
-        and the candidate keeps :data:`EVASIVE_GAIN` more clearance; None: brake."""
+    def _evasive(self, x: np.ndarray) -> np.ndarray | None:
+        """Where braking (π_b closed loop) would take the robot into a moving obstacle's safe radius
+        over the backup manoeuvre's steps: the held torque pair, of :data:`EVASIVE_LEVELS` times the
+        bound on each wheel, whose predicted motion keeps the largest smallest clearance from the
+        obstacles (each where its velocity takes it), if that beats braking's by :data:`EVASIVE_GAIN`
+        and the pair comes no closer to a robot sensed nearby (held where it is) than 2·robot radius +
+        margin, or than it already is. None: brake (also if the prediction fails)."""
+        try:
+            return self._evasive_torque(x)
+        except Exception as exc:  # noqa: BLE001 - a fallback must never end an episode
+            logger.debug("evasive fallback not available: %s", exc)
+            return None
+
+    def _evasive_torque(self, x: np.ndarray) -> np.ndarray | None:
         if self._evade is None:
             levels = np.array(EVASIVE_LEVELS) * self.torque_bound
             grid = np.array(np.meshgrid(levels, levels, indexing="ij")).reshape(2, -1).T
-            self._evade = (BatchIntegrator("dynamic", self.p, self.dt, threads=1), grid)
+            self._evade = (BatchIntegrator("dynamic", self.p, self.dt, backend=self.backend, threads=1), grid)
         integrator, grid = self._evade
-        obs = self.obstacles if self._obs_vec.size == 0 else self._obs_vec.reshape(-1, 5)
+        obs = self._obs_vec.reshape(-1, 5)
         seen = obs[:, 2] > 0
         if not seen.any():
             return None
         centre, radius, velocity = obs[seen, :2], obs[seen, 2], obs[seen, 3:5]
-        states = np.repeat(np.asarray(x, dtype=float)[None], len(grid) + 1, axis=0)
+        x = np.asarray(x, dtype=float)
+        mates = x[:2] + self._near[self._near[:, 0] > 0, 1:3] if self.R else np.zeros((0, 2))
+        states = np.repeat(x[None], len(grid) + 1, axis=0)
         worst = np.full(len(states), np.inf)
+        closest = np.full(len(states), np.inf)
         for step in range(1, max(self.backup, 1) + 2):
             torques = np.vstack([grid, braking_torque(states[-1], self.p, self.dt, self.torque_bound)[None]])
             states = integrator.step(states, torques)
             gap = np.linalg.norm(states[:, None, :2] - (centre + step * self.dt * velocity)[None], axis=2) - radius
             worst = np.minimum(worst, gap.min(axis=1))
-        best = int(np.argmax(worst[:-1]))
-        if worst[-1] >= 0 or worst[best] <= worst[-1] + EVASIVE_GAIN:
-            return None  # braking keeps clear, or nothing does better
-        return grid[best].copy()
+            if len(mates):
+                near = np.linalg.norm(states[:, None, :2] - mates[None], axis=2) - self.pair_distance
+                closest = np.minimum(closest, near.min(axis=1))
+        if not np.isfinite(worst).all() or worst[-1] >= 0:
+            return None  # braking keeps clear
+        now = float((np.linalg.norm(x[:2] - mates, axis=1) - self.pair_distance).min()) if len(mates) else np.inf
+        allowed = closest[:-1] >= min(0.0, now)
+        if not allowed.any():
+            return None
+        best = int(np.argmax(np.where(allowed, worst[:-1], -np.inf)))
+        return grid[best].copy() if worst[best] > worst[-1] + EVASIVE_GAIN else None
 
 
 def _tracking_state_terms(x: Sequence[Any], y_d: Sequence[Any], yd_dot: Sequence[Any], p: RobotParams,

@@ -186,6 +186,9 @@ def check_generator_args(**kwargs: Any) -> dict[str, Any]:
     for key in ("noise", "disturbance", "obstacle_speed", "friction"):
         out[key] = check_real(owner, key, a[key], non_negative=True)
     out["mismatch"] = check_range(owner, "mismatch", a["mismatch"], 0.0, 1.0, high_open=True)
+    if out["friction"] and a["plant"] == "kinematic":
+        raise ValueError(f"{owner}.friction acts on the wheels of the dynamic plant; got {a['friction']!r} with "
+                         "plant='kinematic' (the run would be the ideal world's)")
     if out["duration"] < out["dt"]:
         raise ValueError(f"{owner}.duration must be at least one step dt = {out['dt']}, got {a['duration']!r}")
     # Two starts move by at most 2·√2·start_noise towards each other; keep their discs apart.
@@ -265,7 +268,8 @@ def generate_scenario(
         ``seed``), so the heaviest and the lightest robot, the strongest and the weakest, differ
         from the nominal one by exactly ``mismatch``. 0: every robot the same
     friction : viscous friction b_v [N·m·s/rad] of every wheel (a :class:`~formation_env.motor.MotorModel`,
-        ``dynamic`` plant only; the controllers' models do not have it); 0: none. These seven
+        ``dynamic`` plant only, refused on the kinematic one; the controllers' models do not have it);
+        0: none. These seven
         (``loss_rate`` … ``friction``) are the robustness sweeps' axes; the robots' starts, slots and
         graph and the obstacle places do not depend on them
     name : scenario name (default: built from the arguments)
@@ -352,7 +356,7 @@ def _world(args: dict[str, Any], plant: str) -> dict[str, Any]:
     if args["disturbance"]:
         high = Bounds().action_high(plant) * args["disturbance"]
         out["disturbance"] = Disturbance(kind="random", value=(float(high[0]), float(high[1])), correlation_time=1.0)
-    if args["friction"] and plant == "dynamic":
+    if args["friction"]:
         out["motor"] = MotorModel(viscous_friction=args["friction"])
     return out
 

@@ -214,7 +214,8 @@ def test_generator_robot_axes_make_mixed_teams_and_friction(n):
     assert rubbing.motor.viscous_friction == 0.01 and rubbing.with_(motor=None) == base
     assert axis_levels(scenario_to_toml(rubbing)) == pytest.approx(
         {**dict.fromkeys(axis_levels(None)), **axis_levels(scenario_to_toml(base)), "friction": 0.01})
-    assert generate_scenario(n, seed=11, friction=0.01, plant="kinematic").motor is None  # torque-level only
+    with pytest.raises(ValueError, match="friction acts on the wheels of the dynamic plant"):
+        generate_scenario(n, seed=11, friction=0.01, plant="kinematic")
     with pytest.raises(ValueError, match="generate_scenario.mismatch"):
         generate_scenario(3, mismatch=1.0)
     with pytest.raises(ValueError, match="generate_scenario.friction"):
@@ -413,6 +414,43 @@ def test_a_robot_whose_solve_fails_evades_an_obstacle_that_comes_at_it(coming):
     else:
         assert brake > 0
         np.testing.assert_allclose(sol.torque, braking_torque(x, p, 0.1, 0.25))
+
+
+def test_the_evasive_fallback_keeps_off_teammates_and_never_raises():
+    from controllers import NMPCConfig
+    from controllers.tracking import TrackingProblem
+    from formation_env.dynamics import BatchIntegrator
+    from formation_env.params import RobotParams
+
+    p = RobotParams()
+    x = np.array([0.0, 0.0, 0.0, 2.0, 2.0])
+    coming = np.array([[0.0, -0.5, 0.3, 0.0, 0.4]])
+    alone = TrackingProblem(NMPCConfig.build("dynamic"), p, np.zeros((1, 5)), 0.1, 0.25, moving=True)
+    alone.set_obstacles(coming)
+    free = alone._fallback(x, alone._in["p"], "test").torque
+    integ = BatchIntegrator("dynamic", p, 0.1)
+
+    def path(torque):
+        state, out = x[None].copy(), []
+        for _ in range(9):
+            state = integ.step(state, np.asarray(torque)[None])
+            out.append(state[0, :2].copy())
+        return np.array(out)
+
+    ahead = path(free)[-1]  # a teammate where the free choice would take the robot
+    tp = TrackingProblem(NMPCConfig.build("dynamic"), p, np.zeros((1, 5)), 0.1, 0.25, moving=True, nearby=1,
+                         robot_radius=0.05)
+    tp.set_obstacles(coming)
+    tp._near[0] = [1.0, *ahead, 0.0, 0.0, 0.0, 0.0]
+    sol = tp._fallback(x, tp._in["p"], "test")
+    if sol.fallback == "evade":
+        assert not np.allclose(sol.torque, free)
+        assert (np.linalg.norm(path(sol.torque) - ahead, axis=1) >= tp.pair_distance).all()
+    else:
+        assert sol.fallback == "brake"
+    broken = x.copy()
+    broken[3:] = 1e4  # a state far outside the model's range: the prediction fails, the robot brakes
+    assert tp._fallback(broken, tp._in["p"], "test").fallback == "brake"
 
 
 @pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
