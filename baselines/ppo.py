@@ -45,6 +45,7 @@ from formation_env.layout import ObsLayout
 from formation_env.numbers import check_choice, check_int, check_range, check_real
 from formation_env.registry import resolve_scenario
 from formation_env.rollout import EpisodeLog, episode_metrics, run_episode
+from formation_env.scenario import Scenario
 from wmr_infra.files import atomic_path, atomic_write_json
 
 if TYPE_CHECKING:
@@ -52,7 +53,8 @@ if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecEnv
 
 __all__ = ["FAMILY_KEYS", "INTERFACES", "LanePlan", "PPOConfig", "PPOFamilyConfig", "PPOHyperparameters", "PPOPolicy",
-           "TrainResult", "evaluate", "make_env", "make_vec_env", "plot_learning_curve", "train", "zero_action_policy"]
+           "TrainResult", "evaluate", "make_env", "make_vec_env", "plot_learning_curve", "train", "velocity_torques",
+           "zero_action_policy"]
 
 logger = logging.getLogger(__name__)
 
@@ -351,7 +353,7 @@ class PPOPolicy:
         high = getattr(net, "action_high", None)
         self.action_high = None if high is None else np.asarray(high, dtype=np.float32)
         self.interface = getattr(net, "interface", "direct")
-        self._inner: tuple[Any, float, float, slice] | None = None  # robot, dt, torque bound, velocity columns
+        self._inner: tuple[Scenario, slice] | None = None  # the env's scenario and own-velocity columns
         self._extra = 0  # trailing columns of the env's observation the model was not trained with
 
     @classmethod
@@ -423,7 +425,7 @@ class PPOPolicy:
                 raise ValueError("the PPO model acts through the velocity interface of the torque-level plant; the "
                                  f"environment's plant is {env.plant!r}")
             sc = env.scenario
-            self._inner = (sc.robot, sc.dt, float(sc.bounds.torque), lay.field("own", "velocity"))
+            self._inner = (sc, lay.field("own", "velocity"))
             their_high = sc.bounds.action_high("kinematic")
             their_low, what = -their_high, "the environment's velocity set-points"
         same = ours.shape == their_low.shape and np.allclose(low, their_low) and np.allclose(high, their_high)
@@ -460,13 +462,22 @@ class PPOPolicy:
             if self._inner is None:
                 raise ValueError("a PPO model of the velocity interface needs the env's robot model: load it with "
                                  "PPOPolicy.load(path, env=env) or call check_env(env) first")
-            robot, dt, bound, vel = self._inner
-            now = batch[:, vel].astype(np.float64)
-            actions = setpoint_torques(now[:, 0], now[:, 1], actions[:, 0].astype(np.float64),
-                                       actions[:, 1].astype(np.float64), robot, dt, bound).astype(np.float32)
+            actions = velocity_torques(batch, actions, *self._inner).astype(np.float32)
         return {a: actions[i] for i, a in enumerate(agents)}
 
     __call__ = act
+
+
+def velocity_torques(observations: np.ndarray, setpoints: np.ndarray, scenario: Scenario,
+                     velocity: slice) -> np.ndarray:
+    """The velocity interface (:data:`INTERFACES`): wheel torques (n, 2) [N·m] that take each robot from
+    its observed (v, ω) (the ``velocity`` columns of ``observations`` (n, D)) to its set-point
+    ``setpoints`` (n, 2) [m/s, rad/s] (:func:`formation_env.dynamics.setpoint_torques` with the
+    scenario's robot, step and torque bound)."""
+    now = np.asarray(observations)[:, velocity].astype(np.float64)
+    points = np.asarray(setpoints, dtype=np.float64)
+    return setpoint_torques(now[:, 0], now[:, 1], points[:, 0], points[:, 1], scenario.robot, scenario.dt,
+                            scenario.bounds.torque)
 
 
 def zero_action_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

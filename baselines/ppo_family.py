@@ -66,7 +66,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from formation_env.dynamics import PLANTS, setpoint_torques
+from formation_env.dynamics import PLANTS
 from formation_env.env import EnvConfig, FormationEnv
 from formation_env.numbers import check_int
 from formation_env.rollout import episode_metrics, run_episode
@@ -74,7 +74,7 @@ from formation_env.scenario import Scenario
 from wmr_infra.files import atomic_path, atomic_write_json, read_json
 from wmr_infra.pool import ray_running, single_threaded
 
-from .ppo import LanePlan, PPOFamilyConfig, PPOPolicy, zero_action_policy
+from .ppo import LanePlan, PPOFamilyConfig, PPOPolicy, velocity_torques, zero_action_policy
 from .selection import episode_summary, selection_rank
 
 if TYPE_CHECKING:
@@ -179,9 +179,7 @@ class Lane:
         env = self.env
         agents = self._agents
         if self._env_spec.interface == "velocity":  # set-points → wheel torques, from the measured (v, ω)
-            sc, now = env.scenario, self._obs[:, self._velocity].astype(np.float64)
-            actions = setpoint_torques(now[:, 0], now[:, 1], actions[:, 0].astype(np.float64),
-                                       actions[:, 1].astype(np.float64), sc.robot, sc.dt, sc.bounds.torque)
+            actions = velocity_torques(self._obs, actions, env.scenario, self._velocity)
         obs, rewards, terminations, _, infos = env.step(dict(zip(agents, actions)))
         o = self._obs = np.stack(list(obs.values()))
         r = np.fromiter(rewards.values(), dtype=np.float32, count=self.n)

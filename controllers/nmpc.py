@@ -128,6 +128,17 @@ def status_category(status: str) -> str:
     return re.sub(r"\d+", "#", head)[:80]
 
 
+def nearby_barriers(obs: np.ndarray, columns: slice, lookahead: np.ndarray, dt: float) -> np.ndarray:
+    """The nearby-robot barrier parameters (k, R, :data:`~controllers.cbf.PAIR_SLOT`) of k robots from
+    their observations (k, size): the slots in ``columns`` and each robot's own point-C velocity, from
+    its heading, (v, ω) and look-ahead ``lookahead`` (k,) [m] (:func:`~controllers.cbf.pair_slots`)."""
+    c, s, v, w = obs[:, _COS], obs[:, _SIN], obs[:, _V], obs[:, _OMEGA]
+    velocity = np.column_stack([v * c - lookahead * w * s, v * s + lookahead * w * c])
+    slots = obs[:, columns].reshape(-1, OBS_NEARBY)
+    per_robot = slots.shape[0] // len(obs)
+    return pair_slots(slots, np.repeat(velocity, per_robot, axis=0), dt).reshape(len(obs), per_robot, -1)
+
+
 def _own_state_filter(scenario: Scenario, plant: str) -> list[tuple[np.ndarray, OwnStateEKF]]:
     """The team's own-state EKFs, ``(rows, filter)`` per kind of robot, tuned to the scenario's sensing
     noise (a floor of 1e-3 in each unit where a quantity is exact or there is no ``[sensing]`` table:
@@ -246,14 +257,12 @@ class RobotController:
         return Message(self.index, step, (o[_X], o[_Y]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]),
                        self.leader_estimate)
 
-    def _nearby(self, obs: np.ndarray, o: list[float]) -> np.ndarray | None:
+    def _nearby(self, obs: np.ndarray) -> np.ndarray | None:
         """The barrier parameters (R, :data:`~controllers.cbf.PAIR_SLOT`) of the robots sensed nearby,
-        from the observation (``o``: the same as Python floats)."""
+        from the observation (:func:`nearby_barriers`)."""
         if self._near is None:
             return None
-        c, s, v, w = o[_COS], o[_SIN], o[_V], o[_OMEGA]  # own point-C velocity from heading, v and ω
-        d = self.params.D
-        return pair_slots(obs[self._near].reshape(-1, OBS_NEARBY), (v * c - d * w * s, v * s + d * w * c), self.dt)
+        return nearby_barriers(obs[None], self._near, np.array([self.params.D]), self.dt)[0]
 
     def _sense_obstacles(self, obs: np.ndarray, o: list[float]) -> None:
         """The obstacle rows ``[x, y, d_safe + margin + |ċ|·dt, ẋ, ẏ]`` of the observation's slots, for
@@ -302,7 +311,7 @@ class RobotController:
         data = mixed_drift(consensus_terms(o[_POS], o[_OFFSET], neighbours, gain, leader_pos, leader_vel),
                            self.broadcast, self.config.velocity_mixing)
         if nearby is None:
-            nearby = self._nearby(obs, o)
+            nearby = self._nearby(obs)
         data = data._replace(heading=float(self.virtual.state[2]), nearby=nearby)
         position = data.position
         waiting = data.g <= 0
@@ -471,14 +480,7 @@ class ConsensusNMPC:
         cols = self.controllers[0]._near if self.controllers else None
         if cols is None:
             return [None] * len(self.controllers)
-        o = np.array(obs)
-        c, s, v, w = o[:, _COS], o[:, _SIN], o[:, _V], o[:, _OMEGA]
-        d = self._lookaheads
-        velocity = np.column_stack([v * c - d * w * s, v * s + d * w * c])  # point C's, from heading, v and ω
-        slots = o[:, cols].reshape(-1, OBS_NEARBY)
-        per_robot = slots.shape[0] // len(obs)
-        rows = pair_slots(slots, np.repeat(velocity, per_robot, axis=0), self.scenario.dt)
-        return rows.reshape(len(obs), per_robot, -1)
+        return nearby_barriers(np.array(obs), cols, self._lookaheads, self.scenario.dt)
 
     def _estimated(self, obs: list[np.ndarray]) -> list[np.ndarray]:
         """The observations with the own position, heading and velocity replaced by the filter's

@@ -219,5 +219,5 @@ def test_the_teams_nearby_robot_barriers_are_each_robots_own(plant):
         team = policy._team_nearby(rows)
         assert team.shape == (6, 3, 7) and (team[..., 0] > 0).any()
         for c, o, got in zip(policy.controllers, rows, team):
-            np.testing.assert_array_equal(got, c._nearby(o, o.tolist()))
+            np.testing.assert_array_equal(got, c._nearby(o))
         obs, *_ = env.step(policy.act(obs))
