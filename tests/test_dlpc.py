@@ -206,6 +206,40 @@ def test_deterministic_for_a_seed_and_seed_matters():
     assert torch.equal(r0, r1)
 
 
+def test_own_gain_riccati_keeps_each_robots_gain_and_shares_the_rest():
+    sc = generate_scenario(6, graph="random", seed=3, plant="kinematic")
+    ric = DLPCController(sc, max_neighbours=4)
+    shared = {k: v.mean(0) + 0.01 for k, v in ric.team.initial.items()}  # one set for every robot
+    own = DLPCController(sc, weights=shared, max_neighbours=4)
+    assert own.config.own_gain == "riccati"
+    init = own.team.initial
+    # each robot's own actor block is its Riccati gain (robots of different degree differ) ...
+    torch.testing.assert_close(init["Wa"][:, :, :4], ric.team.initial["Wa"][:, :, :4], rtol=0, atol=0)
+    assert not torch.allclose(init["Wa"][0, :, :4], init["Wa"][1:, :, :4].mean(0))
+    # ... and every other weight the shared one
+    torch.testing.assert_close(init["Wa"][:, :, 4:], shared["Wa"][None, :, 4:].expand(sc.n, -1, -1))
+    for k in ("ba", "Wc", "bc", "Wx", "Wcx"):
+        torch.testing.assert_close(init[k], shared[k].expand(sc.n, *shared[k].shape))
+    plain = DLPCController(sc, weights=shared, max_neighbours=4, config=DLPCConfig(own_gain="shared"))
+    torch.testing.assert_close(plain.team.W["Wa"], shared["Wa"].expand(sc.n, -1, -1))
+    # a new start after set_initial_weights follows the same rule
+    own.set_initial_weights({k: v + 0.02 for k, v in shared.items()})
+    own.reset()
+    torch.testing.assert_close(own.team.W["Wa"][:, :, :4], ric.team.initial["Wa"][:, :, :4])
+    torch.testing.assert_close(own.team.W["bc"], (shared["bc"] + 0.02).expand(sc.n, -1))
+
+
+def test_saved_configs_without_the_new_fields_run_as_they_were_saved():
+    data = DLPCConfig().to_dict()
+    for key in ("feedforward", "own_gain"):
+        data.pop(key)
+    old = DLPCConfig.from_dict(data)
+    assert old.feedforward is False and old.own_gain == "shared"
+    assert DLPCConfig().feedforward is True and DLPCConfig().own_gain == "riccati"
+    with pytest.raises(ValueError, match="own_gain"):
+        DLPCConfig(own_gain="mean")
+
+
 def test_frozen_policy_acts_without_learning():
     sc = make_scenario("case3")
     pol = DLPCController(sc, online=False)
@@ -218,7 +252,7 @@ def test_frozen_policy_acts_without_learning():
 
 def test_checkpoint_round_trip_and_errors(tmp_path):
     sc = make_scenario("case3")
-    pol = DLPCController(sc, config=DLPCConfig(seed=5))
+    pol = DLPCController(sc, config=DLPCConfig(seed=5, own_gain="shared"))
     path = save_checkpoint(tmp_path / "c.dlpc", pol.shared_weights(), config=pol.config, max_neighbours=pol.k_model,
                            scenario_family="case3", training_steps=7)
     doc = load_checkpoint(path)

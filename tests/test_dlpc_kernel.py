@@ -194,3 +194,36 @@ def test_shared_maths_gives_the_same_values_in_sx_and_torch():
     via_torch = torch.stack(pieces(list(torch.from_numpy(pts).unbind(1)), TORCH), 1).numpy()
     via_sx = np.array([np.asarray(f_sx(row)).ravel() for row in pts])
     np.testing.assert_allclose(via_torch, via_sx, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("feedforward", [True, False])
+def test_compiled_sweep_matches_torch_with_a_turning_leader(feedforward):
+    # a curving leader: u_L = (0, ω_L) ≠ 0, relayed to the unpinned robots, enters the input
+    sc = generate_scenario(5, graph="random", leader="curved", plant="kinematic", seed=2, duration=20.0)
+    pols, worst = _lockstep(sc, DLPCConfig(feedforward=feedforward), 15)
+    _assert_same(pols, worst)
+    frozen = {b: DLPCController(sc, online=False, backend=b, config=DLPCConfig(feedforward=feedforward))
+              for b in ("torch", "native")}
+    env = fe.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    for _ in range(40):  # the leader's yaw rate grows from 0
+        acts = {b: p.act(obs) for b, p in frozen.items()}
+        for a in obs:
+            assert np.allclose(acts["torch"][a], acts["native"][a], atol=1e-12)
+        obs, *_ = env.step(acts["native"])
+
+
+def test_feedforward_shares_the_leaders_yaw_rate():
+    # the same measured state and leader input estimate u_L: with feedforward the input is the
+    # actor's output plus u_L (frozen, and in the first step of the learning sweep's prediction)
+    sc = generate_scenario(3, graph="ring", leader="curved", plant="kinematic", seed=1, duration=20.0)
+    env = fe.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    for backend in ("torch", "native"):
+        pols = {ff: DLPCController(sc, online=False, backend=backend, config=DLPCConfig(feedforward=ff))
+                for ff in (True, False)}
+        _, X, L, UL, d, delta, obstacles, omask, *_ = pols[True]._parse(obs)
+        UL = np.array([[0.3, 0.05], [-0.2, 0.1], [0.0, -0.07]])
+        u = {ff: p.team.control_step(X, L, UL, d, delta, obstacles, omask, learn=False)[0].numpy()
+             for ff, p in pols.items()}
+        np.testing.assert_allclose(u[True] - u[False], UL, atol=1e-12)

@@ -12,6 +12,10 @@ __all__ = ["DLPCConfig"]
 
 JACOBIANS = ("exact", "approx")
 INITS = ("riccati", "random")
+OWN_GAINS = ("riccati", "shared")
+LEGACY = {"feedforward": False, "own_gain": "shared"}
+"""Fields added after checkpoints were first saved, with the values those checkpoints ran with
+(:meth:`DLPCConfig.from_dict` fills them in where a saved config lacks them)."""
 
 
 @dataclass(frozen=True)
@@ -22,7 +26,13 @@ class DLPCConfig:
     ----------
     horizon : prediction horizon N (predicted steps per control step)
     gamma : discount γ
-    q, r : stage weights Q = q·I (on z_i), R = r·I₂ (on u_i = (a, ω))
+    q, r : stage weights Q = q·I (on z_i), R = r·I₂ (on u_i − u_L, see ``feedforward``)
+    feedforward : True (default, a deviation from the paper): the robot's input is the leader's input
+        estimate u_L = (0, ω_L) plus the actor's output, and R weighs the actor's output u_i − u_L, as
+        in tracking MPC; a robot that turns with a curving leader then pays nothing for the yaw rate it
+        shares with it (without this the stage cost holds every robot of a turning team off its slot
+        by an error of order r·ω_L/q). False: the paper's form, R on u_i; the two agree for a leader
+        that drives straight, like the paper's
     alpha_a, alpha_c : actor and critic learning rates
     init : initial weights without a checkpoint. ``"riccati"`` (default, a deviation from the
         paper): the actor's own block is the discounted LQR gain and the critic's own block the
@@ -32,6 +42,13 @@ class DLPCConfig:
         init_scale), one draw shared by every robot (on case3 it does not learn a stabilising
         policy within the episode)
     init_scale : half-width of the ``"random"`` initial weights
+    own_gain : with loaded (shared) weights, where each robot's actor gain on its own error e_i (the
+        own block of W_a) comes from. ``"riccati"`` (default, a deviation from the paper): from the
+        robot's own Riccati solution, which depends on its degree g_i and leader weight, the rest
+        (neighbour blocks, biases, critic, force terms) from the shared weights — one shared gain
+        cannot suit robots of in-degree 1 and 7 alike, and a team started that way converges more
+        slowly at the end of an episode than its Riccati start. ``"shared"``: every weight from the
+        shared set (the paper's weights sharing)
     error_bound : a predicted error with a component beyond ±error_bound fails the sweep
     max_failures : failures after which a robot's weights are re-initialised
     jacobians : ``"exact"`` (at every predicted point) or ``"approx"`` (those of the measured state,
@@ -49,7 +66,8 @@ class DLPCConfig:
         without the blocks they catch up to 5 mm), and on complete graphs with unpinned robots
         (cases 1.2, 2.2) the team drives backwards (mean error ≈ 1.5 m against 0.15–0.19 m). The
         blocks give the lower case-3 table IAE (both robots lag alike, which that metric, without
-        the leader, does not see)    safe : force-field and barrier terms on/off
+        the leader, does not see)
+    safe : force-field and barrier terms on/off
     force_radius : r_s of the force field [m]; ``force_margin``: linear extension inside r_s + margin
     force_init : initial W_x (2×2, row-major, rows (a, ω), columns the body-frame force (ahead,
         left)) of the actor's force-field term. With signed directions the default
@@ -79,10 +97,12 @@ class DLPCConfig:
     gamma: float = 0.95
     q: float = 0.01
     r: float = 0.005
+    feedforward: bool = True
     alpha_a: float = 0.2
     alpha_c: float = 0.4
     init: str = "riccati"
     init_scale: float = 0.5
+    own_gain: str = "riccati"
     error_bound: float = 5.0
     max_failures: int = 30
     jacobians: str = "exact"
@@ -120,6 +140,7 @@ class DLPCConfig:
             object.__setattr__(self, name, check_range(owner, name, getattr(self, name), 0.0, 1.0,
                                                        low_open=True, high_open=True))
         check_choice(owner, "init", self.init, INITS)
+        check_choice(owner, "own_gain", self.own_gain, OWN_GAINS)
         check_choice(owner, "jacobians", self.jacobians, JACOBIANS)
         if len(self.force_init) != 4:
             raise ValueError("force_init must hold 4 numbers (W_x row-major)")
@@ -146,11 +167,13 @@ class DLPCConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "DLPCConfig":
+        """The config of a saved :meth:`to_dict` (a checkpoint's): unknown keys are refused, and the
+        fields of :data:`LEGACY` that it lacks (saved before they existed) take the values it ran with."""
         names = {f.name for f in dataclasses.fields(cls) if f.init}
         unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown DLPC hyperparameters: {sorted(unknown)}")
-        values = dict(data)
+        values = {**LEGACY, **data}
         if "force_init" in values:
             values["force_init"] = tuple(values["force_init"])
         return cls(**values)

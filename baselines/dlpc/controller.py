@@ -33,7 +33,8 @@ from formation_env.scenario import Scenario
 
 from .checkpoint import load_checkpoint
 from .config import DLPCConfig
-from .learner import DTYPE, StepMonitor, TeamLearner, check_backend, riccati_solution, riccati_weights
+from .learner import (DTYPE, StepMonitor, TeamLearner, check_backend, own_gain_weights, riccati_solution,
+                      riccati_weights)
 
 __all__ = ["DLPCController"]
 
@@ -168,6 +169,8 @@ class DLPCController:
         self.riccati_gains = K
         if init is None and cfg.init == "riccati":
             init = riccati_weights(cfg, P, K, mask)
+        elif init is not None:
+            init = self._own_gains(init)
         if threads is not None:
             check_int("DLPCController", "threads", threads, 1)
         self.team = TeamLearner(cfg, nbr, mask, aw, self.b, dt, p.D, sc.leader.lookahead, umax, P, init, backend,
@@ -188,9 +191,14 @@ class DLPCController:
         self.monitors: list[StepMonitor] = []
 
     def set_initial_weights(self, weights: dict[str, torch.Tensor]) -> None:
-        """Use ``weights`` (shared) as the initial weights of every later episode."""
-        self._init = {k: v.detach().to(DTYPE).clone() for k, v in weights.items()}
+        """Use ``weights`` (shared) as the initial weights of every later episode (each robot's own
+        actor gain from its Riccati solution with ``config.own_gain = "riccati"``)."""
+        self._init = self._own_gains({k: v.detach().to(DTYPE).clone() for k, v in weights.items()})
         self.team.initial = {k: v.clone() for k, v in self._init.items()}
+
+    def _own_gains(self, weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``weights`` as the team starts from them (``DLPCConfig.own_gain``)."""
+        return own_gain_weights(weights, self.riccati_gains) if self.config.own_gain == "riccati" else weights
 
     # ------------------------------------------------------------------ observations
     def _parse(self, observations: dict[str, np.ndarray]):

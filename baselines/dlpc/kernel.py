@@ -54,7 +54,7 @@ this the torch learner runs)."""
 
 PARAM_NAMES = ("dt", "lookahead", "leader_lookahead", "gamma", "q", "r", "alpha_a", "alpha_c", "alpha_x", "alpha_cx",
                "error_bound", "monitor_cap", "force_radius", "force_margin", "barrier_mu", "barrier_margin",
-               "barrier_range", "barrier_quad_margin", "input_mu", "input_relax", "umax_a", "umax_w")
+               "barrier_range", "barrier_quad_margin", "input_mu", "input_relax", "umax_a", "umax_w", "feedforward")
 
 
 class _Layout:
@@ -328,6 +328,9 @@ class SweepKernel:
         def actor(sig, ff):
             return [_dot(Wa[r], sig) + Wf["ba"][r] + Wx[r][0] * ff[0] + Wx[r][1] * ff[1] for r in range(2)]
 
+        def with_feedforward(ua):  # the input u = u_a + u_L (DLPCConfig.feedforward)
+            return [v + p["feedforward"] * ul for v, ul in zip(ua, UL)]
+
         def fn(name, row, weights=None):
             # only the entries a phase writes are output; the driver puts them back in the row
             changed = [k for k in range(SL.total) if row[k] is not st0[k]]
@@ -372,11 +375,11 @@ class SweepKernel:
         out["I2"] = fn("I2", row)
         # F: the actor at the measured state
         row = list(st0)
-        SL.set(row, "u0", actor(S(row, "sig0"), S(row, "ff0")))
+        SL.set(row, "u0", with_feedforward(actor(S(row, "sig0"), S(row, "ff0"))))
         out["F"] = fn("F", row)
         # A: actor, input barrier, model steps
         row = list(st0)
-        u = actor(S(row, "sig"), S(row, "ff"))
+        u = with_feedforward(actor(S(row, "sig"), S(row, "ff")))  # the input: the row's "u"
         ubv, ubg = maths.input_barrier(u, (p["umax_a"], p["umax_w"]), p["input_mu"], p["input_relax"], CASADI)
         SL.set(row, "u", u)
         SL.set(row, "ubv", [ubv])
@@ -436,7 +439,8 @@ class SweepKernel:
         Xn = S(row, "Xn")
         btl = maths.tail_rows_tv(Bt, lam_e, w, dt)
         ubg = S(row, "ubg")
-        delta_a = [2 * r * u[k] + ubg[k] + gam * btl[k] for k in range(2)]
+        ua = [u[k] - p["feedforward"] * UL[k] for k in range(2)]  # the actor's output, weighed by R
+        delta_a = [2 * r * ua[k] + ubg[k] + gam * btl[k] for k in range(2)]
         ft = maths.top_tv(A, lam[0:4], True)
         cn, sn = ca.cos(Xn[2]), ca.sin(Xn[2])
         m0c, m1c = maths.world_frame(cn, sn, lam)
@@ -491,7 +495,7 @@ class SweepKernel:
             lam_next[0] = lam_next[0] - p["alpha_cx"] * eps[0] * fdot
             lam_next[1] = lam_next[1] - p["alpha_cx"] * eps[1] * fdot
         en = S(row, "en")
-        stage = q * _dot(z, z) + r * _dot(u, u) + S(row, "ubv")[0] + S(row, "bval")[0]
+        stage = q * _dot(z, z) + r * _dot(ua, ua) + S(row, "ubv")[0] + S(row, "bval")[0]
         cost = S(row, "cost")[0] + tp[0] * stage
         cost = cost + ca.if_else(tp[1], tp[2] * _dot(en, _matvec(Pm, en)), 0)
         SL.set(row, "cost", [cost])

@@ -253,13 +253,31 @@ def riccati_weights(cfg: DLPCConfig, P: np.ndarray, K: np.ndarray, mask: np.ndar
     """
     n, k = mask.shape
     W = {name: torch.zeros(n, *shape, dtype=DTYPE) for name, shape in DLPCConfig.weight_shapes(k).items()}
-    W["Wa"][:, :, :4] = torch.as_tensor(-2.0 * K, dtype=DTYPE)
+    W["Wa"][:, :, :4] = _own_actor_block(K)
     W["Wc"][:, :4, :4] = torch.as_tensor(4.0 * P, dtype=DTYPE)
     eye = 4.0 * cfg.q * torch.eye(4, dtype=DTYPE)
     for s in range(k):
         block = slice(4 * (s + 1), 4 * (s + 2))
         W["Wc"][:, block, block] = torch.as_tensor(mask[:, s], dtype=DTYPE)[:, None, None] * eye
     W["Wx"][:] = torch.tensor(cfg.force_init, dtype=DTYPE).reshape(2, 2)
+    return W
+
+
+def _own_actor_block(K: np.ndarray) -> torch.Tensor:
+    """The actor's own block [n,2,4] for u ≈ −K_i e_i through σ(z) ≈ z/2, from the gains K [n,2,4]."""
+    return torch.as_tensor(-2.0 * K, dtype=DTYPE)
+
+
+def own_gain_weights(shared: dict[str, torch.Tensor], K: np.ndarray) -> dict[str, torch.Tensor]:
+    """Per-robot weights [n, …] (``DLPCConfig.own_gain = "riccati"``): ``shared`` (one set, or a row
+    per robot) with each robot's own block of W_a from its Riccati gain K_i (K [n,2,4])."""
+    n = K.shape[0]
+    W = {}
+    for name, v in shared.items():
+        v = torch.as_tensor(v, dtype=DTYPE)
+        rows = v if v.ndim == (1 if name in ("ba", "bc") else 2) + 1 else v.expand(n, *v.shape)
+        W[name] = rows.clone()
+    W["Wa"][:, :, :4] = _own_actor_block(K)
     return W
 
 
@@ -502,17 +520,22 @@ class TeamLearner:
         W = self.W
         return _mv(W["Wa"], sig) + W["ba"] + _mv2(W["Wx"], ff)
 
-    def policy(self, X, L, d, delta, obstacles, omask) -> torch.Tensor:
-        """Actor output at the measured state, no learning."""
+    def _feedforward(self, UL: torch.Tensor) -> torch.Tensor | float:
+        """The part u_L of the input that the actor does not give (``DLPCConfig.feedforward``)."""
+        return UL if self.cfg.feedforward else 0.0
+
+    def policy(self, X, L, UL, d, delta, obstacles, omask) -> torch.Tensor:
+        """The input at the measured state (the actor's output plus the leader's input estimate ``UL``
+        [n,2] with ``DLPCConfig.feedforward``), no learning."""
         bound = self._kernel(obstacles.shape[1])
         if bound is not None:
-            bound.load(X, L, None, d, delta, obstacles, omask)
+            bound.load(X, L, UL, d, delta, obstacles, omask)
             bound.policy(self._threads())
             return torch.from_numpy(bound.u0.copy())
-        X, L, d, delta, obstacles, omask = _tensors(X, L, d, delta, obstacles, omask)
+        X, L, UL, d, delta, obstacles, omask = _tensors(X, L, UL, d, delta, obstacles, omask)
         e = local_error_batch(X, X[self.nbr], L, self.a, self.b, self.w, d, delta)
         ff = self._obstacles(X, obstacles, omask)[0]
-        return self._actor(torch.tanh(self._z(e) / 2), ff)
+        return self._actor(torch.tanh(self._z(e) / 2), ff) + self._feedforward(UL)
 
     # ---- the sweep
     def control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn: bool = True, max_restarts: int = 3):
@@ -528,7 +551,7 @@ class TeamLearner:
 
     def _control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts):
         if not learn:
-            return self.policy(X0, L0, d, delta, obstacles, omask), None
+            return self.policy(X0, L0, UL, d, delta, obstacles, omask), None
         cfg = self.cfg
         retries = reinits = clamped = 0
         raw_a = raw_c = 0.0
@@ -553,7 +576,7 @@ class TeamLearner:
                 self._reinit(over)
         self.steps += 1
         if u0 is None:
-            u0 = self.policy(X0, L0, d, delta, obstacles, omask)
+            u0 = self.policy(X0, L0, UL, d, delta, obstacles, omask)
         u = u0.numpy()
         if not np.isfinite(u).all():
             u0 = torch.from_numpy(np.where(np.isfinite(u), u, 0.0))
@@ -696,7 +719,8 @@ class TeamLearner:
         X, e, z, sig, ff = state.states, state.errors, state.z, state.sigma, state.force
         slot_mask = None if self._all_slots_real else self.mask[..., None, None]
         g = cfg.gamma
-        u = self._actor(sig, ff)
+        ua = self._actor(sig, ff)  # the actor's output, weighed by R
+        u = ua + self._feedforward(inputs.UL)
         ub_val, ub_grad = _input_barrier(cfg, u, self.umax)
         Xn, Ln, en, A, B, C, normJ, Etop, Etop_next, Jsn = self._blocks(
             X, u, state.leaders, inputs.UL, e, state.error_jacobians, inputs.d, inputs.delta, state.frozen)
@@ -722,7 +746,7 @@ class TeamLearner:
         lam_e = lam[:, 0].clone()
         slots = lam[:, 1:] if slot_mask is None else lam[:, 1:] * self.mask[..., None]
         lam_e.index_add_(0, self._scatter_index, slots.reshape(-1, 4))
-        delta_a = 2 * cfg.r * u + ub_grad + g * tail_rows_tv(B, lam_e, self.w, self.dt)
+        delta_a = 2 * cfg.r * ua + ub_grad + g * tail_rows_tv(B, lam_e, self.w, self.dt)
         # critic target λ^d = 2Qz + γFᵀΛ(t+1) (+ the barrier's gradient on the own block)
         ftl0 = top_tv(A, lam[:, 0], True)
         ftlk = top_tv(An, lam[:, 1:], True)
@@ -767,7 +791,7 @@ class TeamLearner:
             W["Wcx"] -= cfg.alpha_cx * eps[:, :2, None] * ff[:, None, :]
             if lam_hat_next is not None:
                 lam_hat_next[:, :2] -= cfg.alpha_cx * eps[:, :2] * (ff * ffn).sum(1, keepdim=True)
-        cost = state.cost + discount * (cfg.q * (z * z).sum(1) + cfg.r * (u * u).sum(1) + ub_val + state.barrier)
+        cost = state.cost + discount * (cfg.q * (z * z).sum(1) + cfg.r * (ua * ua).sum(1) + ub_val + state.barrier)
         return SweepState(states=Xn, leaders=Ln, errors=en, error_jacobians=Jsn, z=zn, sigma=sign, force=ffn,
                           barrier=bvaln, barrier_grad=bgradn, lam_hat=lam_hat_next, cost=cost, failed=failed,
                           monitors=mon, frozen=frozen)
