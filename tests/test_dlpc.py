@@ -206,26 +206,30 @@ def test_deterministic_for_a_seed_and_seed_matters():
     assert torch.equal(r0, r1)
 
 
-def test_own_gain_riccati_keeps_each_robots_gain_and_shares_the_rest():
+def test_own_gain_riccati_adds_a_shared_residual_to_each_robots_gain():
     sc = generate_scenario(6, graph="random", seed=3, plant="kinematic")
     ric = DLPCController(sc, max_neighbours=4)
+    ric_own = ric.team.initial["Wa"][:, :, :4]
+    assert not torch.allclose(ric_own[0], ric_own[1:].mean(0))  # robots of different degree differ
     shared = {k: v.mean(0) + 0.01 for k, v in ric.team.initial.items()}  # one set for every robot
     own = DLPCController(sc, weights=shared, max_neighbours=4)
     assert own.config.own_gain == "riccati"
     init = own.team.initial
-    # each robot's own actor block is its Riccati gain (robots of different degree differ) ...
-    torch.testing.assert_close(init["Wa"][:, :, :4], ric.team.initial["Wa"][:, :, :4], rtol=0, atol=0)
-    assert not torch.allclose(init["Wa"][0, :, :4], init["Wa"][1:, :, :4].mean(0))
+    # each robot's own actor block: its Riccati gain plus the shared residual ...
+    torch.testing.assert_close(init["Wa"][:, :, :4], ric_own + shared["Wa"][:, :4])
     # ... and every other weight the shared one
     torch.testing.assert_close(init["Wa"][:, :, 4:], shared["Wa"][None, :, 4:].expand(sc.n, -1, -1))
     for k in ("ba", "Wc", "bc", "Wx", "Wcx"):
         torch.testing.assert_close(init[k], shared[k].expand(sc.n, *shared[k].shape))
+    # the team's weights come back as the same shared form
+    for k, v in own.shared_weights().items():
+        torch.testing.assert_close(v, shared[k])
     plain = DLPCController(sc, weights=shared, max_neighbours=4, config=DLPCConfig(own_gain="shared"))
     torch.testing.assert_close(plain.team.W["Wa"], shared["Wa"].expand(sc.n, -1, -1))
     # a new start after set_initial_weights follows the same rule
     own.set_initial_weights({k: v + 0.02 for k, v in shared.items()})
     own.reset()
-    torch.testing.assert_close(own.team.W["Wa"][:, :, :4], ric.team.initial["Wa"][:, :, :4])
+    torch.testing.assert_close(own.team.W["Wa"][:, :, :4], ric_own + shared["Wa"][:, :4] + 0.02)
     torch.testing.assert_close(own.team.W["bc"], (shared["bc"] + 0.02).expand(sc.n, -1))
 
 

@@ -234,7 +234,9 @@ def test_report_builds_from_a_parquet_file(tmp_path):
     text = (tmp_path / "mixed" / "report.md").read_text()
     assert "### Pairwise comparisons by plant" in text
     assert re.search(r"\| a \| b \| dynamic \| 19 \| [^|]+ \| 100 % \[100, 100\] \(n=19\) \|", text)
-    assert re.search(r"\| a \| b \| kinematic \| 20 \| [^|]+ \| 0 % \[0, 0\] \(n=20\) \|", text)
+    # (the formation error, unchanged, still has a ahead on the kinematic runs)
+    assert re.search(r"\| a \| b \| kinematic \| 20 \| [^|]+ \| 0 % \[0, 0\] \(n=20\) \| 100 % \[100, 100\] "
+                     r"\(n=20\) \|", text)
     with pytest.raises(ValueError, match="no results"):
         build_report(SCHEMA.empty_table(), tmp_path)
     # two sweeps in one document: a section each, the second's figures under their own prefix

@@ -42,13 +42,14 @@ class DLPCConfig:
         init_scale), one draw shared by every robot (on case3 it does not learn a stabilising
         policy within the episode)
     init_scale : half-width of the ``"random"`` initial weights
-    own_gain : with loaded (shared) weights, where each robot's actor gain on its own error e_i (the
-        own block of W_a) comes from. ``"riccati"`` (default, a deviation from the paper): from the
-        robot's own Riccati solution, which depends on its degree g_i and leader weight, the rest
-        (neighbour blocks, biases, critic, force terms) from the shared weights — one shared gain
-        cannot suit robots of in-degree 1 and 7 alike, and a team started that way converges more
-        slowly at the end of an episode than its Riccati start. ``"shared"``: every weight from the
-        shared set (the paper's weights sharing)
+    own_gain : what the own block of W_a (the actor's gain on the robot's own error e_i) means in
+        shared weights (a checkpoint). ``"riccati"`` (default, a deviation from the paper): a residual
+        that each robot adds to the gain of its own Riccati solution, which depends on its degree g_i
+        and leader weight; the other weights (neighbour blocks, biases, critic, force terms) are shared
+        as they are. One shared gain cannot suit robots of in-degree 1 and 7 alike: a team started
+        that way converges more slowly at the end of an episode than its Riccati start.
+        ``"shared"``: every weight as it is (the paper's weights sharing). :meth:`DLPCController.shared_weights`
+        gives the team's weights back in the same form
     error_bound : a predicted error with a component beyond ±error_bound fails the sweep
     max_failures : failures after which a robot's weights are re-initialised
     jacobians : ``"exact"`` (at every predicted point) or ``"approx"`` (those of the measured state,

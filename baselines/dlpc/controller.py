@@ -197,7 +197,7 @@ class DLPCController:
         self.team.initial = {k: v.clone() for k, v in self._init.items()}
 
     def _own_gains(self, weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """``weights`` as the team starts from them (``DLPCConfig.own_gain``)."""
+        """Shared ``weights`` as the team starts from them (``DLPCConfig.own_gain``)."""
         return own_gain_weights(weights, self.riccati_gains) if self.config.own_gain == "riccati" else weights
 
     # ------------------------------------------------------------------ observations
@@ -335,5 +335,9 @@ class DLPCController:
                 "retries": sum(x.retries for x in m), "reinitialisations": sum(x.reinitialisations for x in m)}
 
     def shared_weights(self) -> dict[str, torch.Tensor]:
-        """The team's mean weights now."""
-        return self.team.shared()
+        """The team's mean weights now, as shared weights: with ``config.own_gain = "riccati"`` the own
+        block of W_a is the mean residual over each robot's Riccati block (what :meth:`_own_gains` adds
+        back)."""
+        if self.config.own_gain != "riccati":
+            return self.team.shared()
+        return {k: v.mean(0) for k, v in own_gain_weights(self.team.W, self.riccati_gains, sign=-1.0).items()}

@@ -268,16 +268,18 @@ def _own_actor_block(K: np.ndarray) -> torch.Tensor:
     return torch.as_tensor(-2.0 * K, dtype=DTYPE)
 
 
-def own_gain_weights(shared: dict[str, torch.Tensor], K: np.ndarray) -> dict[str, torch.Tensor]:
-    """Per-robot weights [n, …] (``DLPCConfig.own_gain = "riccati"``): ``shared`` (one set, or a row
-    per robot) with each robot's own block of W_a from its Riccati gain K_i (K [n,2,4])."""
+def own_gain_weights(shared: dict[str, torch.Tensor], K: np.ndarray, sign: float = 1.0) -> dict[str, torch.Tensor]:
+    """Per-robot weights [n, …] under ``DLPCConfig.own_gain = "riccati"``: ``shared`` (one set, or a
+    row per robot) with each robot's own Riccati block of W_a (from its gains K [n,2,4]) added to the
+    own block, which the shared set holds as a residual over it; ``sign=-1``: the inverse (per-robot
+    weights to residuals)."""
     n = K.shape[0]
     W = {}
     for name, v in shared.items():
         v = torch.as_tensor(v, dtype=DTYPE)
         rows = v if v.ndim == (1 if name in ("ba", "bc") else 2) + 1 else v.expand(n, *v.shape)
         W[name] = rows.clone()
-    W["Wa"][:, :, :4] = _own_actor_block(K)
+    W["Wa"][:, :, :4] += sign * _own_actor_block(K)
     return W
 
 

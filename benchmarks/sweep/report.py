@@ -140,8 +140,8 @@ def _matched(rows: _Rows, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def pairwise(rows: _Rows, a: str, b: str, plant: str | None = None) -> dict[str, Any]:
-    """Win rates of ``a`` over ``b`` on IAE and on the final consensus error, on matched runs (of
-    ``plant`` only, if given)."""
+    """Win rates of ``a`` over ``b`` on IAE, on the final consensus error and on the final formation
+    error, on matched runs (of ``plant`` only, if given)."""
     ia, ib = _matched(rows, a, b)
     if plant is not None:
         keep = rows["plant"][ia] == plant
@@ -151,6 +151,7 @@ def pairwise(rows: _Rows, a: str, b: str, plant: str | None = None) -> dict[str,
     with_graph = rows["edges"][ia] > 0
     out = {"a": a, "b": b, "runs": int(ia.size), "iae": win_rate(iae[ia], iae[ib]),
            "final": win_rate(final[ia], final[ib]),
+           "formation": win_rate(rows["final_formation_error"][ia], rows["final_formation_error"][ib]),
            "iae_graph": win_rate(iae[ia][with_graph], iae[ib][with_graph])}
     ratio = iae[ia] / np.where(iae[ib] > 0, iae[ib], np.nan)
     out["iae_ratio_median"] = float(np.nanmedian(ratio)) if ia.size and np.isfinite(ratio).any() else math.nan
@@ -413,23 +414,26 @@ def _report_lines(table: pa.Table, folder: Path, prefix: str, pairs: Sequence[tu
     if results:
         lines += ["## Pairwise comparisons", "",
                   "Win rate of the first controller on the runs both finished (same scenario and seed; lower "
-                  "is better, ties count ½), with 95 % bootstrap confidence intervals.", "",
+                  "is better, ties count ½), with 95 % bootstrap confidence intervals. Final error: Eq. 38's; "
+                  "formation error: the distance from the slot, which also counts a team that does not follow "
+                  "its leader (standing still, it keeps small Eq. 38 disagreements).", "",
                   "| first | second | runs | IAE win rate | IAE win rate, runs with a graph | final-error win rate | "
-                  "median IAE ratio |", "|---|---|---|---|---|---|---|"]
+                  "formation-error win rate | median IAE ratio |", "|---|---|---|---|---|---|---|---|"]
         for r in results:
             lines.append(f"| {r['a']} | {r['b']} | {r['runs']} | {_ci(r['iae'])} | {_ci(r['iae_graph'])} | "
-                         f"{_ci(r['final'])} | {_fmt(r['iae_ratio_median'])} |")
+                         f"{_ci(r['final'])} | {_ci(r['formation'])} | {_fmt(r['iae_ratio_median'])} |")
         lines += ["", f"![pairs]({fig['pairs']})", ""]
         _plot_pairs(results, folder / fig["pairs"])
         plants = sorted(set(rows["plant"].tolist()))
         if len(plants) > 1:
             lines += ["### Pairwise comparisons by plant", "", "The same win rates on each plant's runs.", "",
-                      "| first | second | plant | runs | IAE win rate | final-error win rate |",
-                      "|---|---|---|---|---|---|"]
+                      "| first | second | plant | runs | IAE win rate | final-error win rate | formation-error win rate |",
+                      "|---|---|---|---|---|---|---|"]
             for a, b in pairs:
                 for plant in plants:
                     r = pairwise(rows, a, b, plant)
-                    lines.append(f"| {a} | {b} | {plant} | {r['runs']} | {_ci(r['iae'])} | {_ci(r['final'])} |")
+                    lines.append(f"| {a} | {b} | {plant} | {r['runs']} | {_ci(r['iae'])} | {_ci(r['final'])} | "
+                                 f"{_ci(r['formation'])} |")
             lines.append("")
     lines += _team_lines(rows, labels, pairs)
     options = {lab: opt for lab, opt in zip(rows["controller"].tolist(), rows["controller_options"].tolist())}
