@@ -206,31 +206,42 @@ def test_deterministic_for_a_seed_and_seed_matters():
     assert torch.equal(r0, r1)
 
 
-def test_own_gain_riccati_adds_a_shared_residual_to_each_robots_gain():
+def test_own_gain_modes_build_each_robots_own_block_from_its_riccati_gain():
     sc = generate_scenario(6, graph="random", seed=3, plant="kinematic")
     ric = DLPCController(sc, max_neighbours=4)
     ric_own = ric.team.initial["Wa"][:, :, :4]
     assert not torch.allclose(ric_own[0], ric_own[1:].mean(0))  # robots of different degree differ
     shared = {k: v.mean(0) + 0.01 for k, v in ric.team.initial.items()}  # one set for every robot
-    own = DLPCController(sc, weights=shared, max_neighbours=4)
-    assert own.config.own_gain == "riccati"
-    init = own.team.initial
-    # each robot's own actor block: its Riccati gain plus the shared residual ...
+
+    def team(mode, online=True):
+        return DLPCController(sc, weights=shared, online=online, max_neighbours=4,
+                              config=DLPCConfig(own_gain=mode))
+
+    res = team("residual")
+    init = res.team.initial
+    # "residual": each robot's own actor block is its Riccati gain plus the shared residual ...
     torch.testing.assert_close(init["Wa"][:, :, :4], ric_own + shared["Wa"][:, :4])
     # ... and every other weight the shared one
     torch.testing.assert_close(init["Wa"][:, :, 4:], shared["Wa"][None, :, 4:].expand(sc.n, -1, -1))
     for k in ("ba", "Wc", "bc", "Wx", "Wcx"):
         torch.testing.assert_close(init[k], shared[k].expand(sc.n, *shared[k].shape))
-    # the team's weights come back as the same shared form
-    for k, v in own.shared_weights().items():
+    for k, v in res.shared_weights().items():  # the team's weights come back in the same form
         torch.testing.assert_close(v, shared[k])
-    plain = DLPCController(sc, weights=shared, max_neighbours=4, config=DLPCConfig(own_gain="shared"))
-    torch.testing.assert_close(plain.team.W["Wa"], shared["Wa"].expand(sc.n, -1, -1))
+    # "riccati": the Riccati gain alone; "shared": the shared block as it is
+    torch.testing.assert_close(team("riccati").team.W["Wa"][:, :, :4], ric_own)
+    torch.testing.assert_close(team("riccati").team.W["Wc"], init["Wc"])
+    torch.testing.assert_close(team("shared").team.W["Wa"], shared["Wa"].expand(sc.n, -1, -1))
+    # "auto" (the default): Riccati while learning online, the residual for a frozen actor
+    assert DLPCController(sc, weights=shared, max_neighbours=4).own_gain == "riccati"
+    torch.testing.assert_close(team("auto").team.W["Wa"], team("riccati").team.W["Wa"])
+    torch.testing.assert_close(team("auto", online=False).team.W["Wa"], init["Wa"])
+    assert DLPCConfig().training.own_gain == "residual"
+    assert DLPCConfig(own_gain="shared").training.own_gain == "shared"
     # a new start after set_initial_weights follows the same rule
-    own.set_initial_weights({k: v + 0.02 for k, v in shared.items()})
-    own.reset()
-    torch.testing.assert_close(own.team.W["Wa"][:, :, :4], ric_own + shared["Wa"][:, :4] + 0.02)
-    torch.testing.assert_close(own.team.W["bc"], (shared["bc"] + 0.02).expand(sc.n, -1))
+    res.set_initial_weights({k: v + 0.02 for k, v in shared.items()})
+    res.reset()
+    torch.testing.assert_close(res.team.W["Wa"][:, :, :4], ric_own + shared["Wa"][:, :4] + 0.02)
+    torch.testing.assert_close(res.team.W["bc"], (shared["bc"] + 0.02).expand(sc.n, -1))
 
 
 def test_saved_configs_without_the_new_fields_run_as_they_were_saved():
@@ -239,7 +250,7 @@ def test_saved_configs_without_the_new_fields_run_as_they_were_saved():
         data.pop(key)
     old = DLPCConfig.from_dict(data)
     assert old.feedforward is False and old.own_gain == "shared"
-    assert DLPCConfig().feedforward is True and DLPCConfig().own_gain == "riccati"
+    assert DLPCConfig().feedforward is True and DLPCConfig().own_gain == "auto"
     with pytest.raises(ValueError, match="own_gain"):
         DLPCConfig(own_gain="mean")
 

@@ -12,7 +12,7 @@ __all__ = ["DLPCConfig"]
 
 JACOBIANS = ("exact", "approx")
 INITS = ("riccati", "random")
-OWN_GAINS = ("riccati", "shared")
+OWN_GAINS = ("auto", "riccati", "residual", "shared")
 LEGACY = {"feedforward": False, "own_gain": "shared"}
 """Fields added after checkpoints were first saved, with the values those checkpoints ran with
 (:meth:`DLPCConfig.from_dict` fills them in where a saved config lacks them)."""
@@ -42,14 +42,18 @@ class DLPCConfig:
         init_scale), one draw shared by every robot (on case3 it does not learn a stabilising
         policy within the episode)
     init_scale : half-width of the ``"random"`` initial weights
-    own_gain : what the own block of W_a (the actor's gain on the robot's own error e_i) means in
-        shared weights (a checkpoint). ``"riccati"`` (default, a deviation from the paper): a residual
-        that each robot adds to the gain of its own Riccati solution, which depends on its degree g_i
-        and leader weight; the other weights (neighbour blocks, biases, critic, force terms) are shared
-        as they are. One shared gain cannot suit robots of in-degree 1 and 7 alike: a team started
-        that way converges more slowly at the end of an episode than its Riccati start.
-        ``"shared"``: every weight as it is (the paper's weights sharing). :meth:`DLPCController.shared_weights`
-        gives the team's weights back in the same form
+    own_gain : how a robot's actor gain on its own error e_i (the own block of W_a) comes from
+        shared weights (a checkpoint), where the gain of each robot's own Riccati solution depends on
+        its degree g_i and leader weight (one shared gain cannot suit robots of in-degree 1 and 7
+        alike). ``"residual"``: the shared own block is a residual that each robot adds to its Riccati
+        gain; ``"riccati"``: each robot starts from its Riccati gain, the shared own block unused;
+        ``"auto"`` (default): ``"riccati"`` while learning online (the learner adapts that gain
+        itself: started from the learned residual it adapts on beyond it and ends an episode further
+        from its slot), ``"residual"`` for a frozen actor; ``"shared"``: the shared own block as it is
+        (the paper's weights sharing). The other weights (neighbour blocks, biases, critic, force
+        terms) are shared as they are in every mode; :meth:`DLPCController.shared_weights` gives the
+        own block back as a residual except under ``"shared"``. Family and single-scenario training
+        run their episodes under ``"residual"`` when this is ``"auto"``
     error_bound : a predicted error with a component beyond ±error_bound fails the sweep
     max_failures : failures after which a robot's weights are re-initialised
     jacobians : ``"exact"`` (at every predicted point) or ``"approx"`` (those of the measured state,
@@ -103,7 +107,7 @@ class DLPCConfig:
     alpha_c: float = 0.4
     init: str = "riccati"
     init_scale: float = 0.5
-    own_gain: str = "riccati"
+    own_gain: str = "auto"
     error_bound: float = 5.0
     max_failures: int = 30
     jacobians: str = "exact"
@@ -178,6 +182,11 @@ class DLPCConfig:
         if "force_init" in values:
             values["force_init"] = tuple(values["force_init"])
         return cls(**values)
+
+    @property
+    def training(self) -> "DLPCConfig":
+        """The config of training episodes: ``own_gain="residual"`` in place of ``"auto"``."""
+        return self.with_(own_gain="residual") if self.own_gain == "auto" else self
 
     def with_(self, **changes: Any) -> "DLPCConfig":
         return dataclasses.replace(self, **changes)

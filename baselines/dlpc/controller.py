@@ -196,9 +196,22 @@ class DLPCController:
         self._init = self._own_gains({k: v.detach().to(DTYPE).clone() for k, v in weights.items()})
         self.team.initial = {k: v.clone() for k, v in self._init.items()}
 
+    @property
+    def own_gain(self) -> str:
+        """How the own block of W_a comes from shared weights: ``DLPCConfig.own_gain`` with ``"auto"``
+        resolved (``"riccati"`` online, ``"residual"`` frozen)."""
+        mode = self.config.own_gain
+        return ("riccati" if self.online else "residual") if mode == "auto" else mode
+
     def _own_gains(self, weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Shared ``weights`` as the team starts from them (``DLPCConfig.own_gain``)."""
-        return own_gain_weights(weights, self.riccati_gains) if self.config.own_gain == "riccati" else weights
+        """Shared ``weights`` as the team starts from them (:attr:`own_gain`)."""
+        mode = self.own_gain
+        if mode == "shared":
+            return weights
+        if mode == "riccati":
+            weights = dict(weights, Wa=torch.as_tensor(weights["Wa"], dtype=DTYPE).clone())
+            weights["Wa"][..., :4] = 0.0
+        return own_gain_weights(weights, self.riccati_gains)
 
     # ------------------------------------------------------------------ observations
     def _parse(self, observations: dict[str, np.ndarray]):
@@ -335,9 +348,8 @@ class DLPCController:
                 "retries": sum(x.retries for x in m), "reinitialisations": sum(x.reinitialisations for x in m)}
 
     def shared_weights(self) -> dict[str, torch.Tensor]:
-        """The team's mean weights now, as shared weights: with ``config.own_gain = "riccati"`` the own
-        block of W_a is the mean residual over each robot's Riccati block (what :meth:`_own_gains` adds
-        back)."""
-        if self.config.own_gain != "riccati":
+        """The team's mean weights now, as shared weights: the own block of W_a as the mean residual
+        over each robot's Riccati block, except under ``own_gain="shared"``."""
+        if self.own_gain == "shared":
             return self.team.shared()
         return {k: v.mean(0) for k, v in own_gain_weights(self.team.W, self.riccati_gains, sign=-1.0).items()}

@@ -19,6 +19,11 @@ weights W_r. Each episode returns its team's mean weights W_r,e (weights sharing
 - ``"mean"``: every weight moves by the mean of the updates, as in federated averaging (W_r+1 =
   mean_e W_r,e). It learns about E times slower per episode than the serial loop.
 
+Under the default ``DLPCConfig.own_gain = "auto"`` the training episodes run under ``"residual"``:
+each robot starts its own-error gain from its Riccati gain plus the shared residual, and the
+episodes' mean residual is what the rounds learn (a frozen actor uses it); the evaluations run as
+deployed (learning online, each robot from its Riccati gain and the rest of the shared weights).
+
 With E = 1 both are the serial loop of :func:`baselines.dlpc.train.train`. Round 0 starts every
 robot from its own Riccati weights (the online learner's default start), which are not one shared
 set, so W_1 is the mean of the episodes' weights under either rule.
@@ -356,7 +361,7 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
                  disable=not progress) as bar:
         for r in range(len(record["rounds"]), cfg.rounds):
             draws = np.random.default_rng([cfg.seed, r]).integers(len(pool), size=cfg.episodes_per_round)
-            jobs = [EpisodeJob(pool[int(i)], weights, dlpc.to_dict(), cfg.max_neighbours, cfg.obstacle_slots,
+            jobs = [EpisodeJob(pool[int(i)], weights, dlpc.training.to_dict(), cfg.max_neighbours, cfg.obstacle_slots,
                                seed=cfg.seed * 100_003 + r * cfg.episodes_per_round + e,
                                noise=(cfg.start_noise, cfg.heading_noise), env=env)
                     for e, i in enumerate(draws)]

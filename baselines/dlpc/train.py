@@ -86,13 +86,13 @@ def train(scenario: str | Path, *, episodes: int = 20, seed: int = 0, out: str |
         if doc["scenario_family"] != family:
             raise ValueError(f"checkpoint {resume} was trained on {doc['scenario_family']!r}, not {family!r}")
         cfg = config or DLPCConfig.from_dict(doc["config"])
-        policy = DLPCController(sc, weights=resume, config=cfg)
+        policy = DLPCController(sc, weights=resume, config=cfg.training)
         steps0, episodes0 = doc["training_steps"], doc["episodes"]
     else:
         cfg = config or DLPCConfig()
         if cfg.seed != seed:
             cfg = cfg.with_(seed=seed)
-        policy = DLPCController(sc, config=cfg)
+        policy = DLPCController(sc, config=cfg.training)
     out_path = Path(out) if out is not None else Path("out") / "dlpc" / f"{family}.dlpc"
     env = formation_env.parallel_env(scenario=sc, start_noise=start_noise, heading_noise=heading_noise,
                                      max_neighbours=policy.k_obs or None)
