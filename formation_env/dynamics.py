@@ -16,7 +16,11 @@ Plants
 
 Integration (zero-order hold)
 -----------------------------
-Fixed-step RK4 over each step with the input held. To keep the integrator free of trigonometric
+The simulator steps the ``kinematic`` plant in closed form (:func:`kinematic_exact_step`: under a
+held ``(v, ω)`` the axle moves on a circular arc, with no integration error and no sub-steps); it
+agrees with RK4 of the rates of Eq. 28 (:func:`discrete_step`, what the model-based controllers
+predict with) to round-off (tested). The ``dynamic`` plant takes fixed-step RK4 over each step with
+the input held. To keep the integrator free of trigonometric
 calls the state is lifted with ``(cos θ, sin θ)`` — whose rates follow from the same θ̇. The
 sub-step is at most :data:`MAX_SUBSTEP` seconds (one-step error below 1e-8 against a tight
 reference for |v| ≤ 1 m/s, |ω| ≤ 2 rad/s and admissible torques) and shorter for robots that move
@@ -65,6 +69,7 @@ __all__ = [
     "MAX_SUBSTEP",
     "state_dim",
     "substeps_for",
+    "kinematic_exact_step",
     "check_motor",
     "MotorModel",
     "dynamic_rates",
@@ -238,6 +243,26 @@ def _rk4(rates: Callable[[Sequence, Sequence], list], z: list, u: Sequence, h: f
     return z
 
 
+def kinematic_exact_step(x: Sequence, u: Sequence, h: Any, lookahead: float) -> list:
+    """The offset-point unicycle (Eq. 28) ``h`` seconds on from ``x = (x_c, y_c, θ)`` under a held
+    ``u = (v, ω)``, in closed form (CasADi SX in, SX out): θ⁺ = θ + ωh, and with a = ωh/2 and the mid
+    heading m = θ + a, the axle moves v·h·sinc(a)·(cos m, sin m) and point C, ``lookahead`` [m] ahead
+    of it, 2D·sin(a)·(−sin m, cos m) further (sinc by its Taylor series where |a| < 1e-4)."""
+    v, w = u[0], u[1]
+    a = 0.5 * w * h
+    sa, m = ca.sin(a), x[2] + a
+    cm, sm = ca.cos(m), ca.sin(m)
+    sinc = ca.if_else(ca.fabs(a) < 1e-4, 1.0 - a * a / 6.0 + a ** 4 / 120.0, sa / a)
+    arc, turn = v * h * sinc, 2.0 * lookahead * sa
+    return [x[0] + arc * cm - turn * sm, x[1] + arc * sm + turn * cm, x[2] + w * h]
+
+
+def _exact_parts(lookahead: float) -> list[ca.Function]:
+    """The closed-form kinematic step compiled into the simulator: ``fe_exact(x, u, h)``."""
+    x, u, h = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("h")
+    return [ca.Function("fe_exact", [x, u, h], [ca.vertcat(*kinematic_exact_step(x, u, h, lookahead))])]
+
+
 def _lookahead_for(p: RobotParams, lookahead: float | None) -> float:
     """Look-ahead distance of the kinematic model [m]: ``lookahead``, else ``p.D``."""
     return p.D if lookahead is None else float(lookahead)
@@ -392,6 +417,22 @@ int formation_env_batch(long long int n, const double* x, const double* u, doubl
 """
 
 
+_EXACT_WRAPPER = """
+/* One closed-form kinematic step of dt for each of n robots (the state is copied first: x may be out). */
+int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
+                        int threads) {{
+  #pragma omp parallel for num_threads(threads) if(threads > 1)
+  for (long long int i = 0; i < n; ++i) {{
+    const double* arg[3]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double xi[3];
+    for (int j = 0; j < 3; ++j) xi[j] = x[i * 3 + j];
+    arg[0] = xi; arg[1] = u + i * 2; arg[2] = &dt; res[0] = out + i * 3;
+    fe_exact(arg, res, iw, w, 0);
+  }}
+  return 0;
+}}
+"""
+
+
 _TOO_FAST = f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: its speed has left the model's range"
 
 PARALLEL_MIN_BATCH = 256
@@ -413,7 +454,8 @@ class _NativeStep:
                                                         "casadi_int": "long long int"})
         for f in parts:
             gen.add(f)
-        source = gen.dump() + _BATCH_WRAPPER.format(
+        wrapper = _EXACT_WRAPPER if parts[0].name() == "fe_exact" else _BATCH_WRAPPER
+        source = gen.dump() + wrapper.format(
             n_iw=max(1, *(f.sz_iw() for f in parts)), n_w=max(1, *(f.sz_w() for f in parts)), nx=nx,
             nz=nx + 2, max_h=repr(MAX_SUBSTEP), ref=repr(REFERENCE_RATE), expo=repr(SUBSTEP_EXPONENT),
             max_sub=MAX_SUBSTEPS)
@@ -448,11 +490,21 @@ def _native_backend(plant: str, params: RobotParams, lookahead: float,
                     motor: MotorModel | None = None) -> _NativeStep | None:
     """Memoised compiled simulator for the model, or None (with a warning) if it cannot be built."""
     try:
-        return _NativeStep(_native_parts(plant, params, lookahead, motor), _STATE_DIM[plant],
-                           None if motor is None else repr(motor))
+        parts = _exact_parts(lookahead) if plant == "kinematic" else _native_parts(plant, params, lookahead, motor)
+        return _NativeStep(parts, _STATE_DIM[plant], None if motor is None else repr(motor))
     except (RuntimeError, OSError) as exc:
         logger.warning("could not compile the %s dynamics to native code (%s); using the CasADi VM", plant, exc)
         return None
+
+
+@functools.lru_cache(maxsize=64)
+@serialised
+def _vm_exact(dt: float, lookahead: float, n: int) -> ca.Function:
+    """Memoised CasADi-VM closed-form kinematic step for ``n`` robots."""
+    f = _exact_parts(lookahead)[0]
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+    f = ca.Function("exact_step", [x, u], [f(x, u, dt)])
+    return f.map(n) if n > 1 else f
 
 
 @functools.lru_cache(maxsize=256)
@@ -475,8 +527,9 @@ class BatchIntegrator:
     dt : step length [s]
     lookahead : look-ahead of the kinematic model [m] (default ``params.D``)
     backend : ``"native"`` (default): CasADi's generated C code, compiled once (the CasADi VM where it
-        cannot be built); ``"casadi"``: the CasADi VM. Both take ``substeps_for_state`` sub-steps per
-        robot and agree to round-off (:data:`BACKENDS`)
+        cannot be built); ``"casadi"``: the CasADi VM. Both take ``substeps_for_state`` RK4 sub-steps
+        per robot of the dynamic plant and the closed form (:func:`kinematic_exact_step`) on the
+        kinematic plant, and agree to round-off (:data:`BACKENDS`)
     threads : threads for batches of at least :data:`PARALLEL_MIN_BATCH` robots (native backend
         only; 1 below that), capped at the process's cores; None:
         :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``, else 1)
@@ -528,6 +581,11 @@ class BatchIntegrator:
         if self._f is not None:
             threads = resolve_threads(self.threads) if x.shape[0] >= PARALLEL_MIN_BATCH else 1
             return self._f(x, u, self.dt, threads)
+        if self.plant == "kinematic":
+            if not x.shape[0]:
+                return np.empty_like(x)
+            res = _vm_exact(self.dt, self.lookahead, x.shape[0])(ca.DM(x.T), ca.DM(u.T)).full()
+            return np.asarray(res).reshape(self.nx, x.shape[0]).T.copy()
         counts = substeps_for_state(self.plant, x, u, self.params, self.dt, self.motor)
         if counts.max(initial=0) > MAX_SUBSTEPS:
             raise FloatingPointError(_TOO_FAST)

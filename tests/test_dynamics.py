@@ -114,6 +114,27 @@ def test_kinematic_step_matches_closed_form():
         np.testing.assert_allclose(integ.step(x[None], np.array([[v, w]]))[0], exact, atol=1e-9)
 
 
+@pytest.mark.parametrize("backend", ["native", "casadi"])
+def test_kinematic_closed_form_agrees_with_rk4_of_the_rates(backend):
+    # the simulator's closed form against RK4 of Eq. 28 (the controllers' model) with fine sub-steps,
+    # including straight motion (ω = 0, the series branch of sinc), near it and fast turns; in place too
+    rng = np.random.default_rng(12)
+    x = np.column_stack([rng.uniform(-3, 3, 40), rng.uniform(-3, 3, 40), rng.uniform(-4, 4, 40)])
+    u = np.column_stack([rng.uniform(-3, 3, 40), rng.uniform(-15, 15, 40)])
+    u[:4, 1] = [0.0, 1e-7, -2e-3, 1.5e-3]
+    integ = BatchIntegrator("kinematic", P, 0.1, backend=backend)
+    assert integ.is_native == (backend == "native")
+    out = integ.step(x, u)
+    F = discrete_step("kinematic", P, 0.1, 400)
+    for i in range(len(x)):
+        np.testing.assert_allclose(out[i], np.asarray(F(x[i], u[i])).ravel(), rtol=0, atol=1e-11)
+    state = x.copy()
+    integ.bind(state, u.copy(), state)()
+    np.testing.assert_allclose(state, out, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(BatchIntegrator("kinematic", P, 0.1, backend="casadi").step(x, u),
+                               BatchIntegrator("kinematic", P, 0.1).step(x, u), rtol=0, atol=1e-13)
+
+
 @pytest.mark.slow
 def test_native_and_casadi_vm_agree():
     rng = np.random.default_rng(5)
