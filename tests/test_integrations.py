@@ -43,6 +43,54 @@ def test_torchrl_rollout_to_an_out_of_range_end():
     assert after.batch_size == torch.Size([3])
 
 
+@pytest.mark.parametrize("plant", ["dynamic", "kinematic"])
+def test_batched_torchrl_env_passes_its_spec_check_and_resets_finished_copies(plant):
+    from formation_env.torchrl_env import FormationTorchRLEnv
+
+    env = FormationTorchRLEnv("case1.2", num_envs=3, plant=plant, max_cycles=5)
+    assert env.batch_size == torch.Size([3])
+    check_env_specs(env)
+    td = env.rollout(12, break_when_any_done=False)  # every copy across two episode ends
+    assert td.batch_size == torch.Size([3, 12])
+    assert td["next", "robot", "observation"].shape == (3, 12, 3, env.vector.obs_dim)
+    assert td["next", "robot", "reward"].shape == (3, 12, 3, 1)
+    assert torch.equal(td["next", "truncated"][..., 0].sum(1), torch.tensor([2, 2, 2]))
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        FormationTorchRLEnv("case1.2", num_envs=2, autoreset_mode="SameStep")
+
+
+def test_batched_torchrl_env_gives_the_vector_envs_numbers():
+    import numpy as np
+
+    from formation_env.torchrl_env import FormationTorchRLEnv
+
+    kw = dict(max_cycles=4, start_noise=0.2)
+    env = FormationTorchRLEnv("case3", num_envs=2, **kw)
+    vec = formation_env.vector_env("case3", num_envs=2, autoreset_mode="Disabled", **kw)
+    env.set_seed(7)
+    td = env.reset()
+    obs, _ = vec.reset(seed=7)
+    np.testing.assert_array_equal(td["robot", "observation"].numpy(), obs)
+    rng = np.random.default_rng(0)
+    for t in range(4):
+        action = rng.uniform(-0.3, 0.3, (2, 2, 2)).astype(np.float32)
+        td = env.step(td.set(("robot", "action"), torch.as_tensor(action)))["next"]
+        obs, reward, _, truncated, info = vec.step(action)
+        np.testing.assert_array_equal(td["robot", "observation"].numpy(), obs)
+        np.testing.assert_allclose(td["robot", "reward"].numpy()[..., 0], reward, rtol=1e-6)
+        np.testing.assert_array_equal(td["robot", "collision"].numpy(), info["collision"])
+        np.testing.assert_array_equal(td["truncated"].numpy()[:, 0], truncated)
+    assert td["done"].all()
+    # one copy started again: its observation is a new episode's, the other's is kept
+    kept = td["robot", "observation"][1].clone()
+    td = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+    obs, _ = vec.reset(options={"reset_mask": np.array([True, False])})
+    np.testing.assert_array_equal(td["robot", "observation"][0].numpy(), obs[0])
+    assert torch.equal(td["robot", "observation"][1], kept)
+    with pytest.raises(ValueError):
+        env.step(td.set(("robot", "action"), torch.full((2, 2, 2), float("nan"))))
+
+
 @pytest.mark.slow
 def test_rllib_runs_one_ppo_iteration_with_one_shared_policy():
     import math
