@@ -18,8 +18,9 @@ Integration (zero-order hold)
 -----------------------------
 The simulator steps the ``kinematic`` plant in closed form (:func:`kinematic_exact_step`: under a
 held ``(v, ω)`` the axle moves on a circular arc, with no integration error and no sub-steps); it
-agrees with RK4 of the rates of Eq. 28 (:func:`discrete_step`, what the model-based controllers
-predict with) to round-off (tested). The ``dynamic`` plant takes fixed-step RK4 over each step with
+agrees with RK4 of the rates of Eq. 28 with fine sub-steps to 1e-11 (tested), and with
+:func:`discrete_step`'s default sub-steps (what the model-based controllers predict with) to about
+1e-8 at |v| = 3 m/s, |ω| = 10 rad/s. The ``dynamic`` plant takes fixed-step RK4 over each step with
 the input held. To keep the integrator free of trigonometric
 calls the state is lifted with ``(cos θ, sin θ)`` — whose rates follow from the same θ̇. The
 sub-step is at most :data:`MAX_SUBSTEP` seconds (one-step error below 1e-8 against a tight

@@ -244,6 +244,55 @@ def test_own_gain_modes_build_each_robots_own_block_from_its_riccati_gain():
     torch.testing.assert_close(res.team.W["bc"], (shared["bc"] + 0.02).expand(sc.n, -1))
 
 
+def test_a_checkpoints_own_block_is_read_as_it_was_saved(tmp_path):
+    from baselines.dlpc import PRETRAINED_CASE3
+
+    doc = load_checkpoint(PRETRAINED_CASE3)  # saved before own_gain existed: the gain itself
+    assert DLPCConfig.from_dict(doc["config"]).own_gain == "shared"
+    for config in (None, DLPCConfig(), DLPCConfig(own_gain="residual")):
+        frozen = DLPCController("case3", weights=PRETRAINED_CASE3, online=False, config=config)
+        torch.testing.assert_close(frozen.team.W["Wa"], doc["weights"]["Wa"].expand(2, -1, -1))
+    # saved as a residual (the default): read as one under any config but "riccati"
+    sc = generate_scenario(5, graph="random", seed=2, plant="kinematic")
+    pol = DLPCController(sc, max_neighbours=4)
+    path = save_checkpoint(tmp_path / "r.dlpc", pol.shared_weights(), config=pol.config, max_neighbours=4,
+                           scenario_family="x", training_steps=1)
+    ric_own = pol.team.initial["Wa"][:, :, :4]
+    for config in (None, DLPCConfig(own_gain="shared"), DLPCConfig(own_gain="residual")):
+        again = DLPCController(sc, weights=path, online=False, config=config, max_neighbours=4)
+        torch.testing.assert_close(again.team.W["Wa"][:, :, :4], ric_own)
+
+
+def test_feedforward_learns_nothing_from_a_team_that_turns_with_its_leader_on_its_slots():
+    # every robot on its slot with the leader's heading, speed and yaw rate: with the feedforward the
+    # predicted errors stay zero and the learning sweep changes no weight; without it the actor's zero
+    # output (no yaw rate) makes errors to learn from (no input barrier: its gradient at u_L ≠ 0 is
+    # not zero)
+    sc = generate_scenario(3, graph="ring", plant="kinematic", seed=1)
+    n = sc.n
+    pose_l = np.array([1.0, -0.5, 0.4, 0.6])  # leader (p, θ, v)
+    delta = sc.offsets_array
+    X = np.column_stack([pose_l[:2] + delta, np.full(n, pose_l[2]), np.full(n, pose_l[3])])
+    L = np.tile(pose_l, (n, 1))
+    L[~(sc.b > 0), :2] = X[~(sc.b > 0), :2]  # (the unpinned robots' leader term is zero)
+    UL = np.tile([0.0, 0.1], (n, 1))
+    pol = DLPCController(sc, config=DLPCConfig(feedforward=True, safe=False, input_mu=0.0))
+    nbr = pol.team.nbr.numpy()
+    d = (delta[:, None, :] - delta[nbr]) * pol.team.mask.numpy()[..., None]
+    empty = np.zeros((n, 0, 3)), np.zeros((n, 0))
+    assert sc.leader.lookahead == sc.robot.D  # the leader's point C moves as the robots' do
+    for ff in (True, False):
+        pol = DLPCController(sc, config=DLPCConfig(feedforward=ff, safe=False, input_mu=0.0))
+        before = {k: v.clone() for k, v in pol.team.W.items()}
+        u, _ = pol.team.control_step(X, L, UL, d, delta, *empty)
+        change = max(float((pol.team.W[k] - before[k]).abs().max()) for k in before)
+        if ff:
+            assert change < 1e-12
+            np.testing.assert_allclose(u.numpy(), UL, atol=1e-12)
+        else:
+            assert change > 1e-6
+
+
 def test_saved_configs_without_the_new_fields_run_as_they_were_saved():
     data = DLPCConfig().to_dict()
     for key in ("feedforward", "own_gain"):
@@ -253,6 +302,8 @@ def test_saved_configs_without_the_new_fields_run_as_they_were_saved():
     assert DLPCConfig().feedforward is True and DLPCConfig().own_gain == "auto"
     with pytest.raises(ValueError, match="own_gain"):
         DLPCConfig(own_gain="mean")
+    with pytest.raises(ValueError, match="feedforward must be true or false"):
+        DLPCConfig(feedforward=0.5)
 
 
 def test_frozen_policy_acts_without_learning():
@@ -391,3 +442,17 @@ def test_robots_sensed_nearby_become_barrier_slots_only_when_close():
     assert not omask[:, m:].any()
     off = DLPCController(sc, robot_barrier=False)
     assert off._parse(obs)[6].shape[1] == m
+
+
+def test_feedforward_brings_a_turning_team_closer_to_its_slots():
+    # a curving leader: with R on u_i itself every robot pays for the yaw rate it shares with the leader
+    # and holds an error against it; with the feedforward R weighs only u_i − u_L
+    from formation_env.rollout import episode_metrics, run_episode
+
+    sc = generate_scenario(3, graph="ring", leader="curved", plant="kinematic", seed=5, duration=20.0)
+    final = {}
+    for ff in (True, False):
+        env = fe.parallel_env(scenario=sc)
+        final[ff] = episode_metrics(run_episode(env, DLPCController(sc, config=DLPCConfig(feedforward=ff)),
+                                                seed=0))["final_consensus_error"]
+    assert final[True] < 0.7 * final[False]

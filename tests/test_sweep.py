@@ -257,6 +257,10 @@ def test_win_rate_and_its_interval():
     assert w["n"] == 100 and w["rate"] == 0.5 and w["low"] < 0.5 < w["high"]
     assert win_rate(a, a + 1)["rate"] == 1.0 and win_rate(a, a)["rate"] == 0.5
     assert np.isnan(win_rate(np.zeros(0), np.zeros(0))["rate"])
+    # a non-finite value loses to a finite one on either side, and ties with another
+    x, y = np.array([np.nan, 1.0, np.inf, np.nan]), np.array([1.0, np.nan, 2.0, np.inf])
+    assert win_rate(x, y)["rate"] == (0 + 1 + 0 + 0.5) / 4
+    assert win_rate(y, x)["rate"] == (1 + 0 + 1 + 0.5) / 4
 
 
 def test_documented_columns_match_the_schema():

@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from formation_env.numbers import check_choice, check_int, check_range, check_real
 
 __all__ = ["DLPCConfig"]
@@ -146,6 +148,10 @@ class DLPCConfig:
                                                        low_open=True, high_open=True))
         check_choice(owner, "init", self.init, INITS)
         check_choice(owner, "own_gain", self.own_gain, OWN_GAINS)
+        for name in ("feedforward", "autodiff", "coupling", "safe", "enforce_monitors"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{owner}.{name} must be true or false, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
         check_choice(owner, "jacobians", self.jacobians, JACOBIANS)
         if len(self.force_init) != 4:
             raise ValueError("force_init must hold 4 numbers (W_x row-major)")

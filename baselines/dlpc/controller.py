@@ -57,8 +57,10 @@ class DLPCController:
     ----------
     scenario : a ``Scenario``, a registered name or a TOML path (the one the env runs)
     weights : None (``config.init``: the Riccati initial weights of each robot, or random ones seeded
-        by ``config.seed``), a checkpoint path, or a dict
-        of shared weights; loaded weights are copied to every robot (weights sharing)
+        by ``config.seed``), a checkpoint path, or a dict of shared weights; loaded weights are
+        shared by every robot (weights sharing), the own-error gain as ``config.own_gain`` says
+        (a checkpoint's own block is read as it was saved; a dict's in the form of
+        :meth:`shared_weights` under ``config``)
     online : learn online (the sweep at every control step); False: the actor only, frozen
     plant : the env's plant; None: the scenario's
     config : a ``DLPCConfig``; default: the checkpoint's, else the paper's defaults
@@ -108,12 +110,14 @@ class DLPCController:
         self.checkpoint: dict[str, Any] | None = None
         init = None
         k_model = max(self.k_obs, 0)
+        saved: DLPCConfig | None = None  # the config the loaded weights were saved with
         if isinstance(weights, (str, Path)):
             self.checkpoint = load_checkpoint(weights, max_neighbours=self.k_obs)
             k_model = self.checkpoint["max_neighbours"]
             init = dict(self.checkpoint["weights"])
+            saved = DLPCConfig.from_dict(self.checkpoint["config"])
             if config is None:
-                config = DLPCConfig.from_dict(self.checkpoint["config"])
+                config = saved
         elif isinstance(weights, dict):
             init = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in weights.items()}
             k_model = (init["Wa"].shape[1] // 4) - 1
@@ -123,6 +127,9 @@ class DLPCController:
             raise TypeError(f"weights must be None, a path or a dict, got {type(weights).__name__}")
         self.config = cfg = config or DLPCConfig()
         self.k_model = k_model
+        # how the own block of W_a is held in the loaded weights: a checkpoint's as it was saved, a
+        # dict's as this config's own_gain says (the form shared_weights gives)
+        self._loaded_form = _own_block_form((saved or cfg).own_gain)
         n = sc.n
         # canonical slot order (by desired offset angle), padded to k_model; padded slots point to self
         offs = sc.offsets_array
@@ -170,7 +177,7 @@ class DLPCController:
         if init is None and cfg.init == "riccati":
             init = riccati_weights(cfg, P, K, mask)
         elif init is not None:
-            init = self._own_gains(init)
+            init = self._own_gains(init, self._loaded_form)
         if threads is not None:
             check_int("DLPCController", "threads", threads, 1)
         self.team = TeamLearner(cfg, nbr, mask, aw, self.b, dt, p.D, sc.leader.lookahead, umax, P, init, backend,
@@ -193,7 +200,8 @@ class DLPCController:
     def set_initial_weights(self, weights: dict[str, torch.Tensor]) -> None:
         """Use ``weights`` (shared) as the initial weights of every later episode (each robot's own
         actor gain from its Riccati solution with ``config.own_gain = "riccati"``)."""
-        self._init = self._own_gains({k: v.detach().to(DTYPE).clone() for k, v in weights.items()})
+        self._init = self._own_gains({k: v.detach().to(DTYPE).clone() for k, v in weights.items()},
+                                     _own_block_form(self.own_gain))
         self.team.initial = {k: v.clone() for k, v in self._init.items()}
 
     @property
@@ -203,14 +211,15 @@ class DLPCController:
         mode = self.config.own_gain
         return ("riccati" if self.online else "residual") if mode == "auto" else mode
 
-    def _own_gains(self, weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Shared ``weights`` as the team starts from them (:attr:`own_gain`)."""
-        mode = self.own_gain
-        if mode == "shared":
-            return weights
-        if mode == "riccati":
+    def _own_gains(self, weights: dict[str, torch.Tensor], form: str) -> dict[str, torch.Tensor]:
+        """Shared ``weights``, whose own block of W_a is the ``form`` ``"gain"`` or ``"residual"`` (over
+        each robot's Riccati block), as the team starts from them (:attr:`own_gain`): ``"riccati"``
+        drops the stored block, the other modes use it."""
+        if self.own_gain == "riccati":
             weights = dict(weights, Wa=torch.as_tensor(weights["Wa"], dtype=DTYPE).clone())
             weights["Wa"][..., :4] = 0.0
+        elif form == "gain":
+            return weights
         return own_gain_weights(weights, self.riccati_gains)
 
     # ------------------------------------------------------------------ observations
@@ -347,9 +356,15 @@ class DLPCController:
                 "clamped_updates": sum(x.clamped for x in m),
                 "retries": sum(x.retries for x in m), "reinitialisations": sum(x.reinitialisations for x in m)}
 
-    def shared_weights(self) -> dict[str, torch.Tensor]:
+    def shared_weights(self) -> dict[str, torch.Tensor]:  # (the form of _own_block_form(self.own_gain))
         """The team's mean weights now, as shared weights: the own block of W_a as the mean residual
         over each robot's Riccati block, except under ``own_gain="shared"``."""
         if self.own_gain == "shared":
             return self.team.shared()
         return {k: v.mean(0) for k, v in own_gain_weights(self.team.W, self.riccati_gains, sign=-1.0).items()}
+
+
+def _own_block_form(own_gain: str) -> str:
+    """How weights saved under ``own_gain`` hold the own block of W_a: the gain itself (``"shared"``)
+    or a residual over each robot's Riccati block."""
+    return "gain" if own_gain == "shared" else "residual"

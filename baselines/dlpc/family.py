@@ -3,8 +3,8 @@
 One set of weights with K neighbour slots serves every team whose in-degree is at most K (the
 controller pads and masks the empty slots). Training runs in rounds. In round r, E episodes run in
 parallel (:func:`wmr_infra.pool.worker_pool`, on Ray with more than one worker), each on a
-scenario drawn from the training split and each learning online, as deployed, from the same shared
-weights W_r. Each episode returns its team's mean weights W_r,e (weights sharing), i.e. its update
+scenario drawn from the training split and each learning online from the same shared weights W_r
+(see below for the own-error gains). Each episode returns its team's mean weights W_r,e (weights sharing), i.e. its update
 ΔW_r,e = W_r,e − W_r. How the updates combine (``combine``):
 
 - ``"sum"`` (default): the weight matrices (``Wa``, ``Wc``, ``Wx``, ``Wcx``) move by the sum of the
@@ -424,7 +424,11 @@ def _load_record(folder: Path, cfg: FamilyConfig, dlpc: DLPCConfig, split: dict[
         raise ValueError(f"cannot resume {folder}: it was trained with other settings ({', '.join(diff)})")
     if record.get("split") != split:
         raise ValueError(f"cannot resume {folder}: its training and test splits differ from this family's")
-    if record.get("dlpc") != dlpc.to_dict():
+    try:
+        same_dlpc = DLPCConfig.from_dict(record.get("dlpc", {})) == dlpc
+    except (TypeError, ValueError):
+        same_dlpc = False
+    if not same_dlpc:
         raise ValueError(f"cannot resume {folder}: it was trained with other DLPC hyperparameters")
     if not record.get("rounds"):
         raise ValueError(f"cannot resume {folder}: it has no finished round")

@@ -269,10 +269,9 @@ def _own_actor_block(K: np.ndarray) -> torch.Tensor:
 
 
 def own_gain_weights(shared: dict[str, torch.Tensor], K: np.ndarray, sign: float = 1.0) -> dict[str, torch.Tensor]:
-    """Per-robot weights [n, …] under ``DLPCConfig.own_gain = "riccati"``: ``shared`` (one set, or a
-    row per robot) with each robot's own Riccati block of W_a (from its gains K [n,2,4]) added to the
-    own block, which the shared set holds as a residual over it; ``sign=-1``: the inverse (per-robot
-    weights to residuals)."""
+    """Per-robot weights [n, …] from ``shared`` (one set, or a row per robot) whose own block of W_a
+    is a residual over each robot's Riccati block (from its gains K [n,2,4]): that block added;
+    ``sign=-1``: the inverse (per-robot weights to residuals)."""
     n = K.shape[0]
     W = {}
     for name, v in shared.items():
