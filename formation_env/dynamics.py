@@ -17,7 +17,8 @@ Plants
 Integration (zero-order hold)
 -----------------------------
 The simulator steps the ``kinematic`` plant in closed form (:func:`kinematic_exact_step`: under a
-held ``(v, ω)`` the axle moves on a circular arc, with no integration error and no sub-steps); it
+held ``(v, ω)`` the axle moves on a circular arc, with no integration error and no sub-steps; a yaw
+rate that RK4 would need more than :data:`MAX_SUBSTEPS` sub-steps for is still out of range); it
 agrees with RK4 of the rates of Eq. 28 with fine sub-steps to 1e-11 (tested), and with
 :func:`discrete_step`'s default sub-steps (what the model-based controllers predict with) to about
 1e-8 at |v| = 3 m/s, |ω| = 10 rad/s. The ``dynamic`` plant takes fixed-step RK4 over each step with
@@ -419,17 +420,26 @@ int formation_env_batch(long long int n, const double* x, const double* u, doubl
 
 
 _EXACT_WRAPPER = """
-/* One closed-form kinematic step of dt for each of n robots (the state is copied first: x may be out). */
+/* One closed-form kinematic step of dt for each of n robots (the state is copied first: x may be out).
+   Returns 0, or 2 when a robot's yaw rate is beyond the model's range: the rule of the RK4 step,
+   more than {max_sub} sub-steps at the rate |omega|. */
 int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
                         int threads) {{
-  #pragma omp parallel for num_threads(threads) if(threads > 1)
+  int err = 0;
+  const double base = ceil(dt / {max_h} - 1e-9);
+  #pragma omp parallel for num_threads(threads) if(threads > 1) reduction(|:err)
   for (long long int i = 0; i < n; ++i) {{
     const double* arg[3]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double xi[3];
+    const double lam = fabs(u[i * 2 + 1]);
+    const double scale = lam > {ref} ? pow(lam / {ref}, {expo}) : 1.0;
+    double count = ceil(dt / {max_h} * scale - 1e-9);
+    if (count < base) count = base;
+    if (!(count <= {max_sub})) {{ err |= 2; continue; }}
     for (int j = 0; j < 3; ++j) xi[j] = x[i * 3 + j];
     arg[0] = xi; arg[1] = u + i * 2; arg[2] = &dt; res[0] = out + i * 3;
     fe_exact(arg, res, iw, w, 0);
   }}
-  return 0;
+  return err;
 }}
 """
 
@@ -582,14 +592,14 @@ class BatchIntegrator:
         if self._f is not None:
             threads = resolve_threads(self.threads) if x.shape[0] >= PARALLEL_MIN_BATCH else 1
             return self._f(x, u, self.dt, threads)
-        if self.plant == "kinematic":
+        counts = substeps_for_state(self.plant, x, u, self.params, self.dt, self.motor)
+        if counts.max(initial=0) > MAX_SUBSTEPS:
+            raise FloatingPointError(_TOO_FAST)
+        if self.plant == "kinematic":  # (the closed form: the sub-step rule only bounds its range)
             if not x.shape[0]:
                 return np.empty_like(x)
             res = _vm_exact(self.dt, self.lookahead, x.shape[0])(ca.DM(x.T), ca.DM(u.T)).full()
             return np.asarray(res).reshape(self.nx, x.shape[0]).T.copy()
-        counts = substeps_for_state(self.plant, x, u, self.params, self.dt, self.motor)
-        if counts.max(initial=0) > MAX_SUBSTEPS:
-            raise FloatingPointError(_TOO_FAST)
         out = np.empty_like(x)
         for count in np.unique(counts):
             rows = np.flatnonzero(counts == count)

@@ -133,6 +133,11 @@ def test_kinematic_closed_form_agrees_with_rk4_of_the_rates(backend):
     np.testing.assert_allclose(state, out, rtol=0, atol=1e-15)
     np.testing.assert_allclose(BatchIntegrator("kinematic", P, 0.1, backend="casadi").step(x, u),
                                BatchIntegrator("kinematic", P, 0.1).step(x, u), rtol=0, atol=1e-13)
+    # the model's range is the RK4 step's: a yaw rate that would need too many sub-steps is refused
+    wild = np.array([[1e7, 3e6]])
+    assert substeps_for_state("kinematic", x[:1], wild, P, 0.1)[0] > MAX_SUBSTEPS
+    with pytest.raises(FloatingPointError, match="left the model's range"):
+        integ.step(x[:1], wild)
 
 
 @pytest.mark.slow
