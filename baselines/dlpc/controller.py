@@ -33,8 +33,7 @@ from formation_env.scenario import Scenario
 
 from .checkpoint import load_checkpoint
 from .config import DLPCConfig
-from .learner import (DTYPE, StepMonitor, TeamLearner, check_backend, own_gain_weights, riccati_solution,
-                      riccati_weights)
+from .learner import DTYPE, StepMonitor, TeamLearner, check_backend, own_gain_weights, riccati_solution, riccati_weights
 
 __all__ = ["DLPCController"]
 

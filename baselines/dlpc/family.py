@@ -4,8 +4,8 @@ One set of weights with K neighbour slots serves every team whose in-degree is a
 controller pads and masks the empty slots). Training runs in rounds. In round r, E episodes run in
 parallel (:func:`wmr_infra.pool.worker_pool`, on Ray with more than one worker), each on a
 scenario drawn from the training split and each learning online from the same shared weights W_r
-(see below for the own-error gains). Each episode returns its team's mean weights W_r,e (weights sharing), i.e. its update
-ΔW_r,e = W_r,e − W_r. How the updates combine (``combine``):
+(see below for the own-error gains). Each episode returns its team's mean weights W_r,e (weights
+sharing), i.e. its update ΔW_r,e = W_r,e − W_r. How the updates combine (``combine``):
 
 - ``"sum"`` (default): the weight matrices (``Wa``, ``Wc``, ``Wx``, ``Wcx``) move by the sum of the
   episodes' updates, the biases (``ba``, ``bc``) by their mean. A matrix changes slowly within an

@@ -431,7 +431,8 @@ def _report_lines(table: pa.Table, folder: Path, prefix: str, pairs: Sequence[tu
         plants = sorted(set(rows["plant"].tolist()))
         if len(plants) > 1:
             lines += ["### Pairwise comparisons by plant", "", "The same win rates on each plant's runs.", "",
-                      "| first | second | plant | runs | IAE win rate | final-error win rate | formation-error win rate |",
+                      "| first | second | plant | runs | IAE win rate | final-error win rate | "
+                      "formation-error win rate |",
                       "|---|---|---|---|---|---|---|"]
             for a, b in pairs:
                 for plant in plants:
