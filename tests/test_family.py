@@ -383,3 +383,20 @@ def test_parallel_ceiling_runs_the_same_episodes_in_each_process():
     c = parallel_ceiling(jobs, 2)
     assert c["processes"] == 2 and c["one_s"] > 0 and c["all_s"] > 0
     assert c["ceiling"] == pytest.approx(2 * c["one_s"] / c["all_s"])
+
+
+def test_the_checkpoint_rank_prefers_beating_the_baseline_on_more_teams_to_a_lower_mean():
+    from baselines.selection import selection_rank
+
+    def ev(finals, collisions=0):
+        return {"final_consensus_error": float(np.mean(finals)), "collisions": collisions,
+                "per_scenario_final": list(finals)}
+
+    base = ev([0.01, 0.02, 0.50])
+    broad = ev([0.009, 0.019, 0.49])  # below the baseline on every team
+    big_win = ev([0.011, 0.021, 0.10])  # a far lower mean, from the largest team alone
+    assert selection_rank(broad, base) < selection_rank(big_win, base)
+    assert selection_rank(big_win) < selection_rank(broad)  # without a baseline: the mean decides
+    assert selection_rank(ev([0.001] * 3, collisions=1), base) > selection_rank(big_win, base)
+    with pytest.raises(ValueError, match="scenarios"):
+        selection_rank(ev([0.01, 0.02]), base)

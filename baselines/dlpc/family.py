@@ -33,8 +33,9 @@ training split (they choose the checkpoint) and on T scenarios of the test split
 curve: the test split never chooses anything), every ``evaluate_every`` rounds. Those episodes start
 from W_r+1, as do round r + 1's training episodes, so both go to the workers as one batch (longest
 first), and no worker waits at the end of a round for the others' last training episode. The
-folder ``out`` holds ``checkpoint.dlpc`` (the best weights by the validation scenarios' mean final
-consensus error, among rounds without a collision there if any), ``last.dlpc`` (W after the last
+folder ``out`` holds ``checkpoint.dlpc`` (the round whose validation episodes beat the Riccati start's
+final consensus error on the most scenarios, then the lowest mean final error, among rounds without a
+collision there if any), ``last.dlpc`` (W after the last
 round), ``training.json`` (the configuration, the splits, every round's figures, throughput) and
 ``learning_curve.png``, each written atomically after every round (a round whose evaluation runs in
 the next batch is marked ``pending`` until then; a round's ``wall_s`` and ``evaluation_episodes``
@@ -343,7 +344,8 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
         entry["validation"], entry["test_curve"] = val, tst
         entry.pop("pending", None)
         chosen = record["best_round"]
-        if chosen is None or selection_rank(val) < selection_rank(record["rounds"][chosen - 1]["validation"]):
+        ric = record["riccati"]["validation"]  # (the scale-free share of teams where the round beats it)
+        if chosen is None or selection_rank(val, ric) < selection_rank(record["rounds"][chosen - 1]["validation"], ric):
             record["best_round"], best = entry["round"], w
         bar.set_postfix(val=f"{val['final_consensus_error']:.3f}",
                         ric=f"{record['riccati']['validation']['final_consensus_error']:.3f}")
