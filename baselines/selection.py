@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from formation_env.metrics import pairwise_wins
+
 __all__ = ["episode_summary", "selection_rank"]
 
 
@@ -37,14 +39,14 @@ def episode_summary(results: Sequence[dict[str, Any]], *, sums: Sequence[str] = 
 def selection_rank(summary: dict[str, Any], baseline: dict[str, Any] | None = None) -> tuple[bool, float, float]:
     """Sort key of an evaluation (lower is better): runs without a collision first; then, given the
     ``baseline``'s evaluation on the same scenarios, the larger share of scenarios where the final
-    consensus error is below the baseline's (ties ½; a scale-free figure, where the mean is led by the
-    largest teams' errors); then the lower mean final consensus error."""
+    consensus error is below the baseline's (:func:`~formation_env.metrics.pairwise_wins`; a
+    scale-free figure, where the mean is led by the largest teams' errors); then the lower mean final
+    consensus error."""
     e = summary["final_consensus_error"]
     share = 0.0
     if baseline is not None:
         mine, theirs = np.asarray(summary["per_scenario_final"]), np.asarray(baseline["per_scenario_final"])
         if mine.shape != theirs.shape:
             raise ValueError(f"the evaluation has {mine.size} scenarios, its baseline {theirs.size}")
-        ok = np.isfinite(mine)
-        share = float(np.mean(np.where(ok & (mine < theirs), 1.0, np.where(ok & (mine == theirs), 0.5, 0.0))))
+        share = float(pairwise_wins(mine, theirs).mean())
     return summary["collisions"] > 0, -share, e if math.isfinite(e) else math.inf

@@ -259,10 +259,12 @@ def kinematic_exact_step(x: Sequence, u: Sequence, h: Any, lookahead: float) -> 
     return [x[0] + arc * cm - turn * sm, x[1] + arc * sm + turn * cm, x[2] + w * h]
 
 
-def _exact_parts(lookahead: float) -> list[ca.Function]:
-    """The closed-form kinematic step compiled into the simulator: ``fe_exact(x, u, h)``."""
+def _exact_parts(p: RobotParams, lookahead: float) -> list[ca.Function]:
+    """The closed-form kinematic step compiled into the simulator, ``fe_exact(x, u, h)``, and the
+    stiffness that bounds its range, ``fe_stiffness(x, u)``."""
     x, u, h = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("h")
-    return [ca.Function("fe_exact", [x, u, h], [ca.vertcat(*kinematic_exact_step(x, u, h, lookahead))])]
+    return [ca.Function("fe_exact", [x, u, h], [ca.vertcat(*kinematic_exact_step(x, u, h, lookahead))]),
+            ca.Function("fe_stiffness", [x, u], [stiffness("kinematic", [x[i] for i in range(3)], [u[0], u[1]], p)])]
 
 
 def _lookahead_for(p: RobotParams, lookahead: float | None) -> float:
@@ -385,23 +387,30 @@ def _native_parts(plant: str, p: RobotParams, lookahead: float, motor: MotorMode
     ]
 
 
-_BATCH_WRAPPER = """
+_SUBSTEP_RULE = """
+/* substeps_for_state: RK4 sub-steps of dt at the fastest local rate lam [1/s] */
+static double fe_substeps(double lam, double dt) {{
+  const double base = ceil(dt / {max_h} - 1e-9);
+  const double scale = lam > {ref} ? pow(lam / {ref}, {expo}) : 1.0;
+  const double count = ceil(dt / {max_h} * scale - 1e-9);
+  return count < base ? base : count;
+}}
+"""
+
+_BATCH_WRAPPER = _SUBSTEP_RULE + """
 /* One step of dt for each of n robots: lift, ns_i RK4 sub-steps, unlift. Returns 0, or 2 when a
    robot needs more than {max_sub} sub-steps (it has left the model's range). */
 int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
                         int threads) {{
   int err = 0;
-  const double base = ceil(dt / {max_h} - 1e-9);
   #pragma omp parallel for num_threads(threads) if(threads > 1) reduction(|:err)
   for (long long int i = 0; i < n; ++i) {{
     const double* arg[4]; double* res[2]; long long int iw[{n_iw}]; double w[{n_w}];
-    double z[{nz}], z2[{nz}], lam, scale, count, h;
+    double z[{nz}], z2[{nz}], lam, count, h;
     const double* xi = x + i * {nx}; const double* ui = u + i * 2;
     arg[0] = xi; arg[1] = ui; res[0] = &lam;
     fe_stiffness(arg, res, iw, w, 0);
-    scale = lam > {ref} ? pow(lam / {ref}, {expo}) : 1.0;
-    count = ceil(dt / {max_h} * scale - 1e-9);
-    if (count < base) count = base;
+    count = fe_substeps(lam, dt);
     if (!(count <= {max_sub})) {{ err |= 2; continue; }}
     h = dt / count;
     arg[0] = xi; res[0] = z;
@@ -419,22 +428,19 @@ int formation_env_batch(long long int n, const double* x, const double* u, doubl
 """
 
 
-_EXACT_WRAPPER = """
+_EXACT_WRAPPER = _SUBSTEP_RULE + """
 /* One closed-form kinematic step of dt for each of n robots (the state is copied first: x may be out).
-   Returns 0, or 2 when a robot's yaw rate is beyond the model's range: the rule of the RK4 step,
-   more than {max_sub} sub-steps at the rate |omega|. */
+   Returns 0, or 2 when a robot's yaw rate is beyond the model's range: the RK4 step's rule, more
+   than {max_sub} sub-steps. */
 int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
                         int threads) {{
   int err = 0;
-  const double base = ceil(dt / {max_h} - 1e-9);
   #pragma omp parallel for num_threads(threads) if(threads > 1) reduction(|:err)
   for (long long int i = 0; i < n; ++i) {{
-    const double* arg[3]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double xi[3];
-    const double lam = fabs(u[i * 2 + 1]);
-    const double scale = lam > {ref} ? pow(lam / {ref}, {expo}) : 1.0;
-    double count = ceil(dt / {max_h} * scale - 1e-9);
-    if (count < base) count = base;
-    if (!(count <= {max_sub})) {{ err |= 2; continue; }}
+    const double* arg[3]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double xi[3], lam;
+    arg[0] = x + i * 3; arg[1] = u + i * 2; res[0] = &lam;
+    fe_stiffness(arg, res, iw, w, 0);
+    if (!(fe_substeps(lam, dt) <= {max_sub})) {{ err |= 2; continue; }}
     for (int j = 0; j < 3; ++j) xi[j] = x[i * 3 + j];
     arg[0] = xi; arg[1] = u + i * 2; arg[2] = &dt; res[0] = out + i * 3;
     fe_exact(arg, res, iw, w, 0);
@@ -501,7 +507,8 @@ def _native_backend(plant: str, params: RobotParams, lookahead: float,
                     motor: MotorModel | None = None) -> _NativeStep | None:
     """Memoised compiled simulator for the model, or None (with a warning) if it cannot be built."""
     try:
-        parts = _exact_parts(lookahead) if plant == "kinematic" else _native_parts(plant, params, lookahead, motor)
+        parts = (_exact_parts(params, lookahead) if plant == "kinematic"
+                 else _native_parts(plant, params, lookahead, motor))
         return _NativeStep(parts, _STATE_DIM[plant], None if motor is None else repr(motor))
     except (RuntimeError, OSError) as exc:
         logger.warning("could not compile the %s dynamics to native code (%s); using the CasADi VM", plant, exc)
@@ -512,9 +519,8 @@ def _native_backend(plant: str, params: RobotParams, lookahead: float,
 @serialised
 def _vm_exact(dt: float, lookahead: float, n: int) -> ca.Function:
     """Memoised CasADi-VM closed-form kinematic step for ``n`` robots."""
-    f = _exact_parts(lookahead)[0]
     x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
-    f = ca.Function("exact_step", [x, u], [f(x, u, dt)])
+    f = ca.Function("exact_step", [x, u], [ca.vertcat(*kinematic_exact_step(x, u, dt, lookahead))])
     return f.map(n) if n > 1 else f
 
 

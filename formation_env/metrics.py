@@ -30,6 +30,7 @@ __all__ = [
     "robot_contacts",
     "contact_pairs",
     "onsets",
+    "pairwise_wins",
 ]
 
 DENSE_LIMIT = 256
@@ -157,3 +158,15 @@ def onsets(flags: np.ndarray) -> int:
     if flags.shape[0] == 0:
         return 0
     return int(flags[0].sum() + (flags[1:] & ~flags[:-1]).sum())
+
+
+def pairwise_wins(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per matched run, 1 where ``a`` is lower than ``b``, 0 where higher, ½ on a tie (equal to a
+    relative 1e-12); a non-finite value loses to a finite one and ties with another non-finite one."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    fa, fb = np.isfinite(a), np.isfinite(b)
+    scale = np.maximum(np.abs(a), np.abs(b))
+    with np.errstate(invalid="ignore"):
+        tie = np.abs(a - b) <= 1e-12 * np.where(scale > 0, scale, 1.0)
+        wins = np.where(tie, 0.5, (a < b).astype(float))
+    return np.where(fa & fb, wins, np.where(fa == fb, 0.5, fa.astype(float)))

@@ -87,9 +87,21 @@ class FormationTorchRLEnv(EnvBase):
         self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(e,),
                                    device=self.device)
         self._seed: int | None = None
+        # the latest observation and infos of every copy (arrays never written after they are returned)
         self._obs = np.zeros((e, n, d), dtype=np.float32)
         self._collision = np.zeros((e, n), dtype=bool)
         self._clearance = np.zeros((e, n), dtype=np.float32)
+
+    def _keep(self, obs: np.ndarray, info: dict[str, Any], rows: np.ndarray | None = None) -> None:
+        """Hold the vector env's ``obs`` and infos, of every copy or (``rows``) of those marked (into
+        fresh arrays: the tensors of earlier outputs share the old ones' memory)."""
+        collision, clearance = info["collision"], info["obstacle_clearance"].astype(np.float32)
+        if rows is None:
+            self._obs, self._collision, self._clearance = obs, collision, clearance
+            return
+        self._obs, self._collision, self._clearance = (
+            np.where(rows.reshape(-1, *[1] * (old.ndim - 1)), new, old)
+            for new, old in ((obs, self._obs), (collision, self._collision), (clearance, self._clearance)))
 
     # ------------------------------------------------------------------ TorchRL's hooks
     def _set_seed(self, seed: int | None) -> None:
@@ -101,32 +113,24 @@ class FormationTorchRLEnv(EnvBase):
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(e).cpu().numpy().astype(bool)
         if mask is None or mask.all():
-            obs, info = self.vector.reset(seed=self._seed)
+            self._keep(*self.vector.reset(seed=self._seed))
             self._seed = None  # a seed starts one run of episodes; later resets continue the generators
-            self._obs[:] = obs
-            self._collision[:] = info["collision"]
-            self._clearance[:] = info["obstacle_clearance"]
         elif mask.any():
-            obs, info = self.vector.reset(options={"reset_mask": mask})
-            self._obs[mask] = obs[mask]
-            self._collision[mask] = info["collision"][mask]
-            self._clearance[mask] = info["obstacle_clearance"][mask]
+            self._keep(*self.vector.reset(options={"reset_mask": mask}), rows=mask)
         flags = torch.zeros((e, 1), dtype=torch.bool, device=self.device)
         return self._out(None, flags, flags.clone())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action")).detach().cpu().numpy()
         obs, reward, terminated, truncated, info = self.vector.step(action)
-        self._obs[:] = obs
-        self._collision[:] = info["collision"]
-        self._clearance[:] = info["obstacle_clearance"]
+        self._keep(obs, info)
         return self._out(reward, torch.as_tensor(terminated, device=self.device)[:, None],
                          torch.as_tensor(truncated, device=self.device)[:, None])
 
     def _out(self, reward: np.ndarray | None, terminated: torch.Tensor, truncated: torch.Tensor) -> TensorDictBase:
-        entries = {"observation": torch.as_tensor(self._obs.copy(), device=self.device),
-                   "collision": torch.as_tensor(self._collision.copy(), device=self.device),
-                   "obstacle_clearance": torch.as_tensor(self._clearance.copy(), device=self.device)}
+        entries = {"observation": torch.as_tensor(self._obs, device=self.device),
+                   "collision": torch.as_tensor(self._collision, device=self.device),
+                   "obstacle_clearance": torch.as_tensor(self._clearance, device=self.device)}
         if reward is not None:
             entries["reward"] = torch.as_tensor(reward[..., None], dtype=torch.float32, device=self.device)
         return TensorDict({GROUP: TensorDict(entries, batch_size=(self.vector.num_envs, self.vector.n)),

@@ -272,12 +272,11 @@ def own_gain_weights(shared: dict[str, torch.Tensor], K: np.ndarray, sign: float
     """Per-robot weights [n, …] from ``shared`` (one set, or a row per robot) whose own block of W_a
     is a residual over each robot's Riccati block (from its gains K [n,2,4]): that block added;
     ``sign=-1``: the inverse (per-robot weights to residuals)."""
-    n = K.shape[0]
+    n, dims = K.shape[0], {k: len(shape) for k, shape in DLPCConfig.weight_shapes(0).items()}
     W = {}
     for name, v in shared.items():
         v = torch.as_tensor(v, dtype=DTYPE)
-        rows = v if v.ndim == (1 if name in ("ba", "bc") else 2) + 1 else v.expand(n, *v.shape)
-        W[name] = rows.clone()
+        W[name] = (v if v.ndim > dims[name] else v.expand(n, *v.shape)).clone()
     W["Wa"][:, :, :4] += sign * _own_actor_block(K)
     return W
 

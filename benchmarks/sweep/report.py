@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 from scipy.stats import bootstrap
 
+from formation_env.metrics import pairwise_wins
 from formation_env.plots import CONTROLLER_COLORS, new_figure, save_figure
 from wmr_infra.files import atomic_write_text
 
@@ -63,20 +64,15 @@ def rows_of(table: pa.Table) -> _Rows:
 
 
 def win_rate(a: np.ndarray, b: np.ndarray, seed: int = _BOOTSTRAP_SEED) -> dict[str, float]:
-    """Share of runs where ``a < b`` (ties count ½) with its 95 % bootstrap interval. A non-finite
-    value loses to a finite one and ties with another non-finite one, whichever side it is on.
+    """Share of runs where ``a < b`` (:func:`~formation_env.metrics.pairwise_wins`: ties count ½, a
+    non-finite value loses to a finite one) with its 95 % bootstrap interval.
 
     Returns ``{"n", "rate", "low", "high"}`` (NaN when there are no runs).
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if a.size == 0:
         return {"n": 0, "rate": math.nan, "low": math.nan, "high": math.nan}
-    fa, fb = np.isfinite(a), np.isfinite(b)
-    scale = np.maximum(np.abs(a), np.abs(b))
-    with np.errstate(invalid="ignore"):
-        tie = np.abs(a - b) <= 1e-12 * np.where(scale > 0, scale, 1.0)
-        wins = np.where(tie, 0.5, (a < b).astype(float))
-    wins = np.where(fa & fb, wins, np.where(fa == fb, 0.5, fa.astype(float)))
+    wins = pairwise_wins(a, b)
     rate = float(wins.mean())
     if a.size < 2 or np.ptp(wins) == 0:
         return {"n": int(a.size), "rate": rate, "low": rate, "high": rate}
