@@ -532,6 +532,15 @@ def _rank(result: dict) -> tuple[bool, float]:
 
 
 # ----------------------------------------------------------------------------------------- training
+def silence(model: Any) -> Any:
+    """Give an SB3 model a logger with no output (``verbose=0`` alone still makes SB3 create an empty
+    log folder in the temporary directory at every ``learn``); returns the model."""
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
+
 def _save_model(model: Any, path: Path) -> None:
     with atomic_path(path, suffix=".zip") as tmp:
         model.save(tmp)
@@ -649,6 +658,7 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
                     gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
                     vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm,
                     policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu", verbose=0)
+        silence(model)
         model.learn(total_timesteps=cfg.timesteps, callback=_make_callback(cfg, eval_env, record, progress, t0))
         _save_model(model, cfg.out / "last_model.zip")
     finally:

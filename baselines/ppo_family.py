@@ -74,7 +74,7 @@ from formation_env.scenario import Scenario
 from wmr_infra.files import atomic_path, atomic_write_json, read_json
 from wmr_infra.pool import ray_running, single_threaded
 
-from .ppo import LanePlan, PPOFamilyConfig, PPOPolicy, velocity_torques, zero_action_policy
+from .ppo import LanePlan, PPOFamilyConfig, PPOPolicy, silence, velocity_torques, zero_action_policy
 from .selection import episode_summary, selection_rank
 
 if TYPE_CHECKING:
@@ -911,6 +911,7 @@ def _train_plant(setup: _PlantSetup, cfg: PPOFamilyConfig, env_spec: EnvSpec, en
                                        "action_high": vec.action_space.high.astype(float).tolist()},
                         device="cpu", verbose=0)
         callback = _make_callback(plant, cfg, vec, setup, entry, folder, write, progress)
+        silence(model)
         model.learn(total_timesteps=cfg.timesteps - int(model.num_timesteps), callback=callback,
                     reset_num_timesteps=not resuming)
     finally:

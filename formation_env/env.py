@@ -151,9 +151,10 @@ class EnvConfig:
     trail_length : number of past positions drawn by the renderer
     render_width, render_height : size of rendered frames [px]
     backend : how the dynamics run, one of :data:`~formation_env.dynamics.BACKENDS`: ``"native"``
-        (default; compiled C, the CasADi VM without a C compiler) or ``"casadi"`` (the CasADi VM). The
-        former ``native`` flag is still accepted (True: ``"native"``, False: ``"casadi"``) and readable
-        as :attr:`native`, with a ``DeprecationWarning``
+        (default; compiled C, the CasADi VM without a C compiler; with it, in the ideal world, the
+        observations and rewards of teams up to 64 robots are compiled too) or ``"casadi"`` (the CasADi
+        VM, and numpy for the observations). The former ``native`` flag is still accepted (True:
+        ``"native"``, False: ``"casadi"``) and readable as :attr:`native`, with a ``DeprecationWarning``
     threads : threads of the native dynamics for teams of 256 robots or more (1 below that), capped
         at the process's cores; None: :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``
         if set, else 1, so that environments in parallel processes never oversubscribe the cores)
@@ -689,8 +690,10 @@ class FormationEnv(ParallelEnv):
         k = self._k
         track = self._leader
         track.extend(k)
+        ideal = not self._messages and self._motion is None  # the compiled frame observes too
         self._cache = self._kernel.frame(self._x[None], self._applied[None], self._offsets_at(k), track.poses[k][None],
-                                         None if self._motion is None else self._obstacles)
+                                         None if self._motion is None else self._obstacles,
+                                         track.messages[k][None] if ideal else None)
         if self._messages:
             self._measure_and_deliver(self._cache)
 

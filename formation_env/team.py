@@ -24,6 +24,7 @@ from .layout import LEADER, NEARBY, NEIGHBOUR, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OB
 from .leader import broadcast_velocity, leader_trajectory
 from .metrics import CONTACT_DENSE_LIMIT, add_leader_term, body_frame_abs, disagreement, obstacle_offsets
 from .scenario import Scenario
+from .team_native import NativeFrame
 
 __all__ = ["NEARBY_DENSE_LIMIT", "START_ATTEMPTS", "LeaderTrack", "TeamKernel", "start_poses"]
 
@@ -138,6 +139,8 @@ class TeamKernel:
     u_high : upper action bounds [(2,) or (n, 2)] (float64 of the float32 action spaces; the lower
         bounds are their negatives)
     integrators : ``(rows, BatchIntegrator)`` per kind of robot
+    native : the compiled ideal-world frame (:class:`~formation_env.team_native.NativeFrame`), or None
+        where the team has none (see :meth:`NativeFrame.build`)
     """
 
     def __init__(self, scenario: Scenario, plant: str, config: Any) -> None:
@@ -184,6 +187,7 @@ class TeamKernel:
         self._index_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._other = np.array([[[1], [0]]])
         self._template = self._constant_columns()
+        self.native = NativeFrame.build(self, config)
 
     def set_action_bounds(self, u_high: np.ndarray, control_weight: float) -> None:
         """Clip to ``±u_high`` [(2,) or (n, 2)] and weigh the effort by ``control_weight / u_high²``."""
@@ -237,8 +241,13 @@ class TeamKernel:
 
     # ------------------------------------------------------------------ the shared quantities
     def frame(self, x: np.ndarray, applied: np.ndarray, offsets: np.ndarray, lead_pose: np.ndarray,
-              obstacles: np.ndarray | None = None) -> dict[str, Any]:
+              obstacles: np.ndarray | None = None, message: np.ndarray | None = None) -> dict[str, Any]:
         """What observations, rewards and infos share at states ``x`` (E, n, nx).
+
+        With the leader ``message`` (E, 7) every pinned robot hears now, in the ideal world, the frame
+        comes from the compiled :class:`~formation_env.team_native.NativeFrame` where the team has one
+        (:attr:`native`): only ``consensus``, ``table``, ``collided``, ``clearance`` and the
+        observations ``obs`` (E, n, D) that :meth:`observe` then returns (for that message).
 
         ``applied`` (E, n, 2): the inputs held over the last step (the kinematic plant's velocity);
         ``offsets`` (n, 2) or (E, n, 2) [m]; ``lead_pose`` (E, 3); ``obstacles`` (m, 3) now (default the
@@ -248,6 +257,8 @@ class TeamKernel:
         ``c_k − p_i``, ``own`` (E, n, 6) ``[p, ṗ, Δ]`` of point C, and the nearby robots: ``near``
         (E, n, k) their indices, nearest first, ``near_seen`` whether within the sensing radius.
         """
+        if message is not None and self.native is not None and obstacles is None:
+            return self.native.frame(x, applied, offsets, lead_pose, message)
         pos = x[..., :2]
         e, n = pos.shape[:2]
         theta = x[..., 2]
@@ -345,6 +356,8 @@ class TeamKernel:
     # ------------------------------------------------------------------ rewards and observations
     def reward(self, f: dict[str, Any], clipped: np.ndarray) -> np.ndarray:
         """``−(‖e_i‖² + w_u ‖u_i / u_max‖²) − penalty · collided_i`` (E, n) for clipped inputs (E, n, 2)."""
+        if "obs" in f:  # a compiled frame
+            return self.native.reward(f, clipped, self.effort_weight, self.collision_penalty)
         sq = np.square(clipped)
         effort = sq @ self.effort_weight if self.effort_weight.ndim == 1 else (sq * self.effort_weight).sum(axis=-1)
         return -(np.square(f["consensus"]).sum(axis=-1) + effort) - self.collision_penalty * f["collided"]
@@ -361,6 +374,11 @@ class TeamKernel:
         delivered-message mask (E, n, K) and held messages (E, n, K, 6); ``nearby_noise`` (E, n, R, 4);
         ``ages`` (E, n, 1 + K) [s]; ``obstacle_velocities`` (m, 2) [m/s].
         """
+        if "obs" in f:  # a compiled frame: its observations (of the message it was given)
+            if own is not None or links is not None or nearby_noise is not None or ages is not None \
+                    or obstacle_velocities is not None or leader_has is not None:
+                raise ValueError("a compiled frame (frame(..., message=...)) has the ideal world's observations only")
+            return f["obs"]
         lay, n = self.layout, self.n
         e = f["pos"].shape[0]
         out = np.empty((e, n, self.obs_dim), dtype=np.float32)

@@ -157,7 +157,7 @@ class _Batched:
         track = self.track
         track.extend(int(k.max(initial=0)))
         offsets = self.env._offsets0 if track.offsets is None else track.offsets[k]
-        return self.kernel.frame(x, applied, offsets, track.poses[k])
+        return self.kernel.frame(x, applied, offsets, track.poses[k], message=track.messages[k])
 
     @staticmethod
     def _infos(f: dict[str, Any], saturated: np.ndarray, out_of_range: np.ndarray) -> dict[str, np.ndarray]:

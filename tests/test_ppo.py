@@ -4,6 +4,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+import tempfile
 import zipfile
 
 import numpy as np
@@ -25,8 +26,18 @@ def _train(out, *extra):
 def run(tmp_path_factory):
     """One tiny training run through the CLI; the output directory's parents do not exist yet."""
     out = tmp_path_factory.mktemp("ppo") / "nested" / "run"
-    assert _train(out) == 0
+    scratch = out.parent.parent / "tmp"  # the temporary directory during training
+    scratch.mkdir()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tempfile, "tempdir", str(scratch))
+        mp.delenv("SB3_LOGDIR", raising=False)
+        assert _train(out) == 0
     return out
+
+
+def test_training_leaves_no_log_folders_behind(run):
+    """SB3 with ``verbose=0`` still creates an empty log folder in the temporary directory per learn()."""
+    assert list((run.parent.parent / "tmp").iterdir()) == []
 
 
 def _record(out):

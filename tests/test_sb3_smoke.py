@@ -6,6 +6,7 @@ import pytest
 from stable_baselines3 import PPO
 from stable_baselines3.common.utils import set_random_seed
 
+from baselines.ppo import silence
 from baselines.sb3_vec import SharedPolicyVecEnv
 
 
@@ -20,7 +21,7 @@ def _vec_env(copies=2, seed=0):
 def test_ppo_smoke_run_on_case3():
     vec = _vec_env()
     assert vec.num_envs == 2 * 2  # two robots per copy
-    model = PPO("MlpPolicy", vec, n_steps=64, batch_size=64, n_epochs=1, verbose=0, device="cpu")
+    model = silence(PPO("MlpPolicy", vec, n_steps=64, batch_size=64, n_epochs=1, verbose=0, device="cpu"))
     model.learn(total_timesteps=300)
     assert model.num_timesteps >= 300
     obs = vec.reset()

@@ -238,12 +238,13 @@ def test_ppo_trains_through_the_sb3_vec_env():
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
 
+    from baselines.ppo import silence
     from baselines.sb3_vec import SharedPolicyVecEnv
 
     set_random_seed(0)
     vec = SharedPolicyVecEnv("case3", 2, start_noise=0.05, heading_noise=0.05, max_cycles=50, threads=1)
     vec.seed(0)
-    model = PPO("MlpPolicy", vec, n_steps=64, batch_size=64, n_epochs=1, verbose=0, device="cpu")
+    model = silence(PPO("MlpPolicy", vec, n_steps=64, batch_size=64, n_epochs=1, verbose=0, device="cpu"))
     model.learn(total_timesteps=300)
     assert model.num_timesteps >= 300
     action, _ = model.predict(vec.reset(), deterministic=True)

@@ -1,0 +1,342 @@
+"""The ideal world's per-step computations of :class:`~formation_env.team.TeamKernel` in one compiled call.
+
+For a team of up to :data:`~formation_env.team.NEARBY_DENSE_LIMIT` robots with neither a
+communication nor a sensing model nor moving obstacles, what :meth:`TeamKernel.frame`,
+:meth:`TeamKernel.observe` and :meth:`TeamKernel.reward` compute with many small numpy operations
+is computed here by one C loop over the copies and robots: the consensus errors, the tables' metric,
+collisions, clearances and the observation array. The C code follows the numpy code operation by
+operation; they agree to round-off (a test holds them equal on generated teams), and since both the
+single env and the vector env use it, E copies still give, bit for bit, the numbers of E single envs.
+The source is fixed (a team's tables are passed in), so one library serves every team.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import logging
+from typing import Any
+
+import numpy as np
+
+from wmr_infra.native import compile_library, load_c_function
+
+from .layout import LEADER, NEARBY, NEIGHBOUR, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBSTACLE, OWN
+from .metrics import CONTACT_DENSE_LIMIT
+
+__all__ = ["NativeFrame"]
+
+logger = logging.getLogger(__name__)
+
+_HEADER = ("n", "nx", "m", "slots", "nearby", "used", "dim", "dynamic", "full", "metric", "contact",
+           "own_pos", "own_head", "own_vel", "own_off", "own_err", "lead", "lead_rel", "lead_shared",
+           "nb", "nb_rel", "ob", "ob_rel", "ob_safe", "nr", "nr_mask", "nr_rel")
+"""The integer header's fields, in order (the C enum below)."""
+
+_SOURCE = r"""
+#include <math.h>
+#include <string.h>
+
+typedef long long i64;
+enum { %(enum)s, H_COUNT };
+#define NB_W %(nb_w)d
+#define OB_W %(ob_w)d
+#define NR_W %(nr_w)d
+
+/* Insert candidate j with key v into the ascending list (idx, key) of length *len (capacity cap);
+   a tie goes after the entries already there, so the order is that of a stable sort. */
+static void insert(i64* idx, double* key, int* len, int cap, i64 j, double v) {
+  int p = *len;
+  while (p > 0 && v < key[p - 1]) --p;
+  if (p >= cap) return;
+  int last = *len < cap ? *len : cap - 1;
+  for (int q = last; q > p; --q) { idx[q] = idx[q - 1]; key[q] = key[q - 1]; }
+  idx[p] = j; key[p] = v;
+  if (*len < cap) ++*len;
+}
+
+void team_frame(i64 E, const i64* h, const double* c, const i64* nbr, const float* tmpl,
+                const double* x, const double* applied, const double* offsets, i64 off_stride,
+                const double* lead, const double* msg, const double* obst,
+                float* obs, double* cons, double* table, unsigned char* coll, double* clear) {
+  const i64 n = h[H_n], nx = h[H_nx], m = h[H_m], K = h[H_slots], k = h[H_nearby], used = h[H_used];
+  const i64 D = h[H_dim];
+  const double radius = c[0], sensing = c[1];
+  const double* d = c + 2;
+  const double* w2b = d + n;
+  const double* b = w2b + 4 * n;
+  const double* lap = b + n;
+  const double* mlap = lap + n * n;
+  const double* mask = mlap + n * n;
+  const double* safe = mask + n * K;
+  double own[n * 6], cs[n * 2], d2[n * n], dis[n * 2], xi[n * 2], clr[m > 0 ? n * m : 1];
+  double near_key[k > 0 ? k : 1], ob_key[m > 0 ? m : 1];
+  i64 near_idx[n * (k > 0 ? k : 1)], ob_idx[m > 0 ? m : 1];
+  double near_d2[n * (k > 0 ? k : 1)];
+  const double reach2 = (2.0 * radius) * (2.0 * radius);
+  for (i64 e = 0; e < E; ++e) {
+    const double* xe = x + e * n * nx;
+    const double* off = offsets + e * off_stride;
+    const double* pl = lead + e * 3;
+    const double* me = msg + e * 7;
+    float* oe = obs + e * n * D;
+    double* ce = cons + e * n * 2;
+    double* te = table + e * n * 2;
+    unsigned char* ke = coll + e * n;
+    double* le = clear + e * n;
+    memcpy(oe, tmpl, sizeof(float) * n * D);
+    for (i64 i = 0; i < n; ++i) {
+      const double* xr = xe + i * nx;
+      double co = cos(xr[2]), si = sin(xr[2]), v, w;
+      if (h[H_dynamic]) {
+        const double* W = w2b + 4 * i;
+        v = xr[3] * W[0] + xr[4] * W[2];
+        w = xr[3] * W[1] + xr[4] * W[3];
+      } else {
+        v = applied[(e * n + i) * 2]; w = applied[(e * n + i) * 2 + 1];
+      }
+      cs[2 * i] = co; cs[2 * i + 1] = si;
+      own[6 * i] = xr[0]; own[6 * i + 1] = xr[1];
+      own[6 * i + 2] = v * co - d[i] * w * si;
+      own[6 * i + 3] = v * si + d[i] * w * co;
+      own[6 * i + 4] = off[2 * i]; own[6 * i + 5] = off[2 * i + 1];
+      xi[2 * i] = xr[0] - off[2 * i]; xi[2 * i + 1] = xr[1] - off[2 * i + 1];
+      float* o = oe + i * D;
+      o[h[H_own_pos]] = (float)xr[0]; o[h[H_own_pos] + 1] = (float)xr[1];
+      o[h[H_own_head]] = (float)co; o[h[H_own_head] + 1] = (float)si;
+      o[h[H_own_vel]] = (float)v; o[h[H_own_vel] + 1] = (float)w;
+      o[h[H_own_off]] = (float)off[2 * i]; o[h[H_own_off] + 1] = (float)off[2 * i + 1];
+    }
+    for (i64 i = 0; i < n; ++i) {  /* (L xi)_i, then e_i = (L xi)_i + b_i (xi_i - p_L) */
+      double s0 = 0.0, s1 = 0.0;
+      for (i64 j = 0; j < n; ++j) { s0 += lap[i * n + j] * xi[2 * j]; s1 += lap[i * n + j] * xi[2 * j + 1]; }
+      dis[2 * i] = s0; dis[2 * i + 1] = s1;
+      ce[2 * i] = s0 + b[i] * (xi[2 * i] - pl[0]);
+      ce[2 * i + 1] = s1 + b[i] * (xi[2 * i + 1] - pl[1]);
+      if (h[H_metric]) {
+        s0 = 0.0; s1 = 0.0;
+        for (i64 j = 0; j < n; ++j) { s0 += mlap[i * n + j] * xi[2 * j]; s1 += mlap[i * n + j] * xi[2 * j + 1]; }
+      }
+      double co = cs[2 * i], si = cs[2 * i + 1];
+      te[2 * i] = fabs(co * s0 + si * s1);
+      te[2 * i + 1] = fabs(co * s1 + si * (-s0));
+      float* o = oe + i * D;
+      o[h[H_own_err]] = (float)ce[2 * i]; o[h[H_own_err] + 1] = (float)ce[2 * i + 1];
+      /* the leader block: its message relative to the own position (zeros unless pinned) */
+      double has = b[i] > 0 ? 1.0 : 0.0;
+      float* lb = o + h[H_lead];
+      lb[h[H_lead_rel]] = (float)(has * (me[0] - xe[i * nx]));
+      lb[h[H_lead_rel] + 1] = (float)(has * (me[1] - xe[i * nx + 1]));
+      for (int q = 0; q < 5; ++q) lb[h[H_lead_shared] + q] = (float)(has * me[2 + q]);
+      /* the neighbour slots: p_j - p_i, pdot_j - pdot_i, Delta_j - Delta_i (x the slot mask) */
+      for (i64 s = 0; s < K; ++s) {
+        const double* oj = own + 6 * nbr[i * K + s];
+        float* slot = o + h[H_nb] + s * NB_W + h[H_nb_rel];
+        for (int q = 0; q < 6; ++q) {
+          double rel = oj[q] - own[6 * i + q];
+          slot[q] = (float)(h[H_full] ? rel : rel * mask[i * K + s]);
+        }
+      }
+    }
+    /* distances between robots (none to itself) and to the obstacles */
+    for (i64 i = 0; i < n; ++i)
+      for (i64 j = 0; j < n; ++j) {
+        double dx = own[6 * j] - own[6 * i], dy = own[6 * j + 1] - own[6 * i + 1];
+        d2[i * n + j] = i == j ? INFINITY : dx * dx + dy * dy;
+      }
+    for (i64 i = 0; i < n; ++i) {
+      int len = 0;
+      for (i64 j = 0; j < n && k > 0; ++j) insert(near_idx + i * k, near_key, &len, (int)k, j, d2[i * n + j]);
+      for (i64 q = 0; q < k; ++q) near_d2[i * k + q] = near_key[q];
+      int hit = 0;
+      if (radius > 0 && n >= 2) {
+        if (h[H_contact] && k > 0) hit = near_d2[i * k] <= reach2;
+        else for (i64 j = 0; j < n; ++j) hit |= d2[i * n + j] <= reach2;
+      }
+      double lo = INFINITY;
+      for (i64 q = 0; q < m; ++q) {
+        double dx = obst[3 * q] - own[6 * i], dy = obst[3 * q + 1] - own[6 * i + 1];
+        clr[i * m + q] = sqrt(dx * dx + dy * dy) - safe[q];
+        if (q == 0 || clr[i * m + q] < lo) lo = clr[i * m + q];
+      }
+      if (m > 0 && lo < 0) hit = 1;
+      ke[i] = (unsigned char)hit;
+      le[i] = lo;
+      float* o = oe + i * D;
+      if (used > 0) {  /* the obstacle slots, nearest first by clearance */
+        int len = 0;
+        for (i64 q = 0; q < m; ++q) insert(ob_idx, ob_key, &len, m > 1 ? (int)m : 1, q, clr[i * m + q]);
+        for (i64 s = 0; s < used; ++s) {
+          i64 q = m == 1 ? 0 : ob_idx[s];
+          float* slot = o + h[H_ob] + s * OB_W;
+          slot[h[H_ob_rel]] = (float)(obst[3 * q] - own[6 * i]);
+          slot[h[H_ob_rel] + 1] = (float)(obst[3 * q + 1] - own[6 * i + 1]);
+          if (m > 1) slot[h[H_ob_safe]] = (float)safe[q];
+        }
+      }
+      for (i64 s = 0; s < k; ++s) {  /* the nearby robots within the sensing radius, nearest first */
+        i64 j = near_idx[i * k + s];
+        int seen = sqrt(near_d2[i * k + s]) <= sensing;
+        float* slot = o + h[H_nr] + s * NR_W;
+        slot[h[H_nr_mask]] = (float)seen;
+        for (int q = 0; q < 4; ++q) slot[h[H_nr_rel] + q] = seen ? (float)(own[6 * j + q] - own[6 * i + q]) : 0.0f;
+      }
+    }
+  }
+}
+
+void team_reward(i64 E, i64 n, const double* effort, double penalty, const double* cons,
+                 const unsigned char* coll, const double* u, double* out) {
+  for (i64 r = 0; r < E * n; ++r) {
+    const double* w = effort + 2 * (r %% n);
+    double e2 = cons[2 * r] * cons[2 * r] + cons[2 * r + 1] * cons[2 * r + 1];
+    double ef = u[2 * r] * u[2 * r] * w[0] + u[2 * r + 1] * u[2 * r + 1] * w[1];
+    out[r] = -(e2 + ef) - penalty * (double)coll[r];
+  }
+}
+"""
+
+
+@functools.lru_cache(maxsize=1)
+def _library() -> tuple[Any, Any] | None:
+    """The compiled ``team_frame`` and ``team_reward`` (once per process), or None when there is no compiler."""
+    source = _SOURCE % {"enum": ", ".join(f"H_{name}" for name in _HEADER), "nb_w": OBS_NEIGHBOUR,
+                        "ob_w": OBS_OBSTACLE, "nr_w": OBS_NEARBY}
+    try:
+        lib = compile_library(source, "team", flag_sets=(("-O2", "-ffp-contract=off"),))
+    except RuntimeError as exc:
+        logger.warning("could not compile the env's frame to native code (%s); using numpy", exc)
+        return None
+    p, i64, dbl = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
+    frame = load_c_function(lib, "team_frame", None, [i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, p, p, p])
+    reward = load_c_function(lib, "team_reward", None, [i64, i64, p, dbl, p, p, p, p])
+    return frame, reward
+
+
+class _Buffers:
+    """Fixed input and output arrays of one batch size E, with their addresses bound into the calls'
+    arguments once: a call copies its inputs in and its outputs out (cheaper than taking the
+    addresses of fresh arrays: the caller keeps what it is given)."""
+
+    def __init__(self, e: int, n: int, nx: int, dim: int, per_copy_offsets: bool) -> None:
+        self.x, self.applied = np.zeros((e, n, nx)), np.zeros((e, n, 2))
+        self.offsets = np.zeros((e, n, 2) if per_copy_offsets else (n, 2))
+        self.lead, self.message, self.clipped = np.zeros((e, 3)), np.zeros((e, 7)), np.zeros((e, n, 2))
+        self.obs = np.zeros((e, n, dim), dtype=np.float32)
+        self.consensus, self.table = np.zeros((e, n, 2)), np.zeros((e, n, 2))
+        self.collided, self.clearance, self.reward = np.zeros((e, n), dtype=bool), np.zeros((e, n)), np.zeros((e, n))
+        self.stride = 2 * n if per_copy_offsets else 0
+
+    def address(self, name: str) -> ctypes.c_void_p:
+        return ctypes.c_void_p(getattr(self, name).ctypes.data)
+
+
+class NativeFrame:
+    """One team's tables for the compiled frame; :meth:`build` gives None where it does not apply."""
+
+    def __init__(self, arrays: tuple[np.ndarray, ...], functions: tuple[Any, Any]) -> None:
+        self._frame, self._reward = functions
+        self._keep = arrays  # header, tables, neighbour indices, template, obstacles (the addresses point here)
+        header = arrays[0]
+        self.n, self.nx, self.dim = (int(header[_HEADER.index(key)]) for key in ("n", "nx", "dim"))
+        self._constants = tuple(ctypes.c_void_p(a.ctypes.data) for a in arrays)
+        self._buffers: dict[tuple[int, bool], tuple[_Buffers, tuple, tuple]] = {}
+        self._effort = np.zeros((self.n, 2))
+        self._effort_key: bytes | None = None
+
+    def __reduce__(self) -> tuple:  # (ctypes pointers do not pickle: rebuilt from the tables)
+        return _restore, (self._keep,)
+
+    @staticmethod
+    def tables(kernel: Any) -> tuple[np.ndarray, ...]:
+        """The C code's inputs that do not change: the integer header, the float tables (radii, look-
+        aheads, wheel maps, leader gains, Laplacians, slot masks, safe radii), the neighbour indices,
+        the observation template and the obstacles."""
+        kr, lay, n = kernel, kernel.layout, kernel.n
+        m = len(kr.obstacles)
+        fields = {
+            "n": n, "nx": kr.nx, "m": m, "slots": kr.n_slots, "nearby": kr.nearby_k, "used": kr.obstacle_slots_used,
+            "dim": kr.obs_dim, "dynamic": kr.plant == "dynamic", "full": kr._slots_full,
+            "metric": kr.metric_lap is not None, "contact": n <= CONTACT_DENSE_LIMIT,
+            "own_pos": OWN["position"].start, "own_head": OWN["heading"].start, "own_vel": OWN["velocity"].start,
+            "own_off": OWN["offset"].start, "own_err": OWN["error"].start, "lead": lay.leader.start,
+            "lead_rel": LEADER["relative_position"].start, "lead_shared": LEADER["heading"].start,
+            "nb": lay.neighbour_start, "nb_rel": NEIGHBOUR["relative_position"].start, "ob": lay.obstacle_start,
+            "ob_rel": OBSTACLE["relative_position"].start, "ob_safe": OBSTACLE.index("safe_radius"),
+            "nr": lay.nearby_start, "nr_mask": NEARBY.index("mask"), "nr_rel": NEARBY["relative_position"].start}
+        header = np.array([int(fields[name]) for name in _HEADER], dtype=np.int64)
+        d = np.broadcast_to(np.asarray(kr.d, dtype=float), (n,))
+        w2b = np.broadcast_to(kr.wheel_to_body, (n, 2, 2))
+        dense = [np.asarray(lap.toarray() if hasattr(lap, "toarray") else lap, dtype=float)
+                 for lap in (kr.lap, kr.lap if kr.metric_lap is None else kr.metric_lap)]
+        tables = np.concatenate([[kr.robot_radius, kr.sensing_radius], d, w2b.ravel(), kr.b.ravel(),
+                                 dense[0].ravel(), dense[1].ravel(), kr.nbr_mask.ravel(),
+                                 np.asarray(kr.safe, dtype=float).ravel()])
+        nbr = np.ascontiguousarray(kr.nbr_index, dtype=np.int64)
+        template = np.ascontiguousarray(kr._template, dtype=np.float32)
+        obstacles = np.ascontiguousarray(kr.obstacles.reshape(-1, 3), dtype=np.float64) if m else np.zeros((1, 3))
+        return header, tables, nbr, template, obstacles
+
+    @classmethod
+    def build(cls, kernel: Any, config: Any) -> NativeFrame | None:
+        """The compiled frame of ``kernel``'s team, or None: a team larger than
+        :data:`~formation_env.team.NEARBY_DENSE_LIMIT`, a world with communication, sensing or moving
+        obstacles, ``config.backend == "casadi"``, or no C compiler."""
+        from .team import NEARBY_DENSE_LIMIT
+
+        sc = kernel.scenario
+        if (kernel.n > NEARBY_DENSE_LIMIT or sc.comms is not None or sc.sensing is not None or sc.moving_obstacles
+                or config.backend != "native"):
+            return None
+        functions = _library()
+        return None if functions is None else cls(cls.tables(kernel), functions)
+
+    def _bound(self, e: int, per_copy_offsets: bool) -> tuple[_Buffers, tuple, tuple]:
+        """The buffers of batch size ``e`` and the two calls' arguments (kept for the last few sizes)."""
+        key = (e, per_copy_offsets)
+        hit = self._buffers.get(key)
+        if hit is None:
+            if len(self._buffers) >= _KEEP_SIZES:
+                self._buffers.pop(next(iter(self._buffers)))
+            b = _Buffers(e, self.n, self.nx, self.dim, per_copy_offsets)
+            header, tables, nbr, template, obstacles = self._constants
+            frame_args = (ctypes.c_longlong(e), header, tables, nbr, template, b.address("x"), b.address("applied"),
+                          b.address("offsets"), ctypes.c_longlong(b.stride), b.address("lead"),
+                          b.address("message"), obstacles, b.address("obs"), b.address("consensus"),
+                          b.address("table"), b.address("collided"), b.address("clearance"))
+            reward_args = (ctypes.c_longlong(e), ctypes.c_longlong(self.n), ctypes.c_void_p(self._effort.ctypes.data),
+                           b.address("consensus"), b.address("collided"), b.address("clipped"), b.address("reward"))
+            hit = self._buffers[key] = (b, frame_args, reward_args)
+        return hit
+
+    def frame(self, x: np.ndarray, applied: np.ndarray, offsets: np.ndarray, lead_pose: np.ndarray,
+              message: np.ndarray) -> dict[str, Any]:
+        """The frame of :meth:`TeamKernel.frame` that rewards and infos use (``consensus``, ``table``,
+        ``collided``, ``clearance``), with the observations ``obs`` (E, n, D) of :meth:`TeamKernel.observe`
+        for the leader ``message`` (E, 7); shapes as there."""
+        b, args, _ = self._bound(x.shape[0], offsets.ndim == 3)
+        b.x[...], b.applied[...], b.offsets[...], b.lead[...], b.message[...] = x, applied, offsets, lead_pose, message
+        self._frame(*args)
+        return {"consensus": b.consensus.copy(), "table": b.table.copy(), "collided": b.collided.copy(),
+                "clearance": b.clearance.copy(), "obs": b.obs.copy()}
+
+    def reward(self, f: dict[str, Any], clipped: np.ndarray, effort_weight: np.ndarray, penalty: float) -> np.ndarray:
+        """:meth:`TeamKernel.reward` (E, n) of a frame of :meth:`frame` for clipped inputs (E, n, 2)."""
+        key = effort_weight.tobytes()
+        if key != self._effort_key:  # (per robot: the effort weights of every robot, in place)
+            self._effort[...] = effort_weight
+            self._effort_key = key
+        b, _, args = self._bound(clipped.shape[0], False)
+        b.consensus[...], b.collided[...], b.clipped[...] = f["consensus"], f["collided"], clipped
+        self._reward(*args[:3], ctypes.c_double(penalty), *args[3:])
+        return b.reward.copy()
+
+
+_KEEP_SIZES = 4
+"""Batch sizes whose buffers a :class:`NativeFrame` keeps."""
+
+
+def _restore(arrays: tuple[np.ndarray, ...]) -> NativeFrame | None:
+    """A :class:`NativeFrame` from its tables (unpickling; None where this machine cannot compile it)."""
+    functions = _library()
+    return None if functions is None else NativeFrame(arrays, functions)

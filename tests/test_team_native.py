@@ -1,0 +1,120 @@
+"""The compiled ideal-world frame (formation_env.team_native) against the numpy one of TeamKernel, on
+generated teams and random states: consensus errors, the tables' metric, collisions, clearances,
+observations and rewards."""
+
+import pickle
+
+import numpy as np
+import pytest
+
+import formation_env
+from formation_env import make_scenario
+from formation_env.generator import generate_scenario
+
+TEAMS = [  # (scenario, plant, env options)
+    (make_scenario("case3"), "kinematic", {}),
+    (make_scenario("case1.2"), "dynamic", {}),
+    (make_scenario("case2.2").with_(offsets_frame="leader"), "dynamic", {"nearby_slots": 0}),
+    (generate_scenario(1, seed=1), "kinematic", {}),
+    (generate_scenario(2, graph="complete", obstacles=1, seed=2), "dynamic", {"obstacle_slots": 0}),
+    (generate_scenario(5, graph="random", obstacles=3, seed=3, mismatch=0.2), "dynamic",
+     {"max_neighbours": 8, "obstacle_slots": 2}),
+    (generate_scenario(7, graph="ring", obstacles=2, seed=4, leader="curved"), "kinematic",
+     {"obstacle_slots": 4, "nearby_slots": 8, "sensing_radius": 0.8}),
+    (generate_scenario(16, graph="random", obstacles=1, seed=5), "kinematic", {"nearby_slots": 2}),
+    (generate_scenario(17, graph="random", obstacles=2, seed=6, mismatch=0.1), "dynamic", {"nearby_slots": 0}),
+    (generate_scenario(40, graph="ring", obstacles=3, seed=7), "kinematic", {"max_neighbours": 4}),
+    (generate_scenario(64, graph="random", seed=8), "dynamic", {"sensing_radius": 1.5}),
+]
+
+
+def _states(env, copies, rng):
+    """Random states (E, n, nx), the first copy crowded (contacts), and inputs (E, n, 2) beyond the bounds."""
+    n = env.n
+    x = np.zeros((copies, n, env._nx))
+    spread = np.sqrt(n) * np.where(np.arange(copies) == 0, 0.15, 1.0)[:, None, None]  # the first crowded
+    x[..., :2] = rng.uniform(-1.0, 1.0, (copies, n, 2)) * spread
+    x[..., 2] = rng.uniform(-np.pi, np.pi, (copies, n))
+    if env._nx == 5:
+        x[..., 3:] = rng.normal(0.0, 3.0, (copies, n, 2))
+    high = env._kernel.u_high
+    u = rng.uniform(-1.5, 1.5, (copies, n, 2)) * high
+    return x, u
+
+
+@pytest.mark.parametrize("team", range(len(TEAMS)))
+def test_the_compiled_frame_equals_numpys(team):
+    sc, plant, options = TEAMS[team]
+    radius = 0.0 if team == 1 else 0.15  # (one team without contacts)
+    env = formation_env.parallel_env(scenario=sc.with_(robot_radius=radius), plant=plant, **options)
+    kernel = env._kernel
+    assert kernel.native is not None  # (else this compares numpy with itself)
+    rng = np.random.default_rng(team)
+    copies = 3
+    x, u = _states(env, copies, rng)
+    clipped, _ = kernel.clip(u)
+    track = env._leader
+    k = rng.integers(0, 50, copies)
+    track.extend(int(k.max()))
+    offsets = env._offsets0 if track.offsets is None else track.offsets[k]
+    lead, message = track.poses[k], track.messages[k]
+    expected = kernel.frame(x, clipped, offsets, lead)
+    got = kernel.frame(x, clipped, offsets, lead, message=message)
+    assert "obs" in got and "obs" not in expected
+    for key in ("consensus", "table", "clearance"):
+        np.testing.assert_allclose(got[key], expected[key], rtol=1e-12, atol=1e-12, err_msg=key)
+    np.testing.assert_array_equal(got["collided"], expected["collided"])
+    assert 0 < expected["collided"].sum() < expected["collided"].size or sc.n < 3 or radius == 0  # contacts seen
+    obs, want = kernel.observe(got, message), kernel.observe(expected, message)
+    assert obs.dtype == want.dtype == np.float32 and obs.shape == want.shape == (copies, sc.n, env.layout.size)
+    np.testing.assert_allclose(obs, want, rtol=2e-7, atol=1e-6)
+    np.testing.assert_allclose(kernel.reward(got, clipped), kernel.reward(expected, clipped), rtol=1e-12, atol=1e-12)
+
+
+def test_the_compiled_frame_serves_only_the_ideal_world():
+    """Teams beyond the dense limit, the imperfect world and the CasADi backend keep the numpy frame."""
+    assert formation_env.parallel_env(scenario=generate_scenario(65, seed=0))._kernel.native is None
+    assert formation_env.parallel_env(scenario="case3", backend="casadi")._kernel.native is None
+    lossy = generate_scenario(5, seed=0, loss_rate=0.2)
+    assert formation_env.parallel_env(scenario=lossy)._kernel.native is None
+    moving = generate_scenario(5, obstacles=1, seed=0, obstacle_speed=0.2)
+    assert formation_env.parallel_env(scenario=moving)._kernel.native is None
+
+
+@pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
+def test_an_episode_is_the_same_with_either_frame(plant):
+    """The env stepped with the compiled frame and with numpy's (and the CasADi integrator) agree."""
+    sc = generate_scenario(6, graph="random", obstacles=2, seed=11)
+    envs = [formation_env.parallel_env(scenario=sc, plant=plant, backend=b) for b in ("native", "casadi")]
+    assert envs[0]._kernel.native is not None and envs[1]._kernel.native is None
+    rng = np.random.default_rng(0)
+    obs = [e.reset(seed=3)[0] for e in envs]
+    for _ in range(30):
+        action = {a: rng.uniform(-1, 1, 2) * envs[0].action_space(a).high for a in envs[0].agents}
+        steps = [e.step(action) for e in envs]
+        obs = [s[0] for s in steps]
+        for a in envs[0].agents:
+            np.testing.assert_allclose(obs[0][a], obs[1][a], rtol=1e-5, atol=1e-5)
+            assert steps[0][1][a] == pytest.approx(steps[1][1][a], rel=1e-9, abs=1e-9)
+            assert steps[0][4][a]["collision"] == steps[1][4][a]["collision"]
+
+
+def test_returned_arrays_are_the_callers():
+    """Observations handed out are not overwritten by the next step (the compiled frame reuses buffers)."""
+    env = formation_env.parallel_env(scenario="case3")
+    obs, _ = env.reset(seed=0)
+    first = {a: o.copy() for a, o in obs.items()}
+    env.step({a: env.action_space(a).high for a in env.agents})
+    for a in env.agents:
+        np.testing.assert_array_equal(obs[a], first[a])
+
+
+def test_a_pickled_env_keeps_its_compiled_frame():
+    env = formation_env.parallel_env(scenario="case3")
+    env.reset(seed=0)
+    copy = pickle.loads(pickle.dumps(env))
+    assert copy._kernel.native is not None
+    action = {a: np.array([0.1, 0.2]) for a in env.agents}
+    a, b = env.step(action), copy.step(action)
+    for agent in env.agents:
+        np.testing.assert_array_equal(a[0][agent], b[0][agent])
