@@ -152,7 +152,7 @@ class EnvConfig:
     render_width, render_height : size of rendered frames [px]
     backend : how the dynamics run, one of :data:`~formation_env.dynamics.BACKENDS`: ``"native"``
         (default; compiled C, the CasADi VM without a C compiler; with it, in the ideal world, the
-        observations and rewards of teams up to 64 robots are compiled too) or ``"casadi"`` (the CasADi
+        observations and rewards are compiled too) or ``"casadi"`` (the CasADi
         VM, and numpy for the observations). The former ``native`` flag is still accepted (True:
         ``"native"``, False: ``"casadi"``) and readable as :attr:`native`, with a ``DeprecationWarning``
     threads : threads of the native dynamics for teams of 256 robots or more (1 below that), capped

@@ -1,10 +1,11 @@
 """The ideal world's per-step computations of :class:`~formation_env.team.TeamKernel` in one compiled call.
 
-For a team of up to :data:`~formation_env.team.NEARBY_DENSE_LIMIT` robots with neither a
-communication nor a sensing model nor moving obstacles, what :meth:`TeamKernel.frame`,
+For a team with neither a communication nor a sensing model nor moving obstacles, what :meth:`TeamKernel.frame`,
 :meth:`TeamKernel.observe` and :meth:`TeamKernel.reward` compute with many small numpy operations
 is computed here by one C loop over the copies and robots: the consensus errors, the tables' metric,
-collisions, clearances and the observation array. The C code follows the numpy code operation by
+collisions, clearances and the observation array. Robots near each other are found by sorting them
+along the wider axis of the team and looking, for each robot, only at those within the sensing radius
+(or the contact distance) along it. The C code follows the numpy code operation by
 operation; they agree to round-off (a test holds them equal on generated teams), and since both the
 single env and the vector env use it, E copies still give, bit for bit, the numbers of E single envs.
 The source is fixed (a team's tables are passed in), so one library serves every team.
@@ -18,23 +19,24 @@ import logging
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from wmr_infra.native import compile_library, load_c_function
 
 from .layout import LEADER, NEARBY, NEIGHBOUR, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBSTACLE, OWN
-from .metrics import CONTACT_DENSE_LIMIT
 
 __all__ = ["NativeFrame"]
 
 logger = logging.getLogger(__name__)
 
-_HEADER = ("n", "nx", "m", "slots", "nearby", "used", "dim", "dynamic", "full", "metric", "contact",
+_HEADER = ("n", "nx", "m", "slots", "nearby", "used", "dim", "dynamic", "full", "metric", "nnz", "metric_nnz",
            "own_pos", "own_head", "own_vel", "own_off", "own_err", "lead", "lead_rel", "lead_shared",
            "nb", "nb_rel", "ob", "ob_rel", "ob_safe", "nr", "nr_mask", "nr_rel")
 """The integer header's fields, in order (the C enum below)."""
 
 _SOURCE = r"""
 #include <math.h>
+#include <stdlib.h>
 #include <string.h>
 
 typedef long long i64;
@@ -43,11 +45,11 @@ enum { %(enum)s, H_COUNT };
 #define OB_W %(ob_w)d
 #define NR_W %(nr_w)d
 
-/* Insert candidate j with key v into the ascending list (idx, key) of length *len (capacity cap);
-   a tie goes after the entries already there, so the order is that of a stable sort. */
+/* Put candidate (v, j) into the ascending list (key, idx) of length *len and capacity cap, ordered by
+   value and then by index (the order of a stable sort of the values in index order). */
 static void insert(i64* idx, double* key, int* len, int cap, i64 j, double v) {
   int p = *len;
-  while (p > 0 && v < key[p - 1]) --p;
+  while (p > 0 && (v < key[p - 1] || (v == key[p - 1] && j < idx[p - 1]))) --p;
   if (p >= cap) return;
   int last = *len < cap ? *len : cap - 1;
   for (int q = last; q > p; --q) { idx[q] = idx[q - 1]; key[q] = key[q - 1]; }
@@ -55,25 +57,61 @@ static void insert(i64* idx, double* key, int* len, int cap, i64 j, double v) {
   if (*len < cap) ++*len;
 }
 
-void team_frame(i64 E, const i64* h, const double* c, const i64* nbr, const float* tmpl,
-                const double* x, const double* applied, const double* offsets, i64 off_stride,
-                const double* lead, const double* msg, const double* obst,
-                float* obs, double* cons, double* table, unsigned char* coll, double* clear) {
+/* order[0..n) sorted by key (stable, bottom-up merge sort; tmp: n scratch entries). */
+static void sort_by(i64* order, i64* tmp, const double* key, i64 n) {
+  for (i64 i = 0; i < n; ++i) order[i] = i;
+  for (i64 width = 1; width < n; width *= 2) {
+    for (i64 lo = 0; lo < n; lo += 2 * width) {
+      i64 mid = lo + width < n ? lo + width : n, hi = lo + 2 * width < n ? lo + 2 * width : n;
+      i64 a = lo, b = mid, o = lo;
+      while (a < mid && b < hi) tmp[o++] = key[order[b]] < key[order[a]] ? order[b++] : order[a++];
+      while (a < mid) tmp[o++] = order[a++];
+      while (b < hi) tmp[o++] = order[b++];
+    }
+    memcpy(order, tmp, sizeof(i64) * n);
+  }
+}
+
+/* (L xi)_i of the CSR Laplacian (indptr, indices, data), summed in index order as scipy's product. */
+static void graph_sum(const i64* indptr, const i64* indices, const double* data, const double* xi, i64 i,
+                      double* s0, double* s1) {
+  double a = 0.0, b = 0.0;
+  for (i64 q = indptr[i]; q < indptr[i + 1]; ++q) {
+    a += data[q] * xi[2 * indices[q]];
+    b += data[q] * xi[2 * indices[q] + 1];
+  }
+  *s0 = a; *s1 = b;
+}
+
+int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float* tmpl,
+               const double* x, const double* applied, const double* offsets, i64 off_stride,
+               const double* lead, const double* msg, const double* obst,
+               float* obs, double* cons, double* table, unsigned char* coll, double* clear) {
   const i64 n = h[H_n], nx = h[H_nx], m = h[H_m], K = h[H_slots], k = h[H_nearby], used = h[H_used];
-  const i64 D = h[H_dim];
+  const i64 D = h[H_dim], nnz = h[H_nnz], mnnz = h[H_metric_nnz];
   const double radius = c[0], sensing = c[1];
   const double* d = c + 2;
   const double* w2b = d + n;
   const double* b = w2b + 4 * n;
   const double* lap = b + n;
-  const double* mlap = lap + n * n;
-  const double* mask = mlap + n * n;
+  const double* mlap = lap + nnz;
+  const double* mask = mlap + mnnz;
   const double* safe = mask + n * K;
-  double own[n * 6], cs[n * 2], d2[n * n], dis[n * 2], xi[n * 2], clr[m > 0 ? n * m : 1];
-  double near_key[k > 0 ? k : 1], ob_key[m > 0 ? m : 1];
-  i64 near_idx[n * (k > 0 ? k : 1)], ob_idx[m > 0 ? m : 1];
-  double near_d2[n * (k > 0 ? k : 1)];
+  const i64* nbr = ix;
+  const i64* indptr = nbr + n * K;
+  const i64* indices = indptr + n + 1;
+  const i64* mindptr = indices + nnz;
+  const i64* mindices = mindptr + n + 1;
+  const i64 kk = k > 0 ? k : 1, mm = m > 0 ? m : 1;
+  double* fw = malloc(sizeof(double) * (n * 6 + n * 2 + n * 2 + n + n * mm + n * kk + mm));
+  i64* iw = malloc(sizeof(i64) * (3 * n + n * kk + mm));
+  if (!fw || !iw) { free(fw); free(iw); return 1; }
+  double *own = fw, *cs = own + n * 6, *xi = cs + n * 2, *axis = xi + n * 2, *clr = axis + n;
+  double *near_key = clr + n * mm, *ob_key = near_key + n * kk;
+  i64 *order = iw, *rank = order + n, *tmp = rank + n, *near_idx = tmp + n, *ob_idx = near_idx + n * kk;
   const double reach2 = (2.0 * radius) * (2.0 * radius);
+  const double window = (sensing > 2.0 * radius ? sensing : 2.0 * radius) * (1.0 + 1e-9);
+  const double seen2 = sensing * sensing * (1.0 + 1e-9);  /* (a bound: the test is on the distance) */
   for (i64 e = 0; e < E; ++e) {
     const double* xe = x + e * n * nx;
     const double* off = offsets + e * off_stride;
@@ -85,6 +123,7 @@ void team_frame(i64 E, const i64* h, const double* c, const i64* nbr, const floa
     unsigned char* ke = coll + e * n;
     double* le = clear + e * n;
     memcpy(oe, tmpl, sizeof(float) * n * D);
+    double lo0 = INFINITY, hi0 = -INFINITY, lo1 = INFINITY, hi1 = -INFINITY;
     for (i64 i = 0; i < n; ++i) {
       const double* xr = xe + i * nx;
       double co = cos(xr[2]), si = sin(xr[2]), v, w;
@@ -101,6 +140,7 @@ void team_frame(i64 E, const i64* h, const double* c, const i64* nbr, const floa
       own[6 * i + 3] = v * si + d[i] * w * co;
       own[6 * i + 4] = off[2 * i]; own[6 * i + 5] = off[2 * i + 1];
       xi[2 * i] = xr[0] - off[2 * i]; xi[2 * i + 1] = xr[1] - off[2 * i + 1];
+      lo0 = fmin(lo0, xr[0]); hi0 = fmax(hi0, xr[0]); lo1 = fmin(lo1, xr[1]); hi1 = fmax(hi1, xr[1]);
       float* o = oe + i * D;
       o[h[H_own_pos]] = (float)xr[0]; o[h[H_own_pos] + 1] = (float)xr[1];
       o[h[H_own_head]] = (float)co; o[h[H_own_head] + 1] = (float)si;
@@ -108,15 +148,11 @@ void team_frame(i64 E, const i64* h, const double* c, const i64* nbr, const floa
       o[h[H_own_off]] = (float)off[2 * i]; o[h[H_own_off] + 1] = (float)off[2 * i + 1];
     }
     for (i64 i = 0; i < n; ++i) {  /* (L xi)_i, then e_i = (L xi)_i + b_i (xi_i - p_L) */
-      double s0 = 0.0, s1 = 0.0;
-      for (i64 j = 0; j < n; ++j) { s0 += lap[i * n + j] * xi[2 * j]; s1 += lap[i * n + j] * xi[2 * j + 1]; }
-      dis[2 * i] = s0; dis[2 * i + 1] = s1;
+      double s0, s1;
+      graph_sum(indptr, indices, lap, xi, i, &s0, &s1);
       ce[2 * i] = s0 + b[i] * (xi[2 * i] - pl[0]);
       ce[2 * i + 1] = s1 + b[i] * (xi[2 * i + 1] - pl[1]);
-      if (h[H_metric]) {
-        s0 = 0.0; s1 = 0.0;
-        for (i64 j = 0; j < n; ++j) { s0 += mlap[i * n + j] * xi[2 * j]; s1 += mlap[i * n + j] * xi[2 * j + 1]; }
-      }
+      if (h[H_metric]) graph_sum(mindptr, mindices, mlap, xi, i, &s0, &s1);
       double co = cs[2 * i], si = cs[2 * i + 1];
       te[2 * i] = fabs(co * s0 + si * s1);
       te[2 * i + 1] = fabs(co * s1 + si * (-s0));
@@ -138,34 +174,37 @@ void team_frame(i64 E, const i64* h, const double* c, const i64* nbr, const floa
         }
       }
     }
-    /* distances between robots (none to itself) and to the obstacles */
-    for (i64 i = 0; i < n; ++i)
-      for (i64 j = 0; j < n; ++j) {
-        double dx = own[6 * j] - own[6 * i], dy = own[6 * j + 1] - own[6 * i + 1];
-        d2[i * n + j] = i == j ? INFINITY : dx * dx + dy * dy;
-      }
+    /* robots within reach of each other: sorted along the wider axis, each robot looks only at those
+       within the window along it (contacts within 2 r, nearby robots within the sensing radius) */
+    const int along = (hi1 - lo1) > (hi0 - lo0);
+    for (i64 i = 0; i < n; ++i) axis[i] = own[6 * i + along];
+    sort_by(order, tmp, axis, n);
+    for (i64 r = 0; r < n; ++r) rank[order[r]] = r;
     for (i64 i = 0; i < n; ++i) {
-      int len = 0;
-      for (i64 j = 0; j < n && k > 0; ++j) insert(near_idx + i * k, near_key, &len, (int)k, j, d2[i * n + j]);
-      for (i64 q = 0; q < k; ++q) near_d2[i * k + q] = near_key[q];
-      int hit = 0;
-      if (radius > 0 && n >= 2) {
-        if (h[H_contact] && k > 0) hit = near_d2[i * k] <= reach2;
-        else for (i64 j = 0; j < n; ++j) hit |= d2[i * n + j] <= reach2;
+      int len = 0, hit = 0;
+      i64* ni = near_idx + i * kk;
+      for (int dir = -1; dir <= 1; dir += 2) {
+        for (i64 r = rank[i] + dir; r >= 0 && r < n && fabs(axis[order[r]] - axis[i]) <= window; r += dir) {
+          i64 j = order[r];
+          double dx = own[6 * j] - own[6 * i], dy = own[6 * j + 1] - own[6 * i + 1];
+          double d2 = dx * dx + dy * dy;
+          if (radius > 0 && d2 <= reach2) hit = 1;
+          if (k > 0 && d2 <= seen2 && sqrt(d2) <= sensing) insert(ni, near_key + i * kk, &len, (int)k, j, d2);
+        }
       }
       double lo = INFINITY;
       for (i64 q = 0; q < m; ++q) {
         double dx = obst[3 * q] - own[6 * i], dy = obst[3 * q + 1] - own[6 * i + 1];
-        clr[i * m + q] = sqrt(dx * dx + dy * dy) - safe[q];
-        if (q == 0 || clr[i * m + q] < lo) lo = clr[i * m + q];
+        clr[i * mm + q] = sqrt(dx * dx + dy * dy) - safe[q];
+        if (q == 0 || clr[i * mm + q] < lo) lo = clr[i * mm + q];
       }
       if (m > 0 && lo < 0) hit = 1;
       ke[i] = (unsigned char)hit;
       le[i] = lo;
       float* o = oe + i * D;
       if (used > 0) {  /* the obstacle slots, nearest first by clearance */
-        int len = 0;
-        for (i64 q = 0; q < m; ++q) insert(ob_idx, ob_key, &len, m > 1 ? (int)m : 1, q, clr[i * m + q]);
+        int olen = 0;
+        for (i64 q = 0; q < m; ++q) insert(ob_idx, ob_key, &olen, (int)m, q, clr[i * mm + q]);
         for (i64 s = 0; s < used; ++s) {
           i64 q = m == 1 ? 0 : ob_idx[s];
           float* slot = o + h[H_ob] + s * OB_W;
@@ -174,15 +213,16 @@ void team_frame(i64 E, const i64* h, const double* c, const i64* nbr, const floa
           if (m > 1) slot[h[H_ob_safe]] = (float)safe[q];
         }
       }
-      for (i64 s = 0; s < k; ++s) {  /* the nearby robots within the sensing radius, nearest first */
-        i64 j = near_idx[i * k + s];
-        int seen = sqrt(near_d2[i * k + s]) <= sensing;
+      for (int s = 0; s < len; ++s) {  /* the nearby robots within the sensing radius, nearest first */
+        i64 j = ni[s];
         float* slot = o + h[H_nr] + s * NR_W;
-        slot[h[H_nr_mask]] = (float)seen;
-        for (int q = 0; q < 4; ++q) slot[h[H_nr_rel] + q] = seen ? (float)(own[6 * j + q] - own[6 * i + q]) : 0.0f;
+        slot[h[H_nr_mask]] = 1.0f;
+        for (int q = 0; q < 4; ++q) slot[h[H_nr_rel] + q] = (float)(own[6 * j + q] - own[6 * i + q]);
       }
     }
   }
+  free(fw); free(iw);
+  return 0;
 }
 
 void team_reward(i64 E, i64 n, const double* effort, double penalty, const double* cons,
@@ -208,7 +248,7 @@ def _library() -> tuple[Any, Any] | None:
         logger.warning("could not compile the env's frame to native code (%s); using numpy", exc)
         return None
     p, i64, dbl = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
-    frame = load_c_function(lib, "team_frame", None, [i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, p, p, p])
+    frame = load_c_function(lib, "team_frame", ctypes.c_int, [i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, p, p, p])
     reward = load_c_function(lib, "team_reward", None, [i64, i64, p, dbl, p, p, p, p])
     return frame, reward
 
@@ -250,43 +290,42 @@ class NativeFrame:
     @staticmethod
     def tables(kernel: Any) -> tuple[np.ndarray, ...]:
         """The C code's inputs that do not change: the integer header, the float tables (radii, look-
-        aheads, wheel maps, leader gains, Laplacians, slot masks, safe radii), the neighbour indices,
-        the observation template and the obstacles."""
+        aheads, wheel maps, leader gains, the Laplacians' entries, slot masks, safe radii), the integer
+        tables (neighbour indices, the Laplacians' CSR structure), the observation template and the
+        obstacles."""
         kr, lay, n = kernel, kernel.layout, kernel.n
         m = len(kr.obstacles)
         fields = {
             "n": n, "nx": kr.nx, "m": m, "slots": kr.n_slots, "nearby": kr.nearby_k, "used": kr.obstacle_slots_used,
             "dim": kr.obs_dim, "dynamic": kr.plant == "dynamic", "full": kr._slots_full,
-            "metric": kr.metric_lap is not None, "contact": n <= CONTACT_DENSE_LIMIT,
+            "metric": kr.metric_lap is not None,
             "own_pos": OWN["position"].start, "own_head": OWN["heading"].start, "own_vel": OWN["velocity"].start,
             "own_off": OWN["offset"].start, "own_err": OWN["error"].start, "lead": lay.leader.start,
             "lead_rel": LEADER["relative_position"].start, "lead_shared": LEADER["heading"].start,
             "nb": lay.neighbour_start, "nb_rel": NEIGHBOUR["relative_position"].start, "ob": lay.obstacle_start,
             "ob_rel": OBSTACLE["relative_position"].start, "ob_safe": OBSTACLE.index("safe_radius"),
             "nr": lay.nearby_start, "nr_mask": NEARBY.index("mask"), "nr_rel": NEARBY["relative_position"].start}
-        header = np.array([int(fields[name]) for name in _HEADER], dtype=np.int64)
         d = np.broadcast_to(np.asarray(kr.d, dtype=float), (n,))
         w2b = np.broadcast_to(kr.wheel_to_body, (n, 2, 2))
-        dense = [np.asarray(lap.toarray() if hasattr(lap, "toarray") else lap, dtype=float)
-                 for lap in (kr.lap, kr.lap if kr.metric_lap is None else kr.metric_lap)]
-        tables = np.concatenate([[kr.robot_radius, kr.sensing_radius], d, w2b.ravel(), kr.b.ravel(),
-                                 dense[0].ravel(), dense[1].ravel(), kr.nbr_mask.ravel(),
-                                 np.asarray(kr.safe, dtype=float).ravel()])
-        nbr = np.ascontiguousarray(kr.nbr_index, dtype=np.int64)
+        graphs = [sp.csr_matrix(lap) for lap in (kr.lap, kr.lap if kr.metric_lap is None else kr.metric_lap)]
+        for g in graphs:
+            g.sort_indices()  # (summed in index order, as scipy's product)
+        fields.update(nnz=graphs[0].nnz, metric_nnz=graphs[1].nnz)
+        header = np.array([int(fields[name]) for name in _HEADER], dtype=np.int64)
+        tables = np.concatenate([[kr.robot_radius, kr.sensing_radius], d, w2b.ravel(), kr.b.ravel(), graphs[0].data,
+                                 graphs[1].data, kr.nbr_mask.ravel(), np.asarray(kr.safe, dtype=float).ravel()])
+        ints = np.concatenate([np.asarray(kr.nbr_index).ravel(), graphs[0].indptr, graphs[0].indices,
+                               graphs[1].indptr, graphs[1].indices]).astype(np.int64)
         template = np.ascontiguousarray(kr._template, dtype=np.float32)
         obstacles = np.ascontiguousarray(kr.obstacles.reshape(-1, 3), dtype=np.float64) if m else np.zeros((1, 3))
-        return header, tables, nbr, template, obstacles
+        return header, tables, ints, template, obstacles
 
     @classmethod
     def build(cls, kernel: Any, config: Any) -> NativeFrame | None:
-        """The compiled frame of ``kernel``'s team, or None: a team larger than
-        :data:`~formation_env.team.NEARBY_DENSE_LIMIT`, a world with communication, sensing or moving
-        obstacles, ``config.backend == "casadi"``, or no C compiler."""
-        from .team import NEARBY_DENSE_LIMIT
-
+        """The compiled frame of ``kernel``'s team, or None: a world with communication, sensing or
+        moving obstacles, ``config.backend == "casadi"``, or no C compiler."""
         sc = kernel.scenario
-        if (kernel.n > NEARBY_DENSE_LIMIT or sc.comms is not None or sc.sensing is not None or sc.moving_obstacles
-                or config.backend != "native"):
+        if sc.comms is not None or sc.sensing is not None or sc.moving_obstacles or config.backend != "native":
             return None
         functions = _library()
         return None if functions is None else cls(cls.tables(kernel), functions)
@@ -316,7 +355,8 @@ class NativeFrame:
         for the leader ``message`` (E, 7); shapes as there."""
         b, args, _ = self._bound(x.shape[0], offsets.ndim == 3)
         b.x[...], b.applied[...], b.offsets[...], b.lead[...], b.message[...] = x, applied, offsets, lead_pose, message
-        self._frame(*args)
+        if self._frame(*args):
+            raise MemoryError(f"the compiled frame could not allocate its scratch memory for {x.shape[0]} copies")
         return {"consensus": b.consensus.copy(), "table": b.table.copy(), "collided": b.collided.copy(),
                 "clearance": b.clearance.copy(), "obs": b.obs.copy()}
 

@@ -25,6 +25,8 @@ TEAMS = [  # (scenario, plant, env options)
     (generate_scenario(17, graph="random", obstacles=2, seed=6, mismatch=0.1), "dynamic", {"nearby_slots": 0}),
     (generate_scenario(40, graph="ring", obstacles=3, seed=7), "kinematic", {"max_neighbours": 4}),
     (generate_scenario(64, graph="random", seed=8), "dynamic", {"sensing_radius": 1.5}),
+    (generate_scenario(300, shape="grid", graph="random", obstacles=2, seed=9), "kinematic", {}),  # k-d trees
+    (generate_scenario(400, shape="line", graph="ring", seed=10), "dynamic", {"sensing_radius": 0.5}),
 ]
 
 
@@ -34,6 +36,7 @@ def _states(env, copies, rng):
     x = np.zeros((copies, n, env._nx))
     spread = np.sqrt(n) * np.where(np.arange(copies) == 0, 0.15, 1.0)[:, None, None]  # the first crowded
     x[..., :2] = rng.uniform(-1.0, 1.0, (copies, n, 2)) * spread
+    x[-1, :, 0] *= 0.1  # the last copy a column along y (robots sorted along y)
     x[..., 2] = rng.uniform(-np.pi, np.pi, (copies, n))
     if env._nx == 5:
         x[..., 3:] = rng.normal(0.0, 3.0, (copies, n, 2))
@@ -72,8 +75,7 @@ def test_the_compiled_frame_equals_numpys(team):
 
 
 def test_the_compiled_frame_serves_only_the_ideal_world():
-    """Teams beyond the dense limit, the imperfect world and the CasADi backend keep the numpy frame."""
-    assert formation_env.parallel_env(scenario=generate_scenario(65, seed=0))._kernel.native is None
+    """The imperfect world and the CasADi backend keep the numpy frame."""
     assert formation_env.parallel_env(scenario="case3", backend="casadi")._kernel.native is None
     lossy = generate_scenario(5, seed=0, loss_rate=0.2)
     assert formation_env.parallel_env(scenario=lossy)._kernel.native is None
