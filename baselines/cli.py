@@ -100,6 +100,10 @@ def _family_arguments(sub: argparse.ArgumentParser) -> None:
     sub.add_argument("--address", metavar="HOST:PORT", help="--family: join this Ray cluster instead of a local Ray")
     sub.add_argument("--no-eval", action="store_true", dest="no_eval",
                      help="--family: skip the test-split sweep after training")
+    sub.add_argument("--split", choices=("test", "dev"), default=None,
+                     help="--family: the split swept after training: test (default, or the spec's split) or dev "
+                          "(the spec's [training] dev_seeds, to tune on; with --resume of a finished training: "
+                          "only that sweep)")
 
 
 def _fmt_iae(summary: dict) -> str:
@@ -172,7 +176,8 @@ def _family(args: argparse.Namespace) -> int:
     if args.resume is not None and args.out is not None and args.resume != args.out:
         raise ValueError("--resume names the training folder to continue; give it alone, or the same as --out")
     run = train_on_family(args.family, args.trainer, out=out, workers=args.workers, address=args.address,
-                          resume=args.resume is not None, evaluate=not args.no_eval, progress=not args.quiet)
+                          resume=args.resume is not None, evaluate=not args.no_eval, progress=not args.quiet,
+                          split=args.split)
     record = run.training.record
     tp = record.get("throughput", {})
     print(f"{args.trainer.upper()} on family {args.family.stem}: wrote {run.folder}; "
@@ -183,8 +188,9 @@ def _family(args: argparse.Namespace) -> int:
         print(f"  chosen round {t.best_round} of {t.rounds}: validation mean final consensus error "
               f"{t.best_validation_error:.4f} m (Riccati start {t.riccati_validation_error:.4f} m)")
     if run.sweep is not None:
-        rows = rows_of(latest(read_results(run.folder / "test")))
-        print(f"  test split ({run.sweep.total} runs): {run.sweep.report}")
+        split = run.sweep_split
+        rows = rows_of(latest(read_results(run.folder / split)))
+        print(f"  {'test' if split == 'test' else 'development'} split ({run.sweep.total} runs): {run.sweep.report}")
         learned = [c for c in rows.labels() if c.endswith(("-learned", "-learned-frozen"))]
         for a in learned:
             for b in rows.labels():
@@ -217,8 +223,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _family(args)
         if args.trainer == "ppo" and args.resume is not None:
             raise ValueError("--resume is for --family (a PPO training folder)")
-        if args.workers != 1 or args.address or args.no_eval:
-            raise ValueError("--workers, --address and --no-eval are for --family")
+        if args.workers != 1 or args.address or args.no_eval or args.split is not None:
+            raise ValueError("--workers, --address, --no-eval and --split are for --family")
         return _dlpc(args) if args.trainer == "dlpc" else _ppo(args)
     except (ValueError, OSError) as exc:
         message = " ".join(str(exc).split())  # one line, whatever the exception text holds

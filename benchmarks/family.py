@@ -39,12 +39,14 @@ LEARNERS: tuple[str, ...] = ("dlpc", "ppo")
 
 @dataclass(frozen=True)
 class FamilyRun:
-    """What :func:`train_on_family` did: the training folder, the learner's result, the test sweep."""
+    """What :func:`train_on_family` did: the training folder, the learner's result, the sweep after it
+    and the split it ran (``"test"`` or ``"dev"``)."""
 
     folder: Path
     learner: str
     training: Any
     sweep: Any | None
+    sweep_split: str = "test"
 
 
 def training_splits(spec: SweepSpec) -> tuple[list, list]:
@@ -104,10 +106,15 @@ def _toml(value: Any) -> str:
     return tomli_w.dumps({"v": value}).split("=", 1)[1].strip()
 
 
-def evaluation_spec(spec: SweepSpec, learner: str, folder: Path) -> SweepSpec:
-    """The test sweep: the spec's controllers and the learned ones; pairs: every learned controller
-    against every other controller (a family spec's own ``[report] pairs`` replace them). Its text
-    (kept as the sweep folder's ``spec.toml``) is the family spec's with the learned controllers."""
+def evaluation_spec(spec: SweepSpec, learner: str, folder: Path, split: str | None = None) -> SweepSpec:
+    """The sweep after training on ``split`` (``"test"`` or ``"dev"``; None: the spec's own ``split``):
+    the spec's controllers and the learned ones; pairs: every learned controller against every other
+    controller (a family spec's own ``[report] pairs`` replace them). Its text (kept as the sweep
+    folder's ``spec.toml``) is the family spec's with the learned controllers and the split."""
+    split = spec.split if split is None else split
+    check_choice(None, "split", split, ("test", "dev"))
+    if spec.training is not None:
+        spec.training.seeds(split)  # (ValueError for a development split the spec lacks)
     learned = learned_controllers(learner, folder)
     taken = set(spec.labels)
     clash = [c.label for c in learned if c.label in taken]
@@ -125,26 +132,34 @@ def evaluation_spec(spec: SweepSpec, learner: str, folder: Path) -> SweepSpec:
         lines += ["[report]", f"pairs = {_toml([list(p) for p in pairs])}"]
     else:
         pairs = list(spec.pairs)
-    name = f"{spec.name}-{learner}-test"
+    name = f"{spec.name}-{learner}-{split}"
     text = spec.text.rstrip() + "\n" + "\n".join(lines) + "\n"
-    renamed = re.sub(r"^name\s*=.*$", f"name = {_toml(name)}", text, count=1, flags=re.MULTILINE)
+    text = re.sub(r"^split\s*=.*\n", "", text, flags=re.MULTILINE) if "split" in tomllib.loads(text) else text
+    head = f"name = {_toml(name)}" + ("" if split == "test" else f"\nsplit = {_toml(split)}")
+    renamed = re.sub(r"^name\s*=.*$", head, text, count=1, flags=re.MULTILINE)
     if tomllib.loads(renamed).get("name") == name:  # (the top-level name line, as TOML reads it)
         text = renamed
     return dataclasses.replace(spec, name=name, controllers=controllers, pairs=tuple(pairs),
-                               text=text)
+                               text=text, split=split)
 
 
 def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | None = None, workers: int = 1,
                     address: str | None = None, resume: bool = False, evaluate: bool = True,
-                    progress: bool = True) -> FamilyRun:
+                    progress: bool = True, split: str | None = None) -> FamilyRun:
     """Train ``learner`` (``"dlpc"`` or ``"ppo"``) on the family spec at ``spec_path``, then sweep the test split.
 
-    ``out``: the training folder (default ``out/train/<spec name>-<learner>``); the test sweep goes
-    to its ``test/`` subfolder (``report.md`` there). ``workers`` / ``address``: Ray, for training and
-    for the test sweep alike.
+    ``out``: the training folder (default ``out/train/<spec name>-<learner>``); the sweep goes to its
+    ``<split>/`` subfolder (``report.md`` there). ``split``: ``"test"`` or ``"dev"`` (the spec's
+    ``[training] dev_seeds``, to tune on while the test split stays unseen); None: the spec's own
+    ``split`` (default ``"test"``). ``resume`` on a finished training trains no more and only sweeps.
+    ``workers`` / ``address``: Ray, for training and for the sweep alike.
     """
     check_choice(None, "learner", learner, LEARNERS)
     spec = load_spec(spec_path)
+    split = spec.split if split is None else split
+    check_choice(None, "split", split, ("test", "dev"))
+    if spec.training is not None and evaluate:
+        spec.training.seeds(split)  # (before training: ValueError for a development split the spec lacks)
     train, test = training_splits(spec)
     tr = spec.training
     folder = Path(out) if out is not None else Path("out") / "train" / f"{spec.name}-{learner}"
@@ -165,9 +180,9 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
     if evaluate:
         from .sweep.engine import run_sweep
 
-        sweep = run_sweep(evaluation_spec(spec, learner, folder), folder / "test", workers=workers, address=address,
-                          resume=False, progress=progress)
-    return FamilyRun(folder, learner, result, sweep)
+        sweep = run_sweep(evaluation_spec(spec, learner, folder, split), folder / split, workers=workers,
+                          address=address, resume=False, progress=progress)
+    return FamilyRun(folder, learner, result, sweep, split)
 
 
 def _timed_jobs(jobs: Sequence[Any], barrier: Any) -> float:

@@ -68,6 +68,26 @@ def test_family_spec_splits_by_generator_seed():
     assert kept.name == ev.name == "tiny-family-dlpc-test"
 
 
+def test_a_development_split_by_its_own_seeds():
+    """[training] dev_seeds: a third split to tune on; a family spec's sweep runs it with split = "dev"."""
+    spec = spec_from_toml(FAMILY.replace("test_seeds = [41]", "test_seeds = [41]\ndev_seeds = [31]"), "tiny.toml")
+    dev = [s.scenario for s in spec.scenarios("dev")]
+    assert {sc.name.rsplit("seed", 1)[1] for sc in dev} == {"31"} and len(dev) == 8
+    assert {s.scenario.name.rsplit("seed", 1)[1] for s in spec.scenarios()} == {"41"}  # a sweep: the test split
+    assert spec.training.to_dict()["dev_seeds"] == [31]
+    ev = evaluation_spec(spec, "dlpc", Path("out/x"), "dev")
+    assert ev.name == "tiny-family-dlpc-dev" and ev.split == "dev"
+    kept = spec_from_toml(ev.text, "spec.toml")  # the sweep folder's spec.toml runs the same split again
+    assert kept.split == "dev" and kept.name == ev.name
+    assert {s.scenario.name.rsplit("seed", 1)[1] for s in kept.scenarios()} == {"31"}
+    own = spec_from_toml(FAMILY.replace("test_seeds = [41]", "test_seeds = [41]\ndev_seeds = [31]")
+                         .replace("seeds = [0]", 'seeds = [0]\nsplit = "dev"'), "own.toml")
+    assert own.split == "dev" and evaluation_spec(own, "dlpc", Path("out/x")).split == "dev"  # the spec's own
+    assert spec_from_toml(evaluation_spec(own, "dlpc", Path("out/x"), "test").text, "t.toml").split == "test"
+    with pytest.raises(ValueError, match="no development split"):
+        evaluation_spec(spec_from_toml(FAMILY, "tiny.toml"), "dlpc", Path("out/x"), "dev")
+
+
 @pytest.mark.parametrize("change, where", [
     (("test_seeds = [41]", "test_seeds = [12]"), "share the generator seed(s) [12]"),
     (("duration = 2.0", "duration = 2.0\nseed = 3"), "grid[0].seed"),
@@ -78,6 +98,11 @@ def test_family_spec_splits_by_generator_seed():
     (("train_seeds = [11, 12]\n", ""), "training.train_seeds: is required"),
     (("seeds = [0]", 'seeds = [0]\ncases = ["case3"]'), "[[grid]] tables only"),
     (("max_neighbours = 3", "max_neighbours = 3\nlearner = 1"), "unknown key 'learner' in [training]"),
+    (("test_seeds = [41]", "test_seeds = [41]\ndev_seeds = [41]"), "development and test splits share"),
+    (("test_seeds = [41]", "test_seeds = [41]\ndev_seeds = [11, 31]"), "training and development splits share"),
+    (("test_seeds = [41]", "test_seeds = [41]\ndev_seeds = []"), "training.dev_seeds: must be a non-empty"),
+    (("seeds = [0]", 'seeds = [0]\nsplit = "dev"'), "'dev' needs [training] dev_seeds"),
+    (("seeds = [0]", 'seeds = [0]\nsplit = "train"'), "split: must be 'test' or 'dev'"),
 ])
 def test_family_spec_errors_name_the_key(change, where):
     text = FAMILY.replace(*change)
@@ -172,6 +197,28 @@ def test_family_training_refuses_teams_beyond_its_slots(tmp_path):
     with pytest.raises(ValueError, match="more than the 4 held out"):
         train_family(_tiny([11], n=(3,)), [], FamilyConfig(max_neighbours=3, validation=4), tmp_path,
                      progress=False)
+
+
+def test_a_finished_training_resumed_for_the_development_split_only_sweeps_it(tmp_path, capsys):
+    from baselines.cli import main
+
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(FAMILY.replace('name = "tiny-family"', 'name = "tiny"').replace("rounds = 2", "rounds = 1"))
+    out = tmp_path / "run"
+    assert main(["dlpc", "--family", str(spec), "--out", str(out), "--no-eval", "--quiet"]) == 0
+    before = json.loads((out / RECORD).read_text())
+    assert main(["dlpc", "--family", str(spec), "--resume", str(out), "--split", "dev", "--quiet"]) == 2
+    assert "no development split" in capsys.readouterr().err
+    spec.write_text(spec.read_text().replace("test_seeds = [41]", "test_seeds = [41]\ndev_seeds = [31]"))
+    assert main(["dlpc", "--family", str(spec), "--resume", str(out), "--split", "dev", "--quiet"]) == 0
+    assert "development split (24 runs)" in capsys.readouterr().out
+    assert json.loads((out / RECORD).read_text())["rounds"] == before["rounds"]  # nothing trained again
+    assert not (out / "test").exists() and (out / "dev" / "report.md").is_file()
+    from benchmarks.sweep.store import latest, read_results
+
+    rows = latest(read_results(out / "dev")).to_pylist()
+    assert {r["scenario"].rsplit("seed", 1)[1] for r in rows} == {"31"} and len(rows) == 24
+    assert main(["dlpc", "--scenario", "case3", "--split", "dev"]) == 2  # (a family option)
 
 
 @pytest.mark.slow

@@ -34,11 +34,11 @@ GRID_KEYS: tuple[str, ...] = ("n", "shape", "graph", "obstacles", "leader", "pla
                               "friction")
 """Keys of a ``[[grid]]`` table: the keyword arguments of :func:`formation_env.generator.generate_scenario`."""
 _TOP_KEYS = ("name", "description", "seeds", "time_limit", "max_cycles", "env", "grid", "cases", "files",
-             "controllers", "report", "training")
-TRAINING_KEYS: tuple[str, ...] = ("train_seeds", "test_seeds", "max_neighbours", "obstacle_slots", "seed", "dlpc",
-                                  "ppo")
+             "controllers", "report", "training", "split")
+TRAINING_KEYS: tuple[str, ...] = ("train_seeds", "test_seeds", "dev_seeds", "max_neighbours", "obstacle_slots",
+                                  "seed", "dlpc", "ppo")
 """Keys of a family spec's ``[training]`` table (``dlpc`` and ``ppo``: the learners' own settings)."""
-SPLITS: tuple[str, ...] = ("train", "test")
+SPLITS: tuple[str, ...] = ("train", "dev", "test")
 _CONTROLLER_KEYS = ("label", "name", "options")
 _REPORT_KEYS = ("pairs",)
 _ENV_KEYS = tuple(f.name for f in fields(EnvConfig))
@@ -170,6 +170,8 @@ class TrainingSplit:
     seed : seed of the learners' draws
     dlpc : the DLPC learner's settings (fields of :class:`baselines.dlpc.family.FamilyConfig`), frozen
     ppo : the PPO learner's settings (fields of :class:`baselines.ppo.PPOConfig`), frozen
+    dev_seeds : generator seeds of an optional development split (disjoint from both): teams of the
+        same family to tune on while the test split stays unseen (``formation-train --split dev``)
     """
 
     train_seeds: tuple[int, ...]
@@ -179,6 +181,15 @@ class TrainingSplit:
     seed: int = 0
     dlpc: tuple = ()
     ppo: tuple = ()
+    dev_seeds: tuple[int, ...] = ()
+
+    def seeds(self, split: str) -> tuple[int, ...]:
+        """The generator seeds of ``split`` (``"train"``, ``"dev"`` or ``"test"``); ``ValueError`` for a
+        development split the spec does not have."""
+        check_choice("TrainingSplit.seeds", "split", split, SPLITS)
+        if split == "dev" and not self.dev_seeds:
+            raise ValueError("the family spec has no development split: add [training] dev_seeds")
+        return {"train": self.train_seeds, "dev": self.dev_seeds, "test": self.test_seeds}[split]
 
     def learner(self, name: str) -> dict[str, Any]:
         """The settings of learner ``name`` (``"dlpc"`` or ``"ppo"``) as a dict."""
@@ -186,6 +197,7 @@ class TrainingSplit:
 
     def to_dict(self) -> dict[str, Any]:
         return {"train_seeds": list(self.train_seeds), "test_seeds": list(self.test_seeds),
+                **({"dev_seeds": list(self.dev_seeds)} if self.dev_seeds else {}),
                 "max_neighbours": self.max_neighbours, "obstacle_slots": self.obstacle_slots, "seed": self.seed,
                 "dlpc": self.learner("dlpc"), "ppo": self.learner("ppo")}
 
@@ -210,7 +222,8 @@ class SweepSpec:
     source : where the spec came from (file name)
     text : the spec's TOML text
     training : the ``[training]`` table of a family spec (None for a plain sweep): its grids give
-        no ``seed``, each split's generator seeds do, and a sweep of it runs the test split
+        no ``seed``, each split's generator seeds do, and a sweep of it runs the split ``split``
+    split : the split a sweep of a family spec runs (``"test"``, the default, or ``"dev"``)
     """
 
     name: str
@@ -227,23 +240,24 @@ class SweepSpec:
     source: str = "<string>"
     text: str = ""
     training: TrainingSplit | None = None
+    split: str = "test"
 
     @property
     def labels(self) -> list[str]:
         return [c.label for c in self.controllers]
 
-    def scenarios(self, split: str = "test") -> list[ScenarioSource]:
+    def scenarios(self, split: str | None = None) -> list[ScenarioSource]:
         """Every scenario of the spec: the grids' cartesian products, then the cases, then the files.
 
-        A family spec's grids take the generator seeds of ``split`` (``"train"`` or ``"test"``); a
-        plain sweep has one set of scenarios, whatever ``split`` says.
+        A family spec's grids take the generator seeds of ``split`` (``"train"``, ``"dev"`` or
+        ``"test"``; None: :attr:`split`); a plain sweep has one set of scenarios, whatever ``split`` says.
         """
+        split = self.split if split is None else split
         check_choice("SweepSpec.scenarios", "split", split, SPLITS)
         out: list[ScenarioSource] = []
         for grid in self.grids:
             if self.training is not None:
-                seeds = self.training.train_seeds if split == "train" else self.training.test_seeds
-                grid = (*grid, ("seed", seeds))
+                grid = (*grid, ("seed", self.training.seeds(split)))
             keys = [k for k, _ in grid]
             for values in itertools.product(*(v for _, v in grid)):
                 params = dict(zip(keys, values))
@@ -451,9 +465,18 @@ def spec_from_toml(text: str, source: str = "<string>", base: Path | None = None
             if any(k == "seed" for k, _ in grid):
                 raise r.fail(f"grid[{i}].seed", "a family spec's grids give no seed: [training] train_seeds and "
                              "test_seeds do")
+    split = data.get("split", "test")
+    if split not in ("test", "dev"):
+        raise r.fail("split", f"must be 'test' or 'dev', got {split!r}")
+    if split == "dev":
+        if training is None:
+            raise r.fail("split", "is for a family spec ([training]): a plain sweep has one set of scenarios")
+        if not training.dev_seeds:
+            raise r.fail("split", "'dev' needs [training] dev_seeds (the development split's generator seeds)")
     return SweepSpec(name=name, description=str(data.get("description", "")), seeds=seeds, time_limit=time_limit,
                      max_cycles=max_cycles, env=tuple(sorted(env.items())), grids=grids, cases=cases, files=files,
-                     controllers=controllers, pairs=tuple(pairs), source=source, text=text, training=training)
+                     controllers=controllers, pairs=tuple(pairs), source=source, text=text, training=training,
+                     split=split)
 
 
 def _training(r: _Reader, table: Any, env: Mapping[str, Any]) -> TrainingSplit:
@@ -468,9 +491,16 @@ def _training(r: _Reader, table: Any, env: Mapping[str, Any]) -> TrainingSplit:
         if not isinstance(raw, list) or not raw:
             raise r.fail(f"training.{key}", f"must be a non-empty list of integers, got {raw!r}")
         splits[key] = tuple(r.integer(v, f"training.{key}[{i}]", 0) for i, v in enumerate(raw))
-    common = sorted(set(splits["train_seeds"]) & set(splits["test_seeds"]))
-    if common:
-        raise r.fail("training", f"the training and test splits share the generator seed(s) {common}")
+    if "dev_seeds" in table:
+        raw = table["dev_seeds"]
+        if not isinstance(raw, list) or not raw:
+            raise r.fail("training.dev_seeds", f"must be a non-empty list of integers, got {raw!r}")
+        splits["dev_seeds"] = tuple(r.integer(v, f"training.dev_seeds[{i}]", 0) for i, v in enumerate(raw))
+    names = {"train_seeds": "training", "test_seeds": "test", "dev_seeds": "development"}
+    for a, b in (("train_seeds", "test_seeds"), ("train_seeds", "dev_seeds"), ("dev_seeds", "test_seeds")):
+        common = sorted(set(splits.get(a, ())) & set(splits.get(b, ())))
+        if common:
+            raise r.fail("training", f"the {names[a]} and {names[b]} splits share the generator seed(s) {common}")
     for key in ("max_neighbours", "obstacle_slots"):
         if key in env:
             raise r.fail(f"env.{key}", f"is set by [training] {key} in a family spec")
@@ -485,7 +515,8 @@ def _training(r: _Reader, table: Any, env: Mapping[str, Any]) -> TrainingSplit:
         except (TypeError, ValueError) as exc:
             raise r.fail(f"[training.{name}]", str(exc)) from None
         learners[name] = _freeze(settings)
-    return TrainingSplit(splits["train_seeds"], splits["test_seeds"], k, m, seed, learners["dlpc"], learners["ppo"])
+    return TrainingSplit(splits["train_seeds"], splits["test_seeds"], k, m, seed, learners["dlpc"], learners["ppo"],
+                         splits.get("dev_seeds", ()))
 
 
 def _check_learner(name: str, settings: dict[str, Any], k: int, m: int, seed: int) -> None:
