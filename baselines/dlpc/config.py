@@ -15,6 +15,7 @@ __all__ = ["DLPCConfig"]
 JACOBIANS = ("exact", "approx")
 INITS = ("riccati", "random")
 OWN_GAINS = ("auto", "riccati", "residual", "shared")
+ONLINE_ACTORS = ("checkpoint", "riccati")
 LEGACY = {"feedforward": False, "own_gain": "shared"}
 """Fields added after checkpoints were first saved, with the values those checkpoints ran with
 (:meth:`DLPCConfig.from_dict` fills them in where a saved config lacks them)."""
@@ -56,6 +57,13 @@ class DLPCConfig:
         terms) are shared as they are in every mode; :meth:`DLPCController.shared_weights` gives the
         own block back as a residual except under ``"shared"``. Family and single-scenario training
         run their episodes under ``"residual"`` when this is ``"auto"``
+    online_actor : how a learner that learns online from loaded weights starts its actor (W_a, b_a):
+        ``"checkpoint"`` (default): the loaded actor, its own block as ``own_gain`` says;
+        ``"riccati"``: each robot's own Riccati actor (every block, as without weights), learning on
+        with the loaded critic and force-field weights. A value function learned on many teams
+        carries over to a new one better than one shared actor does (family training saves its
+        checkpoints with ``"riccati"``). A frozen actor is always the loaded one; training episodes
+        always start from the loaded actor (they learn it)
     error_bound : a predicted error with a component beyond ±error_bound fails the sweep
     max_failures : failures after which a robot's weights are re-initialised
     jacobians : ``"exact"`` (at every predicted point) or ``"approx"`` (those of the measured state,
@@ -110,6 +118,7 @@ class DLPCConfig:
     init: str = "riccati"
     init_scale: float = 0.5
     own_gain: str = "auto"
+    online_actor: str = "checkpoint"
     error_bound: float = 5.0
     max_failures: int = 30
     jacobians: str = "exact"
@@ -148,6 +157,7 @@ class DLPCConfig:
                                                        low_open=True, high_open=True))
         check_choice(owner, "init", self.init, INITS)
         check_choice(owner, "own_gain", self.own_gain, OWN_GAINS)
+        check_choice(owner, "online_actor", self.online_actor, ONLINE_ACTORS)
         for name in ("feedforward", "autodiff", "coupling", "safe", "enforce_monitors"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{owner}.{name} must be true or false, got {getattr(self, name)!r}")
@@ -191,8 +201,10 @@ class DLPCConfig:
 
     @property
     def training(self) -> "DLPCConfig":
-        """The config of training episodes: ``own_gain="residual"`` in place of ``"auto"``."""
-        return self.with_(own_gain="residual") if self.own_gain == "auto" else self
+        """The config of training episodes: ``own_gain="residual"`` in place of ``"auto"``, and the
+        loaded actor (``online_actor="checkpoint"``: the episodes learn it)."""
+        return self.with_(own_gain="residual" if self.own_gain == "auto" else self.own_gain,
+                          online_actor="checkpoint")
 
     def with_(self, **changes: Any) -> "DLPCConfig":
         return dataclasses.replace(self, **changes)

@@ -210,10 +210,23 @@ class DLPCController:
         mode = self.config.own_gain
         return ("riccati" if self.online else "residual") if mode == "auto" else mode
 
+    @property
+    def actor_start(self) -> str:
+        """Where the actor of a learner started from shared weights comes from: ``"riccati"`` (each
+        robot's Riccati actor) when learning online under ``DLPCConfig.online_actor = "riccati"``,
+        else ``"checkpoint"`` (the shared actor, its own block as :attr:`own_gain` says)."""
+        return "riccati" if self.online and self.config.online_actor == "riccati" else "checkpoint"
+
     def _own_gains(self, weights: dict[str, torch.Tensor], form: str) -> dict[str, torch.Tensor]:
         """Shared ``weights``, whose own block of W_a is the ``form`` ``"gain"`` or ``"residual"`` (over
         each robot's Riccati block), as the team starts from them (:attr:`own_gain`): ``"riccati"``
-        drops the stored block, the other modes use it."""
+        drops the stored block, the other modes use it; under :attr:`actor_start` ``"riccati"`` the
+        actor (W_a, b_a) is each robot's Riccati actor."""
+        if self.actor_start == "riccati":
+            out = own_gain_weights(weights, self.riccati_gains)  # (a row per robot; the actor replaced)
+            riccati = riccati_weights(self.config, self.terminal_weights, self.riccati_gains, self._relay_mask)
+            out["Wa"], out["ba"] = riccati["Wa"], riccati["ba"]
+            return out
         if self.own_gain == "riccati":
             weights = dict(weights, Wa=torch.as_tensor(weights["Wa"], dtype=DTYPE).clone())
             weights["Wa"][..., :4] = 0.0

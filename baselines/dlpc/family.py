@@ -21,8 +21,9 @@ sharing), i.e. its update ΔW_r,e = W_r,e − W_r. How the updates combine (``co
 
 Under the default ``DLPCConfig.own_gain = "auto"`` the training episodes run under ``"residual"``:
 each robot starts its own-error gain from its Riccati gain plus the shared residual, and the
-episodes' mean residual is what the rounds learn (a frozen actor uses it); the evaluations run as
-deployed (learning online, each robot from its Riccati gain and the rest of the shared weights).
+episodes' mean residual is what the rounds learn (a frozen actor uses it). The evaluations run as
+deployed (:data:`FAMILY_DLPC`): learning online, each robot's actor from its own Riccati solution and
+the critic and force-field weights from the shared ones.
 
 With E = 1 both are the serial loop of :func:`baselines.dlpc.train.train`. Round 0 starts every
 robot from its own Riccati weights (the online learner's default start), which are not one shared
@@ -70,10 +71,14 @@ if TYPE_CHECKING:
 
 __all__ = ["FamilyConfig", "FamilyResult", "EpisodeJob", "run_episode_job", "combine_updates", "train_family",
            "plot_family_curve", "training_throughput", "scenario_label", "CHECKPOINT", "LAST", "RECORD",
-           "CURVE", "COMBINE"]
+           "CURVE", "COMBINE", "FAMILY_DLPC"]
 
 logger = logging.getLogger(__name__)
 
+FAMILY_DLPC = DLPCConfig(online_actor="riccati")
+"""The DLPC config of family checkpoints: a learner that learns online from the trained weights starts
+its actor from each robot's Riccati solution and keeps the trained critic (a value function learned on
+many teams carries over to a new team better than one shared actor); the frozen actor is the trained one."""
 CHECKPOINT, LAST, RECORD, CURVE = "checkpoint.dlpc", "last.dlpc", "training.json", "learning_curve.png"
 """The files of a training folder."""
 COMBINE = ("sum", "mean")
@@ -283,8 +288,10 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
                  progress: bool = True) -> FamilyResult:
     """Train shared DLPC weights on the ``train`` scenarios (see the module docstring).
 
-    ``test``: the test split (the learning curve only). ``family``: what the splits came from (the
-    spec's name, text and split seeds), stored in the record and the checkpoints' metadata.
+    ``test``: the test split (the learning curve only). ``dlpc``: the DLPC config the checkpoint is
+    deployed with (default :data:`FAMILY_DLPC`); the evaluations run under it, the training episodes
+    under its :attr:`~baselines.dlpc.config.DLPCConfig.training`. ``family``: what the splits came
+    from (the spec's name, text and split seeds), stored in the record and the checkpoints' metadata.
     Raises ``ValueError`` for a team whose in-degree exceeds ``cfg.max_neighbours``, too few
     training scenarios for the held-out validation set, or a resume that does not match.
     """
@@ -292,7 +299,7 @@ def train_family(train: Sequence[Scenario], test: Sequence[Scenario], cfg: Famil
 
     from .checkpoint import load_checkpoint
 
-    dlpc = dlpc or DLPCConfig()
+    dlpc = dlpc or FAMILY_DLPC
     folder = Path(out)
     train, test = list(train), list(test)
     if len(train) <= cfg.validation:
