@@ -304,8 +304,16 @@ class TeamKernel:
             else:  # robots beyond the sensing radius come back at distance inf (index n): never seen
                 bound = self.sensing_radius * (1.0 + 1e-9)
                 found = [tree.query(p, k=k + 1, distance_upper_bound=bound) for tree, p in zip(trees, pos)]
-                dist = np.stack([dd[:, 1:].reshape(n, k) for dd, _ in found])  # without the robot itself
-                near = np.minimum(np.stack([ii[:, 1:].reshape(n, k) for _, ii in found]), n - 1)
+                dd = np.stack([d.reshape(n, k + 1) for d, _ in found])
+                ii = np.stack([i.reshape(n, k + 1) for _, i in found])
+                # without the robot itself (a robot at the same place may come before it), then nearest
+                # first with ties by index, as the dense path orders them
+                itself = ii == np.arange(n)[:, None]
+                keep = np.arange(k + 1) != np.where(itself.any(-1), itself.argmax(-1), k)[..., None]
+                dd, ii = dd[keep].reshape(e, n, k), ii[keep].reshape(e, n, k)
+                order = np.lexsort((ii, dd), axis=-1)
+                dist = np.take_along_axis(dd, order, -1)
+                near = np.minimum(np.take_along_axis(ii, order, -1), n - 1)
             near_seen = dist <= self.sensing_radius
         else:
             near_seen = None
@@ -419,7 +427,7 @@ class TeamKernel:
             if len(self.obstacles) == 1:
                 rel = delta[:, :, :1]
             else:  # nearest first by clearance
-                near = f["clearance_all"].argsort(axis=-1)[..., :used]
+                near = f["clearance_all"].argsort(axis=-1, kind="stable")[..., :used]
                 copy, robot = self._index(e)
                 rel = delta[copy, robot, near]
             ob = _slots(out, lay.obstacle_start, used, OBS_OBSTACLE)

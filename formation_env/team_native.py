@@ -4,8 +4,8 @@ For a team with neither a communication nor a sensing model nor moving obstacles
 :meth:`TeamKernel.observe` and :meth:`TeamKernel.reward` compute with many small numpy operations
 is computed here by one C loop over the copies and robots: the consensus errors, the tables' metric,
 collisions, clearances and the observation array. Robots near each other are found by sorting them
-along the wider axis of the team and looking, for each robot, only at those within the sensing radius
-(or the contact distance) along it. The C code follows the numpy code operation by
+into square cells as wide as the sensing radius (or the contact distance, if larger) and looking, for
+each robot, only at the 3 × 3 cells around its own. The C code follows the numpy code operation by
 operation; they agree to round-off (a test holds them equal on generated teams), and since both the
 single env and the vector env use it, E copies still give, bit for bit, the numbers of E single envs.
 The source is fixed (a team's tables are passed in), so one library serves every team.
@@ -57,19 +57,33 @@ static void insert(i64* idx, double* key, int* len, int cap, i64 j, double v) {
   if (*len < cap) ++*len;
 }
 
-/* order[0..n) sorted by key (stable, bottom-up merge sort; tmp: n scratch entries). */
-static void sort_by(i64* order, i64* tmp, const double* key, i64 n) {
+/* (ay, ax) before (by, bx) in row-major cell order */
+static int before(double ay, double ax, double by, double bx) { return ay < by || (ay == by && ax < bx); }
+
+/* order[0..n) sorted by cell (row cy, then column cx), stably (bottom-up merge sort; tmp: n entries). */
+static void sort_cells(i64* order, i64* tmp, const double* cy, const double* cx, i64 n) {
   for (i64 i = 0; i < n; ++i) order[i] = i;
   for (i64 width = 1; width < n; width *= 2) {
     for (i64 lo = 0; lo < n; lo += 2 * width) {
       i64 mid = lo + width < n ? lo + width : n, hi = lo + 2 * width < n ? lo + 2 * width : n;
       i64 a = lo, b = mid, o = lo;
-      while (a < mid && b < hi) tmp[o++] = key[order[b]] < key[order[a]] ? order[b++] : order[a++];
+      while (a < mid && b < hi)
+        tmp[o++] = before(cy[order[b]], cx[order[b]], cy[order[a]], cx[order[a]]) ? order[b++] : order[a++];
       while (a < mid) tmp[o++] = order[a++];
       while (b < hi) tmp[o++] = order[b++];
     }
     memcpy(order, tmp, sizeof(i64) * n);
   }
+}
+
+/* The first position of the sorted order whose cell is not before (row, col). */
+static i64 first_cell(const i64* order, const double* cy, const double* cx, i64 n, double row, double col) {
+  i64 lo = 0, hi = n;
+  while (lo < hi) {
+    i64 mid = lo + (hi - lo) / 2;
+    if (before(cy[order[mid]], cx[order[mid]], row, col)) lo = mid + 1; else hi = mid;
+  }
+  return lo;
 }
 
 /* (L xi)_i of the CSR Laplacian (indptr, indices, data), summed in index order as scipy's product. */
@@ -103,12 +117,12 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
   const i64* mindptr = indices + nnz;
   const i64* mindices = mindptr + n + 1;
   const i64 kk = k > 0 ? k : 1, mm = m > 0 ? m : 1;
-  double* fw = malloc(sizeof(double) * (n * 6 + n * 2 + n * 2 + n + n * mm + n * kk + mm));
+  double* fw = malloc(sizeof(double) * (n * 6 + n * 2 + n * 2 + 2 * n + n * mm + n * kk + mm));
   i64* iw = malloc(sizeof(i64) * (3 * n + n * kk + mm));
   if (!fw || !iw) { free(fw); free(iw); return 1; }
-  double *own = fw, *cs = own + n * 6, *xi = cs + n * 2, *axis = xi + n * 2, *clr = axis + n;
+  double *own = fw, *cs = own + n * 6, *xi = cs + n * 2, *cx = xi + n * 2, *cy = cx + n, *clr = cy + n;
   double *near_key = clr + n * mm, *ob_key = near_key + n * kk;
-  i64 *order = iw, *rank = order + n, *tmp = rank + n, *near_idx = tmp + n, *ob_idx = near_idx + n * kk;
+  i64 *order = iw, *tmp = order + n, *near_idx = tmp + 2 * n, *ob_idx = near_idx + n * kk;
   const double reach2 = (2.0 * radius) * (2.0 * radius);
   const double window = (sensing > 2.0 * radius ? sensing : 2.0 * radius) * (1.0 + 1e-9);
   const double seen2 = sensing * sensing * (1.0 + 1e-9);  /* (a bound: the test is on the distance) */
@@ -123,7 +137,7 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
     unsigned char* ke = coll + e * n;
     double* le = clear + e * n;
     memcpy(oe, tmpl, sizeof(float) * n * D);
-    double lo0 = INFINITY, hi0 = -INFINITY, lo1 = INFINITY, hi1 = -INFINITY;
+    double lo0 = INFINITY, lo1 = INFINITY;
     for (i64 i = 0; i < n; ++i) {
       const double* xr = xe + i * nx;
       double co = cos(xr[2]), si = sin(xr[2]), v, w;
@@ -140,7 +154,7 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
       own[6 * i + 3] = v * si + d[i] * w * co;
       own[6 * i + 4] = off[2 * i]; own[6 * i + 5] = off[2 * i + 1];
       xi[2 * i] = xr[0] - off[2 * i]; xi[2 * i + 1] = xr[1] - off[2 * i + 1];
-      lo0 = fmin(lo0, xr[0]); hi0 = fmax(hi0, xr[0]); lo1 = fmin(lo1, xr[1]); hi1 = fmax(hi1, xr[1]);
+      lo0 = fmin(lo0, xr[0]); lo1 = fmin(lo1, xr[1]);
       float* o = oe + i * D;
       o[h[H_own_pos]] = (float)xr[0]; o[h[H_own_pos] + 1] = (float)xr[1];
       o[h[H_own_head]] = (float)co; o[h[H_own_head] + 1] = (float)si;
@@ -174,20 +188,25 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
         }
       }
     }
-    /* robots within reach of each other: sorted along the wider axis, each robot looks only at those
-       within the window along it (contacts within 2 r, nearby robots within the sensing radius) */
-    const int along = (hi1 - lo1) > (hi0 - lo0);
-    for (i64 i = 0; i < n; ++i) axis[i] = own[6 * i + along];
-    sort_by(order, tmp, axis, n);
-    for (i64 r = 0; r < n; ++r) rank[order[r]] = r;
+    /* robots within reach of each other (contacts within 2 r, nearby robots within the sensing
+       radius): robots sorted by cells of that size, each robot looking at the 3 x 3 cells around its own */
+    const double cell = isfinite(window) && window > 0 ? window : 0.0;
+    for (i64 i = 0; i < n; ++i) {
+      cx[i] = cell > 0 ? floor((own[6 * i] - lo0) / cell) : 0.0;
+      cy[i] = cell > 0 ? floor((own[6 * i + 1] - lo1) / cell) : 0.0;
+    }
+    sort_cells(order, tmp, cy, cx, n);
     for (i64 i = 0; i < n; ++i) {
       int len = 0, hit = 0;
       i64* ni = near_idx + i * kk;
-      for (int dir = -1; dir <= 1; dir += 2) {
-        for (i64 r = rank[i] + dir; r >= 0 && r < n && fabs(axis[order[r]] - axis[i]) <= window; r += dir) {
+      for (int dy = -1; dy <= 1; ++dy) {
+        double row = cy[i] + dy;
+        for (i64 r = first_cell(order, cy, cx, n, row, cx[i] - 1.0);
+             r < n && cy[order[r]] == row && cx[order[r]] <= cx[i] + 1.0; ++r) {
           i64 j = order[r];
-          double dx = own[6 * j] - own[6 * i], dy = own[6 * j + 1] - own[6 * i + 1];
-          double d2 = dx * dx + dy * dy;
+          if (j == i) continue;
+          double dx = own[6 * j] - own[6 * i], dy2 = own[6 * j + 1] - own[6 * i + 1];
+          double d2 = dx * dx + dy2 * dy2;
           if (radius > 0 && d2 <= reach2) hit = 1;
           if (k > 0 && d2 <= seen2 && sqrt(d2) <= sensing) insert(ni, near_key + i * kk, &len, (int)k, j, d2);
         }
@@ -204,7 +223,7 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
       float* o = oe + i * D;
       if (used > 0) {  /* the obstacle slots, nearest first by clearance */
         int olen = 0;
-        for (i64 q = 0; q < m; ++q) insert(ob_idx, ob_key, &olen, (int)m, q, clr[i * mm + q]);
+        for (i64 q = 0; q < m; ++q) insert(ob_idx, ob_key, &olen, (int)used, q, clr[i * mm + q]);
         for (i64 s = 0; s < used; ++s) {
           i64 q = m == 1 ? 0 : ob_idx[s];
           float* slot = o + h[H_ob] + s * OB_W;

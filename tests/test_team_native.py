@@ -120,3 +120,49 @@ def test_a_pickled_env_keeps_its_compiled_frame():
     a, b = env.step(action), copy.step(action)
     for agent in env.agents:
         np.testing.assert_array_equal(a[0][agent], b[0][agent])
+
+
+def _both(env, x, u, copies=1):
+    """The compiled and the numpy frame's observations, collisions and clearances of states ``x``."""
+    kernel, track = env._kernel, env._leader
+    clipped, _ = kernel.clip(u)
+    offsets, lead, message = env._offsets0, track.poses[[0] * copies], track.messages[[0] * copies]
+    got = kernel.frame(x, clipped, offsets, lead, message=message)
+    want = kernel.frame(x, clipped, offsets, lead)
+    return got, want, kernel.observe(got, message), kernel.observe(want, message)
+
+
+@pytest.mark.parametrize("case", ["grid-ties", "coincident-pairs", "equidistant-obstacles"])
+def test_ties_and_coincident_robots_are_ordered_alike(case):
+    """Exact ties order by index in both frames (nearby robots; obstacle slots), and a robot that shares
+    its place with another never takes a nearby slot of its own."""
+    rng = np.random.default_rng(1)
+    if case == "equidistant-obstacles":
+        from formation_env import Obstacle
+
+        sc = generate_scenario(3, seed=0).with_(obstacles=tuple(
+            Obstacle(x, y, 0.2) for x, y in ((3, 4), (-3, 4), (3, -4), (-3, -4), (4, 3))))
+        env = formation_env.parallel_env(scenario=sc, plant="kinematic", obstacle_slots=6)
+        x = np.zeros((1, 3, 3))
+        x[0, :, 1] = [0.0, 10.0, -10.0]
+    else:
+        n = 100 if case == "grid-ties" else 66
+        sc = generate_scenario(n, shape="grid", seed=0)
+        # (one slot with coincident pairs: robots at the same place tie, and ties at the slots' end are the
+        # k-d tree's to order)
+        env = formation_env.parallel_env(scenario=sc, plant="kinematic", nearby_slots=6 if case == "grid-ties" else 1)
+        x = np.zeros((1, n, 3))
+        x[0, :, :2] = sc.poses0[:, :2]
+        if case == "coincident-pairs":
+            x[0, 1::2, :2] = x[0, ::2, :2]  # robot 2i + 1 where robot 2i is
+    u = rng.uniform(-1, 1, (1, sc.n, 2)) * env._kernel.u_high
+    got, want, obs, expected = _both(env, x, u)
+    np.testing.assert_allclose(obs, expected, rtol=2e-7, atol=1e-6)
+    np.testing.assert_array_equal(got["collided"], want["collided"])
+    if case == "coincident-pairs":  # each robot's first nearby slot is its partner (same place, its own velocity)
+        first = env.layout.nearby_start
+        rel_velocity = expected[0, :, first + 3:first + 5]
+        partner = np.arange(sc.n) ^ 1
+        own_rates = expected[0, :, 4:6]  # (v, ω): they differ between the partners
+        assert np.all(expected[0, :, first] == 1) and np.allclose(expected[0, :, first + 1:first + 3], 0.0)
+        assert np.all(np.abs(rel_velocity).sum(-1) > 0) and not np.array_equal(own_rates, own_rates[partner])
