@@ -244,6 +244,29 @@ def test_own_gain_modes_build_each_robots_own_block_from_its_riccati_gain():
     torch.testing.assert_close(res.team.W["bc"], (shared["bc"] + 0.02).expand(sc.n, -1))
 
 
+def test_online_actor_riccati_keeps_the_loaded_critic_and_each_robots_riccati_actor():
+    sc = generate_scenario(6, graph="random", seed=3, plant="kinematic")
+    ric = DLPCController(sc, max_neighbours=4)
+    shared = {k: v.mean(0) + 0.01 for k, v in ric.team.initial.items()}
+    cfg = DLPCConfig(online_actor="riccati")
+    online = DLPCController(sc, weights=shared, max_neighbours=4, config=cfg)
+    assert online.actor_start == "riccati"
+    for k in ("Wa", "ba"):  # the actor: each robot's Riccati start
+        torch.testing.assert_close(online.team.W[k], ric.team.initial[k])
+    checkpoint_actor = DLPCController(sc, weights=shared, max_neighbours=4)  # the default: the loaded actor
+    assert checkpoint_actor.actor_start == "checkpoint"
+    assert not torch.allclose(checkpoint_actor.team.W["ba"], ric.team.initial["ba"])
+    for k in ("Wc", "bc", "Wx", "Wcx"):  # the critic and force-field weights: the loaded ones
+        torch.testing.assert_close(online.team.W[k], checkpoint_actor.team.W[k])
+    frozen = DLPCController(sc, weights=shared, max_neighbours=4, config=cfg, online=False)
+    assert frozen.actor_start == "checkpoint"  # a frozen actor is always the loaded one
+    torch.testing.assert_close(frozen.team.W["Wa"],
+                               DLPCController(sc, weights=shared, max_neighbours=4, online=False).team.W["Wa"])
+    assert cfg.training.online_actor == "checkpoint" and cfg.training.own_gain == "residual"  # episodes learn it
+    with pytest.raises(ValueError, match="online_actor"):
+        DLPCConfig(online_actor="learned")
+
+
 def test_a_checkpoints_own_block_is_read_as_it_was_saved(tmp_path):
     from baselines.dlpc import PRETRAINED_CASE3
 

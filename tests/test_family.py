@@ -153,6 +153,7 @@ def _check_folder(folder: Path, rounds: int, k: int) -> dict:
     for name in (CHECKPOINT, LAST):
         doc = load_checkpoint(folder / name)
         assert doc["max_neighbours"] == k and doc["extra"]["round"] == rounds
+        assert doc["config"]["online_actor"] == "riccati"  # deployed as FAMILY_DLPC
         assert doc["extra"]["split"] == record["split"] and doc["extra"]["family"]["name"] == "tiny"
     best = record["rounds"][record["best_round"] - 1]["validation"]["final_consensus_error"]
     assert best == min(r["validation"]["final_consensus_error"] for r in record["rounds"]
