@@ -246,22 +246,22 @@ def dlpc_checkpoint(path: str | Path) -> Path:
 
 
 def solver_counters(policy: Any) -> dict[str, int]:
-    """``solves``, ``failures``, ``rescues`` and ``fallbacks`` of an episode, from the policy's
-    ``statistics()`` (zeros for a policy without one).
+    """``solves``, ``failures``, ``rescues``, ``fallbacks`` and ``waits`` of an episode, from the
+    policy's ``statistics()`` (zeros for a policy without one).
 
     NMPC: layer solves (formation, and tracking on the dynamic plant), failed solves, SQP solves
-    rescued by IPOPT, fallback actions used. DLPC: robot-steps, sweep failures (retries and
-    re-initialisations), re-initialisations as fallbacks.
+    rescued by IPOPT, fallback actions used, robot-steps held still with nothing heard yet. DLPC:
+    robot-steps, sweep failures (retries and re-initialisations), re-initialisations as fallbacks.
     """
     stats = getattr(policy, "statistics", None)
     s = stats() if callable(stats) else {}
     if "solves" in s:  # the NMPC
         return {"solves": int(s["solves"]), "failures": int(s["failures"]), "rescues": int(s["rescues"]),
-                "fallbacks": int(sum(s["fallbacks"].values()))}
+                "fallbacks": int(sum(s["fallbacks"].values())), "waits": int(s.get("waits", 0))}
     if "retries" in s:  # DLPC
         reinit = int(s.get("reinitialisations", 0))
         n = len(getattr(policy, "scenario").agents) if hasattr(policy, "scenario") else 1
         return {"solves": int(s.get("steps", 0)) * n, "failures": int(s["retries"]) + reinit, "rescues": 0,
-                "fallbacks": reinit}
+                "fallbacks": reinit, "waits": 0}
     return {"solves": 0, "failures": int(s.get("failures", 0)), "rescues": int(s.get("rescues", 0)),
-            "fallbacks": 0}
+            "fallbacks": 0, "waits": 0}

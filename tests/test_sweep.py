@@ -295,3 +295,13 @@ def test_grid_keys_are_the_generator_arguments() -> None:
                           '[[controllers]]\nname = "nmpc"\n')
     (src,) = spec.scenarios()
     assert src.params_dict["clear_by"] == 0.6 and len(src.scenario.obstacles) == 1
+
+
+def test_a_record_counts_the_nmpcs_waits_for_a_first_message():
+    """Under a message delay the NMPC holds a robot still until it hears its neighbours: counted."""
+    from benchmarks.sweep.runner import execute
+
+    grid = _GRID.replace("n = [2, 3]", "n = 3").replace("seed = 0", "seed = 0\ndelay = [0, 2]")
+    rows = [execute(task) for task in _spec('[[controllers]]\nname = "nmpc"\n', grid=grid).runs("v")]
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    assert sorted(r["waits"] for r in rows)[0] == 0 and sorted(r["waits"] for r in rows)[1] >= 3

@@ -64,7 +64,8 @@ def _metrics_columns(result: Any) -> dict[str, Any]:
         "obstacle_collisions": m["obstacle_collisions"], "robot_collisions": m["robot_collisions"],
         "min_inter_robot_distance": m["min_inter_robot_distance"],
         "steps": m["steps"], "solves": c["solves"], "solver_failures": c["failures"], "rescues": c["rescues"],
-        "fallbacks": c["fallbacks"], "us_median": us["median"], "us_p95": us["p95"], "nonfinite": False,
+        "fallbacks": c["fallbacks"], "waits": c["waits"], "us_median": us["median"], "us_p95": us["p95"],
+        "nonfinite": False,
     }
 
 

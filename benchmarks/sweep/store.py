@@ -75,6 +75,7 @@ COLUMNS: tuple[tuple[str, pa.DataType, str], ...] = (
     ("solver_failures", _I, "failed solves (NMPC) or failed sweeps (DLPC)"),
     ("rescues", _I, "SQP solves of the NMPC that failed and IPOPT then solved"),
     ("fallbacks", _I, "fallback actions used (NMPC) or weight re-initialisations (DLPC)"),
+    ("waits", _I, "robot-steps the NMPC held a robot still with nothing heard yet (a communication model)"),
     ("us_median", _F, "median compute per robot-step [µs], first step excluded"),
     ("us_p95", _F, "95th percentile of the same [µs]"),
     ("nonfinite", _B, "the controller returned a NaN or infinite action (the run stopped there)"),
