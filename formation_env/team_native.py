@@ -16,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import logging
+import threading
 from typing import Any
 
 import numpy as np
@@ -302,6 +303,7 @@ class NativeFrame:
         self._buffers: dict[tuple[int, bool], tuple[_Buffers, tuple, tuple]] = {}
         self._effort = np.zeros((self.n, 2))
         self._effort_key: bytes | None = None
+        self._lock = threading.Lock()  # (the buffers are shared and the calls release the GIL)
 
     def __reduce__(self) -> tuple:  # (ctypes pointers do not pickle: rebuilt from the tables)
         return _restore, (self._keep,)
@@ -352,7 +354,7 @@ class NativeFrame:
     def _bound(self, e: int, per_copy_offsets: bool) -> tuple[_Buffers, tuple, tuple]:
         """The buffers of batch size ``e`` and the two calls' arguments (kept for the last few sizes)."""
         key = (e, per_copy_offsets)
-        hit = self._buffers.get(key)
+        hit = self._buffers.pop(key, None)  # (re-inserted last: the least recently used go first)
         if hit is None:
             if len(self._buffers) >= _KEEP_SIZES:
                 self._buffers.pop(next(iter(self._buffers)))
@@ -364,7 +366,8 @@ class NativeFrame:
                           b.address("table"), b.address("collided"), b.address("clearance"))
             reward_args = (ctypes.c_longlong(e), ctypes.c_longlong(self.n), ctypes.c_void_p(self._effort.ctypes.data),
                            b.address("consensus"), b.address("collided"), b.address("clipped"), b.address("reward"))
-            hit = self._buffers[key] = (b, frame_args, reward_args)
+            hit = (b, frame_args, reward_args)
+        self._buffers[key] = hit
         return hit
 
     def frame(self, x: np.ndarray, applied: np.ndarray, offsets: np.ndarray, lead_pose: np.ndarray,
@@ -372,27 +375,31 @@ class NativeFrame:
         """The frame of :meth:`TeamKernel.frame` that rewards and infos use (``consensus``, ``table``,
         ``collided``, ``clearance``), with the observations ``obs`` (E, n, D) of :meth:`TeamKernel.observe`
         for the leader ``message`` (E, 7); shapes as there."""
-        b, args, _ = self._bound(x.shape[0], offsets.ndim == 3)
-        b.x[...], b.applied[...], b.offsets[...], b.lead[...], b.message[...] = x, applied, offsets, lead_pose, message
-        if self._frame(*args):
-            raise MemoryError(f"the compiled frame could not allocate its scratch memory for {x.shape[0]} copies")
-        return {"consensus": b.consensus.copy(), "table": b.table.copy(), "collided": b.collided.copy(),
-                "clearance": b.clearance.copy(), "obs": b.obs.copy()}
+        with self._lock:
+            b, args, _ = self._bound(x.shape[0], offsets.ndim == 3)
+            b.x[...], b.applied[...], b.offsets[...], b.lead[...], b.message[...] = (x, applied, offsets, lead_pose,
+                                                                                     message)
+            if self._frame(*args):
+                raise MemoryError(f"the compiled frame could not allocate its scratch memory for {x.shape[0]} copies")
+            return {"consensus": b.consensus.copy(), "table": b.table.copy(), "collided": b.collided.copy(),
+                    "clearance": b.clearance.copy(), "obs": b.obs.copy()}
 
     def reward(self, f: dict[str, Any], clipped: np.ndarray, effort_weight: np.ndarray, penalty: float) -> np.ndarray:
         """:meth:`TeamKernel.reward` (E, n) of a frame of :meth:`frame` for clipped inputs (E, n, 2)."""
-        key = effort_weight.tobytes()
-        if key != self._effort_key:  # (per robot: the effort weights of every robot, in place)
-            self._effort[...] = effort_weight
-            self._effort_key = key
-        b, _, args = self._bound(clipped.shape[0], False)
-        b.consensus[...], b.collided[...], b.clipped[...] = f["consensus"], f["collided"], clipped
-        self._reward(*args[:3], ctypes.c_double(penalty), *args[3:])
-        return b.reward.copy()
+        e = clipped.shape[0]
+        with self._lock:
+            key = effort_weight.tobytes()
+            if key != self._effort_key:  # (per robot: the effort weights of every robot, in place)
+                self._effort[...] = effort_weight
+                self._effort_key = key
+            b, _, args = self._bound(e, (e, True) in self._buffers)  # (the frame's buffers of this size)
+            b.consensus[...], b.collided[...], b.clipped[...] = f["consensus"], f["collided"], clipped
+            self._reward(*args[:3], ctypes.c_double(penalty), *args[3:])
+            return b.reward.copy()
 
 
-_KEEP_SIZES = 4
-"""Batch sizes whose buffers a :class:`NativeFrame` keeps."""
+_KEEP_SIZES = 8
+"""Batch sizes whose buffers a :class:`NativeFrame` keeps (the least recently used go first)."""
 
 
 def _restore(arrays: tuple[np.ndarray, ...]) -> NativeFrame | None:

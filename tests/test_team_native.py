@@ -166,3 +166,22 @@ def test_ties_and_coincident_robots_are_ordered_alike(case):
         own_rates = expected[0, :, 4:6]  # (v, ω): they differ between the partners
         assert np.all(expected[0, :, first] == 1) and np.allclose(expected[0, :, first + 1:first + 3], 0.0)
         assert np.all(np.abs(rel_velocity).sum(-1) > 0) and not np.array_equal(own_rates, own_rates[partner])
+
+
+def test_one_kernel_serves_two_threads():
+    """The compiled frame's buffers are shared and its calls release the GIL: threads take turns."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    env = formation_env.parallel_env(scenario=generate_scenario(20, graph="random", obstacles=2, seed=4))
+    kernel, track = env._kernel, env._leader
+    rng = np.random.default_rng(0)
+    states = [_states(env, 2, rng)[0] for _ in range(2)]
+    zero, lead, message = np.zeros((2, env.n, 2)), track.poses[[0, 0]], track.messages[[0, 0]]
+    want = [kernel.observe(kernel.frame(x, zero, env._offsets0, lead), message) for x in states]
+
+    def run(which):
+        return all(np.allclose(kernel.frame(states[which], zero, env._offsets0, lead, message=message)["obs"],
+                               want[which], atol=1e-6) for _ in range(300))
+
+    with ThreadPoolExecutor(2) as pool:
+        assert all(pool.map(run, [0, 1, 0, 1]))
