@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from formation_env.dynamics import setpoint_torques
-from formation_env.layout import LEADER, NEARBY, NEIGHBOUR, OBSTACLE, OWN, ObsLayout
+from formation_env.layout import LEADER, NEARBY, NEIGHBOUR, OBS_NEARBY, OBS_OBSTACLE, OBSTACLE, OWN, ObsLayout
 from formation_env.numbers import check_int
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
@@ -104,6 +104,10 @@ class DLPCController:
         self.layout = ObsLayout(self.k_obs, self.m_obs, nearby_slots, ages=sc.comms is not None,
                                 obstacle_velocities=sc.moving_obstacles)
         self._robot_barrier = bool(robot_barrier) and self.layout.nearby > 0
+        lay = self.layout  # (the observation columns read at every step, looked up once)
+        self._cols = {"own": lay.own, "leader": lay.leader, "obstacle": lay.obstacle_block,
+                      "nearby": lay.nearby_block,
+                      "obstacle_velocity": lay.obstacle_velocity_block if lay.obstacle_velocities else None}
         self._robot_distance = 2.0 * sc.robot_radius + float(robot_margin)
         self._robot_range = float(robot_range)
         self.checkpoint: dict[str, Any] | None = None
@@ -250,34 +254,35 @@ class DLPCController:
                              f"neighbour, {layout.obstacles} obstacle and {layout.nearby} nearby-robot slots "
                              f"({layout.size} values); pass the env's max_neighbours, obstacle_slots and "
                              "nearby_slots")
-        finite = np.isfinite(obs).all(1)
-        if not finite.all():
+        if not np.isfinite(obs).all():
+            finite = np.isfinite(obs).all(1)
             raise ValueError(f"observation of {self._agents[int(np.argmin(finite))]} contains NaN or inf")
-        n = obs.shape[0]
-        own, lb = obs[:, layout.own], obs[:, layout.leader]
+        n, cols = obs.shape[0], self._cols
+        own, lb = obs[:, cols["own"]], obs[:, cols["leader"]]
         pos = own[:, _POS]
         th = np.arctan2(own[:, _SIN], own[:, _COS])
         v, om = own[:, _V], own[:, _OMEGA]
         d = np.zeros((n, 2 * self.k_model))
         if self.k_obs:  # Δ_i − Δ_j of each model slot, read from the neighbour slots
             d[:, :2 * self.k_obs] = obs[self._slot_rows, self._slot_cols] * self._slot_sign
-        ob = layout.slots(obs, "obstacle")
-        centres = pos[:, None, :] + ob[..., _O_REL]
+        m, r = layout.obstacles, layout.nearby if self._robot_barrier else 0
+        ob = obs[:, cols["obstacle"]].reshape(n, m, OBS_OBSTACLE)
+        obstacles, omask = np.empty((n, m + r, 3)), np.empty((n, m + r))  # obstacle slots, then robot slots
+        centres = obstacles[:, :m, :2]
+        np.add(pos[:, None, :], ob[..., _O_REL], out=centres)
         if layout.obstacle_velocities:  # moving obstacles: the barrier acts where they will be after the step
-            centres = centres + self.scenario.dt * obs[:, layout.obstacle_velocity_block].reshape(n, -1, 2)
-        obstacles = np.concatenate([centres, ob[..., _O_SAFE]], axis=-1)
-        omask = ob[..., _O_MASK]
-        if self._robot_barrier:  # robots sensed nearby: barrier slots of radius 2·robot_radius + margin
-            near = layout.slots(obs, "nearby")
+            centres += self.scenario.dt * obs[:, cols["obstacle_velocity"]].reshape(n, -1, 2)
+        obstacles[:, :m, 2] = ob[..., _O_SAFE.start]
+        omask[:, :m] = ob[..., _O_MASK]
+        if r:  # robots sensed nearby: barrier slots of radius 2·robot_radius + margin
+            near = obs[:, cols["nearby"]].reshape(n, r, OBS_NEARBY)
             rel = near[..., _R_REL]
-            robots = np.empty((n, layout.nearby, 3))
-            robots[..., :2] = pos[:, None, :] + rel
-            robots[..., 2] = self._robot_distance
-            obstacles = np.concatenate([obstacles, robots], axis=1)
+            np.add(pos[:, None, :], rel, out=obstacles[:, m:, :2])
+            obstacles[:, m:, 2] = self._robot_distance
             # only robots closer than robot_range beyond that radius count: formation neighbours at
             # their spacing are left alone
             close = np.hypot(rel[..., 0], rel[..., 1]) < self._robot_distance + self._robot_range
-            omask = np.concatenate([omask, near[..., _R_MASK] * close], axis=1)
+            np.multiply(near[..., _R_MASK], close, out=omask[:, m:])
         # leader: pinned robots measure it, the others relay their in-neighbours' estimates
         # (columns written into fresh arrays: np.column_stack costs ≈ 3 µs a call on small teams)
         th_l = np.arctan2(lb[:, _L_SIN], lb[:, _L_COS])
