@@ -172,6 +172,8 @@ def _family(args: argparse.Namespace) -> int:
     if given:
         raise ValueError(f"--{given[0].replace('_', '-')} is for --scenario; a family spec sets its "
                          f"[training] tables instead")
+    if args.no_eval and args.split is not None:
+        raise ValueError("--split chooses the sweep after training; it does nothing with --no-eval")
     out = args.out if args.out is not None else args.resume
     if args.resume is not None and args.out is not None and args.resume != args.out:
         raise ValueError("--resume names the training folder to continue; give it alone, or the same as --out")

@@ -106,6 +106,28 @@ def _toml(value: Any) -> str:
     return tomli_w.dumps({"v": value}).split("=", 1)[1].strip()
 
 
+def _with_split(text: str, split: str, source: str) -> str:
+    """A spec's TOML ``text`` whose top-level ``split`` is ``split`` (a ``split = "dev"`` line first, the
+    spec's own line dropped), or ``ValueError`` naming ``source`` where its line cannot be found."""
+    data = tomllib.loads(text)
+    if data.get("split", "test") == split:
+        return text
+    out = text
+    if "split" in data:  # the spec's own top-level line
+        out = re.sub(r"""^[ \t]*(split|"split"|'split')[ \t]*=.*\n?""", "", out, count=1, flags=re.MULTILINE)
+    if split != "test":
+        out = f"split = {_toml(split)}\n" + out
+    try:
+        again = tomllib.loads(out)
+    except tomllib.TOMLDecodeError:
+        again = None
+    if again is None or again.get("split", "test") != split or \
+            {k: v for k, v in again.items() if k != "split"} != {k: v for k, v in data.items() if k != "split"}:
+        raise ValueError(f"{source}: cannot change its top-level split; write it as one line `split = \"...\"` "
+                         "before the first table")
+    return out
+
+
 def evaluation_spec(spec: SweepSpec, learner: str, folder: Path, split: str | None = None) -> SweepSpec:
     """The sweep after training on ``split`` (``"test"`` or ``"dev"``; None: the spec's own ``split``):
     the spec's controllers and the learned ones; pairs: every learned controller against every other
@@ -113,7 +135,10 @@ def evaluation_spec(spec: SweepSpec, learner: str, folder: Path, split: str | No
     folder's ``spec.toml``) is the family spec's with the learned controllers and the split."""
     split = spec.split if split is None else split
     check_choice(None, "split", split, ("test", "dev"))
-    if spec.training is not None:
+    if spec.training is None:
+        if split == "dev":
+            raise ValueError(f"{spec.source}: a development split needs a family spec ([training] dev_seeds)")
+    else:
         spec.training.seeds(split)  # (ValueError for a development split the spec lacks)
     learned = learned_controllers(learner, folder)
     taken = set(spec.labels)
@@ -133,10 +158,8 @@ def evaluation_spec(spec: SweepSpec, learner: str, folder: Path, split: str | No
     else:
         pairs = list(spec.pairs)
     name = f"{spec.name}-{learner}-{split}"
-    text = spec.text.rstrip() + "\n" + "\n".join(lines) + "\n"
-    text = re.sub(r"^split\s*=.*\n", "", text, flags=re.MULTILINE) if "split" in tomllib.loads(text) else text
-    head = f"name = {_toml(name)}" + ("" if split == "test" else f"\nsplit = {_toml(split)}")
-    renamed = re.sub(r"^name\s*=.*$", head, text, count=1, flags=re.MULTILINE)
+    text = _with_split(spec.text.rstrip() + "\n" + "\n".join(lines) + "\n", split, spec.source)
+    renamed = re.sub(r"^name\s*=.*$", f"name = {_toml(name)}", text, count=1, flags=re.MULTILINE)
     if tomllib.loads(renamed).get("name") == name:  # (the top-level name line, as TOML reads it)
         text = renamed
     return dataclasses.replace(spec, name=name, controllers=controllers, pairs=tuple(pairs),
@@ -156,10 +179,11 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
     """
     check_choice(None, "learner", learner, LEARNERS)
     spec = load_spec(spec_path)
+    if split is not None and not evaluate:
+        raise ValueError("split chooses the sweep after training; there is none without the evaluation")
     split = spec.split if split is None else split
-    check_choice(None, "split", split, ("test", "dev"))
-    if spec.training is not None and evaluate:
-        spec.training.seeds(split)  # (before training: ValueError for a development split the spec lacks)
+    if evaluate:  # (before training: a split the spec lacks, a label taken, a text that cannot say the split)
+        evaluation_spec(spec, learner, Path("out"), split)
     train, test = training_splits(spec)
     tr = spec.training
     folder = Path(out) if out is not None else Path("out") / "train" / f"{spec.name}-{learner}"

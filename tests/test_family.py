@@ -86,6 +86,25 @@ def test_a_development_split_by_its_own_seeds():
     assert spec_from_toml(evaluation_spec(own, "dlpc", Path("out/x"), "test").text, "t.toml").split == "test"
     with pytest.raises(ValueError, match="no development split"):
         evaluation_spec(spec_from_toml(FAMILY, "tiny.toml"), "dlpc", Path("out/x"), "dev")
+    plain = spec_from_toml('name = "p"\ncases = ["case3"]\n[[controllers]]\nname = "zero"\n', "plain.toml")
+    with pytest.raises(ValueError, match="needs a family spec"):
+        evaluation_spec(plain, "dlpc", Path("out/x"), "dev")
+
+
+@pytest.mark.parametrize("line", ['  split = "dev"', '"split" = "dev"', "split='dev'"])
+def test_the_kept_spec_text_says_the_split_that_ran(line):
+    """However the spec writes its own top-level split, the sweep folder's spec.toml says the one run."""
+    text = FAMILY.replace("test_seeds = [41]", "test_seeds = [41]\ndev_seeds = [31]").replace(
+        "seeds = [0]", f"seeds = [0]\n{line}", 1)
+    spec = spec_from_toml(text, "own.toml")
+    assert spec.split == "dev"
+    for split in ("test", "dev"):
+        kept = spec_from_toml(evaluation_spec(spec, "dlpc", Path("out/x"), split).text, "spec.toml")
+        assert kept.split == split and kept.description == spec.description
+    tricky = spec_from_toml(text.replace('seeds = [0]', 'description = """\nsplit = "dev" here\n"""\nseeds = [0]', 1),
+                            "tricky.toml")  # a line of the description looks like the key
+    with pytest.raises(ValueError, match="cannot change its top-level split"):
+        evaluation_spec(tricky, "dlpc", Path("out/x"), "test")
 
 
 @pytest.mark.parametrize("change, where", [
@@ -207,6 +226,12 @@ def test_a_finished_training_resumed_for_the_development_split_only_sweeps_it(tm
     spec.write_text(FAMILY.replace('name = "tiny-family"', 'name = "tiny"').replace("rounds = 2", "rounds = 1"))
     out = tmp_path / "run"
     assert main(["dlpc", "--family", str(spec), "--out", str(out), "--no-eval", "--quiet"]) == 0
+    assert main(["dlpc", "--family", str(spec), "--out", str(tmp_path / "x"), "--no-eval", "--split", "dev"]) == 2
+    assert "does nothing with --no-eval" in capsys.readouterr().err
+    # a folder trained before online_actor existed (its record lacks the field): sweeping it trains nothing
+    record = json.loads((out / RECORD).read_text())
+    del record["dlpc"]["online_actor"]
+    (out / RECORD).write_text(json.dumps(record))
     before = json.loads((out / RECORD).read_text())
     assert main(["dlpc", "--family", str(spec), "--resume", str(out), "--split", "dev", "--quiet"]) == 2
     assert "no development split" in capsys.readouterr().err
@@ -220,6 +245,9 @@ def test_a_finished_training_resumed_for_the_development_split_only_sweeps_it(tm
     rows = latest(read_results(out / "dev")).to_pylist()
     assert {r["scenario"].rsplit("seed", 1)[1] for r in rows} == {"31"} and len(rows) == 24
     assert main(["dlpc", "--scenario", "case3", "--split", "dev"]) == 2  # (a family option)
+    spec.write_text(spec.read_text().replace("rounds = 1", "rounds = 2"))  # more rounds: the settings must match
+    assert main(["dlpc", "--family", str(spec), "--resume", str(out), "--no-eval", "--quiet"]) == 2
+    assert "other DLPC hyperparameters (online_actor)" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -291,6 +319,7 @@ def test_the_shipped_general_checkpoint_serves_the_family():
     for name in ("dlpc-family", "dlpc-family-frozen"):
         policy, params = make_controller(name, team, team.plant, env)
         assert params["weights"] == "pretrained family" and policy.online == (name == "dlpc-family")
+        assert policy.actor_start == ("riccati" if policy.online else "checkpoint")  # the family deployment
         obs, _ = env.reset(seed=0)
         assert all(np.isfinite(a).all() for a in policy.act(obs).values())
     dense = generate_scenario(12, graph="complete", seed=1, duration=1.0)

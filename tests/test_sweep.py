@@ -304,4 +304,4 @@ def test_a_record_counts_the_nmpcs_waits_for_a_first_message():
     grid = _GRID.replace("n = [2, 3]", "n = 3").replace("seed = 0", "seed = 0\ndelay = [0, 2]")
     rows = [execute(task) for task in _spec('[[controllers]]\nname = "nmpc"\n', grid=grid).runs("v")]
     assert [r["status"] for r in rows] == ["ok", "ok"]
-    assert sorted(r["waits"] for r in rows)[0] == 0 and sorted(r["waits"] for r in rows)[1] >= 3
+    assert sorted(r["waits"] for r in rows) == [0, 2 * 3]  # each of 3 robots, for the 2 steps of the delay

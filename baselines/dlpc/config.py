@@ -16,7 +16,7 @@ JACOBIANS = ("exact", "approx")
 INITS = ("riccati", "random")
 OWN_GAINS = ("auto", "riccati", "residual", "shared")
 ONLINE_ACTORS = ("checkpoint", "riccati")
-LEGACY = {"feedforward": False, "own_gain": "shared"}
+LEGACY = {"feedforward": False, "own_gain": "shared", "online_actor": "checkpoint"}
 """Fields added after checkpoints were first saved, with the values those checkpoints ran with
 (:meth:`DLPCConfig.from_dict` fills them in where a saved config lacks them)."""
 
@@ -59,8 +59,8 @@ class DLPCConfig:
         run their episodes under ``"residual"`` when this is ``"auto"``
     online_actor : how a learner that learns online from loaded weights starts its actor (W_a, b_a):
         ``"checkpoint"`` (default): the loaded actor, its own block as ``own_gain`` says;
-        ``"riccati"``: each robot's own Riccati actor (every block, as without weights), learning on
-        with the loaded critic and force-field weights. A value function learned on many teams
+        ``"riccati"``: each robot's own Riccati actor (every block: the ``init="riccati"`` start),
+        learning on with the loaded critic and force-field weights. A value function learned on many teams
         carries over to a new one better than one shared actor does (family training saves its
         checkpoints with ``"riccati"``). A frozen actor is always the loaded one; training episodes
         always start from the loaded actor (they learn it)

@@ -57,7 +57,9 @@ class DLPCController:
     scenario : a ``Scenario``, a registered name or a TOML path (the one the env runs)
     weights : None (``config.init``: the Riccati initial weights of each robot, or random ones seeded
         by ``config.seed``), a checkpoint path, or a dict of shared weights; loaded weights are
-        shared by every robot (weights sharing), the own-error gain as ``config.own_gain`` says
+        shared by every robot (weights sharing), the own-error gain as ``config.own_gain`` says, the
+        actor of an online learner as ``config.online_actor`` says (``"riccati"``: each robot's
+        Riccati actor, the loaded critic)
         (a checkpoint's own block is read as it was saved; a dict's in the form of
         :meth:`shared_weights` under ``config``)
     online : learn online (the sweep at every control step); False: the actor only, frozen
@@ -202,7 +204,8 @@ class DLPCController:
 
     def set_initial_weights(self, weights: dict[str, torch.Tensor]) -> None:
         """Use ``weights`` (shared) as the initial weights of every later episode (each robot's own
-        actor gain from its Riccati solution with ``config.own_gain = "riccati"``)."""
+        actor gain from its Riccati solution with ``config.own_gain = "riccati"``, its whole actor with
+        :attr:`actor_start` ``"riccati"``)."""
         self._init = self._own_gains({k: v.detach().to(DTYPE).clone() for k, v in weights.items()},
                                      _own_block_form(self.own_gain))
         self.team.initial = {k: v.clone() for k, v in self._init.items()}

@@ -434,13 +434,20 @@ def _load_record(folder: Path, cfg: FamilyConfig, dlpc: DLPCConfig, split: dict[
     if record.get("split") != split:
         raise ValueError(f"cannot resume {folder}: its training and test splits differ from this family's")
     try:
-        same_dlpc = DLPCConfig.from_dict(record.get("dlpc", {})) == dlpc
+        saved_dlpc = DLPCConfig.from_dict(record.get("dlpc", {})).to_dict()
     except (TypeError, ValueError):
-        same_dlpc = False
-    if not same_dlpc:
-        raise ValueError(f"cannot resume {folder}: it was trained with other DLPC hyperparameters")
+        saved_dlpc = {}
     if not record.get("rounds"):
         raise ValueError(f"cannot resume {folder}: it has no finished round")
+    if saved_dlpc != dlpc.to_dict():
+        diff = sorted(k for k, v in dlpc.to_dict().items() if saved_dlpc.get(k) != v)
+        rounds = record["rounds"]
+        if len(rounds) >= cfg.rounds and not rounds[-1].get("pending"):  # nothing left to train or save
+            logger.info("%s: a finished training with other DLPC settings (%s); its checkpoints keep theirs",
+                        folder, ", ".join(diff))
+        else:
+            raise ValueError(f"cannot resume {folder}: it was trained with other DLPC hyperparameters "
+                             f"({', '.join(diff)})")
     record["config"] = cfg.to_dict()
     return record
 

@@ -171,7 +171,7 @@ class TrainingSplit:
     dlpc : the DLPC learner's settings (fields of :class:`baselines.dlpc.family.FamilyConfig`), frozen
     ppo : the PPO learner's settings (fields of :class:`baselines.ppo.PPOConfig`), frozen
     dev_seeds : generator seeds of an optional development split (disjoint from both): teams of the
-        same family to tune on while the test split stays unseen (``formation-train --split dev``)
+        same family to tune on, so that no choice is made on the test split (``formation-train --split dev``)
     """
 
     train_seeds: tuple[int, ...]
