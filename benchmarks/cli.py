@@ -111,7 +111,8 @@ def _parser() -> argparse.ArgumentParser:
     sw_sub = sw.add_subparsers(dest="sweep_command")
     swr = sw_sub.add_parser("run", help="run a sweep spec (the default: `formation-bench sweep --spec FILE`)")
     swr.add_argument("--spec", type=Path, required=True, help="sweep spec (TOML; format in docs/sweeps.md)")
-    swr.add_argument("--out", type=Path, default=None, help="sweep folder (default out/sweeps/<spec name>)")
+    swr.add_argument("--out", type=Path, default=None,
+                     help="sweep folder (default out/sweeps/<spec name>; <spec name>-dev for split = \"dev\")")
     swr.add_argument("--workers", type=int_arg(1), default=None,
                      help="runs in parallel (default: all cores, or the cluster's CPUs)")
     swr.add_argument("--address", default=None, help="HOST:PORT of a Ray cluster (`ray start --head`); "

@@ -1,6 +1,7 @@
 """Learned controllers on families: the family spec, DLPC family training (rounds, resume, Ray), checkpoints
 with K slots on smaller and larger teams, and the learned controllers by path."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -75,6 +76,10 @@ def test_a_development_split_by_its_own_seeds():
     assert {sc.name.rsplit("seed", 1)[1] for sc in dev} == {"31"} and len(dev) == 8
     assert {s.scenario.name.rsplit("seed", 1)[1] for s in spec.scenarios()} == {"41"}  # a sweep: the test split
     assert spec.training.to_dict()["dev_seeds"] == [31]
+    from benchmarks.sweep.engine import default_folder
+
+    assert default_folder(spec) == Path("out/sweeps/tiny-family")  # the splits' sweeps keep apart
+    assert default_folder(dataclasses.replace(spec, split="dev")) == Path("out/sweeps/tiny-family-dev")
     ev = evaluation_spec(spec, "dlpc", Path("out/x"), "dev")
     assert ev.name == "tiny-family-dlpc-dev" and ev.split == "dev"
     kept = spec_from_toml(ev.text, "spec.toml")  # the sweep folder's spec.toml runs the same split again

@@ -74,8 +74,8 @@ class SweepResult:
 
 
 def default_folder(spec: SweepSpec) -> Path:
-    """``out/sweeps/<spec name>``."""
-    return Path("out") / "sweeps" / spec.name
+    """``out/sweeps/<spec name>`` (``<spec name>-dev`` for a family spec's development split)."""
+    return Path("out") / "sweeps" / (spec.name if spec.split == "test" else f"{spec.name}-{spec.split}")
 
 
 @contextlib.contextmanager
