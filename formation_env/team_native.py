@@ -4,8 +4,9 @@ For a team with neither a communication nor a sensing model nor moving obstacles
 :meth:`TeamKernel.observe` and :meth:`TeamKernel.reward` compute with many small numpy operations
 is computed here by one C loop over the copies and robots: the consensus errors, the tables' metric,
 collisions, clearances and the observation array. Robots near each other are found by sorting them
-into square cells as wide as the sensing radius (or the contact distance, if larger) and looking, for
-each robot, only at the 3 × 3 cells around its own. The C code follows the numpy code operation by
+into square cells (sized to the team's density, at most the sensing radius or the contact distance)
+and looking, for each robot, at rings of cells around its own until no robot further away can be
+among its nearest or touch it. The C code follows the numpy code operation by
 operation; they agree to round-off (a test holds them equal on generated teams), and since both the
 single env and the vector env use it, E copies still give, bit for bit, the numbers of E single envs.
 The source is fixed (a team's tables are passed in), so one library serves every team.
@@ -125,7 +126,7 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
   double *near_key = clr + n * mm, *ob_key = near_key + n * kk;
   i64 *order = iw, *tmp = order + n, *near_idx = tmp + 2 * n, *ob_idx = near_idx + n * kk;
   const double reach2 = (2.0 * radius) * (2.0 * radius);
-  const double window = (sensing > 2.0 * radius ? sensing : 2.0 * radius) * (1.0 + 1e-9);
+  const double reach_all = sensing > 2.0 * radius ? sensing : 2.0 * radius;
   const double seen2 = sensing * sensing * (1.0 + 1e-9);  /* (a bound: the test is on the distance) */
   for (i64 e = 0; e < E; ++e) {
     const double* xe = x + e * n * nx;
@@ -138,7 +139,7 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
     unsigned char* ke = coll + e * n;
     double* le = clear + e * n;
     memcpy(oe, tmpl, sizeof(float) * n * D);
-    double lo0 = INFINITY, lo1 = INFINITY;
+    double lo0 = INFINITY, lo1 = INFINITY, hi0 = -INFINITY, hi1 = -INFINITY;
     for (i64 i = 0; i < n; ++i) {
       const double* xr = xe + i * nx;
       double co = cos(xr[2]), si = sin(xr[2]), v, w;
@@ -155,7 +156,7 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
       own[6 * i + 3] = v * si + d[i] * w * co;
       own[6 * i + 4] = off[2 * i]; own[6 * i + 5] = off[2 * i + 1];
       xi[2 * i] = xr[0] - off[2 * i]; xi[2 * i + 1] = xr[1] - off[2 * i + 1];
-      lo0 = fmin(lo0, xr[0]); lo1 = fmin(lo1, xr[1]);
+      lo0 = fmin(lo0, xr[0]); lo1 = fmin(lo1, xr[1]); hi0 = fmax(hi0, xr[0]); hi1 = fmax(hi1, xr[1]);
       float* o = oe + i * D;
       o[h[H_own_pos]] = (float)xr[0]; o[h[H_own_pos] + 1] = (float)xr[1];
       o[h[H_own_head]] = (float)co; o[h[H_own_head] + 1] = (float)si;
@@ -190,27 +191,42 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
       }
     }
     /* robots within reach of each other (contacts within 2 r, nearby robots within the sensing
-       radius): robots sorted by cells of that size, each robot looking at the 3 x 3 cells around its own */
-    const double cell = isfinite(window) && window > 0 ? window : 0.0;
+       radius): robots sorted into square cells (about four robots to a cell where they are spread
+       evenly, between 1/8 of that reach and all of it), each robot looking at rings of cells around
+       its own until nothing further away can matter */
+    double area = (hi0 - lo0) * (hi1 - lo1), cell = reach_all * (1.0 + 1e-6);
+    if (n > 1 && area > 0 && isfinite(area)) cell = fmin(cell, fmax(2.0 * sqrt(area / (double)n), cell / 8.0));
     for (i64 i = 0; i < n; ++i) {
-      cx[i] = cell > 0 ? floor((own[6 * i] - lo0) / cell) : 0.0;
-      cy[i] = cell > 0 ? floor((own[6 * i + 1] - lo1) / cell) : 0.0;
+      cx[i] = floor((own[6 * i] - lo0) / cell);
+      cy[i] = floor((own[6 * i + 1] - lo1) / cell);
     }
     sort_cells(order, tmp, cy, cx, n);
     for (i64 i = 0; i < n; ++i) {
       int len = 0, hit = 0;
       i64* ni = near_idx + i * kk;
-      for (int dy = -1; dy <= 1; ++dy) {
-        double row = cy[i] + dy;
-        for (i64 r = first_cell(order, cy, cx, n, row, cx[i] - 1.0);
-             r < n && cy[order[r]] == row && cx[order[r]] <= cx[i] + 1.0; ++r) {
-          i64 j = order[r];
-          if (j == i) continue;
-          double dx = own[6 * j] - own[6 * i], dy2 = own[6 * j + 1] - own[6 * i + 1];
-          double d2 = dx * dx + dy2 * dy2;
-          if (radius > 0 && d2 <= reach2) hit = 1;
-          if (k > 0 && d2 <= seen2 && sqrt(d2) <= sensing) insert(ni, near_key + i * kk, &len, (int)k, j, d2);
+      double* nk = near_key + i * kk;
+      for (i64 ring = 0;; ++ring) {
+        for (i64 dr = -ring; dr <= ring; ++dr) {
+          double row = cy[i] + (double)dr;
+          int edge = dr == -ring || dr == ring;  /* a whole row of the ring, else its two end cells */
+          for (int side = 0; side < (edge ? 1 : 2); ++side) {
+            double c0 = edge || side == 0 ? cx[i] - (double)ring : cx[i] + (double)ring;
+            double c1 = edge ? cx[i] + (double)ring : c0;
+            for (i64 r = first_cell(order, cy, cx, n, row, c0); r < n && cy[order[r]] == row && cx[order[r]] <= c1;
+                 ++r) {
+              i64 j = order[r];
+              if (j == i) continue;
+              double dx = own[6 * j] - own[6 * i], dy = own[6 * j + 1] - own[6 * i + 1];
+              double d2 = dx * dx + dy * dy;
+              if (radius > 0 && d2 <= reach2) hit = 1;
+              if (k > 0 && d2 <= seen2 && sqrt(d2) <= sensing) insert(ni, nk, &len, (int)k, j, d2);
+            }
+          }
         }
+        double beyond = (double)ring * cell * (1.0 - 1e-9);  /* every robot not looked at is farther */
+        int contacts_done = hit || !(radius > 0) || beyond >= 2.0 * radius;
+        int nearby_done = k == 0 || beyond >= sensing || (len == k && nk[k - 1] < beyond * beyond);
+        if (contacts_done && nearby_done) break;
       }
       double lo = INFINITY;
       for (i64 q = 0; q < m; ++q) {
