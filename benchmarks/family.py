@@ -173,7 +173,7 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
 
     ``out``: the training folder (default ``out/train/<spec name>-<learner>``); the sweep goes to its
     ``<split>/`` subfolder (``report.md`` there). ``split``: ``"test"`` or ``"dev"`` (the spec's
-    ``[training] dev_seeds``, to tune on while the test split stays unseen); None: the spec's own
+    ``[training] dev_seeds``, to tune on without choosing anything on the test split); None: the spec's own
     ``split`` (default ``"test"``). ``resume`` on a finished training trains no more and only sweeps.
     ``workers`` / ``address``: Ray, for training and for the sweep alike.
     """
@@ -182,11 +182,11 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
     if split is not None and not evaluate:
         raise ValueError("split chooses the sweep after training; there is none without the evaluation")
     split = spec.split if split is None else split
-    if evaluate:  # (before training: a split the spec lacks, a label taken, a text that cannot say the split)
-        evaluation_spec(spec, learner, Path("out"), split)
+    folder = Path(out) if out is not None else Path("out") / "train" / f"{spec.name}-{learner}"
+    # (before training: a split the spec lacks, a label taken, a text that cannot say the split)
+    evaluated = evaluation_spec(spec, learner, folder, split) if evaluate else None
     train, test = training_splits(spec)
     tr = spec.training
-    folder = Path(out) if out is not None else Path("out") / "train" / f"{spec.name}-{learner}"
     family = {"name": spec.name, "source": Path(spec.source).name, "text": spec.text, "training": tr.to_dict()}
     settings = tr.learner(learner)
     if learner == "dlpc":
@@ -201,11 +201,11 @@ def train_on_family(spec_path: str | Path, learner: str, *, out: str | Path | No
                                   obstacle_slots=tr.obstacle_slots, seed=tr.seed, workers=workers, address=address,
                                   env_options=_env_options(spec), resume=resume, progress=progress)
     sweep = None
-    if evaluate:
+    if evaluated is not None:
         from .sweep.engine import run_sweep
 
-        sweep = run_sweep(evaluation_spec(spec, learner, folder, split), folder / split, workers=workers,
-                          address=address, resume=False, progress=progress)
+        sweep = run_sweep(evaluated, folder / split, workers=workers, address=address, resume=False,
+                          progress=progress)
     return FamilyRun(folder, learner, result, sweep, split)
 
 

@@ -690,10 +690,8 @@ class FormationEnv(ParallelEnv):
         k = self._k
         track = self._leader
         track.extend(k)
-        ideal = not self._messages and self._motion is None  # the compiled frame observes too
         self._cache = self._kernel.frame(self._x[None], self._applied[None], self._offsets_at(k), track.poses[k][None],
-                                         None if self._motion is None else self._obstacles,
-                                         track.messages[k][None] if ideal else None)
+                                         None if self._motion is None else self._obstacles, track.messages[k][None])
         if self._messages:
             self._measure_and_deliver(self._cache)
 

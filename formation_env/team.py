@@ -244,10 +244,11 @@ class TeamKernel:
               obstacles: np.ndarray | None = None, message: np.ndarray | None = None) -> dict[str, Any]:
         """What observations, rewards and infos share at states ``x`` (E, n, nx).
 
-        With the leader ``message`` (E, 7) every pinned robot hears now, in the ideal world, the frame
-        comes from the compiled :class:`~formation_env.team_native.NativeFrame` where the team has one
-        (:attr:`native`): only ``consensus``, ``table``, ``collided``, ``clearance`` and the
-        observations ``obs`` (E, n, D) that :meth:`observe` then returns (for that message).
+        With the leader ``message`` (E, 7) every pinned robot hears now, the frame comes from the
+        compiled :class:`~formation_env.team_native.NativeFrame` where the team has one (:attr:`native`:
+        the ideal world; not with moving ``obstacles``): only ``consensus``, ``table``, ``collided``,
+        ``clearance`` and the observations ``obs`` (E, n, D) that :meth:`observe` then returns (for that
+        message).
 
         ``applied`` (E, n, 2): the inputs held over the last step (the kinematic plant's velocity);
         ``offsets`` (n, 2) or (E, n, 2) [m]; ``lead_pose`` (E, 3); ``obstacles`` (m, 3) now (default the

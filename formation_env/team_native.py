@@ -317,8 +317,7 @@ class NativeFrame:
         self.n, self.nx, self.dim = (int(header[_HEADER.index(key)]) for key in ("n", "nx", "dim"))
         self._constants = tuple(ctypes.c_void_p(a.ctypes.data) for a in arrays)
         self._buffers: dict[tuple[int, bool], tuple[_Buffers, tuple, tuple]] = {}
-        self._effort = np.zeros((self.n, 2))
-        self._effort_key: bytes | None = None
+        self._effort = np.zeros((self.n, 2))  # the effort weights of every robot (copied in at each call)
         self._lock = threading.Lock()  # (the buffers are shared and the calls release the GIL)
 
     def __reduce__(self) -> tuple:  # (ctypes pointers do not pickle: rebuilt from the tables)
@@ -404,10 +403,7 @@ class NativeFrame:
         """:meth:`TeamKernel.reward` (E, n) of a frame of :meth:`frame` for clipped inputs (E, n, 2)."""
         e = clipped.shape[0]
         with self._lock:
-            key = effort_weight.tobytes()
-            if key != self._effort_key:  # (per robot: the effort weights of every robot, in place)
-                self._effort[...] = effort_weight
-                self._effort_key = key
+            self._effort[...] = effort_weight
             b, _, args = self._bound(e, (e, True) in self._buffers)  # (the frame's buffers of this size)
             b.consensus[...], b.collided[...], b.clipped[...] = f["consensus"], f["collided"], clipped
             self._reward(*args[:3], ctypes.c_double(penalty), *args[3:])
