@@ -227,3 +227,23 @@ def test_feedforward_shares_the_leaders_yaw_rate():
         u = {ff: p.team.control_step(X, L, UL, d, delta, obstacles, omask, learn=False)[0].numpy()
              for ff, p in pols.items()}
         np.testing.assert_allclose(u[True] - u[False], UL, atol=1e-12)
+
+
+@pytest.mark.parametrize("n, graph", [(3, "random"), (12, "random"), (150, "ring")])
+def test_sweep_summary_equals_numpy_reductions(n, graph):
+    # the team figures the C driver reduces after a sweep are numpy's reductions of the rows, bit for bit
+    sc = generate_scenario(n, graph=graph, plant="kinematic", seed=n, obstacles=1, speed=0.8, duration=10.0)
+    env = fe.parallel_env(scenario=sc)
+    ctl = DLPCController(sc)
+    obs, _ = env.reset(seed=1)
+    for _ in range(3):
+        obs, *_ = env.step(ctl.act(obs))
+    bound = ctl.team._bound
+    assert bound is not None
+    mon, cost, failed = bound.mon, bound.cost, bound.failed
+    expected = [*mon.max(0)[:4], mon[:, 4].sum(), cost.sum(), float((failed > 0.5).sum()),
+                float((~np.isfinite(bound.W.sum(1))).sum())]
+    assert bound.summary.tolist() == [float(v) for v in expected]
+    bound.W[1, 0] = np.nan  # a diverged learner is counted
+    bound.sweep(1)
+    assert bound.summary[7] >= 1

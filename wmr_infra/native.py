@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["COMPILE_FLAGS", "compile_library", "load_c_function", "available_cores", "default_threads",
+__all__ = ["COMPILE_FLAGS", "NUMPY_SUM_C", "compile_library", "load_c_function", "available_cores", "default_threads",
            "resolve_threads", "passive_openmp_waits"]
 
 COMPILE_FLAGS: tuple[tuple[str, ...], ...] = (("-O2", "-fopenmp"), ("-O2", "-Wno-unknown-pragmas"))
@@ -75,6 +75,34 @@ def _private_temp_dir() -> Path:
     if hasattr(os, "getuid") and (info.st_uid != uid or info.st_mode & 0o077 or path.is_symlink()):
         raise OSError(f"{path} is not a private directory of this user")
     return path
+
+
+NUMPY_SUM_C = r"""
+/* A sum of n doubles, stride apart, in the order numpy's pairwise summation adds them (so that C and
+   numpy reductions give the same bits): sequential below 8 terms, eight partial sums up to 128, halves
+   beyond. */
+static double np_sum(const double* a, long long n, long long stride) {
+  if (n < 8) {
+    double s = 0.0;
+    for (long long i = 0; i < n; ++i) s += a[i * stride];
+    return s;
+  }
+  if (n <= 128) {
+    double r[8];
+    long long i;
+    for (int j = 0; j < 8; ++j) r[j] = a[j * stride];
+    for (i = 8; i < n - (n % 8); i += 8)
+      for (int j = 0; j < 8; ++j) r[j] += a[(i + j) * stride];
+    double s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+    for (; i < n; ++i) s += a[i * stride];
+    return s;
+  }
+  long long h = n / 2;
+  h -= h % 8;
+  return np_sum(a, h, stride) + np_sum(a + h * stride, n - h, stride);
+}
+"""
+"""C source of ``np_sum``, for generated code that reduces what numpy code beside it reduces."""
 
 
 def compile_library(source: str, prefix: str, flag_sets: Sequence[Sequence[str]] = COMPILE_FLAGS) -> Path:

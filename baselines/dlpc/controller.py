@@ -34,6 +34,7 @@ from formation_env.scenario import Scenario
 from .checkpoint import load_checkpoint
 from .config import DLPCConfig
 from .learner import DTYPE, StepMonitor, TeamLearner, check_backend, own_gain_weights, riccati_solution, riccati_weights
+from .native_parse import CompiledParse
 
 __all__ = ["DLPCController"]
 
@@ -107,6 +108,7 @@ class DLPCController:
                                 obstacle_velocities=sc.moving_obstacles)
         self._robot_barrier = bool(robot_barrier) and self.layout.nearby > 0
         lay = self.layout  # (the observation columns read at every step, looked up once)
+        self._obs_size = lay.size
         self._cols = {"own": lay.own, "leader": lay.leader, "obstacle": lay.obstacle_block,
                       "nearby": lay.nearby_block,
                       "obstacle_velocity": lay.obstacle_velocity_block if lay.obstacle_velocities else None}
@@ -188,6 +190,10 @@ class DLPCController:
         self.team = TeamLearner(cfg, nbr, mask, aw, self.b, dt, p.D, sc.leader.lookahead, umax, P, init, backend,
                                 threads=threads)
         self._init = {k: v.clone() for k, v in self.team.initial.items()}
+        # the ideal world's parse compiled, beside the native sweep (the torch learner keeps numpy's)
+        self._compiled_parse = None if self.team.backend != "native" else CompiledParse.build(
+            self.layout, self.plant == "kinematic", self._robot_barrier, self._slot_cols, self._slot_sign,
+            self._pinned, nbr, mask, self._robot_distance, self._robot_range)
         self.reset()
 
     # ------------------------------------------------------------------ episode state
@@ -252,7 +258,7 @@ class DLPCController:
         except ValueError:
             raise ValueError("observations must all have the same length") from None
         layout = self.layout
-        if obs.ndim != 2 or obs.shape[1] != layout.size:
+        if obs.ndim != 2 or obs.shape[1] != self._obs_size:
             raise ValueError(f"observations of shape {obs.shape[1:]} do not match the layout of {layout.neighbours} "
                              f"neighbour, {layout.obstacles} obstacle and {layout.nearby} nearby-robot slots "
                              f"({layout.size} values); pass the env's max_neighbours, obstacle_slots and "
@@ -260,6 +266,14 @@ class DLPCController:
         if not np.isfinite(obs).all():
             finite = np.isfinite(obs).all(1)
             raise ValueError(f"observation of {self._agents[int(np.argmin(finite))]} contains NaN or inf")
+        if self._compiled_parse is not None:
+            kinematic = self.plant == "kinematic"
+            est, speed, X, L, UL, d, delta, obstacles, omask, v, om = self._compiled_parse(
+                obs, self._leader_est, self._speed if kinematic else None)
+            self._leader_est = est
+            if kinematic:
+                self._speed = speed
+            return obs, X, L, UL, d, delta, obstacles, omask, v, om
         n, cols = obs.shape[0], self._cols
         own, lb = obs[:, cols["own"]], obs[:, cols["leader"]]
         pos = own[:, _POS]
@@ -344,13 +358,15 @@ class DLPCController:
                                         max_restarts=self.max_restarts)
         if mon is not None:
             self.monitors.append(mon)
-        # (a, ω) clipped to the bounds (ufuncs: np.clip costs more than the rest on small teams)
-        u = np.minimum(np.maximum(u.numpy(), self._u_low), self._u_high)
+        # (a, ω) clipped to the bounds, in place (ufuncs: np.clip costs more than the rest on small teams)
+        u = u.numpy()
+        np.minimum(np.maximum(u, self._u_low, out=u), self._u_high, out=u)
         bd = self._bounds
         dt = self.scenario.dt
         if self.plant == "kinematic":
-            self._speed = np.minimum(np.maximum(self._speed + dt * u[:, 0], -bd.speed), bd.speed)
-            u[:, 0] = self._speed
+            speed = self._speed + dt * u[:, 0]
+            self._speed = np.minimum(np.maximum(speed, -bd.speed, out=speed), bd.speed, out=speed)
+            u[:, 0] = speed
             out = u
         else:
             out = self.wheel_torques(v, om, v + dt * u[:, 0], u[:, 1])

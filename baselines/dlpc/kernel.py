@@ -38,7 +38,7 @@ import numpy as np
 
 from formation_env._deprecation import renamed_keywords
 from wmr_infra.casadi_lock import serialised
-from wmr_infra.native import compile_library, load_c_function
+from wmr_infra.native import NUMPY_SUM_C, compile_library, load_c_function
 
 from . import maths
 from .config import DLPCConfig
@@ -153,33 +153,49 @@ typedef int (*phase_t)(const casadi_real**, casadi_real**, casadi_int*, casadi_r
 typedef void (*put_t)(double*, const double*);
 typedef struct {{ double so[S_]; double wo[WN_]; casadi_int iw[NIW_]; double w[NW_]; }} scratch_t;
 {PUTS}
+/* A parallel region costs about a microsecond even with one thread (OpenMP's if clause still enters
+   the runtime), and a sweep has some 70 of them: one thread runs the plain loops. */
+static inline void phase_row(phase_t f, put_t put, long long i, double* st, double* W, const double* cst,
+                             const double* gat, const double* prm, const double* tp, int write_w, scratch_t* sc) {{
+  const casadi_real* arg[NARG_]; casadi_real* res[NRES_];
+  arg[0] = st + i * S_; arg[1] = W + i * WN_; arg[2] = cst + i * C_; arg[3] = gat + i * G_;
+  arg[4] = prm; arg[5] = tp;
+  res[0] = sc->so; res[1] = write_w ? sc->wo : 0;
+  f(arg, res, sc->iw, sc->w, 0);
+  put(st + i * S_, sc->so);
+  if (write_w) memcpy(W + i * WN_, sc->wo, sizeof(double) * WN_);
+}}
+
 static int run_phase(phase_t f, put_t put, long long n, double* st, double* W, const double* cst,
                      const double* gat, const double* prm, const double* tp, int write_w, scratch_t* scr,
                      int threads) {{
-  #pragma omp parallel for num_threads(threads) if(threads > 1)
-  for (long long i = 0; i < n; ++i) {{
-    int t = 0;
 #ifdef _OPENMP
-    t = omp_get_thread_num();
-#endif
-    scratch_t* sc = scr + t;
-    const casadi_real* arg[NARG_]; casadi_real* res[NRES_];
-    arg[0] = st + i * S_; arg[1] = W + i * WN_; arg[2] = cst + i * C_; arg[3] = gat + i * G_;
-    arg[4] = prm; arg[5] = tp;
-    res[0] = sc->so; res[1] = write_w ? sc->wo : 0;
-    f(arg, res, sc->iw, sc->w, 0);
-    put(st + i * S_, sc->so);
-    if (write_w) memcpy(W + i * WN_, sc->wo, sizeof(double) * WN_);
+  if (threads > 1) {{
+    #pragma omp parallel for num_threads(threads)
+    for (long long i = 0; i < n; ++i)
+      phase_row(f, put, i, st, W, cst, gat, prm, tp, write_w, scr + omp_get_thread_num());
+    return 0;
   }}
+#endif
+  for (long long i = 0; i < n; ++i) phase_row(f, put, i, st, W, cst, gat, prm, tp, write_w, scr);
   return 0;
+}}
+
+static inline void gather_row(long long i, const double* st, double* gat, const long long* nbr, int off, int len) {{
+  for (int s = 0; s < K_; ++s)
+    memcpy(gat + i * G_ + s * len, st + nbr[i * K_ + s] * S_ + off, sizeof(double) * len);
 }}
 
 static void gather(long long n, const double* st, double* gat, const long long* nbr, int off, int len,
                    int threads) {{
-  #pragma omp parallel for num_threads(threads) if(threads > 1)
-  for (long long i = 0; i < n; ++i)
-    for (int s = 0; s < K_; ++s)
-      memcpy(gat + i * G_ + s * len, st + nbr[i * K_ + s] * S_ + off, sizeof(double) * len);
+#ifdef _OPENMP
+  if (threads > 1) {{
+    #pragma omp parallel for num_threads(threads)
+    for (long long i = 0; i < n; ++i) gather_row(i, st, gat, nbr, off, len);
+    return;
+  }}
+#endif
+  for (long long i = 0; i < n; ++i) gather_row(i, st, gat, nbr, off, len);
 }}
 
 static void scatter(long long n, double* st, const double* cst, const long long* nbr) {{
@@ -192,6 +208,30 @@ static void scatter(long long n, double* st, const double* cst, const long long*
       const double* src = st + i * S_ + {LAM} + 4 * (s + 1);
       for (int c = 0; c < 4; ++c) dst[c] += m * src[c];
     }}
+}}
+
+{NP_SUM}
+/* The team's figures of a sweep, for Python to read in one go: out[0..3] the column maxima of the
+   monitors (NaN if any is), out[4] their clamped count, out[5] the summed cost, out[6] the robots that
+   failed, out[7] the robots with a non-finite weight row sum (a diverged learner). */
+static void summarise(long long n, const double* st, const double* W, double* out) {{
+  for (int c = 0; c < 4; ++c) {{
+    double m = st[{MON} + c];
+    for (long long i = 1; i < n && m == m; ++i) {{
+      const double x = st[i * S_ + {MON} + c];
+      if (!(x <= m)) m = x;
+    }}
+    out[c] = m;
+  }}
+  out[4] = np_sum(st + {MON} + 4, n, S_);
+  out[5] = np_sum(st + {COST}, n, S_);
+  double failed = 0.0, broken = 0.0;
+  for (long long i = 0; i < n; ++i) {{
+    failed += st[i * S_ + {FAILED}] > 0.5;
+    const double w = np_sum(W + i * WN_, WN_, 1);
+    broken += !(w - w == 0.0);
+  }}
+  out[6] = failed; out[7] = broken;
 }}
 
 static scratch_t* scratch(int threads) {{ return (scratch_t*)malloc(sizeof(scratch_t) * (threads > 0 ? threads : 1)); }}
@@ -208,7 +248,7 @@ static void init_phases(long long n, double* st, double* W, const double* cst, d
 /* One learning sweep of N predicted steps (weights W updated in place), then the actor at the
    measured state with the updated weights (u0). disc: gamma^t, t = 0..N. */
 int dlpc_sweep(long long n, long long N, double* st, double* W, const double* cst, double* gat,
-               const long long* nbr, const double* prm, const double* disc, int threads) {{
+               const long long* nbr, const double* prm, const double* disc, double* summary, int threads) {{
   scratch_t* scr = scratch(threads);
   if (!scr) return 1;
   double tp[3] = {{0.0, 0.0, disc[N]}};
@@ -225,6 +265,7 @@ int dlpc_sweep(long long n, long long N, double* st, double* W, const double* cs
   }}
   run_phase(dlpc_F, put_F, n, st, W, cst, gat, prm, tp, 0, scr, threads);
   free(scr);
+  summarise(n, st, W, summary);
   return 0;
 }}
 
@@ -523,10 +564,11 @@ class SweepKernel:
             NIW=max(1, *(f.sz_iw() for f in fs)), NW=max(1, *(f.sz_w() for f in fs)),
             NARG=max(6, *(f.sz_arg() for f in fs)), NRES=max(2, *(f.sz_res() for f in fs)),
             LAME=SL.offset["lam_e"], LAM=SL.offset["lam"], MASK=CL.offset["mask"], OFF_X=SL.offset["X"],
-            OFF_E=SL.offset["e"], OFF_XN=SL.offset["Xn"], OFF_EXPORT=SL.offset["en"], LEN_EXPORT=self.export_len)
+            OFF_E=SL.offset["e"], OFF_XN=SL.offset["Xn"], OFF_EXPORT=SL.offset["en"], LEN_EXPORT=self.export_len,
+            MON=SL.offset["mon"], COST=SL.offset["cost"], FAILED=SL.offset["failed"], NP_SUM=NUMPY_SUM_C)
         lib, p = compile_library(source, "dlpc_sweep"), ctypes.c_void_p
         self._sweep = load_c_function(lib, "dlpc_sweep", ctypes.c_int,
-                                      [ctypes.c_longlong, ctypes.c_longlong, p, p, p, p, p, p, p, ctypes.c_int])
+                                      [ctypes.c_longlong, ctypes.c_longlong, p, p, p, p, p, p, p, p, ctypes.c_int])
         self._policy = load_c_function(lib, "dlpc_policy", ctypes.c_int,
                                        [ctypes.c_longlong, p, p, p, p, p, p, ctypes.c_int])
 
@@ -569,7 +611,9 @@ class BoundSweep:
         self.nbr = np.ascontiguousarray(nbr, dtype=np.int64)
         self.prm = np.ascontiguousarray(prm, dtype=np.float64)
         self.disc = np.ascontiguousarray(discounts, dtype=np.float64)
-        self._ptr = [x.ctypes.data for x in (self.st, self.W, self.cst, self.gat, self.nbr, self.prm, self.disc)]
+        self.summary = np.zeros(8)  # the sweep's team figures (see the C driver's summarise)
+        self._ptr = [x.ctypes.data for x in (self.st, self.W, self.cst, self.gat, self.nbr, self.prm, self.disc,
+                                             self.summary)]
         self.inputs = {name: SL.view(self.st, name) for name in ("X", "L")}
         self.inputs.update({name: CL.view(self.cst, name) for name in ("d", "delta", "UL", "obs", "omask")})
         self.mon, self.failed = SL.view(self.st, "mon"), SL.view(self.st, "failed")[:, 0]
@@ -596,13 +640,13 @@ class BoundSweep:
 
     def sweep(self, threads: int = 1) -> None:
         """One learning sweep from the loaded state: W updated, monitors, cost, failures and u0 set."""
-        st, W, cst, gat, nbr, prm, disc = self._ptr
-        if self.kernel._sweep(self.n, self.horizon, st, W, cst, gat, nbr, prm, disc, threads):
+        st, W, cst, gat, nbr, prm, disc, summary = self._ptr
+        if self.kernel._sweep(self.n, self.horizon, st, W, cst, gat, nbr, prm, disc, summary, threads):
             raise MemoryError("the compiled DLPC sweep could not allocate its scratch memory")
 
     def policy(self, threads: int = 1) -> None:
         """The actor at the loaded state into :attr:`u0` (no learning)."""
-        st, W, cst, gat, nbr, prm, _ = self._ptr
+        st, W, cst, gat, nbr, prm, *_ = self._ptr
         if self.kernel._policy(self.n, st, W, cst, gat, nbr, prm, threads):
             raise MemoryError("the compiled DLPC policy could not allocate its scratch memory")
 

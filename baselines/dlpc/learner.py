@@ -556,16 +556,16 @@ class TeamLearner:
         retries = reinits = clamped = 0
         raw_a = raw_c = 0.0
         for attempt in range(max_restarts + 1):
-            gmax_a, gmax_c, cost, failed, u0 = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
+            # failed, broken: [n] bool, None where no robot failed / has a non-finite weight
+            gmax_a, gmax_c, cost, failed, u0, broken = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
             raw_a, raw_c = max(raw_a, self._last_raw[0]), max(raw_c, self._last_raw[1])
             clamped += self._last_raw[2]
-            broken = self._broken()
-            if broken.any():  # a diverged learner is re-initialised at once (counted)
+            if broken is not None:  # a diverged learner is re-initialised at once (counted)
                 rows = torch.from_numpy(np.flatnonzero(broken))
                 reinits += int(rows.numel())
                 self._reinit(rows)
-                failed = failed | broken
-            if not failed.any():
+                failed = broken if failed is None else failed | broken
+            if failed is None:
                 break
             u0 = None  # the weights may change again: the actor is evaluated after the loop
             retries += 1
@@ -578,7 +578,7 @@ class TeamLearner:
         if u0 is None:
             u0 = self.policy(X0, L0, UL, d, delta, obstacles, omask)
         u = u0.numpy()
-        if not np.isfinite(u).all():
+        if not math.isfinite(u.sum()):  # (a sum of finite inputs this large is not finite only by overflow)
             u0 = torch.from_numpy(np.where(np.isfinite(u), u, 0.0))
         return u0, StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, retries, reinits,
                                raw_a, raw_c, clamped)
@@ -681,11 +681,11 @@ class TeamLearner:
     def _compiled_sweep(self, bound: BoundSweep, X0, L0, UL, d, delta, obstacles, omask):
         bound.load(X0, L0, UL, d, delta, obstacles, omask)
         bound.sweep(self._threads())
-        mon = bound.mon
-        mx = mon.max(0)
-        self._last_raw = (float(mx[0]), float(mx[1]), int(round(float(mon[:, 4].sum()))))
-        cost = float(bound.cost.sum()) / self.n  # the mean (np.mean costs ≈ 4 µs on small teams)
-        return float(mx[2]), float(mx[3]), cost, bound.failed > 0.5, torch.from_numpy(bound.u0.copy())
+        # the monitors' maxima, clamped count, summed cost and the failed and broken counts, reduced in C
+        gmax_raw_a, gmax_raw_c, gmax_a, gmax_c, clamped, cost, failed, broken = bound.summary.tolist()
+        self._last_raw = (gmax_raw_a, gmax_raw_c, int(round(clamped)))
+        return (gmax_a, gmax_c, cost / self.n, bound.failed > 0.5 if failed else None,
+                torch.from_numpy(bound.u0.copy()), self._broken() if broken else None)
 
     def _sweep(self, X0, L0, UL, d, delta, obstacles, omask):
         kern = self._kernel(obstacles.shape[1])
@@ -709,7 +709,8 @@ class TeamLearner:
         cost = state.cost + cfg.discounts[N] * (e * _mv(self.P, e)).sum(1)
         m = state.monitors.tolist()
         self._last_raw = (m[0], m[1], int(m[4]))
-        return m[2], m[3], float(cost.mean()), state.failed.numpy(), None
+        failed, broken = state.failed.numpy(), self._broken()
+        return m[2], m[3], float(cost.mean()), failed if failed.any() else None, None, broken if broken.any() else None
 
     def _predict_step(self, state: SweepState, inputs: SweepInputs, discount: torch.Tensor, last: bool) -> SweepState:
         """One predicted step of the sweep for the whole team from ``state`` (at point t, with the discount
