@@ -44,19 +44,25 @@ from formation_env.env import FormationEnv
 from formation_env.layout import ObsLayout
 from formation_env.numbers import check_choice, check_int, check_range, check_real
 from formation_env.registry import resolve_scenario
-from formation_env.rollout import EpisodeLog, episode_metrics, run_episode
+from formation_env.rollout import EpisodeLog, episode_metrics, run_episode, run_episodes
 from formation_env.scenario import Scenario
+from formation_env.vector import FormationVectorEnv
 from wmr_infra.files import atomic_path, atomic_write_json
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from stable_baselines3.common.vec_env import VecEnv
 
-__all__ = ["FAMILY_KEYS", "INTERFACES", "LanePlan", "PPOConfig", "PPOFamilyConfig", "PPOHyperparameters", "PPOPolicy",
-           "TrainResult", "evaluate", "make_env", "make_vec_env", "plot_learning_curve", "train", "velocity_torques",
-           "zero_action_policy"]
+__all__ = ["FAMILY_KEYS", "INTERFACES", "LanePlan", "PLOT_INTERVAL_S", "PPOConfig", "PPOFamilyConfig",
+           "PPOHyperparameters", "PPOPolicy", "TrainResult", "evaluate", "make_env", "make_eval_env", "make_vec_env",
+           "plot_learning_curve", "train", "velocity_torques", "zero_action_policy"]
 
 logger = logging.getLogger(__name__)
+
+PLOT_INTERVAL_S = 30.0
+"""Least wall time [s] between two redrawings of ``learning_curve.png`` during training (drawing it
+costs about as much as an evaluation); ``evaluations.json`` is rewritten at every evaluation and the
+figure once more at the end."""
 
 INTERFACES: tuple[str, ...] = ("direct", "velocity")
 """What a policy's actions are: the env's own actions (``"direct"``), or body-velocity set-points
@@ -316,6 +322,17 @@ def make_env(cfg: PPOConfig) -> FormationEnv:
     return FormationEnv(cfg.scenario, start_noise=cfg.start_noise, heading_noise=cfg.heading_noise, threads=1)
 
 
+def make_eval_env(cfg: PPOConfig) -> FormationEnv | FormationVectorEnv:
+    """The env of the policy's evaluations: one vector-env copy per evaluation seed stepped as one batch
+    in the ideal world (the numbers of :func:`make_env`'s env, episode by episode), else that env."""
+    venv = FormationVectorEnv(cfg.scenario, num_envs=len(cfg.eval_seeds), start_noise=cfg.start_noise,
+                              heading_noise=cfg.heading_noise, threads=1)
+    if venv.batched:
+        return venv
+    venv.close()
+    return make_env(cfg)
+
+
 def make_vec_env(cfg: PPOConfig) -> VecEnv:
     """The seeded, vectorised training env: every robot of ``n_envs`` copies (one batch) is one sub-env."""
     from .sb3_vec import SharedPolicyVecEnv
@@ -355,6 +372,19 @@ class PPOPolicy:
         self.interface = getattr(net, "interface", "direct")
         self._inner: tuple[Scenario, slice] | None = None  # the env's scenario and own-velocity columns
         self._extra = 0  # trailing columns of the env's observation the model was not trained with
+        self._mean = _mean_action_net(net) if self.deterministic else None
+
+    def _mean_actions(self, batch: np.ndarray) -> np.ndarray:
+        """The deterministic actions of a diagonal-Gaussian policy, (N, 2), as ``predict`` computes them
+        (the mean, clipped to the model's action space), without its per-call checks and distribution."""
+        import torch
+
+        net, low, high = self._mean
+        net.set_training_mode(False)  # as predict does (dropout, batch norm)
+        with torch.inference_mode():
+            features = net.extract_features(torch.as_tensor(batch), net.pi_features_extractor)
+            mean = net.action_net(net.mlp_extractor.forward_actor(features)).numpy()
+        return np.clip(mean, low, high)
 
     @classmethod
     def load(cls, path: str | Path, env: FormationEnv | None = None, deterministic: bool = True) -> PPOPolicy:
@@ -453,8 +483,26 @@ class PPOPolicy:
             rows = [row[:row.size - self._extra] if row.size == self.obs_dim + self._extra else row for row in rows]
         for agent, row in zip(agents, rows):
             self._check_obs_dim(row.size, f"the observation of {agent}")
-        batch = np.stack(rows)
-        actions, _ = self.model.predict(batch, deterministic=self.deterministic)
+        actions = self._actions(np.stack(rows))
+        return {a: actions[i] for i, a in enumerate(agents)}
+
+    def act_batch(self, observations: np.ndarray) -> np.ndarray:
+        """Actions (…, 2) float32 of observations (…, D) (e.g. a vector env's (E, n, D)): what :meth:`act`
+        gives each robot, in one call."""
+        obs = np.asarray(observations, dtype=np.float32)
+        if obs.ndim < 1:
+            raise ValueError(f"observations must end with the observation axis, got shape {obs.shape}")
+        if self._extra and obs.shape[-1] == self.obs_dim + self._extra:
+            obs = obs[..., :self.obs_dim]
+        self._check_obs_dim(obs.shape[-1], "the observations")
+        lead = obs.shape[:-1]
+        return self._actions(np.ascontiguousarray(obs.reshape(-1, self.obs_dim))).reshape(*lead, 2)
+
+    def _actions(self, batch: np.ndarray) -> np.ndarray:
+        """Actions (N, 2) float32 of the checked observations (N, D) float32."""
+        actions = self._mean_actions(batch) if self._mean is not None else None
+        if actions is None:
+            actions, _ = self.model.predict(batch, deterministic=self.deterministic)
         actions = np.asarray(actions, dtype=np.float32)
         if self.action_high is not None:
             actions = actions * self.action_high
@@ -463,9 +511,22 @@ class PPOPolicy:
                 raise ValueError("a PPO model of the velocity interface needs the env's robot model: load it with "
                                  "PPOPolicy.load(path, env=env) or call check_env(env) first")
             actions = velocity_torques(batch, actions, *self._inner).astype(np.float32)
-        return {a: actions[i] for i, a in enumerate(agents)}
+        return actions
 
     __call__ = act
+
+
+def _mean_action_net(net: Any) -> tuple[Any, np.ndarray, np.ndarray] | None:
+    """(policy, low, high) when ``net`` is an SB3 actor-critic whose deterministic action is the mean of
+    a diagonal Gaussian (no squashing), so :meth:`PPOPolicy.act` may compute it directly; else None."""
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    if not isinstance(net, ActorCriticPolicy) or getattr(net, "squash_output", False) \
+            or type(net.action_dist) is not DiagGaussianDistribution:
+        return None
+    space = net.action_space
+    return net, space.low, space.high
 
 
 def velocity_torques(observations: np.ndarray, setpoints: np.ndarray, scenario: Scenario,
@@ -491,8 +552,10 @@ def _episode_return(log: EpisodeLog) -> float:
     return float(log.rewards.sum(axis=0).mean())
 
 
-def evaluate(policy: Any, env: FormationEnv, seeds: tuple[int, ...]) -> dict[str, Any]:
-    """Run one episode per seed with ``run_episode`` and summarise ``episode_metrics``.
+def evaluate(policy: Any, env: FormationEnv | FormationVectorEnv, seeds: tuple[int, ...]) -> dict[str, Any]:
+    """Run one episode per seed with ``run_episode`` and summarise ``episode_metrics``; with a batched
+    :class:`~formation_env.vector.FormationVectorEnv` of one copy per seed and a :class:`PPOPolicy`,
+    all episodes at once (:func:`~formation_env.rollout.run_episodes`: the same numbers).
 
     Returns ``mean_consensus_error`` (Eq. 38, leader term included; mean over episodes) [m],
     ``iae`` (the tables' metric per robot and axis, mean over episodes), ``iae_total`` (its sum over
@@ -501,8 +564,13 @@ def evaluate(policy: Any, env: FormationEnv, seeds: tuple[int, ...]) -> dict[str
     mean consensus error, collisions and return of each episode).
     """
     episodes, metrics = [], []
-    for seed in seeds:
-        log = run_episode(env, policy, seed=int(seed))
+    if isinstance(env, FormationVectorEnv):
+        if not isinstance(policy, PPOPolicy):
+            raise TypeError(f"a vector env evaluates a PPOPolicy (its act_batch), got {type(policy).__name__}")
+        logs = run_episodes(env, policy.act_batch, [int(s) for s in seeds])
+    else:
+        logs = (run_episode(env, policy, seed=int(seed)) for seed in seeds)
+    for seed, log in zip(seeds, logs):
         m = episode_metrics(log)
         metrics.append(m)
         episodes.append({"seed": int(seed), "mean_consensus_error": m["mean_consensus_error"],
@@ -546,7 +614,8 @@ def _save_model(model: Any, path: Path) -> None:
         model.save(tmp)
 
 
-def _make_callback(cfg: PPOConfig, eval_env: FormationEnv, record: dict, progress: bool, t0: float):
+def _make_callback(cfg: PPOConfig, eval_env: FormationEnv | FormationVectorEnv, record: dict, progress: bool,
+                   t0: float):
     """The SB3 callback of a run: progress bar, evaluation at rollout boundaries, best checkpoint."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
@@ -556,6 +625,7 @@ def _make_callback(cfg: PPOConfig, eval_env: FormationEnv, record: dict, progres
             self.bar = tqdm(total=cfg.timesteps, desc=f"PPO {cfg.scenario_name}", unit="step",
                             disable=not progress, dynamic_ncols=True, mininterval=1.0)
             self.next_eval = 0
+            self.plotted = -PLOT_INTERVAL_S  # wall time [s] of the last learning-curve figure
 
         def _on_rollout_start(self) -> None:
             if self.model.num_timesteps >= self.next_eval:
@@ -573,14 +643,19 @@ def _make_callback(cfg: PPOConfig, eval_env: FormationEnv, record: dict, progres
 
         def run_evaluation(self) -> None:
             t = int(self.model.num_timesteps)
-            result = {"timesteps": t, **evaluate(PPOPolicy(self.model), eval_env, cfg.eval_seeds)}
+            # wall time [s] of the run when the policy evaluated had trained t timesteps (the curve's time axis)
+            result = {"timesteps": t, "wall_time_s": time.perf_counter() - t0,
+                      **evaluate(PPOPolicy(self.model), eval_env, cfg.eval_seeds)}
             record["evaluations"].append(result)
             improved = _is_better(result, record["best"])
             if improved:
                 record["best"] = {k: v for k, v in result.items() if k != "episodes"}
                 _save_model(self.model, cfg.out / "best_model.zip")
-            record["wall_time_s"] = time.perf_counter() - t0
-            _write_record(cfg, record)
+            record["wall_time_s"] = now = time.perf_counter() - t0
+            plot = now - self.plotted >= PLOT_INTERVAL_S
+            _write_record(cfg, record, plot=plot)
+            if plot:
+                self.plotted = now
             best = record["best"]
             self.next_eval = t + cfg.eval_every
             self.bar.set_postfix_str(f"eval error {result['mean_consensus_error']:.3f} m, "
@@ -593,9 +668,10 @@ def _make_callback(cfg: PPOConfig, eval_env: FormationEnv, record: dict, progres
     return EvalCallback()
 
 
-def _write_record(cfg: PPOConfig, record: dict) -> None:
+def _write_record(cfg: PPOConfig, record: dict, plot: bool = True) -> None:
     atomic_write_json(cfg.out / "evaluations.json", record)
-    plot_learning_curve(record, cfg.out / "learning_curve.png")
+    if plot:
+        plot_learning_curve(record, cfg.out / "learning_curve.png")
 
 
 @dataclass(frozen=True)
@@ -650,6 +726,7 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.torch_threads)
     vec = None
+    policy_env = make_eval_env(cfg)
     try:
         set_random_seed(cfg.seed)  # Python, numpy and torch
         vec = make_vec_env(cfg)
@@ -659,12 +736,13 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
                     vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm,
                     policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu", verbose=0)
         silence(model)
-        model.learn(total_timesteps=cfg.timesteps, callback=_make_callback(cfg, eval_env, record, progress, t0))
+        model.learn(total_timesteps=cfg.timesteps, callback=_make_callback(cfg, policy_env, record, progress, t0))
         _save_model(model, cfg.out / "last_model.zip")
     finally:
         torch.set_num_threads(threads)
         if vec is not None:
             vec.close()
+        policy_env.close()
         eval_env.close()
 
     record["wall_time_s"] = time.perf_counter() - t0

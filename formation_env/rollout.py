@@ -1,7 +1,8 @@
 """Closed-loop episodes and their summary metrics.
 
 :func:`run_episode` steps an environment with any policy (a callable or an object with
-``act(observations) -> actions``) and records an :class:`EpisodeLog`; :func:`episode_metrics`
+``act(observations) -> actions``) and records an :class:`EpisodeLog`; :func:`run_episodes` records
+one per seed on the copies of a vector env under a batched policy; :func:`episode_metrics`
 turns a log into the figures reported by the benchmarks.
 """
 
@@ -24,8 +25,9 @@ from .metrics import (
     table_error,
 )
 from .scenario import Scenario
+from .vector import FormationVectorEnv
 
-__all__ = ["Policy", "EpisodeLog", "run_episode", "episode_metrics"]
+__all__ = ["Policy", "EpisodeLog", "run_episode", "run_episodes", "episode_metrics"]
 
 
 class Policy(Protocol):
@@ -121,6 +123,47 @@ def run_episode(env: FormationEnv, policy: Policy | Callable[[dict], dict], seed
                       np.array(collided, dtype=bool).reshape(-1, env.n),
                       np.array(saturated, dtype=bool).reshape(-1, env.n), env.comms_statistics(),
                       None if centres is None else np.array(centres))
+
+
+def run_episodes(venv: FormationVectorEnv, policy: Callable[[np.ndarray], np.ndarray],
+                 seeds: list[int]) -> list[EpisodeLog]:
+    """One episode per seed on the copies of a batched vector env (``venv.num_envs == len(seeds)``,
+    the ideal world), under a batched ``policy`` (observations (E, n, D) → actions (E, n, 2)).
+
+    The logs equal those of :func:`run_episode` on a :class:`FormationEnv` of the same options with
+    the same seeds (the vector env's numbers are the single env's), at the cost of one policy call and
+    one env step per time step for all episodes. A copy that finishes early is not recorded further.
+    """
+    if not venv.batched:
+        raise ValueError("run_episodes needs the batched (ideal-world) vector env; with a communication, "
+                         "sensing or disturbance model or moving obstacles run run_episode per seed")
+    e = venv.num_envs
+    if len(seeds) != e:
+        raise ValueError(f"run_episodes needs one seed per copy ({e}), got {len(seeds)}")
+    obs, _ = venv.reset(seed=[int(s) for s in seeds])
+    poses, leader, offsets, _ = venv.state()
+    traces: dict[str, list] = {"poses": [poses], "leader": [leader], "offsets": [offsets], "actions": [],
+                               "rewards": [], "collided": [], "saturated": []}
+    length = np.full(e, venv.max_cycles)
+    done = np.zeros(e, dtype=bool)
+    for t in range(venv.max_cycles):
+        obs, reward, terminated, truncated, infos = venv.step(policy(obs))
+        poses, leader, offsets, applied = venv.state()
+        for key, value in (("poses", poses), ("leader", leader), ("offsets", offsets), ("actions", applied),
+                           ("rewards", reward), ("collided", infos["collision"]), ("saturated", infos["saturated"])):
+            traces[key].append(value)
+        finished = (terminated | truncated) & ~done
+        length[finished] = t + 1
+        done |= finished
+        if done.all():
+            break
+    stacked = {key: np.stack(value, axis=1) for key, value in traces.items()}  # (E, T[+1], …)
+    t = np.arange(int(length.max()) + 1) * venv.scenario.dt
+    return [EpisodeLog(venv.scenario, venv.plant, t[:k + 1], stacked["poses"][c, :k + 1],
+                       stacked["leader"][c, :k + 1], stacked["offsets"][c, :k + 1], stacked["actions"][c, :k],
+                       stacked["rewards"][c, :k], stacked["collided"][c, :k].astype(bool),
+                       stacked["saturated"][c, :k].astype(bool))
+            for c, k in enumerate(length.tolist())]
 
 
 def table_errors(log: EpisodeLog) -> np.ndarray:

@@ -159,6 +159,14 @@ class _Batched:
         offsets = self.env._offsets0 if track.offsets is None else track.offsets[k]
         return self.kernel.frame(x, applied, offsets, track.poses[k], message=track.messages[k])
 
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every copy's poses (E, n, 3), leader pose (E, 3), offsets Δ_i(t) (E, n, 2) and last clipped
+        actions (E, n, 2), as :class:`FormationEnv`'s properties of those names give them (copies)."""
+        track, k = self.track, self.k
+        track.extend(int(k.max(initial=0)))
+        offsets = np.broadcast_to(self.env._offsets0, self.last.shape) if track.offsets is None else track.offsets[k]
+        return self.x[..., :3].copy(), track.poses[k].copy(), np.array(offsets), self.last.copy()
+
     @staticmethod
     def _infos(f: dict[str, Any], saturated: np.ndarray, out_of_range: np.ndarray) -> dict[str, np.ndarray]:
         return {"table_error": f["table"], "obstacle_clearance": np.array(f["clearance"]),
@@ -188,6 +196,12 @@ class _PerCopy:
         terminate = np.array([any(r[2].values()) for r in results], dtype=bool)
         truncate = np.array([any(r[3].values()) for r in results], dtype=bool)
         return obs, reward, terminate, truncate, self._infos([r[4] for r in results])
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`_Batched.state`, from each copy's env."""
+        envs = self.envs
+        return (np.stack([e.poses for e in envs]), np.stack([e.leader_pose for e in envs]),
+                np.stack([e.offsets for e in envs]), np.stack([e.last_action for e in envs]))
 
     def _stack(self, observations: list[dict]) -> np.ndarray:
         return np.stack([np.stack([o[a] for a in self.agents]) for o in observations])
@@ -342,6 +356,14 @@ class FormationVectorEnv(VectorEnv):
             for key, value in step_info.items():
                 info[key][step_idx] = value
         return obs, reward, terminate, truncate, info
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every copy's robot poses ``[x_c, y_c, θ]`` (E, n, 3), leader pose (E, 3), formation offsets
+        Δ_i(t) (E, n, 2) and the clipped actions of its last step (E, n, 2): the properties ``poses``,
+        ``leader_pose``, ``offsets`` and ``last_action`` of E single envs, stacked (fresh arrays)."""
+        if not self._started:
+            raise RuntimeError("call reset() before state()")
+        return self._copies.state()
 
     # ------------------------------------------------------------------ checks
     def _check_actions(self, actions: Any) -> np.ndarray:

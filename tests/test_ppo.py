@@ -36,8 +36,10 @@ def run(tmp_path_factory):
 
 
 def test_training_leaves_no_log_folders_behind(run):
-    """SB3 with ``verbose=0`` still creates an empty log folder in the temporary directory per learn()."""
-    assert list((run.parent.parent / "tmp").iterdir()) == []
+    """SB3 with ``verbose=0`` still creates an empty log folder (``SB3-<date>``) in the temporary
+    directory per learn(); torch's own compile cache folder may appear there too (the first model of a
+    process creates it) and is not ours to remove."""
+    assert [p.name for p in (run.parent.parent / "tmp").iterdir() if p.name.startswith("SB3")] == []
 
 
 def _record(out):
@@ -45,7 +47,8 @@ def _record(out):
 
 
 def _numbers(record):
-    return record["evaluations"]
+    """The evaluations without their wall times (which depend on the machine's load)."""
+    return [{k: v for k, v in e.items() if k != "wall_time_s"} for e in record["evaluations"]]
 
 
 # ------------------------------------------------------------------------------------------- training
@@ -279,3 +282,40 @@ def test_a_training_folder_loads_its_best_model(run, tmp_path):
     obs = {"robot_0": np.full(policy.obs_dim, 0.1, np.float32), "robot_1": np.zeros(policy.obs_dim, np.float32)}
     for a, u in policy.act(obs).items():
         np.testing.assert_array_equal(u, best.act(obs)[a])
+
+
+def test_batched_evaluation_matches_episode_by_episode(run):
+    # make_eval_env steps one copy per seed as one batch; the policy's float32 matrix products differ
+    # with the batch's size in the last bits only
+    from baselines.ppo import make_eval_env
+    from formation_env.vector import FormationVectorEnv
+
+    cfg = PPOConfig(scenario="case3", eval_episodes=3)
+    env, venv = make_env(cfg), make_eval_env(cfg)
+    assert isinstance(venv, FormationVectorEnv) and venv.num_envs == 3
+    policy = PPOPolicy.load(run / "best_model.zip", env=env)
+    one, batched = evaluate(policy, env, cfg.eval_seeds), evaluate(policy, venv, cfg.eval_seeds)
+    assert batched["collisions"] == one["collisions"]
+    for key in ("mean_consensus_error", "iae_total", "return", "min_obstacle_clearance"):
+        assert batched[key] == pytest.approx(one[key], rel=1e-5, abs=1e-9), key
+    obs, _ = env.reset(seed=0)
+    rows = policy.act_batch(np.stack([obs[a] for a in env.possible_agents])[None])
+    assert rows.shape == (1, env.n, 2)
+    acts = policy.act(obs)
+    np.testing.assert_allclose(rows[0], np.stack([acts[a] for a in env.possible_agents]), rtol=1e-5, atol=1e-7)
+    with pytest.raises(TypeError, match="PPOPolicy"):
+        evaluate(zero_action_policy, venv, cfg.eval_seeds)
+    imperfect = make_eval_env(PPOConfig(scenario=str(_world_scenario(run.parent))))
+    assert not isinstance(imperfect, FormationVectorEnv)  # the imperfect world evaluates episode by episode
+
+
+def _world_scenario(folder):
+    """Case 3 with a lossy channel, as a scenario file."""
+    from formation_env.comms import CommsModel
+    from formation_env.registry import resolve_scenario
+    from formation_env.scenario_io import save_scenario
+
+    path = folder / "lossy-case3.toml"
+    save_scenario(dataclasses.replace(resolve_scenario("case3"), name="lossy-case3",
+                                      comms=CommsModel(loss="bernoulli", loss_rate=0.2)), path)
+    return path

@@ -280,3 +280,84 @@ def test_vector_throughput_config_names_bad_fields():
                             (dict(episode_seconds=-1.0), r"episode_seconds must be a positive")):
         with pytest.raises(ValueError, match=rf"^VectorThroughputConfig\.{message}"):
             VectorThroughputConfig(**kwargs)
+
+
+def _feedback(layout):
+    """A deterministic row-wise policy (the same numbers whatever the batch): drive along the consensus error."""
+    err = layout.field("own", "error")
+
+    def act(obs):
+        e = np.asarray(obs, dtype=np.float64)[..., err]
+        return np.stack([1.0 - 2.0 * e[..., 0], -4.0 * e[..., 1]], axis=-1)
+    return act
+
+
+@pytest.mark.parametrize("scenario, options", [
+    ("case3", dict(start_noise=0.25, heading_noise=0.5)),
+    ("case1.2", dict(start_noise=0.1)),
+    # robots driven into each other end their episodes at different steps
+    (dict(n=4, shape="grid", spacing=0.6, plant="kinematic", seed=2, start_noise=0.05),
+     dict(start_noise=0.05, heading_noise=1.5, terminate_on_collision=True)),
+])
+def test_run_episodes_equals_run_episode_bit_for_bit(scenario, options):
+    from formation_env.generator import generate_scenario
+    from formation_env.rollout import run_episode, run_episodes
+
+    sc = generate_scenario(**scenario, duration=6.0) if isinstance(scenario, dict) else scenario
+    seeds = [3, 4, 5, 6]
+    venv = formation_env.vector_env(sc, num_envs=len(seeds), **options)
+    act = _feedback(venv.layout)
+    if isinstance(scenario, dict):  # towards the team's centre: contacts
+        pos = venv.layout.field("own", "position")
+
+        def act(obs, base=act):
+            p = np.asarray(obs, dtype=np.float64)[..., pos]
+            towards = p.mean(axis=-2, keepdims=True) - p
+            return np.stack([np.full(p.shape[:-1], 1.0), 0.5 * towards[..., 1]], axis=-1)
+    logs = run_episodes(venv, act, seeds)
+    env = formation_env.parallel_env(scenario=sc, **options)
+    agents = env.possible_agents
+
+    def single(observations):
+        actions = act(np.stack([observations[a] for a in agents]))
+        return dict(zip(agents, actions))
+    lengths = set()
+    for seed, log in zip(seeds, logs):
+        ref = run_episode(env, single, seed=seed)
+        lengths.add(ref.steps)
+        for field in ("times", "poses", "leader", "offsets", "actions", "rewards", "collided", "saturated"):
+            a, b = getattr(ref, field), getattr(log, field)
+            assert a.shape == b.shape and _bits(a) == _bits(b), (seed, field)
+    if isinstance(scenario, dict):
+        assert len(lengths) > 1, lengths  # the early ends were exercised
+
+
+def test_state_is_the_single_envs_properties():
+    venv = formation_env.vector_env("case1.2", num_envs=2, start_noise=0.2)
+    envs = [formation_env.parallel_env(scenario="case1.2", start_noise=0.2) for _ in range(2)]
+    obs, _ = venv.reset(seed=[7, 8])
+    for env, seed in zip(envs, (7, 8)):
+        env.reset(seed=seed)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        u = rng.uniform(-0.2, 0.2, size=(2, venv.n, 2))
+        venv.step(u)
+        for c, env in enumerate(envs):
+            env.step(dict(zip(env.possible_agents, u[c])))
+        poses, leader, offsets, applied = venv.state()
+        for c, env in enumerate(envs):
+            for got, want in ((poses[c], env.poses), (leader[c], env.leader_pose), (offsets[c], env.offsets),
+                              (applied[c], env.last_action)):
+                assert _bits(got) == _bits(want)
+    with pytest.raises(RuntimeError, match="reset"):
+        formation_env.vector_env("case3", num_envs=1).state()
+
+
+def test_run_episodes_refuses_what_it_cannot_batch():
+    from formation_env.rollout import run_episodes
+
+    with pytest.raises(ValueError, match="one seed per copy"):
+        run_episodes(formation_env.vector_env("case3", num_envs=2), lambda o: np.zeros((*o.shape[:-1], 2)), [1])
+    with pytest.raises(ValueError, match="batched"):
+        run_episodes(formation_env.vector_env("case3", num_envs=1, **WORLD), lambda o: np.zeros((*o.shape[:-1], 2)),
+                     [1])
