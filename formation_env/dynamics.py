@@ -398,53 +398,72 @@ static double fe_substeps(double lam, double dt) {{
 """
 
 _BATCH_WRAPPER = _SUBSTEP_RULE + """
-/* One step of dt for each of n robots: lift, ns_i RK4 sub-steps, unlift. Returns 0, or 2 when a
-   robot needs more than {max_sub} sub-steps (it has left the model's range). */
+/* One robot's step of dt: lift, ns RK4 sub-steps, unlift. Returns 0, or 2 when it needs more than
+   {max_sub} sub-steps (it has left the model's range). */
+static inline int fe_robot(const double* xi, const double* ui, double* oi, double dt) {{
+  const double* arg[4]; double* res[2]; long long int iw[{n_iw}]; double w[{n_w}];
+  double z[{nz}], z2[{nz}], lam, count, h;
+  arg[0] = xi; arg[1] = ui; res[0] = &lam;
+  fe_stiffness(arg, res, iw, w, 0);
+  count = fe_substeps(lam, dt);
+  if (!(count <= {max_sub})) return 2;
+  h = dt / count;
+  arg[0] = xi; res[0] = z;
+  fe_lift(arg, res, iw, w, 0);
+  for (long long int k = 0; k < (long long int)count; ++k) {{
+    arg[0] = z; arg[1] = ui; arg[2] = &h; res[0] = z2;
+    fe_substep(arg, res, iw, w, 0);
+    for (int j = 0; j < {nz}; ++j) z[j] = z2[j];
+  }}
+  arg[0] = z; res[0] = oi;
+  fe_unlift(arg, res, iw, w, 0);
+  return 0;
+}}
+""" + """
+/* One step of dt for each of n robots; returns the robots' flags or-ed (one thread: a plain loop, no
+   OpenMP region to enter). */
 int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
                         int threads) {{
   int err = 0;
-  #pragma omp parallel for num_threads(threads) if(threads > 1) reduction(|:err)
-  for (long long int i = 0; i < n; ++i) {{
-    const double* arg[4]; double* res[2]; long long int iw[{n_iw}]; double w[{n_w}];
-    double z[{nz}], z2[{nz}], lam, count, h;
-    const double* xi = x + i * {nx}; const double* ui = u + i * 2;
-    arg[0] = xi; arg[1] = ui; res[0] = &lam;
-    fe_stiffness(arg, res, iw, w, 0);
-    count = fe_substeps(lam, dt);
-    if (!(count <= {max_sub})) {{ err |= 2; continue; }}
-    h = dt / count;
-    arg[0] = xi; res[0] = z;
-    fe_lift(arg, res, iw, w, 0);
-    for (long long int k = 0; k < (long long int)count; ++k) {{
-      arg[0] = z; arg[1] = ui; arg[2] = &h; res[0] = z2;
-      fe_substep(arg, res, iw, w, 0);
-      for (int j = 0; j < {nz}; ++j) z[j] = z2[j];
-    }}
-    arg[0] = z; res[0] = out + i * {nx};
-    fe_unlift(arg, res, iw, w, 0);
+#ifdef _OPENMP
+  if (threads > 1) {{
+    #pragma omp parallel for num_threads(threads) reduction(|:err)
+    for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
+    return err;
   }}
+#endif
+  for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
   return err;
 }}
 """
 
 
 _EXACT_WRAPPER = _SUBSTEP_RULE + """
-/* One closed-form kinematic step of dt for each of n robots (the state is copied first: x may be out).
-   Returns 0, or 2 when a robot's yaw rate is beyond the model's range: the RK4 step's rule, more
-   than {max_sub} sub-steps. */
+/* One robot's closed-form kinematic step of dt (its state is copied first: x may be out). Returns 0, or
+   2 when its yaw rate is beyond the model's range: the RK4 step's rule, more than {max_sub} sub-steps. */
+static inline int fe_robot(const double* x, const double* u, double* out, double dt) {{
+  const double* arg[3]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double xi[3], lam;
+  arg[0] = x; arg[1] = u; res[0] = &lam;
+  fe_stiffness(arg, res, iw, w, 0);
+  if (!(fe_substeps(lam, dt) <= {max_sub})) return 2;
+  for (int j = 0; j < 3; ++j) xi[j] = x[j];
+  arg[0] = xi; arg[1] = u; arg[2] = &dt; res[0] = out;
+  fe_exact(arg, res, iw, w, 0);
+  return 0;
+}}
+
+/* One step of dt for each of n robots (one thread: a plain loop). */
 int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
                         int threads) {{
   int err = 0;
-  #pragma omp parallel for num_threads(threads) if(threads > 1) reduction(|:err)
-  for (long long int i = 0; i < n; ++i) {{
-    const double* arg[3]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double xi[3], lam;
-    arg[0] = x + i * 3; arg[1] = u + i * 2; res[0] = &lam;
-    fe_stiffness(arg, res, iw, w, 0);
-    if (!(fe_substeps(lam, dt) <= {max_sub})) {{ err |= 2; continue; }}
-    for (int j = 0; j < 3; ++j) xi[j] = x[i * 3 + j];
-    arg[0] = xi; arg[1] = u + i * 2; arg[2] = &dt; res[0] = out + i * 3;
-    fe_exact(arg, res, iw, w, 0);
+#ifdef _OPENMP
+  if (threads > 1) {{
+    #pragma omp parallel for num_threads(threads) reduction(|:err)
+    for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * 3, u + i * 2, out + i * 3, dt);
+    return err;
   }}
+#endif
+  for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * 3, u + i * 2, out + i * 3, dt);
   return err;
 }}
 """
