@@ -603,7 +603,26 @@ def _ppo_case3(d: Mapping[str, Any]) -> list[str]:
             *markdown_table([f"policy ({len(seeds)} episodes, {span}, noisy starts)", "mean consensus error (Eq. 38)",
                      "IAE total (tables)", "collisions", "closest clearance", "return per robot"], rows), "",
             f"The best model's error is {100 * share:.1f} % of the zero-action policy's (the acceptance asks for at "
-            "most 50 %). The run is seeded, so these figures do not depend on how loaded the training machine was."]
+            "most 50 %). The run is seeded, so these figures do not depend on how loaded the training machine was; "
+            "its wall times do.", *_ppo_pace(p)]
+
+
+PPO_LEVEL = 0.02
+"""The mean consensus error [m] whose first (collision-free) evaluation the PPO docs time."""
+
+
+def _ppo_pace(p: Mapping[str, Any]) -> list[str]:
+    """How fast the run got there: the first collision-free evaluation at or below :data:`PPO_LEVEL`, and
+    the run's whole wall time (records with per-evaluation wall times only)."""
+    evals = p["evaluations"]
+    if not all("wall_time_s" in ev for ev in evals):
+        return []
+    hit = next((ev for ev in evals if ev["mean_consensus_error"] <= PPO_LEVEL and not ev["collisions"]), None)
+    total = f"the whole run took {p['wall_time_s']:.0f} s"
+    if hit is None:
+        return ["", f"No evaluation reached {PPO_LEVEL} m; {total}."]
+    return ["", f"The first evaluation at or below {PPO_LEVEL} m (collision-free) came at t = {hit['timesteps']:,}, "
+                f"{hit['wall_time_s']:.0f} s into the run (evaluations included); {total}."]
 
 
 def _fidelity_robot(d: Mapping[str, Any]) -> list[str]:

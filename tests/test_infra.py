@@ -89,5 +89,5 @@ def test_former_modules_warn_at_the_importer_and_re_export(old, new, names, monk
     shim = sys.modules[old]
     assert [w.filename for w in rec] == [__file__]
     target = importlib.import_module(new)
-    assert sorted(shim.__all__) == sorted(target.__all__) == sorted(names)
+    assert sorted(shim.__all__) == sorted(names) and set(names) <= set(target.__all__)  # (the new may add names)
     assert all(getattr(shim, n) is getattr(target, n) for n in names)
