@@ -82,3 +82,18 @@ def test_communication_model_keeps_the_numpy_parse():
     assert DLPCController(sc)._compiled_parse is None
     assert DLPCController("case3", backend="torch")._compiled_parse is None
     assert DLPCController("case3")._compiled_parse is not None
+
+
+def test_compiled_parse_pickles_with_its_controller_state():
+    import pickle
+
+    sc = generate_scenario(4, shape="line", graph="ring", plant="kinematic", seed=1, duration=4.0)
+    env = fe.parallel_env(scenario=sc)
+    ctl = DLPCController(sc)
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(ctl.act(obs))
+    parse = pickle.loads(pickle.dumps(ctl._compiled_parse))
+    assert parse is not None
+    args = (np.array([obs[a] for a in env.possible_agents]), ctl._leader_est.copy(), ctl._speed.copy())
+    for got, want in zip(parse(*args), ctl._compiled_parse(*args)):
+        np.testing.assert_array_equal(got, want)

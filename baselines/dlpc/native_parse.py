@@ -151,6 +151,7 @@ class CompiledParse:
                  robot_range: float) -> None:
         self._fn = function
         self._header = header
+        self._spec = (header.copy(), tables, float(robot_distance), float(robot_range))  # (what pickling keeps)
         n = int(header[_HEADER.index("n")])
         k_model, dim = int(header[_HEADER.index("k_model")]), int(header[_HEADER.index("dim")])
         slots = int(header[_HEADER.index("m")]) + int(header[_HEADER.index("r")])
@@ -207,6 +208,9 @@ class CompiledParse:
                   np.ascontiguousarray(relay_mask, dtype=np.float64))
         return cls(fn, header, tables, robot_distance, robot_range)
 
+    def __reduce__(self) -> tuple:  # (ctypes pointers do not pickle: rebuilt from the tables)
+        return _restore, self._spec
+
     def __call__(self, obs: np.ndarray, prev: np.ndarray | None, speed: np.ndarray | None) -> tuple:
         """The parse of the validated observations ``obs`` [n, D] from the last leader estimates ``prev``
         [n,3] (None at the first step) and the kinematic speed state ``speed`` [n] (None at the first
@@ -228,3 +232,10 @@ class CompiledParse:
             np.copyto(self._speed, speed)
         self._fn(*self._args[parity])
         return (est[parity], self._speed, *self._out)
+
+
+def _restore(header: np.ndarray, tables: tuple[np.ndarray, ...], robot_distance: float,
+             robot_range: float) -> CompiledParse | None:
+    """A pickled :class:`CompiledParse` rebuilt (None where no C compiler works: the numpy parse)."""
+    fn = _function()
+    return None if fn is None else CompiledParse(fn, header.copy(), tables, robot_distance, robot_range)
