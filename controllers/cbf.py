@@ -6,6 +6,9 @@ Every function builds CasADi expressions (SX or MX) from its arguments.
 
 from __future__ import annotations
 
+import ctypes
+import functools
+import logging
 from typing import Any
 
 import casadi as ca
@@ -13,6 +16,8 @@ import numpy as np
 
 from formation_env._deprecation import renamed_keywords
 from formation_env.layout import NEARBY
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "pair_slots",
            "slot_condition", "set_nearby", "sinc", "PAIR_SLOT", "EMPTY_SLOT", "BRAKING_DECELERATION"]
@@ -108,35 +113,110 @@ BRAKING_DECELERATION = 2.0
 """Deceleration [m/s²] of the common stopping reference of two robots (any value both use is exact)."""
 
 
-def _stop(v: np.ndarray) -> np.ndarray:
-    return v * np.linalg.norm(v, axis=-1, keepdims=True) / (2.0 * BRAKING_DECELERATION)
+def _stop(vx: np.ndarray, vy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stopping displacement ṗ‖ṗ‖/(2a) of velocities (vx, vy) (R,) each."""
+    speed = np.sqrt(vx * vx + vy * vy)
+    return vx * speed / (2.0 * BRAKING_DECELERATION), vy * speed / (2.0 * BRAKING_DECELERATION)
 
 
-def _common(a: np.ndarray, b: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """The motion (R, 2) two robots share, from theirs ``a``, ``b`` (R, 2) and the unit line ``n`` (R, 2)
-    between them: across the line their mean; along it the smaller of the two when both go the same
-    way (a convoy), else none (neither may push the other). Symmetric in the two robots."""
-    pa, pb = (a * n).sum(axis=1), (b * n).sum(axis=1)
+def _common(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray, nx: np.ndarray,
+            ny: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The motion (x, y components, (R,) each) two robots share, from theirs ``a``, ``b`` and the unit
+    line ``n`` between them: across the line their mean; along it the smaller of the two when both go
+    the same way (a convoy), else none (neither may push the other). Symmetric in the two robots.
+    (Per component: on small teams a numpy call costs more than its arithmetic.)"""
+    pa, pb = ax * nx + ay * ny, bx * nx + by * ny
     along = np.where(pa * pb > 0, np.sign(pa) * np.minimum(np.abs(pa), np.abs(pb)), 0.0)
-    mean = 0.5 * (a + b)
-    return along[:, None] * n + mean - (mean * n).sum(axis=1)[:, None] * n
+    mx, my = 0.5 * (ax + bx), 0.5 * (ay + by)
+    across = mx * nx + my * ny
+    return along * nx + mx - across * nx, along * ny + my - across * ny
 
 
-def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray:
+_MASK, _REL, _REL_V = NEARBY.index("mask"), NEARBY["relative_position"].start, NEARBY["relative_velocity"].start
+
+
+_PAIR_SOURCE = r"""
+#include <math.h>
+
+/* _common: the motion two robots share (a, b their motions, n the unit line between them) */
+static void common(double ax, double ay, double bx, double by, double nx, double ny, double* cx, double* cy) {
+  const double pa = ax * nx + ay * ny, pb = bx * nx + by * ny;
+  double along = 0.0;
+  if (pa * pb > 0) {
+    const double lo = fabs(pa) < fabs(pb) ? fabs(pa) : fabs(pb);
+    along = (pa > 0 ? 1.0 : -1.0) * lo;
+  }
+  const double mx = 0.5 * (ax + bx), my = 0.5 * (ay + by);
+  const double across = mx * nx + my * ny;
+  *cx = along * nx + mx - across * nx;
+  *cy = along * ny + my - across * ny;
+}
+
+/* pair_slots over r rows: slots [r, 5] (mask, p_j - p_i, relative velocity at the given columns),
+   velocity [r, 2] (stride 0: one velocity for every row), out [r, 7]; brake = 2 a. */
+void pair_slots(long long r, const double* slots, const double* velocity, long long stride, double dt,
+                double brake, long long mask, long long rel, long long rel_v, double* out) {
+  for (long long i = 0; i < r; ++i) {
+    const double* s = slots + 5 * i; const double* v = velocity + stride * i; double* o = out + 7 * i;
+    const double ox = v[0], oy = v[1], vx = ox + s[rel_v], vy = oy + s[rel_v + 1];
+    const double rx = s[rel], ry = s[rel + 1];
+    double dist = sqrt(rx * rx + ry * ry);
+    if (dist < 1e-9) dist = 1e-9;
+    const double nx = -rx / dist, ny = -ry / dist;
+    o[0] = s[mask]; o[1] = rx; o[2] = ry;
+    double cx, cy;
+    common(ox, oy, vx, vy, nx, ny, &cx, &cy);
+    o[3] = dt * cx; o[4] = dt * cy;
+    const double so = sqrt(ox * ox + oy * oy), sv = sqrt(vx * vx + vy * vy);
+    common(ox * so / brake, oy * so / brake, vx * sv / brake, vy * sv / brake, nx, ny, &o[5], &o[6]);
+  }
+}
+"""
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_pair_slots() -> Any | None:
+    """The C ``pair_slots`` (once per process), or None when no C compiler works (numpy then)."""
+    from wmr_infra.native import compile_library, load_c_function
+
+    try:
+        lib = compile_library(_PAIR_SOURCE, "pair_slots", flag_sets=(("-O2", "-ffp-contract=off"),))
+    except RuntimeError as exc:
+        logger.warning("could not compile the nearby-robot slots (%s); using numpy", exc)
+        return None
+    p, i64, dbl = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
+    return load_c_function(lib, "pair_slots", None, [i64, p, p, i64, dbl, dbl, i64, i64, i64, p])
+
+
+def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float, native: bool = True) -> np.ndarray:
     """Nearby-robot parameters (R, :data:`PAIR_SLOT`) from the observation's slots (R, 5: mask,
-    p_j − p_i, ṗ_j − ṗ_i) and the robot's own velocity ṗ_i (2,) [m/s]: the reference displacements both
-    robots of a pair compute alike (:func:`_common` of their velocities over dt for the step, of their
-    stopping displacements ``ṗ‖ṗ‖/(2a)`` for where braking stops them)."""
-    slots = np.asarray(slots, dtype=float)
-    own = np.broadcast_to(np.asarray(velocity, dtype=float), (len(slots), 2))
-    other = own + slots[:, NEARBY["relative_velocity"]]
-    rel = slots[:, NEARBY["relative_position"]]
-    n = -rel / np.maximum(np.linalg.norm(rel, axis=1, keepdims=True), 1e-9)
+    p_j − p_i, ṗ_j − ṗ_i) and the robot's own velocity ṗ_i (2,) or each slot's (R, 2) [m/s]: the
+    reference displacements both robots of a pair compute alike (:func:`_common` of their velocities
+    over dt for the step, of their stopping displacements ``ṗ‖ṗ‖/(2a)`` for where braking stops them).
+
+    ``native``: by one compiled loop where a C compiler works (the numpy operations' numbers, bit for
+    bit: tested), else with numpy."""
+    slots = np.ascontiguousarray(slots, dtype=float)
+    vel = np.asarray(velocity, dtype=float)
+    fn = _compiled_pair_slots() if native and slots.ndim == 2 and slots.shape[1] == 5 else None
+    if fn is not None and vel.shape in ((2,), (len(slots), 2)):
+        vel = np.ascontiguousarray(vel)
+        out = np.empty((len(slots), PAIR_SLOT))
+        fn(len(slots), slots.ctypes.data, vel.ctypes.data, 0 if vel.ndim == 1 else 2, float(dt),
+           2.0 * BRAKING_DECELERATION, _MASK, _REL, _REL_V, out.ctypes.data)
+        return out
+    own = np.broadcast_to(vel, (len(slots), 2))
+    ox, oy = own[:, 0], own[:, 1]
+    vx, vy = ox + slots[:, _REL_V], oy + slots[:, _REL_V + 1]  # the other robot's velocity
+    rx, ry = slots[:, _REL], slots[:, _REL + 1]
+    dist = np.maximum(np.sqrt(rx * rx + ry * ry), 1e-9)
+    nx, ny = -rx / dist, -ry / dist
     out = np.empty((len(slots), PAIR_SLOT))
-    out[:, 0] = slots[:, NEARBY.index("mask")]
-    out[:, 1:3] = rel
-    out[:, 3:5] = dt * _common(own, other, n)
-    out[:, 5:7] = _common(_stop(own), _stop(other), n)
+    out[:, 0] = slots[:, _MASK]
+    out[:, 1], out[:, 2] = rx, ry
+    cx, cy = _common(ox, oy, vx, vy, nx, ny)
+    out[:, 3], out[:, 4] = dt * cx, dt * cy
+    out[:, 5], out[:, 6] = _common(*_stop(ox, oy), *_stop(vx, vy), nx, ny)
     return out
 
 

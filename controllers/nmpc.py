@@ -133,10 +133,12 @@ def nearby_barriers(obs: np.ndarray, columns: slice, lookahead: np.ndarray, dt: 
     their observations (k, size): the slots in ``columns`` and each robot's own point-C velocity, from
     its heading, (v, ω) and look-ahead ``lookahead`` (k,) [m] (:func:`~controllers.cbf.pair_slots`)."""
     c, s, v, w = obs[:, _COS], obs[:, _SIN], obs[:, _V], obs[:, _OMEGA]
-    velocity = np.column_stack([v * c - lookahead * w * s, v * s + lookahead * w * c])
     slots = obs[:, columns].reshape(-1, OBS_NEARBY)
     per_robot = slots.shape[0] // len(obs)
-    return pair_slots(slots, np.repeat(velocity, per_robot, axis=0), dt).reshape(len(obs), per_robot, -1)
+    velocity = np.empty((len(obs), per_robot, 2))  # each slot's row holds its robot's velocity
+    velocity[..., 0] = (v * c - lookahead * w * s)[:, None]
+    velocity[..., 1] = (v * s + lookahead * w * c)[:, None]
+    return pair_slots(slots, velocity.reshape(-1, 2), dt).reshape(len(obs), per_robot, -1)
 
 
 def _own_state_filter(scenario: Scenario, plant: str) -> list[tuple[np.ndarray, OwnStateEKF]]:

@@ -121,3 +121,21 @@ def test_safety_options_are_validated_and_the_seed_profile_ignores_them():
     assert not seed.safety and not seed.degree_scaled and seed.speed_box == 88.69
     corrected = NMPCConfig.build("dynamic")
     assert corrected.safety and corrected.degree_scaled and corrected.speed_box == 1.0
+
+
+def test_compiled_pair_slots_equal_numpys_bit_for_bit():
+    # the nearby-robot slot parameters: the compiled loop against the numpy operations it replaces,
+    # on slots of every scale, robots on top of each other, and one or per-slot own velocities
+    from controllers.cbf import PAIR_SLOT, _compiled_pair_slots, pair_slots
+
+    assert _compiled_pair_slots() is not None
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        rows = int(rng.integers(1, 30))
+        slots = rng.normal(size=(rows, 5)) * rng.choice([1e-12, 1e-3, 1.0, 10.0], size=(rows, 5))
+        slots[:, 0] = rng.integers(0, 2, rows)
+        if trial % 7 == 0:
+            slots[:, 1:3] = 0.0
+        velocity = rng.normal(size=2) if trial % 2 else rng.normal(size=(rows, 2))
+        native, numpy_ = pair_slots(slots, velocity, 0.05), pair_slots(slots, velocity, 0.05, native=False)
+        assert native.shape == (rows, PAIR_SLOT) and native.tobytes() == numpy_.tobytes(), trial
