@@ -124,7 +124,7 @@ class PPOConfig(PPOHyperparameters):
     """
 
     scenario: str = "case3"
-    timesteps: int = 1_500_000
+    timesteps: int = 2_000_000
     seed: int = 0
     n_envs: int = 8
     out: Path = Path("out/ppo")
@@ -135,6 +135,10 @@ class PPOConfig(PPOHyperparameters):
     heading_noise: float = 0.5
     n_steps: int = 256
     torch_threads: int = 1
+    # case-study defaults that differ from the shared hyperparameters' (keyword-only like those)
+    learning_rate: float = field(default=6e-4, kw_only=True)
+    n_epochs: int = field(default=5, kw_only=True)
+    gamma: float = field(default=0.95, kw_only=True)
 
     scenario_name: str = field(init=False)
     n_robots: int = field(init=False)
