@@ -97,3 +97,22 @@ def test_compiled_parse_pickles_with_its_controller_state():
     args = (np.array([obs[a] for a in env.possible_agents]), ctl._leader_est.copy(), ctl._speed.copy())
     for got, want in zip(parse(*args), ctl._compiled_parse(*args)):
         np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
+def test_compiled_act_equals_numpys_along_an_episode(plant):
+    # parse and output step compiled against the numpy ones: the same actions, bit for bit, while
+    # both learn online from the same observations
+    sc = generate_scenario(5, shape="wedge", graph="random", plant=plant, seed=3, obstacles=2, speed=0.8,
+                           duration=8.0)
+    env = fe.parallel_env(scenario=sc)
+    compiled, plain = DLPCController(sc), DLPCController(sc)
+    plain._compiled_parse = None
+    assert compiled._compiled_parse is not None
+    obs, _ = env.reset(seed=2)
+    while env.agents:
+        a, b = compiled.act(obs), plain.act(obs)
+        for agent in obs:
+            assert a[agent].tobytes() == b[agent].tobytes(), agent
+        obs, *_ = env.step(a)
+    assert compiled.team.steps == plain.team.steps > 50

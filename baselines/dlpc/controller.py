@@ -193,7 +193,8 @@ class DLPCController:
         # the ideal world's parse compiled, beside the native sweep (the torch learner keeps numpy's)
         self._compiled_parse = None if self.team.backend != "native" else CompiledParse.build(
             self.layout, self.plant == "kinematic", self._robot_barrier, self._slot_cols, self._slot_sign,
-            self._pinned, nbr, mask, self._robot_distance, self._robot_range)
+            self._pinned, nbr, mask, self._robot_distance, self._robot_range,
+            (self._u_low, self._u_high, sc.dt, sc.bounds.speed))
         self.reset()
 
     # ------------------------------------------------------------------ episode state
@@ -360,9 +361,14 @@ class DLPCController:
             self.monitors.append(mon)
         # (a, ω) clipped to the bounds, in place (ufuncs: np.clip costs more than the rest on small teams)
         u = u.numpy()
+        dt = self.scenario.dt
+        if self._compiled_parse is not None:  # the same steps, compiled, on the parse's speed state
+            out = self._compiled_parse.finish(u)
+            if self.plant == "dynamic":
+                out = self.wheel_torques(v, om, v + dt * out[:, 0], out[:, 1])
+            return dict(zip(self._agents, out))
         np.minimum(np.maximum(u, self._u_low, out=u), self._u_high, out=u)
         bd = self._bounds
-        dt = self.scenario.dt
         if self.plant == "kinematic":
             speed = self._speed + dt * u[:, 0]
             self._speed = np.minimum(np.maximum(speed, -bd.speed, out=speed), bd.speed, out=speed)

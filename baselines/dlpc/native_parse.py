@@ -122,12 +122,33 @@ void dlpc_parse(const i64* h, void* const* a, const double* dist) {
     delta[2 * i] = o[h[H_own_off]]; delta[2 * i + 1] = o[h[H_own_off] + 1];
   }
 }
+
+/* The controller's output from the actor's (a, omega) u [n, 2]: clipped to [low, high]; with the
+   kinematic plant the speed state [n] moves by dt a and is clipped to +-vmax, and out = (speed, omega),
+   else out = the clipped (a, omega). a: u, low, high, speed, out; c: dt, vmax. */
+void dlpc_finish(const i64* h, void* const* a, const double* c) {
+  const double* u = a[0]; const double* low = a[1]; const double* high = a[2];
+  double* speed = a[3]; double* out = a[4];
+  for (i64 i = 0; i < h[H_n]; ++i) {
+    for (int k = 0; k < 2; ++k) {
+      double x = u[2 * i + k];
+      x = x < low[k] ? low[k] : x;
+      out[2 * i + k] = x > high[k] ? high[k] : x;
+    }
+    if (h[H_kinematic]) {
+      double s = speed[i] + c[0] * out[2 * i];
+      s = s < -c[1] ? -c[1] : s;
+      speed[i] = s > c[1] ? c[1] : s;
+      out[2 * i] = speed[i];
+    }
+  }
+}
 """
 
 
 @functools.lru_cache(maxsize=1)
-def _function() -> Any | None:
-    """The compiled ``dlpc_parse`` (once per process), or None when there is no compiler."""
+def _function() -> tuple[Any, Any] | None:
+    """The compiled ``dlpc_parse`` and ``dlpc_finish`` (once per process), or None when there is no compiler."""
     source = _SOURCE % {"enum": ", ".join(f"H_{name}" for name in _HEADER), "ob_w": OBS_OBSTACLE,
                         "nr_w": OBS_NEARBY, "np_sum": NUMPY_SUM_C}
     try:
@@ -136,22 +157,25 @@ def _function() -> Any | None:
         logger.warning("could not compile DLPC's observation parsing (%s); using numpy", exc)
         return None
     p = ctypes.c_void_p
-    return load_c_function(lib, "dlpc_parse", None, [p, p, p])
+    return (load_c_function(lib, "dlpc_parse", None, [p, p, p]), load_c_function(lib, "dlpc_finish", None, [p, p, p]))
 
 
 class CompiledParse:
-    """The compiled parse of one controller's team (:meth:`build` gives None where it does not apply).
+    """The compiled parse of one controller's team and its output step (:meth:`build` gives None where
+    it does not apply).
 
     Its arrays are fixed buffers with their addresses bound once (taking the addresses of fresh arrays
     costs more than the C code): what a call returns holds until the next call, except the leader
-    estimates, whose two buffers alternate (a call reads the previous call's while it writes its own).
+    estimates, whose two buffers alternate (a call reads the previous call's while it writes its own),
+    and :meth:`finish`'s actions, which are fresh.
     """
 
-    def __init__(self, function: Any, header: np.ndarray, tables: tuple[np.ndarray, ...], robot_distance: float,
-                 robot_range: float) -> None:
-        self._fn = function
+    def __init__(self, functions: tuple[Any, Any], header: np.ndarray, tables: tuple[np.ndarray, ...],
+                 robot_distance: float, robot_range: float,
+                 limits: tuple[np.ndarray, np.ndarray, float, float]) -> None:
+        self._fn, self._finish = functions
         self._header = header
-        self._spec = (header.copy(), tables, float(robot_distance), float(robot_range))  # (what pickling keeps)
+        self._spec = (header.copy(), tables, float(robot_distance), float(robot_range), limits)  # (what pickling keeps)
         n = int(header[_HEADER.index("n")])
         k_model, dim = int(header[_HEADER.index("k_model")]), int(header[_HEADER.index("dim")])
         slots = int(header[_HEADER.index("m")]) + int(header[_HEADER.index("r")])
@@ -162,21 +186,30 @@ class CompiledParse:
         self._out = (np.zeros((n, 4)), np.zeros((n, 4)), np.zeros((n, 2)), np.zeros((n, k_model, 2)),
                      np.zeros((n, 2)), np.zeros((n, slots, 3)), np.zeros((n, slots)), np.zeros(n), np.zeros(n))
         self._dist = np.array([robot_distance, robot_range], dtype=np.float64)
-        keep = (self._obs, *tables, self._speed, *self._out)
+        # the output step's input (a, ω), bounds, speed state (the parse's) and actions
+        low, high, dt, vmax = limits
+        self._u, self._actions = np.zeros((n, 2)), np.zeros((n, 2))
+        self._bounds = (np.array(low, dtype=np.float64).reshape(2), np.array(high, dtype=np.float64).reshape(2))
+        self._step = np.array([dt, vmax], dtype=np.float64)
         # the address lists of the two parities: parity k reads est[1 - k] and writes est[k]
         self._addresses = [np.array([a.ctypes.data for a in (self._obs, *tables, self._est[1 - k], self._speed,
                                                                self._est[k], *self._out)], dtype=np.uint64)
                            for k in (0, 1)]
-        self._keep = keep  # (the addresses point here)
+        self._finish_addresses = np.array([a.ctypes.data for a in (self._u, *self._bounds, self._speed, self._actions)],
+                                          dtype=np.uint64)
+        self._keep = (self._obs, *tables)  # (the addresses point here and at the buffers above)
         self._args = [(header.ctypes.data, addresses.ctypes.data, self._dist.ctypes.data)
                       for addresses in self._addresses]
+        self._finish_args = (header.ctypes.data, self._finish_addresses.ctypes.data, self._step.ctypes.data)
 
     @classmethod
     def build(cls, layout: ObsLayout, kinematic: bool, robot_barrier: bool, slot_cols: np.ndarray,
               slot_sign: np.ndarray, pinned: np.ndarray, relay_nbr: np.ndarray, relay_mask: np.ndarray,
-              robot_distance: float, robot_range: float) -> CompiledParse | None:
+              robot_distance: float, robot_range: float,
+              limits: tuple[np.ndarray, np.ndarray, float, float]) -> CompiledParse | None:
         """The compiled parse for a controller's layout and tables, or None with a communication model
-        (message ages), moving obstacles, more than :data:`MAX_SLOTS` model slots, or no C compiler."""
+        (message ages), moving obstacles, more than :data:`MAX_SLOTS` model slots, or no C compiler.
+        ``limits``: the bounds (2,) of (a, ω) [m/s², rad/s], the step dt [s] and the speed bound [m/s]."""
         if layout.ages or layout.obstacle_velocities or relay_nbr.shape[1] > MAX_SLOTS:
             return None
         fn = _function()
@@ -206,7 +239,7 @@ class CompiledParse:
                   np.ascontiguousarray(pinned, dtype=np.float64),
                   np.ascontiguousarray(relay_nbr, dtype=np.int64),
                   np.ascontiguousarray(relay_mask, dtype=np.float64))
-        return cls(fn, header, tables, robot_distance, robot_range)
+        return cls(fn, header, tables, robot_distance, robot_range, limits)
 
     def __reduce__(self) -> tuple:  # (ctypes pointers do not pickle: rebuilt from the tables)
         return _restore, self._spec
@@ -233,9 +266,18 @@ class CompiledParse:
         self._fn(*self._args[parity])
         return (est[parity], self._speed, *self._out)
 
+    def finish(self, u: np.ndarray) -> np.ndarray:
+        """The controller's actions (n, 2) (fresh) from the actor's (a, ω) ``u`` (n, 2): clipped to their
+        bounds; with the kinematic plant the speed state of the last parse (:meth:`__call__`'s
+        ``speed``, updated in place) moves by dt·a within ±v_max and the actions are (v, ω), else they
+        are the clipped (a, ω)."""
+        np.copyto(self._u, u)
+        self._finish(*self._finish_args)
+        return self._actions.copy()
 
-def _restore(header: np.ndarray, tables: tuple[np.ndarray, ...], robot_distance: float,
-             robot_range: float) -> CompiledParse | None:
+
+def _restore(header: np.ndarray, tables: tuple[np.ndarray, ...], robot_distance: float, robot_range: float,
+             limits: tuple) -> CompiledParse | None:
     """A pickled :class:`CompiledParse` rebuilt (None where no C compiler works: the numpy parse)."""
     fn = _function()
-    return None if fn is None else CompiledParse(fn, header.copy(), tables, robot_distance, robot_range)
+    return None if fn is None else CompiledParse(fn, header.copy(), tables, robot_distance, robot_range, limits)
