@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import logging
 from typing import Any
 
 import casadi as ca
@@ -16,8 +15,6 @@ import numpy as np
 
 from formation_env._deprecation import renamed_keywords
 from formation_env.layout import NEARBY
-
-logger = logging.getLogger(__name__)
 
 __all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "pair_slots",
            "slot_condition", "set_nearby", "sinc", "PAIR_SLOT", "EMPTY_SLOT", "BRAKING_DECELERATION"]
@@ -177,15 +174,12 @@ void pair_slots(long long r, const double* slots, const double* velocity, long l
 @functools.lru_cache(maxsize=1)
 def _compiled_pair_slots() -> Any | None:
     """The C ``pair_slots`` (once per process), or None when no C compiler works (numpy then)."""
-    from wmr_infra.native import compile_library, load_c_function
+    from wmr_infra.native import load_exact
 
-    try:
-        lib = compile_library(_PAIR_SOURCE, "pair_slots", flag_sets=(("-O2", "-ffp-contract=off"),))
-    except RuntimeError as exc:
-        logger.warning("could not compile the nearby-robot slots (%s); using numpy", exc)
-        return None
     p, i64, dbl = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
-    return load_c_function(lib, "pair_slots", None, [i64, p, p, i64, dbl, dbl, i64, i64, i64, p])
+    found = load_exact(_PAIR_SOURCE, "pair_slots", [("pair_slots", None, [i64, p, p, i64, dbl, dbl, i64, i64, i64, p])],
+                       "the nearby-robot slots")
+    return None if found is None else found[0]
 
 
 def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float, native: bool = True) -> np.ndarray:

@@ -16,20 +16,18 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import logging
 import threading
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from wmr_infra.native import compile_library, load_c_function
+from wmr_infra.native import load_exact
 
 from .layout import LEADER, NEARBY, NEIGHBOUR, OBS_NEARBY, OBS_NEIGHBOUR, OBS_OBSTACLE, OBSTACLE, OWN
 
 __all__ = ["NativeFrame"]
 
-logger = logging.getLogger(__name__)
 
 _HEADER = ("n", "nx", "m", "slots", "nearby", "used", "dim", "dynamic", "full", "metric", "nnz", "metric_nnz",
            "own_pos", "own_head", "own_vel", "own_off", "own_err", "lead", "lead_rel", "lead_shared",
@@ -278,15 +276,10 @@ def _library() -> tuple[Any, Any] | None:
     """The compiled ``team_frame`` and ``team_reward`` (once per process), or None when there is no compiler."""
     source = _SOURCE % {"enum": ", ".join(f"H_{name}" for name in _HEADER), "nb_w": OBS_NEIGHBOUR,
                         "ob_w": OBS_OBSTACLE, "nr_w": OBS_NEARBY}
-    try:
-        lib = compile_library(source, "team", flag_sets=(("-O2", "-ffp-contract=off"),))
-    except RuntimeError as exc:
-        logger.warning("could not compile the env's frame to native code (%s); using numpy", exc)
-        return None
     p, i64, dbl = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
-    frame = load_c_function(lib, "team_frame", ctypes.c_int, [i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, p, p, p])
-    reward = load_c_function(lib, "team_reward", None, [i64, i64, p, dbl, p, p, p, p])
-    return frame, reward
+    frame = ("team_frame", ctypes.c_int, [i64, p, p, p, p, p, p, p, i64, p, p, p, p, p, p, p, p])
+    return load_exact(source, "team", [frame, ("team_reward", None, [i64, i64, p, dbl, p, p, p, p])],
+                      "the env's frame to native code")
 
 
 class _Buffers:

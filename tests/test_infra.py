@@ -39,6 +39,17 @@ def test_compile_library_reports_source_that_does_not_compile(tmp_path, monkeypa
         compile_library("this is not C", "broken", (("-O0",),))
 
 
+def test_load_exact_gives_the_functions_or_none_with_a_warning(library, tmp_path, caplog):
+    from wmr_infra.native import load_exact
+
+    i = ctypes.c_int
+    add, twice = load_exact(SOURCE, "infra_test", [("add", i, [i, i]), ("twice", i, [i])], "the test's code")
+    assert add(2, 3) == 5 and twice(4) == 8
+    with caplog.at_level("WARNING", logger="wmr_infra.native"):
+        assert load_exact("this is not C", "broken", [("add", i, [i, i])], "the broken code") is None
+    assert "could not compile the broken code" in caplog.text and "using numpy" in caplog.text
+
+
 @pytest.mark.parametrize("hold_gil", [False, True])
 def test_load_c_function_sets_the_types(library, hold_gil):
     add = load_c_function(library, "add", ctypes.c_int, [ctypes.c_int, ctypes.c_int], hold_gil=hold_gil)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import logging
 import os
 import shutil
 import subprocess
@@ -19,11 +20,16 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["COMPILE_FLAGS", "NUMPY_SUM_C", "compile_library", "load_c_function", "available_cores", "default_threads",
-           "resolve_threads", "passive_openmp_waits"]
+__all__ = ["COMPILE_FLAGS", "EXACT_FLAGS", "NUMPY_SUM_C", "compile_library", "load_c_function", "load_exact",
+           "available_cores", "default_threads", "resolve_threads", "passive_openmp_waits"]
+
+logger = logging.getLogger(__name__)
 
 COMPILE_FLAGS: tuple[tuple[str, ...], ...] = (("-O2", "-fopenmp"), ("-O2", "-Wno-unknown-pragmas"))
 """Tried in order: with OpenMP (multi-threaded batches), then without."""
+EXACT_FLAGS: tuple[tuple[str, ...], ...] = (("-O2", "-ffp-contract=off"),)
+"""For C code that follows numpy code operation by operation: no fused multiply-adds, so both give
+the same bits."""
 
 
 def available_cores() -> int:
@@ -154,3 +160,15 @@ def load_c_function(library: str | os.PathLike[str], name: str, restype: Any, ar
     fn.restype = restype
     fn.argtypes = list(argtypes)
     return fn
+
+
+def load_exact(source: str, prefix: str, functions: Sequence[tuple[str, Any, Sequence[Any]]],
+               what: str) -> tuple[Callable[..., Any], ...] | None:
+    """The functions ``(name, restype, argtypes)`` of C ``source`` built with :data:`EXACT_FLAGS`, or
+    None where no compiler works (logged as a warning naming ``what``: its numpy code then runs)."""
+    try:
+        lib = compile_library(source, prefix, flag_sets=EXACT_FLAGS)
+    except RuntimeError as exc:
+        logger.warning("could not compile %s (%s); using numpy", what, exc)
+        return None
+    return tuple(load_c_function(lib, name, restype, argtypes) for name, restype, argtypes in functions)

@@ -15,17 +15,15 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import logging
 from typing import Any
 
 import numpy as np
 
 from formation_env.layout import LEADER, NEARBY, OBS_NEARBY, OBS_OBSTACLE, OBSTACLE, OWN, ObsLayout
-from wmr_infra.native import NUMPY_SUM_C, compile_library, load_c_function
+from wmr_infra.native import NUMPY_SUM_C, load_exact
 
 __all__ = ["CompiledParse", "MAX_SLOTS"]
 
-logger = logging.getLogger(__name__)
 
 MAX_SLOTS = 8
 """Most model neighbour slots the C code takes (those of the compiled sweep)."""
@@ -151,13 +149,9 @@ def _function() -> tuple[Any, Any] | None:
     """The compiled ``dlpc_parse`` and ``dlpc_finish`` (once per process), or None when there is no compiler."""
     source = _SOURCE % {"enum": ", ".join(f"H_{name}" for name in _HEADER), "ob_w": OBS_OBSTACLE,
                         "nr_w": OBS_NEARBY, "np_sum": NUMPY_SUM_C}
-    try:
-        lib = compile_library(source, "dlpc_parse", flag_sets=(("-O2", "-ffp-contract=off"),))
-    except RuntimeError as exc:
-        logger.warning("could not compile DLPC's observation parsing (%s); using numpy", exc)
-        return None
     p = ctypes.c_void_p
-    return (load_c_function(lib, "dlpc_parse", None, [p, p, p]), load_c_function(lib, "dlpc_finish", None, [p, p, p]))
+    return load_exact(source, "dlpc_parse", [("dlpc_parse", None, [p, p, p]), ("dlpc_finish", None, [p, p, p])],
+                      "DLPC's observation parsing")
 
 
 class CompiledParse:
