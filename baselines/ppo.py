@@ -328,7 +328,8 @@ def make_env(cfg: PPOConfig) -> FormationEnv:
 
 def make_eval_env(cfg: PPOConfig) -> FormationEnv | FormationVectorEnv:
     """The env of the policy's evaluations: one vector-env copy per evaluation seed stepped as one batch
-    in the ideal world (the numbers of :func:`make_env`'s env, episode by episode), else that env."""
+    in the ideal world (the episodes of :func:`make_env`'s env; see :func:`evaluate` on round-off),
+    else that env."""
     venv = FormationVectorEnv(cfg.scenario, num_envs=len(cfg.eval_seeds), start_noise=cfg.start_noise,
                               heading_noise=cfg.heading_noise, threads=1)
     if venv.batched:
@@ -376,14 +377,22 @@ class PPOPolicy:
         self.interface = getattr(net, "interface", "direct")
         self._inner: tuple[Scenario, slice] | None = None  # the env's scenario and own-velocity columns
         self._extra = 0  # trailing columns of the env's observation the model was not trained with
-        self._mean = _mean_action_net(net) if self.deterministic else None
+        self._mean: tuple[Any, tuple | None] = (None, None)  # (the policy network, _mean_action_net of it)
 
-    def _mean_actions(self, batch: np.ndarray) -> np.ndarray:
-        """The deterministic actions of a diagonal-Gaussian policy, (N, 2), as ``predict`` computes them
-        (the mean, clipped to the model's action space), without its per-call checks and distribution."""
+    def _mean_actions(self, batch: np.ndarray) -> np.ndarray | None:
+        """The deterministic actions of a diagonal-Gaussian policy on the CPU, (N, 2), as ``predict``
+        computes them (the mean, clipped to the model's action space), without its per-call checks and
+        distribution; None where that does not apply (sampling, another policy, another device)."""
+        if not self.deterministic:
+            return None
+        net = getattr(self.model, "policy", self.model)
+        if net is not self._mean[0]:  # (looked up once per network)
+            self._mean = (net, _mean_action_net(net))
+        if self._mean[1] is None:
+            return None
         import torch
 
-        net, low, high = self._mean
+        low, high = self._mean[1]
         net.set_training_mode(False)  # as predict does (dropout, batch norm)
         with torch.inference_mode():
             features = net.extract_features(torch.as_tensor(batch), net.pi_features_extractor)
@@ -504,7 +513,7 @@ class PPOPolicy:
 
     def _actions(self, batch: np.ndarray) -> np.ndarray:
         """Actions (N, 2) float32 of the checked observations (N, D) float32."""
-        actions = self._mean_actions(batch) if self._mean is not None else None
+        actions = self._mean_actions(batch)
         if actions is None:
             actions, _ = self.model.predict(batch, deterministic=self.deterministic)
         actions = np.asarray(actions, dtype=np.float32)
@@ -520,17 +529,18 @@ class PPOPolicy:
     __call__ = act
 
 
-def _mean_action_net(net: Any) -> tuple[Any, np.ndarray, np.ndarray] | None:
-    """(policy, low, high) when ``net`` is an SB3 actor-critic whose deterministic action is the mean of
-    a diagonal Gaussian (no squashing), so :meth:`PPOPolicy.act` may compute it directly; else None."""
+def _mean_action_net(net: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """The action bounds (low, high) when ``net`` is an SB3 actor-critic on the CPU whose deterministic
+    action is the mean of a diagonal Gaussian (no squashing), so :meth:`PPOPolicy.act` may compute it
+    directly; else None."""
     from stable_baselines3.common.distributions import DiagGaussianDistribution
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     if not isinstance(net, ActorCriticPolicy) or getattr(net, "squash_output", False) \
-            or type(net.action_dist) is not DiagGaussianDistribution:
+            or type(net.action_dist) is not DiagGaussianDistribution or net.device.type != "cpu":
         return None
     space = net.action_space
-    return net, space.low, space.high
+    return space.low, space.high
 
 
 def velocity_torques(observations: np.ndarray, setpoints: np.ndarray, scenario: Scenario,
@@ -559,7 +569,10 @@ def _episode_return(log: EpisodeLog) -> float:
 def evaluate(policy: Any, env: FormationEnv | FormationVectorEnv, seeds: tuple[int, ...]) -> dict[str, Any]:
     """Run one episode per seed with ``run_episode`` and summarise ``episode_metrics``; with a batched
     :class:`~formation_env.vector.FormationVectorEnv` of one copy per seed and a :class:`PPOPolicy`,
-    all episodes at once (:func:`~formation_env.rollout.run_episodes`: the same numbers).
+    all episodes at once (:func:`~formation_env.rollout.run_episodes`). The env's numbers are the
+    single env's, but the policy's float32 matrix products over a batch of E·n rows may round
+    differently from those over one episode's n rows, so the figures agree with episode-by-episode
+    evaluation to round-off, amplified by however sensitive the closed loop is, not bit for bit.
 
     Returns ``mean_consensus_error`` (Eq. 38, leader term included; mean over episodes) [m],
     ``iae`` (the tables' metric per robot and axis, mean over episodes), ``iae_total`` (its sum over
@@ -729,9 +742,9 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
 
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.torch_threads)
-    vec = None
-    policy_env = make_eval_env(cfg)
+    vec = policy_env = None
     try:
+        policy_env = make_eval_env(cfg)
         set_random_seed(cfg.seed)  # Python, numpy and torch
         vec = make_vec_env(cfg)
         model = PPO("MlpPolicy", vec, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
@@ -746,7 +759,8 @@ def train(cfg: PPOConfig, progress: bool = True) -> TrainResult:
         torch.set_num_threads(threads)
         if vec is not None:
             vec.close()
-        policy_env.close()
+        if policy_env is not None:
+            policy_env.close()
         eval_env.close()
 
     record["wall_time_s"] = time.perf_counter() - t0

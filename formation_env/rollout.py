@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+from gymnasium.vector import AutoresetMode
 
 from .env import FormationEnv
 from .metrics import (
@@ -128,7 +129,8 @@ def run_episode(env: FormationEnv, policy: Policy | Callable[[dict], dict], seed
 def run_episodes(venv: FormationVectorEnv, policy: Callable[[np.ndarray], np.ndarray],
                  seeds: list[int]) -> list[EpisodeLog]:
     """One episode per seed on the copies of a batched vector env (``venv.num_envs == len(seeds)``,
-    the ideal world), under a batched ``policy`` (observations (E, n, D) → actions (E, n, 2)).
+    the ideal world, ``NEXT_STEP`` auto-reset), under a batched ``policy`` (observations (E, n, D) →
+    actions (E, n, 2)).
 
     The logs equal those of :func:`run_episode` on a :class:`FormationEnv` of the same options with
     the same seeds (the vector env's numbers are the single env's), at the cost of one policy call and
@@ -137,6 +139,9 @@ def run_episodes(venv: FormationVectorEnv, policy: Callable[[np.ndarray], np.nda
     if not venv.batched:
         raise ValueError("run_episodes needs the batched (ideal-world) vector env; with a communication, "
                          "sensing or disturbance model or moving obstacles run run_episode per seed")
+    if venv.autoreset_mode is not AutoresetMode.NEXT_STEP:
+        raise ValueError(f"run_episodes needs autoreset_mode=NEXT_STEP (a finished copy stays put for the step "
+                         f"that ends it), got {venv.autoreset_mode}")
     e = venv.num_envs
     if len(seeds) != e:
         raise ValueError(f"run_episodes needs one seed per copy ({e}), got {len(seeds)}")

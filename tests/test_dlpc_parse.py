@@ -101,8 +101,9 @@ def test_compiled_parse_pickles_with_its_controller_state():
 
 @pytest.mark.parametrize("plant", ["kinematic", "dynamic"])
 def test_compiled_act_equals_numpys_along_an_episode(plant):
-    # parse and output step compiled against the numpy ones: the same actions, bit for bit, while
-    # both learn online from the same observations
+    # parse and output step compiled against the numpy ones: the same actions while both learn online
+    # from the same observations (bit for bit where numpy's and the C library's sin, cos and atan2
+    # agree, as on CPUs without AVX-512; to round-off elsewhere)
     sc = generate_scenario(5, shape="wedge", graph="random", plant=plant, seed=3, obstacles=2, speed=0.8,
                            duration=8.0)
     env = fe.parallel_env(scenario=sc)
@@ -113,6 +114,6 @@ def test_compiled_act_equals_numpys_along_an_episode(plant):
     while env.agents:
         a, b = compiled.act(obs), plain.act(obs)
         for agent in obs:
-            assert a[agent].tobytes() == b[agent].tobytes(), agent
+            np.testing.assert_allclose(a[agent], b[agent], rtol=0, atol=1e-9, err_msg=agent)
         obs, *_ = env.step(a)
     assert compiled.team.steps == plain.team.steps > 50

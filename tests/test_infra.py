@@ -102,3 +102,24 @@ def test_former_modules_warn_at_the_importer_and_re_export(old, new, names, monk
     target = importlib.import_module(new)
     assert sorted(shim.__all__) == sorted(names) and set(names) <= set(target.__all__)  # (the new may add names)
     assert all(getattr(shim, n) is getattr(target, n) for n in names)
+
+
+def test_numpy_sum_c_adds_in_numpys_order(library):
+    # the C snippet's sums against numpy's, bit for bit: every length up to 300 (sequential, eight
+    # partial sums, halves), strided rows and columns, terms of very different scales, and -0 terms
+    import numpy as np
+
+    from wmr_infra.native import NUMPY_SUM_C, load_exact
+
+    source = NUMPY_SUM_C + "double sum(const double* a, long long n, long long s) { return np_sum(a, n, s); }\n"
+    p, i64 = ctypes.c_void_p, ctypes.c_longlong
+    (c_sum,) = load_exact(source, "np_sum_test", [("sum", ctypes.c_double, [p, i64, i64])], "the sum")
+    rng = np.random.default_rng(0)
+    for n in range(0, 301):
+        block = rng.normal(size=(n, 3)) * 10.0 ** rng.integers(-8, 9, size=(n, 3))
+        for column in range(3):  # a column: stride 3
+            assert np.float64(c_sum(block[:, column:].ctypes.data, n, 3)).tobytes() == block[:, column].sum().tobytes()
+        row = np.ascontiguousarray(block[:, 0])
+        assert np.float64(c_sum(row.ctypes.data, n, 1)).tobytes() == row.sum().tobytes(), n
+        zeros = np.full(max(n, 1), -0.0)
+        assert np.float64(c_sum(zeros.ctypes.data, len(zeros), 1)).tobytes() == zeros.sum().tobytes(), n

@@ -319,3 +319,19 @@ def _world_scenario(folder):
     save_scenario(dataclasses.replace(resolve_scenario("case3"), name="lossy-case3",
                                       comms=CommsModel(loss="bernoulli", loss_rate=0.2)), path)
     return path
+
+
+def test_the_policy_reads_deterministic_and_its_model_at_every_call(run):
+    env = make_env(PPOConfig(scenario="case3"))
+    obs, _ = env.reset(seed=0)
+    policy = PPOPolicy.load(run / "best_model.zip", env=env)
+    rows = np.stack([obs[a] for a in env.possible_agents]).astype(np.float32)
+    mean = policy.model.predict(rows, deterministic=True)[0]
+    assert np.array_equal(np.stack(list(policy.act(obs).values())), mean)  # the direct mean is predict's
+    policy.deterministic = False
+    first, second = policy.act(obs), policy.act(obs)
+    assert any(not np.array_equal(first[a], second[a]) for a in obs)  # sampling now
+    policy.deterministic = True
+    other = PPOPolicy.load(run / "last_model.zip", env=env).model
+    policy.model = other
+    assert np.array_equal(np.stack(list(policy.act(obs).values())), other.predict(rows, deterministic=True)[0])

@@ -358,6 +358,10 @@ def test_run_episodes_refuses_what_it_cannot_batch():
 
     with pytest.raises(ValueError, match="one seed per copy"):
         run_episodes(formation_env.vector_env("case3", num_envs=2), lambda o: np.zeros((*o.shape[:-1], 2)), [1])
+    for mode in (AutoresetMode.SAME_STEP, AutoresetMode.DISABLED):
+        with pytest.raises(ValueError, match="NEXT_STEP"):
+            run_episodes(formation_env.vector_env("case3", num_envs=1, autoreset_mode=mode),
+                         lambda o: np.zeros((*o.shape[:-1], 2)), [1])
     with pytest.raises(ValueError, match="batched"):
         run_episodes(formation_env.vector_env("case3", num_envs=1, **WORLD), lambda o: np.zeros((*o.shape[:-1], 2)),
                      [1])

@@ -86,8 +86,8 @@ def _private_temp_dir() -> Path:
 NUMPY_SUM_C = r"""
 /* A sum of n doubles, stride apart, in the order numpy's pairwise summation adds them (so that C and
    numpy reductions give the same bits): sequential below 8 terms, eight partial sums up to 128, halves
-   beyond. */
-static double np_sum(const double* a, long long n, long long stride) {
+   beyond; numpy adds the result to its identity, +0 (so that -0 terms sum to +0). */
+static double np_pairwise(const double* a, long long n, long long stride) {
   if (n < 8) {
     double s = 0.0;
     for (long long i = 0; i < n; ++i) s += a[i * stride];
@@ -105,8 +105,10 @@ static double np_sum(const double* a, long long n, long long stride) {
   }
   long long h = n / 2;
   h -= h % 8;
-  return np_sum(a, h, stride) + np_sum(a + h * stride, n - h, stride);
+  return np_pairwise(a, h, stride) + np_pairwise(a + h * stride, n - h, stride);
 }
+
+static double np_sum(const double* a, long long n, long long stride) { return 0.0 + np_pairwise(a, n, stride); }
 """
 """C source of ``np_sum``, for generated code that reduces what numpy code beside it reduces."""
 

@@ -1,4 +1,5 @@
-"""DLPC's observation parsing in one compiled call: :meth:`DLPCController._parse` of the ideal world.
+"""DLPC's observation parsing and output step compiled: :meth:`DLPCController._parse` and the end of
+:meth:`DLPCController.act` in the ideal world.
 
 On a small team the numpy parse (some forty array operations of a few entries each) costs more than
 the compiled sweep it feeds. Where no communication model and no moving obstacles take part, one C
@@ -6,9 +7,10 @@ loop over the robots reads the observation array and writes the sweep's inputs: 
 X [n,4], the leader estimate L [n,4] (measured by pinned robots, relayed from the in-neighbours'
 previous estimates by the others), the leader's input UL [n,2], Δ_i − Δ_j per model slot d [n,K,2],
 Δ_i [n,2], the obstacle and nearby-robot barrier slots [n,M+R,3] with their mask [n,M+R], and the
-measured (v, ω). The C code follows the numpy code operation by operation (a test holds them equal);
-the source is fixed (a team's column offsets and tables are passed in), so one library serves every
-team.
+measured (v, ω); a second one clips the actor's (a, ω) and steps the kinematic speed state. The C
+code follows the numpy code operation by operation (tests hold them equal: bit for bit where numpy's
+sin, cos and atan2 are the C library's, to round-off where numpy has vectorised ones of its own); the
+source is fixed (a team's column offsets and tables are passed in), so one library serves every team.
 """
 
 from __future__ import annotations
