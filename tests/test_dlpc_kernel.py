@@ -242,8 +242,8 @@ def test_sweep_summary_equals_numpy_reductions(n, graph):
     assert bound is not None
     mon, cost, failed = bound.mon, bound.cost, bound.failed
     expected = [*mon.max(0)[:4], mon[:, 4].sum(), cost.sum(), float((failed > 0.5).sum()),
-                float((~np.isfinite(bound.W.sum(1))).sum())]
+                float((~np.isfinite(bound.W.sum(1))).sum()), float((~np.isfinite(bound.u0)).sum())]
     assert bound.summary.tolist() == [float(v) for v in expected]
-    bound.W[1, 0] = np.nan  # a diverged learner is counted
+    bound.W[1, 0] = np.nan  # a diverged learner is counted, and its non-finite actions
     bound.sweep(1)
-    assert bound.summary[7] >= 1
+    assert bound.summary[7] >= 1 and bound.summary[8] == float((~np.isfinite(bound.u0)).sum())

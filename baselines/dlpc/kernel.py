@@ -213,7 +213,8 @@ static void scatter(long long n, double* st, const double* cst, const long long*
 {NP_SUM}
 /* The team's figures of a sweep, for Python to read in one go: out[0..3] the column maxima of the
    monitors (NaN if any is), out[4] their clamped count, out[5] the summed cost, out[6] the robots that
-   failed, out[7] the robots with a non-finite weight row sum (a diverged learner). */
+   failed, out[7] the robots with a non-finite weight row sum (a diverged learner), out[8] the
+   non-finite entries of the actor's output u0. */
 static void summarise(long long n, const double* st, const double* W, double* out) {{
   for (int c = 0; c < 4; ++c) {{
     double m = st[{MON} + c];
@@ -225,13 +226,14 @@ static void summarise(long long n, const double* st, const double* W, double* ou
   }}
   out[4] = np_sum(st + {MON} + 4, n, S_);
   out[5] = np_sum(st + {COST}, n, S_);
-  double failed = 0.0, broken = 0.0;
+  double failed = 0.0, broken = 0.0, wild = 0.0;
   for (long long i = 0; i < n; ++i) {{
     failed += st[i * S_ + {FAILED}] > 0.5;
     const double w = np_sum(W + i * WN_, WN_, 1);
     broken += !(w - w == 0.0);
+    for (int c = 0; c < 2; ++c) wild += !(st[i * S_ + {U0} + c] - st[i * S_ + {U0} + c] == 0.0);
   }}
-  out[6] = failed; out[7] = broken;
+  out[6] = failed; out[7] = broken; out[8] = wild;
 }}
 
 static scratch_t* scratch(int threads) {{ return (scratch_t*)malloc(sizeof(scratch_t) * (threads > 0 ? threads : 1)); }}
@@ -565,7 +567,8 @@ class SweepKernel:
             NARG=max(6, *(f.sz_arg() for f in fs)), NRES=max(2, *(f.sz_res() for f in fs)),
             LAME=SL.offset["lam_e"], LAM=SL.offset["lam"], MASK=CL.offset["mask"], OFF_X=SL.offset["X"],
             OFF_E=SL.offset["e"], OFF_XN=SL.offset["Xn"], OFF_EXPORT=SL.offset["en"], LEN_EXPORT=self.export_len,
-            MON=SL.offset["mon"], COST=SL.offset["cost"], FAILED=SL.offset["failed"], NP_SUM=NUMPY_SUM_C)
+            MON=SL.offset["mon"], COST=SL.offset["cost"], FAILED=SL.offset["failed"], U0=SL.offset["u0"],
+            NP_SUM=NUMPY_SUM_C)
         lib, p = compile_library(source, "dlpc_sweep"), ctypes.c_void_p
         self._sweep = load_c_function(lib, "dlpc_sweep", ctypes.c_int,
                                       [ctypes.c_longlong, ctypes.c_longlong, p, p, p, p, p, p, p, p, ctypes.c_int])
@@ -611,7 +614,7 @@ class BoundSweep:
         self.nbr = np.ascontiguousarray(nbr, dtype=np.int64)
         self.prm = np.ascontiguousarray(prm, dtype=np.float64)
         self.disc = np.ascontiguousarray(discounts, dtype=np.float64)
-        self.summary = np.zeros(8)  # the sweep's team figures (see the C driver's summarise)
+        self.summary = np.zeros(9)  # the sweep's team figures (see the C driver's summarise)
         self._ptr = [x.ctypes.data for x in (self.st, self.W, self.cst, self.gat, self.nbr, self.prm, self.disc,
                                              self.summary)]
         self.inputs = {name: SL.view(self.st, name) for name in ("X", "L")}

@@ -448,6 +448,7 @@ class TeamLearner:
         self.initial = init if init is not None else self.random_weights(cfg, self.K)
         self.failures = torch.zeros(self.n, dtype=torch.long)
         self.steps = 0
+        self._u0_finite = False  # whether the last sweep's u0 was checked finite (non-finite entries zeroed)
         self._packed: np.ndarray | None = None  # the compiled sweep's weights [n, WN]; self.W views it
         self._bound: BoundSweep | None = None
         if self.backend == "native":
@@ -555,6 +556,7 @@ class TeamLearner:
         cfg = self.cfg
         retries = reinits = clamped = 0
         raw_a = raw_c = 0.0
+        self._u0_finite = False
         for attempt in range(max_restarts + 1):
             # failed, broken: [n] bool, None where no robot failed / has a non-finite weight
             gmax_a, gmax_c, cost, failed, u0, broken = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
@@ -577,9 +579,11 @@ class TeamLearner:
         self.steps += 1
         if u0 is None:
             u0 = self.policy(X0, L0, UL, d, delta, obstacles, omask)
-        u = u0.numpy()
-        if not math.isfinite(u.sum()):  # (a sum of finite inputs this large is not finite only by overflow)
-            u0 = torch.from_numpy(np.where(np.isfinite(u), u, 0.0))
+            self._u0_finite = False
+        if not self._u0_finite:
+            u = u0.numpy()
+            if not math.isfinite(u.sum()):  # (a sum of finite inputs this large is not finite only by overflow)
+                u0 = torch.from_numpy(np.where(np.isfinite(u), u, 0.0))
         return u0, StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, retries, reinits,
                                raw_a, raw_c, clamped)
 
@@ -681,11 +685,16 @@ class TeamLearner:
     def _compiled_sweep(self, bound: BoundSweep, X0, L0, UL, d, delta, obstacles, omask):
         bound.load(X0, L0, UL, d, delta, obstacles, omask)
         bound.sweep(self._threads())
-        # the monitors' maxima, clamped count, summed cost and the failed and broken counts, reduced in C
-        gmax_raw_a, gmax_raw_c, gmax_a, gmax_c, clamped, cost, failed, broken = bound.summary.tolist()
+        # the monitors' maxima, clamped count, summed cost, the failed and broken counts and the
+        # non-finite entries of u0, reduced in C
+        gmax_raw_a, gmax_raw_c, gmax_a, gmax_c, clamped, cost, failed, broken, wild = bound.summary.tolist()
         self._last_raw = (gmax_raw_a, gmax_raw_c, int(round(clamped)))
+        u0 = bound.u0.copy()
+        if wild:
+            u0[~np.isfinite(u0)] = 0.0
+        self._u0_finite = True  # (this u0 needs no check)
         return (gmax_a, gmax_c, cost / self.n, bound.failed > 0.5 if failed else None,
-                torch.from_numpy(bound.u0.copy()), self._broken() if broken else None)
+                torch.from_numpy(u0), self._broken() if broken else None)
 
     def _sweep(self, X0, L0, UL, d, delta, obstacles, omask):
         kern = self._kernel(obstacles.shape[1])
