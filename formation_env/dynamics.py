@@ -397,6 +397,24 @@ static double fe_substeps(double lam, double dt) {{
 }}
 """
 
+_BATCH_LOOP = """
+/* One step of dt for each of n robots (fe_robot: the model's step of one robot); returns the robots'
+   flags or-ed. One thread runs a plain loop: no OpenMP region to enter. */
+int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
+                        int threads) {{
+  int err = 0;
+#ifdef _OPENMP
+  if (threads > 1) {{
+    #pragma omp parallel for num_threads(threads) reduction(|:err)
+    for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
+    return err;
+  }}
+#endif
+  for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
+  return err;
+}}
+"""
+
 _BATCH_WRAPPER = _SUBSTEP_RULE + """
 /* One robot's step of dt: lift, ns RK4 sub-steps, unlift. Returns 0, or 2 when it needs more than
    {max_sub} sub-steps (it has left the model's range). */
@@ -419,23 +437,7 @@ static inline int fe_robot(const double* xi, const double* ui, double* oi, doubl
   fe_unlift(arg, res, iw, w, 0);
   return 0;
 }}
-""" + """
-/* One step of dt for each of n robots; returns the robots' flags or-ed (one thread: a plain loop, no
-   OpenMP region to enter). */
-int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
-                        int threads) {{
-  int err = 0;
-#ifdef _OPENMP
-  if (threads > 1) {{
-    #pragma omp parallel for num_threads(threads) reduction(|:err)
-    for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
-    return err;
-  }}
-#endif
-  for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
-  return err;
-}}
-"""
+""" + _BATCH_LOOP
 
 
 _EXACT_WRAPPER = _SUBSTEP_RULE + """
@@ -451,22 +453,7 @@ static inline int fe_robot(const double* x, const double* u, double* out, double
   fe_exact(arg, res, iw, w, 0);
   return 0;
 }}
-
-/* One step of dt for each of n robots (one thread: a plain loop). */
-int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
-                        int threads) {{
-  int err = 0;
-#ifdef _OPENMP
-  if (threads > 1) {{
-    #pragma omp parallel for num_threads(threads) reduction(|:err)
-    for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * 3, u + i * 2, out + i * 3, dt);
-    return err;
-  }}
-#endif
-  for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * 3, u + i * 2, out + i * 3, dt);
-  return err;
-}}
-"""
+""" + _BATCH_LOOP
 
 
 _TOO_FAST = f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: its speed has left the model's range"

@@ -155,17 +155,21 @@ class _Batched:
     def _frame(self, x: np.ndarray, applied: np.ndarray, k: np.ndarray) -> dict[str, Any]:
         """The kernel's frame of copies at states ``x`` after step ``k`` (E',) of their episodes."""
         track = self.track
+        return self.kernel.frame(x, applied, self._offsets(k), track.poses[k], message=track.messages[k])
+
+    def _offsets(self, k: np.ndarray) -> np.ndarray:
+        """The formation offsets after steps ``k`` (E',) of the copies' episodes: (n, 2) when fixed,
+        else (E', n, 2); the leader track extended that far."""
+        track = self.track
         track.extend(int(k.max(initial=0)))
-        offsets = self.env._offsets0 if track.offsets is None else track.offsets[k]
-        return self.kernel.frame(x, applied, offsets, track.poses[k], message=track.messages[k])
+        return self.env._offsets0 if track.offsets is None else track.offsets[k]
 
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every copy's poses (E, n, 3), leader pose (E, 3), offsets Δ_i(t) (E, n, 2) and last clipped
         actions (E, n, 2), as :class:`FormationEnv`'s properties of those names give them (copies)."""
-        track, k = self.track, self.k
-        track.extend(int(k.max(initial=0)))
-        offsets = np.broadcast_to(self.env._offsets0, self.last.shape) if track.offsets is None else track.offsets[k]
-        return self.x[..., :3].copy(), track.poses[k].copy(), np.array(offsets), self.last.copy()
+        k = self.k
+        offsets = np.broadcast_to(self._offsets(k), self.last.shape)
+        return self.x[..., :3].copy(), self.track.poses[k].copy(), np.array(offsets), self.last.copy()
 
     @staticmethod
     def _infos(f: dict[str, Any], saturated: np.ndarray, out_of_range: np.ndarray) -> dict[str, np.ndarray]:

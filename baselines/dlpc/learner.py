@@ -448,7 +448,6 @@ class TeamLearner:
         self.initial = init if init is not None else self.random_weights(cfg, self.K)
         self.failures = torch.zeros(self.n, dtype=torch.long)
         self.steps = 0
-        self._u0_finite = False  # whether the last sweep's u0 was checked finite (non-finite entries zeroed)
         self._packed: np.ndarray | None = None  # the compiled sweep's weights [n, WN]; self.W views it
         self._bound: BoundSweep | None = None
         if self.backend == "native":
@@ -556,7 +555,6 @@ class TeamLearner:
         cfg = self.cfg
         retries = reinits = clamped = 0
         raw_a = raw_c = 0.0
-        self._u0_finite = False
         for attempt in range(max_restarts + 1):
             # failed, broken: [n] bool, None where no robot failed / has a non-finite weight
             gmax_a, gmax_c, cost, failed, u0, broken = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
@@ -577,10 +575,8 @@ class TeamLearner:
                 reinits += int(over.numel())
                 self._reinit(over)
         self.steps += 1
-        if u0 is None:
+        if u0 is None:  # (a sweep's u0 comes with its non-finite entries zeroed)
             u0 = self.policy(X0, L0, UL, d, delta, obstacles, omask)
-            self._u0_finite = False
-        if not self._u0_finite:
             u = u0.numpy()
             if not math.isfinite(u.sum()):  # (a sum of finite inputs this large is not finite only by overflow)
                 u0 = torch.from_numpy(np.where(np.isfinite(u), u, 0.0))
@@ -692,7 +688,6 @@ class TeamLearner:
         u0 = bound.u0.copy()
         if wild:
             u0[~np.isfinite(u0)] = 0.0
-        self._u0_finite = True  # (this u0 needs no check)
         return (gmax_a, gmax_c, cost / self.n, bound.failed > 0.5 if failed else None,
                 torch.from_numpy(u0), self._broken() if broken else None)
 

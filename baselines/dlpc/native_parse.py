@@ -171,11 +171,11 @@ class CompiledParse:
                  limits: tuple[np.ndarray, np.ndarray, float, float]) -> None:
         self._fn, self._finish = functions
         self._header = header
-        self._spec = (header.copy(), tables, float(robot_distance), float(robot_range), limits)  # (what pickling keeps)
+        # what pickling keeps; it also holds the tables the addresses below point into
+        self._spec = (header.copy(), tables, float(robot_distance), float(robot_range), limits)
         n = int(header[_HEADER.index("n")])
         k_model, dim = int(header[_HEADER.index("k_model")]), int(header[_HEADER.index("dim")])
         slots = int(header[_HEADER.index("m")]) + int(header[_HEADER.index("r")])
-        self.n = n
         self._have = (_HEADER.index("have_prev"), _HEADER.index("have_speed"))
         self._obs, self._speed = np.zeros((n, dim)), np.zeros(n)
         self._est = (np.zeros((n, 3)), np.zeros((n, 3)))  # (views kept: a call tells them apart by identity)
@@ -193,7 +193,6 @@ class CompiledParse:
                            for k in (0, 1)]
         self._finish_addresses = np.array([a.ctypes.data for a in (self._u, *self._bounds, self._speed, self._actions)],
                                           dtype=np.uint64)
-        self._keep = (self._obs, *tables)  # (the addresses point here and at the buffers above)
         self._args = [(header.ctypes.data, addresses.ctypes.data, self._dist.ctypes.data)
                       for addresses in self._addresses]
         self._finish_args = (header.ctypes.data, self._finish_addresses.ctypes.data, self._step.ctypes.data)
