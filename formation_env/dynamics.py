@@ -29,8 +29,9 @@ reference for |v| ≤ 1 m/s, |ω| ≤ 2 rad/s and admissible torques) and shorte
 faster (:func:`substeps_for_state`; tested to |v| ≤ 10 m/s, |ω| ≤ 20 rad/s). A robot that would
 need more than :data:`MAX_SUBSTEPS` sub-steps in one step has left the model's range.
 The simulator evaluates CasADi's generated C code of that step, compiled once with the system C
-compiler and cached (``backend="native"``); without a compiler, or with ``backend="casadi"``, it runs
-CasADi's virtual machine (same numbers, slower).
+compiler and cached (``backend="native"``), several robots at a time in vector lanes
+(:mod:`wmr_infra.lanes`; each robot gets the bits it gets alone); without a compiler, or with
+``backend="casadi"``, it runs CasADi's virtual machine (same numbers, slower).
 
 Motor model (optional, ``dynamic`` plant only)
 ----------------------------------------------
@@ -56,6 +57,7 @@ import casadi as ca
 import numpy as np
 
 from wmr_infra.casadi_lock import serialised
+from wmr_infra.lanes import LANE_FLAGS, lane_function
 from wmr_infra.native import compile_library, load_c_function, resolve_threads
 
 from ._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
@@ -415,7 +417,7 @@ int formation_env_batch(long long int n, const double* x, const double* u, doubl
 }}
 """
 
-_BATCH_WRAPPER = _SUBSTEP_RULE + """
+_DYNAMIC_ROBOT = _SUBSTEP_RULE + """
 /* One robot's step of dt: lift, ns RK4 sub-steps, unlift. Returns 0, or 2 when it needs more than
    {max_sub} sub-steps (it has left the model's range). */
 static inline int fe_robot(const double* xi, const double* ui, double* oi, double dt) {{
@@ -437,7 +439,8 @@ static inline int fe_robot(const double* xi, const double* ui, double* oi, doubl
   fe_unlift(arg, res, iw, w, 0);
   return 0;
 }}
-""" + _BATCH_LOOP
+"""
+_BATCH_WRAPPER = _DYNAMIC_ROBOT + _BATCH_LOOP
 
 
 _EXACT_WRAPPER = _SUBSTEP_RULE + """
@@ -454,6 +457,104 @@ static inline int fe_robot(const double* x, const double* u, double* out, double
   return 0;
 }}
 """ + _BATCH_LOOP
+
+
+_LANE_LOOP = """
+/* Robots stepped {lanes} at a time (fe_substep_lanes), each lane with its own sub-step h and count:
+   a lane does fe_robot's operations in fe_robot's order, so every robot gets the same bits as alone.
+   The robots of a block are sorted by sub-step count (few lanes then idle while the slowest of a
+   group finishes); a lane's state is taken when its own count is done. */
+#include <stdlib.h>
+
+static int fe_cmp(const void* a, const void* b) {{
+  const double* p = (const double*)a; const double* q = (const double*)b;
+  return p[0] < q[0] ? -1 : p[0] > q[0] ? 1 : (p[1] < q[1] ? -1 : p[1] > q[1]);
+}}
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+__attribute__((target_clones("avx2", "default")))  /* wider registers where the CPU has them */
+#endif
+static void fe_run_lanes(const double* group, int fill, const double* x, const double* u, double* out, double dt) {{
+  wmr_lanes{lanes} z[{nz}], z2[{nz}], ul[2], hl;
+  const double* arg[1]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double zi[{nz}];
+  long long int idx[{lanes}], steps[{lanes}], most = 0;
+  for (int l = 0; l < {lanes}; ++l) {{
+    const int g = l < fill ? l : 0;  /* padding lanes repeat the first robot */
+    idx[l] = (long long int)group[2 * g + 1];
+    steps[l] = l < fill ? (long long int)group[2 * g] : 0;
+    if (steps[l] > most) most = steps[l];
+    const long long int i = idx[l];
+    arg[0] = x + i * {nx}; res[0] = zi;
+    fe_lift(arg, res, iw, w, 0);
+    for (int j = 0; j < {nz}; ++j) z[j][l] = zi[j];
+    ul[0][l] = u[2 * i]; ul[1][l] = u[2 * i + 1]; hl[l] = dt / group[2 * g];
+  }}
+  const wmr_lanes{lanes}* larg[3] = {{z, ul, &hl}}; wmr_lanes{lanes}* lres[1] = {{z2}};
+  for (long long int k = 1; k <= most; ++k) {{
+    fe_substep_lanes(larg, lres);
+    for (int j = 0; j < {nz}; ++j) z[j] = z2[j];
+    for (int l = 0; l < fill; ++l) {{
+      if (steps[l] != k) continue;
+      for (int j = 0; j < {nz}; ++j) zi[j] = z[j][l];
+      arg[0] = zi; res[0] = out + idx[l] * {nx};
+      fe_unlift(arg, res, iw, w, 0);
+    }}
+  }}
+}}
+
+static int fe_block(long long int lo, long long int hi, const double* x, const double* u, double* out, double dt) {{
+  const long long int n = hi - lo;
+  double* pairs = malloc(sizeof(double) * 2 * (n > 0 ? n : 1));  /* (count, robot) */
+  if (!pairs) {{
+    int err = 0;
+    for (long long int i = lo; i < hi; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
+    return err;
+  }}
+  const double* arg[2]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double lam;
+  long long int m = 0; int err = 0;
+  for (long long int i = lo; i < hi; ++i) {{
+    arg[0] = x + i * {nx}; arg[1] = u + i * 2; res[0] = &lam;
+    fe_stiffness(arg, res, iw, w, 0);
+    const double count = fe_substeps(lam, dt);
+    if (!(count <= {max_sub})) {{ err |= 2; continue; }}
+    pairs[2 * m] = count; pairs[2 * m + 1] = (double)i; ++m;
+  }}
+  int sorted = 1;
+  for (long long int r = 1; r < m && sorted; ++r) sorted = pairs[2 * r - 2] <= pairs[2 * r];
+  if (!sorted) qsort(pairs, (size_t)m, sizeof(double) * 2, fe_cmp);
+  for (long long int r = 0; r < m; r += {lanes}) {{
+    const int fill = m - r < {lanes} ? (int)(m - r) : {lanes};
+    if (fill == 1) {{
+      const long long int i = (long long int)pairs[2 * r + 1];
+      fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
+    }} else {{
+      fe_run_lanes(pairs + 2 * r, fill, x, u, out, dt);
+    }}
+  }}
+  free(pairs);
+  return err;
+}}
+
+/* One step of dt for each of n robots; returns the robots' flags or-ed. One thread runs one block:
+   no OpenMP region to enter. */
+int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
+                        int threads) {{
+#ifdef _OPENMP
+  if (threads > 1) {{
+    int err = 0;
+    const long long int blocks = (n + 255) / 256;
+    #pragma omp parallel for num_threads(threads) reduction(|:err) schedule(static)
+    for (long long int b = 0; b < blocks; ++b)
+      err |= fe_block(b * 256, b * 256 + 256 < n ? b * 256 + 256 : n, x, u, out, dt);
+    return err;
+  }}
+#endif
+  return fe_block(0, n, x, u, out, dt);
+}}
+"""
+
+_LANES = 8
+"""Robots stepped at once by the compiled dynamic plant's lane code."""
 
 
 _TOO_FAST = f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: its speed has left the model's range"
@@ -477,14 +578,26 @@ class _NativeStep:
                                                         "casadi_int": "long long int"})
         for f in parts:
             gen.add(f)
-        wrapper = _EXACT_WRAPPER if parts[0].name() == "fe_exact" else _BATCH_WRAPPER
-        source = gen.dump() + wrapper.format(
-            n_iw=max(1, *(f.sz_iw() for f in parts)), n_w=max(1, *(f.sz_w() for f in parts)), nx=nx,
-            nz=nx + 2, max_h=repr(MAX_SUBSTEP), ref=repr(REFERENCE_RATE), expo=repr(SUBSTEP_EXPONENT),
-            max_sub=MAX_SUBSTEPS)
+        code = gen.dump()
         if tag is not None:
-            source = f"/* model: {tag.replace('*/', '* /')} */\n" + source
-        self.library = compile_library(source, "step")
+            code = f"/* model: {tag.replace('*/', '* /')} */\n" + code
+        sizes = {"n_iw": max(1, *(f.sz_iw() for f in parts)), "n_w": max(1, *(f.sz_w() for f in parts)), "nx": nx,
+                 "nz": nx + 2, "max_h": repr(MAX_SUBSTEP), "ref": repr(REFERENCE_RATE),
+                 "expo": repr(SUBSTEP_EXPONENT), "max_sub": MAX_SUBSTEPS, "lanes": _LANES}
+        self.lanes = 1
+        self.library = None
+        if parts[0].name() == "fe_exact":
+            self.library = compile_library(code + _EXACT_WRAPPER.format(**sizes), "step")
+        else:
+            try:  # robots with equal sub-step counts in lanes (the same bits); else one at a time
+                source = code + _DYNAMIC_ROBOT.format(**sizes) + lane_function(parts[1], code, _LANES) + \
+                    _LANE_LOOP.format(**sizes)
+                self.library = compile_library(source, "step", LANE_FLAGS)
+                self.lanes = _LANES
+            except (ValueError, RuntimeError) as exc:
+                logger.debug("no lane code for the dynamic plant (%s); stepping one robot at a time", exc)
+            if self.library is None:
+                self.library = compile_library(code + _BATCH_WRAPPER.format(**sizes), "step")
         self._fn = load_c_function(self.library, "formation_env_batch", ctypes.c_int,
                                    [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                                     ctypes.c_double, ctypes.c_int])

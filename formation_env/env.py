@@ -77,7 +77,6 @@ import logging
 from collections import deque
 from dataclasses import dataclass, fields
 from pathlib import Path
-from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -114,7 +113,7 @@ from .world import WORLD_MODELS, world_model
 if TYPE_CHECKING:
     from .render import RenderFrame
 
-__all__ = ["AgentInfo", "EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
+__all__ = ["EnvConfig", "FormationEnv", "parallel_env", "env", "raw_env", "OBS_OWN", "OBS_LEADER",
            "OBS_NEIGHBOUR", "OBS_OBSTACLE", "OBS_NEARBY", "ObsLayout", "check_initial_poses", "resolve_options"]
 
 logger = logging.getLogger(__name__)
@@ -232,32 +231,6 @@ def check_initial_poses(scenario: Scenario, poses: Any) -> np.ndarray:
         raise ValueError(f"options['initial_poses'] must be a finite ({scenario.n}, 3) array, got shape {poses.shape}")
     scenario.check_clear_of_obstacles(poses[:, :2])
     return poses
-
-
-class AgentInfo(dict):
-    """One agent's ``infos`` entry: a plain ``dict`` whose former key ``"formation_error"`` still reads
-    ``"table_error"`` (``info["formation_error"]`` and ``info.get("formation_error")``, with a
-    ``DeprecationWarning``). The former key is not listed among the keys, nor ``in`` the dict."""
-
-    __slots__ = ()
-    _FORMER_KEYS = MappingProxyType({"formation_error": "table_error"})
-
-    def __missing__(self, key: Any) -> Any:
-        new = self._FORMER_KEYS.get(key) if isinstance(key, str) else None
-        if new is None or new not in self:
-            raise KeyError(key)
-        warn_renamed(f"infos[agent][{key!r}]", f"infos[agent][{new!r}]")
-        return self[new]
-
-    def get(self, key: Any, default: Any = None) -> Any:
-        """``dict.get``, with the former key read as :meth:`__missing__` does."""
-        if key in self:
-            return self[key]
-        new = self._FORMER_KEYS.get(key) if isinstance(key, str) else None
-        if new is None or new not in self:
-            return default
-        warn_renamed(f"infos[agent][{key!r}]", f"infos[agent][{new!r}]")
-        return self[new]
 
 
 class FormationEnv(ParallelEnv):
@@ -724,8 +697,9 @@ class FormationEnv(ParallelEnv):
         """Every agent's info, with the same keys at every step and at reset (wrappers such as
         TorchRL's build their specs from reset()'s)."""
         c = self._cache
-        infos = {a: AgentInfo(table_error=f, obstacle_clearance=cl, collision=co, saturated=sa,
-                              out_of_range=out_of_range)
+        # plain dicts of floats, lists and bools: cheap to build, and few objects for the garbage collector
+        infos = {a: {"table_error": f, "obstacle_clearance": cl, "collision": co, "saturated": sa,
+                     "out_of_range": out_of_range}
                  for a, f, cl, co, sa in zip(self.possible_agents, c["table"][0].tolist(), c["clearance"][0].tolist(),
                                              c["collided"][0].tolist(), saturated.tolist())}
         if self.scenario.comms is not None:

@@ -194,11 +194,23 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
        its own until nothing further away can matter */
     double area = (hi0 - lo0) * (hi1 - lo1), cell = reach_all * (1.0 + 1e-6);
     if (n > 1 && area > 0 && isfinite(area)) cell = fmin(cell, fmax(2.0 * sqrt(area / (double)n), cell / 8.0));
+    double cols = 0.0, rows = 0.0;
     for (i64 i = 0; i < n; ++i) {
       cx[i] = floor((own[6 * i] - lo0) / cell);
       cy[i] = floor((own[6 * i + 1] - lo1) / cell);
+      cols = fmax(cols, cx[i] + 1.0); rows = fmax(rows, cy[i] + 1.0);
     }
-    sort_cells(order, tmp, cy, cx, n);
+    /* where the cells are few (robots spread evenly), a table of where each cell starts in the sorted
+       order (a counting sort, as stable as the merge sort); else binary searches of the sorted order */
+    i64 W = (i64)cols, *start = NULL;
+    if (rows * cols <= 4.0 * (double)n + 64.0) start = calloc((size_t)((i64)rows * W + 2), sizeof(i64));
+    if (start) {
+      for (i64 i = 0; i < n; ++i) ++start[(i64)cy[i] * W + (i64)cx[i] + 2];
+      for (i64 q = 2; q <= (i64)rows * W + 1; ++q) start[q] += start[q - 1];
+      for (i64 i = 0; i < n; ++i) order[start[(i64)cy[i] * W + (i64)cx[i] + 1]++] = i;
+    } else {
+      sort_cells(order, tmp, cy, cx, n);
+    }
     for (i64 i = 0; i < n; ++i) {
       int len = 0, hit = 0;
       i64* ni = near_idx + i * kk;
@@ -210,8 +222,18 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
           for (int side = 0; side < (edge ? 1 : 2); ++side) {
             double c0 = edge || side == 0 ? cx[i] - (double)ring : cx[i] + (double)ring;
             double c1 = edge ? cx[i] + (double)ring : c0;
-            for (i64 r = first_cell(order, cy, cx, n, row, c0); r < n && cy[order[r]] == row && cx[order[r]] <= c1;
-                 ++r) {
+            i64 r = 0, stop = 0;
+            if (start) {  /* the cells (row, c0..c1) inside the table */
+              if (row >= 0 && row < rows && c1 >= 0 && c0 < cols) {
+                r = start[(i64)row * W + (i64)fmax(c0, 0.0)];
+                stop = start[(i64)row * W + (i64)fmin(c1, cols - 1.0) + 1];
+              }
+            } else {
+              r = first_cell(order, cy, cx, n, row, c0);
+              stop = r;
+              while (stop < n && cy[order[stop]] == row && cx[order[stop]] <= c1) ++stop;
+            }
+            for (; r < stop; ++r) {
               i64 j = order[r];
               if (j == i) continue;
               double dx = own[6 * j] - own[6 * i], dy = own[6 * j + 1] - own[6 * i + 1];
@@ -254,6 +276,7 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
         for (int q = 0; q < 4; ++q) slot[h[H_nr_rel] + q] = (float)(own[6 * j + q] - own[6 * i + q]);
       }
     }
+    free(start);
   }
   free(fw); free(iw);
   return 0;

@@ -259,31 +259,6 @@ def test_nmpc_parts_take_lookahead():
         assert formation.offset == formation.lookahead == 0.11
 
 
-# ------------------------------------------------------------------------------ infos: formation_error → table_error
-def test_info_formation_error_reads_table_error():
-    env = formation_env.parallel_env(scenario="case3")
-    _, infos = env.reset(seed=0)
-    _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
-    info = infos["robot_0"]
-    assert isinstance(info, dict) and "formation_error" not in info and "formation_error" not in list(info)
-    with _former(r"infos\[agent\]\['formation_error'\] is deprecated; use infos\[agent\]\['table_error'\]") as rec:
-        old = info["formation_error"]
-    _here(rec)
-    assert old == info["table_error"] and len(old) == 2
-    with _former("formation_error") as rec:
-        assert info.get("formation_error") == info["table_error"]
-    _here(rec)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        assert info.get("nothing", 3) == 3 and info.get("collision") is info["collision"]
-        with pytest.raises(KeyError):
-            info["nothing"]
-    copied = pickle.loads(pickle.dumps(infos))["robot_0"]
-    assert copied == info
-    with _former("formation_error"):
-        assert copied["formation_error"] == info["table_error"]
-
-
 # ------------------------------------------------------------------------------ env native → backend
 def test_env_native_is_backend():
     sc = formation_env.make_scenario("case1.2")

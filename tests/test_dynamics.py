@@ -20,6 +20,7 @@ from formation_env.dynamics import (
     substeps_for_state,
 )
 from formation_env.leader import LeaderProfile, broadcast_velocity, leader_trajectory
+from formation_env.motor import MotorModel
 from formation_env.params import RobotParams
 
 P = RobotParams()
@@ -273,6 +274,30 @@ def test_threaded_batches_match_single_thread():
     np.testing.assert_array_equal(one, auto)
     with pytest.raises(ValueError, match="threads"):
         BatchIntegrator("dynamic", P, 0.1, threads=0)
+
+
+@pytest.mark.parametrize("motor", [None, MotorModel()])
+def test_lanes_give_every_robot_its_own_bits(motor):
+    """The compiled dynamic plant steps robots in lanes (groups sorted by sub-step count): each robot's
+    next state is bit for bit the one it gets stepped alone, whatever its neighbours' speeds, on one
+    thread and on two, and a robot out of range still fails the whole step."""
+    rng = np.random.default_rng(11)
+    slow = [s for s, _ in _random_states(rng, 21)]
+    fast = [s for s, _ in _random_states(rng, 16, 6.0, 15.0)]
+    x = np.array(slow + fast)[rng.permutation(37)]  # 37 robots: no whole number of lanes
+    u = rng.uniform(-0.25, 0.25, (37, 2))
+    assert len(np.unique(substeps_for_state("dynamic", x, u, P, 0.1, motor))) > 4
+    integ = BatchIntegrator("dynamic", P, 0.1, motor=motor, threads=1)
+    assert integ._f.lanes > 1
+    alone = np.vstack([integ.step(x[i:i + 1], u[i:i + 1]) for i in range(len(x))])
+    np.testing.assert_array_equal(integ.step(x, u), alone)
+    big = np.repeat(x, 10, axis=0)  # beyond one thread's block
+    two = BatchIntegrator("dynamic", P, 0.1, motor=motor, threads=2)
+    np.testing.assert_array_equal(two.step(big, np.repeat(u, 10, axis=0)), np.repeat(alone, 10, axis=0))
+    wild = x.copy()
+    wild[5, 3:] = [5e4, -5e4]
+    with pytest.raises(FloatingPointError, match="left the model's range"):
+        integ.step(wild, u)
 
 
 def test_out_of_range_speeds_raise_clearly():

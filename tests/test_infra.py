@@ -123,3 +123,61 @@ def test_numpy_sum_c_adds_in_numpys_order(library):
         assert np.float64(c_sum(row.ctypes.data, n, 1)).tobytes() == row.sum().tobytes(), n
         zeros = np.full(max(n, 1), -0.0)
         assert np.float64(c_sum(zeros.ctypes.data, len(zeros), 1)).tobytes() == zeros.sum().tobytes(), n
+
+
+def test_lane_function_gives_each_lane_the_scalar_bits(tmp_path, monkeypatch):
+    """An SX function's lane code (arithmetic as vector operations; calls, comparisons and conditionals
+    lane by lane) gives every lane the bits of CasADi's scalar code of the same function."""
+    import casadi as ca
+    import numpy as np
+
+    from wmr_infra.lanes import LANE_FLAGS, lane_function, lane_type
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    x, y = ca.SX.sym("x", 3), ca.SX.sym("y")
+    out = ca.vertcat(x[0] * y + 3.0, ca.sin(x[1]) / x[2], x[0] ** 2, -y, 1 / x[1], 2 * x[2] - 0.5,
+                     ca.fmax(x[0], y), ca.if_else(x[0] < y, x[1], x[2]), ca.sqrt(ca.fabs(x[2])), ca.atan2(x[0], y),
+                     ca.tanh(x[1]) * ca.exp(-x[0] ** 2))
+    fn = ca.Function("f", [x, y], [out])
+    gen = ca.CodeGenerator("f.c", {"with_header": False, "casadi_real": "double", "casadi_int": "long long int"})
+    gen.add(fn)
+    code = gen.dump()
+    lanes, nout = 4, int(out.numel())
+    vec = lane_type(lanes)
+    driver = f"""
+void run(const double* x, const double* y, double* out) {{  /* x (L, 3), y (L,), out (L, {nout}) */
+  {vec} xl[3], yl[1], ol[{nout}];
+  for (int l = 0; l < {lanes}; ++l) {{
+    for (int k = 0; k < 3; ++k) xl[k][l] = x[3 * l + k];
+    yl[0][l] = y[l];
+  }}
+  const {vec}* arg[2] = {{xl, yl}}; {vec}* res[1] = {{ol}};
+  f_lanes(arg, res);
+  for (int l = 0; l < {lanes}; ++l) for (int k = 0; k < {nout}; ++k) out[{nout} * l + k] = ol[k][l];
+}}
+"""
+    try:
+        path = compile_library(code + lane_function(fn, code, lanes) + driver, "lanes_test", LANE_FLAGS)
+    except RuntimeError as exc:
+        pytest.skip(f"no C compiler with vector types: {exc}")
+    lib = ctypes.CDLL(str(path))
+    lib.run.argtypes = [ctypes.c_void_p] * 3
+    lib.f.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        xs, ys = rng.normal(size=(lanes, 3)), rng.normal(size=lanes)
+        xs[0, 0] = ys[0]  # a tie of the comparison
+        got = np.zeros((lanes, nout))
+        lib.run(xs.ctypes.data, ys.ctypes.data, got.ctypes.data)
+        for lane in range(lanes):
+            want, xi, yi = np.zeros(nout), np.ascontiguousarray(xs[lane]), np.array([ys[lane]])
+            arg = (ctypes.c_void_p * 2)(xi.ctypes.data, yi.ctypes.data)
+            res = (ctypes.c_void_p * 1)(want.ctypes.data)
+            assert lib.f(arg, res, None, None, 0) == 0
+            np.testing.assert_array_equal(got[lane], want)
+            np.testing.assert_allclose(got[lane], np.asarray(fn(xi, yi)).ravel(), rtol=1e-15, atol=0)
+    with pytest.raises(ValueError, match="not an SX function"):
+        mx = ca.MX.sym("m")
+        lane_function(ca.Function("g", [mx], [2 * mx]), code, lanes)
+    with pytest.raises(ValueError, match="no generated function"):
+        lane_function(ca.Function("h", [y], [2 * y]), code, lanes)

@@ -132,6 +132,28 @@ def _both(env, x, u, copies=1):
     return got, want, kernel.observe(got, message), kernel.observe(want, message)
 
 
+@pytest.mark.parametrize("spread", [3.0, 400.0])
+def test_dense_and_sparse_teams_agree(spread):
+    """Robots within a few metres (the frame's table of cells, 1 m cells: the sensing radius) and
+    clusters hundreds of metres apart (far more cells than robots: binary searches of the sorted
+    cells) give numpy's observations and collisions."""
+    n = 40
+    sc = generate_scenario(n, graph="ring", obstacles=2, seed=3).with_(robot_radius=0.15)
+    env = formation_env.parallel_env(scenario=sc, plant="kinematic", nearby_slots=3, sensing_radius=1.0)
+    rng = np.random.default_rng(7)
+    x = np.zeros((1, n, 3))
+    centres = rng.uniform(-spread, spread, (8, 2))  # clusters of five robots, within reach of each other
+    x[0, :, :2] = np.repeat(centres, 5, axis=0) + rng.uniform(-0.6, 0.6, (n, 2))
+    x[0, :, 2] = rng.uniform(-np.pi, np.pi, n)
+    u = rng.uniform(-1, 1, (1, n, 2)) * env._kernel.u_high
+    got, want, obs, expected = _both(env, x, u)
+    np.testing.assert_allclose(obs, expected, rtol=2e-7, atol=1e-6)
+    np.testing.assert_array_equal(got["collided"], want["collided"])
+    first = env.layout.nearby_start
+    assert (expected[0, :, first] == 1).all()  # every robot senses some of its cluster
+    assert got["collided"].any()
+
+
 @pytest.mark.parametrize("case", ["grid-ties", "coincident-pairs", "equidistant-obstacles"])
 def test_ties_and_coincident_robots_are_ordered_alike(case):
     """Exact ties order by index in both frames (nearby robots; obstacle slots), and a robot that shares
