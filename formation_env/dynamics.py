@@ -57,7 +57,7 @@ import casadi as ca
 import numpy as np
 
 from wmr_infra.casadi_lock import serialised
-from wmr_infra.lanes import LANE_FLAGS, lane_function
+from wmr_infra.lanes import LANE_CLONES, LANE_FLAGS, lane_function
 from wmr_infra.native import compile_library, load_c_function, resolve_threads
 
 from ._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
@@ -471,9 +471,7 @@ static int fe_cmp(const void* a, const void* b) {{
   return p[0] < q[0] ? -1 : p[0] > q[0] ? 1 : (p[1] < q[1] ? -1 : p[1] > q[1]);
 }}
 
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-__attribute__((target_clones("avx2", "default")))  /* wider registers where the CPU has them */
-#endif
+{clones}
 static void fe_run_lanes(const double* group, int fill, const double* x, const double* u, double* out, double dt) {{
   wmr_lanes{lanes} z[{nz}], z2[{nz}], ul[2], hl;
   const double* arg[1]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double zi[{nz}];
@@ -583,7 +581,7 @@ class _NativeStep:
             code = f"/* model: {tag.replace('*/', '* /')} */\n" + code
         sizes = {"n_iw": max(1, *(f.sz_iw() for f in parts)), "n_w": max(1, *(f.sz_w() for f in parts)), "nx": nx,
                  "nz": nx + 2, "max_h": repr(MAX_SUBSTEP), "ref": repr(REFERENCE_RATE),
-                 "expo": repr(SUBSTEP_EXPONENT), "max_sub": MAX_SUBSTEPS, "lanes": _LANES}
+                 "expo": repr(SUBSTEP_EXPONENT), "max_sub": MAX_SUBSTEPS, "lanes": _LANES, "clones": LANE_CLONES}
         self.lanes = 1
         self.library = None
         if parts[0].name() == "fe_exact":

@@ -18,12 +18,18 @@ import re
 
 import casadi as ca
 
-__all__ = ["LANE_FLAGS", "lane_type", "lane_function"]
+__all__ = ["LANE_CLONES", "LANE_FLAGS", "lane_type", "lane_function"]
 
 LANE_FLAGS: tuple[tuple[str, ...], ...] = (("-O2", "-fopenmp", "-ffp-contract=off"),
                                            ("-O2", "-Wno-unknown-pragmas", "-ffp-contract=off"))
 """Flags of libraries with lane code: no fused multiply-adds (lanes and scalar code give the same
 bits), with OpenMP where the compiler has it."""
+
+LANE_CLONES = ('#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)\n'
+               '__attribute__((target_clones("avx2", "default")))\n'
+               '#endif')
+"""C to put before a function that runs lane code: GCC builds it twice, for AVX2 (four doubles to a
+register) and for the baseline (two), and the loader picks the one the CPU runs."""
 
 _NUM = r"-?(?:\d+\.?\d*|\.\d+)(?:e[-+]?\d+)?"
 _VAR = r"a\d+"
