@@ -465,6 +465,7 @@ _LANE_LOOP = """
    The robots of a block are sorted by sub-step count (few lanes then idle while the slowest of a
    group finishes); a lane's state is taken when its own count is done. */
 #include <stdlib.h>
+#include <string.h>
 
 static int fe_cmp(const void* a, const void* b) {{
   const double* p = (const double*)a; const double* q = (const double*)b;
@@ -518,8 +519,28 @@ static int fe_block(long long int lo, long long int hi, const double* x, const d
     pairs[2 * m] = count; pairs[2 * m + 1] = (double)i; ++m;
   }}
   int sorted = 1;
-  for (long long int r = 1; r < m && sorted; ++r) sorted = pairs[2 * r - 2] <= pairs[2 * r];
-  if (!sorted) qsort(pairs, (size_t)m, sizeof(double) * 2, fe_cmp);
+  double lo_count = m > 0 ? pairs[0] : 0.0, hi_count = lo_count;
+  for (long long int r = 1; r < m; ++r) {{
+    sorted = sorted && pairs[2 * r - 2] <= pairs[2 * r];
+    lo_count = fmin(lo_count, pairs[2 * r]); hi_count = fmax(hi_count, pairs[2 * r]);
+  }}
+  if (!sorted) {{  /* a counting sort where the counts span a short range (stable: robots in index order) */
+    const long long int span = (long long int)(hi_count - lo_count) + 1;
+    long long int* bins = span <= 4 * m + 64 ? calloc((size_t)span + 1, sizeof(long long int)) : NULL;
+    double* tmp = bins ? malloc(sizeof(double) * 2 * m) : NULL;
+    if (tmp) {{
+      for (long long int r = 0; r < m; ++r) ++bins[(long long int)(pairs[2 * r] - lo_count) + 1];
+      for (long long int q = 1; q <= span; ++q) bins[q] += bins[q - 1];
+      for (long long int r = 0; r < m; ++r) {{
+        const long long int at = bins[(long long int)(pairs[2 * r] - lo_count)]++;
+        tmp[2 * at] = pairs[2 * r]; tmp[2 * at + 1] = pairs[2 * r + 1];
+      }}
+      memcpy(pairs, tmp, sizeof(double) * 2 * m);
+    }} else {{
+      qsort(pairs, (size_t)m, sizeof(double) * 2, fe_cmp);
+    }}
+    free(bins); free(tmp);
+  }}
   for (long long int r = 0; r < m; r += {lanes}) {{
     const int fill = m - r < {lanes} ? (int)(m - r) : {lanes};
     if (fill == 1) {{

@@ -284,9 +284,11 @@ def test_lanes_give_every_robot_its_own_bits(motor):
     rng = np.random.default_rng(11)
     slow = [s for s, _ in _random_states(rng, 21)]
     fast = [s for s, _ in _random_states(rng, 16, 6.0, 15.0)]
-    x = np.array(slow + fast)[rng.permutation(37)]  # 37 robots: no whole number of lanes
-    u = rng.uniform(-0.25, 0.25, (37, 2))
-    assert len(np.unique(substeps_for_state("dynamic", x, u, P, 0.1, motor))) > 4
+    spinning = np.array([[0.0, 0.0, 0.0, 200.0, -200.0]])  # ≈ 2000 sub-steps: counts far apart (no counting sort)
+    x = np.vstack([np.array(slow + fast)[rng.permutation(37)], spinning])  # 38 robots: no whole number of lanes
+    u = rng.uniform(-0.25, 0.25, (38, 2))
+    counts = substeps_for_state("dynamic", x, u, P, 0.1, motor)
+    assert len(np.unique(counts)) > 4 and counts.max() - counts.min() > 4 * len(x) + 64
     integ = BatchIntegrator("dynamic", P, 0.1, motor=motor, threads=1)
     assert integ._f.lanes > 1
     alone = np.vstack([integ.step(x[i:i + 1], u[i:i + 1]) for i in range(len(x))])
@@ -296,6 +298,7 @@ def test_lanes_give_every_robot_its_own_bits(motor):
     np.testing.assert_array_equal(two.step(big, np.repeat(u, 10, axis=0)), np.repeat(alone, 10, axis=0))
     wild = x.copy()
     wild[5, 3:] = [5e4, -5e4]
+    np.testing.assert_array_equal(integ.step(x[:37], u[:37]), alone[:37])  # counts close: a counting sort
     with pytest.raises(FloatingPointError, match="left the model's range"):
         integ.step(wild, u)
 
