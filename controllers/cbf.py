@@ -17,7 +17,8 @@ from formation_env._deprecation import renamed_keywords
 from formation_env.layout import NEARBY
 
 __all__ = ["barrier", "dtcbf_chain", "dtcbf_path", "arc_positions", "pair_condition", "pair_slots",
-           "slot_condition", "set_nearby", "sinc", "PAIR_SLOT", "EMPTY_SLOT", "BRAKING_DECELERATION"]
+           "slot_condition", "set_nearby", "sinc", "TeamPairSlots", "PAIR_SLOT", "EMPTY_SLOT",
+           "BRAKING_DECELERATION"]
 
 def barrier(p: Any, obstacles: Any, j: int, t: Any = 0.0) -> Any:
     """h(p) = ‖p − c_j(t)‖ − d_safe,j for obstacle column j of ``obstacles``: 3 × m rows ``x, y, d_safe``
@@ -103,6 +104,7 @@ PAIR_SLOT = 7
 EMPTY_SLOT = (0.0, 1e2, 0.0, 0.0, 0.0, 0.0, 0.0)
 """The parameters of an empty nearby-robot slot: masked, and placed far away so that nothing it
 enters is near a singularity."""
+_EMPTY_ROW = np.array(EMPTY_SLOT)
 _SLACK = 1e2
 """What a masked slot adds to its barrier condition [m]: far more than any displacement in a step, so
 the condition is inactive, but its gradient is not zero (a zero row would make the QP degenerate)."""
@@ -149,37 +151,60 @@ static void common(double ax, double ay, double bx, double by, double nx, double
   *cy = along * ny + my - across * ny;
 }
 
-/* pair_slots over r rows: slots [r, 5] (mask, p_j - p_i, relative velocity at the given columns),
-   velocity [r, 2] (stride 0: one velocity for every row), out [r, 7]; brake = 2 a. */
+/* one slot s (mask, p_j - p_i, relative velocity at the given columns) of a robot with velocity (ox, oy)
+   into out[7]; brake = 2 a */
+static void pair_row(const double* s, double ox, double oy, double dt, double brake, long long mask, long long rel,
+                     long long rel_v, double* o) {
+  const double vx = ox + s[rel_v], vy = oy + s[rel_v + 1];
+  const double rx = s[rel], ry = s[rel + 1];
+  double dist = sqrt(rx * rx + ry * ry);
+  if (dist < 1e-9) dist = 1e-9;
+  const double nx = -rx / dist, ny = -ry / dist;
+  o[0] = s[mask]; o[1] = rx; o[2] = ry;
+  double cx, cy;
+  common(ox, oy, vx, vy, nx, ny, &cx, &cy);
+  o[3] = dt * cx; o[4] = dt * cy;
+  const double so = sqrt(ox * ox + oy * oy), sv = sqrt(vx * vx + vy * vy);
+  common(ox * so / brake, oy * so / brake, vx * sv / brake, vy * sv / brake, nx, ny, &o[5], &o[6]);
+}
+
+/* pair_slots over r rows: slots [r, 5], velocity [r, 2] (stride 0: one velocity for every row), out [r, 7] */
 void pair_slots(long long r, const double* slots, const double* velocity, long long stride, double dt,
                 double brake, long long mask, long long rel, long long rel_v, double* out) {
   for (long long i = 0; i < r; ++i) {
-    const double* s = slots + 5 * i; const double* v = velocity + stride * i; double* o = out + 7 * i;
-    const double ox = v[0], oy = v[1], vx = ox + s[rel_v], vy = oy + s[rel_v + 1];
-    const double rx = s[rel], ry = s[rel + 1];
-    double dist = sqrt(rx * rx + ry * ry);
-    if (dist < 1e-9) dist = 1e-9;
-    const double nx = -rx / dist, ny = -ry / dist;
-    o[0] = s[mask]; o[1] = rx; o[2] = ry;
-    double cx, cy;
-    common(ox, oy, vx, vy, nx, ny, &cx, &cy);
-    o[3] = dt * cx; o[4] = dt * cy;
-    const double so = sqrt(ox * ox + oy * oy), sv = sqrt(vx * vx + vy * vy);
-    common(ox * so / brake, oy * so / brake, vx * sv / brake, vy * sv / brake, nx, ny, &o[5], &o[6]);
+    const double* v = velocity + stride * i;
+    pair_row(slots + 5 * i, v[0], v[1], dt, brake, mask, rel, rel_v, out + 7 * i);
+  }
+}
+
+/* The nearby_barriers of k robots from their observations obs [k, size]: each robot's point-C velocity
+   from its heading (cos, sin), (v, w) and look-ahead D [k], then pair_slots of its R slots (5 columns each
+   from column first) into out [k, R, 7]. col = (cos, sin, v, w, first). */
+void team_pair_slots(long long k, long long R, const double* obs, long long size, const long long* col,
+                     const double* lookahead, double dt, double brake, long long mask, long long rel,
+                     long long rel_v, double* out) {
+  for (long long i = 0; i < k; ++i) {
+    const double* o = obs + size * i;
+    const double c = o[col[0]], s = o[col[1]], v = o[col[2]], w = o[col[3]], d = lookahead[i];
+    const double ox = v * c - d * w * s, oy = v * s + d * w * c;
+    for (long long j = 0; j < R; ++j)
+      pair_row(o + col[4] + 5 * j, ox, oy, dt, brake, mask, rel, rel_v, out + 7 * (i * R + j));
   }
 }
 """
 
 
 @functools.lru_cache(maxsize=1)
-def _compiled_pair_slots() -> Any | None:
-    """The C ``pair_slots`` (once per process), or None when no C compiler works (numpy then)."""
+def _compiled_pair_slots() -> tuple[Any, Any] | None:
+    """The C ``pair_slots`` and ``team_pair_slots`` (once per process), or None when no C compiler
+    works (numpy then)."""
     from wmr_infra.native import load_exact
 
     p, i64, dbl = ctypes.c_void_p, ctypes.c_longlong, ctypes.c_double
-    found = load_exact(_PAIR_SOURCE, "pair_slots", [("pair_slots", None, [i64, p, p, i64, dbl, dbl, i64, i64, i64, p])],
-                       "the nearby-robot slots")
-    return None if found is None else found[0]
+    return load_exact(_PAIR_SOURCE, "pair_slots",
+                      [("pair_slots", None, [i64, p, p, i64, dbl, dbl, i64, i64, i64, p]),
+                       ("team_pair_slots", None, [i64, i64, p, i64, p, p, dbl, dbl, i64, i64, i64, p])],
+                      "the nearby-robot slots")
 
 
 def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float, native: bool = True) -> np.ndarray:
@@ -192,7 +217,8 @@ def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float, native: bool 
     bit: tested), else with numpy."""
     slots = np.ascontiguousarray(slots, dtype=float)
     vel = np.asarray(velocity, dtype=float)
-    fn = _compiled_pair_slots() if native and slots.ndim == 2 and slots.shape[1] == 5 else None
+    compiled = _compiled_pair_slots() if native and slots.ndim == 2 and slots.shape[1] == 5 else None
+    fn = None if compiled is None else compiled[0]
     if fn is not None and vel.shape in ((2,), (len(slots), 2)):
         vel = np.ascontiguousarray(vel)
         out = np.empty((len(slots), PAIR_SLOT))
@@ -214,6 +240,46 @@ def pair_slots(slots: np.ndarray, velocity: np.ndarray, dt: float, native: bool 
     return out
 
 
+class TeamPairSlots:
+    """:func:`pair_slots` of a whole team from its observations, on buffers bound once: each robot's
+    point-C velocity from its observed heading, (v, ω) and look-ahead, then its slots (one compiled call
+    per step; the numbers of the per-robot numpy velocities and :func:`pair_slots`, bit for bit).
+
+    Parameters
+    ----------
+    lookahead : (k,) look-ahead D of each robot [m]
+    size : observation length
+    columns : column of cos θ, sin θ, v, ω and of the first nearby slot (slots of 5 columns follow)
+    slots : nearby slots R per observation
+    dt : control step [s]
+
+    ``available``: False where no C compiler works (the caller then keeps its numpy path).
+    """
+
+    def __init__(self, lookahead: np.ndarray, size: int, columns: tuple[int, int, int, int, int], slots: int,
+                 dt: float) -> None:
+        compiled = _compiled_pair_slots()
+        self.available = compiled is not None
+        k = len(lookahead)
+        self.obs = np.zeros((k, size))
+        self.out = np.empty((k, slots, PAIR_SLOT))
+        self._keep = (np.ascontiguousarray(lookahead, dtype=float), np.array(columns, dtype=np.int64))
+        if self.available:
+            c = ctypes
+            self._call = (compiled[1], c.c_longlong(k), c.c_longlong(slots), c.c_void_p(self.obs.ctypes.data),
+                          c.c_longlong(size), c.c_void_p(self._keep[1].ctypes.data),
+                          c.c_void_p(self._keep[0].ctypes.data), c.c_double(dt),
+                          c.c_double(2.0 * BRAKING_DECELERATION), c.c_longlong(_MASK), c.c_longlong(_REL),
+                          c.c_longlong(_REL_V), c.c_void_p(self.out.ctypes.data))
+
+    def __call__(self, observations: Any) -> np.ndarray:
+        """The team's slot parameters (k, R, :data:`PAIR_SLOT`) from its observations (k, size): a new array."""
+        self.obs[...] = observations
+        fn, *args = self._call
+        fn(*args)
+        return self.out.copy()
+
+
 def slot_condition(position: Any, end: Any, slot: Any, distance: float, gamma: Any, stop: bool = False) -> Any:
     """:func:`pair_condition` for a nearby-robot slot (:data:`PAIR_SLOT` parameters): with the step's
     reference c, or with ``stop`` the stopping reference; made inactive (``+`` a large constant) when
@@ -227,9 +293,9 @@ def set_nearby(out: np.ndarray, rows: np.ndarray | None) -> None:
     """Write nearby-robot rows (R, :data:`PAIR_SLOT`) into the parameter view ``out``; rows with mask
     ≤ 0, and every row when ``rows`` is None, become :data:`EMPTY_SLOT`."""
     if rows is None:
-        out[:] = EMPTY_SLOT
+        out[:] = _EMPTY_ROW
         return
     out[:] = rows
-    empty = out[:, 0] <= 0
-    if empty.any():
-        out[empty] = EMPTY_SLOT
+    for j, mask in enumerate(out[:, 0].tolist()):  # (a few slots: cheaper than a boolean index)
+        if mask <= 0:
+            out[j] = _EMPTY_ROW

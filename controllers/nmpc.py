@@ -33,7 +33,7 @@ from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
 from wmr_infra.casadi_lock import serialised
 
-from .cbf import pair_slots
+from .cbf import TeamPairSlots, pair_slots
 from .channel import Message, MessageChannel
 from .config import NMPCConfig, resolve_solver
 from .formation import FormationProblem, FormationSolution, consensus_terms, mixed_drift
@@ -430,6 +430,11 @@ class ConsensusNMPC:
                                             layout=self.layout) for i in range(self.scenario.n)]
         self._action_high = self.scenario.action_high(self.plant)  # (n, 2)
         self._lookaheads = np.array([c.params.D for c in self.controllers])  # point C of each robot [m]
+        near = self.controllers[0]._near if self.controllers else None
+        team = None if near is None else TeamPairSlots(self._lookaheads, self.layout.size,
+                                                       (_COS, _SIN, _V, _OMEGA, near.start), self.layout.nearby,
+                                                       self.scenario.dt)
+        self._pair_slots = team if team is not None and team.available else None
         self._ekf = _own_state_filter(self.scenario, self.plant) if self.config.estimator == "ekf" else None
         self.reset()
 
@@ -482,6 +487,8 @@ class ConsensusNMPC:
         cols = self.controllers[0]._near if self.controllers else None
         if cols is None:
             return [None] * len(self.controllers)
+        if self._pair_slots is not None:  # one compiled call on bound buffers
+            return self._pair_slots(obs)
         return nearby_barriers(np.array(obs), cols, self._lookaheads, self.scenario.dt)
 
     def _estimated(self, obs: list[np.ndarray]) -> list[np.ndarray]:

@@ -139,3 +139,27 @@ def test_compiled_pair_slots_equal_numpys_bit_for_bit():
         velocity = rng.normal(size=2) if trial % 2 else rng.normal(size=(rows, 2))
         native, numpy_ = pair_slots(slots, velocity, 0.05), pair_slots(slots, velocity, 0.05, native=False)
         assert native.shape == (rows, PAIR_SLOT) and native.tobytes() == numpy_.tobytes(), trial
+
+
+def test_team_pair_slots_equal_nearby_barriers_bit_for_bit():
+    # the team's slot parameters in one compiled call (velocities from the observations included) against
+    # the per-robot numpy velocities and pair_slots, on random observations of a generated team
+    from controllers.cbf import TeamPairSlots
+    from controllers.nmpc import _COS, _SIN, _V, nearby_barriers
+    from formation_env.generator import generate_scenario
+
+    ctrl = ConsensusNMPC(generate_scenario(6, graph="ring", seed=2), nearby_slots=3)
+    team = ctrl._pair_slots
+    assert isinstance(team, TeamPairSlots) and team.available
+    cols = ctrl.controllers[0]._near
+    rng = np.random.default_rng(3)
+    for trial in range(50):
+        obs = rng.normal(size=(6, ctrl.layout.size)) * rng.choice([1e-3, 1.0, 10.0])
+        heading = rng.uniform(-np.pi, np.pi, 6)
+        obs[:, _COS], obs[:, _SIN] = np.cos(heading), np.sin(heading)
+        obs[:, _V:_V + 2] *= 3.0
+        obs[:, cols.start::5][:, :3] = rng.integers(0, 2, (6, 3))  # the slots' masks
+        want = nearby_barriers(obs, cols, ctrl._lookaheads, ctrl.scenario.dt)
+        got = team(list(obs))
+        assert got.shape == want.shape == (6, 3, 7) and got.tobytes() == want.tobytes(), trial
+        assert got is not team(obs)  # a new array each call
