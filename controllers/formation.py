@@ -417,7 +417,7 @@ class FormationProblem(CheckedSolves):
         p[_P_POS] = data.position
         p[self._p_theta] = data.heading
         if self.R:
-            set_nearby(p[self._p_near].reshape(self.R, PAIR_SLOT), data.nearby)
+            set_nearby(self._near if p is self._in["p"] else p[self._p_near].reshape(self.R, PAIR_SLOT), data.nearby)
         return p
 
     def velocity_of(self, data: LocalData, z0: np.ndarray) -> np.ndarray:
