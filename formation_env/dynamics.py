@@ -51,6 +51,7 @@ import functools
 import logging
 import math
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -516,6 +517,7 @@ static int fe_block(long long int lo, long long int hi, const double* x, const d
     fe_stiffness(arg, res, iw, w, 0);
     const double count = fe_substeps(lam, dt);
     if (!(count <= {max_sub})) {{ err |= 2; continue; }}
+    if (count < 1) {{ err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt); continue; }}  /* no sub-step */
     pairs[2 * m] = count; pairs[2 * m + 1] = (double)i; ++m;
   }}
   int sorted = 1;
@@ -604,22 +606,24 @@ class _NativeStep:
                  "nz": nx + 2, "max_h": repr(MAX_SUBSTEP), "ref": repr(REFERENCE_RATE),
                  "expo": repr(SUBSTEP_EXPONENT), "max_sub": MAX_SUBSTEPS, "lanes": _LANES, "clones": LANE_CLONES}
         self.lanes = 1
-        self.library = None
-        if parts[0].name() == "fe_exact":
-            self.library = compile_library(code + _EXACT_WRAPPER.format(**sizes), "step")
-        else:
+        self.library = self._fn = None
+        if parts[0].name() != "fe_exact":
             try:  # robots with equal sub-step counts in lanes (the same bits); else one at a time
                 source = code + _DYNAMIC_ROBOT.format(**sizes) + lane_function(parts[1], code, _LANES) + \
                     _LANE_LOOP.format(**sizes)
-                self.library = compile_library(source, "step", LANE_FLAGS)
+                self._load(compile_library(source, "step", LANE_FLAGS))
                 self.lanes = _LANES
-            except (ValueError, RuntimeError) as exc:
+            except (ValueError, RuntimeError, OSError) as exc:
                 logger.debug("no lane code for the dynamic plant (%s); stepping one robot at a time", exc)
-            if self.library is None:
-                self.library = compile_library(code + _BATCH_WRAPPER.format(**sizes), "step")
-        self._fn = load_c_function(self.library, "formation_env_batch", ctypes.c_int,
+        if self._fn is None:
+            wrapper = _EXACT_WRAPPER if parts[0].name() == "fe_exact" else _BATCH_WRAPPER
+            self._load(compile_library(code + wrapper.format(**sizes), "step"))
+
+    def _load(self, library: Path) -> None:
+        self._fn = load_c_function(library, "formation_env_batch", ctypes.c_int,
                                    [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                                     ctypes.c_double, ctypes.c_int])
+        self.library = library
 
     def __call__(self, x: np.ndarray, u: np.ndarray, dt: float, threads: int = 1) -> np.ndarray:
         out = np.empty_like(x)
@@ -633,7 +637,7 @@ class _NativeStep:
         args = (ctypes.c_longlong(x.shape[0]), ctypes.c_void_p(x.ctypes.data), ctypes.c_void_p(u.ctypes.data),
                 ctypes.c_void_p(out.ctypes.data), ctypes.c_double(dt), ctypes.c_int(1))
 
-        def step() -> None:
+        def step(_buffers: tuple = (x, u, out)) -> None:  # (the arrays live as long as the call into them)
             if fn(*args):
                 raise FloatingPointError(_TOO_FAST)
         return step

@@ -47,7 +47,7 @@ at `max_cycles` steps (default: the scenario's `duration / dt`).
 ## Infos of robot i
 
 `table_error` (the tables' metric `[|e_x|, |e_y|]`, body frame, metric graph, leader term omitted;
-its former key `formation_error` still reads it, with a `DeprecationWarning`),
+its former key `formation_error` is gone),
 `obstacle_clearance` (smallest distance to an obstacle centre minus its safe radius; inf without
 obstacles), `collision`, `saturated`, `out_of_range` (True on the step where a robot left the
 model's range, speeds far beyond any real robot's, which terminates the episode). Every step's infos

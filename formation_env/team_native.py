@@ -195,15 +195,18 @@ int team_frame(i64 E, const i64* h, const double* c, const i64* ix, const float*
     double area = (hi0 - lo0) * (hi1 - lo1), cell = reach_all * (1.0 + 1e-6);
     if (n > 1 && area > 0 && isfinite(area)) cell = fmin(cell, fmax(2.0 * sqrt(area / (double)n), cell / 8.0));
     double cols = 0.0, rows = 0.0;
+    int finite = 1;
     for (i64 i = 0; i < n; ++i) {
       cx[i] = floor((own[6 * i] - lo0) / cell);
       cy[i] = floor((own[6 * i + 1] - lo1) / cell);
+      finite = finite && isfinite(cx[i]) && isfinite(cy[i]);
       cols = fmax(cols, cx[i] + 1.0); rows = fmax(rows, cy[i] + 1.0);
     }
-    /* where the cells are few (robots spread evenly), a table of where each cell starts in the sorted
-       order (a counting sort, as stable as the merge sort); else binary searches of the sorted order */
+    /* where the cells are few (robots spread evenly, every position finite), a table of where each cell
+       starts in the sorted order (a counting sort, as stable as the merge sort); else binary searches */
     i64 W = (i64)cols, *start = NULL;
-    if (rows * cols <= 4.0 * (double)n + 64.0) start = calloc((size_t)((i64)rows * W + 2), sizeof(i64));
+    if (finite && n > 0 && rows * cols <= 4.0 * (double)n + 64.0)
+      start = calloc((size_t)((i64)rows * W + 2), sizeof(i64));
     if (start) {
       for (i64 i = 0; i < n; ++i) ++start[(i64)cy[i] * W + (i64)cx[i] + 2];
       for (i64 q = 2; q <= (i64)rows * W + 1; ++q) start[q] += start[q - 1];

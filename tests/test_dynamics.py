@@ -299,6 +299,10 @@ def test_lanes_give_every_robot_its_own_bits(motor):
     wild = x.copy()
     wild[5, 3:] = [5e4, -5e4]
     np.testing.assert_array_equal(integ.step(x[:37], u[:37]), alone[:37])  # counts close: a counting sort
+    instant = BatchIntegrator("dynamic", P, 1e-13, motor=motor)  # no sub-step: the slow robots unchanged
+    moved = instant.step(x, u)
+    np.testing.assert_array_equal(moved[:37], x[:37])
+    np.testing.assert_array_equal(moved, np.vstack([instant.step(x[i:i + 1], u[i:i + 1]) for i in range(len(x))]))
     with pytest.raises(FloatingPointError, match="left the model's range"):
         integ.step(wild, u)
 

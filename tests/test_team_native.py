@@ -154,6 +154,21 @@ def test_dense_and_sparse_teams_agree(spread):
     assert got["collided"].any()
 
 
+def test_non_finite_positions_take_the_binary_searches():
+    """Positions that are not finite (a state the env never steps into, but a caller may pass) skip the
+    table of cells; the frame still runs and, with every position NaN, gives numpy's observations."""
+    sc = generate_scenario(6, graph="ring", obstacles=1, seed=3).with_(robot_radius=0.15)
+    env = formation_env.parallel_env(scenario=sc, plant="kinematic")
+    x = np.zeros((2, 6, 3))
+    x[0, :, :2] = np.nan
+    x[1, :, :2] = np.random.default_rng(0).uniform(-2, 2, (6, 2))
+    x[1, 2, 0], x[1, 4, 1] = np.nan, np.inf
+    with np.errstate(invalid="ignore"):
+        got, want, obs, expected = _both(env, x, np.zeros((2, 6, 2)), copies=2)
+    np.testing.assert_array_equal(np.nan_to_num(obs[0]), np.nan_to_num(expected[0]))
+    assert np.isfinite(obs[1][[0, 1, 3, 5], :4]).all()  # the finite robots' own position and heading
+
+
 @pytest.mark.parametrize("case", ["grid-ties", "coincident-pairs", "equidistant-obstacles"])
 def test_ties_and_coincident_robots_are_ordered_alike(case):
     """Exact ties order by index in both frames (nearby robots; obstacle slots), and a robot that shares
