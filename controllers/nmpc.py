@@ -213,7 +213,9 @@ class RobotController:
         # kinematic plant: the robot *is* its virtual unicycle, so the latter obeys the action bounds too
         bounds = scenario.bounds_of(index)
         self._virtual_bound = bounds.action_high("kinematic") if plant == "kinematic" else None
-        self._near = layout.nearby_block if layout is not None and layout.nearby else None
+        # the nearby-robot slots read: at most n − 1 of them can ever hold a robot (nearest first)
+        slots = min(layout.nearby, scenario.n - 1) if layout is not None else 0
+        self._near = slice(layout.nearby_start, layout.nearby_start + OBS_NEARBY * slots) if slots > 0 else None
         self._leader_age = layout.leader_age if layout is not None and layout.ages else None
         resync = config.virtual_resync
         if resync is None:
@@ -222,7 +224,7 @@ class RobotController:
         self._resync = resync
         self.formation = FormationProblem(config, obstacles, scenario.dt, config.uses_stale_speed_term(plant),
                                           name=f"formation_{index}", backend=backend, plant=plant,
-                                          nearby=layout.nearby if self._near is not None else 0,
+                                          nearby=slots if self._near is not None else 0,
                                           robot_radius=scenario.robot_radius, unicycle_bounds=self._virtual_bound,
                                           lookahead=VIRTUAL_LOOKAHEAD, moving=self._moving)
         self.virtual = VirtualUnicycle(scenario.dt, VIRTUAL_LOOKAHEAD, backend=backend)
@@ -230,7 +232,7 @@ class RobotController:
         self.params = scenario.params_of(index)
         self.tracking = TrackingProblem(config, self.params, obstacles, scenario.dt, bounds.torque,
                                         name=f"tracking_{index}", backend=backend,
-                                        nearby=layout.nearby if self._near is not None else 0,
+                                        nearby=slots if self._near is not None else 0,
                                         robot_radius=scenario.robot_radius, moving=self._moving) \
             if plant == "dynamic" else None
         self._initial_broadcast = np.array(scenario.initial_broadcast_velocities[index], dtype=float)
@@ -432,7 +434,8 @@ class ConsensusNMPC:
         self._lookaheads = np.array([c.params.D for c in self.controllers])  # point C of each robot [m]
         near = self.controllers[0]._near if self.controllers else None
         team = None if near is None else TeamPairSlots(self._lookaheads, self.layout.size,
-                                                       (_COS, _SIN, _V, _OMEGA, near.start), self.layout.nearby,
+                                                       (_COS, _SIN, _V, _OMEGA, near.start),
+                                                       (near.stop - near.start) // OBS_NEARBY,
                                                        self.scenario.dt)
         self._pair_slots = team if team is not None and team.available else None
         self._ekf = _own_state_filter(self.scenario, self.plant) if self.config.estimator == "ekf" else None

@@ -163,3 +163,16 @@ def test_team_pair_slots_equal_nearby_barriers_bit_for_bit():
         got = team(list(obs))
         assert got.shape == want.shape == (6, 3, 7) and got.tobytes() == want.tobytes(), trial
         assert got is not team(obs)  # a new array each call
+
+
+def test_a_small_team_reads_only_the_nearby_slots_a_robot_can_fill():
+    # at most n − 1 robots are ever nearby (nearest first): the slots beyond stay empty and are not read
+    from formation_env.generator import generate_scenario
+
+    small = ConsensusNMPC("case3")  # two robots, four slots in the observation
+    assert small.layout.nearby == 4
+    assert all(c.formation.R == 1 for c in small.controllers) and small._pair_slots.out.shape == (2, 1, 7)
+    big = ConsensusNMPC(generate_scenario(6, graph="ring", seed=2), nearby_slots=8)
+    assert all(c.formation.R == 5 for c in big.controllers)
+    one = ConsensusNMPC(generate_scenario(1, seed=1))
+    assert one.controllers[0].formation.R == 0 and one._pair_slots is None
