@@ -459,7 +459,10 @@ class ConsensusNMPC:
             raise ValueError(f"missing observation(s) for {missing[:5]}")
         obs = [np.asarray(observations[a], dtype=float) for a in self.agents]
         size = self.layout.size
-        for a, o in zip(self.agents, obs):  # validate everything before any message is posted
+        # validate everything before any message is posted: the stacked team at once, and where that
+        # fails, robot by robot to name the first bad observation
+        team = np.array(obs) if all(o.shape == (size,) for o in obs) else None
+        for a, o in zip(self.agents, obs) if team is None or not np.isfinite(team).all() else ():
             if o.shape != (size,):
                 raise ValueError(f"observation of {a} must be a vector of {size} values (the env's layout with "
                                  f"{self.layout.neighbours} neighbour, {self.layout.obstacles} obstacle and "
@@ -474,16 +477,16 @@ class ConsensusNMPC:
             self.channel.post(c.message(o, step))
         self.channel.exchange(None if self._deliveries is None else self._delivered(obs))
         # the tracking solver meets the torque bounds to its constraint tolerance (~1e-8): clip that round-off
+        near = self._team_nearby(obs if self._ekf is not None else team)
+        u = np.array([c.act(o, self.channel.inbox(c.index), step, nr) for c, o, nr in zip(self.controllers, obs, near)])
         high = self._action_high
-        near = self._team_nearby(obs)
-        actions = {a: np.minimum(np.maximum(c.act(o, self.channel.inbox(c.index), step, nr), -h), h)
-                   for a, c, o, h, nr in zip(self.agents, self.controllers, obs, high, near)}  # ufuncs: np.clip ≈ 2×
+        u = np.minimum(np.maximum(u, -high), high)  # (ufuncs: np.clip ≈ 2×)
         self._step += 1
         if self._ekf is not None:
-            self._last_actions = np.array(list(actions.values()))
-        return actions
+            self._last_actions = u.copy()
+        return dict(zip(self.agents, u))
 
-    def _team_nearby(self, obs: list[np.ndarray]) -> np.ndarray | list[None]:
+    def _team_nearby(self, obs: list[np.ndarray] | np.ndarray) -> np.ndarray | list[None]:
         """Every robot's nearby-robot barrier parameters (n, R, :data:`~controllers.cbf.PAIR_SLOT`) in one
         batched call (the same numbers as each robot's own :meth:`RobotController._nearby`); a list of
         None without nearby-robot slots."""

@@ -143,5 +143,11 @@ def test_bad_observation_raises_cleanly_and_the_policy_keeps_working():
         policy.act(bad)
     with pytest.raises(ValueError, match="NaN"):
         policy.act(dict(obs, robot_0=np.full_like(obs["robot_0"], np.nan)))
+    one_inf = obs["robot_1"].copy()
+    one_inf[3] = np.inf
+    with pytest.raises(ValueError, match="observation of robot_1 contains NaN or inf"):
+        policy.act(dict(obs, robot_1=one_inf))
+    with pytest.raises(ValueError, match=r"observation of robot_0 must be a vector .* got shape \(1, "):
+        policy.act(dict(obs, robot_0=obs["robot_0"][None]))
     actions = policy.act(obs)
     assert set(actions) == {"robot_0", "robot_1"}
