@@ -462,22 +462,24 @@ class ConsensusNMPC:
         # validate everything before any message is posted: the stacked team at once, and where that
         # fails, robot by robot to name the first bad observation
         team = np.array(obs) if all(o.shape == (size,) for o in obs) else None
-        for a, o in zip(self.agents, obs) if team is None or not np.isfinite(team).all() else ():
-            if o.shape != (size,):
-                raise ValueError(f"observation of {a} must be a vector of {size} values (the env's layout with "
-                                 f"{self.layout.neighbours} neighbour, {self.layout.obstacles} obstacle and "
-                                 f"{self.layout.nearby} nearby-robot slots), got shape {o.shape}; pass the env's "
-                                 "max_neighbours, obstacle_slots and nearby_slots")
-            if not np.isfinite(o).all():
-                raise ValueError(f"observation of {a} contains NaN or inf")
+        if team is None or not np.isfinite(team).all():
+            for a, o in zip(self.agents, obs):
+                if o.shape != (size,):
+                    raise ValueError(f"observation of {a} must be a vector of {size} values (the env's layout "
+                                     f"with {self.layout.neighbours} neighbour, {self.layout.obstacles} obstacle "
+                                     f"and {self.layout.nearby} nearby-robot slots), got shape {o.shape}; pass the "
+                                     "env's max_neighbours, obstacle_slots and nearby_slots")
+                if not np.isfinite(o).all():
+                    raise ValueError(f"observation of {a} contains NaN or inf")
         step = self._step
         if self._ekf is not None:
             obs = self._estimated(obs)
+            team = np.array(obs)
         for c, o in zip(self.controllers, obs):
             self.channel.post(c.message(o, step))
         self.channel.exchange(None if self._deliveries is None else self._delivered(obs))
         # the tracking solver meets the torque bounds to its constraint tolerance (~1e-8): clip that round-off
-        near = self._team_nearby(obs if self._ekf is not None else team)
+        near = self._team_nearby(team)
         u = np.array([c.act(o, self.channel.inbox(c.index), step, nr) for c, o, nr in zip(self.controllers, obs, near)])
         high = self._action_high
         u = np.minimum(np.maximum(u, -high), high)  # (ufuncs: np.clip ≈ 2×)
@@ -486,16 +488,16 @@ class ConsensusNMPC:
             self._last_actions = u.copy()
         return dict(zip(self.agents, u))
 
-    def _team_nearby(self, obs: list[np.ndarray] | np.ndarray) -> np.ndarray | list[None]:
-        """Every robot's nearby-robot barrier parameters (n, R, :data:`~controllers.cbf.PAIR_SLOT`) in one
-        batched call (the same numbers as each robot's own :meth:`RobotController._nearby`); a list of
-        None without nearby-robot slots."""
+    def _team_nearby(self, obs: np.ndarray) -> np.ndarray | list[None]:
+        """Every robot's nearby-robot barrier parameters (n, R, :data:`~controllers.cbf.PAIR_SLOT`) from the
+        team's observations (n, size) in one batched call (the same numbers as each robot's own
+        :meth:`RobotController._nearby`); a list of None without nearby-robot slots."""
         cols = self.controllers[0]._near if self.controllers else None
         if cols is None:
             return [None] * len(self.controllers)
         if self._pair_slots is not None:  # one compiled call on bound buffers
             return self._pair_slots(obs)
-        return nearby_barriers(np.array(obs), cols, self._lookaheads, self.scenario.dt)
+        return nearby_barriers(obs, cols, self._lookaheads, self.scenario.dt)
 
     def _estimated(self, obs: list[np.ndarray]) -> list[np.ndarray]:
         """The observations with the own position, heading and velocity replaced by the filter's

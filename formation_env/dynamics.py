@@ -58,7 +58,7 @@ import casadi as ca
 import numpy as np
 
 from wmr_infra.casadi_lock import serialised
-from wmr_infra.lanes import LANE_CLONES, LANE_FLAGS, lane_function
+from wmr_infra.lanes import LANE_CLONES, LANE_FLAGS, lane_function, lane_type
 from wmr_infra.native import compile_library, load_c_function, resolve_threads
 
 from ._deprecation import RenamedAttribute, renamed_keywords, warn_renamed
@@ -400,23 +400,39 @@ static double fe_substeps(double lam, double dt) {{
 }}
 """
 
-_BATCH_LOOP = """
-/* One step of dt for each of n robots (fe_robot: the model's step of one robot); returns the robots'
-   flags or-ed. One thread runs a plain loop: no OpenMP region to enter. */
+_BLOCKS = """
+/* One step of dt for each of n robots; returns the robots' flags or-ed. Threads take blocks of 256
+   robots; one thread runs one block: no OpenMP region to enter. */
 int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
                         int threads) {{
-  int err = 0;
 #ifdef _OPENMP
   if (threads > 1) {{
-    #pragma omp parallel for num_threads(threads) reduction(|:err)
-    for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
+    int err = 0;
+    const long long int blocks = (n + 255) / 256;
+    #pragma omp parallel for num_threads(threads) reduction(|:err) schedule(static)
+    for (long long int b = 0; b < blocks; ++b)
+      err |= fe_block(b * 256, b * 256 + 256 < n ? b * 256 + 256 : n, x, u, out, dt);
     return err;
   }}
 #endif
-  for (long long int i = 0; i < n; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
+  return fe_block(0, n, x, u, out, dt);
+}}
+"""
+
+_ALONE = """
+/* Robots lo … hi − 1 one at a time (fe_robot: the model's step of one robot); their flags or-ed. */
+static int fe_alone(long long int lo, long long int hi, const double* x, const double* u, double* out, double dt) {{
+  int err = 0;
+  for (long long int i = lo; i < hi; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
   return err;
 }}
 """
+
+_BATCH_LOOP = _ALONE + """
+static int fe_block(long long int lo, long long int hi, const double* x, const double* u, double* out, double dt) {{
+  return fe_alone(lo, hi, x, u, out, dt);
+}}
+""" + _BLOCKS
 
 _DYNAMIC_ROBOT = _SUBSTEP_RULE + """
 /* One robot's step of dt: lift, ns RK4 sub-steps, unlift. Returns 0, or 2 when it needs more than
@@ -460,7 +476,7 @@ static inline int fe_robot(const double* x, const double* u, double* out, double
 """ + _BATCH_LOOP
 
 
-_LANE_LOOP = """
+_LANE_LOOP = _ALONE + """
 /* Robots stepped {lanes} at a time (fe_substep_lanes), each lane with its own sub-step h and count:
    a lane does fe_robot's operations in fe_robot's order, so every robot gets the same bits as alone.
    The robots of a block are sorted by sub-step count (few lanes then idle while the slowest of a
@@ -475,7 +491,7 @@ static int fe_cmp(const void* a, const void* b) {{
 
 {clones}
 static void fe_run_lanes(const double* group, int fill, const double* x, const double* u, double* out, double dt) {{
-  wmr_lanes{lanes} z[{nz}], z2[{nz}], ul[2], hl;
+  {vec} z[{nz}], z2[{nz}], ul[2], hl;
   const double* arg[1]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double zi[{nz}];
   long long int idx[{lanes}], steps[{lanes}], most = 0;
   for (int l = 0; l < {lanes}; ++l) {{
@@ -489,7 +505,7 @@ static void fe_run_lanes(const double* group, int fill, const double* x, const d
     for (int j = 0; j < {nz}; ++j) z[j][l] = zi[j];
     ul[0][l] = u[2 * i]; ul[1][l] = u[2 * i + 1]; hl[l] = dt / group[2 * g];
   }}
-  const wmr_lanes{lanes}* larg[3] = {{z, ul, &hl}}; wmr_lanes{lanes}* lres[1] = {{z2}};
+  const {vec}* larg[3] = {{z, ul, &hl}}; {vec}* lres[1] = {{z2}};
   for (long long int k = 1; k <= most; ++k) {{
     fe_substep_lanes(larg, lres);
     for (int j = 0; j < {nz}; ++j) z[j] = z2[j];
@@ -505,11 +521,7 @@ static void fe_run_lanes(const double* group, int fill, const double* x, const d
 static int fe_block(long long int lo, long long int hi, const double* x, const double* u, double* out, double dt) {{
   const long long int n = hi - lo;
   double* pairs = malloc(sizeof(double) * 2 * (n > 0 ? n : 1));  /* (count, robot) */
-  if (!pairs) {{
-    int err = 0;
-    for (long long int i = lo; i < hi; ++i) err |= fe_robot(x + i * {nx}, u + i * 2, out + i * {nx}, dt);
-    return err;
-  }}
+  if (!pairs) return fe_alone(lo, hi, x, u, out, dt);
   const double* arg[2]; double* res[1]; long long int iw[{n_iw}]; double w[{n_w}]; double lam;
   long long int m = 0; int err = 0;
   for (long long int i = lo; i < hi; ++i) {{
@@ -555,24 +567,7 @@ static int fe_block(long long int lo, long long int hi, const double* x, const d
   free(pairs);
   return err;
 }}
-
-/* One step of dt for each of n robots; returns the robots' flags or-ed. One thread runs one block:
-   no OpenMP region to enter. */
-int formation_env_batch(long long int n, const double* x, const double* u, double* out, double dt,
-                        int threads) {{
-#ifdef _OPENMP
-  if (threads > 1) {{
-    int err = 0;
-    const long long int blocks = (n + 255) / 256;
-    #pragma omp parallel for num_threads(threads) reduction(|:err) schedule(static)
-    for (long long int b = 0; b < blocks; ++b)
-      err |= fe_block(b * 256, b * 256 + 256 < n ? b * 256 + 256 : n, x, u, out, dt);
-    return err;
-  }}
-#endif
-  return fe_block(0, n, x, u, out, dt);
-}}
-"""
+""" + _BLOCKS
 
 _LANES = 8
 """Robots stepped at once by the compiled dynamic plant's lane code."""
@@ -604,7 +599,8 @@ class _NativeStep:
             code = f"/* model: {tag.replace('*/', '* /')} */\n" + code
         sizes = {"n_iw": max(1, *(f.sz_iw() for f in parts)), "n_w": max(1, *(f.sz_w() for f in parts)), "nx": nx,
                  "nz": nx + 2, "max_h": repr(MAX_SUBSTEP), "ref": repr(REFERENCE_RATE),
-                 "expo": repr(SUBSTEP_EXPONENT), "max_sub": MAX_SUBSTEPS, "lanes": _LANES, "clones": LANE_CLONES}
+                 "expo": repr(SUBSTEP_EXPONENT), "max_sub": MAX_SUBSTEPS, "lanes": _LANES, "clones": LANE_CLONES,
+                 "vec": lane_type(_LANES)}
         self.lanes = 1
         self.library = self._fn = None
         if parts[0].name() != "fe_exact":

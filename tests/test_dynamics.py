@@ -307,6 +307,30 @@ def test_lanes_give_every_robot_its_own_bits(motor):
         integ.step(wild, u)
 
 
+def test_without_lane_code_the_robots_step_one_at_a_time_with_the_same_bits(monkeypatch):
+    """Where the lane rewrite does not apply (or the compiler lacks vector types), the scalar library
+    steps the same numbers, on one thread and on two."""
+    import formation_env.dynamics as dynamics
+
+    rng = np.random.default_rng(12)
+    x = np.array([s for s, _ in _random_states(rng, 300, 4.0, 10.0)])
+    u = rng.uniform(-0.25, 0.25, (300, 2))
+    want = BatchIntegrator("dynamic", P, 0.1, threads=1).step(x, u)
+
+    def refuse(*args, **kwargs):
+        raise ValueError("no lane code")
+
+    monkeypatch.setattr(dynamics, "lane_function", refuse)
+    dynamics._native_backend.cache_clear()
+    try:
+        for threads in (1, 2):
+            scalar = BatchIntegrator("dynamic", P, 0.1, threads=threads)
+            assert scalar.is_native and scalar._f.lanes == 1
+            np.testing.assert_array_equal(scalar.step(x, u), want)
+    finally:
+        dynamics._native_backend.cache_clear()  # (the lane library again for the tests after)
+
+
 def test_out_of_range_speeds_raise_clearly():
     integ = BatchIntegrator("dynamic", P, 0.1)
     x = np.array([[0.0, 0.0, 0.0, 5e4, -5e4]])

@@ -216,7 +216,7 @@ def test_the_teams_nearby_robot_barriers_are_each_robots_own(plant):
     obs, _ = env.reset(seed=1)
     for _ in range(5):
         rows = [np.asarray(obs[a], dtype=float) for a in env.agents]
-        team = policy._team_nearby(rows)
+        team = policy._team_nearby(np.array(rows))
         assert team.shape == (6, 3, 7) and (team[..., 0] > 0).any()
         for c, o, got in zip(policy.controllers, rows, team):
             np.testing.assert_array_equal(got, c._nearby(o))

@@ -8,8 +8,8 @@ negation, squares, constants) become one vector operation, and every other state
 lane therefore does the same IEEE operations in the same order as the scalar code, and gives the same
 bits (built without fused multiply-adds, :data:`LANE_FLAGS`).
 
-The compiled simulator steps groups of robots with equal sub-step counts this way (the robots' RK4
-sub-steps are pure arithmetic).
+The compiled simulator steps robots several at a time this way (the robots' RK4 sub-steps are pure
+arithmetic; each lane has its own sub-step length and count).
 """
 
 from __future__ import annotations
