@@ -275,9 +275,13 @@ class TeamPairSlots:
     def __call__(self, observations: Any) -> np.ndarray:
         """The team's slot parameters (k, R, :data:`PAIR_SLOT`) from its observations (k, size): a new array."""
         self.obs[...] = observations
+        self.compute()
+        return self.out.copy()
+
+    def compute(self) -> None:
+        """The slot parameters of the observations in :attr:`obs` (k, size), into :attr:`out`."""
         fn, *args = self._call
         fn(*args)
-        return self.out.copy()
 
 
 def slot_condition(position: Any, end: Any, slot: Any, distance: float, gamma: Any, stop: bool = False) -> Any:

@@ -148,8 +148,12 @@ class CompiledSQP:
         return _BoundCompiled(self, inputs, outputs, name)
 
 
-def _build(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]]) -> CompiledSQP | None:
+def _build(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]], dense: bool) -> Any:
     try:
+        if dense:
+            from .dense_sqp import DenseSQP
+
+            return DenseSQP(*build())
         return CompiledSQP(*build())
     except (RuntimeError, OSError) as exc:
         logger.warning("could not compile the SQP solver (%s); using CasADi's sqpmethod", exc)
@@ -158,12 +162,13 @@ def _build(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]]) -> Compil
 
 @serialised
 def compile_sqp(build: Callable[[], tuple[dict[str, Any], dict[str, Any]]], key: Hashable | None = None,
-                ) -> CompiledSQP | None:
-    """The :class:`CompiledSQP` of the ``(nlp, opts)`` that ``build()`` returns, or None (logged) when
-    it cannot be generated or built. ``key``: everything the problem depends on, hashable; problems
-    with equal keys are generated and loaded once per process (an unhashable or None key: every call
-    generates its code again, and the disk cache still avoids the compile)."""
-    return shared(None if key is None else ("compiled-sqp", key), lambda: _build(build))
+                dense: bool = False) -> Any:
+    """The :class:`CompiledSQP` of the ``(nlp, opts)`` that ``build()`` returns (``dense``: the
+    :class:`controllers.dense_sqp.DenseSQP`), or None (logged) when it cannot be generated or built.
+    ``key``: everything the problem depends on, hashable; problems with equal keys are generated and
+    loaded once per process (an unhashable or None key: every call generates its code again, and the
+    disk cache still avoids the compile)."""
+    return shared(None if key is None else ("compiled-sqp", dense, key), lambda: _build(build, dense))
 
 
 @serialised

@@ -51,6 +51,8 @@ PREDICTIONS: tuple[str, ...] = ("rk4", "cvodes")
 CVODES_OPTIONS: Mapping[str, Any] = MappingProxyType({"abstol": 1e-10, "reltol": 1e-8})
 """Tolerances of the CVODES one-step prediction (``prediction="cvodes"``)."""
 HESSIANS: tuple[str, ...] = ("gauss-newton", "exact-regularised", "exact")
+QPS: tuple[str, ...] = ("dense", "qrqp")
+"""QP methods of the formation layer's compiled SQP (:attr:`SolverConfig.qp`)."""
 WEIGHT_SCALINGS: tuple[str, ...] = ("degree", "none")
 PINNINGS: tuple[str, ...] = ("scenario", "degree")
 PINNING: str = "degree"
@@ -233,6 +235,11 @@ class SolverConfig:
         written as a sum of squares, constraint curvature left out: every QP is convex),
         ``"exact-regularised"`` (exact Hessian of the Lagrangian + 1e-8·I, no convexification), or
         ``"exact"`` (CasADi's own, combine with ``convexify_strategy`` in ``options``)
+    qp : ``sqp`` with the ``native`` backend only: how the formation layer's compiled SQP solves its
+        QPs: ``"dense"`` (default; :mod:`controllers.dense_sqp`: Cholesky and a dual active-set
+        method on the dense QP, an ℓ1 merit line search) or ``"qrqp"`` (CasADi's ``sqpmethod`` with
+        ``qrqp`` generated as C: its iterates, to round-off). The tracking layer always uses ``qrqp``,
+        and the ``casadi`` backend the ``sqpmethod`` object
     rescue : ``sqp`` only: when an SQP solve fails, solve the same NLP again with IPOPT (built once,
         the published options) before falling back; cold starts and sharp turns are where SQP fails
     options : extra CasADi ``nlpsol`` options merged over the defaults (plugin options nested as
@@ -244,6 +251,7 @@ class SolverConfig:
     hessian: str = "gauss-newton"
     options: Any = None
     rescue: bool = True
+    qp: str = "dense"
 
     backend = RenamedAttribute("method")
 
@@ -251,6 +259,7 @@ class SolverConfig:
         object.__setattr__(self, "method", resolve_solver(self.method, stacklevel=4))
         check_choice("SolverConfig", "method", self.method, SOLVERS)
         check_choice("SolverConfig", "hessian", self.hessian, HESSIANS)
+        check_choice("SolverConfig", "qp", self.qp, QPS)
         opts = dict(self.options or {})
         object.__setattr__(self, "options", tuple(sorted(opts.items())))
         if not isinstance(self.rescue, bool):
@@ -487,7 +496,7 @@ class NMPCConfig:
     def build(cls, plant: str, profile: str = "corrected", solver: str = "sqp",
               **overrides: Any) -> "NMPCConfig":
         """Config with the published weights for ``plant``; ``overrides`` are fields of this class
-        (``hessian``, ``rescue`` and ``solver_options`` set those of :class:`SolverConfig`; ``hessian``
+        (``hessian``, ``rescue``, ``qp`` and ``solver_options`` set those of :class:`SolverConfig`; ``hessian``
         defaults to ``"exact-regularised"`` for ``corrected`` + ``sqp`` on the kinematic plant, where the
         SQP converges in fewer iterations with it, else ``"gauss-newton"``; ``formation``
         and ``tracking`` take weights objects or mappings of the fields to change in the plant's
@@ -501,9 +510,10 @@ class NMPCConfig:
             hessian = "exact-regularised" if profile == "corrected" and plant == "kinematic" and solver == "sqp" \
                 else "gauss-newton"
         rescue = overrides.pop("rescue", True)
+        qp = overrides.pop("qp", "dense")
         unknown = sorted(set(overrides) - known)
         if unknown:
-            extra = {"solver_options", "hessian", "rescue"}
+            extra = {"solver_options", "hessian", "rescue", "qp"}
             raise TypeError(f"unknown option(s) {unknown}; known: {sorted(known | extra)}")
         if profile != "seed" and overrides.get("stale_speed_term"):
             raise ValueError("stale_speed_term=True applies to the 'seed' profile only")
@@ -511,7 +521,7 @@ class NMPCConfig:
             raise ValueError(f"hessian={hessian!r} applies to the 'sqp' solver only (IPOPT uses the exact Hessian)")
         if overrides.get("speed_box") is None:
             overrides["speed_box"] = DYNAMIC_SPEED_BOX if profile == "corrected" and plant == "dynamic" else SPEED_BOX
-        base = cls(profile=profile, solver=SolverConfig(solver, hessian, solver_options, rescue),
+        base = cls(profile=profile, solver=SolverConfig(solver, hessian, solver_options, rescue, qp),
                    formation=FormationWeights.for_scenario(plant, profile))
         for name in ("formation", "tracking"):  # a mapping overrides some fields of the default weights
             value = overrides.get(name)

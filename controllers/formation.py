@@ -259,6 +259,9 @@ class FormationProblem(CheckedSolves):
         self._z_guess = inp["x0"].reshape(self.M, 2)
         self._lam_x, self._lam_g = inp["lam_x0"], inp["lam_g0"]
         self._z_prev0 = inp["p"][_P_ZPREV:_P_OBS]
+        # the last accepted plan (M, 2) and [whether there is one, its age in steps], kept for the fallback
+        self._plan = np.zeros((self.M, 2))
+        self._plan_state = np.zeros(2, dtype=np.int64)
 
     def _functions(self, name: str, key: tuple) -> tuple:
         """``(solver, rescue solver or None, CompiledSQP or None, g(x, p), the velocity references
@@ -370,7 +373,7 @@ class FormationProblem(CheckedSolves):
         g_fun = ca.Function(f"{name}_g", [ca.vec(z), params], [gexpr])
         compiled = None
         if self.backend == "native" and plugin == "sqpmethod":
-            compiled = compile_sqp(lambda: (nlp, opts), ("formation", *key))
+            compiled = compile_sqp(lambda: (nlp, opts), ("formation", *key), dense=cfg.solver.qp == "dense")
         norm_args = ca.Function(f"{name}_vel", [ca.vec(z), params], [ca.horzcat(*vel)])
         return solver, rescue, compiled, g_fun, norm_args, lbg, ubg, block, bool(opts.get("error_on_fail"))
 
@@ -395,10 +398,8 @@ class FormationProblem(CheckedSolves):
 
     def reset(self) -> None:
         """Forget warm starts and the previous plan (start of an episode)."""
-        for a in (self._z_guess, self._lam_g, self._lam_x, self._z_prev0):
-            a.fill(0.0)
-        self._last_plan: np.ndarray | None = None
-        self._plan_age = 0
+        for a in (self._z_guess, self._lam_g, self._lam_x, self._z_prev0, self._plan_state):
+            a.fill(0)
 
     def set_obstacles(self, rows: np.ndarray) -> None:
         """This step's obstacles (m, 5) ``[x, y, d_safe, ẋ, ẏ]`` (a problem built with ``moving``)."""
@@ -447,8 +448,8 @@ class FormationProblem(CheckedSolves):
 
     def _accept(self, z: np.ndarray, lam_x: np.ndarray, lam_g: np.ndarray) -> None:
         self._z_prev0[:] = z[0]
-        self._last_plan = z.copy()
-        self._plan_age = 0
+        self._plan[:] = z
+        self._plan_state[:] = (1, 0)
         if self.seed:  # unshifted warm start (fidelity §4 step 3)
             self._z_guess[:], self._lam_g[:], self._lam_x[:] = z, lam_g, lam_x
         else:  # shifted by one node, the last node repeated (written into the input arrays)
@@ -465,9 +466,10 @@ class FormationProblem(CheckedSolves):
         """Previous plan shifted if it still satisfies the constraints now, else brake (Ṗ̃⁰ = 0)."""
         kind = "brake"
         z = None
-        if self._last_plan is not None and self._plan_age + 1 < self.M:
-            age = self._plan_age + 1
-            cand = np.vstack([self._last_plan[age:], np.repeat(self._last_plan[-1:], age, axis=0)])
+        has_plan, age = self._plan_state.tolist()
+        if has_plan and age + 1 < self.M:
+            age += 1
+            cand = np.vstack([self._plan[age:], np.repeat(self._plan[-1:], age, axis=0)])
             try:
                 if np.isfinite(cand).all() and self._feasible(cand, p):
                     z, kind = cand, "shifted"
@@ -475,11 +477,9 @@ class FormationProblem(CheckedSolves):
                 z = None
         if z is None:
             z = np.repeat(np.asarray(data.h, dtype=float)[None, :], self.M, axis=0)  # Ṗ̃ = 0 at every node
+            self._plan_state[:] = (0, 0)  # braking forgets the plan
         else:
-            self._plan_age += 1
-        if kind == "brake":
-            self._last_plan = None
-            self._plan_age = 0
+            self._plan_state[1] = age
         self._z_prev0[:] = z[0]
         self._z_guess[:] = z
         self._lam_g.fill(0.0)

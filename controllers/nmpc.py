@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from formation_env._deprecation import renamed_keywords
-from formation_env.dynamics import check_backend, native_backend, wheel_speeds
+from formation_env.dynamics import TOO_FAST, check_backend, native_backend, wheel_speeds
 from formation_env.layout import OBS_NEARBY, OBS_OBSTACLE, OBSTACLE, OWN, ObsLayout
 from formation_env.registry import resolve_scenario
 from formation_env.scenario import Scenario
@@ -38,6 +38,8 @@ from .channel import Message, MessageChannel
 from .config import NMPCConfig, resolve_solver
 from .formation import FormationProblem, FormationSolution, consensus_terms, mixed_drift
 from .leader import relay_estimate
+from .solve import SUCCESS_STATUS
+from .team_step import SOLVED, VIRTUAL_FAILED, TeamStep
 from .tracking import TrackingProblem
 from .virtual import VIRTUAL_LOOKAHEAD, VirtualUnicycle
 
@@ -108,6 +110,11 @@ class _Stats:
     statuses: dict[str, int] = field(default_factory=dict)
     recent: deque = field(default_factory=lambda: deque(maxlen=RECENT_MESSAGES))
 
+
+_BATCH_SOLVED = [("formation", _LayerResult(True, SUCCESS_STATUS, None))]
+"""The layer results of a robot that the batched team step solved."""
+_BATCH_VIRTUAL_FAILED = _BATCH_SOLVED + [("virtual", _LayerResult(False, f"integration failed ({TOO_FAST})", "brake"))]
+"""… and of one whose virtual unicycle then could not be stepped (as in :meth:`RobotController.act`)."""
 
 NO_INFORMATION = "no information"
 """The formation layer's status at a step where a robot has heard nothing yet (no neighbour message
@@ -236,6 +243,8 @@ class RobotController:
                                         robot_radius=scenario.robot_radius, moving=self._moving) \
             if plant == "dynamic" else None
         self._initial_broadcast = np.array(scenario.initial_broadcast_velocities[index], dtype=float)
+        self.broadcast = self._initial_broadcast.copy()
+        """The velocity reference broadcast last (2,) [m/s], updated in place (a batched team step writes it)."""
         self.record = record
         self.reset()
 
@@ -244,7 +253,7 @@ class RobotController:
         self.formation.reset()
         if self.tracking is not None:
             self.tracking.reset()
-        self.broadcast = self._initial_broadcast.copy()
+        self.broadcast[:] = self._initial_broadcast
         self._acceleration = np.zeros(2)  # filtered ÿ_d; ẏ_d before step 0 = the initial broadcast velocity
         self._started = False
         self.stats = _Stats()
@@ -339,8 +348,15 @@ class RobotController:
             tsol = self.tracking.solve(x, self.virtual.state[:2], velocity, self._acceleration, data.nearby)
             u = tsol.torque
             results.append(("tracking", tsol))
-        self.broadcast = velocity.copy()
+        self.broadcast[:] = velocity
         elapsed = time.perf_counter() - t0
+        self._record(step, results, waiting, elapsed)
+        if self.record:
+            self.history.append(StepRecord(step, position, velocity, u, sol.success, sol.fallback, elapsed))
+        return u
+
+    def _record(self, step: int, results: list[tuple[str, Any]], waiting: bool, elapsed: float) -> None:
+        """Count one control step's layer outcomes ``(layer, result)`` and its wall time [s] in the statistics."""
         st = self.stats
         st.times.append(elapsed)
         statuses = st.statuses
@@ -363,9 +379,6 @@ class RobotController:
                 st.layer_failures[layer] += 1
                 if res.fallback:
                     st.fallbacks[res.fallback] = st.fallbacks.get(res.fallback, 0) + 1
-        if self.record:
-            self.history.append(StepRecord(step, position, velocity, u, sol.success, sol.fallback, elapsed))
-        return u
 
 
 class ConsensusNMPC:
@@ -383,6 +396,9 @@ class ConsensusNMPC:
         C, the CasADi VM where no C compiler works) or ``"casadi"`` (everything in CasADi's VM); the
         former ``native=True/False`` still works, with a ``DeprecationWarning``
     record : keep per-step diagnostics in ``controllers[i].history``
+    batched : step the whole team in one compiled call where the configuration allows
+        (:mod:`controllers.team_step`: the same numbers as robot by robot; :attr:`batched` says whether
+        it is used); False: robot by robot in Python
     max_neighbours, obstacle_slots, nearby_slots : the env's observation layout (its options of the
         same names; defaults: the env's); observations of another length are refused
     **options : fields of :class:`~controllers.config.NMPCConfig` (``formation``, ``cbf``,
@@ -398,7 +414,7 @@ class ConsensusNMPC:
     @renamed_keywords(native=("backend", native_backend))
     @serialised  # CasADi's symbolic layer is not thread-safe (wmr_infra.casadi_lock)
     def __init__(self, scenario: str | Path | Scenario, profile: str = "corrected", solver: str = "sqp",
-                 plant: str | None = None, backend: str = "native", record: bool = False,
+                 plant: str | None = None, backend: str = "native", record: bool = False, batched: bool = True,
                  max_neighbours: int | None = None, obstacle_slots: int = 2, nearby_slots: int = 4,
                  **options: Any) -> None:
         solver = resolve_solver(solver, stacklevel=4)
@@ -439,6 +455,13 @@ class ConsensusNMPC:
                                                        self.scenario.dt)
         self._pair_slots = team if team is not None and team.available else None
         self._ekf = _own_state_filter(self.scenario, self.plant) if self.config.estimator == "ekf" else None
+        self._team_step: TeamStep | None = None
+        if batched:
+            self._team_step, why = TeamStep.build(self)
+            if why:
+                logger.debug("the team is stepped robot by robot: %s", why)
+        self.batched = self._team_step is not None
+        """Whether :meth:`act` steps the team in one compiled call (:mod:`controllers.team_step`)."""
         self.reset()
 
     def reset(self) -> None:
@@ -446,6 +469,8 @@ class ConsensusNMPC:
         self.channel.reset()
         for c in self.controllers:
             c.reset()
+        if self._team_step is not None:
+            self._team_step.reset()
         self._step = 0
         self._last_actions: np.ndarray | None = None
 
@@ -472,21 +497,55 @@ class ConsensusNMPC:
                 if not np.isfinite(o).all():
                     raise ValueError(f"observation of {a} contains NaN or inf")
         step = self._step
-        if self._ekf is not None:
-            obs = self._estimated(obs)
-            team = np.array(obs)
-        for c, o in zip(self.controllers, obs):
-            self.channel.post(c.message(o, step))
-        self.channel.exchange(None if self._deliveries is None else self._delivered(obs))
+        if self._team_step is not None:
+            u = self._act_batched(team, obs, step)
+        else:
+            if self._ekf is not None:
+                obs = self._estimated(obs)
+                team = np.array(obs)
+            for c, o in zip(self.controllers, obs):
+                self.channel.post(c.message(o, step))
+            self.channel.exchange(None if self._deliveries is None else self._delivered(obs))
+            near = self._team_nearby(team)
+            u = np.array([c.act(o, self.channel.inbox(c.index), step, nr)
+                          for c, o, nr in zip(self.controllers, obs, near)])
         # the tracking solver meets the torque bounds to its constraint tolerance (~1e-8): clip that round-off
-        near = self._team_nearby(team)
-        u = np.array([c.act(o, self.channel.inbox(c.index), step, nr) for c, o, nr in zip(self.controllers, obs, near)])
         high = self._action_high
         u = np.minimum(np.maximum(u, -high), high)  # (ufuncs: np.clip ≈ 2×)
         self._step += 1
         if self._ekf is not None:
             self._last_actions = u.copy()
         return dict(zip(self.agents, u))
+
+    def _act_batched(self, team: np.ndarray, obs: list[np.ndarray], step: int) -> np.ndarray:
+        """The team's actions (n, 2) from one compiled team step (:mod:`controllers.team_step`); the
+        robots it hands back act on their own, with the messages they heard."""
+        ts = self._team_step
+        ts.observations[...] = team
+        ts()
+        u = ts.actions.copy()
+        times = ts.times.tolist()
+        for i, outcome in enumerate(ts.outcomes.tolist()):
+            c = self.controllers[i]
+            if outcome == SOLVED:
+                c._record(step, _BATCH_SOLVED, False, times[i])
+            elif outcome == VIRTUAL_FAILED:
+                c._record(step, _BATCH_VIRTUAL_FAILED, False, times[i])
+            else:
+                c.leader_estimate = ts.estimate(ts.previous_estimates[i])
+                u[i] = c.act(obs[i], self._heard(i, team, step), step, ts.nearby[i])
+                ts.set_estimate(i, c.leader_estimate)
+        return u
+
+    def _heard(self, i: int, team: np.ndarray, step: int) -> dict[int, Message]:
+        """Robot i's inbox of a batched step: its in-neighbours' positions and offsets from the
+        observations (n, size), their broadcasts of the last step."""
+        ts = self._team_step
+        prev = ts.previous
+        return {j: Message(j, step, (float(team[j, _X]), float(team[j, _Y])),
+                           (float(team[j, _OFFSET.start]), float(team[j, _OFFSET.start + 1])),
+                           (float(prev[j, 0]), float(prev[j, 1])), ts.estimate(ts.previous_estimates[j]))
+                for j in self.channel.in_neighbours(i)}
 
     def _team_nearby(self, obs: np.ndarray) -> np.ndarray | list[None]:
         """Every robot's nearby-robot barrier parameters (n, R, :data:`~controllers.cbf.PAIR_SLOT`) from the

@@ -573,7 +573,8 @@ _LANES = 8
 """Robots stepped at once by the compiled dynamic plant's lane code."""
 
 
-_TOO_FAST = f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: its speed has left the model's range"
+TOO_FAST = f"a robot needs more than {MAX_SUBSTEPS} RK4 sub-steps in one step: its speed has left the model's range"
+"""The message of the ``FloatingPointError`` of a step that a robot's speed takes beyond the model's range."""
 
 PARALLEL_MIN_BATCH = 256
 """Smallest batch that is split over several threads by default."""
@@ -624,7 +625,7 @@ class _NativeStep:
     def __call__(self, x: np.ndarray, u: np.ndarray, dt: float, threads: int = 1) -> np.ndarray:
         out = np.empty_like(x)
         if self._fn(x.shape[0], x.ctypes.data, u.ctypes.data, out.ctypes.data, dt, threads):
-            raise FloatingPointError(_TOO_FAST)
+            raise FloatingPointError(TOO_FAST)
         return out
 
     def bound(self, x: np.ndarray, u: np.ndarray, out: np.ndarray, dt: float) -> Callable[[], None]:
@@ -635,7 +636,7 @@ class _NativeStep:
 
         def step(_buffers: tuple = (x, u, out)) -> None:  # (the arrays live as long as the call into them)
             if fn(*args):
-                raise FloatingPointError(_TOO_FAST)
+                raise FloatingPointError(TOO_FAST)
         return step
 
 
@@ -738,7 +739,7 @@ class BatchIntegrator:
             return self._f(x, u, self.dt, threads)
         counts = substeps_for_state(self.plant, x, u, self.params, self.dt, self.motor)
         if counts.max(initial=0) > MAX_SUBSTEPS:
-            raise FloatingPointError(_TOO_FAST)
+            raise FloatingPointError(TOO_FAST)
         if self.plant == "kinematic":  # (the closed form: the sub-step rule only bounds its range)
             if not x.shape[0]:
                 return np.empty_like(x)

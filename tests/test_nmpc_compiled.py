@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import controllers.compiled as compiled_module
+import controllers.dense_sqp as dense_module
 import formation_env
 from controllers.config import NMPCConfig
 from controllers.formation import FormationProblem, LocalData
@@ -18,7 +19,7 @@ OBSTACLES = np.array([[3.0, 1.05, 0.1]])
 def _closed_loop_data(scenario: str, robot: int, max_cycles: int | None = None, **options) -> list[LocalData]:
     """The LocalData robot ``robot`` solved for along a closed loop (corrected, sqp)."""
     sc = formation_env.make_scenario(scenario)
-    ctl = ConsensusNMPC(sc, **options)
+    ctl = ConsensusNMPC(sc, batched=False, **options)  # robot by robot: every solve goes through the spy
     seen: list[LocalData] = []
     problem = ctl.controllers[robot].formation
     solve = problem.solve
@@ -35,10 +36,10 @@ def _closed_loop_data(scenario: str, robot: int, max_cycles: int | None = None, 
 @pytest.mark.parametrize("scenario,max_cycles,options", [
     # the Gauss–Newton QPs are convex, so both loops must reach the same point; with the exact Hessian
     # (the kinematic default) a QP may be indefinite and the two may end at different local optima
-    ("case3", None, {"hessian": "gauss-newton"}),
-    pytest.param("case3", None, {"cbf": "horizon", "hessian": "gauss-newton"}, marks=pytest.mark.slow),
-    ("case3", 60, {"profile": "seed", "solver": "sqp"}),
-    pytest.param("case1.2", 40, {"prediction": "rk4"}, marks=pytest.mark.slow),
+    ("case3", None, {"hessian": "gauss-newton", "qp": "qrqp"}),
+    pytest.param("case3", None, {"cbf": "horizon", "hessian": "gauss-newton", "qp": "qrqp"}, marks=pytest.mark.slow),
+    ("case3", 60, {"profile": "seed", "solver": "sqp", "qp": "qrqp"}),
+    pytest.param("case1.2", 40, {"prediction": "rk4", "qp": "qrqp"}, marks=pytest.mark.slow),
 ])
 def test_compiled_sqp_gives_the_iterates_of_sqpmethod(scenario, max_cycles, options):
     """Fed the same local data, a compiled and a CasADi-object formation problem keep the same plans,
@@ -105,8 +106,9 @@ def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod(record_tracking_in
     assert not TrackingProblem(cvodes, sc.robot, used.obstacles, sc.dt, sc.bounds.torque).compiled
 
 
-def test_compiled_sqp_reports_non_convergence_and_non_finite_results():
-    cfg = NMPCConfig.build("kinematic", rescue=False, solver_options={"max_iter": 0})
+@pytest.mark.parametrize("qp", ["dense", "qrqp"])
+def test_compiled_sqp_reports_non_convergence_and_non_finite_results(qp):
+    cfg = NMPCConfig.build("kinematic", rescue=False, solver_options={"max_iter": 0}, qp=qp)
     prob = FormationProblem(cfg, OBSTACLES, 0.05, stale_speed_term=False)
     assert prob.compiled
     data = LocalData(e=np.array([0.3, 0.0]), h=np.array([-2.0, 0.0]), g=2.0, position=np.array([2.0, 1.0]))
@@ -115,8 +117,8 @@ def test_compiled_sqp_reports_non_convergence_and_non_finite_results():
     assert sol.status.startswith("Not_Converged (primal infeasibility")
     np.testing.assert_array_equal(sol.velocity, np.zeros(2))
     # NaN in the data: the solve must not pass as converged (fmax-based norms skip NaN)
-    prob = FormationProblem(NMPCConfig.build("kinematic", rescue=False, hessian="gauss-newton"), OBSTACLES, 0.05,
-                            stale_speed_term=False)
+    prob = FormationProblem(NMPCConfig.build("kinematic", rescue=False, hessian="gauss-newton", qp=qp), OBSTACLES,
+                            0.05, stale_speed_term=False)
     bad = data._replace(e=np.array([np.nan, 0.0]))
     sol = prob.solve(bad)
     assert not sol.success and sol.status == "Non_Finite_Result"
@@ -139,6 +141,7 @@ def test_without_a_compiler_the_sqpmethod_object_is_used(monkeypatch, caplog):
         raise RuntimeError("no C compiler found (set CC)")
 
     monkeypatch.setattr(compiled_module, "compile_library", broken)
+    monkeypatch.setattr(dense_module, "compile_library", broken)
     clear_shared()  # problems built by earlier tests are memoised
     try:
         prob = FormationProblem(NMPCConfig.build("kinematic"), OBSTACLES, 0.05, stale_speed_term=False)

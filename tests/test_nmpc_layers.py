@@ -159,7 +159,7 @@ def test_buffered_solves_match_a_plain_solver_call(backend):
     from formation_env.params import RobotParams
 
     obstacles = np.array([[1.0, 0.0, 0.3]])
-    cfg = NMPCConfig.build("dynamic", solver=backend)
+    cfg = NMPCConfig.build("dynamic", solver=backend, qp="qrqp")  # (the dense SQP is not the object's loop)
     prob = FormationProblem(cfg, obstacles, 0.1, stale_speed_term=False)
     for e in ([0.5, -0.2], [0.45, -0.18]):
         data = LocalData(e=np.array(e), h=np.array([-0.25, 0.0]), g=1.0, position=np.array([0.4, 0.05]))

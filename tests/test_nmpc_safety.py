@@ -79,7 +79,7 @@ def test_a_robot_whose_solves_all_fail_from_some_step_on_stays_out(plant, speed)
     sc = Scenario(name="doomed", initial_poses=((0.0, 0.0, 0.0),), offsets=((0.0, 0.0),), adjacency=((0,),),
                   leader_gains=(1,), leader=LeaderProfile(start=(0.3, 0.0, 0.0), speed=speed),
                   obstacles=(Obstacle(3.0, 0.0, 0.25),), robot_radius=0.05, dt=0.1, duration=8.0, plant=plant)
-    ctl = ConsensusNMPC(sc)
+    ctl = ConsensusNMPC(sc, batched=False)  # robot by robot: every solve goes through the forced failure
     env = formation_env.parallel_env(scenario=sc)
     probe = run_episode(env, ConsensusNMPC(sc), seed=0)  # where the robot is when it gets close
     dist = np.linalg.norm(probe.poses[:, 0, :2] - [3.0, 0.0], axis=1) - 0.3
