@@ -247,3 +247,39 @@ def test_sweep_summary_equals_numpy_reductions(n, graph):
     bound.W[1, 0] = np.nan  # a diverged learner is counted, and its non-finite actions
     bound.sweep(1)
     assert bound.summary[7] >= 1 and bound.summary[8] == float((~np.isfinite(bound.u0)).sum())
+
+
+@pytest.mark.parametrize("setup", ["case3", "failures", "dynamic", "random-graph", "frozen"])
+def test_the_one_call_act_gives_the_step_by_step_numbers(setup):
+    """The compiled act (parse, sweep, output step in one call: baselines.dlpc.native_act) against the
+    same pieces called one by one: the same actions, weights and monitors, bit for bit, through
+    retries and re-initialisations too."""
+    sc, plant, kw, steps = {
+        "case3": ("case3", None, {}, 60),
+        "failures": ("case3", None, {"config": DLPCConfig(error_bound=0.05, max_failures=2)}, 12),
+        "dynamic": ("case1.2", "dynamic", {}, 20),
+        "random-graph": (generate_scenario(9, graph="random", obstacles=2, plant="kinematic", seed=4, duration=20.0),
+                         None, {}, 30),
+        "frozen": ("case3", None, {"online": False}, 20),
+    }[setup]
+    pols = [DLPCController(sc, plant=plant, **kw) for _ in range(2)]
+    pols[1]._fused = False  # step by step
+    env = fe.parallel_env(scenario=sc, plant=plant)
+    obs, _ = env.reset(seed=0)
+    for _ in range(steps):
+        acts = [p.act(obs) for p in pols]
+        for a in obs:
+            np.testing.assert_array_equal(acts[0][a], acts[1][a])
+        obs, *_ = env.step(acts[0])
+    assert pols[0]._fused not in (None, False)  # the one-call act was used
+    assert pols[0].statistics() == pols[1].statistics()
+    if setup == "failures":
+        assert pols[0].statistics()["retries"] > 0
+    for k, w in pols[0].team.W.items():
+        assert torch.equal(w, pols[1].team.W[k]), k
+    pols[0].reset()  # a new episode (weights back to the start) acts alike again
+    pols[1].reset()
+    obs, _ = env.reset(seed=1)
+    acts = [p.act(obs) for p in pols]
+    for a in obs:
+        np.testing.assert_array_equal(acts[0][a], acts[1][a])

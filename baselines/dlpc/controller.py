@@ -34,6 +34,7 @@ from formation_env.scenario import Scenario
 from .checkpoint import load_checkpoint
 from .config import DLPCConfig
 from .learner import DTYPE, StepMonitor, TeamLearner, check_backend, own_gain_weights, riccati_solution, riccati_weights
+from .native_act import DONE, CompiledAct
 from .native_parse import CompiledParse
 
 __all__ = ["DLPCController"]
@@ -208,6 +209,8 @@ class DLPCController:
         self._leader_est: np.ndarray | None = None
         self._links: tuple[np.ndarray, np.ndarray] | None = None  # this step's links (a communication model)
         self.monitors: list[StepMonitor] = []
+        if not hasattr(self, "_fused"):
+            self._fused: CompiledAct | bool | None = None  # built at the first step that has both (False: none)
 
     def set_initial_weights(self, weights: dict[str, torch.Tensor]) -> None:
         """Use ``weights`` (shared) as the initial weights of every later episode (each robot's own
@@ -249,9 +252,8 @@ class DLPCController:
         return own_gain_weights(weights, self.riccati_gains)
 
     # ------------------------------------------------------------------ observations
-    def _parse(self, observations: dict[str, np.ndarray]):
-        """The learner's inputs from the observations (NumPy, float64): X [n,4], L [n,4], UL [n,2],
-        d [n,K,2], Δ [n,2], obstacles [n,M,3], their mask [n,M], and the measured (v, ω)."""
+    def _stacked(self, observations: dict[str, np.ndarray]) -> np.ndarray:
+        """The team's observations (n, size), float64, checked (missing, wrong length, NaN or inf)."""
         try:
             obs = np.array([observations[a] for a in self._agents], dtype=np.float64)  # ≈ 2.5× np.stack
         except KeyError as exc:
@@ -267,6 +269,13 @@ class DLPCController:
         if not np.isfinite(obs).all():
             finite = np.isfinite(obs).all(1)
             raise ValueError(f"observation of {self._agents[int(np.argmin(finite))]} contains NaN or inf")
+        return obs
+
+    def _parse(self, observations: dict[str, np.ndarray]):
+        """The learner's inputs from the observations (NumPy, float64): X [n,4], L [n,4], UL [n,2],
+        d [n,K,2], Δ [n,2], obstacles [n,M,3], their mask [n,M], and the measured (v, ω)."""
+        obs = self._stacked(observations)
+        layout = self.layout
         if self._compiled_parse is not None:
             kinematic = self.plant == "kinematic"
             est, speed, X, L, UL, d, delta, obstacles, omask, v, om = self._compiled_parse(
@@ -352,11 +361,52 @@ class DLPCController:
     # ------------------------------------------------------------------ acting
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Actions of every robot (float64 (2,) each): (v, ω) on ``kinematic``, (τ_r, τ_l) on ``dynamic``."""
+        fused = self._compiled_act()
+        if fused is not None:
+            return self._act_compiled(fused, observations)
         _, X, L, UL, d, delta, obstacles, omask, v, om = self._parse(observations)
         if self._links is not None:
             self.team.set_links(*self._links)
+        return self._act_parsed(X, L, UL, d, delta, obstacles, omask, v, om)
+
+    def _compiled_act(self) -> CompiledAct | None:
+        """The one-call act (:mod:`baselines.dlpc.native_act`) once the compiled parse and the compiled
+        sweep are both bound (after the first step), None where it does not apply."""
+        fused = self._fused
+        if fused is None or fused is False:
+            bound = self.team._bound
+            if fused is False or bound is None or self._compiled_parse is None or self._links is not None:
+                return None
+            fused = self._fused = CompiledAct.build(self._compiled_parse, bound, self.online, self.team._threads()) \
+                or False
+            return fused or None
+        return fused if fused.bound is self.team._bound and fused.learn == self.online else None
+
+    def _act_compiled(self, fused: CompiledAct, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """:meth:`act` in one compiled call (the same numbers); a sweep that needs retries goes on in
+        the learner from its results."""
+        cp = self._compiled_parse
+        kinematic = self.plant == "kinematic"
+        parity = cp.prepare(self._stacked(observations), self._leader_est, self._speed if kinematic else None)
+        status = fused(parity)
+        self._leader_est = cp.estimates(parity)
+        if kinematic:
+            self._speed = cp.speed
+        X, L, UL, d, delta, obstacles, omask, v, om = cp.outputs
+        if status != DONE:
+            return self._act_parsed(X, L, UL, d, delta, obstacles, omask, v, om, swept=True)
+        if self.online:
+            self.monitors.append(self.team.swept_monitor())
+        out = cp.actions.copy()
+        if not kinematic:
+            out = self.wheel_torques(v, om, v + self.scenario.dt * out[:, 0], out[:, 1])
+        return dict(zip(self._agents, out))
+
+    def _act_parsed(self, X, L, UL, d, delta, obstacles, omask, v, om, swept: bool = False) -> dict[str, np.ndarray]:
+        """The control step and the actions from the parsed observations (``swept``: the compiled sweep
+        of this step has run)."""
         u, mon = self.team.control_step(X, L, UL, d, delta, obstacles, omask, learn=self.online,
-                                        max_restarts=self.max_restarts)
+                                        max_restarts=self.max_restarts, swept=swept)
         if mon is not None:
             self.monitors.append(mon)
         # (a, ω) clipped to the bounds, in place (ufuncs: np.clip costs more than the rest on small teams)

@@ -538,18 +538,30 @@ class TeamLearner:
         return self._actor(torch.tanh(self._z(e) / 2), ff) + self._feedforward(UL)
 
     # ---- the sweep
-    def control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn: bool = True, max_restarts: int = 3):
+    def control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn: bool = True, max_restarts: int = 3,
+                     swept: bool = False):
         """One control step: the learning sweep (if ``learn``), then the actor output u_i(0) [n,2].
 
         Inputs (NumPy arrays or tensors, float64): X0 [n,4] the measured states, L0 [n,4] the leader
         estimates, UL [n,2] the leader's input estimates, d [n,K,2] Δ_i − Δ_j per slot, delta [n,2]
-        Δ_i, obstacles [n,M,3] (centre, safe radius) and their mask omask [n,M]."""
+        Δ_i, obstacles [n,M,3] (centre, safe radius) and their mask omask [n,M]. ``swept``: the
+        compiled sweep of these inputs has run already (:mod:`baselines.dlpc.native_act`): its results
+        stand for the first attempt."""
         if self._kernel(obstacles.shape[1]) is not None:  # no torch operation on this path
-            return self._control_step(X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts)
+            return self._control_step(X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts, swept)
         with torch.inference_mode():
             return self._control_step(X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts)
 
-    def _control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts):
+    def swept_monitor(self) -> StepMonitor:
+        """The monitor of a control step whose compiled sweep (run already, on the bound buffers)
+        succeeded at its first attempt, counted as :meth:`control_step` counts it."""
+        gmax_a, gmax_c, cost = self._compiled_summary()[:3]
+        self.steps += 1
+        raw_a, raw_c, clamped = self._last_raw
+        return StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, 0, 0, max(0.0, raw_a),
+                           max(0.0, raw_c), clamped)
+
+    def _control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts, swept=False):
         if not learn:
             return self.policy(X0, L0, UL, d, delta, obstacles, omask), None
         cfg = self.cfg
@@ -557,7 +569,10 @@ class TeamLearner:
         raw_a = raw_c = 0.0
         for attempt in range(max_restarts + 1):
             # failed, broken: [n] bool, None where no robot failed / has a non-finite weight
-            gmax_a, gmax_c, cost, failed, u0, broken = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
+            if swept and attempt == 0:
+                gmax_a, gmax_c, cost, failed, u0, broken = self._compiled_result(self._bound)
+            else:
+                gmax_a, gmax_c, cost, failed, u0, broken = self._sweep(X0, L0, UL, d, delta, obstacles, omask)
             raw_a, raw_c = max(raw_a, self._last_raw[0]), max(raw_c, self._last_raw[1])
             clamped += self._last_raw[2]
             if broken is not None:  # a diverged learner is re-initialised at once (counted)
@@ -681,14 +696,22 @@ class TeamLearner:
     def _compiled_sweep(self, bound: BoundSweep, X0, L0, UL, d, delta, obstacles, omask):
         bound.load(X0, L0, UL, d, delta, obstacles, omask)
         bound.sweep(self._threads())
-        # the monitors' maxima, clamped count, summed cost, the failed and broken counts and the
-        # non-finite entries of u0, reduced in C
-        gmax_raw_a, gmax_raw_c, gmax_a, gmax_c, clamped, cost, failed, broken, wild = bound.summary.tolist()
+        return self._compiled_result(bound)
+
+    def _compiled_summary(self) -> tuple[float, float, float, float, float, float]:
+        """``(Γ_a max, Γ_c max, mean cost, failed, broken, non-finite u0 entries)`` of the last compiled
+        sweep, reduced in C (its raw maxima and clamped count kept for the monitor)."""
+        gmax_raw_a, gmax_raw_c, gmax_a, gmax_c, clamped, cost, failed, broken, wild = self._bound.summary.tolist()
         self._last_raw = (gmax_raw_a, gmax_raw_c, int(round(clamped)))
+        return gmax_a, gmax_c, cost / self.n, failed, broken, wild
+
+    def _compiled_result(self, bound: BoundSweep):
+        """The last compiled sweep's results as :meth:`_sweep` returns them."""
+        gmax_a, gmax_c, cost, failed, broken, wild = self._compiled_summary()
         u0 = bound.u0.copy()
         if wild:
             u0[~np.isfinite(u0)] = 0.0
-        return (gmax_a, gmax_c, cost / self.n, bound.failed > 0.5 if failed else None,
+        return (gmax_a, gmax_c, cost, bound.failed > 0.5 if failed else None,
                 torch.from_numpy(u0), self._broken() if broken else None)
 
     def _sweep(self, X0, L0, UL, d, delta, obstacles, omask):

@@ -243,6 +243,37 @@ class CompiledParse:
         """The parse of the validated observations ``obs`` [n, D] from the last leader estimates ``prev``
         [n,3] (None at the first step) and the kinematic speed state ``speed`` [n] (None at the first
         step: set to the measured v); returns (est, speed, X, L, UL, d, Δ, obstacles, omask, v, ω)."""
+        parity = self.prepare(obs, prev, speed)
+        self._fn(*self._args[parity])
+        return (self._est[parity], self._speed, *self._out)
+
+    @property
+    def outputs(self) -> tuple[np.ndarray, ...]:
+        """The parse's output buffers (X, L, UL, d, Δ, obstacles, omask, v, ω), written by every call."""
+        return self._out
+
+    @property
+    def finish_input(self) -> np.ndarray:
+        """The buffer (n, 2) :meth:`finish` reads the actor's (a, ω) from."""
+        return self._u
+
+    def estimates(self, parity: int) -> np.ndarray:
+        """The leader estimates (n, 3) a call of that parity wrote."""
+        return self._est[parity]
+
+    @property
+    def speed(self) -> np.ndarray:
+        """The kinematic speed state (n,) of the last call (updated in place by :meth:`finish`)."""
+        return self._speed
+
+    @property
+    def actions(self) -> np.ndarray:
+        """The buffer (n, 2) of :meth:`finish`'s actions (its return value is a copy)."""
+        return self._actions
+
+    def prepare(self, obs: np.ndarray, prev: np.ndarray | None, speed: np.ndarray | None) -> int:
+        """Everything of :meth:`__call__` but the C call: the inputs copied in; returns the parity of
+        the buffers the call then uses (the compiled act, :mod:`baselines.dlpc.native_act`, makes it)."""
         header, est = self._header, self._est
         np.copyto(self._obs, obs)
         if prev is None:
@@ -258,8 +289,7 @@ class CompiledParse:
         header[self._have[1]] = speed is not None
         if speed is not None and speed is not self._speed:
             np.copyto(self._speed, speed)
-        self._fn(*self._args[parity])
-        return (est[parity], self._speed, *self._out)
+        return parity
 
     def finish(self, u: np.ndarray) -> np.ndarray:
         """The controller's actions (n, 2) (fresh) from the actor's (a, ω) ``u`` (n, 2): clipped to their
