@@ -42,8 +42,6 @@ __all__ = ["CompiledSQP", "compile_sqp", "compiled_function"]
 logger = logging.getLogger(__name__)
 
 _OUTPUTS = ("x", "g", "lam_x", "lam_g")
-SADDLE_STATUS = "Not_Converged (a KKT point with negative curvature along the active constraints)"
-"""The status of a dense SQP solve that stopped at a KKT point failing the second-order test."""
 _NAME = "nmpc_sqp"
 
 
@@ -77,9 +75,7 @@ class _BoundCompiled:
         self._tol = (sqp.tol_pr, sqp.tol_du)
         # a converged solve is then finite and within 1e-6 of its bounds (what CheckedSolves checks)
         self.checked = sqp.tol_pr <= 1e-6
-        # primal and dual infeasibility, a sum finite only if everything returned is, and (DenseSQP) 1 when
-        # the point fails the second-order test
-        self.kkt = np.zeros(4)
+        self.kkt = np.zeros(3)
         self._keep = [inputs[n] for n in sqp.inputs] + [outputs[n] for n in _OUTPUTS] + [self.kkt]
         for a in self._keep:
             if a.dtype != np.float64 or not a.flags.c_contiguous:
@@ -100,14 +96,12 @@ class _BoundCompiled:
         if fn(arg, res, iw, w, 0):
             self._status = "evaluation failed"
             raise RuntimeError(self._status)
-        primal, dual, total, saddle = self.kkt.tolist()
-        if primal < self._tol[0] and dual < self._tol[1] and math.isfinite(total) and not saddle:
+        primal, dual, total = self.kkt.tolist()
+        if primal < self._tol[0] and dual < self._tol[1] and math.isfinite(total):
             self._status = SUCCESS_STATUS
             return
         if not math.isfinite(total):
             self._status = "Non_Finite_Result"
-        elif saddle:
-            self._status = SADDLE_STATUS
         else:
             self._status = f"Not_Converged (primal infeasibility {primal:.2e}, dual infeasibility {dual:.2e})"
         raise RuntimeError(self._status)

@@ -20,12 +20,7 @@ and solves each QP with a dense dual active-set method instead:
   same fraction towards the QP's;
 * it stops when ``primal infeasibility < tol_pr`` and ``‖∇f + Jᵀλ_g + λ_x‖∞ < tol_du`` (the test of
   ``sqpmethod``), after ``max_iter`` iterations, when a QP is infeasible, or when a step is shorter
-  than 1e-10;
-* a KKT point where H is not positive definite passes only if the reduced Hessian ZᵀHZ is, Z a basis
-  of the null space of the active constraints' normals (a multiplier above 1e-9·(1 + max |λ|), or a
-  value at its bound): a saddle point (on the formation NLP: a robot meeting an obstacle head-on, the
-  symmetric plan that brakes straight at it) is reported as not converged, with
-  :data:`controllers.compiled.SADDLE_STATUS`, and the layer's IPOPT rescue looks for a minimum.
+  than 1e-10.
 
 The generated function has the calling convention of a CasADi function with the inputs and outputs of
 :class:`controllers.compiled.CompiledSQP` (``x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0`` → ``x, g,
@@ -129,19 +124,18 @@ static void dsqp_ltsolve(const double* L, double* b) {
   }
 }
 
-/* Cholesky of the leading m x m block of H + delta I (column-major, leading dimension NX) into L; 0 on success,
-   1 when a pivot is not positive */
-static int dsqp_chol_block(const double* H, int m, double delta, double* L) {
-  for (int j = 0; j < m; ++j) {
-    for (int i = j; i < m; ++i) L[i + NX * j] = H[i + NX * j] + (i == j ? delta : 0.0);
+/* Cholesky H + delta I = L L^T; 0 on success, 1 when a pivot is not positive */
+static int dsqp_chol(const double* H, double delta, double* L) {
+  for (int j = 0; j < NX; ++j) {
+    for (int i = j; i < NX; ++i) L[i + NX * j] = H[i + NX * j] + (i == j ? delta : 0.0);
   }
-  for (int j = 0; j < m; ++j) {
+  for (int j = 0; j < NX; ++j) {
     double d = L[j + NX * j];
     for (int k = 0; k < j; ++k) d -= L[j + NX * k] * L[j + NX * k];
     if (!(d > 1e-14)) return 1;
     d = sqrt(d);
     L[j + NX * j] = d;
-    for (int i = j + 1; i < m; ++i) {
+    for (int i = j + 1; i < NX; ++i) {
       double s = L[i + NX * j];
       for (int k = 0; k < j; ++k) s -= L[i + NX * k] * L[j + NX * k];
       L[i + NX * j] = s / d;
@@ -149,8 +143,6 @@ static int dsqp_chol_block(const double* H, int m, double delta, double* L) {
   }
   return 0;
 }
-
-static int dsqp_chol(const double* H, double delta, double* L) { return dsqp_chol_block(H, NX, delta, L); }
 
 /* the normal n = sign * a_c of active constraint k = 2c + side (side 1: the upper bound, sign -1), as L^-1 n */
 static void dsqp_normal(const double* J, const double* L, long long k, double* out) {
@@ -170,30 +162,6 @@ static double dsqp_slack(const double* J, const double* lo, const double* hi, lo
   int c = (int)(k / 2);
   double v = dsqp_dot(J, c, d);
   return (k %% 2) ? hi[c] - v : v - lo[c];
-}
-
-/* Householder QR of the first q columns of A (leading dimension NX), in place: reflector k in A[k:, k] with
-   beta[k] = 2 / |v|^2, the diagonal of R in rd[k] */
-static void dsqp_householder(double* A, int q, double* rd, double* beta) {
-  for (int k = 0; k < q; ++k) {
-    double* a = A + NX * k;
-    double s = 0.0;
-    for (int i = k; i < NX; ++i) s += a[i] * a[i];
-    double nrm = sqrt(s), alpha = a[k] > 0 ? -nrm : nrm;
-    rd[k] = alpha;
-    if (nrm == 0.0) { beta[k] = 0.0; continue; }
-    a[k] -= alpha;
-    /* |x - alpha e1|^2 = s - 2 alpha x_k + alpha^2 with x_k = a[k] + alpha */
-    double vv = s - 2.0 * alpha * (a[k] + alpha) + alpha * alpha;
-    beta[k] = vv > 0.0 ? 2.0 / vv : 0.0;
-    for (int j = k + 1; j < q; ++j) {
-      double* b = A + NX * j;
-      double tau = 0.0;
-      for (int i = k; i < NX; ++i) tau += a[i] * b[i];
-      tau *= beta[k];
-      for (int i = k; i < NX; ++i) b[i] -= tau * a[i];
-    }
-  }
 }
 
 /* Goldfarb-Idnani dual active set for min 1/2 d'Hd + q'd, lo <= a_c d <= hi (H = L L^T).
@@ -230,7 +198,25 @@ static int dsqp_qp(const double* L, const double* q, const double* J, const doub
     for (;;) {
       /* QR of B = L^-1 N; t = the part of v orthogonal to range(B), r = B^+ v */
       memcpy(A, B, (size_t)na * NX * sizeof(double));
-      dsqp_householder(A, na, rd, beta);
+      for (int k = 0; k < na; ++k) {
+        double* a = A + NX * k;
+        double s = 0.0;
+        for (int i = k; i < NX; ++i) s += a[i] * a[i];
+        double nrm = sqrt(s), alpha = a[k] > 0 ? -nrm : nrm;
+        rd[k] = alpha;
+        if (nrm == 0.0) { beta[k] = 0.0; continue; }
+        a[k] -= alpha;
+        double vv = s - 2.0 * alpha * (a[k] + alpha) + alpha * alpha;
+        /* vv = |x - alpha e1|^2 = s - 2 alpha x_k + alpha^2 with x_k = a[k] + alpha */
+        beta[k] = vv > 0.0 ? 2.0 / vv : 0.0;
+        for (int j = k + 1; j < na; ++j) {
+          double* b = A + NX * j;
+          double tau = 0.0;
+          for (int i = k; i < NX; ++i) tau += a[i] * b[i];
+          tau *= beta[k];
+          for (int i = k; i < NX; ++i) b[i] -= tau * a[i];
+        }
+      }
       memcpy(t, v, NX * sizeof(double));
       for (int k = 0; k < na; ++k) {
         const double* a = A + NX * k;
@@ -284,54 +270,6 @@ static int dsqp_qp(const double* L, const double* q, const double* J, const doub
     }
   }
   return 2;
-}
-
-/* The second-order test at a converged point: 1 when the Hessian of the Lagrangian is not positive
-   definite on the null space of the active constraints' normals (a multiplier |lambda| > 1e-9 (1 + max
-   |lambda|), or the value within TOL_PR (1 + |bound|) of a finite bound), i.e. the point may be a saddle
-   point of the NLP; 0 otherwise (H itself positive definite, or the reduced Hessian Z'HZ is) */
-static int dsqp_saddle(const double* H, const double* J, const double* x, const double* g, const double* lbx,
-                       const double* ubx, const double* lbg, const double* ubg, const double* lx, const double* lg,
-                       double* w) {
-  double *L = w + W_L, *A = w + W_QR, *Mm = w + W_B, *rd = w + W_RD, *beta = w + W_BETA;
-  if (!dsqp_chol(H, 0.0, L)) return 0;
-  double lmax = 0.0;
-  for (int c = 0; c < NC; ++c) {
-    double l = fabs(c < NX ? lx[c] : lg[c - NX]);
-    if (l > lmax) lmax = l;
-  }
-  int q = 0;
-  for (int c = 0; c < NC && q < NX; ++c) {
-    double v = c < NX ? x[c] : g[c - NX], lo = c < NX ? lbx[c] : lbg[c - NX], hi = c < NX ? ubx[c] : ubg[c - NX];
-    int at = (isfinite(lo) && fabs(v - lo) <= TOL_PR * (1.0 + fabs(lo))) ||
-             (isfinite(hi) && fabs(v - hi) <= TOL_PR * (1.0 + fabs(hi)));
-    if (!at && !(fabs(c < NX ? lx[c] : lg[c - NX]) > 1e-9 * (1.0 + lmax))) continue;
-    double* a = A + NX * q++;
-    for (int j = 0; j < NX; ++j) a[j] = c < NX ? (double)(j == c) : J[(c - NX) + NG * j];
-  }
-  if (q >= NX) return 0;  /* the active constraints fix the point */
-  dsqp_householder(A, q, rd, beta);
-  memcpy(Mm, H, NX * NX * sizeof(double));
-  for (int k = 0; k < q; ++k) {  /* Mm <- H_k Mm H_k, H_k = I - beta v v' (Q'HQ, Q = H_0 ... H_{q-1}) */
-    const double* v = A + NX * k;
-    for (int j = 0; j < NX; ++j) {
-      double tau = 0.0;
-      for (int i = k; i < NX; ++i) tau += v[i] * Mm[i + NX * j];
-      tau *= beta[k];
-      for (int i = k; i < NX; ++i) Mm[i + NX * j] -= tau * v[i];
-    }
-    for (int i = 0; i < NX; ++i) {
-      double tau = 0.0;
-      for (int j = k; j < NX; ++j) tau += Mm[i + NX * j] * v[j];
-      tau *= beta[k];
-      for (int j = k; j < NX; ++j) Mm[i + NX * j] -= tau * v[j];
-    }
-  }
-  /* the trailing (NX - q) block of Q'HQ is Z'HZ: move it to the leading block and factorise it */
-  int m = NX - q;
-  for (int j = 0; j < m; ++j)
-    for (int i = 0; i < m; ++i) A[i + NX * j] = Mm[(q + i) + NX * (q + j)];
-  return dsqp_chol_block(A, m, 0.0, L);
 }
 
 /* the l1 constraint violation of x (bounds) and g (rows) */
@@ -416,7 +354,6 @@ int %(name)s(const double** arg, double** res, long long* iw, double* w, int mem
     for (int i = 0; i < NG; ++i) lg[i] += step * (lam[NX + i] - lg[i]);
     short_step = step * dmax < 1e-10;
   }
-  int saddle = pr < TOL_PR && du < TOL_DU && dsqp_saddle(H, J, x, g, lbx, ubx, lbg, ubg, lx, lg, w);
   double total = f;
   for (int j = 0; j < NX; ++j) total += x[j] + lx[j];
   for (int i = 0; i < NG; ++i) total += g[i] + lg[i];
@@ -425,7 +362,7 @@ int %(name)s(const double** arg, double** res, long long* iw, double* w, int mem
   if (res[1]) memcpy(res[1], g, NG * sizeof(double));
   if (res[2]) memcpy(res[2], lx, NX * sizeof(double));
   if (res[3]) memcpy(res[3], lg, NG * sizeof(double));
-  if (res[4]) { res[4][0] = pr; res[4][1] = du; res[4][2] = total; res[4][3] = saddle; }
+  if (res[4]) { res[4][0] = pr; res[4][1] = du; res[4][2] = total; }
   return 0;
 }
 """

@@ -182,7 +182,7 @@ int nmpc_team_step(long long n, const double* obs, const long long* indptr, cons
     }
     if (sqp((const double**)P[Q_ARG], (double**)P[Q_RES], (long long*)P[Q_IW], (double*)P[Q_W], 0)) continue;
     const double* kkt = (const double*)P[Q_KKT];
-    if (!(kkt[0] < TOL_PR && kkt[1] < TOL_DU && isfinite(kkt[2]) && kkt[3] == 0.0)) continue;
+    if (!(kkt[0] < TOL_PR && kkt[1] < TOL_DU && isfinite(kkt[2]))) continue;
     /* accept: z_prev, the plan, the warm start shifted by one node */
     const double* z = (const double*)P[Q_X];
     const double* lam_x = (const double*)P[Q_LAM_X];

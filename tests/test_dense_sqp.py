@@ -130,24 +130,3 @@ def test_dense_formation_solves_reach_the_points_of_sqpmethod(scenario, max_cycl
         np.testing.assert_allclose(b.z, a.z, rtol=0, atol=1e-6)
         agreed += 1
     assert agreed >= 40
-
-
-def test_a_saddle_point_is_not_reported_as_a_solution():
-    """min (x₀ − 2)² − x₁² from x₁ = 0: the SQP reaches the KKT point (2, 0), a saddle (negative
-    curvature along x₁, no constraint active there): not converged. Fixing x₁ by an equality (its
-    multiplier 0, the constraint at its bound), or by one with a non-zero multiplier, makes the same
-    curvature harmless: converged."""
-    x, p = ca.SX.sym("x", 2), ca.SX.sym("p")
-    f = (x[0] - 2.0) ** 2 - x[1] ** 2
-    free = {"x": x, "p": p, "f": f, "g": x[0] + 10.0 * p}
-    solve, inp, out = _bound(free, {"tol_pr": 1e-9, "tol_du": 1e-9}, ubg=[100.0])
-    with pytest.raises(RuntimeError, match="negative curvature"):
-        solve.evaluate()
-    np.testing.assert_allclose(out["x"], [2.0, 0.0], atol=1e-9)  # it did reach the KKT point
-    held = {"x": x, "p": p, "f": f, "g": x[1] - p}
-    for at in (0.0, 0.5):
-        solve, inp, out = _bound(held, {"tol_pr": 1e-9, "tol_du": 1e-9}, lbg=[0.0], ubg=[0.0])
-        inp["p"][:] = at
-        solve.evaluate()
-        np.testing.assert_allclose(out["x"], [2.0, at], atol=1e-9)
-        np.testing.assert_allclose(out["lam_g"], [2.0 * at], atol=1e-9)
