@@ -183,7 +183,7 @@ static int dsqp_qp(const double* L, const double* q, const double* J, const doub
       double bound = (k %% 2) ? hi[c] : lo[c];
       if (isinf(bound)) continue;
       int in = 0;
-      for (int j = 0; j < na; ++j) in |= (act[j] == k);
+      for (int j = 0; j < na; ++j) in |= (act[j] / 2 == k / 2);  /* (an active side rules out its opposite) */
       if (in) continue;
       double s = dsqp_slack(J, lo, hi, k, d);
       if (s < -1e-12 * (1.0 + fabs(bound)) && s < worst) { worst = s; p = k; }
@@ -249,7 +249,7 @@ static int dsqp_qp(const double* L, const double* q, const double* J, const doub
         if (r[j] > 0.0 && u[j] / r[j] < t1) { t1 = u[j] / r[j]; drop = j; }
       }
       if (!dependent) t2 = -dsqp_slack(J, lo, hi, p, d) / tt;
-      if (isinf(t1) && isinf(t2)) return 1;
+      if (!(t1 < INFINITY) && !(t2 < INFINITY)) return 1;  /* (NaN normals included) */
       double step = t2 <= t1 ? t2 : t1;
       if (!dependent) for (int i = 0; i < NX; ++i) d[i] += step * z[i];
       for (int j = 0; j < na; ++j) u[j] -= step * r[j];
@@ -261,6 +261,7 @@ static int dsqp_qp(const double* L, const double* q, const double* J, const doub
         ++na;
         break;
       }
+      if (drop < 0) return 1;
       for (int j = drop; j + 1 < na; ++j) {
         act[j] = act[j + 1];
         u[j] = u[j + 1];
@@ -312,12 +313,13 @@ int %(name)s(const double** arg, double** res, long long* iw, double* w, int mem
       for (int i = 0; i < NG; ++i) s += J[i + NG * j] * lg[i];
       if (fabs(s) > du || s != s) du = s != s ? NAN : fabs(s);
     }
-    if ((pr < TOL_PR && du < TOL_DU) || it >= MAX_ITER || short_step || !isfinite(f) || du != du) break;
+    if ((pr < TOL_PR && du < TOL_DU) || it >= MAX_ITER || short_step || !isfinite(f) || !isfinite(du)) break;
     double scale = 1.0;
     for (int j = 0; j < NX; ++j) if (fabs(H[j + NX * j]) > scale - 1.0) scale = 1.0 + fabs(H[j + NX * j]);
-    double delta = 0.0;
-    while (dsqp_chol(H, delta, L) && delta < 1e12 * scale) delta = delta == 0.0 ? 1e-6 * scale : 10.0 * delta;
-    if (!(delta < 1e12 * scale)) break;  /* no finite regularisation (a non-finite H): stop unconverged */
+    int factored = !dsqp_chol(H, 0.0, L);
+    for (double delta = 1e-6 * scale; !factored && delta < 1e12 * scale; delta *= 10.0)
+      factored = !dsqp_chol(H, delta, L);
+    if (!factored) break;  /* no finite regularisation (a non-finite H): stop unconverged */
     for (int c = 0; c < NC; ++c) {
       double v = c < NX ? x[c] : g[c - NX];
       lo[c] = (c < NX ? lbx[c] : lbg[c - NX]) - v;

@@ -14,9 +14,14 @@ bit for bit). It calls the robots' own compiled SQP (:mod:`controllers.compiled`
 What it does not do, it leaves to the robot's own :meth:`~controllers.nmpc.RobotController.act`,
 from the same inputs: a robot that has heard nothing yet, a solve that failed (the IPOPT rescue
 and the fallbacks), or one whose solver could not be evaluated. It applies where the robot-by-robot
-path has nothing more to do: the kinematic plant, no communication model, no leader relay, no
-own-state filter, static obstacles, the ``corrected`` profile, compiled solvers and no per-step
-records (:meth:`TeamStep.build` says why not otherwise).
+path has nothing more to do: the kinematic plant, no communication model, no own-state filter,
+static obstacles, the ``corrected`` profile, compiled solvers and no per-step records
+(:meth:`TeamStep.build` says why not otherwise).
+
+While it is used, the team's messages, broadcasts and leader-relay estimates live in its buffers
+(:attr:`TeamStep.previous`, :attr:`TeamStep.estimates`): the controller's
+:class:`~controllers.channel.MessageChannel` is not posted to, and a robot's ``leader_estimate``
+attribute is brought up to date only when the robot acts on its own.
 """
 
 from __future__ import annotations

@@ -130,3 +130,30 @@ def test_dense_formation_solves_reach_the_points_of_sqpmethod(scenario, max_cycl
         np.testing.assert_allclose(b.z, a.z, rtol=0, atol=1e-6)
         agreed += 1
     assert agreed >= 40
+
+
+def test_an_equality_held_by_one_side_is_not_taken_for_infeasible():
+    """An equality row of large norm (lbg = ubg): once one side is active, round-off on the other
+    side must not end the QP as infeasible."""
+    x, p = ca.SX.sym("x", 4), ca.SX.sym("p", 4 + 12)  # the target, then the rows (column-major)
+    rows_of = ca.reshape(p[4:], 3, 4)
+    nlp = {"x": x, "p": p, "f": 0.5 * ca.sumsqr(x - p[:4]), "g": ca.mtimes(rows_of, x)}
+    solve, inp, out = _bound(nlp, {"tol_pr": 1e-6, "tol_du": 1e-6})
+    rng = np.random.default_rng(3)
+    for _ in range(3000):
+        rows = rng.normal(size=(3, 4)) * 10.0 ** rng.uniform(0, 6, size=(3, 1))
+        b = rows @ rng.normal(size=4)
+        inp["p"][:4], inp["p"][4:] = rng.normal(size=4), rows.ravel(order="F")
+        inp["lbg"][:], inp["ubg"][:] = b, b
+        inp["x0"][:] = inp["lam_x0"][:] = inp["lam_g0"][:] = 0.0
+        solve.evaluate()
+        np.testing.assert_allclose(rows @ out["x"], b, rtol=0, atol=1e-9 * (1 + np.abs(rows).max()))
+
+
+def test_a_non_finite_jacobian_stops_the_solve_cleanly():
+    """√x at x = 0 has an infinite derivative: the solve stops unconverged, nothing written out of bounds."""
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p")
+    nlp = {"x": x, "p": p, "f": ca.sumsqr(x - 1.0), "g": ca.sqrt(x[0]) + x[1]}
+    solve, inp, out = _bound(nlp, {}, lbg=[0.5], ubg=[1.0], lam_g0=[-1.0])
+    with pytest.raises(RuntimeError, match="Not_Converged|Non_Finite"):
+        solve.evaluate()

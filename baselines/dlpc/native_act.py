@@ -104,12 +104,16 @@ def _unbuilt() -> None:
 
 
 def _offset(view: np.ndarray, base: np.ndarray) -> int | None:
-    """The column of ``base``'s rows where the row view ``view`` starts, or None if it is not one."""
-    if view.base is not base and view.base is not getattr(base, "base", None):
+    """The column of ``base``'s rows (n, columns) where the columns of ``view`` (n, width) start, or
+    None unless ``view`` is such a block of ``base``."""
+    if view.ndim != 2 or base.ndim != 2 or view.shape[0] != base.shape[0] or not np.shares_memory(view, base):
         return None
-    if view.ndim != 2 or view.strides != (base.strides[0], 8) or view.shape[0] != base.shape[0]:
+    if view.strides != (base.strides[0], 8) or base.strides[1] != 8:
         return None
-    return (view.ctypes.data - base.ctypes.data) // 8
+    offset, rest = divmod(view.ctypes.data - base.ctypes.data, 8)
+    if rest or offset < 0 or offset + view.shape[1] > base.shape[1]:
+        return None
+    return offset
 
 
 class CompiledAct:
