@@ -52,7 +52,7 @@ CVODES_OPTIONS: Mapping[str, Any] = MappingProxyType({"abstol": 1e-10, "reltol":
 """Tolerances of the CVODES one-step prediction (``prediction="cvodes"``)."""
 HESSIANS: tuple[str, ...] = ("gauss-newton", "exact-regularised", "exact")
 QPS: tuple[str, ...] = ("dense", "qrqp")
-"""QP methods of the formation layer's compiled SQP (:attr:`SolverConfig.qp`)."""
+"""QP methods of the layers' compiled SQPs (:attr:`SolverConfig.qp`)."""
 WEIGHT_SCALINGS: tuple[str, ...] = ("degree", "none")
 PINNINGS: tuple[str, ...] = ("scenario", "degree")
 PINNING: str = "degree"
@@ -235,11 +235,11 @@ class SolverConfig:
         written as a sum of squares, constraint curvature left out: every QP is convex),
         ``"exact-regularised"`` (exact Hessian of the Lagrangian + 1e-8·I, no convexification), or
         ``"exact"`` (CasADi's own, combine with ``convexify_strategy`` in ``options``)
-    qp : ``sqp`` with the ``native`` backend only: how the formation layer's compiled SQP solves its
-        QPs: ``"dense"`` (default; :mod:`controllers.dense_sqp`: Cholesky and a dual active-set
-        method on the dense QP, an ℓ1 merit line search) or ``"qrqp"`` (CasADi's ``sqpmethod`` with
-        ``qrqp`` generated as C: its iterates, to round-off). The tracking layer always uses ``qrqp``,
-        and the ``casadi`` backend the ``sqpmethod`` object
+    qp : ``sqp`` with the ``native`` backend only: how the layers' compiled SQPs solve their QPs:
+        ``"dense"`` (default; :mod:`controllers.dense_sqp`: Cholesky and a dual active-set method on
+        the dense QP, an ℓ1 merit line search) or ``"qrqp"`` (CasADi's ``sqpmethod`` with ``qrqp``
+        generated as C: its iterates, to round-off). The ``casadi`` backend uses the ``sqpmethod``
+        object
     rescue : ``sqp`` only: when an SQP solve fails, solve the same NLP again with IPOPT (built once,
         the published options) before falling back; cold starts and sharp turns are where SQP fails
     options : extra CasADi ``nlpsol`` options merged over the defaults (plugin options nested as

@@ -1,4 +1,4 @@
-"""A dense SQP for small NLPs, generated as C: the formation layer's default compiled solve.
+"""A dense SQP for small NLPs, generated as C: the default compiled solve of the NMPC's layers.
 
 CasADi can generate C for its ``sqpmethod`` only with the ``qrqp`` QP solver, whose sparse QR of the
 whole KKT matrix is refactorised at every active-set change; on the formation NLP (20 variables,

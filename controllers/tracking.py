@@ -322,7 +322,7 @@ class TrackingProblem(CheckedSolves):
                 mx_nlp, mx_hess, _, _ = self._nlp(ca.MX, discrete_step_mx("dynamic", params, dt))
                 return mx_nlp, {**opts, "hess_lag": mx_hess}
 
-            compiled = compile_sqp(build, ("tracking", *key))
+            compiled = compile_sqp(build, ("tracking", *key), dense=config.solver.qp == "dense")
         g_fun = ca.Function(f"{name}_g", [nlp["x"], nlp["p"]], [nlp["g"]])
         return solver, rescue, compiled, g_fun, lbg, ubg, bool(opts.get("error_on_fail"))
 

@@ -1,5 +1,7 @@
 """The formation layer's compiled SQP (controllers.compiled) against CasADi's sqpmethod object."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -74,15 +76,18 @@ def test_compiled_sqp_gives_the_iterates_of_sqpmethod(scenario, max_cycles, opti
 
 
 @pytest.mark.slow
-def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod(record_tracking_inputs):
+@pytest.mark.parametrize("qp", ["dense", "qrqp"])
+def test_compiled_tracking_sqp_gives_the_torques_of_sqpmethod(record_tracking_inputs, qp):
     """The tracking SQP is generated from the same NLP written in MX (one RK4 sub-step called 25
-    times instead of 25 unrolled copies): fed the same states and references along a closed loop of
-    case 1.2, it gives the object's torques and outcomes."""
+    times instead of 25 unrolled copies), as the dense SQP or as sqpmethod + qrqp: fed the same
+    states and references along a closed loop of case 1.2, it gives the object's torques and outcomes."""
     sc, used, seen = record_tracking_inputs("case1.2", 150)
     assert used.compiled
-    pair = [TrackingProblem(used.config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, backend=b)
+    config = replace(used.config, solver=replace(used.config.solver, qp=qp))
+    pair = [TrackingProblem(config, sc.robot, used.obstacles, sc.dt, sc.bounds.torque, backend=b)
             for b in ("native", "casadi")]
     assert [p.compiled for p in pair] == [True, False]
+    assert type(pair[0]._bound.sqp).__name__ == ("DenseSQP" if qp == "dense" else "CompiledSQP")
     stalled = 0
     for args in seen:
         a, b = (p.solve(*args) for p in pair)
