@@ -277,9 +277,15 @@ def test_the_one_call_act_gives_the_step_by_step_numbers(setup):
         assert pols[0].statistics()["retries"] > 0
     for k, w in pols[0].team.W.items():
         assert torch.equal(w, pols[1].team.W[k]), k
-    pols[0].reset()  # a new episode (weights back to the start) acts alike again
-    pols[1].reset()
+    pols[0].reset()  # a new episode (weights back to the start) acts alike again, and so it does
+    pols[1].reset()  # after learning is switched off or on
     obs, _ = env.reset(seed=1)
-    acts = [p.act(obs) for p in pols]
-    for a in obs:
-        np.testing.assert_array_equal(acts[0][a], acts[1][a])
+    for k in range(4):
+        if k == 2:
+            for p in pols:
+                p.online = not p.online
+        acts = [p.act(obs) for p in pols]
+        for a in obs:
+            np.testing.assert_array_equal(acts[0][a], acts[1][a])
+        obs, *_ = env.step(acts[0])
+    assert pols[0]._fused.learn == pols[0].online

@@ -372,15 +372,13 @@ class DLPCController:
     def _compiled_act(self) -> CompiledAct | None:
         """The one-call act (:mod:`baselines.dlpc.native_act`) once the compiled parse and the compiled
         sweep are both bound (after the first step), None where it does not apply."""
-        fused = self._fused
-        if fused is None or fused is False:
-            bound = self.team._bound
-            if fused is False or bound is None or self._compiled_parse is None or self._links is not None:
-                return None
+        fused, bound = self._fused, self.team._bound
+        if fused is False or bound is None or self._compiled_parse is None or self._links is not None:
+            return None
+        if fused is None or fused.bound is not bound or fused.learn != self.online:  # (built again when they change)
             fused = self._fused = CompiledAct.build(self._compiled_parse, bound, self.online, self.team._threads()) \
                 or False
-            return fused or None
-        return fused if fused.bound is self.team._bound and fused.learn == self.online else None
+        return fused or None
 
     def _act_compiled(self, fused: CompiledAct, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """:meth:`act` in one compiled call (the same numbers); a sweep that needs retries goes on in
