@@ -165,6 +165,14 @@ def _own_state_filter(scenario: Scenario, plant: str) -> list[tuple[np.ndarray, 
     return [(rows, OwnStateEKF(plant, p, scenario.dt, len(rows), cfg)) for p, rows in scenario.robot_kinds()]
 
 
+def _message(index: int, step: int, obs: np.ndarray, velocity: np.ndarray,
+             leader: tuple[int, tuple[float, float, float, float]] | None) -> Message:
+    """Robot ``index``'s message of ``step``: its position and offset from its observation ``obs``, the
+    velocity reference it broadcast last (2,) [m/s] and its leader-relay estimate."""
+    o, b = obs.tolist(), velocity.tolist()
+    return Message(index, step, (o[_X], o[_Y]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]), leader)
+
+
 def _extrapolated(position: tuple[float, float], velocity: Any, lag: float) -> tuple[float, float]:
     """``position`` moved ``lag`` seconds ahead at ``velocity`` (unchanged when ``lag`` is 0)."""
     if not lag:
@@ -266,9 +274,7 @@ class RobotController:
             c, s = float(obs[_COS]), float(obs[_SIN])
             self.virtual.reset(np.array([obs[_X], obs[_Y], math.atan2(s, c)], dtype=float))
             self._started = True
-        o, b = obs.tolist(), self.broadcast.tolist()
-        return Message(self.index, step, (o[_X], o[_Y]), (o[_OFFSET.start], o[_OFFSET.start + 1]), (b[0], b[1]),
-                       self.leader_estimate)
+        return _message(self.index, step, obs, self.broadcast, self.leader_estimate)
 
     def _nearby(self, obs: np.ndarray) -> np.ndarray | None:
         """The barrier parameters (R, :data:`~controllers.cbf.PAIR_SLOT`) of the robots sensed nearby,
@@ -533,7 +539,7 @@ class ConsensusNMPC:
                 c._record(step, _BATCH_VIRTUAL_FAILED, False, times[i])
             else:
                 c.leader_estimate = ts.estimate(ts.previous_estimates[i])
-                u[i] = c.act(obs[i], self._heard(i, team, step), step, ts.nearby[i])
+                u[i] = c.act(obs[i], self._heard(i, team, step), step, None if ts.nearby is None else ts.nearby[i])
                 ts.set_estimate(i, c.leader_estimate)
         return u
 
@@ -541,10 +547,7 @@ class ConsensusNMPC:
         """Robot i's inbox of a batched step: its in-neighbours' positions and offsets from the
         observations (n, size), their broadcasts of the last step."""
         ts = self._team_step
-        prev = ts.previous
-        return {j: Message(j, step, (float(team[j, _X]), float(team[j, _Y])),
-                           (float(team[j, _OFFSET.start]), float(team[j, _OFFSET.start + 1])),
-                           (float(prev[j, 0]), float(prev[j, 1])), ts.estimate(ts.previous_estimates[j]))
+        return {j: _message(j, step, team[j], ts.previous[j], ts.estimate(ts.previous_estimates[j]))
                 for j in self.channel.in_neighbours(i)}
 
     def _team_nearby(self, obs: np.ndarray) -> np.ndarray | list[None]:

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from formation_env.layout import OWN, ObsLayout
-from wmr_infra.native import EXACT_FLAGS, compile_library, load_c_function
+from wmr_infra.native import EXACT_FLAGS, compile_library, function_address, load_c_function
 
 from .cbf import _EMPTY_ROW, PAIR_SLOT
 from .compiled import _BoundCompiled
@@ -232,10 +232,6 @@ int nmpc_team_step(long long n, const double* obs, const long long* indptr, cons
 """
 
 
-def _address(obj: object) -> int:
-    return ctypes.cast(obj, ctypes.c_void_p).value or 0
-
-
 class TeamStep:
     """The compiled team step of a :class:`~controllers.nmpc.ConsensusNMPC` (module doc); build it with
     :meth:`build`.
@@ -282,9 +278,13 @@ class TeamStep:
         # observations
         self._pairs = nmpc._pair_slots if ctl[0].formation.R else None
         self.observations = self._pairs.obs if self._pairs is not None else np.zeros((n, nmpc.layout.size))
-        self.nearby = self._pairs.out if self._pairs is not None else np.zeros((n, 1, PAIR_SLOT))
+        self.nearby = self._pairs.out if self._pairs is not None else None
+        """The nearby-robot slot parameters (n, slots, PAIR_SLOT) of the last step; None without slots."""
+        no_slots = np.zeros((n, 1, PAIR_SLOT))  # (what the C code reads when the formation NLP has none)
         ptr = ctypes.c_void_p
-        buffers = (self.observations, self._indptr, self._indices, self._weights, self._ptrs, self._scal, self.nearby)
+        buffers = (self.observations, self._indptr, self._indices, self._weights, self._ptrs, self._scal,
+                   self.nearby if self.nearby is not None else no_slots)
+        self._no_slots = no_slots
         state = (self.previous, self.estimates, self.previous_estimates, self.started, self.actions, self.outcomes,
                  self.times)
         self._call = (function, ctypes.c_longlong(n), *(ptr(b.ctypes.data) for b in buffers), ptr(solve), ptr(step),
@@ -346,7 +346,8 @@ class TeamStep:
                                  hold_gil=True)
         except (RuntimeError, OSError) as exc:
             return None, f"could not compile the team step ({exc})"
-        return cls(nmpc, fn, _address(sqp.function), _address(ctl[0].virtual._integrator._f._fn)), ""
+        step = function_address(ctl[0].virtual._integrator._f._fn)
+        return cls(nmpc, fn, function_address(sqp.function), step), ""
 
     @staticmethod
     def estimate(row: np.ndarray) -> tuple[int, tuple[float, float, float, float]] | None:

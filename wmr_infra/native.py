@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["COMPILE_FLAGS", "EXACT_FLAGS", "NUMPY_SUM_C", "compile_library", "load_c_function", "load_exact",
+           "function_address",
            "available_cores", "default_threads", "resolve_threads", "passive_openmp_waits"]
 
 logger = logging.getLogger(__name__)
@@ -162,6 +163,11 @@ def load_c_function(library: str | os.PathLike[str], name: str, restype: Any, ar
     fn.restype = restype
     fn.argtypes = list(argtypes)
     return fn
+
+
+def function_address(fn: Any) -> int:
+    """The address of a loaded C function (a :func:`load_c_function` result), for C code that calls it."""
+    return ctypes.cast(fn, ctypes.c_void_p).value or 0
 
 
 def load_exact(source: str, prefix: str, functions: Sequence[tuple[str, Any, Sequence[Any]]],

@@ -196,6 +196,8 @@ class DLPCController:
             self.layout, self.plant == "kinematic", self._robot_barrier, self._slot_cols, self._slot_sign,
             self._pinned, nbr, mask, self._robot_distance, self._robot_range,
             (self._u_low, self._u_high, sc.dt, sc.bounds.speed))
+        # the one-call act: built at the first step that has the compiled parse and sweep (False: none)
+        self._fused: CompiledAct | bool | None = None
         self.reset()
 
     # ------------------------------------------------------------------ episode state
@@ -209,8 +211,6 @@ class DLPCController:
         self._leader_est: np.ndarray | None = None
         self._links: tuple[np.ndarray, np.ndarray] | None = None  # this step's links (a communication model)
         self.monitors: list[StepMonitor] = []
-        if not hasattr(self, "_fused"):
-            self._fused: CompiledAct | bool | None = None  # built at the first step that has both (False: none)
 
     def set_initial_weights(self, weights: dict[str, torch.Tensor]) -> None:
         """Use ``weights`` (shared) as the initial weights of every later episode (each robot's own

@@ -395,6 +395,13 @@ class SweepInputs:
 
 
 # ------------------------------------------------------------------------------- the team
+def _monitor(gmax_a: float, gmax_c: float, cost: float, retries: int, reinits: int, raw_a: float, raw_c: float,
+             clamped: int) -> StepMonitor:
+    """A control step's monitor (a non-finite mean cost counted as inf)."""
+    return StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, retries, reinits, raw_a, raw_c,
+                       clamped)
+
+
 class TeamLearner:
     """Actor-critic weights of every robot and the batched receding-horizon sweep.
 
@@ -558,8 +565,7 @@ class TeamLearner:
         gmax_a, gmax_c, cost = self._compiled_summary()[:3]
         self.steps += 1
         raw_a, raw_c, clamped = self._last_raw
-        return StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, 0, 0, max(0.0, raw_a),
-                           max(0.0, raw_c), clamped)
+        return _monitor(gmax_a, gmax_c, cost, 0, 0, max(0.0, raw_a), max(0.0, raw_c), clamped)
 
     def _control_step(self, X0, L0, UL, d, delta, obstacles, omask, learn, max_restarts, swept=False):
         if not learn:
@@ -595,8 +601,7 @@ class TeamLearner:
             u = u0.numpy()
             if not math.isfinite(u.sum()):  # (a sum of finite inputs this large is not finite only by overflow)
                 u0 = torch.from_numpy(np.where(np.isfinite(u), u, 0.0))
-        return u0, StepMonitor(gmax_a, gmax_c, cost if math.isfinite(cost) else math.inf, retries, reinits,
-                               raw_a, raw_c, clamped)
+        return u0, _monitor(gmax_a, gmax_c, cost, retries, reinits, raw_a, raw_c, clamped)
 
     def _broken(self) -> np.ndarray:
         """[n] bool: robots with a non-finite weight (a row is non-finite iff its sum is, barring a

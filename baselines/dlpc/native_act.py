@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from wmr_infra.native import compile_library, load_c_function
+from wmr_infra.native import compile_library, function_address, load_c_function
 
 if TYPE_CHECKING:
     from .kernel import BoundSweep
@@ -83,10 +83,6 @@ int dlpc_act(const long long* cfg, void* const* fn, void* const* ptr) {
   return 0;
 }
 """
-
-
-def _address(obj: object) -> int:
-    return ctypes.cast(obj, ctypes.c_void_p).value or 0
 
 
 def _driver() -> ctypes._CFuncPtr | None:
@@ -156,7 +152,7 @@ class CompiledAct:
         kernel = bound.kernel
         cfg = np.array([n, bound.horizon, int(bool(learn)), int(threads), bound.st.shape[1], bound.cst.shape[1], u0,
                         *copies], dtype=np.int64)
-        fns = np.array([_address(f) for f in (parse._fn, kernel._sweep, kernel._policy, parse._finish)],
+        fns = np.array([function_address(f) for f in (parse._fn, kernel._sweep, kernel._policy, parse._finish)],
                        dtype=np.uint64)
         st, W, cst, gat, nbr, prm, disc, summary = bound._ptr
         fh, fa, fc = parse._finish_args
