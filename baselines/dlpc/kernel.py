@@ -35,18 +35,27 @@ import math
 
 import casadi as ca
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 
 from formation_env._deprecation import renamed_keywords
 from wmr_infra.casadi_lock import serialised
 from wmr_infra.native import NUMPY_SUM_C, compile_library, load_c_function
+from wmr_infra.sx_lanes import LANE_HEADER, lane_function
 
 from . import maths
 from .config import DLPCConfig
-from .terms import CASADI
+from .terms import CASADI, Ops
 
 __all__ = ["SweepKernel", "BoundSweep", "sweep_kernel", "MAX_COMPILED_SLOTS", "PARAM_NAMES"]
 
 logger = logging.getLogger(__name__)
+
+LANES = 2
+"""Robots per call of a phase (their values side by side in SIMD registers)."""
+
+_FLAGS = (("-O3", "-fopenmp"), ("-O3", "-Wno-unknown-pragmas"))
+"""The generated phases are long straight-line code: -O3 schedules them better than -O2."""
 
 MAX_COMPILED_SLOTS = 8
 """Largest neighbour-slot count K compiled (the critic's (4K+4)² weights are unrolled; beyond
@@ -106,6 +115,19 @@ def _dot(u, v):
     return acc
 
 
+def _trig(known: dict) -> Ops:
+    """CasADi's operations, except that cos and sin of the angles in ``known`` ({angle symbol: (cos, sin)},
+    the row's stored values) are those values: each angle's pair is computed once per predicted step."""
+    def lookup(k: int, fallback):
+        def f(v):
+            for angle, pair in known.items():
+                if ca.is_equal(v, angle):
+                    return pair[k]
+            return fallback(v)
+        return f
+    return CASADI._replace(cos=lookup(0, ca.cos), sin=lookup(1, ca.sin))
+
+
 def _error(xi, xn, li, a, b, w, d, delta):
     """e_i (:func:`~baselines.dlpc.maths.local_error`) from the own state, the K neighbour states
     (lists of 4) and the leader estimate: the neighbour sum unrolled over the slots."""
@@ -118,23 +140,26 @@ def _error(xi, xn, li, a, b, w, d, delta):
     return maths.local_error(xi, consensus, li, b, w, delta, CASADI)
 
 
-def _obstacles(p, x, obs, omask, safe):
-    """Force field (body frame) [2], stage barrier value and its position gradient [2]: the M slots of
-    :func:`~baselines.dlpc.maths.obstacle_slot`, unrolled."""
+def _obstacle_terms(x, ob, safe):
+    """Force field (body frame) [2], stage barrier value and its position gradient [2] at x from the
+    obstacle slots' sums ``ob`` (5: Σ g(d)·(dx, dy), Σ value, Σ gradient), which the C driver adds up
+    over the slots of :func:`_obstacle_slot` that are in range."""
     if not safe:
         return [0, 0], 0, [0, 0]
-    gw, value, grad = [0, 0], 0, [0, 0]
-    for k, (cx, cy, rad) in enumerate(obs):
-        f, val, gr = maths.obstacle_slot(x[0] - cx, x[1] - cy, rad, omask[k], p, CASADI)
-        gw = [gw[0] + f[0], gw[1] + f[1]]
-        value = value + val
-        grad = [grad[0] + gr[0], grad[1] + gr[1]]
-    return maths.body_frame(ca.cos(x[2]), ca.sin(x[2]), [-gw[0], -gw[1]]), value, grad
+    return maths.body_frame(ca.cos(x[2]), ca.sin(x[2]), [-ob[0], -ob[1]]), ob[2], [ob[3], ob[4]]
+
+
+def _obstacle_slot() -> ca.Function:
+    """``dlpc_O``: one obstacle slot's terms (5) from (dx, dy, radius, mask) and the parameters
+    (:func:`~baselines.dlpc.maths.obstacle_slot`)."""
+    v, p_s = ca.SX.sym("slot", 4), ca.SX.sym("prm", len(PARAM_NAMES))
+    p = dict(zip(PARAM_NAMES, ca.vertsplit(p_s)))
+    f, val, grad = maths.obstacle_slot(v[0], v[1], v[2], v[3], p, CASADI)
+    return ca.Function("dlpc_O", [v, p_s], [ca.cse(ca.vertcat(f[0], f[1], val, grad[0], grad[1]))])
 
 
 # ------------------------------------------------------------------------------- the C driver
-_DRIVER = r"""
-#include <stdlib.h>
+_DRIVER = r"""#include <stdlib.h>
 #include <string.h>
 #ifdef _OPENMP
 #include <omp.h>
@@ -144,70 +169,211 @@ _DRIVER = r"""
 #define C_ {C}
 #define G_ {G}
 #define K_ {K}
-#define NIW_ {NIW}
-#define NW_ {NW}
-#define NARG_ {NARG}
-#define NRES_ {NRES}
-typedef int (*phase_t)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
+#define M_ {M}
+#define NZ_ {NZ}
+#define SAFE_ {SAFE}
+#define LANES_ {LANES}
+typedef void (*phase_t)(const double* const*, double* const*);
+typedef struct {{ double step[LANES_][2 * NZ_]; double g[LANES_][G_]; }} scratch_t;
+/* One team's buffers: rows of the state, weights and constants; the graph (the in-neighbours nbr [n,K];
+   the robots in schedule order; the reverse links as CSR: for robot i, the codes j*K + s of the slots s
+   of robots j that read i, ascending) and the schedule's lag L in groups of LANES_ robots. */
+typedef struct {{
+  long long n, N, L;
+  double *st, *W;
+  const double *cst, *prm;
+  const long long *nbr, *order, *rptr, *ridx;
+  double (*tp)[3];
+}} team_t;
 
-typedef void (*put_t)(double*, const double*);
-typedef struct {{ double so[S_]; double wo[WN_]; casadi_int iw[NIW_]; double w[NW_]; }} scratch_t;
-{PUTS}
-/* A parallel region costs about a microsecond even with one thread (OpenMP's if clause still enters
-   the runtime), and a sweep has some 70 of them: one thread runs the plain loops. */
-static inline void phase_row(phase_t f, put_t put, long long i, double* st, double* W, const double* cst,
-                             const double* gat, const double* prm, const double* tp, int write_w, scratch_t* sc) {{
-  const casadi_real* arg[NARG_]; casadi_real* res[NRES_];
-  arg[0] = st + i * S_; arg[1] = W + i * WN_; arg[2] = cst + i * C_; arg[3] = gat + i * G_;
-  arg[4] = prm; arg[5] = tp;
-  res[0] = sc->so; res[1] = write_w ? sc->wo : 0;
-  f(arg, res, sc->iw, sc->w, 0);
-  put(st + i * S_, sc->so);
-  if (write_w) memcpy(W + i * WN_, sc->wo, sizeof(double) * WN_);
+/* A group of up to LANES_ robots that run each phase together: their indices (unused lanes repeat the
+   first robot and write nothing) and how many there are. */
+typedef struct {{ long long i[LANES_]; int m; }} group_t;
+
+/* The critic's two products with its nz x nz weights Wc (row-major), in pairs of columns (nz = 4(K+1)):
+   y = Wc sigma, and the rank-one update Wc -= step sigma^T. */
+typedef double v2d __attribute__((vector_size(16)));
+static inline v2d load2(const double* p) {{ v2d v; memcpy(&v, p, sizeof v); return v; }}
+static __attribute__((noinline)) void critic_product(const double* wc, const double* sig, double* y) {{
+  for (int r = 0; r < NZ_; ++r) {{
+    v2d acc = load2(wc + r * NZ_) * load2(sig);
+    for (int c = 2; c < NZ_; c += 2) acc += load2(wc + r * NZ_ + c) * load2(sig + c);
+    y[r] = acc[0] + acc[1];
+  }}
+}}
+static __attribute__((noinline)) void critic_update(double* wc, const double* step, const double* sig) {{
+  v2d s[NZ_ / 2];
+  for (int c = 0; c < NZ_; c += 2) s[c / 2] = load2(sig + c);
+  for (int r = 0; r < NZ_; ++r) {{
+    const v2d k = {{step[r], step[r]}};
+    for (int c = 0; c < NZ_; c += 2) {{
+      const v2d v = load2(wc + r * NZ_ + c) - k * s[c / 2];
+      memcpy(wc + r * NZ_ + c, &v, sizeof v);
+    }}
+  }}
 }}
 
-static int run_phase(phase_t f, put_t put, long long n, double* st, double* W, const double* cst,
-                     const double* gat, const double* prm, const double* tp, int write_w, scratch_t* scr,
-                     int threads) {{
+/* A phase on the group's rows: it writes its outputs straight into the state (and weight) rows once it
+   has read its inputs (an unused lane writes its robot's values again); update: then the critic's
+   rank-one update from the step and sigma it leaves in the scratch. */
+static inline void phase(phase_t f, int update, const team_t* T, const group_t* G, const double* tp,
+                         scratch_t* sc) {{
+  const double* arg[6 * LANES_]; double* res[3 * LANES_];
+  for (int l = 0; l < LANES_; ++l) {{
+    const long long i = G->i[l];
+    arg[l] = res[l] = T->st + i * S_;
+    arg[LANES_ + l] = res[LANES_ + l] = T->W + i * WN_;
+    arg[2 * LANES_ + l] = T->cst + i * C_;
+    arg[3 * LANES_ + l] = sc->g[l]; arg[4 * LANES_ + l] = T->prm; arg[5 * LANES_ + l] = tp;
+    res[2 * LANES_ + l] = sc->step[l];
+  }}
+  f(arg, res);
+  if (update)
+    for (int l = 0; l < G->m; ++l) critic_update(T->W + G->i[l] * WN_ + {OFF_WC}, sc->step[l], sc->step[l] + NZ_);
+}}
+
+/* The in-neighbours' fields [off, off + len) of their state rows, slot after slot, into the scratch of
+   every lane. */
+static inline void gather(const team_t* T, const group_t* G, int off, int len, scratch_t* sc) {{
+  for (int l = 0; l < LANES_; ++l)
+    for (int s = 0; s < K_; ++s)
+      memcpy(sc->g[l] + s * len, T->st + T->nbr[G->i[l] * K_ + s] * S_ + off, sizeof(double) * len);
+}}
+
+/* The obstacle slots' sums at the point x (offset in the state row) of the group's robots into their
+   field ob (5: force sum (2, world frame), barrier value, its gradient (2)); a masked slot, or one beyond
+   the barrier's range, contributes exactly zero and is skipped. */
+static inline void obstacles(const team_t* T, const group_t* G, int x_off) {{
+  for (int l = 0; l < G->m; ++l) {{
+    double* row = T->st + G->i[l] * S_;
+    double* ob = row + {OFF_OB};
+    const double* x = row + x_off;
+    for (int q = 0; q < 5; ++q) ob[q] = 0.0;
+#if SAFE_
+    const double* c = T->cst + G->i[l] * C_;
+    for (int k = 0; k < M_; ++k) {{
+      const double* o = c + {OFF_OBS} + 3 * k;
+      const double m = c[{OFF_OMASK} + k];
+      const double dx = x[0] - o[0], dy = x[1] - o[1];
+      const double d = fmax(sqrt(dx * dx + dy * dy), 1e-9);
+      if (!(m != 0.0 && d < T->prm[{P_RANGE}])) continue;
+      const double in[4] = {{dx, dy, o[2], m}};
+      double out[5];
+      const double* arg[2] = {{in, T->prm}};
+      double* res[1] = {{out}};
+      dlpc_O(arg, res);
+      for (int q = 0; q < 5; ++q) ob[q] += out[q];
+    }}
+#endif
+  }}
+}}
+
+/* The costates of e_i held by the robots that read i, summed into robot i's lam_e (the order of a scatter
+   over the robots and their slots). */
+static inline void pull(const team_t* T, const group_t* G) {{
+  for (int l = 0; l < G->m; ++l) {{
+    const long long i = G->i[l];
+    double* dst = T->st + i * S_ + {OFF_LAME};
+    const double* own = T->st + i * S_ + {OFF_LAM};
+    for (int c = 0; c < 4; ++c) dst[c] = own[c];
+#if K_ > 0
+    for (long long q = T->rptr[i]; q < T->rptr[i + 1]; ++q) {{
+      const long long j = T->ridx[q] / K_, s = T->ridx[q] % K_;
+      const double m = T->cst[j * C_ + {OFF_MASK} + s];
+      const double* src = T->st + j * S_ + {OFF_LAM} + 4 * (s + 1);
+      for (int c = 0; c < 4; ++c) dst[c] += m * src[c];
+    }}
+#endif
+  }}
+}}
+
+/* The critic's product Wc sigma(z+) of the group's robots into their field wcs (zero after the last
+   predicted step, where the terminal costate takes its place). */
+static inline void products(const team_t* T, const group_t* G, int last) {{
+  for (int l = 0; l < G->m; ++l) {{
+    double* row = T->st + G->i[l] * S_;
+    if (last) memset(row + {OFF_WCS}, 0, sizeof(double) * NZ_);
+    else critic_product(T->W + G->i[l] * WN_ + {OFF_WC}, row + {OFF_SIGN}, row + {OFF_WCS});
+  }}
+}}
+
+/* Stage s of group u (schedule positions u*LANES_ ...). Stages 0-1 start from the measured state (error
+   and safe terms; features, critic and the first actor step, or, without learning, the actor's output);
+   then three per predicted step t: the next error and blocks (reads the in-neighbours' next states), the
+   next features and costate (reads their exported blocks), the targets and updates followed by the next
+   actor step or, after the last predicted step, the actor's output (reads the costates that the robots
+   reading i hold). A stage reads other robots' fields that the previous stages wrote and that no stage
+   before the next one overwrites. */
+static void stage(const team_t* T, long long s, long long u, int learn, scratch_t* sc) {{
+  group_t G;
+  G.m = 0;
+  for (int l = 0; l < LANES_; ++l) if (u * LANES_ + l < T->n) G.i[G.m++] = T->order[u * LANES_ + l];
+  for (int l = G.m; l < LANES_; ++l) G.i[l] = G.i[0];
+  if (s == 0) {{
+    gather(T, &G, {OFF_X}, 4, sc);
+    obstacles(T, &G, {OFF_X});
+    phase(dlpc_I1, 0, T, &G, T->tp[0], sc);
+  }} else if (s == 1) {{
+    gather(T, &G, {OFF_E}, 8, sc);
+    phase(dlpc_I2, 0, T, &G, T->tp[0], sc);
+    if (learn) phase(dlpc_A, 0, T, &G, T->tp[0], sc);
+    else phase(dlpc_F, 0, T, &G, T->tp[0], sc);
+  }} else {{
+    const long long t = (s - 2) / 3;
+    switch ((s - 2) % 3) {{
+      case 0:
+        gather(T, &G, {OFF_XN}, 4, sc);
+        obstacles(T, &G, {OFF_XN});
+        phase(dlpc_B1, 0, T, &G, T->tp[t], sc);
+        break;
+      case 1:
+        gather(T, &G, {OFF_EXPORT}, {LEN_EXPORT}, sc);
+        phase(dlpc_B2, 0, T, &G, T->tp[t], sc);
+        products(T, &G, t + 1 == T->N);
+        phase(dlpc_B3, 0, T, &G, T->tp[t], sc);
+        break;
+      default:
+        pull(T, &G);
+        gather(T, &G, {OFF_EXPORT}, {LEN_EXPORT}, sc);
+        phase(dlpc_C, 1, T, &G, T->tp[t], sc);
+        if (t + 1 < T->N) phase(dlpc_A, 0, T, &G, T->tp[t + 1], sc);
+        else phase(dlpc_F, 0, T, &G, T->tp[t], sc);
+    }}
+  }}
+}}
+
+/* All stages on all groups. With threads, stage by stage, each over the groups in parallel. On one
+   thread, as a wavefront: stage s of group u runs at iteration u + s*L, where L bounds the distance in
+   groups between linked robots, so every robot's data passes through the cache about once per sweep
+   instead of once per stage; each robot sees the same values in either order. */
+static int run(team_t* T, long long stages, int learn, int threads) {{
+  const long long groups = (T->n + LANES_ - 1) / LANES_, L = T->L;
+  scratch_t* scr = (scratch_t*)malloc(sizeof(scratch_t) * (threads > 0 ? threads : 1));
+  if (!scr) return 1;
 #ifdef _OPENMP
   if (threads > 1) {{
-    #pragma omp parallel for num_threads(threads)
-    for (long long i = 0; i < n; ++i)
-      phase_row(f, put, i, st, W, cst, gat, prm, tp, write_w, scr + omp_get_thread_num());
+    for (long long s = 0; s < stages; ++s) {{
+      #pragma omp parallel for num_threads(threads)
+      for (long long u = 0; u < groups; ++u) stage(T, s, u, learn, scr + omp_get_thread_num());
+    }}
+    free(scr);
     return 0;
   }}
 #endif
-  for (long long i = 0; i < n; ++i) phase_row(f, put, i, st, W, cst, gat, prm, tp, write_w, scr);
+  for (long long k = 0; k < groups + (stages - 1) * L; ++k)
+    for (long long s = k < groups ? 0 : (k - groups) / L + 1; s < stages && k - s * L >= 0; ++s)
+      stage(T, s, k - s * L, learn, scr);
+  free(scr);
   return 0;
 }}
 
-static inline void gather_row(long long i, const double* st, double* gat, const long long* nbr, int off, int len) {{
-  for (int s = 0; s < K_; ++s)
-    memcpy(gat + i * G_ + s * len, st + nbr[i * K_ + s] * S_ + off, sizeof(double) * len);
-}}
-
-static void gather(long long n, const double* st, double* gat, const long long* nbr, int off, int len,
-                   int threads) {{
-#ifdef _OPENMP
-  if (threads > 1) {{
-    #pragma omp parallel for num_threads(threads)
-    for (long long i = 0; i < n; ++i) gather_row(i, st, gat, nbr, off, len);
-    return;
-  }}
-#endif
-  for (long long i = 0; i < n; ++i) gather_row(i, st, gat, nbr, off, len);
-}}
-
-static void scatter(long long n, double* st, const double* cst, const long long* nbr) {{
-  for (long long i = 0; i < n; ++i)
-    for (int c = 0; c < 4; ++c) st[i * S_ + {LAME} + c] = st[i * S_ + {LAM} + c];
-  for (long long i = 0; i < n; ++i)
-    for (int s = 0; s < K_; ++s) {{
-      const double m = cst[i * C_ + {MASK} + s];
-      double* dst = st + nbr[i * K_ + s] * S_ + {LAME};
-      const double* src = st + i * S_ + {LAM} + 4 * (s + 1);
-      for (int c = 0; c < 4; ++c) dst[c] += m * src[c];
-    }}
+static team_t team(long long n, long long N, double* st, double* W, const double* cst, const long long* graph,
+                   const double* prm, double (*tp)[3]) {{
+  team_t T;
+  T.n = n; T.N = N; T.L = graph[0] > 0 ? graph[0] : 1;
+  T.st = st; T.W = W; T.cst = cst; T.prm = prm; T.tp = tp;
+  T.nbr = graph + 1; T.order = T.nbr + n * K_; T.rptr = T.order + n; T.ridx = T.rptr + n + 1;
+  return T;
 }}
 
 {NP_SUM}
@@ -236,51 +402,28 @@ static void summarise(long long n, const double* st, const double* W, double* ou
   out[6] = failed; out[7] = broken; out[8] = wild;
 }}
 
-static scratch_t* scratch(int threads) {{ return (scratch_t*)malloc(sizeof(scratch_t) * (threads > 0 ? threads : 1)); }}
-
-/* The init phases at the measured state: e, the safe terms, z, sigma, the critic's costate. */
-static void init_phases(long long n, double* st, double* W, const double* cst, double* gat,
-                        const long long* nbr, const double* prm, const double* tp, scratch_t* scr, int threads) {{
-  gather(n, st, gat, nbr, {OFF_X}, 4, threads);
-  run_phase(dlpc_I1, put_I1, n, st, W, cst, gat, prm, tp, 0, scr, threads);
-  gather(n, st, gat, nbr, {OFF_E}, 8, threads);
-  run_phase(dlpc_I2, put_I2, n, st, W, cst, gat, prm, tp, 0, scr, threads);
-}}
-
 /* One learning sweep of N predicted steps (weights W updated in place), then the actor at the
    measured state with the updated weights (u0). disc: gamma^t, t = 0..N. */
-int dlpc_sweep(long long n, long long N, double* st, double* W, const double* cst, double* gat,
-               const long long* nbr, const double* prm, const double* disc, double* summary, int threads) {{
-  scratch_t* scr = scratch(threads);
-  if (!scr) return 1;
-  double tp[3] = {{0.0, 0.0, disc[N]}};
-  init_phases(n, st, W, cst, gat, nbr, prm, tp, scr, threads);
-  for (long long t = 0; t < N; ++t) {{
-    tp[0] = disc[t]; tp[1] = (t == N - 1) ? 1.0 : 0.0;
-    run_phase(dlpc_A, put_A, n, st, W, cst, gat, prm, tp, 0, scr, threads);
-    gather(n, st, gat, nbr, {OFF_XN}, 4, threads);
-    run_phase(dlpc_B1, put_B1, n, st, W, cst, gat, prm, tp, 0, scr, threads);
-    gather(n, st, gat, nbr, {OFF_EXPORT}, {LEN_EXPORT}, threads);
-    run_phase(dlpc_B2, put_B2, n, st, W, cst, gat, prm, tp, 0, scr, threads);
-    scatter(n, st, cst, nbr);
-    run_phase(dlpc_C, put_C, n, st, W, cst, gat, prm, tp, 1, scr, threads);
-  }}
-  run_phase(dlpc_F, put_F, n, st, W, cst, gat, prm, tp, 0, scr, threads);
-  free(scr);
+int dlpc_sweep(long long n, long long N, double* st, double* W, const double* cst, const long long* graph,
+               const double* prm, const double* disc, double* summary, int threads) {{
+  double (*tp)[3] = (double (*)[3])malloc(sizeof(double[3]) * (size_t)(N > 0 ? N : 1));
+  if (!tp) return 1;
+  for (long long t = 0; t < N; ++t) {{ tp[t][0] = disc[t]; tp[t][1] = t == N - 1; tp[t][2] = disc[N]; }}
+  if (N <= 0) {{ tp[0][0] = tp[0][1] = tp[0][2] = 0.0; }}
+  team_t T = team(n, N, st, W, cst, graph, prm, tp);
+  const int status = N > 0 ? run(&T, 2 + 3 * N, 1, threads) : run(&T, 2, 0, threads);
+  free(tp);
+  if (status) return status;
   summarise(n, st, W, summary);
   return 0;
 }}
 
 /* The actor at the measured state (no learning): u0 in the state row. */
-int dlpc_policy(long long n, double* st, double* W, const double* cst, double* gat, const long long* nbr,
-                const double* prm, int threads) {{
-  scratch_t* scr = scratch(threads);
-  if (!scr) return 1;
-  double tp[3] = {{0.0, 0.0, 0.0}};
-  init_phases(n, st, W, cst, gat, nbr, prm, tp, scr, threads);
-  run_phase(dlpc_F, put_F, n, st, W, cst, gat, prm, tp, 0, scr, threads);
-  free(scr);
-  return 0;
+int dlpc_policy(long long n, double* st, double* W, const double* cst, const long long* graph, const double* prm,
+                int threads) {{
+  double tp[1][3] = {{{{0.0, 0.0, 0.0}}}};
+  team_t T = team(n, 0, st, W, cst, graph, prm, tp);
+  return run(&T, 2, 0, threads);
 }}
 """
 
@@ -292,18 +435,19 @@ class SweepKernel:
     compiled (no compiler).
     """
 
-    def __init__(self, K: int, M: int, safe: bool, coupling: bool, enforce_monitors: bool) -> None:
-        self.K, self.M = K, M
+    def __init__(self, K: int, M: int, safe: bool, coupling: bool, enforce_monitors: bool,
+                 lanes: int = LANES) -> None:
+        self.K, self.M, self.lanes = K, M, lanes
         self.safe, self.coupling, self.enforce = safe, coupling, enforce_monitors
         nz = self.nz = DLPCConfig.feature_size(K)
         self.state_fields = _Layout([
             ("X", 4), ("L", 4), ("e", 4), ("se", 4), ("z", nz), ("sig", nz), ("ff", 2), ("bval", 1), ("bgrad", 2),
-            ("lam_hat", nz), ("cost", 1), ("failed", 1), ("mon", 5), ("sig0", nz), ("ff0", 2),
+            ("lam_hat", nz), ("cost", 1), ("failed", 1), ("mon", 5), ("sig0", nz), ("ff0", 2), ("ob", 5),
             ("u", 2), ("ubv", 1), ("ubg", 2), ("Xn", 4), ("Ln", 4),
             # exported to the neighbours after B1 (contiguous)
             ("en", 4), ("Atop", 8), ("J", 8), ("normA", 1), ("normJ", 1), ("sen", 4),
             ("Btop", 4), ("Etop", 8), ("ffn", 2), ("bvaln", 1), ("bgradn", 2),
-            ("zn", nz), ("sign", nz), ("lam", nz), ("lam_e", 4), ("u0", 2)])
+            ("zn", nz), ("sign", nz), ("lam", nz), ("lam_e", 4), ("u0", 2), ("lam_T", 4), ("wcs", nz), ("cs", 2), ("csn", 2)])
         self.weight_fields = self.weight_layout(K)
         self.const_fields = _Layout([("a", K), ("mask", K), ("b", 1), ("w", 1), ("g", 1), ("d", 2 * K), ("delta", 2),
                                      ("UL", 2), ("P", 16), ("obs", 3 * M), ("omask", M)])
@@ -314,8 +458,8 @@ class SweepKernel:
         self.export_len = SL.offset["sen"] + SL.size["sen"] - SL.offset["en"]
         if self.export_len != sum(SL.size[k] for k in export):
             raise AssertionError("the exported fields must be contiguous")
-        self.gather_len = max(1, K * self.export_len)
-        self._segments: dict[str, list[tuple[int, int, int]]] = {}
+        self.gather_len = max(1, K * self.export_len, K * 8)
+        self._placement: dict[str, list] = {}
         phases = self._phases()
         self._build(phases)
 
@@ -344,8 +488,6 @@ class SweepKernel:
         a, mask, (b,), (w,), (g,) = cget("a"), cget("mask"), cget("b"), cget("w"), cget("g")
         d = _mat(cget("d"), K, 2)
         delta, UL, Pm = cget("delta"), cget("UL"), _mat(cget("P"), 4, 4)
-        obs = _mat(cget("obs"), M, 3)
-        omask = cget("omask")
         Wa, Wc = _mat(Wf["Wa"], 2, nz), _mat(Wf["Wc"], nz, nz)
         Wx, Wcx = _mat(Wf["Wx"], 2, 2), _mat(Wf["Wcx"], 2, 2)
         dt, off = p["dt"], p["lookahead"]
@@ -362,8 +504,9 @@ class SweepKernel:
                 sig += [v * mask[s] for v in sig_nbr[s]]
             return z, sig
 
-        def critic(sig, ff):
-            lam = [x + y for x, y in zip(_matvec(Wc, sig), Wf["bc"])]
+        def critic(sig, ff, product=None):
+            """λ̂ = Wc σ + bc + [Wcx ff; 0]; ``product``: Wc σ computed by the driver (B3)."""
+            lam = [x + y for x, y in zip(_matvec(Wc, sig) if product is None else product, Wf["bc"])]
             lam[0] = lam[0] + Wcx[0][0] * ff[0] + Wcx[0][1] * ff[1]
             lam[1] = lam[1] + Wcx[1][0] * ff[0] + Wcx[1][1] * ff[1]
             return lam
@@ -374,21 +517,19 @@ class SweepKernel:
         def with_feedforward(ua):  # the input u = u_a + u_L (DLPCConfig.feedforward)
             return [v + p["feedforward"] * ul for v, ul in zip(ua, UL)]
 
-        def fn(name, row, weights=None):
-            # only the entries a phase writes are output; the driver puts them back in the row
+        def fn(name, row, weights=None, step=None):
+            # only the entries a phase writes are output, each to its place in the row (and in the
+            # weights); ``step``: C's scratch output (the driver's rank-one update of Wc)
             changed = [k for k in range(SL.total) if row[k] is not st0[k]]
-            segments, start = [], None
-            for j, k in enumerate(changed):
-                if start is None:
-                    start = (k, j)
-                if j + 1 == len(changed) or changed[j + 1] != k + 1:
-                    segments.append((start[0], start[1], k + 1 - start[0]))
-                    start = None
-            self._segments[name] = segments
-            outs = [ca.vertcat(*[row[k] for k in changed])]
-            outs.append(ca.vertcat(*weights) if weights is not None else ca.SX(1, 1))
-            outs = [ca.cse(o) for o in outs]
-            return ca.Function(f"dlpc_{name}", [st_s, w_s, c_s, g_s, p_s, t_s], outs)
+            outs, where = [ca.vertcat(*[row[k] for k in changed])], [changed, None, None]
+            if weights is not None:
+                where[1] = [k for k in range(WL.total) if weights[k] is not w0[k]]
+                outs.append(ca.vertcat(*[weights[k] for k in where[1]]))
+            else:
+                outs.append(ca.SX(0, 1))
+            outs.append(ca.vertcat(*step) if step is not None else ca.SX(0, 1))
+            self._placement[name] = where
+            return ca.Function(f"dlpc_{name}", [st_s, w_s, c_s, g_s, p_s, t_s], [ca.cse(o) for o in outs])
 
         out = {}
         # I1: error and safe terms at the measured state
@@ -396,9 +537,10 @@ class SweepKernel:
         X, L = S(row, "X"), S(row, "L")
         xn = neighbours(4)
         e = _error(X, xn, L, a, b, w, d, delta)
+        SL.set(row, "cs", [ca.cos(X[2]), ca.sin(X[2])])
         SL.set(row, "e", e)
         SL.set(row, "se", [ca.tanh(v / 2) for v in e])
-        ff, bval, bgrad = _obstacles(p, X, obs, omask, self.safe)
+        ff, bval, bgrad = _obstacle_terms(X, S(row, "ob"), self.safe)
         SL.set(row, "ff", ff)
         SL.set(row, "bval", [bval])
         SL.set(row, "bgrad", bgrad)
@@ -427,14 +569,17 @@ class SweepKernel:
         SL.set(row, "u", u)
         SL.set(row, "ubv", [ubv])
         SL.set(row, "ubg", ubg)
-        SL.set(row, "Xn", maths.model_step(S(row, "X"), u, dt, off, CASADI))
+        X = S(row, "X")
+        SL.set(row, "Xn", maths.model_step(X, u, dt, off, _trig({X[2]: S(row, "cs")})))
         SL.set(row, "Ln", maths.model_step(S(row, "L"), UL, dt, p["leader_lookahead"], CASADI))
         out["A"] = fn("A", row)
         # B1: next error, blocks, safe terms at the next point, failure test
         row = list(st0)
         X, Xn, e, u = S(row, "X"), S(row, "Xn"), S(row, "e"), S(row, "u")
         en = _error(Xn, neighbours(4), S(row, "Ln"), a, b, w, d, delta)
-        A, B, J = maths.error_space_blocks(X, u, e, en, Xn[2], g, w, dt, off, CASADI)
+        SL.set(row, "csn", [ca.cos(Xn[2]), ca.sin(Xn[2])])
+        trig = _trig({X[2]: S(row, "cs")})
+        A, B, J = maths.error_space_blocks(X, u, e, en, Xn[2], g, w, dt, off, trig)
         SL.set(row, "en", en)
         SL.set(row, "sen", [ca.tanh(v / 2) for v in en])
         SL.set(row, "Atop", A[0] + A[1])
@@ -442,9 +587,9 @@ class SweepKernel:
         SL.set(row, "J", J[0] + J[1])
         SL.set(row, "normA", [maths.norm_bound(A, True, CASADI)])
         SL.set(row, "normJ", [maths.norm_bound(J, False, CASADI)])
-        Et = maths.einv_top(X[2], e, g, w, CASADI)
+        Et = maths.einv_top(X[2], e, g, w, trig)
         SL.set(row, "Etop", Et[0] + Et[1])
-        ffn, bvaln, bgradn = _obstacles(p, Xn, obs, omask, self.safe)
+        ffn, bvaln, bgradn = _obstacle_terms(Xn, S(row, "ob"), self.safe)
         SL.set(row, "ffn", ffn)
         SL.set(row, "bvaln", [bvaln])
         SL.set(row, "bgradn", bgradn)
@@ -465,14 +610,19 @@ class SweepKernel:
         zn, sign = features(en, [sent(x, "en", 4) for x in exp], S(row, "sen"), [sent(x, "sen", 4) for x in exp])
         SL.set(row, "zn", zn)
         SL.set(row, "sign", sign)
-        lam_c = critic(sign, S(row, "ffn"))
         own = [2 * v for v in _matvec(Pm, en)]
         if self.safe:
-            own = [x + y for x, y in zip(own, maths.t2v(maths.einv_top(Xn[2], en, g, w, CASADI), S(row, "bgradn")))]
-        last = tp[1]
-        term = own + [0] * (nz - 4)
-        SL.set(row, "lam", [ca.if_else(last, x, y) for x, y in zip(term, lam_c)])
+            Et = maths.einv_top(Xn[2], en, g, w, _trig({Xn[2]: S(row, "csn")}))
+            own = [x + y for x, y in zip(own, maths.t2v(Et, S(row, "bgradn")))]
+        SL.set(row, "lam_T", own)
         out["B2"] = fn("B2", row)
+        # B3: the costate Λ(t+1): the critic at σ(z_i⁺) (the driver computes Wc σ into "wcs") or, after
+        # the last predicted step, the terminal costate
+        row = list(st0)
+        lam_c = critic(S(row, "sign"), S(row, "ffn"), S(row, "wcs"))
+        term = S(row, "lam_T") + [0] * (nz - 4)
+        SL.set(row, "lam", [ca.if_else(tp[1], x, y) for x, y in zip(term, lam_c)])
+        out["B3"] = fn("B3", row)
         # C: target, monitors, updates, cost, shift
         row = list(st0)
         gam, q, r = p["gamma"], p["q"], p["r"]
@@ -485,7 +635,7 @@ class SweepKernel:
         ua = [u[k] - p["feedforward"] * UL[k] for k in range(2)]  # the actor's output, weighed by R
         delta_a = [2 * r * ua[k] + ubg[k] + gam * btl[k] for k in range(2)]
         ft = maths.top_tv(A, lam[0:4], True)
-        cn, sn = ca.cos(Xn[2]), ca.sin(Xn[2])
+        cn, sn = S(row, "csn")
         m0c, m1c = maths.world_frame(cn, sn, lam)
         nbound = []
         for s in range(K):
@@ -528,7 +678,7 @@ class SweepKernel:
         step_c = [lc * v for v in eps]
         WL.set(wrow, "Wa", [Wa[rr][cc] - step_a[rr] * sig[cc] for rr in range(2) for cc in range(nz)])
         WL.set(wrow, "ba", [Wf["ba"][k] - step_a[k] for k in range(2)])
-        WL.set(wrow, "Wc", [Wc[rr][cc] - step_c[rr] * sig[cc] for rr in range(nz) for cc in range(nz)])
+        # Wc -= step_c σᵀ: the driver's loop (the row's σ before the shift below)
         WL.set(wrow, "bc", [Wf["bc"][k] - step_c[k] for k in range(nz)])
         lam_next = [lam[k] - step_c[k] * (1.0 + cross) for k in range(nz)]
         if self.safe:
@@ -543,37 +693,32 @@ class SweepKernel:
         cost = cost + ca.if_else(tp[1], tp[2] * _dot(en, _matvec(Pm, en)), 0)
         SL.set(row, "cost", [cost])
         SL.set(row, "lam_hat", lam_next)
-        for dst, src in (("X", "Xn"), ("L", "Ln"), ("e", "en"), ("se", "sen"), ("z", "zn"), ("sig", "sign"),
+        for dst, src in (("X", "Xn"), ("cs", "csn"), ("L", "Ln"), ("e", "en"), ("se", "sen"), ("z", "zn"), ("sig", "sign"),
                          ("ff", "ffn"), ("bval", "bvaln"), ("bgrad", "bgradn")):
             SL.set(row, dst, S(row, src))
-        out["C"] = fn("C", row, wrow)
+        out["C"] = fn("C", row, wrow, step_c + S(list(st0), "sig"))  # (σ before the shift)
         return out
 
     # ---- code generation
     def _build(self, phases: dict[str, ca.Function]) -> None:
-        gen = ca.CodeGenerator("dlpc_sweep.c", {"with_header": False, "casadi_real": "double",
-                                                "casadi_int": "long long int"})
-        for f in phases.values():
-            gen.add(f)
-        SL, CL = self.state_fields, self.const_fields
-        fs = list(phases.values())
-        puts = []
-        for name, segs in self._segments.items():
-            body = "".join(f"  memcpy(row + {o}, out + {j}, sizeof(double) * {n});\n" for o, j, n in segs)
-            puts.append(f"static void put_{name}(double* row, const double* out) {{\n{body}}}\n")
-        source = gen.dump() + _DRIVER.format(PUTS="".join(puts),
-            S=SL.total, WN=self.weight_fields.total, C=CL.total, G=self.gather_len, K=max(self.K, 0),
-            NIW=max(1, *(f.sz_iw() for f in fs)), NW=max(1, *(f.sz_w() for f in fs)),
-            NARG=max(6, *(f.sz_arg() for f in fs)), NRES=max(2, *(f.sz_res() for f in fs)),
-            LAME=SL.offset["lam_e"], LAM=SL.offset["lam"], MASK=CL.offset["mask"], OFF_X=SL.offset["X"],
+        SL, CL, WL = self.state_fields, self.const_fields, self.weight_fields
+        code = [LANE_HEADER, lane_function(_obstacle_slot(), "dlpc_O", 1)]
+        code += [lane_function(f, f"dlpc_{name}", self.lanes, self._placement[name]) for name, f in phases.items()]
+        source = "".join(code) + _DRIVER.format(
+            S=SL.total, WN=WL.total, C=CL.total, G=self.gather_len, K=max(self.K, 0), M=self.M, NZ=self.nz,
+            SAFE=int(self.safe), LANES=self.lanes,
+            OFF_LAME=SL.offset["lam_e"], OFF_LAM=SL.offset["lam"], OFF_MASK=CL.offset["mask"], OFF_X=SL.offset["X"],
             OFF_E=SL.offset["e"], OFF_XN=SL.offset["Xn"], OFF_EXPORT=SL.offset["en"], LEN_EXPORT=self.export_len,
+            OFF_OB=SL.offset["ob"], OFF_SIGN=SL.offset["sign"], OFF_WCS=SL.offset["wcs"],
+            OFF_WC=WL.offset["Wc"], OFF_OBS=CL.offset["obs"], OFF_OMASK=CL.offset["omask"],
+            P_RANGE=PARAM_NAMES.index("barrier_range"),
             MON=SL.offset["mon"], COST=SL.offset["cost"], FAILED=SL.offset["failed"], U0=SL.offset["u0"],
             NP_SUM=NUMPY_SUM_C)
-        lib, p = compile_library(source, "dlpc_sweep"), ctypes.c_void_p
+        lib, p = compile_library(source, "dlpc_sweep", _FLAGS), ctypes.c_void_p
         self._sweep = load_c_function(lib, "dlpc_sweep", ctypes.c_int,
-                                      [ctypes.c_longlong, ctypes.c_longlong, p, p, p, p, p, p, p, p, ctypes.c_int])
+                                      [ctypes.c_longlong, ctypes.c_longlong, p, p, p, p, p, p, p, ctypes.c_int])
         self._policy = load_c_function(lib, "dlpc_policy", ctypes.c_int,
-                                       [ctypes.c_longlong, p, p, p, p, p, p, ctypes.c_int])
+                                       [ctypes.c_longlong, p, p, p, p, p, ctypes.c_int])
 
     # ---- calls
     @staticmethod
@@ -590,6 +735,28 @@ class SweepKernel:
              discounts: np.ndarray) -> "BoundSweep":
         """This kernel on one team's buffers; see :class:`BoundSweep`."""
         return BoundSweep(self, W, nbr, statics, prm, discounts)
+
+
+def _graph(nbr: np.ndarray, lanes: int) -> np.ndarray:
+    """The C driver's graph buffer (int64) for in-neighbours ``nbr`` [n,K]: the lag L, ``nbr``, the robots
+    in schedule order (reverse Cuthill–McKee of the links, so that linked robots sit close together),
+    then the reverse links as CSR (row pointers [n+1]; codes j·K + s of the slots s of robots j that
+    read i, ascending, so a pull adds them in the order a scatter over j and s would). L is the largest
+    distance in schedule order between two linked robots (≥ 1)."""
+    n, K = nbr.shape
+    flat = nbr.reshape(-1)
+    if flat.size and (flat.min() < 0 or flat.max() >= n):
+        raise ValueError(f"neighbour indices must lie in [0, {n}), got {int(flat.min())}..{int(flat.max())}")
+    rows = np.repeat(np.arange(n), K)
+    links = scipy.sparse.coo_matrix((np.ones(flat.size), (rows, flat)), shape=(n, n)).tocsr()
+    order = scipy.sparse.csgraph.reverse_cuthill_mckee(links + links.T, symmetric_mode=True).astype(np.int64)
+    position = np.empty(n, dtype=np.int64)
+    position[order] = np.arange(n)
+    group = position // lanes  # the robots that run their phases together
+    lag = max(1, int(np.abs(group[rows] - group[flat]).max())) if flat.size else 1
+    codes = np.argsort(flat, kind="stable").astype(np.int64)  # slot codes j·K + s, grouped by the robot read
+    rptr = np.concatenate([[0], np.cumsum(np.bincount(flat, minlength=n))]).astype(np.int64)
+    return np.concatenate([[lag], flat, order, rptr, codes]).astype(np.int64)
 
 
 class BoundSweep:
@@ -610,12 +777,12 @@ class BoundSweep:
         self.cst = np.zeros((n, CL.total))
         for name, value in statics.items():
             CL.view(self.cst, name)[:] = np.asarray(value, dtype=np.float64).reshape(n, -1)
-        self.gat = np.empty((n, kernel.gather_len))
-        self.nbr = np.ascontiguousarray(nbr, dtype=np.int64)
+        self.nbr = np.ascontiguousarray(nbr, dtype=np.int64).reshape(n, kernel.K)
+        self.graph = _graph(self.nbr, kernel.lanes)
         self.prm = np.ascontiguousarray(prm, dtype=np.float64)
         self.disc = np.ascontiguousarray(discounts, dtype=np.float64)
         self.summary = np.zeros(9)  # the sweep's team figures (see the C driver's summarise)
-        self._ptr = [x.ctypes.data for x in (self.st, self.W, self.cst, self.gat, self.nbr, self.prm, self.disc,
+        self._ptr = [x.ctypes.data for x in (self.st, self.W, self.cst, self.graph, self.prm, self.disc,
                                              self.summary)]
         self.inputs = {name: SL.view(self.st, name) for name in ("X", "L")}
         self.inputs.update({name: CL.view(self.cst, name) for name in ("d", "delta", "UL", "obs", "omask")})
@@ -643,14 +810,14 @@ class BoundSweep:
 
     def sweep(self, threads: int = 1) -> None:
         """One learning sweep from the loaded state: W updated, monitors, cost, failures and u0 set."""
-        st, W, cst, gat, nbr, prm, disc, summary = self._ptr
-        if self.kernel._sweep(self.n, self.horizon, st, W, cst, gat, nbr, prm, disc, summary, threads):
+        st, W, cst, graph, prm, disc, summary = self._ptr
+        if self.kernel._sweep(self.n, self.horizon, st, W, cst, graph, prm, disc, summary, threads):
             raise MemoryError("the compiled DLPC sweep could not allocate its scratch memory")
 
     def policy(self, threads: int = 1) -> None:
         """The actor at the loaded state into :attr:`u0` (no learning)."""
-        st, W, cst, gat, nbr, prm, *_ = self._ptr
-        if self.kernel._policy(self.n, st, W, cst, gat, nbr, prm, threads):
+        st, W, cst, graph, prm, *_ = self._ptr
+        if self.kernel._policy(self.n, st, W, cst, graph, prm, threads):
             raise MemoryError("the compiled DLPC policy could not allocate its scratch memory")
 
 

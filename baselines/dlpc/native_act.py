@@ -41,13 +41,13 @@ _SOURCE = r"""
 #include <string.h>
 
 typedef void (*parse_fn)(const long long*, void* const*, const double*);
-typedef int (*sweep_fn)(long long, long long, double*, double*, double*, double*, const long long*, const double*,
+typedef int (*sweep_fn)(long long, long long, double*, double*, const double*, const long long*, const double*,
                         const double*, double*, int);
-typedef int (*policy_fn)(long long, double*, double*, const double*, double*, const long long*, const double*, int);
+typedef int (*policy_fn)(long long, double*, double*, const double*, const long long*, const double*, int);
 
 enum { C_N, C_HORIZON, C_LEARN, C_THREADS, C_S, C_C, C_U0, C_COPIES };
 enum { F_PARSE, F_SWEEP, F_POLICY, F_FINISH };
-enum { P_PH, P_PA, P_PC, P_ST, P_W, P_CST, P_GAT, P_NBR, P_PRM, P_DISC, P_SUMMARY, P_FH, P_FA, P_FC, P_U, P_SRC };
+enum { P_PH, P_PA, P_PC, P_ST, P_W, P_CST, P_GRAPH, P_PRM, P_DISC, P_SUMMARY, P_FH, P_FA, P_FC, P_U, P_SRC };
 
 /* cfg: n, horizon, learn, threads, state and constant row lengths, u0's offset in the state row, then
    (row kind 0 state / 1 constants, offset, width) of each of the 7 copies; fn: the parse, sweep,
@@ -67,14 +67,13 @@ int dlpc_act(const long long* cfg, void* const* fn, void* const* ptr) {
     for (long long i = 0; i < n; ++i) memcpy(base + i * row + c[1], src + i * c[2], (size_t)c[2] * sizeof(double));
   }
   if (cfg[C_LEARN]) {
-    if (((sweep_fn)fn[F_SWEEP])(n, cfg[C_HORIZON], st, (double*)ptr[P_W], cst, (double*)ptr[P_GAT],
-                                (const long long*)ptr[P_NBR], (const double*)ptr[P_PRM], (const double*)ptr[P_DISC],
-                                (double*)ptr[P_SUMMARY], (int)cfg[C_THREADS])) return -1;
+    if (((sweep_fn)fn[F_SWEEP])(n, cfg[C_HORIZON], st, (double*)ptr[P_W], cst, (const long long*)ptr[P_GRAPH],
+                                (const double*)ptr[P_PRM], (const double*)ptr[P_DISC], (double*)ptr[P_SUMMARY],
+                                (int)cfg[C_THREADS])) return -1;
     const double* s = (const double*)ptr[P_SUMMARY];
     if (s[6] != 0.0 || s[7] != 0.0 || s[8] != 0.0) return 1;  /* failed, broken, non-finite u0 */
-  } else if (((policy_fn)fn[F_POLICY])(n, st, (double*)ptr[P_W], cst, (double*)ptr[P_GAT],
-                                       (const long long*)ptr[P_NBR], (const double*)ptr[P_PRM],
-                                       (int)cfg[C_THREADS])) {
+  } else if (((policy_fn)fn[F_POLICY])(n, st, (double*)ptr[P_W], cst, (const long long*)ptr[P_GRAPH],
+                                       (const double*)ptr[P_PRM], (int)cfg[C_THREADS])) {
     return -1;
   }
   double* u = (double*)ptr[P_U];
@@ -154,9 +153,9 @@ class CompiledAct:
                         *copies], dtype=np.int64)
         fns = np.array([function_address(f) for f in (parse._fn, kernel._sweep, kernel._policy, parse._finish)],
                        dtype=np.uint64)
-        st, W, cst, gat, nbr, prm, disc, summary = bound._ptr
+        st, W, cst, graph, prm, disc, summary = bound._ptr
         fh, fa, fc = parse._finish_args
-        ptrs = tuple(np.array([*parse._args[parity], st, W, cst, gat, nbr, prm, disc, summary, fh, fa, fc,
+        ptrs = tuple(np.array([*parse._args[parity], st, W, cst, graph, prm, disc, summary, fh, fa, fc,
                                parse.finish_input.ctypes.data, *(o.ctypes.data for o in outputs)], dtype=np.uint64)
                      for parity in (0, 1))
         return cls(fn, cfg, fns, ptrs, (parse, bound), bool(learn))
