@@ -36,7 +36,9 @@ _LANE_UNARY = {ca.OP_SIN: "sin({a})", ca.OP_COS: "cos({a})", ca.OP_TAN: "tan({a}
                ca.OP_LOG1P: "log1p({a})", ca.OP_SQRT: "sqrt({a})", ca.OP_FABS: "fabs({a})", ca.OP_FLOOR: "floor({a})",
                ca.OP_CEIL: "ceil({a})", ca.OP_ERF: "erf({a})", ca.OP_NOT: "(double)(!{a})",
                ca.OP_SIGN: "({a}<0 ? -1. : {a}>0 ? 1. : {a})"}
-_LANE_BINARY = {ca.OP_ATAN2: "atan2({a},{b})", ca.OP_FMAX: "fmax({a},{b})", ca.OP_FMIN: "fmin({a},{b})",
+# fmax/fmin inline, as the C library's on x86-64 (maxsd/minsd after the NaN tests: of two zeros, the second)
+_LANE_BINARY = {ca.OP_ATAN2: "atan2({a},{b})", ca.OP_FMAX: "(({a}>{b} || {b}!={b}) ? {a} : {b})",
+                ca.OP_FMIN: "(({a}<{b} || {b}!={b}) ? {a} : {b})",
                 ca.OP_POW: "pow({a},{b})", ca.OP_FMOD: "fmod({a},{b})", ca.OP_COPYSIGN: "copysign({a},{b})",
                 ca.OP_HYPOT: "hypot({a},{b})", ca.OP_LT: "(double)({a}<{b})", ca.OP_LE: "(double)({a}<={b})",
                 ca.OP_EQ: "(double)({a}=={b})", ca.OP_NE: "(double)({a}!={b})", ca.OP_AND: "(double)({a}&&{b})",

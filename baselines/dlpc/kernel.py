@@ -174,7 +174,7 @@ _DRIVER = r"""#include <stdlib.h>
 #define SAFE_ {SAFE}
 #define LANES_ {LANES}
 typedef void (*phase_t)(const double* const*, double* const*);
-typedef struct {{ double step[LANES_][2 * NZ_]; double g[LANES_][G_]; }} scratch_t;
+typedef struct {{ double step[LANES_][2 * NZ_ + 2]; double g[LANES_][G_]; }} scratch_t;
 /* One team's buffers: rows of the state, weights and constants; the graph (the in-neighbours nbr [n,K];
    the robots in schedule order; the reverse links as CSR: for robot i, the codes j*K + s of the slots s
    of robots j that read i, ascending) and the schedule's lag L in groups of LANES_ robots. */
@@ -190,21 +190,21 @@ typedef struct {{
    first robot and write nothing) and how many there are. */
 typedef struct {{ long long i[LANES_]; int m; }} group_t;
 
-/* The critic's two products with its nz x nz weights Wc (row-major), in pairs of columns (nz = 4(K+1)):
-   y = Wc sigma, and the rank-one update Wc -= step sigma^T. */
+/* The products with the weights on sigma, in pairs of columns (nz = 4(K+1)): y = W sigma (the critic's
+   Wc, nz x nz, and the actor's Wa, 2 x nz, row-major) and the rank-one updates W -= step sigma^T. */
 typedef double v2d __attribute__((vector_size(16)));
 static inline v2d load2(const double* p) {{ v2d v; memcpy(&v, p, sizeof v); return v; }}
-static __attribute__((noinline)) void critic_product(const double* wc, const double* sig, double* y) {{
-  for (int r = 0; r < NZ_; ++r) {{
+static __attribute__((noinline)) void product(const double* wc, int rows, const double* sig, double* y) {{
+  for (int r = 0; r < rows; ++r) {{
     v2d acc = load2(wc + r * NZ_) * load2(sig);
     for (int c = 2; c < NZ_; c += 2) acc += load2(wc + r * NZ_ + c) * load2(sig + c);
     y[r] = acc[0] + acc[1];
   }}
 }}
-static __attribute__((noinline)) void critic_update(double* wc, const double* step, const double* sig) {{
+static __attribute__((noinline)) void rank_one(double* wc, int rows, const double* step, const double* sig) {{
   v2d s[NZ_ / 2];
   for (int c = 0; c < NZ_; c += 2) s[c / 2] = load2(sig + c);
-  for (int r = 0; r < NZ_; ++r) {{
+  for (int r = 0; r < rows; ++r) {{
     const v2d k = {{step[r], step[r]}};
     for (int c = 0; c < NZ_; c += 2) {{
       const v2d v = load2(wc + r * NZ_ + c) - k * s[c / 2];
@@ -214,8 +214,8 @@ static __attribute__((noinline)) void critic_update(double* wc, const double* st
 }}
 
 /* A phase on the group's rows: it writes its outputs straight into the state (and weight) rows once it
-   has read its inputs (an unused lane writes its robot's values again); update: then the critic's
-   rank-one update from the step and sigma it leaves in the scratch. */
+   has read its inputs (an unused lane writes its robot's values again); update: then the rank-one
+   updates of Wc and Wa from the steps and sigma it leaves in the scratch (step_c, step_a, sigma). */
 static inline void phase(phase_t f, int update, const team_t* T, const group_t* G, const double* tp,
                          scratch_t* sc) {{
   const double* arg[6 * LANES_]; double* res[3 * LANES_];
@@ -229,7 +229,15 @@ static inline void phase(phase_t f, int update, const team_t* T, const group_t* 
   }}
   f(arg, res);
   if (update)
-    for (int l = 0; l < G->m; ++l) critic_update(T->W + G->i[l] * WN_ + {OFF_WC}, sc->step[l], sc->step[l] + NZ_);
+    for (int l = 0; l < G->m; ++l) {{
+      double* w = T->W + G->i[l] * WN_;
+      const double* step = sc->step[l];
+      rank_one(w + {OFF_WC}, NZ_, step, step + NZ_ + 2);
+      rank_one(w + {OFF_WA}, 2, step + NZ_, step + NZ_ + 2);
+      for (int k = 0; k < NZ_; ++k) w[{OFF_BC} + k] -= step[k];
+      for (int k = 0; k < 2; ++k) w[{OFF_BA} + k] -= step[NZ_ + k];
+      double* row = T->st + G->i[l] * S_;
+{SHIFT}    }}
 }}
 
 /* The in-neighbours' fields [off, off + len) of their state rows, slot after slot, into the scratch of
@@ -293,7 +301,16 @@ static inline void products(const team_t* T, const group_t* G, int last) {{
   for (int l = 0; l < G->m; ++l) {{
     double* row = T->st + G->i[l] * S_;
     if (last) memset(row + {OFF_WCS}, 0, sizeof(double) * NZ_);
-    else critic_product(T->W + G->i[l] * WN_ + {OFF_WC}, row + {OFF_SIGN}, row + {OFF_WCS});
+    else product(T->W + G->i[l] * WN_ + {OFF_WC}, NZ_, row + {OFF_SIGN}, row + {OFF_WCS});
+  }}
+}}
+
+/* The actor's product Wa sigma at the features at offset sig (sigma, or sigma0 for the output) of the
+   group's robots into their field was. */
+static inline void actor_products(const team_t* T, const group_t* G, int sig) {{
+  for (int l = 0; l < G->m; ++l) {{
+    double* row = T->st + G->i[l] * S_;
+    product(T->W + G->i[l] * WN_ + {OFF_WA}, 2, row + sig, row + {OFF_WAS});
   }}
 }}
 
@@ -316,6 +333,7 @@ static void stage(const team_t* T, long long s, long long u, int learn, scratch_
   }} else if (s == 1) {{
     gather(T, &G, {OFF_E}, 8, sc);
     phase(dlpc_I2, 0, T, &G, T->tp[0], sc);
+    actor_products(T, &G, learn ? {OFF_SIG} : {OFF_SIG0});
     if (learn) phase(dlpc_A, 0, T, &G, T->tp[0], sc);
     else phase(dlpc_F, 0, T, &G, T->tp[0], sc);
   }} else {{
@@ -336,6 +354,7 @@ static void stage(const team_t* T, long long s, long long u, int learn, scratch_
         pull(T, &G);
         gather(T, &G, {OFF_EXPORT}, {LEN_EXPORT}, sc);
         phase(dlpc_C, 1, T, &G, T->tp[t], sc);
+        actor_products(T, &G, t + 1 < T->N ? {OFF_SIG} : {OFF_SIG0});
         if (t + 1 < T->N) phase(dlpc_A, 0, T, &G, T->tp[t + 1], sc);
         else phase(dlpc_F, 0, T, &G, T->tp[t], sc);
     }}
@@ -447,7 +466,8 @@ class SweepKernel:
             # exported to the neighbours after B1 (contiguous)
             ("en", 4), ("Atop", 8), ("J", 8), ("normA", 1), ("normJ", 1), ("sen", 4),
             ("Btop", 4), ("Etop", 8), ("ffn", 2), ("bvaln", 1), ("bgradn", 2),
-            ("zn", nz), ("sign", nz), ("lam", nz), ("lam_e", 4), ("u0", 2), ("lam_T", 4), ("wcs", nz), ("cs", 2), ("csn", 2)])
+            ("zn", nz), ("sign", nz), ("lam", nz), ("lam_e", 4), ("u0", 2), ("lam_T", 4), ("wcs", nz),
+            ("cs", 2), ("csn", 2), ("was", 2)])
         self.weight_fields = self.weight_layout(K)
         self.const_fields = _Layout([("a", K), ("mask", K), ("b", 1), ("w", 1), ("g", 1), ("d", 2 * K), ("delta", 2),
                                      ("UL", 2), ("P", 16), ("obs", 3 * M), ("omask", M)])
@@ -472,7 +492,7 @@ class SweepKernel:
     # ---- SX phases
     def _phases(self) -> dict[str, ca.Function]:
         SL, WL, CL = self.state_fields, self.weight_fields, self.const_fields
-        K, M, nz = self.K, self.M, self.nz
+        K, nz = self.K, self.nz
         st_s, w_s = ca.SX.sym("st", SL.total), ca.SX.sym("W", WL.total)
         c_s, g_s = ca.SX.sym("cst", CL.total), ca.SX.sym("gat", self.gather_len)
         p_s, t_s = ca.SX.sym("prm", len(PARAM_NAMES)), ca.SX.sym("tp", 3)
@@ -511,8 +531,9 @@ class SweepKernel:
             lam[1] = lam[1] + Wcx[1][0] * ff[0] + Wcx[1][1] * ff[1]
             return lam
 
-        def actor(sig, ff):
-            return [_dot(Wa[r], sig) + Wf["ba"][r] + Wx[r][0] * ff[0] + Wx[r][1] * ff[1] for r in range(2)]
+        def actor(ff, product):
+            """u_a = Wa σ + ba + Wx ff; ``product``: Wa σ, computed by the driver (the row's "was")."""
+            return [product[r] + Wf["ba"][r] + Wx[r][0] * ff[0] + Wx[r][1] * ff[1] for r in range(2)]
 
         def with_feedforward(ua):  # the input u = u_a + u_L (DLPCConfig.feedforward)
             return [v + p["feedforward"] * ul for v, ul in zip(ua, UL)]
@@ -560,11 +581,11 @@ class SweepKernel:
         out["I2"] = fn("I2", row)
         # F: the actor at the measured state
         row = list(st0)
-        SL.set(row, "u0", with_feedforward(actor(S(row, "sig0"), S(row, "ff0"))))
+        SL.set(row, "u0", with_feedforward(actor(S(row, "ff0"), S(row, "was"))))  # (was = Wa σ0)
         out["F"] = fn("F", row)
         # A: actor, input barrier, model steps
         row = list(st0)
-        u = with_feedforward(actor(S(row, "sig"), S(row, "ff")))  # the input: the row's "u"
+        u = with_feedforward(actor(S(row, "ff"), S(row, "was")))  # the input: the row's "u" (was = Wa σ)
         ubv, ubg = maths.input_barrier(u, (p["umax_a"], p["umax_w"]), p["input_mu"], p["input_relax"], CASADI)
         SL.set(row, "u", u)
         SL.set(row, "ubv", [ubv])
@@ -676,10 +697,7 @@ class SweepKernel:
         wrow = list(w0)
         step_a = [la * v for v in delta_a]
         step_c = [lc * v for v in eps]
-        WL.set(wrow, "Wa", [Wa[rr][cc] - step_a[rr] * sig[cc] for rr in range(2) for cc in range(nz)])
-        WL.set(wrow, "ba", [Wf["ba"][k] - step_a[k] for k in range(2)])
-        # Wc -= step_c σᵀ: the driver's loop (the row's σ before the shift below)
-        WL.set(wrow, "bc", [Wf["bc"][k] - step_c[k] for k in range(nz)])
+        # the driver's loops: Wa -= step_a σᵀ, ba -= step_a, Wc -= step_c σᵀ, bc -= step_c
         lam_next = [lam[k] - step_c[k] * (1.0 + cross) for k in range(nz)]
         if self.safe:
             WL.set(wrow, "Wx", [Wx[rr][cc] - p["alpha_x"] * delta_a[rr] * ff[cc] for rr in range(2) for cc in range(2)])
@@ -693,11 +711,13 @@ class SweepKernel:
         cost = cost + ca.if_else(tp[1], tp[2] * _dot(en, _matvec(Pm, en)), 0)
         SL.set(row, "cost", [cost])
         SL.set(row, "lam_hat", lam_next)
-        for dst, src in (("X", "Xn"), ("cs", "csn"), ("L", "Ln"), ("e", "en"), ("se", "sen"), ("z", "zn"), ("sig", "sign"),
-                         ("ff", "ffn"), ("bval", "bvaln"), ("bgrad", "bgradn")):
-            SL.set(row, dst, S(row, src))
-        out["C"] = fn("C", row, wrow, step_c + S(list(st0), "sig"))  # (σ before the shift)
+        out["C"] = fn("C", row, wrow, step_c + step_a + S(row, "sig"))
         return out
+
+    SHIFT = (("X", "Xn"), ("cs", "csn"), ("L", "Ln"), ("e", "en"), ("se", "sen"), ("z", "zn"), ("sig", "sign"),
+             ("ff", "ffn"), ("bval", "bvaln"), ("bgrad", "bgradn"))
+    """The fields of the next point that become the current one after each predicted step (the driver's
+    copies after C)."""
 
     # ---- code generation
     def _build(self, phases: dict[str, ca.Function]) -> None:
@@ -710,7 +730,10 @@ class SweepKernel:
             OFF_LAME=SL.offset["lam_e"], OFF_LAM=SL.offset["lam"], OFF_MASK=CL.offset["mask"], OFF_X=SL.offset["X"],
             OFF_E=SL.offset["e"], OFF_XN=SL.offset["Xn"], OFF_EXPORT=SL.offset["en"], LEN_EXPORT=self.export_len,
             OFF_OB=SL.offset["ob"], OFF_SIGN=SL.offset["sign"], OFF_WCS=SL.offset["wcs"],
-            OFF_WC=WL.offset["Wc"], OFF_OBS=CL.offset["obs"], OFF_OMASK=CL.offset["omask"],
+            OFF_WC=WL.offset["Wc"], OFF_WA=WL.offset["Wa"], OFF_BC=WL.offset["bc"], OFF_BA=WL.offset["ba"],
+            OFF_SIG=SL.offset["sig"], OFF_SIG0=SL.offset["sig0"], OFF_WAS=SL.offset["was"],
+            SHIFT="".join(f"      memcpy(row + {SL.offset[a]}, row + {SL.offset[b]}, sizeof(double) * {SL.size[a]});\n"
+                          for a, b in self.SHIFT), OFF_OBS=CL.offset["obs"], OFF_OMASK=CL.offset["omask"],
             P_RANGE=PARAM_NAMES.index("barrier_range"),
             MON=SL.offset["mon"], COST=SL.offset["cost"], FAILED=SL.offset["failed"], U0=SL.offset["u0"],
             NP_SUM=NUMPY_SUM_C)

@@ -16,17 +16,20 @@ R(θ) = [[cos θ, sin θ], [−sin θ, cos θ]] the rotation from the world fram
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 from . import terms
 from .terms import Ops
 
-__all__ = ["OBSTACLE_PARAMS", "body_frame", "world_frame", "model_step", "local_error", "einv_top",
+__all__ = ["OBSTACLE_PARAMS", "TWO_PI", "body_frame", "wrap_angle", "world_frame", "model_step", "local_error", "einv_top",
            "error_space_blocks", "t2v", "top_tv", "tail_rows_tv", "norm_bound", "obstacle_slot", "input_barrier"]
 
 Vec = Sequence[Any]
 Rows = Sequence[Sequence[Any]]
+
+TWO_PI = 2.0 * math.pi
 
 OBSTACLE_PARAMS = ("force_radius", "force_margin", "barrier_mu", "barrier_margin", "barrier_range",
                    "barrier_quad_margin")
@@ -58,8 +61,12 @@ def local_error(x: Vec, consensus: Vec, leader: Vec, b: Any, w: Any, delta: Vec,
     e_i = [R(θ_i)(Σ_j … + b_i (p_r + Δ_i − p_i)); w_i wrap(θ_r − θ_i); w_i (v_r − v_i)]."""
     pos = [consensus[k] + b * (leader[k] + delta[k] - x[k]) for k in range(2)]
     dth = leader[2] - x[2]
-    return body_frame(ops.cos(x[2]), ops.sin(x[2]), pos) + [w * ops.atan2(ops.sin(dth), ops.cos(dth)),
-                                                            w * (leader[3] - x[3])]
+    return body_frame(ops.cos(x[2]), ops.sin(x[2]), pos) + [w * wrap_angle(dth, ops), w * (leader[3] - x[3])]
+
+
+def wrap_angle(angle: Any, ops: Ops) -> Any:
+    """``angle`` [rad] wrapped into [−π, π): angle − 2π·⌊angle/2π + 1/2⌋ (exactly ``angle`` inside)."""
+    return angle - TWO_PI * ops.round_down(angle / TWO_PI + 0.5)
 
 
 def einv_top(th: Any, e: Vec, g: Any, w: Any, ops: Ops) -> list[list]:
