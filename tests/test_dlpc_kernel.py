@@ -289,3 +289,59 @@ def test_the_one_call_act_gives_the_step_by_step_numbers(setup):
             np.testing.assert_array_equal(acts[0][a], acts[1][a])
         obs, *_ = env.step(acts[0])
     assert pols[0]._fused.learn == pols[0].online
+
+
+def _bound_after(n, graph, seed, steps=3, **config):
+    sc = generate_scenario(n, graph=graph, plant="kinematic", seed=seed, obstacles=3, speed=0.8, duration=10.0)
+    env = fe.parallel_env(scenario=sc)
+    ctl = DLPCController(sc, config=DLPCConfig(**config))
+    obs, _ = env.reset(seed=seed)
+    for _ in range(steps):
+        obs, *_ = env.step(ctl.act(obs))
+    assert ctl.team._bound is not None
+    return ctl.team._bound
+
+
+@pytest.mark.parametrize("n, graph", [(1, "ring"), (2, "ring"), (37, "random"), (64, "ring")])
+def test_the_wavefront_gives_the_stage_by_stage_numbers(n, graph):
+    """One thread runs the sweep as a wavefront (stage s of group u at iteration u + s·L); with a lag as
+    long as the team it runs stage by stage, and on two threads stage by stage in parallel: the same
+    weights, monitors, costs and actions, bit for bit (an odd team leaves a lane unused)."""
+    bound = _bound_after(n, graph, seed=n)
+    st, W = bound.st.copy(), bound.W.copy()
+    runs = []
+    for lag, threads in ((None, 1), (10 ** 6, 1), (None, 2)):
+        bound.st[:], bound.W[:] = st, W
+        saved = int(bound.graph[0])
+        if lag is not None:
+            bound.graph[0] = lag
+        bound.sweep(threads)
+        bound.graph[0] = saved
+        runs.append((bound.W.copy(), bound.st.copy(), bound.summary.copy()))
+    assert np.isfinite(runs[0][0]).all() and not np.array_equal(runs[0][0], W)  # it learned
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("n, graph", [(5, "ring"), (40, "random"), (200, "ring")])
+def test_the_schedule_keeps_linked_robots_within_the_lag(n, graph):
+    from baselines.dlpc.kernel import LANES, _graph
+
+    nbr = _bound_after(n, graph, seed=3, steps=1).nbr
+    K = nbr.shape[1]
+    buf = _graph(nbr, LANES)
+    lag, flat = int(buf[0]), buf[1:1 + n * K]
+    order, rptr, codes = buf[1 + n * K:1 + n * K + n], buf[1 + n * K + n:2 + n * K + 2 * n], buf[2 + n * K + 2 * n:]
+    np.testing.assert_array_equal(flat, nbr.reshape(-1))
+    assert sorted(order.tolist()) == list(range(n))
+    group = np.empty(n, dtype=np.int64)
+    group[order] = np.arange(n) // LANES
+    assert lag >= 1 and np.abs(group[:, None] - group[nbr]).max() <= lag
+    if graph == "ring":  # the reverse Cuthill–McKee order folds the ring: neighbours stay close
+        assert lag <= 2
+    for i in range(n):  # the reverse links: every slot that reads i, in the order of a scatter over (j, s)
+        expected = [j * K + s for j in range(n) for s in range(K) if nbr[j, s] == i]
+        assert codes[rptr[i]:rptr[i + 1]].tolist() == expected
+    with pytest.raises(ValueError, match="neighbour indices"):
+        _graph(np.full((3, 1), 5), LANES)

@@ -5,8 +5,8 @@ same small function runs once per robot of a large team, :func:`lane_function` w
 ``lanes`` robots per call instead: every value of the algorithm is a vector of ``lanes`` doubles
 (GCC/Clang vector extensions), so arithmetic runs in SIMD registers, and the operations without a
 vector form (libm functions, comparisons, ``if_else``) run lane by lane. Each lane performs exactly
-the scalar operations of CasADi's generated code, so its results are bit for bit those of one
-scalar evaluation.
+the scalar operations of CasADi's generated C, so its results are bit for bit those of that code
+(compiled without fused multiply-adds: ``-ffp-contract=off`` where the target has them).
 
 The generated function has the signature ``void name(const double* const* arg, double* const* res)``:
 ``arg[i * lanes + l]`` is input i of lane l and ``res[j * lanes + l]`` output j of lane l (every

@@ -3,22 +3,28 @@
 The torch learner spends its time in per-operation overhead (small teams) and in passes over
 memory between its many small batched operations (large teams). Here each robot's share of a
 predicted step is written once as CasADi SX expressions, in phases separated by the neighbour
-exchange, and CasADi's generated C of those phases runs inside a small C driver that loops over
-the robots (OpenMP threads for large teams) and does the gathers and scatters along the graph. One
-control step of the whole team is one native call. The per-robot pieces (model step, error,
-error-space blocks, norm bounds, obstacle and input terms) are those of :mod:`~baselines.dlpc.maths`,
-which the torch learner calls as well.
+exchange, compiled by :mod:`wmr_infra.sx_lanes` to C that evaluates :data:`LANES` robots per call
+in SIMD lanes; a small C driver runs the phases over the team, does the exchanges along the graph
+and the weight products and updates in vector loops. One control step of the whole team is one
+native call. The per-robot pieces (model step, error, error-space blocks, norm bounds, obstacle and
+input terms) are those of :mod:`~baselines.dlpc.maths`, which the torch learner calls as well.
 
-Per predicted step (robot i; the torch code's ``_predict_step``):
+Per predicted step (robot i; the torch code's ``_predict_step``), three stages:
 
-- ``A``: actor u_i, input barrier, model step x_i⁺ and the leader estimate's step;
-- gather x_j⁺ of the in-neighbours;
-- ``B1``: e_i⁺, the position rows of A_i, B_i, J_i, their norm bounds, the safe terms at x_i⁺,
+- gather x_j⁺ of the in-neighbours; the obstacle slots in range at x_i⁺ (the driver);
+  ``B1``: e_i⁺, the position rows of A_i, B_i, J_i, their norm bounds, the safe terms at x_i⁺,
   the failure test;
-- gather (e_j⁺, A_j, J_j, their bounds, σ(e_j⁺)) of the in-neighbours;
-- ``B2``: z_i⁺, σ(z_i⁺), the critic's costate Λ(t+1) (or the terminal costate at t = N − 1);
-- scatter: the costates of e_i held by i's out-neighbours flow back to i;
-- ``C``: the critic target, Γ monitors and rate shrink, one actor and one critic update, cost.
+- gather (e_j⁺, A_j, J_j, their bounds, σ(e_j⁺)) of the in-neighbours; ``B2``: z_i⁺, σ(z_i⁺) and the
+  terminal costate; the critic's product Wc σ(z_i⁺) (the driver); ``B3``: the costate Λ(t+1);
+- pull: the costates of e_i held by the robots that read i; ``C``: the critic target, Γ monitors
+  and rate shrink, the steps of the actor and critic updates and the small weights' updates, cost;
+  the rank-one updates of Wa and Wc, the biases and the shift to the next point (the driver); then
+  the actor's product Wa σ (the driver) and ``A`` of the next step: actor u_i, input barrier, model
+  step x_i⁺ and the leader estimate's step (after the last step, ``F``: the actor's output u0).
+
+On one thread the stages run as a wavefront over the robots in reverse Cuthill–McKee order (the C
+driver's ``run``), so each robot's rows pass through the cache about once per sweep; with threads,
+stage by stage. Both give the same numbers, bit for bit.
 
 Memory layout: one row per robot of the state (:attr:`SweepKernel.state_fields`), of the packed
 weights (Wa, ba, Wc, bc, Wx, Wcx, row-major) and of the constants; all float64, C order.
@@ -54,8 +60,10 @@ logger = logging.getLogger(__name__)
 LANES = 2
 """Robots per call of a phase (their values side by side in SIMD registers)."""
 
-_FLAGS = (("-O3", "-fopenmp"), ("-O3", "-Wno-unknown-pragmas"))
-"""The generated phases are long straight-line code: -O3 schedules them better than -O2."""
+_FLAGS = (("-O3", "-ffp-contract=off", "-fopenmp"), ("-O3", "-ffp-contract=off", "-Wno-unknown-pragmas"))
+"""The generated phases are long straight-line code: -O3 schedules them better than -O2. No fused
+multiply-adds (where the target has them), so the lanes keep CasADi's scalar operations and the skip
+test of an obstacle slot computes its distance as the SX code does."""
 
 MAX_COMPILED_SLOTS = 8
 """Largest neighbour-slot count K compiled (the critic's (4K+4)² weights are unrolled; beyond
@@ -250,7 +258,7 @@ static inline void gather(const team_t* T, const group_t* G, int off, int len, s
 
 /* The obstacle slots' sums at the point x (offset in the state row) of the group's robots into their
    field ob (5: force sum (2, world frame), barrier value, its gradient (2)); a masked slot, or one beyond
-   the barrier's range, contributes exactly zero and is skipped. */
+   the barrier's range, contributes exactly zero and is skipped (a masked slot's values are not read). */
 static inline void obstacles(const team_t* T, const group_t* G, int x_off) {{
   for (int l = 0; l < G->m; ++l) {{
     double* row = T->st + G->i[l] * S_;
@@ -508,7 +516,7 @@ class SweepKernel:
         a, mask, (b,), (w,), (g,) = cget("a"), cget("mask"), cget("b"), cget("w"), cget("g")
         d = _mat(cget("d"), K, 2)
         delta, UL, Pm = cget("delta"), cget("UL"), _mat(cget("P"), 4, 4)
-        Wa, Wc = _mat(Wf["Wa"], 2, nz), _mat(Wf["Wc"], nz, nz)
+        Wc = _mat(Wf["Wc"], nz, nz)
         Wx, Wcx = _mat(Wf["Wx"], 2, 2), _mat(Wf["Wcx"], 2, 2)
         dt, off = p["dt"], p["lookahead"]
 
@@ -785,8 +793,9 @@ def _graph(nbr: np.ndarray, lanes: int) -> np.ndarray:
 class BoundSweep:
     """A :class:`SweepKernel` bound to one team: the packed weights ``W`` [n,WN] (updated in place),
     the neighbour indices [n,K], the static constants (``a``, ``mask``, ``b``, ``w``, ``g``, ``P``),
-    the parameter vector and the discounts γ^t, t = 0..N; state, constant and gather buffers are
-    allocated once and their addresses computed once (small teams are call-overhead bound)."""
+    the parameter vector and the discounts γ^t, t = 0..N; the state and constant buffers and the graph
+    (:func:`_graph`) are allocated once and their addresses computed once (small teams are
+    call-overhead bound)."""
 
     def __init__(self, kernel: SweepKernel, W: np.ndarray, nbr: np.ndarray, statics: dict[str, np.ndarray],
                  prm: np.ndarray, discounts: np.ndarray) -> None:
@@ -804,6 +813,10 @@ class BoundSweep:
         self.graph = _graph(self.nbr, kernel.lanes)
         self.prm = np.ascontiguousarray(prm, dtype=np.float64)
         self.disc = np.ascontiguousarray(discounts, dtype=np.float64)
+        if self.prm.shape != (len(PARAM_NAMES),):
+            raise ValueError(f"prm must hold the {len(PARAM_NAMES)} values of PARAM_NAMES, got shape {self.prm.shape}")
+        if self.disc.ndim != 1 or self.disc.size < 1:
+            raise ValueError(f"discounts must be γ^t for t = 0..N, got shape {self.disc.shape}")
         self.summary = np.zeros(9)  # the sweep's team figures (see the C driver's summarise)
         self._ptr = [x.ctypes.data for x in (self.st, self.W, self.cst, self.graph, self.prm, self.disc,
                                              self.summary)]

@@ -23,7 +23,8 @@ from typing import Any
 from . import terms
 from .terms import Ops
 
-__all__ = ["OBSTACLE_PARAMS", "TWO_PI", "body_frame", "wrap_angle", "world_frame", "model_step", "local_error", "einv_top",
+__all__ = ["OBSTACLE_PARAMS", "TWO_PI", "body_frame", "wrap_angle", "world_frame", "model_step", "local_error",
+           "einv_top",
            "error_space_blocks", "t2v", "top_tv", "tail_rows_tv", "norm_bound", "obstacle_slot", "input_barrier"]
 
 Vec = Sequence[Any]

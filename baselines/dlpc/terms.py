@@ -27,17 +27,16 @@ class Ops(NamedTuple):
     floor: Callable[[Any, float], Any]  # max(x, lower bound)
     cos: Callable[[Any], Any]
     sin: Callable[[Any], Any]
-    atan2: Callable[[Any, Any], Any]
     round_down: Callable[[Any], Any]  # the largest integer ≤ x
     sqrt: Callable[[Any], Any]
     maximum: Callable[[Any, Any], Any]  # elementwise max of two values of the same kind
 
 
 TORCH = Ops(where=torch.where, sign=torch.sign, abs=torch.abs, log=torch.log, log1p=torch.log1p,
-            floor=torch.clamp_min, cos=torch.cos, sin=torch.sin, atan2=torch.atan2, round_down=torch.floor, sqrt=torch.sqrt,
+            floor=torch.clamp_min, cos=torch.cos, sin=torch.sin, round_down=torch.floor, sqrt=torch.sqrt,
             maximum=torch.maximum)
 CASADI = Ops(where=ca.if_else, sign=ca.sign, abs=ca.fabs, log=ca.log, log1p=ca.log1p, floor=ca.fmax, cos=ca.cos,
-             sin=ca.sin, atan2=ca.atan2, round_down=ca.floor, sqrt=ca.sqrt, maximum=ca.fmax)
+             sin=ca.sin, round_down=ca.floor, sqrt=ca.sqrt, maximum=ca.fmax)
 
 
 def force_gain(d, rs, margin, ops: Ops):
