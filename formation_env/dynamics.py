@@ -606,7 +606,7 @@ class _NativeStep:
         self.library = self._fn = None
         if parts[0].name() != "fe_exact":
             try:  # robots with equal sub-step counts in lanes (the same bits); else one at a time
-                source = code + _DYNAMIC_ROBOT.format(**sizes) + lane_function(parts[1], code, _LANES) + \
+                source = code + _DYNAMIC_ROBOT.format(**sizes) + lane_function(parts[1], _LANES) + \
                     _LANE_LOOP.format(**sizes)
                 self._load(compile_library(source, "step", LANE_FLAGS))
                 self.lanes = _LANES

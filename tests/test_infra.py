@@ -157,7 +157,7 @@ void run(const double* x, const double* y, double* out) {{  /* x (L, 3), y (L,),
 }}
 """
     try:
-        path = compile_library(code + lane_function(fn, code, lanes) + driver, "lanes_test", LANE_FLAGS)
+        path = compile_library(code + lane_function(fn, lanes) + driver, "lanes_test", LANE_FLAGS)
     except RuntimeError as exc:
         pytest.skip(f"no C compiler with vector types: {exc}")
     lib = ctypes.CDLL(str(path))
@@ -178,6 +178,4 @@ void run(const double* x, const double* y, double* out) {{  /* x (L, 3), y (L,),
             np.testing.assert_allclose(got[lane], np.asarray(fn(xi, yi)).ravel(), rtol=1e-15, atol=0)
     with pytest.raises(ValueError, match="not an SX function"):
         mx = ca.MX.sym("m")
-        lane_function(ca.Function("g", [mx], [2 * mx]), code, lanes)
-    with pytest.raises(ValueError, match="no generated function"):
-        lane_function(ca.Function("h", [y], [2 * y]), code, lanes)
+        lane_function(ca.Function("g", [mx], [2 * mx]), lanes)

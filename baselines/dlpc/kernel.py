@@ -3,7 +3,7 @@
 The torch learner spends its time in per-operation overhead (small teams) and in passes over
 memory between its many small batched operations (large teams). Here each robot's share of a
 predicted step is written once as CasADi SX expressions, in phases separated by the neighbour
-exchange, compiled by :mod:`wmr_infra.sx_lanes` to C that evaluates :data:`LANES` robots per call
+exchange, compiled by :mod:`wmr_infra.lanes` to C that evaluates :data:`LANES` robots per call
 in SIMD lanes; a small C driver runs the phases over the team, does the exchanges along the graph
 and the weight products and updates in vector loops. One control step of the whole team is one
 native call. The per-robot pieces (model step, error, error-space blocks, norm bounds, obstacle and
@@ -46,8 +46,8 @@ import scipy.sparse.csgraph
 
 from formation_env._deprecation import renamed_keywords
 from wmr_infra.casadi_lock import serialised
+from wmr_infra.lanes import LANE_HEADER, row_lane_function
 from wmr_infra.native import NUMPY_SUM_C, compile_library, load_c_function
-from wmr_infra.sx_lanes import LANE_HEADER, lane_function
 
 from . import maths
 from .config import DLPCConfig
@@ -730,8 +730,8 @@ class SweepKernel:
     # ---- code generation
     def _build(self, phases: dict[str, ca.Function]) -> None:
         SL, CL, WL = self.state_fields, self.const_fields, self.weight_fields
-        code = [LANE_HEADER, lane_function(_obstacle_slot(), "dlpc_O", 1)]
-        code += [lane_function(f, f"dlpc_{name}", self.lanes, self._placement[name]) for name, f in phases.items()]
+        code = [LANE_HEADER, row_lane_function(_obstacle_slot(), "dlpc_O", 1)]
+        code += [row_lane_function(f, f"dlpc_{name}", self.lanes, self._placement[name]) for name, f in phases.items()]
         source = "".join(code) + _DRIVER.format(
             S=SL.total, WN=WL.total, C=CL.total, G=self.gather_len, K=max(self.K, 0), M=self.M, NZ=self.nz,
             SAFE=int(self.safe), LANES=self.lanes,

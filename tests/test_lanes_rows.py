@@ -1,4 +1,5 @@
-"""SX functions compiled in lanes (wmr_infra.sx_lanes) against CasADi's own evaluation, bit for bit."""
+"""SX functions compiled in lanes, one pointer per lane (wmr_infra.lanes.row_lane_function), against
+CasADi's own evaluation, bit for bit."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from wmr_infra import sx_lanes
+from wmr_infra import lanes as lane_code
+from wmr_infra.lanes import LANE_HEADER, row_lane_function
 from wmr_infra.native import compile_library
-from wmr_infra.sx_lanes import LANE_HEADER, lane_function
 
 
 def _function() -> ca.Function:
@@ -31,7 +32,7 @@ def _run(f, lanes, inputs, placement=None, alias=False):
     """Outputs of f's lane code for the inputs [lanes, ...] of each argument (each lane's outputs written
     into its own input rows when ``alias``)."""
     n_out = [f.nnz_out(j) for j in range(f.n_out())]
-    src = LANE_HEADER + lane_function(f, "g", lanes, placement) + \
+    src = LANE_HEADER + row_lane_function(f, "g", lanes, placement) + \
         "void run(const double* const* arg, double* const* res) { g(arg, res); }\n"
     lib = ctypes.CDLL(str(compile_library(src, "test_lanes", (("-O2", "-ffp-contract=off"),))))
     ins = [np.ascontiguousarray(v, dtype=np.float64).copy() for v in inputs]
@@ -58,7 +59,7 @@ def _same_bits(a, b):
 @pytest.mark.parametrize("lanes", [1, 2, 4])
 def test_lanes_give_casadis_values_bit_for_bit(lanes):
     f = _function()
-    known = set().union(*(getattr(sx_lanes, t) for t in ("_VECTOR_BINARY", "_VECTOR_UNARY", "_LANE_UNARY",
+    known = set().union(*(getattr(lane_code, t) for t in ("_VECTOR_BINARY", "_VECTOR_UNARY", "_LANE_UNARY",
                                                          "_LANE_BINARY")))
     assert known - {f.instruction_id(k) for k in range(f.n_instructions())} <= {ca.OP_ASSIGN}  # all tested
     rng = np.random.default_rng(lanes)
@@ -89,11 +90,11 @@ def test_bad_requests_are_refused():
     x = ca.SX.sym("x", 2)
     f = ca.Function("f", [x], [ca.erfinv(x[0]) + x[1]])
     with pytest.raises(ValueError, match="no lane form"):
-        lane_function(f, "g", 2)
+        row_lane_function(f, "g", 2)
     with pytest.raises(ValueError, match="lanes"):
-        lane_function(ca.Function("h", [x], [x[0]]), "g", 3)
+        row_lane_function(ca.Function("h", [x], [x[0]]), "g", 3)
     with pytest.raises(ValueError, match="placement"):
-        lane_function(ca.Function("h", [x], [x]), "g", 2, placement=[[0]])
-    with pytest.raises(ValueError, match="SX function"):
+        row_lane_function(ca.Function("h", [x], [x]), "g", 2, placement=[[0]])
+    with pytest.raises(ValueError, match="not an SX function"):
         mx = ca.MX.sym("m", 2)
-        lane_function(ca.Function("m", [mx], [mx[0]]), "g", 2)
+        row_lane_function(ca.Function("m", [mx], [mx[0]]), "g", 2)
