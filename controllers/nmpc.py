@@ -540,6 +540,7 @@ class ConsensusNMPC:
             else:
                 c.leader_estimate = ts.estimate(ts.previous_estimates[i])
                 u[i] = c.act(obs[i], self._heard(i, team, step), step, None if ts.nearby is None else ts.nearby[i])
+                c.stats.times[-1] += times[i]  # (the compiled attempt before the hand-back counts too)
                 ts.set_estimate(i, c.leader_estimate)
         return u
 

@@ -81,6 +81,30 @@ def test_failed_solves_are_handed_back_and_fall_back_alike():
     assert stats["fallbacks"]["shifted"] > 0 and stats["fallbacks"]["brake"] > 0
 
 
+def test_a_handed_back_robot_counts_the_compiled_attempt_in_its_time(monkeypatch):
+    """A robot whose compiled solve failed is solved again in its own ``act``; its step's time is both."""
+    sc = generate_scenario(plant="kinematic", **TEAMS[0])
+    marked = []
+    call = team_module.TeamStep.__call__
+
+    def marking(self):  # the compiled attempt of each handed-back robot "took" 10 s
+        call(self)
+        back = self.outcomes == team_module.HANDED_BACK
+        self.times[back] += 10.0
+        marked.append(back.copy())
+
+    monkeypatch.setattr(team_module.TeamStep, "__call__", marking)
+    nmpc = ConsensusNMPC(sc, rescue=False, solver_options={"max_iter": 3})
+    env = formation_env.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    for _ in range(30):
+        obs, *_ = env.step(nmpc.act(obs))
+    back = np.array(marked)
+    times = np.array([c.stats.times for c in nmpc.controllers]).T  # (steps, robots) [s]
+    assert back.any() and (~back).any()
+    assert (times[back] >= 10.0).all() and (times[~back] < 10.0).all()
+
+
 def test_a_failed_virtual_step_brakes_like_the_robot_by_robot_path(monkeypatch):
     """The virtual unicycle's step refusing a command (a speed beyond the model's range): both paths
     brake, count a virtual-layer failure and go on."""
