@@ -557,8 +557,8 @@ def _dlpc_family(d: Mapping[str, Any]) -> list[str]:
               f"on {tp['evaluation_teams']} teams, the evaluations counted in the wall time; the fastest of "
               f"{tp['repeats']} repeats). For reference, {tp['ceiling']['processes']} independent single-threaded "
               f"processes running the same episodes at once reached {tp['ceiling']['ceiling']:.2f}× the throughput "
-              "of one on that machine (no coordination at all; both figures vary with the load of a shared "
-              "machine)."]
+              f"of one in the same run (no coordination at all: the most {tp['ceiling']['processes']} workers "
+              "could reach; both figures vary with the host's load)."]
     return lines
 
 
