@@ -202,28 +202,29 @@ typedef struct {{ long long i[LANES_]; int m; }} group_t;
    Wc, nz x nz, and the actor's Wa, 2 x nz, row-major) and the rank-one updates W -= step sigma^T. */
 typedef double v2d __attribute__((vector_size(16)));
 static inline v2d load2(const double* p) {{ v2d v; memcpy(&v, p, sizeof v); return v; }}
-static __attribute__((noinline)) void product(const double* wc, int rows, const double* sig, double* y) {{
+static __attribute__((noinline)) void product(const double* w, int rows, const double* sig, double* y) {{
   for (int r = 0; r < rows; ++r) {{
-    v2d acc = load2(wc + r * NZ_) * load2(sig);
-    for (int c = 2; c < NZ_; c += 2) acc += load2(wc + r * NZ_ + c) * load2(sig + c);
+    v2d acc = load2(w + r * NZ_) * load2(sig);
+    for (int c = 2; c < NZ_; c += 2) acc += load2(w + r * NZ_ + c) * load2(sig + c);
     y[r] = acc[0] + acc[1];
   }}
 }}
-static __attribute__((noinline)) void rank_one(double* wc, int rows, const double* step, const double* sig) {{
+static __attribute__((noinline)) void rank_one(double* w, int rows, const double* step, const double* sig) {{
   v2d s[NZ_ / 2];
   for (int c = 0; c < NZ_; c += 2) s[c / 2] = load2(sig + c);
   for (int r = 0; r < rows; ++r) {{
     const v2d k = {{step[r], step[r]}};
     for (int c = 0; c < NZ_; c += 2) {{
-      const v2d v = load2(wc + r * NZ_ + c) - k * s[c / 2];
-      memcpy(wc + r * NZ_ + c, &v, sizeof v);
+      const v2d v = load2(w + r * NZ_ + c) - k * s[c / 2];
+      memcpy(w + r * NZ_ + c, &v, sizeof v);
     }}
   }}
 }}
 
 /* A phase on the group's rows: it writes its outputs straight into the state (and weight) rows once it
-   has read its inputs (an unused lane writes its robot's values again); update: then the rank-one
-   updates of Wc and Wa from the steps and sigma it leaves in the scratch (step_c, step_a, sigma). */
+   has read its inputs (an unused lane writes its robot's values again). update (C): then, from what it
+   leaves in the scratch (step_c [nz], step_a [2], sigma [nz]), Wc -= step_c sigma^T, Wa -= step_a sigma^T,
+   bc -= step_c, ba -= step_a, and the shift of the next point's fields into the current ones. */
 static inline void phase(phase_t f, int update, const team_t* T, const group_t* G, const double* tp,
                          scratch_t* sc) {{
   const double* arg[6 * LANES_]; double* res[3 * LANES_];
