@@ -82,6 +82,14 @@ def test_compiled_sweep_matches_torch_on_random_graph_with_empty_slots_and_obsta
     _assert_same(pols, worst)
 
 
+def test_compiled_sweep_matches_torch_on_a_dense_graph():
+    # a complete graph of 17 robots: 16 neighbour slots, nz = 68 (the critic's products in the driver's loops)
+    sc = generate_scenario(17, graph="complete", obstacles=1, plant="kinematic", seed=1, duration=10.0)
+    pols, worst = _lockstep(sc, DLPCConfig(), 6)
+    assert pols["compiled"].team.K == 16
+    _assert_same(pols, worst)
+
+
 def test_compiled_sweep_matches_torch_on_the_dynamic_plant():
     pols, worst = _lockstep("case1.2", DLPCConfig(), 10, plant="dynamic")
     _assert_same(pols, worst, tol=1e-7)  # torques are ≈100× the accelerations

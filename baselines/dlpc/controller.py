@@ -76,11 +76,11 @@ class DLPCController:
         barrier; a robot counts only while it is closer than ``robot_range`` [m] beyond that radius
     max_restarts : sweep restarts per control step after a failure (the failure rule)
     backend : ``"native"`` (default): the compiled sweep of :mod:`~baselines.dlpc.kernel` (the same
-        maths as the torch code, CasADi-generated C compiled once, one native call per control step)
-        where the options allow it (closed-form Jacobians, at most 8 neighbour slots) and a C compiler
-        is found, else the torch learner (logged); ``"torch"``: always the torch learner. The former
-        values ``"auto"`` and ``"compiled"`` mean ``"native"`` (``DeprecationWarning``);
-        ``policy.team.backend`` says which one runs
+        maths as the torch code, C generated from CasADi expressions and compiled once, one native
+        call per control step) where the options allow it (closed-form Jacobians, at most 32
+        neighbour slots) and a C compiler is found, else the torch learner (logged); ``"torch"``:
+        always the torch learner. The former values ``"auto"`` and ``"compiled"`` mean ``"native"``
+        (``DeprecationWarning``); ``policy.team.backend`` says which one runs
     threads : threads of the compiled sweep for teams of 256 robots or more, capped at the process's
         cores; None: :func:`wmr_infra.native.default_threads` (``OMP_NUM_THREADS``, else 1). The
         torch learner uses torch's own thread setting

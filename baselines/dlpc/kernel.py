@@ -65,9 +65,9 @@ _FLAGS = (("-O3", "-ffp-contract=off", "-fopenmp"), ("-O3", "-ffp-contract=off",
 multiply-adds (where the target has them), so the lanes keep CasADi's scalar operations and the skip
 test of an obstacle slot computes its distance as the SX code does."""
 
-MAX_COMPILED_SLOTS = 8
-"""Largest neighbour-slot count K compiled (the critic's (4K+4)² weights are unrolled; beyond
-this the torch learner runs)."""
+MAX_COMPILED_SLOTS = 32
+"""Largest neighbour-slot count K compiled (the generated phases grow with K, the critic's (4K+4)²
+weights are the driver's loops; beyond this the torch learner runs)."""
 
 PARAM_NAMES = ("dt", "lookahead", "leader_lookahead", "gamma", "q", "r", "alpha_a", "alpha_c", "alpha_x", "alpha_cx",
                "error_bound", "monitor_cap", "force_radius", "force_margin", "barrier_mu", "barrier_margin",
@@ -304,13 +304,14 @@ static inline void pull(const team_t* T, const group_t* G) {{
   }}
 }}
 
-/* The critic's product Wc sigma(z+) of the group's robots into their field wcs (zero after the last
-   predicted step, where the terminal costate takes its place). */
-static inline void products(const team_t* T, const group_t* G, int last) {{
+/* The critic's product Wc sigma of the group's robots, at the features at offset sig (sigma at the
+   start, sigma(z+) in a predicted step), into their field wcs (zero after the last predicted step, where
+   the terminal costate takes its place). */
+static inline void products(const team_t* T, const group_t* G, int sig, int last) {{
   for (int l = 0; l < G->m; ++l) {{
     double* row = T->st + G->i[l] * S_;
     if (last) memset(row + {OFF_WCS}, 0, sizeof(double) * NZ_);
-    else product(T->W + G->i[l] * WN_ + {OFF_WC}, NZ_, row + {OFF_SIGN}, row + {OFF_WCS});
+    else product(T->W + G->i[l] * WN_ + {OFF_WC}, NZ_, row + sig, row + {OFF_WCS});
   }}
 }}
 
@@ -342,6 +343,8 @@ static void stage(const team_t* T, long long s, long long u, int learn, scratch_
   }} else if (s == 1) {{
     gather(T, &G, {OFF_E}, 8, sc);
     phase(dlpc_I2, 0, T, &G, T->tp[0], sc);
+    products(T, &G, {OFF_SIG}, 0);
+    phase(dlpc_I3, 0, T, &G, T->tp[0], sc);
     actor_products(T, &G, learn ? {OFF_SIG} : {OFF_SIG0});
     if (learn) phase(dlpc_A, 0, T, &G, T->tp[0], sc);
     else phase(dlpc_F, 0, T, &G, T->tp[0], sc);
@@ -356,7 +359,7 @@ static void stage(const team_t* T, long long s, long long u, int learn, scratch_
       case 1:
         gather(T, &G, {OFF_EXPORT}, {LEN_EXPORT}, sc);
         phase(dlpc_B2, 0, T, &G, T->tp[t], sc);
-        products(T, &G, t + 1 == T->N);
+        products(T, &G, {OFF_SIGN}, t + 1 == T->N);
         phase(dlpc_B3, 0, T, &G, T->tp[t], sc);
         break;
       default:
@@ -517,7 +520,6 @@ class SweepKernel:
         a, mask, (b,), (w,), (g,) = cget("a"), cget("mask"), cget("b"), cget("w"), cget("g")
         d = _mat(cget("d"), K, 2)
         delta, UL, Pm = cget("delta"), cget("UL"), _mat(cget("P"), 4, 4)
-        Wc = _mat(Wf["Wc"], nz, nz)
         Wx, Wcx = _mat(Wf["Wx"], 2, 2), _mat(Wf["Wcx"], 2, 2)
         dt, off = p["dt"], p["lookahead"]
 
@@ -533,9 +535,9 @@ class SweepKernel:
                 sig += [v * mask[s] for v in sig_nbr[s]]
             return z, sig
 
-        def critic(sig, ff, product=None):
-            """λ̂ = Wc σ + bc + [Wcx ff; 0]; ``product``: Wc σ computed by the driver (B3)."""
-            lam = [x + y for x, y in zip(_matvec(Wc, sig) if product is None else product, Wf["bc"])]
+        def critic(ff, product):
+            """λ̂ = Wc σ + bc + [Wcx ff; 0]; ``product``: Wc σ, computed by the driver (the row's "wcs")."""
+            lam = [x + y for x, y in zip(product, Wf["bc"])]
             lam[0] = lam[0] + Wcx[0][0] * ff[0] + Wcx[0][1] * ff[1]
             lam[1] = lam[1] + Wcx[1][0] * ff[0] + Wcx[1][1] * ff[1]
             return lam
@@ -578,7 +580,7 @@ class SweepKernel:
         SL.set(row, "failed", [0])
         SL.set(row, "mon", [0] * 5)
         out["I1"] = fn("I1", row)
-        # I2: features and the critic at the measured state
+        # I2: features at the measured state; I3: the critic there (after the driver's Wc σ)
         row = list(st0)
         exp = neighbours(8)  # the start's gather: (e_j, σ(e_j)), contiguous fields e, se
         z, sig = features(S(row, "e"), [x[0:4] for x in exp], S(row, "se"), [x[4:8] for x in exp])
@@ -586,8 +588,10 @@ class SweepKernel:
         SL.set(row, "sig", sig)
         SL.set(row, "sig0", sig)
         SL.set(row, "ff0", S(row, "ff"))
-        SL.set(row, "lam_hat", critic(sig, S(row, "ff")))
         out["I2"] = fn("I2", row)
+        row = list(st0)
+        SL.set(row, "lam_hat", critic(S(row, "ff"), S(row, "wcs")))
+        out["I3"] = fn("I3", row)
         # F: the actor at the measured state
         row = list(st0)
         SL.set(row, "u0", with_feedforward(actor(S(row, "ff0"), S(row, "was"))))  # (was = Wa σ0)
@@ -649,7 +653,7 @@ class SweepKernel:
         # B3: the costate Λ(t+1): the critic at σ(z_i⁺) (the driver computes Wc σ into "wcs") or, after
         # the last predicted step, the terminal costate
         row = list(st0)
-        lam_c = critic(S(row, "sign"), S(row, "ffn"), S(row, "wcs"))
+        lam_c = critic(S(row, "ffn"), S(row, "wcs"))
         term = S(row, "lam_T") + [0] * (nz - 4)
         SL.set(row, "lam", [ca.if_else(tp[1], x, y) for x, y in zip(term, lam_c)])
         out["B3"] = fn("B3", row)
