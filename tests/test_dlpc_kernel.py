@@ -313,12 +313,12 @@ def _bound_after(n, graph, seed, steps=3, **config):
 @pytest.mark.parametrize("n, graph", [(1, "ring"), (2, "ring"), (37, "random"), (64, "ring")])
 def test_the_wavefront_gives_the_stage_by_stage_numbers(n, graph):
     """One thread runs the sweep as a wavefront (stage s of group u at iteration u + s·L); with a lag as
-    long as the team it runs stage by stage, and on two threads stage by stage in parallel: the same
+    long as the team it runs stage by stage, and on two or three threads as a pipeline: the same
     weights, monitors, costs and actions, bit for bit (an odd team leaves a lane unused)."""
     bound = _bound_after(n, graph, seed=n)
     st, W = bound.st.copy(), bound.W.copy()
     runs = []
-    for lag, threads in ((None, 1), (10 ** 6, 1), (None, 2)):
+    for lag, threads in ((None, 1), (10 ** 6, 1), (None, 2), (None, 3), (10 ** 6, 2)):
         bound.st[:], bound.W[:] = st, W
         saved = int(bound.graph[0])
         if lag is not None:

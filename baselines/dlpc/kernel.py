@@ -22,9 +22,10 @@ Per predicted step (robot i; the torch code's ``_predict_step``), three stages:
   the actor's product Wa σ (the driver) and ``A`` of the next step: actor u_i, input barrier, model
   step x_i⁺ and the leader estimate's step (after the last step, ``F``: the actor's output u0).
 
-On one thread the stages run as a wavefront over the robots in reverse Cuthill–McKee order (the C
-driver's ``run``), so each robot's rows pass through the cache about once per sweep; with threads,
-stage by stage. Both give the same numbers, bit for bit.
+The stages run as a wavefront over the robots in reverse Cuthill–McKee order (the C driver's
+``run``), so each robot's rows pass through the cache about once per sweep; with threads, as a
+pipeline along the sweep (each thread a share of the stages, one behind the other). Every thread
+count gives the numbers of a stage-by-stage run, bit for bit.
 
 Memory layout: one row per robot of the state (:attr:`SweepKernel.state_fields`), of the packed
 weights (Wa, ba, Wc, bc, Wx, Wcx, row-major) and of the constants; all float64, C order.
@@ -167,7 +168,9 @@ def _obstacle_slot() -> ca.Function:
 
 
 # ------------------------------------------------------------------------------- the C driver
-_DRIVER = r"""#include <stdlib.h>
+_DRIVER = r"""#include <limits.h>
+#include <sched.h>
+#include <stdlib.h>
 #include <string.h>
 #ifdef _OPENMP
 #include <omp.h>
@@ -373,27 +376,55 @@ static void stage(const team_t* T, long long s, long long u, int learn, scratch_
   }}
 }}
 
-/* All stages on all groups. With threads, stage by stage, each over the groups in parallel. On one
-   thread, as a wavefront: stage s of group u runs at iteration u + s*L, where L bounds the distance in
-   groups between linked robots, so every robot's data passes through the cache about once per sweep
-   instead of once per stage; each robot sees the same values in either order. */
+/* Stages [s0, s1) of the wavefront at iteration k: stage s of group k - s*L, in increasing s. */
+static inline void wavefront_step(team_t* T, long long k, long long s0, long long s1, long long groups, int learn,
+                                  scratch_t* sc) {{
+  const long long L = T->L;
+  long long s = k < groups ? 0 : (k - groups) / L + 1;
+  if (s < s0) s = s0;
+  for (; s < s1 && k - s * L >= 0; ++s) stage(T, s, k - s * L, learn, sc);
+}}
+
+/* All stages on all groups, as a wavefront: stage s of group u runs at iteration u + s*L, where L bounds
+   the distance in groups between linked robots, so every robot's data passes through the cache about
+   once per sweep instead of once per stage; each robot sees the values of a stage-by-stage run. With
+   threads, a pipeline along the sweep: thread p runs the stages [p*S/P, (p+1)*S/P) and does iteration k
+   once thread p - 1 has done it (every stage a stage reads from is lower, and done by then); it keeps
+   within LEAD_ iterations of thread p + 1 so that what it leaves behind is still in the cache. */
+#define LEAD_ 64
 static int run(team_t* T, long long stages, int learn, int threads) {{
-  const long long groups = (T->n + LANES_ - 1) / LANES_, L = T->L;
-  scratch_t* scr = (scratch_t*)malloc(sizeof(scratch_t) * (threads > 0 ? threads : 1));
+  const long long groups = (T->n + LANES_ - 1) / LANES_, L = T->L, end = groups + (stages - 1) * L;
+  const int P = threads < 1 ? 1 : (threads < stages ? threads : (int)stages);
+  scratch_t* scr = (scratch_t*)malloc(sizeof(scratch_t) * P);
   if (!scr) return 1;
 #ifdef _OPENMP
-  if (threads > 1) {{
-    for (long long s = 0; s < stages; ++s) {{
-      #pragma omp parallel for num_threads(threads)
-      for (long long u = 0; u < groups; ++u) stage(T, s, u, learn, scr + omp_get_thread_num());
+  if (P > 1) {{
+    /* iterations done: thread p has done all < done[8 * p] (a cache line each) */
+    long long* done = (long long*)malloc(sizeof(long long) * 8 * P);
+    if (!done) {{ free(scr); return 1; }}
+    #pragma omp parallel num_threads(P)
+    {{
+      const int Q = omp_get_num_threads(), p = omp_get_thread_num();  /* (the runtime may give fewer) */
+      #pragma omp single
+      for (int q = 0; q < Q; ++q) done[8 * q] = (stages * q / Q) * L;  /* (nothing to do before its first stage) */
+      const long long s0 = stages * p / Q, s1 = stages * (p + 1) / Q;
+      const long long last = groups - 1 + (s1 - 1) * L;
+      for (long long k = s0 * L; k <= last && k < end; ++k) {{
+        for (int spins = 0; p > 0 && __atomic_load_n(&done[8 * (p - 1)], __ATOMIC_ACQUIRE) <= k; ++spins)
+          if (spins > 4096) sched_yield();
+        for (int spins = 0; p + 1 < Q && k - __atomic_load_n(&done[8 * (p + 1)], __ATOMIC_ACQUIRE) > LEAD_; ++spins)
+          if (spins > 4096) sched_yield();
+        wavefront_step(T, k, s0, s1, groups, learn, scr + p);
+        __atomic_store_n(&done[8 * p], k + 1, __ATOMIC_RELEASE);
+      }}
+      __atomic_store_n(&done[8 * p], LLONG_MAX, __ATOMIC_RELEASE);
     }}
+    free((void*)done);
     free(scr);
     return 0;
   }}
 #endif
-  for (long long k = 0; k < groups + (stages - 1) * L; ++k)
-    for (long long s = k < groups ? 0 : (k - groups) / L + 1; s < stages && k - s * L >= 0; ++s)
-      stage(T, s, k - s * L, learn, scr);
+  for (long long k = 0; k < end; ++k) wavefront_step(T, k, 0, stages, groups, learn, scr);
   free(scr);
   return 0;
 }}
