@@ -47,7 +47,7 @@ import scipy.sparse.csgraph
 
 from formation_env._deprecation import renamed_keywords
 from wmr_infra.casadi_lock import serialised
-from wmr_infra.lanes import LANE_HEADER, row_lane_function
+from wmr_infra.lanes import LANE_FLAGS, LANE_HEADER, row_lane_function
 from wmr_infra.native import NUMPY_SUM_C, compile_library, load_c_function
 
 from . import maths
@@ -61,10 +61,10 @@ logger = logging.getLogger(__name__)
 LANES = 2
 """Robots per call of a phase (their values side by side in SIMD registers)."""
 
-_FLAGS = (("-O3", "-ffp-contract=off", "-fopenmp"), ("-O3", "-ffp-contract=off", "-Wno-unknown-pragmas"))
-"""The generated phases are long straight-line code: -O3 schedules them better than -O2. No fused
-multiply-adds (where the target has them), so the lanes keep CasADi's scalar operations and the skip
-test of an obstacle slot computes its distance as the SX code does."""
+_FLAGS = tuple(tuple("-O3" if f == "-O2" else f for f in flags) for flags in LANE_FLAGS)
+""":data:`~wmr_infra.lanes.LANE_FLAGS` at -O3: the generated phases are long straight-line code, which
+-O3 schedules better. (No fused multiply-adds, so the skip test of an obstacle slot also computes its
+distance as the SX code does.)"""
 
 MAX_COMPILED_SLOTS = 32
 """Largest neighbour-slot count K compiled (the generated phases grow with K, the critic's (4K+4)²
@@ -497,9 +497,8 @@ class SweepKernel:
     compiled (no compiler).
     """
 
-    def __init__(self, K: int, M: int, safe: bool, coupling: bool, enforce_monitors: bool,
-                 lanes: int = LANES) -> None:
-        self.K, self.M, self.lanes = K, M, lanes
+    def __init__(self, K: int, M: int, safe: bool, coupling: bool, enforce_monitors: bool) -> None:
+        self.K, self.M, self.lanes = K, M, LANES
         self.safe, self.coupling, self.enforce = safe, coupling, enforce_monitors
         nz = self.nz = DLPCConfig.feature_size(K)
         self.state_fields = _Layout([
@@ -582,7 +581,7 @@ class SweepKernel:
 
         def fn(name, row, weights=None, step=None):
             # only the entries a phase writes are output, each to its place in the row (and in the
-            # weights); ``step``: C's scratch output (the driver's rank-one update of Wc)
+            # weights); ``step``: C's scratch output (step_c, step_a, σ: the driver's weight updates)
             changed = [k for k in range(SL.total) if row[k] is not st0[k]]
             outs, where = [ca.vertcat(*[row[k] for k in changed])], [changed, None, None]
             if weights is not None:
@@ -809,7 +808,7 @@ def _graph(nbr: np.ndarray, lanes: int) -> np.ndarray:
     in schedule order (reverse Cuthill–McKee of the links, so that linked robots sit close together),
     then the reverse links as CSR (row pointers [n+1]; codes j·K + s of the slots s of robots j that
     read i, ascending, so a pull adds them in the order a scatter over j and s would). L is the largest
-    distance in schedule order between two linked robots (≥ 1)."""
+    distance between two linked robots in groups of ``lanes`` consecutive robots of the schedule (≥ 1)."""
     n, K = nbr.shape
     flat = nbr.reshape(-1)
     if flat.size and (flat.min() < 0 or flat.max() >= n):
